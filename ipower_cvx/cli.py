@@ -1,0 +1,224 @@
+"""The ``ipower-cvx`` command.
+
+Exit codes: 0 on success, 2 on bad input or usage, 1 when the inner program cannot be solved.
+Every error is one readable line on stderr; with ``--json`` stdout carries exactly one JSON
+object and everything else (the per-iteration table, the summary) goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ._atomic import atomic_path
+from .bounds import OffPolicyObjective
+from .errors import IPowerError, LogReadError, SolverError
+from .estimators import LEVEL, Estimate, estimate
+from .logs import SCHEMA, LoggedData
+from .optimizer import IPower
+from .policies import FAMILIES, Policy
+
+#: (history column, width, format) of the table ``fit`` prints as it goes
+_COLUMNS = (("iteration", 4, "d"), ("status", 18, "s"), ("surrogate", 10, ".5g"), ("ips", 10, ".5g"),
+            ("snips", 10, ".5g"), ("ess", 9, ".1f"), ("max_weight", 10, ".4g"),
+            ("baseline", 9, ".4g"), ("solve_seconds", 8, ".2f"))
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2 (argparse prints usage too)
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _cap(text: str) -> float | None:
+    if text.lower() == "none":
+        return None
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"--cap {text}: must be a positive number or 'none'")
+    return value
+
+
+def _features(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("--features needs at least one column name")
+    return names
+
+
+def _parser() -> _Parser:
+    parser = _Parser(prog="ipower-cvx", description="Offline policy optimisation with Iterative "
+                     "PoWER: concave lower bounds solved as convex programs.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sub.add_parser("schema", help="print the logged-data schema")
+
+    fit = sub.add_parser("fit", help="learn a policy from logs")
+    fit.add_argument("logs", help="Parquet file (or directory) of logged steps")
+    fit.add_argument("--policy", required=True, choices=sorted(FAMILIES))
+    fit.add_argument("--features", type=_features, help="feature columns (default: the x_* columns)")
+    fit.add_argument("--no-intercept", action="store_true", help="do not append a constant feature")
+    fit.add_argument("--sigma", type=float, help="gaussian: fixed standard deviation (default: learned)")
+    fit.add_argument("--n-actions", type=int, help="softmax: number of actions (default: inferred)")
+    fit.add_argument("--iterations", type=int, default=10, help="outer iterations T (default 10)")
+    fit.add_argument("--cap", type=_cap, default=20.0, help="weight cap, or 'none' (default 20)")
+    fit.add_argument("--cv", type=float, default=0.99, help="control variate as a fraction of b* (default 0.99)")
+    fit.add_argument("--baseline", type=float, help="a fixed control variate b (overrides --cv)")
+    fit.add_argument("--l2", type=float, default=1e-4, help="ridge penalty (default 1e-4)")
+    fit.add_argument("--min-ess", type=float, help="stop when the ESS falls under this floor")
+    fit.add_argument("--tol", type=float, default=1e-9, help="relative-improvement tolerance")
+    fit.add_argument("--init", help="start from this saved policy (default theta = 0)")
+    fit.add_argument("--solver", default="CLARABEL", help="CVXPY conic solver (default CLARABEL)")
+    fit.add_argument("--out", help="write the learned policy here (JSON)")
+    fit.add_argument("--history", help="write the per-iteration history here (CSV; default: "
+                     "next to --out as NAME.history.csv)")
+    fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+    ev = sub.add_parser("evaluate", help="estimate a saved policy's value on logs")
+    ev.add_argument("policy", help="saved policy (JSON)")
+    ev.add_argument("logs", help="Parquet file (or directory) of logged steps")
+    ev.add_argument("--cap", type=_cap, default=None, help="weight cap, or 'none' (default none)")
+    ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    return parser
+
+
+def _header() -> None:
+    print(" ".join(f"{name[:width]:>{width}}" for name, width, _ in _COLUMNS), file=sys.stderr)
+
+
+def _print_row(row: dict) -> None:
+    cells = []
+    for name, width, fmt in _COLUMNS:
+        value = row[name]
+        missing = isinstance(value, float) and math.isnan(value)
+        cells.append(f"{'-':>{width}}" if missing else f"{value:>{width}{fmt}}")
+    note = "" if row["accepted"] else "  (rejected: ESS under min_ess)"
+    print(" ".join(cells) + note, file=sys.stderr, flush=True)
+
+
+def _summary(label: str, est: Estimate) -> str:
+    pct = round(LEVEL * 100)
+    return (f"{label}: IPS {est.ips:.5g} [{pct}% CI {est.ci_low:.5g}, {est.ci_high:.5g}]  "
+            f"SNIPS {est.snips:.5g} [{est.snips_ci_low:.5g}, {est.snips_ci_high:.5g}]  "
+            f"ESS {est.ess:.1f} of {est.n_rollouts}")
+
+
+def _finite(obj):
+    """JSON has no NaN: map NaN and inf to null, recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return _finite(obj.item())
+    return obj
+
+
+def _fit(args: argparse.Namespace) -> int:
+    data = LoggedData.from_parquet(args.logs, features=args.features)
+    init = Policy.load(args.init) if args.init else None
+    _header()
+    opt = IPower(policy=args.policy, iterations=args.iterations, cap=args.cap, cv=args.cv,
+                 baseline=args.baseline, l2=args.l2, min_ess=args.min_ess, tol=args.tol, init=init,
+                 sigma=args.sigma, n_actions=args.n_actions, intercept=not args.no_intercept,
+                 solver=args.solver, callback=_print_row).fit(data)
+    print(f"stopped: {opt.stop_reason_}", file=sys.stderr)
+    cap_note = "uncapped" if args.cap is None else f"weights capped at {args.cap:g}"
+    print(_summary("logging policy", opt.logging_estimate_), file=sys.stderr)
+    print(_summary(f"new policy ({cap_note})", opt.estimate_), file=sys.stderr)
+
+    history_path = args.history
+    if history_path is None and args.out:
+        out = Path(args.out)
+        history_path = out.with_name(out.stem + ".history.csv")
+    # both files or neither: write to temporaries first, rename together at the end
+    with _maybe_atomic(args.out) as policy_tmp, _maybe_atomic(history_path) as history_tmp:
+        if policy_tmp:
+            opt.policy_.save(policy_tmp)
+        if history_tmp:
+            opt.history_.to_csv(history_tmp, index=False)
+    if args.out:
+        print(f"policy written to {args.out}; history to {history_path}", file=sys.stderr)
+    elif history_path:
+        print(f"history written to {history_path}", file=sys.stderr)
+    if args.json:
+        payload = {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
+                   "estimates": {"logging": opt.logging_estimate_.to_dict(),
+                                 "new": opt.estimate_.to_dict()},
+                   "stop_reason": opt.stop_reason_}
+        print(json.dumps(_finite(payload)))
+    return 0
+
+
+class _maybe_atomic:
+    """``atomic_path(path)`` when a path is given, else a context yielding None."""
+
+    def __init__(self, path):
+        self._ctx = atomic_path(path) if path else None
+
+    def __enter__(self):
+        return self._ctx.__enter__() if self._ctx else None
+
+    def __exit__(self, *exc):
+        return self._ctx.__exit__(*exc) if self._ctx else False
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    policy = Policy.load(args.policy)
+    data = LoggedData.from_parquet(args.logs, features=policy.features)
+    if policy.discrete:
+        data.discrete_actions(policy.n_actions)
+    log_w = OffPolicyObjective(data, policy).log_weights(policy.params)
+    est = estimate(data.returns, log_w, args.cap)
+    if args.json:
+        print(json.dumps(_finite(est.to_dict())))
+    else:
+        print(_summary("policy", est))
+    return 0
+
+
+def _schema() -> int:
+    width = max(len(c) for c, *_ in SCHEMA)
+    print(f"{'column':<{width}}  {'type':<16}  {'required':<8}  meaning")
+    for column, kind, required, meaning in SCHEMA:
+        print(f"{column:<{width}}  {kind:<16}  {required:<8}  {meaning}")
+    print("* exactly one of propensity and log_propensity")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``ipower-cvx``; returns (and, as a script, exits with) the exit code."""
+    try:
+        args = _parser().parse_args(argv)
+        if args.command == "fit":
+            code = _fit(args)
+        elif args.command == "evaluate":
+            code = _evaluate(args)
+        else:
+            code = _schema()
+    except _UsageError as exc:
+        print(exc, file=sys.stderr)
+        code = 2
+    except SolverError as exc:
+        print(f"ipower-cvx: solver: {exc}", file=sys.stderr)
+        code = 1
+    except (IPowerError, ValueError, LogReadError) as exc:
+        print(f"ipower-cvx: {exc}", file=sys.stderr)
+        code = 2
+    except KeyboardInterrupt:
+        print("ipower-cvx: interrupted; no output written", file=sys.stderr)
+        code = 130
+    if argv is None:
+        sys.exit(code)
+    return code

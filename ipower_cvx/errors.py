@@ -1,0 +1,63 @@
+"""The typed errors of ipower_cvx.
+
+Every error a user can cause or meet derives from :class:`IPowerError`, so a caller (the CLI
+among them) can catch the whole family in one place and print one readable line.
+"""
+
+from __future__ import annotations
+
+
+class IPowerError(Exception):
+    """Base class of every error raised on purpose by ipower_cvx."""
+
+
+class LogReadError(IPowerError, OSError):
+    """A log file is missing, unreadable, or not Parquet."""
+
+
+class LogValidationError(IPowerError, ValueError):
+    """Logged data break a rule of the schema.
+
+    Attributes
+    ----------
+    column : str
+        The column (or argument) at fault.
+    rule : str
+        The rule that was broken, in words.
+    n_bad : int
+        How many rows break it (0 when the rule is about the table as a whole).
+    first_row : int or None
+        The first offending row, counted from 0 in the order of the input.
+    """
+
+    def __init__(self, column: str, rule: str, n_bad: int = 0, first_row: int | None = None):
+        self.column, self.rule, self.n_bad, self.first_row = column, rule, n_bad, first_row
+        where = ""
+        if n_bad:
+            where = f": {n_bad} row{'s' if n_bad != 1 else ''} break it, the first is row {first_row}"
+        super().__init__(f"column '{column}': {rule}{where}")
+
+
+class PolicyFileError(IPowerError, ValueError):
+    """A saved policy is malformed, of an unknown family, or does not fit the data."""
+
+
+class NotFittedError(IPowerError, AttributeError):
+    """A learned attribute was read before ``fit`` was called."""
+
+
+class SolverError(IPowerError, RuntimeError):
+    """The inner convex program could not be solved to a verified optimum.
+
+    Attributes
+    ----------
+    status : str
+        The last status CVXPY reported (``infeasible``, ``unbounded``, ``optimal_inaccurate``,
+        ``solver_error``, ...).
+    advice : str
+        What to change so that the next attempt can succeed.
+    """
+
+    def __init__(self, message: str, status: str, advice: str):
+        self.status, self.advice = status, advice
+        super().__init__(f"{message} (last status: {status}). {advice}")

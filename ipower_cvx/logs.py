@@ -1,0 +1,308 @@
+"""Logged decisions: the schema, its validation, Parquet in and out, and rollout offsets.
+
+One row per step. A rollout is a group of steps sharing ``rollout``; without that column every
+row is its own rollout (a contextual bandit). The table is validated once, on the way in, into a
+frozen :class:`LoggedData`; nothing downstream checks it again.
+
+This module never imports CVXPY: it is about data, not about optimisation.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from ._atomic import atomic_path
+from .errors import LogReadError, LogValidationError
+
+#: (column, type, required, meaning): the schema, as ``ipower-cvx schema`` prints it.
+SCHEMA: tuple[tuple[str, str, str, str], ...] = (
+    ("rollout", "integer", "no", "groups steps into rollouts; absent: every row is its own rollout"),
+    ("step", "integer", "no", "order inside a rollout (file order when absent)"),
+    ("x_*", "float", "yes", "state / context features (or the columns named with --features)"),
+    ("action", "integer or float", "yes", "the action taken"),
+    ("propensity", "float", "yes*", "probability (density for continuous actions) of the action "
+     "under the logging policy"),
+    ("log_propensity", "float", "yes*", "its logarithm; give exactly one of the two"),
+    ("reward", "float", "yes", "reward of the step; a rollout's return is the sum"),
+    ("cost", "float", "no", "cost of the step, for budget constraints"),
+)
+
+
+def _first_bad(mask: np.ndarray, rows: np.ndarray) -> tuple[int, int]:
+    """Number of True entries of ``mask`` and the smallest original row number among them."""
+    bad = np.flatnonzero(mask)
+    return int(bad.size), int(rows[bad].min()) if bad.size else -1
+
+
+def _require(mask: np.ndarray, rows: np.ndarray, column: str, rule: str) -> None:
+    """Raise a :class:`LogValidationError` if any entry of ``mask`` (True = offending) is set."""
+    n_bad, first = _first_bad(mask, rows)
+    if n_bad:
+        raise LogValidationError(column, rule, n_bad, first)
+
+
+def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
+    """The column as float64; a clear error names the first row that is not a number."""
+    series = frame[column]
+    if pd.api.types.is_bool_dtype(series) or not pd.api.types.is_numeric_dtype(series):
+        coerced = pd.to_numeric(series, errors="coerce")
+        bad = coerced.isna().to_numpy() & series.notna().to_numpy()
+        if pd.api.types.is_bool_dtype(series):
+            bad = np.ones(len(series), dtype=bool)
+        n_bad, first = _first_bad(bad, np.arange(len(series)))
+        raise LogValidationError(column, f"must be numeric, found dtype {series.dtype}", n_bad or len(series),
+                                 first if n_bad else 0)
+    values = series.to_numpy(dtype=np.float64, na_value=np.nan)
+    _require(~np.isfinite(values), np.arange(len(values)), column, "must be finite (no NaN, no inf)")
+    return values
+
+
+def _integer_column(frame: pd.DataFrame, column: str) -> np.ndarray:
+    values = _numeric_column(frame, column)
+    _require(values != np.round(values), np.arange(len(values)), column, "must hold whole numbers")
+    return values.astype(np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class LoggedData:
+    """Validated logged decisions, sorted by (rollout, step).
+
+    Build it with :meth:`from_parquet`, :meth:`from_frame` or :meth:`from_obp`, which validate;
+    the constructor itself trusts its arguments.
+
+    Attributes
+    ----------
+    features : ndarray of shape (n_steps, n_features)
+        State or context features, one row per step.
+    feature_names : tuple of str
+        The names of the feature columns, in order.
+    actions : ndarray of shape (n_steps,)
+        The action taken at each step (float64; whole numbers for discrete actions).
+    log_propensities : ndarray of shape (n_steps,)
+        log p0(a | x) of the logging policy at each step.
+    rewards : ndarray of shape (n_steps,)
+    costs : ndarray of shape (n_steps,) or None
+    rollout_ids : ndarray of shape (n_rollouts,)
+        The ``rollout`` value of each rollout (0..N-1 when the column is absent).
+    starts : ndarray of shape (n_rollouts,)
+        Offset of each rollout's first step; rollout i spans ``starts[i]:starts[i+1]``.
+    source_rows : ndarray of shape (n_steps,)
+        The row each step came from in the input, for messages.
+    """
+
+    features: np.ndarray
+    feature_names: tuple[str, ...]
+    actions: np.ndarray
+    log_propensities: np.ndarray
+    rewards: np.ndarray
+    costs: np.ndarray | None
+    rollout_ids: np.ndarray
+    starts: np.ndarray
+    source_rows: np.ndarray
+    lengths: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        ends = np.append(self.starts[1:], self.n_steps)
+        object.__setattr__(self, "lengths", (ends - self.starts).astype(np.int64))
+        for name in ("features", "actions", "log_propensities", "rewards", "costs", "starts"):
+            value = getattr(self, name)
+            if value is not None:
+                value.setflags(write=False)
+
+    # ---------------------------------------------------------------- sizes and sums
+    @property
+    def n_steps(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def n_rollouts(self) -> int:
+        return int(self.starts.shape[0])
+
+    @property
+    def n_features(self) -> int:
+        return int(self.features.shape[1])
+
+    def rollout_sum(self, values: np.ndarray) -> np.ndarray:
+        """Sum per-step values (shape (n_steps, ...)) over each rollout: shape (n_rollouts, ...)."""
+        return np.add.reduceat(values, self.starts, axis=0)
+
+    def per_step(self, values: np.ndarray) -> np.ndarray:
+        """Broadcast per-rollout values (shape (n_rollouts,)) to the steps: shape (n_steps,)."""
+        return np.repeat(values, self.lengths)
+
+    @property
+    def returns(self) -> np.ndarray:
+        """R_i = sum_t r_it, shape (n_rollouts,)."""
+        return self.rollout_sum(self.rewards)
+
+    @property
+    def total_costs(self) -> np.ndarray | None:
+        """S_i = sum_t s_it, shape (n_rollouts,), or None without a cost column."""
+        return None if self.costs is None else self.rollout_sum(self.costs)
+
+    @property
+    def logging_loglik(self) -> np.ndarray:
+        """l_0i = sum_t log p0_it, shape (n_rollouts,)."""
+        return self.rollout_sum(self.log_propensities)
+
+    # ---------------------------------------------------------------- family checks
+    def discrete_actions(self, n_actions: int | None = None) -> int:
+        """Check that actions are discrete (0..K-1, propensities <= 1) and return K.
+
+        ``n_actions`` None infers K = max action + 1 (at least 2).
+        """
+        a, rows = self.actions, self.source_rows
+        _require(a != np.round(a), rows, "action", "must be a whole number for a discrete policy")
+        _require(a < 0, rows, "action", "must be >= 0 for a discrete policy")
+        k = max(int(a.max()) + 1, 2) if n_actions is None else int(n_actions)
+        _require(a >= k, rows, "action", f"must be < n_actions = {k}")
+        _require(self.log_propensities > 1e-12, rows, "propensity",
+                 "must be <= 1 for discrete actions (it is a probability)")
+        return k
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_frame(cls, frame: pd.DataFrame, features: Sequence[str] | None = None,
+                   cost_column: str | None = "cost") -> "LoggedData":
+        """Validate a table in the schema (see :data:`SCHEMA`) into :class:`LoggedData`.
+
+        Parameters
+        ----------
+        frame : DataFrame, one row per step
+        features : list of str, optional
+            Feature columns; by default every column whose name starts with ``x_``.
+        cost_column : str or None
+            The cost column, used when present; a named column other than ``cost`` must exist.
+        """
+        if len(frame) == 0:
+            raise LogValidationError("*", "the logs are empty: at least one row is needed")
+        columns = list(frame.columns)
+        for required in ("action", "reward"):
+            if required not in columns:
+                raise LogValidationError(required, "required column is missing")
+        has_p, has_logp = "propensity" in columns, "log_propensity" in columns
+        if not (has_p or has_logp):
+            raise LogValidationError("propensity", "required column is missing (or give log_propensity)")
+        if has_p and has_logp:
+            raise LogValidationError("propensity", "give propensity or log_propensity, not both")
+        if features is None:
+            features = [c for c in columns if isinstance(c, str) and c.startswith("x_")]
+            if not features:
+                raise LogValidationError("x_*", "no feature columns: name them x_0, x_1, ... "
+                                         "or pass features=[...] (--features on the command line)")
+        else:
+            features = list(features)
+            if not features:
+                raise LogValidationError("features", "at least one feature column is needed")
+            for name in features:
+                if name not in columns:
+                    raise LogValidationError(name, "feature column named in features is missing")
+            if len(set(features)) != len(features):
+                raise LogValidationError("features", "a feature column is named twice")
+        if cost_column is not None and cost_column != "cost" and cost_column not in columns:
+            raise LogValidationError(cost_column, "cost column is missing")
+
+        rows = np.arange(len(frame))
+        x = np.column_stack([_numeric_column(frame, name) for name in features])
+        actions = _numeric_column(frame, "action")
+        rewards = _numeric_column(frame, "reward")
+        if has_p:
+            p = _numeric_column(frame, "propensity")
+            _require(p <= 0, rows, "propensity", "must be > 0 (an action the logging policy "
+                     "could not take cannot be reweighted)")
+            logp = np.log(p)
+        else:
+            logp = _numeric_column(frame, "log_propensity")
+        costs = _numeric_column(frame, cost_column) if cost_column in columns else None
+
+        if "rollout" in columns:
+            rollout = _integer_column(frame, "rollout")
+            step = _integer_column(frame, "step") if "step" in columns else rows
+            order = np.lexsort((step, rollout))
+            r_sorted, s_sorted = rollout[order], step[order]
+            same = (r_sorted[1:] == r_sorted[:-1]) & (s_sorted[1:] == s_sorted[:-1])
+            if same.any():
+                dup_rows = np.sort(np.concatenate([order[1:][same], order[:-1][same]]))
+                raise LogValidationError("step", "each (rollout, step) pair must appear once",
+                                         int(same.sum()), int(dup_rows[0]))
+            starts = np.flatnonzero(np.r_[True, r_sorted[1:] != r_sorted[:-1]])
+            rollout_ids = r_sorted[starts]
+        else:
+            order = rows
+            starts = rows.copy()
+            rollout_ids = rows.copy()
+
+        def take(v: np.ndarray | None) -> np.ndarray | None:
+            return None if v is None else np.ascontiguousarray(v[order])
+
+        return cls(features=np.ascontiguousarray(x[order]), feature_names=tuple(features),
+                   actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
+                   costs=take(costs), rollout_ids=rollout_ids, starts=starts.astype(np.int64),
+                   source_rows=order.astype(np.int64))
+
+    @classmethod
+    def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
+                     cost_column: str | None = "cost") -> "LoggedData":
+        """Read and validate a Parquet file (or directory of Parquet files) in the schema."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        path = Path(path)
+        if not path.exists():
+            raise LogReadError(f"{path}: no such file")
+        try:
+            table = pq.read_table(path)
+        except (pa.ArrowException, OSError) as exc:
+            raise LogReadError(f"{path}: not a readable Parquet file ({exc})") from None
+        return cls.from_frame(table.to_pandas(), features=features, cost_column=cost_column)
+
+    @classmethod
+    def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> "LoggedData":
+        """Read Open Bandit Pipeline's ``bandit_feedback`` dict (one row per round).
+
+        Uses ``context`` as features, ``action``, ``pscore`` as the propensity and ``reward``.
+        Only ``len_list = 1`` is supported: a ``position`` with several values is an error.
+        """
+        for key in ("context", "action", "reward", "pscore"):
+            if key not in bandit_feedback or bandit_feedback[key] is None:
+                raise LogValidationError(key, "bandit_feedback has no such entry")
+        position = bandit_feedback.get("position")
+        if position is not None and np.unique(np.asarray(position)).size > 1:
+            raise LogValidationError("position", "several slate positions: only len_list = 1 is supported")
+        context = np.asarray(bandit_feedback["context"], dtype=np.float64)
+        if context.ndim == 1:
+            context = context[:, None]
+        frame = pd.DataFrame(context, columns=[f"x_{j}" for j in range(context.shape[1])])
+        frame["action"] = np.asarray(bandit_feedback["action"])
+        frame["propensity"] = np.asarray(bandit_feedback["pscore"], dtype=np.float64)
+        frame["reward"] = np.asarray(bandit_feedback["reward"], dtype=np.float64)
+        return cls.from_frame(frame)
+
+    # ---------------------------------------------------------------- output
+    def to_frame(self) -> pd.DataFrame:
+        """The data as a table in the schema (propensities as ``log_propensity``)."""
+        frame = pd.DataFrame(self.features, columns=list(self.feature_names))
+        frame.insert(0, "rollout", self.per_step(self.rollout_ids))
+        frame.insert(1, "step", np.arange(self.n_steps) - self.per_step(self.starts))
+        frame["action"] = self.actions
+        frame["log_propensity"] = self.log_propensities
+        frame["reward"] = self.rewards
+        if self.costs is not None:
+            frame["cost"] = self.costs
+        return frame
+
+    def to_parquet(self, path: str | os.PathLike) -> None:
+        """Write the data in the schema, atomically."""
+        write_parquet(self.to_frame(), path)
+
+
+def write_parquet(frame: pd.DataFrame, path: str | os.PathLike) -> None:
+    """Write ``frame`` to ``path`` atomically: never half-written."""
+    with atomic_path(path) as tmp:
+        frame.to_parquet(tmp, index=False)

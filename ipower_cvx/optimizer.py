@@ -1,0 +1,204 @@
+"""Iterative PoWER (Algorithm 1): re-anchor the bound at each new policy.
+
+    theta_t = argmax_theta L_{theta_{t-1}}(theta),   t = 1..T
+
+starting from ``init`` (theta = 0 by default). T = 1 is PoWER. Without a cap and with a fixed
+baseline, J_hat(theta_t) - l2 ||theta_t||^2 never decreases (the MM property).
+
+The loop stops after ``iterations`` steps; earlier when the regularised estimate improves by less
+than ``tol`` (relative); or when the effective sample size of a new iterate falls under
+``min_ess`` -- the paper's caution that many iterations walk to where the estimator's variance is
+high. An iterate under the floor is kept in the history (``accepted`` False) but not returned.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from .bounds import OffPolicyObjective
+from .errors import NotFittedError
+from .estimators import Estimate, estimate
+from .logs import LoggedData
+from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
+from .program import solve_surrogate
+
+
+def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
+                  integer: bool = False, allow_none: bool = False):
+    """scikit-learn's check_scalar, small: the argument, its value, the rule."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} = {value!r}: must be a number")
+    if integer and int(value) != value:
+        raise ValueError(f"{name} = {value!r}: must be a whole number")
+    if not np.isfinite(value):
+        raise ValueError(f"{name} = {value!r}: must be finite")
+    if low is not None and (value <= low if strict else value < low):
+        raise ValueError(f"{name} = {value!r}: must be {'>' if strict else '>='} {low}")
+    return int(value) if integer else float(value)
+
+
+class IPower:
+    """Iterative PoWER, in the scikit-learn manner: ``IPower(...).fit(data)``.
+
+    Parameters
+    ----------
+    policy : {"logistic", "softmax", "gaussian"}
+        The family to learn.
+    iterations : int
+        T, the number of outer iterations (bound re-anchorings).
+    cap : float or None
+        Cap on the importance weights in the coefficients (a heuristic; None for the exact bound).
+    cv : float in [0, 1]
+        Control variate as a fraction of b* (recomputed at each anchor). Ignored when
+        ``baseline`` is given.
+    baseline : float, optional
+        A fixed control variate b.
+    l2 : float
+        Ridge penalty l2 ||params||^2, on every parameter, the intercept included.
+    min_ess : float, optional
+        Stop when an iterate's effective sample size falls under this floor.
+    tol : float
+        Stop when the regularised estimate improves by less than ``tol`` relative.
+    init : Policy, optional
+        The starting policy; by default theta = 0 (for a learned Gaussian sigma, the standard
+        deviation of the logged actions).
+    sigma : float, optional
+        Gaussian only: a fixed standard deviation; omitted, sigma is learned.
+    n_actions : int, optional
+        Softmax only: number of actions; inferred from the data by default.
+    intercept : bool
+        Append a constant feature.
+    solver : str
+        A CVXPY conic solver for the inner programs (Clarabel by default).
+    callback : callable, optional
+        Called with each history row (a dict) as soon as it exists.
+
+    Attributes
+    ----------
+    policy_ : Policy
+        The learned policy.
+    history_ : DataFrame
+        One row per iterate, row 0 being the starting policy.
+    stop_reason_ : str
+    logging_estimate_, estimate_ : Estimate
+        Estimates of the logging policy and of ``policy_`` on the training log (with ``cap``).
+    """
+
+    def __init__(self, policy: str = "softmax", iterations: int = 10, cap: float | None = 20.0,
+                 cv: float = 0.99, baseline: float | None = None, l2: float = 1e-4,
+                 min_ess: float | None = None, tol: float = 1e-9, init: Policy | None = None,
+                 sigma: float | None = None, n_actions: int | None = None, intercept: bool = True,
+                 solver: str = "CLARABEL", callback: Callable[[dict], None] | None = None):
+        self.policy, self.iterations, self.cap, self.cv = policy, iterations, cap, cv
+        self.baseline, self.l2, self.min_ess, self.tol, self.init = baseline, l2, min_ess, tol, init
+        self.sigma, self.n_actions, self.intercept = sigma, n_actions, intercept
+        self.solver, self.callback = solver, callback
+
+    # ---------------------------------------------------------------- set-up
+    def _validate(self) -> None:
+        if self.policy not in FAMILIES:
+            raise ValueError(f"policy = {self.policy!r}: must be one of {', '.join(FAMILIES)}")
+        _check_number("iterations", self.iterations, 1, integer=True)
+        _check_number("cap", self.cap, 0, strict=True, allow_none=True)
+        cv = _check_number("cv", self.cv, 0)
+        if cv > 1:
+            raise ValueError(f"cv = {cv!r}: must be in [0, 1]")
+        _check_number("baseline", self.baseline, allow_none=True)
+        _check_number("l2", self.l2, 0)
+        _check_number("min_ess", self.min_ess, 0, allow_none=True)
+        _check_number("tol", self.tol, 0)
+        _check_number("sigma", self.sigma, 0, strict=True, allow_none=True)
+        _check_number("n_actions", self.n_actions, 2, integer=True, allow_none=True)
+
+    def _start(self, data: LoggedData) -> Policy:
+        family = FAMILIES[self.policy]
+        if family.discrete:
+            k = data.discrete_actions(2 if self.policy == "logistic" else self.n_actions)
+        if self.init is not None:
+            init = self.init
+            if init.family != self.policy:
+                raise ValueError(f"init is a {init.family} policy, policy = {self.policy!r}")
+            if init.features != data.feature_names:
+                raise ValueError(f"init takes features {list(init.features)}, the data have "
+                                 f"{list(data.feature_names)}")
+            if isinstance(init, SoftmaxPolicy) and init.n_actions < k:
+                raise ValueError(f"init has {init.n_actions} actions, the data have {k}")
+            return init
+        names = data.feature_names
+        if self.policy == "softmax":
+            return SoftmaxPolicy(features=names, intercept=self.intercept, n_actions=k)
+        if self.policy == "gaussian":
+            if self.sigma is not None:
+                return GaussianPolicy(features=names, intercept=self.intercept, sigma=self.sigma)
+            spread = float(np.std(data.actions))
+            return GaussianPolicy(features=names, intercept=self.intercept,
+                                  sigma=spread if spread > 0 else 1.0, learn_sigma=True)
+        return family(features=names, intercept=self.intercept)
+
+    # ---------------------------------------------------------------- the loop
+    def fit(self, data: LoggedData) -> "IPower":
+        """Run Algorithm 1 on ``data``; returns ``self``."""
+        self._validate()
+        start = self._start(data)
+        objective = OffPolicyObjective(data, start)
+        returns = objective.returns
+        self.logging_estimate_: Estimate = estimate(returns, np.zeros_like(returns), self.cap)
+
+        def regularised(params: np.ndarray, b: float) -> float:
+            return objective.estimate(params, self.cap, b) - self.l2 * float(params @ params)
+
+        params = start.params
+        rows = [self._row(0, "start", objective, params, float("nan"), None)]
+        self._emit(rows[-1])
+        accepted_params, reason = params, f"reached iterations = {self.iterations}"
+        for t in range(1, self.iterations + 1):
+            surrogate = objective.surrogate(params, cap=self.cap, cv=self.cv,
+                                            baseline=self.baseline, l2=self.l2)
+            before = regularised(params, surrogate.baseline)
+            solution = solve_surrogate(surrogate, self.solver)
+            row = self._row(t, solution.status, objective, solution.params, solution.value, solution)
+            row["baseline"] = surrogate.baseline
+            after = regularised(solution.params, surrogate.baseline)
+            rows.append(row)
+            if self.min_ess is not None and row["ess"] < self.min_ess:
+                row["accepted"] = False
+                self._emit(row)
+                reason = f"ESS {row['ess']:.1f} fell under min_ess = {self.min_ess:g} at iteration {t}"
+                break
+            self._emit(row)
+            params = accepted_params = solution.params
+            if abs(after - before) <= self.tol * max(1.0, abs(before)):
+                reason = f"relative improvement under tol = {self.tol:g} at iteration {t}"
+                break
+        self.policy_ = start.with_params(accepted_params)
+        self.history_ = pd.DataFrame(rows)
+        self.stop_reason_ = reason
+        self.n_iter_ = int(self.history_["accepted"].sum()) - 1
+        self.estimate_: Estimate = estimate(returns, objective.log_weights(accepted_params), self.cap)
+        return self
+
+    def _row(self, t: int, status: str, objective: OffPolicyObjective, params: np.ndarray,
+             surrogate_value: float, solution) -> dict:
+        est = estimate(objective.returns, objective.log_weights(params), self.cap)
+        return {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
+                "ips": est.ips, "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
+                "max_weight": est.max_weight, "baseline": float("nan"),
+                "solve_seconds": solution.solve_seconds if solution else 0.0,
+                "solver_attempts": solution.attempts if solution else 0,
+                "newton_decrement": solution.newton_decrement if solution else float("nan"),
+                "param_norm": float(np.linalg.norm(params))}
+
+    def _emit(self, row: dict) -> None:
+        if self.callback is not None:
+            self.callback(row)
+
+    # ---------------------------------------------------------------- after fit
+    def __getattr__(self, name: str):
+        if name.endswith("_") and not name.startswith("__"):
+            raise NotFittedError(f"this IPower is not fitted yet: call fit(data) before reading {name}")
+        raise AttributeError(name)

@@ -1,0 +1,481 @@
+"""The policy families: log-concave in their parameters, each in one class.
+
+Each family carries, side by side (as a CVXPY atom carries its value, gradient and curvature):
+
+* numpy log-probabilities ``log_prob``, their gradients ``grad_log_prob`` and the weighted sum of
+  their Hessians ``weighted_hessian``, vectorised over steps;
+* the concave CVXPY expression of the same log-probabilities (``log_prob_expr``) and of their
+  nonnegatively weighted sum (``weighted_log_prob_expr``, the form the inner program uses);
+* sampling, and a plain JSON form (never pickle).
+
+The math methods take the *design matrix* ``phi = policy.design(X)``: the features with a constant
+1 appended as the last column unless ``intercept=False``. The user-facing methods
+(``predict_proba``, ``action_dist``, ``predict_mean``, ``sample``) take raw features ``X``.
+
+Every family is optimised over a flat parameter vector ``params`` (``policy.params``,
+``policy.with_params``). For the logistic, softmax and fixed-sigma Gaussian families it is theta
+itself (softmax: the (K, d) matrix, row-major). For the Gaussian with learned sigma it is the
+natural parametrisation ``(theta / sigma^2, 1 / sigma^2)``, in which the log-density is jointly
+concave.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+
+from ._atomic import write_text
+from .errors import PolicyFileError
+
+FORMAT = "ipower_cvx.policy"
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def _sigmoid(z: np.ndarray) -> np.ndarray:
+    return np.exp(-np.logaddexp(0.0, -z))
+
+
+def _softmax(z: np.ndarray) -> np.ndarray:
+    z = z - z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+class Policy(ABC):
+    """A stochastic policy pi_theta(a | x), log-concave in its parameters.
+
+    Parameters
+    ----------
+    features : sequence of str
+        Names of the input features, in the column order ``X`` must have.
+    intercept : bool
+        Whether a constant 1 is appended to the features.
+    """
+
+    family: ClassVar[str]
+    discrete: ClassVar[bool]
+
+    def __init__(self, features: Sequence[str], intercept: bool = True):
+        self.features = tuple(str(f) for f in features)
+        self.intercept = bool(intercept)
+
+    # ---------------------------------------------------------------- shapes
+    @property
+    def n_inputs(self) -> int:
+        """Number of columns of the design matrix (features plus intercept)."""
+        return len(self.features) + int(self.intercept)
+
+    @property
+    def n_params(self) -> int:
+        return int(self.params.size)
+
+    @property
+    @abstractmethod
+    def params(self) -> np.ndarray:
+        """The flat parameter vector the optimiser works on, shape (n_params,)."""
+
+    @abstractmethod
+    def with_params(self, params: np.ndarray) -> "Policy":
+        """A policy of the same family and shape at ``params``."""
+
+    def design(self, X: np.ndarray) -> np.ndarray:
+        """Features (n, len(features)) -> design matrix (n, n_inputs)."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1:
+            X = X[None, :]
+        if X.shape[1] != len(self.features):
+            raise ValueError(f"X has {X.shape[1]} columns, the policy takes {len(self.features)} "
+                             f"({', '.join(self.features)})")
+        return np.hstack([X, np.ones((X.shape[0], 1))]) if self.intercept else X
+
+    # ---------------------------------------------------------------- the math
+    @abstractmethod
+    def log_prob(self, phi: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """log pi(a_t | x_t) for each step, shape (n,)."""
+
+    @abstractmethod
+    def grad_log_prob(self, phi: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Gradient of log pi(a_t | x_t) in ``params`` for each step, shape (n, n_params)."""
+
+    @abstractmethod
+    def weighted_hessian(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """sum_t weights_t * Hessian of log pi(a_t | x_t) in ``params``, shape (n_params, n_params)."""
+
+    @abstractmethod
+    def log_prob_expr(self, params: Any, phi: np.ndarray, actions: np.ndarray) -> Any:
+        """The concave CVXPY expression of ``log_prob`` at the variable ``params``, shape (n,)."""
+
+    def weighted_log_prob_expr(self, params: Any, phi: np.ndarray, actions: np.ndarray,
+                               weights: np.ndarray) -> Any:
+        """Concave CVXPY expression of sum_t weights_t log pi(a_t | x_t), for weights >= 0."""
+        return weights @ self.log_prob_expr(params, phi, actions)
+
+    # ---------------------------------------------------------------- use
+    @abstractmethod
+    def sample(self, X: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Draw one action per row of ``X``; returns (actions, their log-probabilities)."""
+
+    # ---------------------------------------------------------------- JSON
+    def to_dict(self) -> dict:
+        """The plain JSON form: ``family``, ``theta`` (nested lists), ``features``, ``intercept``..."""
+        return {"format": FORMAT, "version": 1, "family": self.family,
+                "features": list(self.features), "intercept": self.intercept,
+                **self._json_fields()}
+
+    @abstractmethod
+    def _json_fields(self) -> dict: ...
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the policy as JSON, atomically."""
+        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @staticmethod
+    def from_dict(spec: Any) -> "Policy":
+        """Rebuild any family from :meth:`to_dict`'s form; a malformed spec is a PolicyFileError."""
+        if not isinstance(spec, dict):
+            raise PolicyFileError("a policy must be a JSON object")
+        family = spec.get("family")
+        if family not in FAMILIES:
+            raise PolicyFileError(f"unknown policy family {family!r}; known: {', '.join(FAMILIES)}")
+        for key in ("theta", "features", "intercept"):
+            if key not in spec:
+                raise PolicyFileError(f"policy of family {family!r} has no {key!r}")
+        features = spec["features"]
+        if not isinstance(features, list) or not all(isinstance(f, str) for f in features):
+            raise PolicyFileError("'features' must be a list of column names")
+        if not isinstance(spec["intercept"], bool):
+            raise PolicyFileError("'intercept' must be true or false")
+        try:
+            theta = np.asarray(spec["theta"], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise PolicyFileError("'theta' must be a (nested) list of numbers") from None
+        if not np.all(np.isfinite(theta)):
+            raise PolicyFileError("'theta' holds a NaN or infinite value")
+        return FAMILIES[family]._from_spec(theta, features, spec["intercept"], spec)
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> "Policy":
+        """Read a policy saved by :meth:`save` (any family)."""
+        try:
+            with open(path) as handle:
+                spec = json.load(handle)
+        except FileNotFoundError:
+            raise PolicyFileError(f"{path}: no such policy file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise PolicyFileError(f"{path}: not a JSON policy file ({exc})") from None
+        return Policy.from_dict(spec)
+
+    def _check_theta_shape(self, theta: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        theta = np.array(theta, dtype=np.float64)
+        if theta.shape != shape:
+            raise PolicyFileError(f"{self.family} 'theta' must have shape {shape} for "
+                                  f"{len(self.features)} features"
+                                  f"{' plus intercept' if self.intercept else ''}, got {theta.shape}")
+        return theta
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(features={list(self.features)}, intercept={self.intercept})"
+
+
+class LogisticPolicy(Policy):
+    """Two actions: pi(1 | x) = sigmoid(theta . x), pi(0 | x) = sigmoid(-theta . x).
+
+    log pi(a | x) = log sigmoid((2a - 1) theta . x), CVXPY: ``-cp.logistic(-z)``.
+    """
+
+    family, discrete = "logistic", True
+    n_actions = 2
+
+    def __init__(self, theta: np.ndarray | None = None, *, features: Sequence[str], intercept: bool = True):
+        super().__init__(features, intercept)
+        self.theta = (np.zeros(self.n_inputs) if theta is None
+                      else self._check_theta_shape(theta, (self.n_inputs,)))
+
+    @property
+    def params(self) -> np.ndarray:
+        return self.theta.copy()
+
+    def with_params(self, params: np.ndarray) -> "LogisticPolicy":
+        return LogisticPolicy(params, features=self.features, intercept=self.intercept)
+
+    def _signed_logits(self, phi: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sign = 2.0 * np.asarray(actions, dtype=np.float64) - 1.0
+        return sign, sign * (phi @ self.theta)
+
+    def log_prob(self, phi, actions):
+        _, z = self._signed_logits(phi, actions)
+        return -np.logaddexp(0.0, -z)
+
+    def grad_log_prob(self, phi, actions):
+        sign, z = self._signed_logits(phi, actions)
+        return (sign * _sigmoid(-z))[:, None] * phi
+
+    def weighted_hessian(self, phi, actions, weights):
+        z = phi @ self.theta
+        curvature = weights * _sigmoid(z) * _sigmoid(-z)
+        return -(phi.T * curvature) @ phi
+
+    def log_prob_expr(self, params, phi, actions):
+        import cvxpy as cp
+
+        sign = 2.0 * np.asarray(actions, dtype=np.float64) - 1.0
+        return -cp.logistic(-cp.multiply(sign, phi @ params))
+
+    def weighted_log_prob_expr(self, params, phi, actions, weights):
+        import cvxpy as cp
+
+        sign = 2.0 * np.asarray(actions, dtype=np.float64) - 1.0
+        return -(weights @ cp.logistic(-cp.multiply(sign, phi @ params)))
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """Action probabilities, shape (n, 2): columns pi(0 | x), pi(1 | x)."""
+        p1 = _sigmoid(self.design(X) @ self.theta)
+        return np.column_stack([1.0 - p1, p1])
+
+    def action_dist(self, X: np.ndarray) -> np.ndarray:
+        """Action distribution in OBP's shape (n_rounds, n_actions, len_list=1)."""
+        return self.predict_proba(X)[:, :, None]
+
+    def sample(self, X, rng):
+        phi = self.design(X)
+        actions = (rng.random(phi.shape[0]) < _sigmoid(phi @ self.theta)).astype(np.float64)
+        return actions, self.log_prob(phi, actions)
+
+    def _json_fields(self):
+        return {"theta": self.theta.tolist(), "n_actions": 2}
+
+    @classmethod
+    def _from_spec(cls, theta, features, intercept, spec):
+        if spec.get("n_actions", 2) != 2:
+            raise PolicyFileError("a logistic policy has n_actions = 2")
+        return cls(theta, features=features, intercept=intercept)
+
+
+class SoftmaxPolicy(Policy):
+    """K actions: z_k = theta_k . x, pi(a | x) = exp(z_a) / sum_k exp(z_k).
+
+    ``theta`` has one row per action, shape (K, d); ``params`` is it flattened row-major.
+    CVXPY: ``z_a - cp.log_sum_exp(Z, axis=1)``.
+    """
+
+    family, discrete = "softmax", True
+
+    def __init__(self, theta: np.ndarray | None = None, *, features: Sequence[str],
+                 intercept: bool = True, n_actions: int | None = None):
+        super().__init__(features, intercept)
+        if theta is None:
+            if n_actions is None or int(n_actions) < 2:
+                raise ValueError(f"n_actions = {n_actions}: a softmax policy needs n_actions >= 2")
+            theta = np.zeros((int(n_actions), self.n_inputs))
+        theta = np.asarray(theta, dtype=np.float64)
+        k = int(n_actions) if n_actions is not None else (theta.shape[0] if theta.ndim == 2 else 0)
+        if k < 2:
+            raise PolicyFileError(f"a softmax policy needs n_actions >= 2, got {k}")
+        self.theta = self._check_theta_shape(theta, (k, self.n_inputs))
+        self.n_actions = k
+
+    @property
+    def params(self) -> np.ndarray:
+        return self.theta.ravel().copy()
+
+    def with_params(self, params: np.ndarray) -> "SoftmaxPolicy":
+        return SoftmaxPolicy(np.reshape(params, self.theta.shape), features=self.features,
+                             intercept=self.intercept, n_actions=self.n_actions)
+
+    def _onehot(self, actions: np.ndarray) -> np.ndarray:
+        a = np.asarray(actions).astype(np.int64)
+        onehot = np.zeros((a.shape[0], self.n_actions))
+        onehot[np.arange(a.shape[0]), a] = 1.0
+        return onehot
+
+    def log_prob(self, phi, actions):
+        z = phi @ self.theta.T
+        a = np.asarray(actions).astype(np.int64)
+        m = z.max(axis=1)
+        lse = m + np.log(np.exp(z - m[:, None]).sum(axis=1))
+        return z[np.arange(z.shape[0]), a] - lse
+
+    def grad_log_prob(self, phi, actions):
+        resid = self._onehot(actions) - _softmax(phi @ self.theta.T)
+        return (resid[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], -1)
+
+    def weighted_hessian(self, phi, actions, weights):
+        k, d = self.theta.shape
+        p = _softmax(phi @ self.theta.T)
+        wp = weights[:, None] * p
+        hess = np.zeros((k, d, k, d))
+        for j in range(k):
+            hess[j, :, j, :] = (phi.T * wp[:, j]) @ phi
+        # subtract sum_t w_t (p_t p_t^T) (x) (phi_t phi_t^T), as one matrix product
+        left = (wp[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], k * d)
+        right = (p[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], k * d)
+        return -(hess.reshape(k * d, k * d) - left.T @ right)
+
+    def _logits_expr(self, params, phi):
+        import cvxpy as cp
+
+        return phi @ cp.reshape(params, self.theta.shape, order="C").T
+
+    def log_prob_expr(self, params, phi, actions):
+        import cvxpy as cp
+
+        z = self._logits_expr(params, phi)
+        return cp.sum(cp.multiply(z, self._onehot(actions)), axis=1) - cp.log_sum_exp(z, axis=1)
+
+    def weighted_log_prob_expr(self, params, phi, actions, weights):
+        import cvxpy as cp
+
+        # the chosen-logit part is linear in theta: sum_k theta_k . (sum_{t: a_t = k} w_t x_t)
+        chosen = (self._onehot(actions) * weights[:, None]).T @ phi
+        theta = cp.reshape(params, self.theta.shape, order="C")
+        z = phi @ theta.T
+        return cp.sum(cp.multiply(theta, chosen)) - weights @ cp.log_sum_exp(z, axis=1)
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """Action probabilities, shape (n, K)."""
+        return _softmax(self.design(X) @ self.theta.T)
+
+    def action_dist(self, X: np.ndarray) -> np.ndarray:
+        """Action distribution in OBP's shape (n_rounds, n_actions, len_list=1)."""
+        return self.predict_proba(X)[:, :, None]
+
+    def sample(self, X, rng):
+        phi = self.design(X)
+        p = _softmax(phi @ self.theta.T)
+        actions = (rng.random(phi.shape[0])[:, None] > np.cumsum(p, axis=1)).sum(axis=1)
+        actions = np.minimum(actions, self.n_actions - 1).astype(np.float64)
+        return actions, self.log_prob(phi, actions)
+
+    def _json_fields(self):
+        return {"theta": self.theta.tolist(), "n_actions": self.n_actions}
+
+    @classmethod
+    def _from_spec(cls, theta, features, intercept, spec):
+        n_actions = spec.get("n_actions")
+        if not isinstance(n_actions, int) or isinstance(n_actions, bool):
+            raise PolicyFileError("a softmax policy needs an integer 'n_actions'")
+        return cls(theta, features=features, intercept=intercept, n_actions=n_actions)
+
+
+class GaussianPolicy(Policy):
+    """Real actions: a ~ Normal(theta . x, sigma^2).
+
+    With ``learn_sigma=False`` the parameters are theta and
+    log pi = -(a - theta . x)^2 / (2 sigma^2) - log sigma - log sqrt(2 pi), concave in theta.
+
+    With ``learn_sigma=True`` the optimiser works on the natural parameters
+    ``params = (v, tau) = (theta / sigma^2, 1 / sigma^2)``, in which, with m = v . x,
+
+        log pi = a m - tau a^2 / 2 - m^2 / (2 tau) + log(tau) / 2 - log sqrt(2 pi),
+
+    jointly concave (``-cp.quad_over_lin(m, tau) / 2`` is the only nonlinear coupling).
+    """
+
+    family, discrete = "gaussian", False
+
+    def __init__(self, theta: np.ndarray | None = None, *, features: Sequence[str],
+                 intercept: bool = True, sigma: float = 1.0, learn_sigma: bool = False):
+        super().__init__(features, intercept)
+        self.theta = (np.zeros(self.n_inputs) if theta is None
+                      else self._check_theta_shape(theta, (self.n_inputs,)))
+        sigma = float(sigma)
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise PolicyFileError(f"sigma = {sigma}: must be a positive number")
+        self.sigma, self.learn_sigma = sigma, bool(learn_sigma)
+
+    @property
+    def params(self) -> np.ndarray:
+        if not self.learn_sigma:
+            return self.theta.copy()
+        tau = 1.0 / self.sigma**2
+        return np.append(self.theta * tau, tau)
+
+    def with_params(self, params: np.ndarray) -> "GaussianPolicy":
+        params = np.asarray(params, dtype=np.float64)
+        if not self.learn_sigma:
+            return GaussianPolicy(params, features=self.features, intercept=self.intercept,
+                                  sigma=self.sigma)
+        tau = float(params[-1])
+        if not tau > 0:
+            raise ValueError(f"precision 1/sigma^2 = {tau} must be > 0")
+        return GaussianPolicy(params[:-1] / tau, features=self.features, intercept=self.intercept,
+                              sigma=tau**-0.5, learn_sigma=True)
+
+    def log_prob(self, phi, actions):
+        resid = np.asarray(actions, dtype=np.float64) - phi @ self.theta
+        return -0.5 * (resid / self.sigma) ** 2 - math.log(self.sigma) - _LOG_SQRT_2PI
+
+    def grad_log_prob(self, phi, actions):
+        a = np.asarray(actions, dtype=np.float64)
+        if not self.learn_sigma:
+            return ((a - phi @ self.theta) / self.sigma**2)[:, None] * phi
+        v, tau = self.params[:-1], 1.0 / self.sigma**2
+        m = phi @ v
+        return np.column_stack([(a - m / tau)[:, None] * phi,
+                                -0.5 * a**2 + 0.5 * (m / tau) ** 2 + 0.5 / tau])
+
+    def weighted_hessian(self, phi, actions, weights):
+        if not self.learn_sigma:
+            return -(phi.T * weights) @ phi / self.sigma**2
+        v, tau = self.params[:-1], 1.0 / self.sigma**2
+        m = phi @ v
+        d = phi.shape[1]
+        hess = np.empty((d + 1, d + 1))
+        hess[:d, :d] = -(phi.T * weights) @ phi / tau
+        hess[:d, d] = hess[d, :d] = phi.T @ (weights * m) / tau**2
+        hess[d, d] = -np.sum(weights * m**2) / tau**3 - 0.5 * np.sum(weights) / tau**2
+        return hess
+
+    def log_prob_expr(self, params, phi, actions):
+        import cvxpy as cp
+
+        a = np.asarray(actions, dtype=np.float64)
+        if not self.learn_sigma:
+            return (-cp.square(a - phi @ params) / (2 * self.sigma**2)
+                    - math.log(self.sigma) - _LOG_SQRT_2PI)
+        m, tau = phi @ params[:-1], params[-1]
+        quad = cp.hstack([cp.quad_over_lin(m[i], tau) for i in range(phi.shape[0])])
+        return (cp.multiply(a, m) - tau * a**2 / 2 - quad / 2 + cp.log(tau) / 2 - _LOG_SQRT_2PI)
+
+    def weighted_log_prob_expr(self, params, phi, actions, weights):
+        import cvxpy as cp
+
+        a = np.asarray(actions, dtype=np.float64)
+        root = np.sqrt(weights)
+        total = float(np.sum(weights))
+        if not self.learn_sigma:
+            return (-cp.sum_squares(cp.multiply(root, a - phi @ params)) / (2 * self.sigma**2)
+                    - total * (math.log(self.sigma) + _LOG_SQRT_2PI))
+        m, tau = phi @ params[:-1], params[-1]
+        return ((weights * a) @ m - tau * float(weights @ a**2) / 2
+                - cp.quad_over_lin(cp.multiply(root, m), tau) / 2
+                + total * cp.log(tau) / 2 - total * _LOG_SQRT_2PI)
+
+    def predict_mean(self, X: np.ndarray) -> np.ndarray:
+        """The mean action theta . x, shape (n,)."""
+        return self.design(X) @ self.theta
+
+    def sample(self, X, rng):
+        phi = self.design(X)
+        actions = phi @ self.theta + self.sigma * rng.standard_normal(phi.shape[0])
+        return actions, self.log_prob(phi, actions)
+
+    def _json_fields(self):
+        return {"theta": self.theta.tolist(), "sigma": self.sigma, "learn_sigma": self.learn_sigma}
+
+    @classmethod
+    def _from_spec(cls, theta, features, intercept, spec):
+        sigma = spec.get("sigma")
+        if not isinstance(sigma, (int, float)) or isinstance(sigma, bool):
+            raise PolicyFileError("a gaussian policy needs a numeric 'sigma'")
+        return cls(theta, features=features, intercept=intercept, sigma=sigma,
+                   learn_sigma=bool(spec.get("learn_sigma", False)))
+
+
+FAMILIES: dict[str, type[Policy]] = {
+    "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy}

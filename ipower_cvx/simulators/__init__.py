@@ -1,0 +1,1 @@
+"""Simulated environments that know the true value of a policy."""

@@ -1,0 +1,121 @@
+"""A contextual bandit that knows the true value of every policy, for samples and tests.
+
+Contexts are drawn uniformly from a finite population of ``n_contexts`` feature vectors (fixed by
+the seed), so a policy's true expected reward is an exact finite sum, not a Monte-Carlo guess:
+
+* discrete actions (``softmax``, or ``logistic`` with two actions): the reward of action k in
+  context x is Bernoulli(sigmoid(beta_k . x + alpha_k)), and
+  V(pi) = mean_x sum_k pi(k | x) sigmoid(beta_k . x + alpha_k);
+* continuous actions (``gaussian``): the reward is exp(-(a - gamma . x)^2 / (2 h^2)) plus
+  Normal(0, noise^2) noise (so it can be negative), and for a ~ Normal(m, s^2)
+  V(pi) = mean_x h / sqrt(h^2 + s^2) exp(-(m(x) - gamma . x)^2 / (2 (h^2 + s^2))).
+
+The logging policy is of the same family, mildly informed about the best action.
+
+Regenerate the bundled sample (``data_samples/bandit_logs.parquet``) with::
+
+    python -m ipower_cvx.simulators.bandit --out data_samples/bandit_logs.parquet
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pandas as pd
+
+from ..logs import write_parquet
+from ..policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy
+
+#: the seed and sizes of the bundled sample
+SAMPLE = {"family": "softmax", "n_rounds": 3000, "n_features": 4, "n_actions": 5,
+          "n_contexts": 200, "seed": 20161229}
+
+
+class BanditSimulator:
+    """A contextual bandit with known expected rewards.
+
+    Parameters
+    ----------
+    family : {"softmax", "logistic", "gaussian"}
+    n_features : int
+    n_actions : int
+        Discrete families only (logistic has 2).
+    n_contexts : int
+        Size of the context population.
+    seed : int
+        Fixes the contexts, the reward model and the logging policy.
+    noise : float
+        Gaussian family: standard deviation of the reward noise.
+    """
+
+    def __init__(self, family: str = "softmax", n_features: int = 4, n_actions: int = 5,
+                 n_contexts: int = 200, seed: int = 0, noise: float = 0.1):
+        if family not in ("softmax", "logistic", "gaussian"):
+            raise ValueError(f"family = {family!r}: must be softmax, logistic or gaussian")
+        rng = np.random.default_rng(seed)
+        self.family = family
+        self.n_actions = 2 if family == "logistic" else int(n_actions)
+        self.features = tuple(f"x_{j}" for j in range(n_features))
+        self.contexts = rng.normal(size=(n_contexts, n_features))
+        self.noise = float(noise)
+        if family == "gaussian":
+            self.gamma = rng.normal(size=n_features)
+            self.width = 1.0
+            theta0 = np.append(0.3 * self.gamma + 0.2 * rng.normal(size=n_features), 0.0)
+            self.logging_policy: Policy = GaussianPolicy(theta0, features=self.features, sigma=1.0)
+        else:
+            k = self.n_actions
+            self.beta = rng.normal(size=(k, n_features))
+            self.alpha = rng.normal(scale=0.5, size=k) - 1.0
+            theta0 = 0.3 * np.column_stack([self.beta, self.alpha]) + 0.3 * rng.normal(size=(k, n_features + 1))
+            if family == "logistic":
+                self.logging_policy = LogisticPolicy(theta0[1] - theta0[0], features=self.features)
+            else:
+                self.logging_policy = SoftmaxPolicy(theta0, features=self.features, n_actions=k)
+
+    def mean_rewards(self, X: np.ndarray) -> np.ndarray:
+        """Discrete families: expected reward of each action, shape (n, n_actions)."""
+        return 1.0 / (1.0 + np.exp(-(X @ self.beta.T + self.alpha)))
+
+    def true_value(self, policy: Policy) -> float:
+        """The exact expected reward of ``policy`` over the context population."""
+        X = self.contexts
+        if self.family == "gaussian":
+            s2 = policy.sigma**2 + self.width**2
+            gap = policy.predict_mean(X) - X @ self.gamma
+            return float(np.mean(self.width / np.sqrt(s2) * np.exp(-gap**2 / (2 * s2))))
+        return float(np.mean(np.sum(policy.predict_proba(X) * self.mean_rewards(X), axis=1)))
+
+    def sample(self, n_rounds: int, seed: int, policy: Policy | None = None) -> pd.DataFrame:
+        """Log ``n_rounds`` rounds of ``policy`` (the logging policy by default) in the schema."""
+        policy = self.logging_policy if policy is None else policy
+        rng = np.random.default_rng(seed)
+        X = self.contexts[rng.integers(0, len(self.contexts), n_rounds)]
+        actions, logp = policy.sample(X, rng)
+        if self.family == "gaussian":
+            mean = np.exp(-(actions - X @ self.gamma) ** 2 / (2 * self.width**2))
+            rewards = mean + self.noise * rng.standard_normal(n_rounds)
+        else:
+            mean = self.mean_rewards(X)[np.arange(n_rounds), actions.astype(np.int64)]
+            rewards = (rng.random(n_rounds) < mean).astype(np.float64)
+        frame = pd.DataFrame(X, columns=list(self.features))
+        frame["action"] = actions.astype(np.int64) if policy.discrete else actions
+        frame["propensity"] = np.exp(logp)
+        frame["reward"] = rewards
+        return frame
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Write the bundled contextual-bandit sample.")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--rounds", type=int, default=SAMPLE["n_rounds"])
+    parser.add_argument("--seed", type=int, default=SAMPLE["seed"])
+    args = parser.parse_args(argv)
+    sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
+                          SAMPLE["n_contexts"], seed=args.seed)
+    write_parquet(sim.sample(args.rounds, seed=args.seed + 1), args.out)
+
+
+if __name__ == "__main__":
+    main()
