@@ -11,9 +11,10 @@ Steps whose weight is zero are left out. The problem is checked to be DCP before
 
 Why it does not simply trust the solver: on realistic surrogates Clarabel with default settings
 can stop at InsufficientProgress or report ``optimal_inaccurate``. Each accepted solution is
-therefore *verified* in numpy on the exact surrogate: Newton steps from the solver's point (the
-surrogate is smooth and concave) must bring the Newton decrement under ``tol`` and may not lower
-the value below the anchor's. The attempts, in order:
+therefore *verified* in numpy on the exact surrogate: damped Newton steps from the solver's point
+(the surrogate is smooth and concave) must bring the Newton decrement under ``VERIFY_TOL`` while
+moving the point by at most ``MAX_POLISH_MOVE`` (relative), and the value may not fall below the
+anchor's. The verified point is returned, accurate to the Newton decrement. The attempts, in order:
 
 1. Clarabel without iterative refinement (about half the time of the default on large logs);
 2. Clarabel with its default settings;
@@ -47,6 +48,8 @@ CLARABEL_ATTEMPTS: tuple[dict, ...] = (
 #: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale
 VERIFY_TOL = 1e-12
 _MAX_POLISH_STEPS = 30
+#: how far (relative) verification may move the solver's point before the point is rejected
+MAX_POLISH_MOVE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,9 @@ def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float,
         if not np.isfinite(value) or not np.isfinite(decrement):
             return None
         if decrement <= VERIFY_TOL:
+            # verification, not a second solver: the optimum must be where the solver said
+            if np.linalg.norm(params - start) > MAX_POLISH_MOVE * (1.0 + np.linalg.norm(start)):
+                return None
             return params, value, first, step
         if step == _MAX_POLISH_STEPS:
             return None
@@ -165,7 +171,8 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL") -> InnerSolu
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # an inaccurate status is handled below
-                problem.solve(solver=solver, **settings)
+                # no warm start: after a failed solve CVXPY would reuse the failed state
+                problem.solve(solver=solver, warm_start=False, **settings)
         except cp.error.SolverError as exc:
             statuses.append(f"solver_error ({str(exc).splitlines()[0]})")
             continue
@@ -185,9 +192,11 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL") -> InnerSolu
                              newton_decrement=decrement, polish_steps=steps,
                              solve_seconds=time.perf_counter() - started)
     unbounded = any(s in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE) for s in statuses)
-    advice = ("The surrogate has no finite maximiser: set l2 > 0 (--l2), or a cap"
-              if unbounded or surrogate.l2 == 0 else
-              f"Try another solver (--solver, e.g. SCS), a larger l2 (now {surrogate.l2:g}), "
-              "a cap on the weights, or rescaled features")
+    if unbounded or surrogate.l2 == 0:
+        advice = ("The surrogate has no finite maximiser" if unbounded else
+                  "With l2 = 0 the surrogate may have no finite maximiser") + ": set l2 > 0 (--l2)"
+    else:
+        advice = (f"Try another solver (--solver, e.g. SCS), a larger l2 (now {surrogate.l2:g}), "
+                  "a cap on the weights, or rescaled features")
     raise SolverError(f"no verified optimum of the inner program after {len(statuses)} solves "
                       f"with {solver} (statuses: {', '.join(statuses)})", statuses[-1], advice)

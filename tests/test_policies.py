@@ -1,0 +1,140 @@
+"""Each family: numpy log-probabilities equal the CVXPY expression's value; gradients and
+Hessians equal finite differences; sampling matches the probabilities; JSON round-trips."""
+
+from __future__ import annotations
+
+import json
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from scipy import special, stats
+from scipy.optimize import approx_fprime
+
+from conftest import FAMILY_CASES, make_policy, random_params
+from ipower_cvx import GaussianPolicy, LogisticPolicy, Policy, PolicyFileError, SoftmaxPolicy
+
+
+def _data(case, seed, n=9):
+    rng = np.random.default_rng(seed)
+    policy = make_policy(case, 2, rng)
+    X = rng.normal(size=(n, 2))
+    actions, _ = policy.sample(X, rng)
+    return policy, policy.design(X), actions, rng
+
+
+def _reference_log_prob(policy, params, phi, a):
+    """log pi written from the formulas with scipy, independent of the family classes."""
+    if isinstance(policy, LogisticPolicy):
+        return special.log_expit((2 * a - 1) * (phi @ params))
+    if isinstance(policy, SoftmaxPolicy):
+        z = phi @ params.reshape(policy.n_actions, -1).T
+        return z[np.arange(len(a)), a.astype(int)] - special.logsumexp(z, axis=1)
+    if policy.learn_sigma:
+        tau = params[-1]
+        mean, sd = phi @ params[:-1] / tau, tau**-0.5
+    else:
+        mean, sd = phi @ params, policy.sigma
+    return stats.norm.logpdf(a, loc=mean, scale=sd)
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+@pytest.mark.parametrize("seed", range(3))
+def test_log_prob_matches_reference_and_cvxpy(case, seed):
+    policy, phi, a, rng = _data(case, seed)
+    params = random_params(policy, rng)
+    moved = policy.with_params(params)
+    expected = _reference_log_prob(policy, params, phi, a)
+    np.testing.assert_allclose(moved.log_prob(phi, a), expected, rtol=1e-10, atol=1e-12)
+
+    var = cp.Variable(policy.n_params)
+    var.value = params
+    expr = policy.log_prob_expr(var, phi, a)
+    assert expr.is_concave()
+    np.testing.assert_allclose(expr.value, expected, rtol=1e-9, atol=1e-10)
+
+    w = rng.uniform(0.1, 2.0, size=len(a))
+    weighted = policy.weighted_log_prob_expr(var, phi, a, w)
+    assert weighted.is_concave() and weighted.is_dcp()
+    np.testing.assert_allclose(weighted.value, w @ expected, rtol=1e-9)
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_gradient_and_hessian_match_finite_differences(case):
+    policy, phi, a, rng = _data(case, 11)
+    params = random_params(policy, rng)
+    moved = policy.with_params(params)
+    eps = 1e-6
+    for t in range(len(a)):
+        f = lambda p: _reference_log_prob(policy, p, phi[t:t + 1], a[t:t + 1])[0]
+        np.testing.assert_allclose(moved.grad_log_prob(phi, a)[t], approx_fprime(params, f, eps),
+                                   rtol=1e-4, atol=1e-6)
+    w = rng.uniform(0.1, 2.0, size=len(a))
+    grad_sum = lambda p: w @ policy.with_params(p).grad_log_prob(phi, a)
+    numeric = np.column_stack([(grad_sum(params + eps * e) - grad_sum(params - eps * e)) / (2 * eps)
+                               for e in np.eye(policy.n_params)])
+    np.testing.assert_allclose(moved.weighted_hessian(phi, a, w), numeric, rtol=1e-5, atol=1e-6)
+
+
+def test_sampling_matches_probabilities():
+    rng = np.random.default_rng(0)
+    policy = SoftmaxPolicy(rng.normal(size=(4, 3)), features=["x_0", "x_1"], n_actions=4)
+    X = np.tile([[0.3, -1.2]], (40000, 1))
+    actions, logp = policy.sample(X, rng)
+    freq = np.bincount(actions.astype(int), minlength=4) / len(actions)
+    np.testing.assert_allclose(freq, policy.predict_proba(X[:1])[0], atol=0.01)
+    np.testing.assert_allclose(np.exp(logp), policy.predict_proba(X)[np.arange(len(X)), actions.astype(int)])
+
+    gauss = GaussianPolicy([0.5, -1.0, 2.0], features=["x_0", "x_1"], sigma=0.7)
+    draws, _ = gauss.sample(X, rng)
+    assert abs(draws.mean() - gauss.predict_mean(X[:1])[0]) < 0.02
+    assert abs(draws.std() - 0.7) < 0.02
+
+
+def test_predict_shapes():
+    X = np.zeros((5, 2))
+    logit = LogisticPolicy([1.0, 2.0, 0.0], features=["a", "b"])
+    assert logit.predict_proba(X).shape == (5, 2) and logit.action_dist(X).shape == (5, 2, 1)
+    soft = SoftmaxPolicy(features=["a", "b"], n_actions=4)
+    np.testing.assert_allclose(soft.action_dist(X), 0.25)
+    assert soft.action_dist(X).shape == (5, 4, 1)
+    with pytest.raises(ValueError, match="columns"):
+        soft.predict_proba(np.zeros((5, 3)))
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_json_round_trip(case, tmp_path):
+    policy, phi, a, rng = _data(case, 5)
+    policy = policy.with_params(random_params(policy, rng))
+    path = tmp_path / "p.json"
+    policy.save(path)
+    spec = json.loads(path.read_text())
+    assert spec["family"] == policy.family and spec["features"] == ["x_0", "x_1"]
+    assert isinstance(spec["theta"], list) and spec["intercept"] is True
+    loaded = Policy.load(path)
+    assert type(loaded) is type(policy)
+    np.testing.assert_array_equal(loaded.params, policy.params)
+    np.testing.assert_array_equal(loaded.log_prob(phi, a), policy.log_prob(phi, a))
+
+
+@pytest.mark.parametrize("content, match", [
+    ("not json", "not a JSON policy file"),
+    ("[1, 2]", "JSON object"),
+    ('{"family": "tree", "theta": [1], "features": [], "intercept": true}', "unknown policy family"),
+    ('{"family": "logistic", "features": ["a"], "intercept": true}', "no 'theta'"),
+    ('{"family": "logistic", "theta": [1, 2, 3], "features": ["a"], "intercept": true}', "shape"),
+    ('{"family": "logistic", "theta": ["a", 2], "features": ["a"], "intercept": true}', "numbers"),
+    ('{"family": "softmax", "theta": [[1, 2]], "features": ["a"], "intercept": true}', "n_actions"),
+    ('{"family": "gaussian", "theta": [1, 2], "features": ["a"], "intercept": true, "sigma": -1}', "positive"),
+    ('{"family": "gaussian", "theta": [1, NaN], "features": ["a"], "intercept": true, "sigma": 1}', "NaN"),
+])
+def test_malformed_policy_files(tmp_path, content, match):
+    path = tmp_path / "bad.json"
+    path.write_text(content)
+    with pytest.raises(PolicyFileError, match=match):
+        Policy.load(path)
+
+
+def test_missing_policy_file(tmp_path):
+    with pytest.raises(PolicyFileError, match="no such policy file"):
+        Policy.load(tmp_path / "nope.json")
