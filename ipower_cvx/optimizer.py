@@ -84,6 +84,8 @@ class IPower:
         The learned policy.
     history_ : DataFrame
         One row per iterate, row 0 being the starting policy.
+    path_ : ndarray (n_rows, n_params)
+        The parameters of each history row.
     stop_reason_ : str
     logging_estimate_, estimate_ : Estimate
         Estimates of the logging policy and of ``policy_`` on the training log (with ``cap``).
@@ -154,6 +156,7 @@ class IPower:
 
         params = start.params
         rows = [self._row(0, "start", objective, params, float("nan"), None)]
+        path = [params]
         self._emit(rows[-1])
         accepted_params, reason = params, f"reached iterations = {self.iterations}"
         for t in range(1, self.iterations + 1):
@@ -165,6 +168,7 @@ class IPower:
             row["baseline"] = surrogate.baseline
             after = regularised(solution.params, surrogate.baseline)
             rows.append(row)
+            path.append(solution.params)
             if self.min_ess is not None and row["ess"] < self.min_ess:
                 row["accepted"] = False
                 self._emit(row)
@@ -177,6 +181,7 @@ class IPower:
                 break
         self.policy_ = start.with_params(accepted_params)
         self.history_ = pd.DataFrame(rows)
+        self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
         self.estimate_: Estimate = estimate(returns, objective.log_weights(accepted_params), self.cap)

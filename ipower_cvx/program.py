@@ -12,9 +12,9 @@ Steps whose weight is zero are left out. The problem is checked to be DCP before
 Why it does not simply trust the solver: on realistic surrogates Clarabel with default settings
 can stop at InsufficientProgress or report ``optimal_inaccurate``. Each accepted solution is
 therefore *verified* in numpy on the exact surrogate: damped Newton steps from the solver's point
-(the surrogate is smooth and concave) must bring the Newton decrement under ``VERIFY_TOL`` while
-moving the point by at most ``MAX_POLISH_MOVE`` (relative), and the value may not fall below the
-anchor's. The verified point is returned, accurate to the Newton decrement. The attempts, in order:
+(the surrogate is smooth and concave). The solver's point must already be near-optimal (relative
+Newton decrement, an estimate of L* - L, at most ``SOLVER_TOL``); the steps must then bring the
+decrement under ``VERIFY_TOL``; and the value may not fall below the anchor's. The verified point is returned, accurate to the Newton decrement. The attempts, in order:
 
 1. Clarabel without iterative refinement (about half the time of the default on large logs);
 2. Clarabel with its default settings;
@@ -48,8 +48,8 @@ CLARABEL_ATTEMPTS: tuple[dict, ...] = (
 #: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale
 VERIFY_TOL = 1e-12
 _MAX_POLISH_STEPS = 30
-#: how far (relative) verification may move the solver's point before the point is rejected
-MAX_POLISH_MOVE = 1e-4
+#: the largest Newton decrement (relative, an estimate of L* - L) accepted at the solver's point
+SOLVER_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -136,10 +136,10 @@ def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float,
             first = decrement
         if not np.isfinite(value) or not np.isfinite(decrement):
             return None
+        if first > SOLVER_TOL:
+            # verification, not a second solver: the solver's own point must be near-optimal
+            return None
         if decrement <= VERIFY_TOL:
-            # verification, not a second solver: the optimum must be where the solver said
-            if np.linalg.norm(params - start) > MAX_POLISH_MOVE * (1.0 + np.linalg.norm(start)):
-                return None
             return params, value, first, step
         if step == _MAX_POLISH_STEPS:
             return None

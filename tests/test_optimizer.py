@@ -1,0 +1,100 @@
+"""The outer loop: the MM property, real improvement on a simulator that knows the truth, stops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import FAMILY_CASES, make_logs
+from ipower_cvx import IPower, LoggedData, NotFittedError
+from ipower_cvx.simulators.bandit import BanditSimulator
+from test_bounds import _reference_estimate
+from ipower_cvx.bounds import OffPolicyObjective
+
+
+def _fit_kwargs(case):
+    if case == "gaussian":
+        return {"policy": "gaussian", "sigma": 0.8}
+    if case == "gaussian_learned":
+        return {"policy": "gaussian"}
+    return {"policy": case}
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+@pytest.mark.parametrize("signed", [False, True], ids=["positive", "signed"])
+def test_mm_property_estimate_never_decreases(case, signed):
+    """Without cap and with b = 0 fixed, J_hat(theta_t) - l2 ||theta_t||^2 never decreases."""
+    data, _ = make_logs(case, seed=3, n_rollouts=20, signed=signed)
+    l2 = 1e-2
+    opt = IPower(iterations=6, cap=None, baseline=0.0, l2=l2, tol=0.0, **_fit_kwargs(case)).fit(data)
+    objective = OffPolicyObjective(data, opt.policy_)
+    # recompute the regularised estimate at each iterate from its definition
+    values = np.array([_reference_estimate(objective, p, 0.0) - l2 * p @ p for p in opt.path_])
+    assert len(values) == 7 and np.all(opt.history_["accepted"])
+    assert np.all(np.diff(values) >= -1e-9 * (1 + np.abs(values[:-1]))), values
+    assert values[-1] > values[0]
+    # and the history's IPS column (b = 0, no cap) is that same estimator
+    np.testing.assert_allclose(opt.history_["ips"], values + l2 * (opt.path_**2).sum(axis=1), rtol=1e-9)
+
+
+def test_true_value_rises_over_logging_policy():
+    sim = BanditSimulator("softmax", n_features=3, n_actions=4, n_contexts=50, seed=4)
+    data = LoggedData.from_frame(sim.sample(2000, seed=5))
+    opt = IPower(policy="softmax", iterations=5, cap=20.0, cv=0.99).fit(data)
+    logging_value, new_value = sim.true_value(sim.logging_policy), sim.true_value(opt.policy_)
+    assert new_value > logging_value + 0.02
+    # the IPS estimate of the logging policy (weights 1) is the mean return, within its CI of truth
+    est = opt.logging_estimate_
+    assert est.ci_low < logging_value < est.ci_high
+
+
+@pytest.mark.parametrize("family", ["logistic", "gaussian"])
+def test_true_value_rises_other_families(family):
+    sim = BanditSimulator(family, n_features=3, n_contexts=50, seed=8)
+    data = LoggedData.from_frame(sim.sample(1500, seed=9))
+    kwargs = {"sigma": 1.0} if family == "gaussian" else {}
+    opt = IPower(policy=family, iterations=4, cap=20.0, cv=0.99, init=sim.logging_policy,
+                 **kwargs).fit(data)
+    assert sim.true_value(opt.policy_) > sim.true_value(sim.logging_policy)
+
+
+def test_min_ess_stops_and_keeps_last_good_iterate():
+    data, _ = make_logs("softmax", seed=2, n_rollouts=40, signed=True)
+    free = IPower(policy="softmax", iterations=6, cap=None, cv=0.5, l2=1e-3, tol=0.0).fit(data)
+    ess = free.history_["ess"].to_numpy()
+    floor = float(ess[1] + ess[2]) / 2 if ess[2] < ess[1] else float(ess[1:].min()) + 1e-9
+    opt = IPower(policy="softmax", iterations=6, cap=None, cv=0.5, l2=1e-3, tol=0.0,
+                 min_ess=floor).fit(data)
+    last = opt.history_.iloc[-1]
+    assert not last["accepted"] and last["ess"] < floor
+    assert "min_ess" in opt.stop_reason_
+    kept = opt.history_[opt.history_["accepted"]].iloc[-1]
+    assert kept["ess"] >= floor
+    np.testing.assert_allclose(opt.estimate_.ess, kept["ess"])
+
+
+def test_tolerance_stops_early():
+    data, _ = make_logs("logistic", seed=2, n_rollouts=30, signed=False)
+    opt = IPower(policy="logistic", iterations=200, cap=None, cv=0.0, l2=0.1, tol=1e-6).fit(data)
+    assert opt.n_iter_ < 200 and "tol" in opt.stop_reason_
+
+
+def test_init_policy_is_the_starting_point():
+    data, logging = make_logs("softmax", seed=6, n_rollouts=20)
+    opt = IPower(policy="softmax", iterations=1, init=logging, cap=None, cv=0.0).fit(data)
+    first = opt.history_.iloc[0]
+    # starting at the logging policy every weight is 1: the IPS estimate is the mean return
+    assert first["ips"] == pytest.approx(data.returns.mean())
+    assert first["ess"] == pytest.approx(data.n_rollouts)
+
+
+def test_unfitted_and_bad_arguments():
+    opt = IPower()
+    with pytest.raises(NotFittedError, match="fit"):
+        opt.policy_
+    data, _ = make_logs("softmax", seed=1)
+    for kwargs, match in [({"cv": 1.5}, "cv"), ({"iterations": 0}, "iterations"),
+                          ({"cap": -1.0}, "cap"), ({"policy": "tree"}, "policy"),
+                          ({"l2": -1.0}, "l2"), ({"iterations": 2.5}, "whole")]:
+        with pytest.raises(ValueError, match=match):
+            IPower(**kwargs).fit(data)
