@@ -96,6 +96,8 @@ def _header() -> None:
 
 
 def _print_row(row: dict) -> None:
+    if row["iteration"] == 0:
+        _header()
     cells = []
     for name, width, fmt in _COLUMNS:
         value = row[name]
@@ -128,7 +130,6 @@ def _finite(obj):
 def _fit(args: argparse.Namespace) -> int:
     data = LoggedData.from_parquet(args.logs, features=args.features)
     init = Policy.load(args.init) if args.init else None
-    _header()
     opt = IPower(policy=args.policy, iterations=args.iterations, cap=args.cap, cv=args.cv,
                  baseline=args.baseline, l2=args.l2, min_ess=args.min_ess, tol=args.tol, init=init,
                  sigma=args.sigma, n_actions=args.n_actions, intercept=not args.no_intercept,

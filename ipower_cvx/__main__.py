@@ -1,0 +1,5 @@
+"""``python -m ipower_cvx`` runs the ``ipower-cvx`` command."""
+
+from .cli import main
+
+main()

@@ -1,0 +1,47 @@
+"""Estimators against their closed forms and scipy's intervals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from ipower_cvx import estimate
+
+
+def test_estimates_closed_forms():
+    rng = np.random.default_rng(0)
+    R = rng.normal(size=200) + 1.0
+    w = rng.lognormal(sigma=0.7, size=200)
+    est = estimate(R, np.log(w))
+    assert est.ips == pytest.approx(np.mean(R * w))
+    assert est.snips == pytest.approx(np.sum(R * w) / np.sum(w))
+    assert est.ess == pytest.approx(np.sum(w) ** 2 / np.sum(w**2))
+    b = np.sum(R * w**2) / np.sum(w**2)
+    assert est.cv == pytest.approx(b + np.mean((R - b) * w))
+    low, high = stats.t.interval(0.95, df=199, loc=np.mean(R * w), scale=stats.sem(R * w))
+    assert (est.ci_low, est.ci_high) == (pytest.approx(low), pytest.approx(high))
+    assert est.max_weight == pytest.approx(w.max())
+
+
+def test_cap_and_logging_policy():
+    R = np.array([1.0, 2.0, 3.0, 4.0])
+    capped = estimate(R, np.log([1.0, 1.0, 1.0, 100.0]), cap=10.0)
+    assert capped.ips == pytest.approx((1 + 2 + 3 + 40) / 4) and capped.max_weight == pytest.approx(10.0)
+    logging = estimate(R, np.zeros(4))
+    assert logging.ips == logging.snips == pytest.approx(2.5) and logging.ess == pytest.approx(4)
+
+
+def test_interval_covers_truth_at_its_rate():
+    """Across many simulated logs the IPS interval covers the true value about 95% of the time."""
+    rng = np.random.default_rng(3)
+    # weights 0.5 or 1.5 with equal chance (mean 1); reward mean 0.5 where the weight is 1.5
+    truth = 0.5 * (1.5 * 0.5) + 0.5 * (0.5 * 0.0)
+    hits = 0
+    for _ in range(400):
+        w = rng.choice([0.5, 1.5], size=300)
+        R = rng.normal(loc=np.where(w > 1, 0.5, 0.0))
+        est = estimate(R, np.log(w))
+        hits += est.ci_low <= truth <= est.ci_high
+    # binomial(400, 0.95) has standard deviation 4.4
+    assert abs(hits - 380) < 14
