@@ -24,10 +24,12 @@ from .logs import SCHEMA, LoggedData
 from .optimizer import IPower
 from .policies import FAMILIES, Policy
 
-#: (history column, width, format) of the table ``fit`` prints as it goes
-_COLUMNS = (("iteration", 4, "d"), ("status", 18, "s"), ("surrogate", 10, ".5g"), ("ips", 10, ".5g"),
-            ("snips", 10, ".5g"), ("ess", 9, ".1f"), ("max_weight", 10, ".4g"),
-            ("baseline", 9, ".4g"), ("solve_seconds", 8, ".2f"))
+#: (history column, label, width, format) of the table ``fit`` prints as it goes
+_COLUMNS = (("iteration", "iter", 4, "d"), ("status", "status", 18, "s"),
+            ("surrogate", "surrogate", 10, ".5g"), ("ips", "ips", 10, ".5g"),
+            ("snips", "snips", 10, ".5g"), ("ess", "ess", 9, ".1f"),
+            ("max_weight", "max_w", 8, ".4g"), ("baseline", "baseline", 9, ".4g"),
+            ("solve_seconds", "seconds", 8, ".2f"))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -92,14 +94,14 @@ def _parser() -> _Parser:
 
 
 def _header() -> None:
-    print(" ".join(f"{name[:width]:>{width}}" for name, width, _ in _COLUMNS), file=sys.stderr)
+    print(" ".join(f"{label:>{width}}" for _, label, width, _ in _COLUMNS), file=sys.stderr)
 
 
 def _print_row(row: dict) -> None:
     if row["iteration"] == 0:
         _header()
     cells = []
-    for name, width, fmt in _COLUMNS:
+    for name, _, width, fmt in _COLUMNS:
         value = row[name]
         missing = isinstance(value, float) and math.isnan(value)
         cells.append(f"{'-':>{width}}" if missing else f"{value:>{width}{fmt}}")
