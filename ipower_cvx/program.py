@@ -18,7 +18,10 @@ decrement under ``VERIFY_TOL``; and the value may not fall below the anchor's. T
 
 1. Clarabel without iterative refinement (about half the time of the default on large logs);
 2. Clarabel with its default settings;
-3. Clarabel with tighter tolerances, more iterations and a shorter maximum step.
+3. Clarabel with a shorter maximum step (0.8 of the way to the cone boundary) and more
+   iterations: this rescues the learned-sigma Gaussian surrogates on which the defaults stop
+   with InsufficientProgress;
+4. shorter still (0.5), without equilibration.
 
 A candidate counts when CVXPY reports ``optimal`` or ``optimal_inaccurate`` *and* verification
 passes; otherwise the next attempt runs. ``infeasible``, ``unbounded`` or no verified point after
@@ -41,8 +44,8 @@ from .errors import SolverError
 CLARABEL_ATTEMPTS: tuple[dict, ...] = (
     {"iterative_refinement_enable": False},
     {},
-    {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 500,
-     "max_step_fraction": 0.9},
+    {"max_step_fraction": 0.8, "max_iter": 500},
+    {"max_step_fraction": 0.5, "max_iter": 1000, "equilibrate_enable": False},
 )
 
 #: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale

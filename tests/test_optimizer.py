@@ -48,14 +48,23 @@ def test_true_value_rises_over_logging_policy():
     assert est.ci_low < logging_value < est.ci_high
 
 
-@pytest.mark.parametrize("family", ["logistic", "gaussian"])
-def test_true_value_rises_other_families(family):
-    sim = BanditSimulator(family, n_features=3, n_contexts=50, seed=8)
-    data = LoggedData.from_frame(sim.sample(1500, seed=9))
-    kwargs = {"sigma": 1.0} if family == "gaussian" else {}
-    opt = IPower(policy=family, iterations=4, cap=20.0, cv=0.99, init=sim.logging_policy,
-                 **kwargs).fit(data)
-    assert sim.true_value(opt.policy_) > sim.true_value(sim.logging_policy)
+@pytest.mark.parametrize("family, kwargs", [("logistic", {}), ("gaussian", {"sigma": 1.0}),
+                                            ("gaussian", {})], ids=["logistic", "gaussian", "learned_sigma"])
+def test_true_value_rises_other_families(family, kwargs):
+    sim = BanditSimulator(family, n_features=3, n_contexts=100, seed=3)
+    data = LoggedData.from_frame(sim.sample(2000, seed=4))
+    # the learned-sigma case is a log on which Clarabel's default settings fail from iteration 5
+    opt = IPower(policy=family, iterations=8, cap=20.0, cv=0.99, **kwargs).fit(data)
+    # the best value reachable in the family: the best action everywhere; for a Gaussian the
+    # mean on target with the given sigma, or sigma -> 0 when learned
+    if family == "logistic":
+        best = sim.mean_rewards(sim.contexts).max(axis=1).mean()
+    else:
+        sigma = kwargs.get("sigma", 0.0)
+        best = sim.width / np.sqrt(sim.width**2 + sigma**2)
+    logging = sim.true_value(sim.logging_policy)
+    assert sim.true_value(opt.policy_) - logging > 0.5 * (best - logging)
+    assert set(opt.history_["status"][1:]) <= {"optimal", "optimal_inaccurate"}
 
 
 def test_min_ess_stops_and_keeps_last_good_iterate():
