@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Sequence
 
@@ -146,7 +147,8 @@ def _fit(args: argparse.Namespace) -> int:
         out = Path(args.out)
         history_path = out.with_name(out.stem + ".history.csv")
     # both files or neither: write to temporaries first, rename together at the end
-    with _maybe_atomic(args.out) as policy_tmp, _maybe_atomic(history_path) as history_tmp:
+    with (atomic_path(args.out) if args.out else nullcontext()) as policy_tmp, \
+            (atomic_path(history_path) if history_path else nullcontext()) as history_tmp:
         if policy_tmp:
             opt.policy_.save(policy_tmp)
         if history_tmp:
@@ -162,19 +164,6 @@ def _fit(args: argparse.Namespace) -> int:
                    "stop_reason": opt.stop_reason_}
         print(json.dumps(_finite(payload)))
     return 0
-
-
-class _maybe_atomic:
-    """``atomic_path(path)`` when a path is given, else a context yielding None."""
-
-    def __init__(self, path):
-        self._ctx = atomic_path(path) if path else None
-
-    def __enter__(self):
-        return self._ctx.__enter__() if self._ctx else None
-
-    def __exit__(self, *exc):
-        return self._ctx.__exit__(*exc) if self._ctx else False
 
 
 def _evaluate(args: argparse.Namespace) -> int:

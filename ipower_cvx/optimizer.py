@@ -119,17 +119,17 @@ class IPower:
 
     def _start(self, data: LoggedData) -> Policy:
         family = FAMILIES[self.policy]
-        if family.discrete:
-            k = data.discrete_actions(2 if self.policy == "logistic" else self.n_actions)
-        if self.init is not None:
-            init = self.init
+        init = self.init
+        if init is not None:
             if init.family != self.policy:
                 raise ValueError(f"init is a {init.family} policy, policy = {self.policy!r}")
             if init.features != data.feature_names:
                 raise ValueError(f"init takes features {list(init.features)}, the data have "
                                  f"{list(data.feature_names)}")
-            if isinstance(init, SoftmaxPolicy) and init.n_actions < k:
-                raise ValueError(f"init has {init.n_actions} actions, the data have {k}")
+        if family.discrete:
+            n_actions = init.n_actions if init is not None else self.n_actions
+            k = data.discrete_actions(2 if self.policy == "logistic" else n_actions)
+        if init is not None:
             return init
         names = data.feature_names
         if self.policy == "softmax":

@@ -9,7 +9,7 @@ from scipy import optimize
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import SolverError
 from ipower_cvx.bounds import OffPolicyObjective
-from ipower_cvx.program import build_problem, solve_surrogate
+from ipower_cvx.program import CLARABEL_ATTEMPTS, build_problem, solve_surrogate
 from test_policies import _reference_log_prob
 
 
@@ -73,5 +73,6 @@ def test_unbounded_surrogate_is_a_solver_error():
     assert (s.coef > 0).all()
     with pytest.raises(SolverError, match="l2") as info:
         solve_surrogate(s)
-    # Clarabel calls such a point optimal_inaccurate; verification refuses it every time
-    assert info.value.status in ("unbounded", "unbounded_inaccurate", "optimal_inaccurate")
+    # Clarabel may call such a point optimal or optimal_inaccurate: verification refuses it
+    # under every setting tried
+    assert f"after {len(CLARABEL_ATTEMPTS)} solves" in str(info.value)
