@@ -48,18 +48,17 @@ def _require(mask: np.ndarray, rows: np.ndarray, column: str, rule: str) -> None
 
 
 def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
-    """The column as float64; a clear error names the first row that is not a number."""
+    """The column as float64; a clear error names the first row that is not a finite number."""
     series = frame[column]
+    rows = np.arange(len(series))
     if pd.api.types.is_bool_dtype(series) or not pd.api.types.is_numeric_dtype(series):
-        coerced = pd.to_numeric(series, errors="coerce")
-        bad = coerced.isna().to_numpy() & series.notna().to_numpy()
-        if pd.api.types.is_bool_dtype(series):
-            bad = np.ones(len(series), dtype=bool)
-        n_bad, first = _first_bad(bad, np.arange(len(series)))
-        raise LogValidationError(column, f"must be numeric, found dtype {series.dtype}", n_bad or len(series),
-                                 first if n_bad else 0)
+        bad = pd.to_numeric(series, errors="coerce").isna().to_numpy() | series.map(
+            lambda v: isinstance(v, bool)).to_numpy(dtype=bool)
+        n_bad, first = _first_bad(bad, rows)
+        raise LogValidationError(column, f"must be numeric, found dtype {series.dtype}",
+                                 n_bad or len(series), first if n_bad else 0)
     values = series.to_numpy(dtype=np.float64, na_value=np.nan)
-    _require(~np.isfinite(values), np.arange(len(values)), column, "must be finite (no NaN, no inf)")
+    _require(~np.isfinite(values), rows, column, "must be finite (no NaN, no inf)")
     return values
 
 
