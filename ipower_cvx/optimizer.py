@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import cvxpy as cp
 import numpy as np
 import pandas as pd
 
@@ -116,6 +117,10 @@ class IPower:
         _check_number("tol", self.tol, 0)
         _check_number("sigma", self.sigma, 0, strict=True, allow_none=True)
         _check_number("n_actions", self.n_actions, 2, integer=True, allow_none=True)
+        installed = cp.installed_solvers()
+        if not isinstance(self.solver, str) or self.solver.upper() not in installed:
+            raise ValueError(f"solver = {self.solver!r}: not an installed CVXPY solver; "
+                             f"installed: {', '.join(installed)}")
 
     def _start(self, data: LoggedData) -> Policy:
         family = FAMILIES[self.policy]

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ipower_cvx import LoggedData, Policy
+from ipower_cvx import LoggedData, Policy, SoftmaxPolicy
 from ipower_cvx.bounds import OffPolicyObjective
 from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
 
@@ -53,7 +53,6 @@ def test_evaluate_matches_independent_ips(sample_path, tmp_path):
     policy_path = tmp_path / "p.json"
     names = [f"x_{j}" for j in range(4)]
     theta = np.random.default_rng(0).normal(scale=0.3, size=(5, 5))
-    from ipower_cvx import SoftmaxPolicy
     SoftmaxPolicy(theta, features=names, n_actions=5).save(policy_path)
     proc = run("evaluate", policy_path, sample_path, "--json")
     assert proc.returncode == 0, proc.stderr
@@ -85,6 +84,7 @@ def test_schema_lists_every_column():
     (["fit", "logs.parquet", "--policy", "softmax", "--cv", "2"], "cv = 2.0"),
     (["fit", "logs.parquet", "--policy", "softmax", "--cap", "-3"], "--cap"),
     (["fit", "logs.parquet", "--policy", "logistic"], "n_actions = 2"),
+    (["fit", "logs.parquet", "--policy", "softmax", "--solver", "nope"], "not an installed CVXPY solver"),
     (["evaluate", "nope.json", "logs.parquet"], "no such policy file"),
     (["frobnicate"], "invalid choice"),
 ])
