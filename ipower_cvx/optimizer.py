@@ -19,7 +19,7 @@ import cvxpy as cp
 import numpy as np
 import pandas as pd
 
-from .bounds import OffPolicyObjective
+from .bounds import OffPolicyObjective, importance_weights
 from .errors import NotFittedError
 from .estimators import Estimate, estimate
 from .logs import LoggedData
@@ -156,22 +156,25 @@ class IPower:
         returns = objective.returns
         self.logging_estimate_: Estimate = estimate(returns, np.zeros_like(returns), self.cap)
 
-        def regularised(params: np.ndarray, b: float) -> float:
-            return objective.estimate(params, self.cap, b) - self.l2 * float(params @ params)
+        def regularised(log_w: np.ndarray, params: np.ndarray, b: float) -> float:
+            """J_hat(theta) - l2 ||theta||^2 with baseline b, from the iterate's log weights."""
+            w = importance_weights(log_w, self.cap)
+            return float(b + np.mean((returns - b) * w) - self.l2 * params @ params)
 
-        params = start.params
-        rows = [self._row(0, "start", objective, params, float("nan"), None)]
+        # one pass over the data per iterate: its log weights feed the history and the stop test
+        params, log_w = start.params, objective.log_weights(start.params)
+        rows = [self._row(0, "start", returns, params, log_w, float("nan"), None)]
         path = [params]
         self._emit(rows[-1])
-        accepted_params, reason = params, f"reached iterations = {self.iterations}"
+        reason = f"reached iterations = {self.iterations}"
         for t in range(1, self.iterations + 1):
             surrogate = objective.surrogate(params, cap=self.cap, cv=self.cv,
                                             baseline=self.baseline, l2=self.l2)
-            before = regularised(params, surrogate.baseline)
             solution = solve_surrogate(surrogate, self.solver)
-            row = self._row(t, solution.status, objective, solution.params, solution.value, solution)
+            new_log_w = objective.log_weights(solution.params)
+            row = self._row(t, solution.status, returns, solution.params, new_log_w,
+                            solution.value, solution)
             row["baseline"] = surrogate.baseline
-            after = regularised(solution.params, surrogate.baseline)
             rows.append(row)
             path.append(solution.params)
             if self.min_ess is not None and row["ess"] < self.min_ess:
@@ -180,21 +183,23 @@ class IPower:
                 reason = f"ESS {row['ess']:.1f} fell under min_ess = {self.min_ess:g} at iteration {t}"
                 break
             self._emit(row)
-            params = accepted_params = solution.params
+            before = regularised(log_w, params, surrogate.baseline)
+            after = regularised(new_log_w, solution.params, surrogate.baseline)
+            params, log_w = solution.params, new_log_w
             if abs(after - before) <= self.tol * max(1.0, abs(before)):
                 reason = f"relative improvement under tol = {self.tol:g} at iteration {t}"
                 break
-        self.policy_ = start.with_params(accepted_params)
+        self.policy_ = start.with_params(params)
         self.history_ = pd.DataFrame(rows)
         self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
-        self.estimate_: Estimate = estimate(returns, objective.log_weights(accepted_params), self.cap)
+        self.estimate_: Estimate = estimate(returns, log_w, self.cap)
         return self
 
-    def _row(self, t: int, status: str, objective: OffPolicyObjective, params: np.ndarray,
-             surrogate_value: float, solution) -> dict:
-        est = estimate(objective.returns, objective.log_weights(params), self.cap)
+    def _row(self, t: int, status: str, returns: np.ndarray, params: np.ndarray,
+             log_w: np.ndarray, surrogate_value: float, solution) -> dict:
+        est = estimate(returns, log_w, self.cap)
         return {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
                 "ips": est.ips, "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
                 "max_weight": est.max_weight, "baseline": float("nan"),
