@@ -171,11 +171,6 @@ class OffPolicyObjective:
         """log of the uncapped importance weights l_i(theta) - l_0i, shape (n_rollouts,)."""
         return self.loglik(params) - self.logging_loglik
 
-    def estimate(self, params: np.ndarray, cap: float | None = None, baseline: float = 0.0) -> float:
-        """J_hat(theta) = b + (1/N) sum_i (R_i - b) w_i(theta) (any b: unbiased without cap)."""
-        w = importance_weights(self.log_weights(params), cap)
-        return float(baseline + np.mean((self.returns - baseline) * w))
-
     def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
                   baseline: float | None = None, l2: float = 0.0) -> Surrogate:
         """The lower bound L_nu anchored at ``anchor``.
