@@ -11,10 +11,11 @@ Steps whose weight is zero are left out. The problem is checked to be DCP before
 
 Why it does not simply trust the solver: on realistic surrogates Clarabel with default settings
 can stop at InsufficientProgress or report ``optimal_inaccurate``. Each accepted solution is
-therefore *verified* in numpy on the exact surrogate: damped Newton steps from the solver's point
-(the surrogate is smooth and concave). The solver's point must already be near-optimal (relative
-Newton decrement, an estimate of L* - L, at most ``SOLVER_TOL``); the steps must then bring the
-decrement under ``VERIFY_TOL``; and the value may not fall below the anchor's. The verified point is returned, accurate to the Newton decrement. The attempts, in order:
+therefore *verified* in numpy on the exact surrogate, which is smooth and concave. The solver's
+point must already be near-optimal (relative Newton decrement, an estimate of L* - L, at most
+``SOLVER_TOL``); damped Newton steps from it must then bring the decrement under ``VERIFY_TOL``;
+and the value may not fall below the anchor's. The verified point is returned. The attempts, in
+order:
 
 1. Clarabel without iterative refinement (about half the time of the default on large logs);
 2. Clarabel with its default settings;
