@@ -22,6 +22,7 @@ Everything here is numpy; :mod:`ipower_cvx.program` turns a :class:`Surrogate` i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -97,7 +98,7 @@ class Surrogate:
         """c_i of the exp-affine terms (all < 0), shape (n_exp,)."""
         return self.coef[~self.log_mask]
 
-    @property
+    @cached_property
     def step_weights(self) -> np.ndarray:
         """max(c_i, 0) spread over the steps of rollout i: the weights of the log terms."""
         return self.objective.data.per_step(np.maximum(self.coef, 0.0))
@@ -107,6 +108,11 @@ class Surrogate:
         """The part of L_nu that does not depend on theta: b + sum_{c>=0} c_i (1 - l_i(nu))."""
         m = self.log_mask
         return float(self.baseline + self.coef[m] @ (1.0 - self.anchor_loglik[m]))
+
+    @property
+    def anchor_value(self) -> float:
+        """L_nu(nu) = b + sum_i c_i - l2 ||nu||^2 (every log term is c_i, every exp term c_i)."""
+        return float(self.baseline + self.coef.sum() - self.l2 * self.anchor @ self.anchor)
 
     def _exp_terms(self, params: np.ndarray) -> np.ndarray:
         return np.exp(self.exp_grad @ (params - self.anchor))
@@ -172,14 +178,17 @@ class OffPolicyObjective:
         return self.loglik(params) - self.logging_loglik
 
     def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
-                  baseline: float | None = None, l2: float = 0.0) -> Surrogate:
+                  baseline: float | None = None, l2: float = 0.0,
+                  anchor_log_weights: np.ndarray | None = None) -> Surrogate:
         """The lower bound L_nu anchored at ``anchor``.
 
         The control variate is ``baseline`` when given, else ``cv * b*`` with b* from the
-        (capped) weights at the anchor.
+        (capped) weights at the anchor. ``anchor_log_weights`` (``log_weights(anchor)``), when the
+        caller has them already, saves a pass over the data.
         """
         anchor = np.asarray(anchor, dtype=np.float64)
-        loglik = self.loglik(anchor)
+        loglik = (self.loglik(anchor) if anchor_log_weights is None
+                  else anchor_log_weights + self.logging_loglik)
         w = importance_weights(loglik - self.logging_loglik, cap)
         b = float(baseline) if baseline is not None else cv * optimal_baseline(self.returns, w)
         coef = (self.returns - b) * w / self.n_rollouts

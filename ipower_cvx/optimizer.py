@@ -169,7 +169,8 @@ class IPower:
         reason = f"reached iterations = {self.iterations}"
         for t in range(1, self.iterations + 1):
             surrogate = objective.surrogate(params, cap=self.cap, cv=self.cv,
-                                            baseline=self.baseline, l2=self.l2)
+                                            baseline=self.baseline, l2=self.l2,
+                                            anchor_log_weights=log_w)
             solution = solve_surrogate(surrogate, self.solver)
             new_log_w = objective.log_weights(solution.params)
             row = self._row(t, solution.status, returns, solution.params, new_log_w,

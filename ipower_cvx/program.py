@@ -136,13 +136,13 @@ def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float,
         grad, hess = surrogate.gradient(params), surrogate.hessian(params)
         direction = np.linalg.lstsq(-hess, grad, rcond=None)[0]
         decrement = float(grad @ direction) / 2 / scale
-        if first is None:
-            first = decrement
         if not np.isfinite(value) or not np.isfinite(decrement):
             return None
-        if first > SOLVER_TOL:
-            # verification, not a second solver: the solver's own point must be near-optimal
-            return None
+        if first is None:
+            first = decrement
+            if first > SOLVER_TOL:
+                # verification, not a second solver: the solver's own point must be near-optimal
+                return None
         if decrement <= VERIFY_TOL:
             return params, value, first, step
         if step == _MAX_POLISH_STEPS:
@@ -167,7 +167,7 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL") -> InnerSolu
     """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`."""
     started = time.perf_counter()
     problem, theta = build_problem(surrogate)
-    anchor_value = surrogate.value(surrogate.anchor)
+    anchor_value = surrogate.anchor_value
     solver = solver.upper()
     attempts = CLARABEL_ATTEMPTS if solver == "CLARABEL" else ({},)
     statuses = []

@@ -47,6 +47,7 @@ def test_lower_bound_below_estimator_tight_at_anchor(case, seed, cv, l2):
 
     # equality and equal gradients at the anchor (Lemmas 2 and 4)
     assert s.value(anchor) == pytest.approx(regularised(anchor), rel=1e-9, abs=1e-12)
+    assert s.anchor_value == pytest.approx(regularised(anchor), rel=1e-9, abs=1e-12)
     np.testing.assert_allclose(s.gradient(anchor), approx_fprime(anchor, regularised, 1e-7),
                                rtol=1e-4, atol=1e-6)
     # below everywhere (Lemmas 1, 3 and 4 together)

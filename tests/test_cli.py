@@ -10,9 +10,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ipower_cvx import LoggedData, Policy, SoftmaxPolicy
-from ipower_cvx.bounds import OffPolicyObjective
+from ipower_cvx import Policy, SoftmaxPolicy
 from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
+
+
+def softmax_weights(frame, theta, names):
+    """pi(a | x) / propensity for a softmax theta, written out with numpy alone."""
+    X = np.column_stack([frame[names].to_numpy(), np.ones(len(frame))])
+    z = X @ np.asarray(theta).T
+    p = np.exp(z - z.max(1, keepdims=True))
+    p /= p.sum(1, keepdims=True)
+    return p[np.arange(len(frame)), frame["action"]] / frame["propensity"].to_numpy()
 
 
 def run(*args, cwd=None):
@@ -36,9 +44,9 @@ def test_fit_json_and_files(sample_path, tmp_path):
     # the saved policy is the one printed, and its IPS on the sample is the history's last IPS
     policy = Policy.load(out)
     assert policy.to_dict() == payload["policy"]
-    data = LoggedData.from_parquet(sample_path)
-    w = np.minimum(np.exp(OffPolicyObjective(data, policy).log_weights(policy.params)), 20.0)
-    assert history[-1]["ips"] == pytest.approx(np.mean(data.returns * w), rel=1e-9)
+    frame = pd.read_parquet(sample_path)
+    w = np.minimum(softmax_weights(frame, policy.theta, list(policy.features)), 20.0)
+    assert history[-1]["ips"] == pytest.approx(np.mean(frame["reward"].to_numpy() * w), rel=1e-9)
     csv = pd.read_csv(tmp_path / "policy.history.csv")
     assert list(csv["iteration"]) == [0, 1, 2, 3]
     # the progress table and the summary go to stderr
@@ -58,11 +66,7 @@ def test_evaluate_matches_independent_ips(sample_path, tmp_path):
     assert proc.returncode == 0, proc.stderr
     got = json.loads(proc.stdout)
     frame = pd.read_parquet(sample_path)
-    X = np.column_stack([frame[names].to_numpy(), np.ones(len(frame))])
-    z = X @ theta.T
-    p = np.exp(z - z.max(1, keepdims=True))
-    p /= p.sum(1, keepdims=True)
-    w = p[np.arange(len(frame)), frame["action"]] / frame["propensity"]
+    w = softmax_weights(frame, theta, names)
     r = frame["reward"].to_numpy()
     assert got["ips"] == pytest.approx(np.mean(w * r))
     assert got["snips"] == pytest.approx(np.sum(w * r) / np.sum(w))
