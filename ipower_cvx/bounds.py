@@ -28,6 +28,7 @@ import numpy as np
 
 from .errors import LogValidationError
 from .logs import LoggedData
+from .datapass import DataSource, open_source
 from .policies import Policy
 
 # exp() overflows float64 above this; weights that large mean the estimator is meaningless anyway
@@ -50,12 +51,15 @@ def importance_weights(log_weights: np.ndarray, cap: float | None) -> np.ndarray
     return np.exp(log_weights)
 
 
-def optimal_baseline(returns: np.ndarray, weights: np.ndarray) -> float:
+def optimal_baseline(returns: np.ndarray, weights: np.ndarray,
+                     counts: np.ndarray | None = None) -> float:
     """b* = sum_i R_i w_i^2 / sum_i w_i^2, the minimiser of the second moment of (R - b) w.
 
-    It is the mean return when every weight is 1.
+    It is the mean return when every weight is 1. ``counts`` repeats rollout i ``counts[i]`` times.
     """
     w2 = (weights / weights.max()) ** 2  # scale-free, so no overflow
+    if counts is not None:
+        w2 = w2 * counts
     return float(returns @ w2 / w2.sum())
 
 
@@ -99,9 +103,14 @@ class Surrogate:
         return self.coef[~self.log_mask]
 
     @cached_property
+    def log_term_weights(self) -> np.ndarray:
+        """max(c_i, 0) per rollout: the weights of the log terms, shape (n_rollouts,)."""
+        return np.maximum(self.coef, 0.0)
+
+    @property
     def step_weights(self) -> np.ndarray:
-        """max(c_i, 0) spread over the steps of rollout i: the weights of the log terms."""
-        return self.objective.data.per_step(np.maximum(self.coef, 0.0))
+        """The log-term weights spread over the steps (in-memory logs only)."""
+        return self.objective.data.per_step(self.log_term_weights)
 
     @property
     def constant(self) -> float:
@@ -114,32 +123,39 @@ class Surrogate:
         """L_nu(nu) = b + sum_i c_i - l2 ||nu||^2 (every log term is c_i, every exp term c_i)."""
         return float(self.baseline + self.coef.sum() - self.l2 * self.anchor @ self.anchor)
 
-    def _exp_terms(self, params: np.ndarray) -> np.ndarray:
-        return np.exp(self.exp_grad @ (params - self.anchor))
+    @property
+    def scale(self) -> float:
+        """sum_i |c_i|: the size of the bound, by which the programs divide it."""
+        total = float(np.abs(self.coef).sum())
+        return total if total > 0 else max(self.l2, 1.0)
+
+    def model(self, params: np.ndarray, order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
+        """The data terms of L_nu at theta -- everything but the l2 penalty -- with their
+        gradient and Hessian (``order`` 0, 1 or 2 of them meaningful), in one pass over the data.
+
+        Raises ValueError when theta is outside the family's domain (a learned precision <= 0).
+        """
+        policy = self.objective.policy.with_params(params)
+        value, grad, hess = self.objective.source.weighted_loglik(policy, self.log_term_weights, order)
+        value += self.constant
+        if self.exp_coef.size:
+            e = self.exp_coef * np.exp(self.exp_grad @ (params - self.anchor))
+            value += float(e.sum())
+            grad = grad + e @ self.exp_grad
+            hess = hess + (self.exp_grad * e[:, None]).T @ self.exp_grad
+        return float(value), grad, hess
 
     def value(self, params: np.ndarray) -> float:
         """L_nu(theta)."""
-        m = self.log_mask
-        loglik = self.objective.loglik(params)
-        return float(self.constant + self.coef[m] @ loglik[m]
-                     + self.exp_coef @ self._exp_terms(params) - self.l2 * params @ params)
+        return self.model(params, order=0)[0] - self.l2 * float(params @ params)
 
     def gradient(self, params: np.ndarray) -> np.ndarray:
         """grad L_nu(theta), shape (n_params,)."""
-        obj = self.objective
-        policy = obj.policy.with_params(params)
-        grad = self.step_weights @ policy.grad_log_prob(obj.phi, obj.actions)
-        grad += (self.exp_coef * self._exp_terms(params)) @ self.exp_grad
-        return grad - 2.0 * self.l2 * params
+        return self.model(params, order=1)[1] - 2.0 * self.l2 * params
 
     def hessian(self, params: np.ndarray) -> np.ndarray:
         """Hessian of L_nu at theta, shape (n_params, n_params); negative semidefinite."""
-        obj = self.objective
-        policy = obj.policy.with_params(params)
-        hess = policy.weighted_hessian(obj.phi, obj.actions, self.step_weights)
-        scaled = self.exp_grad * (self.exp_coef * self._exp_terms(params))[:, None]
-        hess += scaled.T @ self.exp_grad
-        return hess - 2.0 * self.l2 * np.eye(params.size)
+        return self.model(params)[2] - 2.0 * self.l2 * np.eye(params.size)
 
 
 class OffPolicyObjective:
@@ -147,31 +163,49 @@ class OffPolicyObjective:
 
     Parameters
     ----------
-    data : LoggedData
+    logs : LoggedData or DataSource
+        The log: in memory, or any back end of :mod:`ipower_cvx.datapass`.
     policy : Policy
         Fixes the family, the features and the intercept; its own parameters are not used.
     """
 
-    def __init__(self, data: LoggedData, policy: Policy):
-        self.data, self.policy = data, policy
-        self.phi = policy.design(data.features)
-        self.actions = data.actions
-        self.returns = data.returns
-        self.logging_loglik = data.logging_loglik
+    def __init__(self, logs: "LoggedData | DataSource", policy: Policy):
+        self.source = open_source(logs)
+        self.policy = policy
+        totals = self.source.totals
+        self.returns = totals.returns
+        self.logging_loglik = totals.logging_loglik
+        self.counts = totals.counts
+        self.n_logged = totals.n_logged
+
+    @property
+    def data(self) -> LoggedData:
+        """The steps, for the exact program (in-memory logs only)."""
+        if not self.source.in_memory:
+            raise TypeError("the steps of a streamed or distributed log are not in memory")
+        return self.source.data
+
+    @cached_property
+    def phi(self) -> np.ndarray:
+        return self.policy.design(self.data.features)
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self.data.actions
 
     @property
     def n_rollouts(self) -> int:
-        return self.data.n_rollouts
+        return self.source.n_rollouts
 
     def loglik(self, params: np.ndarray) -> np.ndarray:
         """l_i(theta), shape (n_rollouts,)."""
-        step = self.policy.with_params(params).log_prob(self.phi, self.actions)
-        return self.data.rollout_sum(step)
+        return self.source.loglik(self.policy.with_params(params))
 
-    def loglik_grad(self, params: np.ndarray) -> np.ndarray:
-        """grad l_i(theta), shape (n_rollouts, n_params)."""
-        step = self.policy.with_params(params).grad_log_prob(self.phi, self.actions)
-        return self.data.rollout_sum(step)
+    def loglik_grad(self, params: np.ndarray, selected: np.ndarray | None = None) -> np.ndarray:
+        """grad l_i(theta) of the selected rollouts (all by default), shape (n, n_params)."""
+        if selected is None:
+            selected = np.ones(self.n_rollouts, dtype=bool)
+        return self.source.loglik_grad(self.policy.with_params(params), selected)
 
     def log_weights(self, params: np.ndarray) -> np.ndarray:
         """log of the uncapped importance weights l_i(theta) - l_0i, shape (n_rollouts,)."""
@@ -190,10 +224,11 @@ class OffPolicyObjective:
         loglik = (self.loglik(anchor) if anchor_log_weights is None
                   else anchor_log_weights + self.logging_loglik)
         w = importance_weights(loglik - self.logging_loglik, cap)
-        b = float(baseline) if baseline is not None else cv * optimal_baseline(self.returns, w)
-        coef = (self.returns - b) * w / self.n_rollouts
+        b = (float(baseline) if baseline is not None
+             else cv * optimal_baseline(self.returns, w, self.counts))
+        coef = self.counts * (self.returns - b) * w / self.n_logged
         exp_rollouts = coef < 0
-        exp_grad = (self.loglik_grad(anchor)[exp_rollouts] if exp_rollouts.any()
+        exp_grad = (self.loglik_grad(anchor, exp_rollouts) if exp_rollouts.any()
                     else np.zeros((0, anchor.size)))
         return Surrogate(objective=self, anchor=anchor, baseline=b, coef=coef,
                          anchor_loglik=loglik, exp_grad=exp_grad, l2=float(l2))

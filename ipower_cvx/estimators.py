@@ -54,17 +54,22 @@ class Estimate:
         return asdict(self)
 
 
-def effective_sample_size(weights: np.ndarray) -> float:
-    """(sum w)^2 / sum w^2: N for equal weights, 1 when one weight dominates."""
+def effective_sample_size(weights: np.ndarray, counts: np.ndarray | None = None) -> float:
+    """(sum w)^2 / sum w^2: N for equal weights, 1 when one weight dominates.
+
+    ``counts`` repeats weight i ``counts[i]`` times (merged identical rows).
+    """
     w = weights / weights.max()
-    return float(w.sum() ** 2 / (w @ w))
+    m = np.ones_like(w) if counts is None else counts
+    return float((m @ w) ** 2 / (m @ (w * w)))
 
 
 def _t_quantile(n: int) -> float:
     return float(stats.t.ppf(0.5 + LEVEL / 2, df=n - 1)) if n > 1 else float("nan")
 
 
-def estimate(returns: np.ndarray, log_weights: np.ndarray, cap: float | None = None) -> Estimate:
+def estimate(returns: np.ndarray, log_weights: np.ndarray, cap: float | None = None,
+             counts: np.ndarray | None = None) -> Estimate:
     """Every estimate of :mod:`ipower_cvx.estimators` for one policy.
 
     Parameters
@@ -75,18 +80,23 @@ def estimate(returns: np.ndarray, log_weights: np.ndarray, cap: float | None = N
         l_i(theta) - l_0i, the log of the uncapped importance weights (zeros for the logging policy).
     cap : float or None
         Cap on the weights.
+    counts : ndarray (n_rollouts,), optional
+        Multiplicity of each rollout (identical rows merged); every sum counts rollout i
+        ``counts[i]`` times, so the estimates equal those on the unmerged log.
     """
-    n = int(returns.shape[0])
+    m = np.ones_like(returns) if counts is None else np.asarray(counts, dtype=np.float64)
+    n = int(round(m.sum()))
     w = importance_weights(log_weights, cap)
     terms = returns * w
-    ips = float(terms.mean())
-    snips = float(terms.sum() / w.sum())
-    b = optimal_baseline(returns, w)
+    ips = float(m @ terms / n)
+    snips = float(m @ terms / (m @ w))
+    b = optimal_baseline(returns, w, m)
     q = _t_quantile(n)
-    se_ips = float(terms.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
-    se_snips = float(np.sqrt(np.sum((w * (returns - snips)) ** 2)) / w.sum())
-    return Estimate(ips=ips, snips=snips, cv=float(b + np.mean((returns - b) * w)), baseline=b,
-                    ess=effective_sample_size(w), max_weight=float(w.max()),
+    se_ips = (float(np.sqrt(m @ (terms - ips) ** 2 / (n - 1)) / np.sqrt(n)) if n > 1
+              else float("nan"))
+    se_snips = float(np.sqrt(m @ (w * (returns - snips)) ** 2) / (m @ w))
+    return Estimate(ips=ips, snips=snips, cv=float(b + m @ ((returns - b) * w) / n), baseline=b,
+                    ess=effective_sample_size(w, m), max_weight=float(w.max()),
                     ci_low=ips - q * se_ips, ci_high=ips + q * se_ips,
                     snips_ci_low=snips - q * se_snips, snips_ci_high=snips + q * se_snips,
                     n_rollouts=n)

@@ -93,7 +93,7 @@ def build_problem(surrogate: Surrogate) -> tuple[cp.Problem, cp.Variable]:
     obj = surrogate.objective
     policy = obj.policy
     nu = surrogate.anchor
-    scale = _scale(surrogate)
+    scale = surrogate.scale
     theta = cp.Variable(nu.size, name="theta")
 
     weights = surrogate.step_weights
@@ -114,18 +114,13 @@ def build_problem(surrogate: Surrogate) -> tuple[cp.Problem, cp.Variable]:
     return problem, theta
 
 
-def _scale(surrogate: Surrogate) -> float:
-    total = float(np.abs(surrogate.coef).sum())
-    return total if total > 0 else max(surrogate.l2, 1.0)
-
-
 def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float, float, int] | None:
     """Damped Newton steps on the exact surrogate from ``start``.
 
     Returns (params, value, initial relative decrement, steps), or None when the point cannot
     be verified (the decrement stays above tolerance, or the value is not finite).
     """
-    scale = _scale(surrogate)
+    scale = surrogate.scale
     params = np.asarray(start, dtype=np.float64).copy()
     try:
         value = surrogate.value(params)

@@ -1,0 +1,437 @@
+"""One pass over the logged steps, with three back ends: in memory, streamed Parquet, Dask.
+
+Every quantity the bound needs is a sum over steps, either per rollout (log-likelihoods,
+gradients of the exp-affine rollouts) or over all steps (the log terms' value, gradient and
+Hessian). A back end maps a *chunk function* over pieces of the data and adds the results:
+
+* per-rollout sums come back as ``(global rollout index, partial sums)`` and are added into a
+  dense vector, so a rollout split across two batches or partitions gives the same answer as a
+  whole one;
+* totals come back as arrays and are added.
+
+What stays on the driver is a few floats per *rollout* (returns, logging log-likelihoods, costs,
+multiplicities, the coefficients of the current bound), never the steps. The back ends:
+
+* :class:`InMemory` holds a :class:`~ipower_cvx.logs.LoggedData` and runs over slices of whole
+  rollouts (at most ``batch_rows`` steps each, so temporaries stay bounded too);
+* :class:`ParquetStream` reads a Parquet file or directory batch by batch with pyarrow: memory
+  is bounded by the batch size, not by the file;
+* :class:`DaskSource` maps the same chunk functions over the Parquet row groups on a Dask
+  cluster (``"local"`` starts a LocalCluster) and reduces the sums on the driver.
+
+Each piece is validated by :meth:`LoggedData.from_frame` as it is read, with row numbers of the
+whole input in its errors. Only the schema's per-row rules can be checked piecewise: a repeated
+``(rollout, step)`` pair is caught inside a piece but not across two.
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+import pandas as pd
+
+from .errors import LogReadError, LogValidationError
+from .logs import LoggedData
+from .policies import Policy
+
+#: steps per piece for the in-memory and streamed back ends
+BATCH_ROWS = 1 << 18
+
+
+@dataclass(frozen=True, eq=False)
+class Chunk:
+    """A piece of the log: its steps, and the global index of each of its (local) rollouts."""
+
+    data: LoggedData
+    index: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutTotals:
+    """What the driver holds: one entry per rollout, in global rollout order.
+
+    ``counts`` is the multiplicity of each rollout (1 unless identical rows were merged by
+    :func:`compress`); every estimator counts rollout i ``counts[i]`` times.
+    """
+
+    ids: np.ndarray
+    returns: np.ndarray
+    logging_loglik: np.ndarray
+    costs: np.ndarray | None
+    counts: np.ndarray
+    n_steps: int
+
+    @property
+    def n_rollouts(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def n_logged(self) -> int:
+        """N, the number of logged rollouts before any merging: sum of counts."""
+        return int(self.counts.sum())
+
+
+# ------------------------------------------------------------------ chunk functions (picklable)
+def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
+    d = chunk.data
+    costs = d.total_costs
+    return (d.rollout_ids, d.returns, d.logging_loglik, costs, d.n_steps)
+
+
+def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray, np.ndarray]:
+    d = chunk.data
+    return chunk.index, d.rollout_sum(policy.log_prob(policy.design(d.features), d.actions))
+
+
+def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tuple:
+    """grad l_i for the rollouts with ``selected[i]`` (a boolean vector over all rollouts)."""
+    d = chunk.data
+    keep = selected[chunk.index]
+    if not keep.any():
+        return chunk.index[:0], np.zeros((0, policy.n_params))
+    steps = d.per_step(keep)
+    grads = policy.grad_log_prob(policy.design(d.features[steps]), d.actions[steps])
+    starts = np.concatenate([[0], np.cumsum(d.lengths[keep])[:-1]]).astype(np.int64)
+    return chunk.index[keep], np.add.reduceat(grads, starts, axis=0)
+
+
+def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
+                    order: int) -> tuple:
+    """sum_t u_t log pi(a_t|x_t), its gradient (order >= 1) and Hessian (order 2), where the
+    step weight u_t is ``rollout_weights`` of the step's rollout. Zero-weight steps are skipped."""
+    d = chunk.data
+    u = d.per_step(rollout_weights[chunk.index])
+    rows = u != 0
+    p = policy.n_params
+    if not rows.any():
+        return 0.0, np.zeros(p), np.zeros((p, p))
+    phi, actions, u = policy.design(d.features[rows]), d.actions[rows], u[rows]
+    value = float(u @ policy.log_prob(phi, actions)) if order != 1 else 0.0
+    grad = u @ policy.grad_log_prob(phi, actions) if order >= 1 else np.zeros(p)
+    hess = policy.weighted_hessian(phi, actions, u) if order == 2 else np.zeros((p, p))
+    return value, grad, hess
+
+
+# ------------------------------------------------------------------ the interface
+class DataSource(ABC):
+    """A log as the optimiser sees it: per-rollout totals, and passes over the steps."""
+
+    feature_names: tuple[str, ...]
+    totals: RolloutTotals
+    #: whether the steps are held in memory (the exact strategy needs them)
+    in_memory: bool = False
+
+    @abstractmethod
+    def _map(self, fn: Callable, *args) -> list:
+        """``[fn(chunk, *args) for chunk in the data]``, in any order."""
+
+    @property
+    def n_rollouts(self) -> int:
+        return self.totals.n_rollouts
+
+    @property
+    def n_steps(self) -> int:
+        return self.totals.n_steps
+
+    def _per_rollout(self, results: list, width: int | None = None) -> np.ndarray:
+        shape = (self.n_rollouts,) if width is None else (self.n_rollouts, width)
+        out = np.zeros(shape)
+        for index, values in results:
+            np.add.at(out, index, values)  # add, never assign: rollouts may span pieces
+        return out
+
+    def loglik(self, policy: Policy) -> np.ndarray:
+        """l_i under ``policy``, shape (n_rollouts,)."""
+        return self._per_rollout(self._map(_chunk_loglik, policy))
+
+    def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
+        """grad l_i for the selected rollouts, in order, shape (n_selected, n_params)."""
+        selected = np.asarray(selected, dtype=bool)
+        out = np.zeros((self.n_rollouts, policy.n_params))
+        for index, values in self._map(_chunk_loglik_grad, policy, selected):
+            np.add.at(out, index, values)
+        return out[selected]
+
+    def weighted_loglik(self, policy: Policy, rollout_weights: np.ndarray,
+                        order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
+        """sum_i u_i l_i(theta) with its gradient and Hessian (``order`` 0: value only, 1:
+        gradient only, 2: all three), in one pass."""
+        value, grad, hess = 0.0, 0.0, 0.0
+        for v, g, h in self._map(_chunk_weighted, policy, np.asarray(rollout_weights, float), order):
+            value, grad, hess = value + v, grad + g, hess + h
+        p = policy.n_params
+        return float(value), grad + np.zeros(p), hess + np.zeros((p, p))
+
+    def close(self) -> None:
+        """Release what the back end holds (a Dask client)."""
+
+
+def _slices(data: LoggedData, batch_rows: int) -> Iterator[tuple[int, int]]:
+    """Ranges of whole rollouts [r0, r1) holding at most ``batch_rows`` steps (or one rollout)."""
+    ends = np.append(data.starts[1:], data.n_steps)
+    r0 = 0
+    while r0 < data.n_rollouts:
+        r1 = int(np.searchsorted(ends, data.starts[r0] + batch_rows, side="right"))
+        r1 = max(r1, r0 + 1)
+        yield r0, r1
+        r0 = r1
+
+
+def _sub(data: LoggedData, r0: int, r1: int) -> LoggedData:
+    s0 = int(data.starts[r0])
+    s1 = int(data.starts[r1]) if r1 < data.n_rollouts else data.n_steps
+    cut = slice(s0, s1)
+    return LoggedData(features=data.features[cut], feature_names=data.feature_names,
+                      actions=data.actions[cut], log_propensities=data.log_propensities[cut],
+                      rewards=data.rewards[cut],
+                      costs=None if data.costs is None else data.costs[cut],
+                      rollout_ids=data.rollout_ids[r0:r1], starts=data.starts[r0:r1] - s0,
+                      source_rows=data.source_rows[cut])
+
+
+class InMemory(DataSource):
+    """The whole log in memory (a :class:`LoggedData`), passed over in slices of whole rollouts.
+
+    ``counts`` gives each rollout's multiplicity (see :func:`compress`).
+    """
+
+    in_memory = True
+
+    def __init__(self, data: LoggedData, counts: np.ndarray | None = None,
+                 batch_rows: int = BATCH_ROWS):
+        self.data = data
+        self.feature_names = data.feature_names
+        self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1))
+                       for r0, r1 in _slices(data, batch_rows)]
+        counts = np.ones(data.n_rollouts) if counts is None else np.asarray(counts, float)
+        self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,
+                                    logging_loglik=data.logging_loglik, costs=data.total_costs,
+                                    counts=counts, n_steps=data.n_steps)
+
+    def _map(self, fn, *args):
+        return [fn(chunk, *args) for chunk in self.chunks]
+
+
+def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
+    """Merge identical one-step rollouts exactly; None when nothing would merge.
+
+    Rows with the same features, action, logged propensity, reward and cost contribute identical
+    terms to the estimators and to the bound, so each group is kept once with its count. The
+    reward and the cost are part of the key: summing different rewards would not be exact, since
+    a row enters the bound through a log term or an exp-affine term according to the sign of
+    R_i - b, which changes with the control variate b at every anchor.
+    Only logs whose rollouts are single steps (bandits) are merged.
+    """
+    if data.n_rollouts != data.n_steps:
+        return None
+    columns = [data.features, data.actions[:, None], data.log_propensities[:, None],
+               data.rewards[:, None]]
+    if data.costs is not None:
+        columns.append(data.costs[:, None])
+    keys = np.ascontiguousarray(np.hstack(columns))
+    _, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
+    if first.size == data.n_steps:
+        return None
+    order = np.argsort(first)  # keep the input order among the groups
+    first, counts = first[order], counts[order]
+    take = lambda v: None if v is None else np.ascontiguousarray(v[first])  # noqa: E731
+    merged = LoggedData(features=take(data.features), feature_names=data.feature_names,
+                        actions=take(data.actions), log_propensities=take(data.log_propensities),
+                        rewards=take(data.rewards), costs=take(data.costs),
+                        rollout_ids=take(data.rollout_ids), starts=np.arange(first.size),
+                        source_rows=take(data.source_rows))
+    return merged, counts.astype(np.float64)
+
+
+# ------------------------------------------------------------------ Parquet back ends
+def _columns(schema_names: Sequence[str], features: Sequence[str] | None,
+             cost_column: str | None) -> list[str]:
+    wanted = {"rollout", "step", "action", "propensity", "log_propensity", "reward"}
+    if cost_column is not None:
+        wanted.add(cost_column)
+    if features is None:
+        wanted |= {c for c in schema_names if c.startswith("x_")}
+    else:
+        wanted |= set(features)
+    return [c for c in schema_names if c in wanted]
+
+
+def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
+                ids: np.ndarray | None) -> Chunk:
+    """Validate a piece that starts at row ``offset`` of the input; index its rollouts."""
+    try:
+        data = LoggedData.from_frame(frame, features=features, cost_column=cost_column)
+    except LogValidationError as exc:
+        if exc.first_row is None or exc.n_bad == 0:
+            raise
+        raise LogValidationError(exc.column, exc.rule, exc.n_bad, exc.first_row + offset) from None
+    data = replace(data, source_rows=data.source_rows + offset)
+    if "rollout" not in frame.columns:  # a bandit log: rollout = row of the input
+        data = replace(data, rollout_ids=data.rollout_ids + offset)
+    index = None if ids is None else np.searchsorted(ids, data.rollout_ids)
+    return Chunk(data, index)
+
+
+class _ParquetSource(DataSource):
+    """Shared by the streamed and the Dask back ends: the opening pass builds the totals."""
+
+    def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
+                 cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS):
+        import pyarrow as pa
+        import pyarrow.dataset as ds
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise LogReadError(f"{self.path}: no such file")
+        try:
+            self._dataset = ds.dataset(str(self.path), format="parquet")
+            names = self._dataset.schema.names
+        except (pa.ArrowException, OSError) as exc:
+            raise LogReadError(f"{self.path}: not a readable Parquet file ({exc})") from None
+        if cost_column is not None and cost_column != "cost" and cost_column not in names:
+            raise LogValidationError(cost_column, "cost column is missing")
+        self.columns = _columns(names, features, cost_column)
+        self.features, self.cost_column, self.batch_rows = features, cost_column, batch_rows
+        self._ids = None
+        self._open()
+
+    def _open(self) -> None:
+        parts = self._map(_chunk_totals)
+        if not parts:
+            raise LogValidationError("*", "the logs are empty: at least one row is needed")
+        ids = np.concatenate([p[0] for p in parts])
+        unique, inverse = np.unique(ids, return_inverse=True)
+        n = unique.size
+
+        def total(k: int) -> np.ndarray:
+            return np.bincount(inverse, weights=np.concatenate([p[k] for p in parts]), minlength=n)
+
+        has_costs = parts[0][3] is not None
+        self._ids = unique
+        self.totals = RolloutTotals(ids=unique, returns=total(1), logging_loglik=total(2),
+                                    costs=total(3) if has_costs else None,
+                                    counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
+        self.feature_names = self._feature_names()
+
+    def _feature_names(self) -> tuple[str, ...]:
+        if self.features is not None:
+            return tuple(self.features)
+        return tuple(c for c in self.columns if c.startswith("x_"))
+
+
+class ParquetStream(_ParquetSource):
+    """A Parquet file or directory read batch by batch (``batch_rows`` rows) on every pass.
+
+    Peak memory is a few batches plus a few floats per rollout, whatever the size of the file.
+    """
+
+    def _chunks(self) -> Iterator[Chunk]:
+        offset = 0
+        for batch in self._dataset.to_batches(columns=self.columns, batch_size=self.batch_rows):
+            if batch.num_rows == 0:
+                continue
+            yield _read_chunk(batch.to_pandas(), offset, self.features, self.cost_column, self._ids)
+            offset += batch.num_rows
+
+    def _map(self, fn, *args):
+        return [fn(chunk, *args) for chunk in self._chunks()]
+
+
+def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids, fn, args):
+    """On a worker: read one row group, validate it, run ``fn`` on it."""
+    import pyarrow.parquet as pq
+
+    path, row_group, offset = piece
+    frame = pq.ParquetFile(path).read_row_group(row_group, columns=columns).to_pandas()
+    return fn(_read_chunk(frame, offset, features, cost_column, ids), *args)
+
+
+class DaskSource(_ParquetSource):
+    """The passes mapped over a Parquet log's row groups on a Dask cluster.
+
+    Parameters
+    ----------
+    scheduler : str
+        ``"local"`` starts a LocalCluster of ``workers`` processes; anything else is the
+        address of a running scheduler (``tcp://HOST:PORT``).
+
+    Per pass, the driver sends each task the policy (its parameters) and, for the weighted
+    passes, one float per rollout (broadcast once per pass); each task returns its partial sums.
+    Every worker must be able to read the log's path.
+    """
+
+    def __init__(self, path, features=None, cost_column="cost", scheduler: str = "local",
+                 workers: int = 2, batch_rows: int = BATCH_ROWS):
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise ImportError("the Dask back end needs the 'dask' extra: "
+                              "pip install 'ipower-cvx[dask]'") from None
+        if scheduler == "local":
+            self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1,
+                                         processes=True, dashboard_address=None)
+            self.client = Client(self._cluster)
+        else:
+            self._cluster = None
+            try:
+                self.client = Client(scheduler, timeout=30)
+            except OSError as exc:
+                raise LogReadError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        try:
+            super().__init__(path, features, cost_column, batch_rows)
+        except BaseException:
+            self.close()
+            raise
+
+    def _pieces(self) -> list[tuple[str, int, int]]:
+        if not hasattr(self, "_piece_list"):
+            import pyarrow.parquet as pq
+
+            pieces, offset = [], 0
+            for path in sorted(self._dataset.files):
+                meta = pq.ParquetFile(path).metadata
+                for g in range(meta.num_row_groups):
+                    pieces.append((str(Path(path).resolve()), g, offset))
+                    offset += meta.row_group(g).num_rows
+            self._piece_list = pieces
+        return self._piece_list
+
+    def _map(self, fn, *args):
+        shipped = [self.client.scatter(a, broadcast=True) if isinstance(a, np.ndarray) else a
+                   for a in args]
+        ids = self.client.scatter(self._ids, broadcast=True) if self._ids is not None else None
+        futures = [self.client.submit(_dask_piece, piece, self.columns, self.features,
+                                      self.cost_column, ids, fn, tuple(shipped), pure=False)
+                   for piece in self._pieces()]
+        return self.client.gather(futures)
+
+    def close(self) -> None:
+        client, cluster = getattr(self, "client", None), getattr(self, "_cluster", None)
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def open_source(logs: Any, *, features: Sequence[str] | None = None,
+                cost_column: str | None = "cost", stream: bool = False,
+                scheduler: str | None = None, workers: int = 2,
+                batch_rows: int = BATCH_ROWS) -> DataSource:
+    """A :class:`DataSource` for ``logs``: a DataSource (returned as is), a LoggedData, or a
+    Parquet path (read into memory, streamed with ``stream=True``, or on Dask with
+    ``scheduler``)."""
+    if isinstance(logs, DataSource):
+        return logs
+    if isinstance(logs, LoggedData):
+        return InMemory(logs, batch_rows=batch_rows)
+    if scheduler is not None:
+        return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows)
+    if stream:
+        return ParquetStream(logs, features, cost_column, batch_rows)
+    return InMemory(LoggedData.from_parquet(logs, features=features, cost_column=cost_column),
+                    batch_rows=batch_rows)
