@@ -117,6 +117,17 @@ def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
     return value, grad, hess
 
 
+def _chunk_action_moments(chunk: Chunk, counts: np.ndarray) -> np.ndarray:
+    """(sum m, sum m a, sum m a^2, max a) over the steps, m the rollout's multiplicity."""
+    d = chunk.data
+    m = d.per_step(counts[chunk.index])
+    return np.array([m.sum(), m @ d.actions, m @ d.actions ** 2, d.actions.max()])
+
+
+def _chunk_discrete(chunk: Chunk, n_actions: int) -> None:
+    chunk.data.discrete_actions(n_actions)
+
+
 # ------------------------------------------------------------------ the interface
 class DataSource(ABC):
     """A log as the optimiser sees it: per-rollout totals, and passes over the steps."""
@@ -166,6 +177,23 @@ class DataSource(ABC):
             value, grad, hess = value + v, grad + g, hess + h
         p = policy.n_params
         return float(value), grad + np.zeros(p), hess + np.zeros((p, p))
+
+    def action_moments(self) -> tuple[float, float, float]:
+        """(mean, standard deviation, max) of the logged actions, in one pass."""
+        parts = np.array(self._map(_chunk_action_moments, self.totals.counts))
+        n, s1, s2 = parts[:, :3].sum(axis=0)
+        top = parts[:, 3].max()
+        mean = s1 / n
+        return float(mean), float(np.sqrt(max(s2 / n - mean ** 2, 0.0))), float(top)
+
+    def discrete_actions(self, n_actions: int | None = None) -> int:
+        """Check that the actions are 0..K-1 with probabilities <= 1 and return K (see
+        :meth:`LoggedData.discrete_actions`); K = max action + 1 by default (at least 2)."""
+        if n_actions is None:
+            top = self.action_moments()[2]
+            n_actions = max(int(top) + 1, 2) if np.isfinite(top) and top == int(top) else 2
+        self._map(_chunk_discrete, int(n_actions))
+        return int(n_actions)
 
     def close(self) -> None:
         """Release what the back end holds (a Dask client)."""
@@ -402,9 +430,9 @@ class DaskSource(_ParquetSource):
         return self._piece_list
 
     def _map(self, fn, *args):
-        shipped = [self.client.scatter(a, broadcast=True) if isinstance(a, np.ndarray) else a
+        shipped = [self.client.scatter(a, broadcast=True, hash=False) if isinstance(a, np.ndarray) else a
                    for a in args]
-        ids = self.client.scatter(self._ids, broadcast=True) if self._ids is not None else None
+        ids = self.client.scatter(self._ids, broadcast=True, hash=False) if self._ids is not None else None
         futures = [self.client.submit(_dask_piece, piece, self.columns, self.features,
                                       self.cost_column, ids, fn, tuple(shipped), pure=False)
                    for piece in self._pieces()]

@@ -24,7 +24,12 @@ from .errors import NotFittedError
 from .estimators import Estimate, estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
-from .program import solve_surrogate
+from .datapass import DataSource, InMemory, compress
+from .program import ModelProgram, solve_model, solve_surrogate
+
+#: ``strategy="auto"`` takes the exact program up to this many logged steps, the model beyond
+AUTO_EXACT_MAX_STEPS = 200
+STRATEGIES = ("exact", "model", "auto")
 
 
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
@@ -76,6 +81,14 @@ class IPower:
         Append a constant feature.
     solver : str
         A CVXPY conic solver for the inner programs (Clarabel by default).
+    strategy : {"exact", "model", "auto"}
+        How each inner step is solved (same optimum, see :mod:`ipower_cvx.program`): one
+        program holding every logged step ("exact"), or a trust-region sequence of programs over
+        the parameters alone ("model"), each fed by one pass over the data. "auto" takes the
+        exact program for in-memory logs of at most ``AUTO_EXACT_MAX_STEPS`` steps.
+    compress : bool
+        Merge identical bandit rows before the loop (exact; see
+        :func:`ipower_cvx.datapass.compress`).
     callback : callable, optional
         Called with each history row (a dict) as soon as it exists.
 
@@ -88,6 +101,10 @@ class IPower:
     path_ : ndarray (n_rows, n_params)
         The parameters of each history row.
     stop_reason_ : str
+    strategy_ : str
+        The strategy used ("exact" or "model").
+    n_rows_ : int
+        Rollouts the loop ran over (after merging identical rows).
     logging_estimate_, estimate_ : Estimate
         Estimates of the logging policy and of ``policy_`` on the training log (with ``cap``).
     """
@@ -96,11 +113,12 @@ class IPower:
                  cv: float = 0.99, baseline: float | None = None, l2: float = 1e-4,
                  min_ess: float | None = None, tol: float = 1e-9, init: Policy | None = None,
                  sigma: float | None = None, n_actions: int | None = None, intercept: bool = True,
-                 solver: str = "CLARABEL", callback: Callable[[dict], None] | None = None):
+                 solver: str = "CLARABEL", strategy: str = "auto", compress: bool = True,
+                 callback: Callable[[dict], None] | None = None):
         self.policy, self.iterations, self.cap, self.cv = policy, iterations, cap, cv
         self.baseline, self.l2, self.min_ess, self.tol, self.init = baseline, l2, min_ess, tol, init
         self.sigma, self.n_actions, self.intercept = sigma, n_actions, intercept
-        self.solver, self.callback = solver, callback
+        self.solver, self.strategy, self.compress, self.callback = solver, strategy, compress, callback
 
     # ---------------------------------------------------------------- set-up
     def _validate(self) -> None:
@@ -117,53 +135,79 @@ class IPower:
         _check_number("tol", self.tol, 0)
         _check_number("sigma", self.sigma, 0, strict=True, allow_none=True)
         _check_number("n_actions", self.n_actions, 2, integer=True, allow_none=True)
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"strategy = {self.strategy!r}: must be one of {', '.join(STRATEGIES)}")
         installed = cp.installed_solvers()
         if not isinstance(self.solver, str) or self.solver.upper() not in installed:
             raise ValueError(f"solver = {self.solver!r}: not an installed CVXPY solver; "
                              f"installed: {', '.join(installed)}")
 
-    def _start(self, data: LoggedData) -> Policy:
+    def _start(self, source: DataSource) -> Policy:
         family = FAMILIES[self.policy]
         init = self.init
         if init is not None:
             if init.family != self.policy:
                 raise ValueError(f"init is a {init.family} policy, policy = {self.policy!r}")
-            if init.features != data.feature_names:
+            if init.features != source.feature_names:
                 raise ValueError(f"init takes features {list(init.features)}, the data have "
-                                 f"{list(data.feature_names)}")
+                                 f"{list(source.feature_names)}")
         if family.discrete:
             n_actions = init.n_actions if init is not None else self.n_actions
-            k = data.discrete_actions(2 if self.policy == "logistic" else n_actions)
+            k = source.discrete_actions(2 if self.policy == "logistic" else n_actions)
         if init is not None:
             return init
-        names = data.feature_names
+        names = source.feature_names
         if self.policy == "softmax":
             return SoftmaxPolicy(features=names, intercept=self.intercept, n_actions=k)
         if self.policy == "gaussian":
             if self.sigma is not None:
                 return GaussianPolicy(features=names, intercept=self.intercept, sigma=self.sigma)
-            spread = float(np.std(data.actions))
+            spread = source.action_moments()[1]
             return GaussianPolicy(features=names, intercept=self.intercept,
                                   sigma=spread if spread > 0 else 1.0, learn_sigma=True)
         return family(features=names, intercept=self.intercept)
 
+    def _source(self, data) -> DataSource:
+        """The data as a pass back end; in-memory bandit logs with repeated rows are merged."""
+        if isinstance(data, DataSource):
+            return data
+        if not isinstance(data, LoggedData):
+            raise TypeError(f"fit takes a LoggedData or a DataSource, not {type(data).__name__}")
+        merged = compress(data) if self.compress else None
+        return InMemory(*merged) if merged is not None else InMemory(data)
+
+    def _resolve_strategy(self, source: DataSource) -> str:
+        if self.strategy == "exact" and not source.in_memory:
+            raise ValueError("strategy = 'exact' needs the log in memory: use 'model' (or "
+                             "'auto') for a streamed or distributed log")
+        if self.strategy != "auto":
+            return self.strategy
+        return "exact" if source.in_memory and source.n_steps <= AUTO_EXACT_MAX_STEPS else "model"
+
     # ---------------------------------------------------------------- the loop
-    def fit(self, data: LoggedData) -> "IPower":
-        """Run Algorithm 1 on ``data``; returns ``self``."""
+    def fit(self, data: "LoggedData | DataSource") -> "IPower":
+        """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
+        :mod:`ipower_cvx.datapass`); returns ``self``."""
         self._validate()
-        start = self._start(data)
-        objective = OffPolicyObjective(data, start)
-        returns = objective.returns
-        self.logging_estimate_: Estimate = estimate(returns, np.zeros_like(returns), self.cap)
+        source = self._source(data)
+        start = self._start(source)
+        objective = OffPolicyObjective(source, start)
+        returns, counts = objective.returns, objective.counts
+        self.strategy_ = self._resolve_strategy(source)
+        self.n_rows_ = source.n_rollouts
+        self.logging_estimate_: Estimate = estimate(returns, np.zeros_like(returns), self.cap,
+                                                    counts)
+        program = ModelProgram(start.n_params) if self.strategy_ == "model" else None
 
         def regularised(log_w: np.ndarray, params: np.ndarray, b: float) -> float:
             """J_hat(theta) - l2 ||theta||^2 with baseline b, from the iterate's log weights."""
             w = importance_weights(log_w, self.cap)
-            return float(b + np.mean((returns - b) * w) - self.l2 * params @ params)
+            return float(b + counts @ ((returns - b) * w) / counts.sum()
+                         - self.l2 * params @ params)
 
         # one pass over the data per iterate: its log weights feed the history and the stop test
         params, log_w = start.params, objective.log_weights(start.params)
-        rows = [self._row(0, "start", returns, params, log_w, float("nan"), None)]
+        rows = [self._row(0, "start", returns, counts, params, log_w, float("nan"), None)]
         path = [params]
         self._emit(rows[-1])
         reason = f"reached iterations = {self.iterations}"
@@ -171,9 +215,12 @@ class IPower:
             surrogate = objective.surrogate(params, cap=self.cap, cv=self.cv,
                                             baseline=self.baseline, l2=self.l2,
                                             anchor_log_weights=log_w)
-            solution = solve_surrogate(surrogate, self.solver)
+            if self.strategy_ == "exact":
+                solution = solve_surrogate(surrogate, self.solver)
+            else:
+                solution = solve_model(surrogate, self.solver, program=program)
             new_log_w = objective.log_weights(solution.params)
-            row = self._row(t, solution.status, returns, solution.params, new_log_w,
+            row = self._row(t, solution.status, returns, counts, solution.params, new_log_w,
                             solution.value, solution)
             row["baseline"] = surrogate.baseline
             rows.append(row)
@@ -195,12 +242,12 @@ class IPower:
         self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
-        self.estimate_: Estimate = estimate(returns, log_w, self.cap)
+        self.estimate_: Estimate = estimate(returns, log_w, self.cap, counts)
         return self
 
-    def _row(self, t: int, status: str, returns: np.ndarray, params: np.ndarray,
-             log_w: np.ndarray, surrogate_value: float, solution) -> dict:
-        est = estimate(returns, log_w, self.cap)
+    def _row(self, t: int, status: str, returns: np.ndarray, counts: np.ndarray,
+             params: np.ndarray, log_w: np.ndarray, surrogate_value: float, solution) -> dict:
+        est = estimate(returns, log_w, self.cap, counts)
         return {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
                 "ips": est.ips, "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
                 "max_weight": est.max_weight, "baseline": float("nan"),

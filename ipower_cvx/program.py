@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
+from scipy.linalg import null_space
 
 from .bounds import Surrogate
 from .errors import SolverError
@@ -50,7 +51,9 @@ CLARABEL_ATTEMPTS: tuple[dict, ...] = (
 )
 
 #: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale
-VERIFY_TOL = 1e-12
+VERIFY_TOL = 1e-20
+#: relative decrement under which Newton's method converges quadratically (full steps)
+_NEWTON_REGION = 1e-8
 _MAX_POLISH_STEPS = 30
 #: the largest Newton decrement (relative, an estimate of L* - L) accepted at the solver's point
 SOLVER_TOL = 1e-6
@@ -74,7 +77,7 @@ class InnerSolution:
         lambda^2 / 2 at the solver's point before polishing, relative to the objective's scale:
         how far from optimal the solver's own answer was.
     polish_steps : int
-        Newton steps taken in verification.
+        Newton steps taken in verification (exact strategy) or trust-region steps (model).
     solve_seconds : float
         Wall time of the build, the solves and the verification.
     """
@@ -88,7 +91,17 @@ class InnerSolution:
     solve_seconds: float
 
 
-def build_problem(surrogate: Surrogate) -> tuple[cp.Problem, cp.Variable]:
+@dataclass(frozen=True)
+class AffineConstraint:
+    """``coef @ theta <= rhs`` (or ``==`` with ``equality``), kept exact by both strategies."""
+
+    coef: np.ndarray
+    rhs: np.ndarray
+    equality: bool = False
+
+
+def build_problem(surrogate: Surrogate, constraint: AffineConstraint | None = None
+                  ) -> tuple[cp.Problem, cp.Variable]:
     """The CVXPY problem of the inner step (scaled), and its parameter variable."""
     obj = surrogate.objective
     policy = obj.policy
@@ -107,20 +120,38 @@ def build_problem(surrogate: Surrogate) -> tuple[cp.Problem, cp.Variable]:
         terms.append((surrogate.exp_coef / scale) @ cp.exp(g @ theta - g @ nu))
     if surrogate.l2 > 0:
         terms.append(-(surrogate.l2 / scale) * cp.sum_squares(theta))
-    problem = cp.Problem(cp.Maximize(cp.sum(cp.hstack(terms)) if terms else cp.Constant(0.0)))
+    constraints = []
+    if constraint is not None:
+        lhs = constraint.coef @ theta
+        constraints.append(lhs == constraint.rhs if constraint.equality else lhs <= constraint.rhs)
+    problem = cp.Problem(cp.Maximize(cp.sum(cp.hstack(terms)) if terms else cp.Constant(0.0)),
+                         constraints)
     if not problem.is_dcp():
         raise SolverError("the inner program is not DCP", "not_dcp",
                           f"this is a bug in the {policy.family} family's CVXPY expression")
     return problem, theta
 
 
-def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float, float, int] | None:
-    """Damped Newton steps on the exact surrogate from ``start``.
+def _active(constraint: AffineConstraint | None, theta: np.ndarray | None) -> np.ndarray | None:
+    """The rows of ``constraint`` that bind at theta (equalities always), or None."""
+    if constraint is None or theta is None:
+        return None
+    slack = constraint.rhs - constraint.coef @ theta
+    binding = (np.ones_like(slack, dtype=bool) if constraint.equality
+               else slack <= 1e-6 * (1.0 + np.abs(constraint.rhs)))
+    return constraint.coef[binding] if binding.any() else None
+
+
+def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None = None
+            ) -> tuple[np.ndarray, float, float, int] | None:
+    """Damped Newton steps on the exact surrogate from ``start`` (within the null space of the
+    ``active`` constraint rows, so that binding constraints stay as they are).
 
     Returns (params, value, initial relative decrement, steps), or None when the point cannot
     be verified (the decrement stays above tolerance, or the value is not finite).
     """
     scale = surrogate.scale
+    basis = None if active is None else null_space(active)
     params = np.asarray(start, dtype=np.float64).copy()
     try:
         value = surrogate.value(params)
@@ -129,7 +160,11 @@ def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float,
     first = None
     for step in range(_MAX_POLISH_STEPS + 1):
         grad, hess = surrogate.gradient(params), surrogate.hessian(params)
-        direction = np.linalg.lstsq(-hess, grad, rcond=None)[0]
+        if basis is None:
+            direction = np.linalg.lstsq(-hess, grad, rcond=None)[0]
+        else:
+            direction = basis @ np.linalg.lstsq(-basis.T @ hess @ basis, basis.T @ grad,
+                                                rcond=None)[0]
         decrement = float(grad @ direction) / 2 / scale
         if not np.isfinite(value) or not np.isfinite(decrement):
             return None
@@ -142,14 +177,18 @@ def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float,
             return params, value, first, step
         if step == _MAX_POLISH_STEPS:
             return None
+        # backtracking on the exact surrogate (Armijo); this close to the optimum the increase
+        # is below float resolution, so a full Newton step only has to not lose value
+        sufficient = 0.25 if decrement > _NEWTON_REGION else 0.0
         t = 1.0
-        while t > 1e-10:  # backtracking on the exact surrogate (Armijo)
+        while t > 1e-10:
             trial = params + t * direction
             try:
                 trial_value = surrogate.value(trial)
             except ValueError:
                 trial_value = -np.inf
-            if trial_value >= value + 0.25 * t * float(grad @ direction):
+            slack = 0.0 if sufficient else 1e-14 * max(1.0, abs(value))
+            if trial_value >= value + sufficient * t * float(grad @ direction) - slack:
                 break
             t /= 2
         else:
@@ -158,10 +197,14 @@ def _polish(surrogate: Surrogate, start: np.ndarray) -> tuple[np.ndarray, float,
     return None
 
 
-def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL") -> InnerSolution:
-    """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`."""
+def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
+                    constraint: AffineConstraint | None = None) -> InnerSolution:
+    """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`.
+
+    Under a ``constraint`` the solver's point is verified by the projected Newton decrement
+    (the Newton step restricted to the constraint's null space when it binds)."""
     started = time.perf_counter()
-    problem, theta = build_problem(surrogate)
+    problem, theta = build_problem(surrogate, constraint)
     anchor_value = surrogate.anchor_value
     solver = solver.upper()
     attempts = CLARABEL_ATTEMPTS if solver == "CLARABEL" else ({},)
@@ -181,7 +224,7 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL") -> InnerSolu
                               "Loosen the constraints (a larger budget) or check the cost column")
         if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or theta.value is None:
             continue
-        checked = _polish(surrogate, theta.value)
+        checked = _polish(surrogate, theta.value, _active(constraint, theta.value))
         if checked is None:
             continue
         params, value, decrement, steps = checked
@@ -199,3 +242,153 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL") -> InnerSolu
                   "a cap on the weights, or rescaled features")
     raise SolverError(f"no verified optimum of the inner program after {len(statuses)} solves "
                       f"with {solver} (statuses: {', '.join(statuses)})", statuses[-1], advice)
+
+
+# ---------------------------------------------------------------------------- model strategy
+#: relative predicted increase (of L / scale) under which the trust-region iteration has converged
+MODEL_TOL = 1e-20
+_MAX_MODEL_STEPS = 100
+_FAR = 1e6
+
+
+class ModelProgram:
+    r"""The model strategy's inner program, over the parameters alone (compiled once, DPP).
+
+    At the inner iterate theta_k, with the exact gradient g and Hessian H of L_nu there (the
+    data terms summed in one pass, the l2 penalty added exactly), the step d solves
+
+    .. math::
+
+        \max_u\; \hat g^\top u - \tfrac12 \|\hat R u\|^2
+        \quad\text{s.t.}\quad \|u\|_2 \le \Delta / s,\;\; s A u \le r
+
+    with d = s u, -H = R^T R, and the objective divided by s ||g|| so that its optimum is of
+    order one at every iterate (Clarabel's tolerances are absolute as well as relative: a model
+    whose optimum is 1e-10 would be "solved" by u = 0). s = ||g|| / ||H|| is the length of a
+    gradient step. Affine constraints (the linearised budget) are exact: A theta_k + A d <= b.
+    """
+
+    def __init__(self, n_params: int, n_constraints: int = 0, equality: bool = False):
+        n = n_params
+        self.u = cp.Variable(n, name="u")
+        self.grad = cp.Parameter(n, name="grad")
+        self.factor = cp.Parameter((n, n), name="factor")
+        self.radius = cp.Parameter(nonneg=True, name="radius")
+        constraints = [cp.norm(self.u, 2) <= self.radius]
+        self.coef = self.rhs = None
+        if n_constraints:
+            self.coef = cp.Parameter((n_constraints, n), name="coef")
+            self.rhs = cp.Parameter(n_constraints, name="rhs")
+            lhs = self.coef @ self.u
+            constraints.append(lhs == self.rhs if equality else lhs <= self.rhs)
+        objective = self.grad @ self.u - 0.5 * cp.sum_squares(self.factor @ self.u)
+        self.problem = cp.Problem(cp.Maximize(objective), constraints)
+        assert self.problem.is_dcp(dpp=True)
+
+    def step(self, grad: np.ndarray, hess: np.ndarray, radius: float, point: np.ndarray,
+             constraint: AffineConstraint | None, solver: str) -> tuple[np.ndarray, float, str, int]:
+        """The model's argmax d within ``radius`` of ``point``; returns (d, predicted increase
+        of L, status, solves). Raises :class:`SolverError` when no attempt returns a step."""
+        eigval, eigvec = np.linalg.eigh(-(hess + hess.T) / 2)
+        norm_h = max(float(eigval.max()), 1e-300)
+        norm_g = float(np.linalg.norm(grad))
+        s = norm_g / norm_h
+        if norm_g == 0 or s == 0:
+            return np.zeros_like(point), 0.0, cp.OPTIMAL, 0
+        objective_scale = s * norm_g
+        self.grad.value = grad * s / objective_scale
+        self.factor.value = (np.sqrt(np.maximum(eigval, 0.0))[:, None] * eigvec.T) * (
+            s / np.sqrt(objective_scale))
+        # u-units: a Newton step has length of order one (up to the conditioning); bounds far
+        # beyond that change nothing and only strain the solver, so they are clipped
+        self.radius.value = min(radius / s, _FAR)
+        if self.coef is not None:
+            rows = constraint.coef * s
+            norms = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
+            rhs = (constraint.rhs - constraint.coef @ point) / norms
+            self.coef.value = rows / norms[:, None]
+            self.rhs.value = rhs if constraint.equality else np.minimum(rhs, 2 * _FAR)
+        attempts = CLARABEL_ATTEMPTS[1:] if solver == "CLARABEL" else ({},)
+        statuses = []
+        for n_solves, settings in enumerate(attempts, start=1):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    self.problem.solve(solver=solver, warm_start=False, **settings)
+            except cp.error.SolverError as exc:
+                statuses.append(f"solver_error ({str(exc).splitlines()[0]})")
+                continue
+            statuses.append(self.problem.status)
+            if self.problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+                return None, 0.0, self.problem.status, n_solves
+            if self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self.u.value is not None:
+                # an inaccurate step is fine here: the ratio test on the exact surrogate judges it
+                d = s * self.u.value
+                predicted = float(grad @ d + 0.5 * d @ hess @ d)
+                return d, predicted, self.problem.status, n_solves
+        raise SolverError(f"the model step failed after {len(statuses)} solves with {solver} "
+                          f"(statuses: {', '.join(statuses)})", statuses[-1],
+                          "Try --strategy exact, another --solver, or a larger l2")
+
+
+def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
+                constraint: AffineConstraint | None = None,
+                program: ModelProgram | None = None) -> InnerSolution:
+    """Maximise the surrogate by a trust-region iteration of :class:`ModelProgram` steps.
+
+    Each step is accepted when the exact surrogate rises by at least 1e-4 of what the model
+    predicted (the ratio test); the radius grows after good steps and shrinks after poor ones.
+    It stops when the predicted increase falls under ``MODEL_TOL`` (relative to the bound's
+    scale): near the optimum the steps are Newton steps, so this is the exact strategy's optimum.
+    Pass ``program`` to reuse one compiled program across calls of the same size.
+    """
+    started = time.perf_counter()
+    solver = solver.upper()
+    n = surrogate.anchor.size
+    if program is None:
+        program = ModelProgram(n, 0 if constraint is None else constraint.coef.shape[0],
+                               constraint is not None and constraint.equality)
+    scale, l2 = surrogate.scale, surrogate.l2
+    params = surrogate.anchor.copy()
+
+    def evaluate(theta: np.ndarray):
+        try:
+            value, grad, hess = surrogate.model(theta)
+        except ValueError:  # outside the family's domain
+            return -np.inf, None, None
+        return (value - l2 * float(theta @ theta), grad - 2 * l2 * theta,
+                hess - 2 * l2 * np.eye(n))
+
+    value, grad, hess = evaluate(params)
+    radius = 1.0 + float(np.linalg.norm(params))
+    solves, status, predicted = 0, cp.OPTIMAL, np.inf
+    for k in range(1, _MAX_MODEL_STEPS + 1):
+        d, predicted, status, used = program.step(grad, hess, radius, params, constraint, solver)
+        solves += used
+        if d is None:  # infeasible within the radius: widen it, or give up
+            if radius > 1e6 * (1.0 + float(np.linalg.norm(params))):
+                raise SolverError("the inner program is infeasible", status,
+                                  "Loosen the constraints (a larger budget) or check the cost column")
+            radius *= 4.0
+            continue
+        if predicted <= MODEL_TOL * scale:
+            return InnerSolution(params=params, value=value, status=status, attempts=solves,
+                                 newton_decrement=predicted / scale, polish_steps=k - 1,
+                                 solve_seconds=time.perf_counter() - started)
+        trial = params + d
+        trial_value, trial_grad, trial_hess = evaluate(trial)
+        ratio = (trial_value - value) / predicted
+        if predicted <= _NEWTON_REGION * scale and trial_value >= value - 1e-14 * max(1.0, abs(value)):
+            ratio = 1.0  # the increase is below float resolution: judge the step by not losing value
+        step_norm = float(np.linalg.norm(d))
+        if not ratio >= 0.25:  # also NaN: a trial outside the domain
+            radius = 0.25 * step_norm
+        elif ratio > 0.75 and step_norm >= 0.99 * radius:
+            radius *= 2.0
+        if ratio >= 1e-4:
+            params, value, grad, hess = trial, trial_value, trial_grad, trial_hess
+        if radius < 1e-14 * (1.0 + float(np.linalg.norm(params))):
+            break
+    raise SolverError(f"the model strategy did not converge in {_MAX_MODEL_STEPS} steps "
+                      f"(last predicted increase {predicted / scale:.2e} of the bound's scale)",
+                      status, "Try --strategy exact, or a larger l2")

@@ -1,0 +1,99 @@
+"""The model strategy (a trust-region sequence of programs over the parameters) reaches the exact
+strategy's optimum: unconstrained, under an affine constraint, and through whole fits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import optimize
+
+from conftest import FAMILY_CASES, make_logs
+from ipower_cvx import IPower
+from ipower_cvx.bounds import OffPolicyObjective
+from ipower_cvx.program import AffineConstraint, solve_model, solve_surrogate
+from test_program import _reference_surrogate, _scipy_argmax
+
+
+def _surrogate(case, signed, seed=11, n_rollouts=40):
+    data, logging = make_logs(case, seed=seed, n_rollouts=n_rollouts, signed=signed)
+    s = OffPolicyObjective(data, logging).surrogate(logging.params, cap=20.0,
+                                                    cv=0.9 if signed else 0.0, l2=1e-2)
+    assert (s.coef < 0).any() == signed
+    return s
+
+
+def _close(a, b, rtol=1e-6):
+    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * np.abs(b).max())
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+@pytest.mark.parametrize("signed", [False, True], ids=["positive", "signed"])
+def test_model_reaches_exact_optimum(case, signed):
+    s = _surrogate(case, signed)
+    exact, model = solve_surrogate(s), solve_model(s)
+    _close(model.params, exact.params)
+    _close(model.params, _scipy_argmax(s))
+    assert model.value == pytest.approx(exact.value, rel=1e-10)
+
+
+def _binding_constraint(s, unconstrained, equality):
+    """A random affine constraint that cuts the unconstrained optimum off (so it binds)."""
+    rng = np.random.default_rng(3)
+    coef = rng.normal(size=(1, s.anchor.size))
+    coef *= np.sign(coef @ (unconstrained - s.anchor))  # the anchor is feasible, the optimum not
+    # halfway between the anchor (feasible) and the unconstrained optimum
+    rhs = coef @ (s.anchor + unconstrained) / 2
+    return AffineConstraint(coef=coef, rhs=rhs, equality=equality)
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+@pytest.mark.parametrize("equality", [False, True], ids=["le", "eq"])
+def test_model_reaches_exact_optimum_under_affine_constraint(case, equality):
+    s = _surrogate(case, signed=True)
+    constraint = _binding_constraint(s, solve_surrogate(s).params, equality)
+    exact = solve_surrogate(s, constraint=constraint)
+    model = solve_model(s, constraint=constraint)
+    _close(model.params, exact.params)
+    np.testing.assert_allclose(constraint.coef @ model.params, constraint.rhs, rtol=1e-8)
+
+    # scipy on the surrogate written again, with the constraint as scipy takes it
+    value = _reference_surrogate(s)
+    kind = "eq" if equality else "ineq"
+    result = optimize.minimize(lambda p: -value(p), s.anchor, jac=lambda p: -s.gradient(p),
+                               method="SLSQP", constraints=[{
+                                   "type": kind, "fun": lambda p: constraint.rhs - constraint.coef @ p,
+                                   "jac": lambda p: -constraint.coef}],
+                               options={"ftol": 1e-15, "maxiter": 1000})
+    _close(model.params, result.x, rtol=1e-5)
+    assert model.value >= value(result.x) - 1e-9 * abs(value(result.x))
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_fits_agree_across_strategies(case):
+    data, _ = make_logs(case, seed=5, n_rollouts=40, signed=True)
+    kwargs = dict(policy=case.split("_")[0], iterations=4, cap=20.0, cv=0.99, l2=1e-2,
+                  sigma=None if case != "gaussian" else 0.8)
+    exact = IPower(strategy="exact", **kwargs).fit(data)
+    model = IPower(strategy="model", **kwargs).fit(data)
+    assert (exact.strategy_, model.strategy_) == ("exact", "model")
+    for a, b in zip(model.path_, exact.path_):
+        _close(a, b)
+
+
+def test_auto_strategy_chooses_by_size():
+    small, _ = make_logs("logistic", seed=1, n_rollouts=30)
+    big, _ = make_logs("logistic", seed=1, n_rollouts=400)
+    assert IPower("logistic", iterations=1).fit(small).strategy_ == "exact"
+    assert IPower("logistic", iterations=1).fit(big).strategy_ == "model"
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_model_starts_outside_the_constraint(case):
+    """An anchor that breaks the constraint (a logging policy over budget) is left in the first
+    steps; here the optimum itself is feasible, so the answer is the unconstrained one."""
+    s = _surrogate(case, signed=True)
+    unconstrained = solve_surrogate(s).params
+    inside = _binding_constraint(s, unconstrained, equality=False)
+    flipped = AffineConstraint(coef=-inside.coef, rhs=-inside.rhs)
+    assert (flipped.coef @ s.anchor > flipped.rhs).all()
+    _close(solve_model(s, constraint=flipped).params, unconstrained)
