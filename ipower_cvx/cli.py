@@ -22,7 +22,8 @@ from .bounds import OffPolicyObjective
 from .errors import IPowerError, LogReadError, SolverError
 from .estimators import LEVEL, Estimate, estimate
 from .logs import SCHEMA, LoggedData
-from .optimizer import IPower
+from .datapass import BATCH_ROWS, open_source
+from .optimizer import STRATEGIES, IPower
 from .policies import FAMILIES, Policy
 
 #: (history column, label, width, format) of the table ``fit`` prints as it goes
@@ -81,6 +82,16 @@ def _parser() -> _Parser:
     fit.add_argument("--tol", type=float, default=1e-9, help="relative-improvement tolerance")
     fit.add_argument("--init", help="start from this saved policy (default theta = 0)")
     fit.add_argument("--solver", default="CLARABEL", help="CVXPY conic solver (default CLARABEL)")
+    fit.add_argument("--strategy", choices=STRATEGIES, default="auto",
+                     help="inner solve: one program over every step (exact), trust-region "
+                     "programs over the parameters (model), or by size (auto, the default)")
+    fit.add_argument("--stream", action="store_true", help="read the log batch by batch on "
+                     "every pass (memory bounded by --batch-rows, not by the file)")
+    fit.add_argument("--batch-rows", type=int, default=BATCH_ROWS,
+                     help=f"rows per batch of a streamed or Dask pass (default {BATCH_ROWS})")
+    fit.add_argument("--scheduler", help="run the passes on Dask: 'local' starts a LocalCluster, "
+                     "or the address of a running scheduler (tcp://HOST:PORT)")
+    fit.add_argument("--workers", type=int, default=2, help="workers of --scheduler local (default 2)")
     fit.add_argument("--out", help="write the learned policy here (JSON)")
     fit.add_argument("--history", help="write the per-iteration history here (CSV; default: "
                      "next to --out as NAME.history.csv)")
@@ -94,8 +105,23 @@ def _parser() -> _Parser:
     return parser
 
 
+def _iteration_bar(total: int):
+    """A bar over the outer iterations (only when stderr is a terminal)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="iterations", unit="it", leave=False, disable=None,
+                file=sys.stderr)
+
+
+def _err(line: str) -> None:
+    """One line on stderr that does not tear a progress bar."""
+    from tqdm.auto import tqdm
+
+    tqdm.write(line, file=sys.stderr)
+
+
 def _header() -> None:
-    print(" ".join(f"{label:>{width}}" for _, label, width, _ in _COLUMNS), file=sys.stderr)
+    _err(" ".join(f"{label:>{width}}" for _, label, width, _ in _COLUMNS))
 
 
 def _print_row(row: dict) -> None:
@@ -107,7 +133,7 @@ def _print_row(row: dict) -> None:
         missing = isinstance(value, float) and math.isnan(value)
         cells.append(f"{'-':>{width}}" if missing else f"{value:>{width}{fmt}}")
     note = "" if row["accepted"] else "  (rejected: ESS under min_ess)"
-    print(" ".join(cells) + note, file=sys.stderr, flush=True)
+    _err(" ".join(cells) + note)
 
 
 def _summary(label: str, est: Estimate) -> str:
@@ -131,12 +157,23 @@ def _finite(obj):
 
 
 def _fit(args: argparse.Namespace) -> int:
-    data = LoggedData.from_parquet(args.logs, features=args.features)
+    if args.batch_rows < 1 or args.workers < 1:
+        raise _UsageError("ipower-cvx fit: --batch-rows and --workers must be >= 1")
     init = Policy.load(args.init) if args.init else None
     opt = IPower(policy=args.policy, iterations=args.iterations, cap=args.cap, cv=args.cv,
                  baseline=args.baseline, l2=args.l2, min_ess=args.min_ess, tol=args.tol, init=init,
                  sigma=args.sigma, n_actions=args.n_actions, intercept=not args.no_intercept,
-                 solver=args.solver, callback=_print_row).fit(data)
+                 solver=args.solver, strategy=args.strategy, callback=_print_row)
+    opt._validate()  # a bad argument is reported before a cluster starts or a file is read
+    source = open_source(args.logs, features=args.features, stream=args.stream,
+                         scheduler=args.scheduler, workers=args.workers,
+                         batch_rows=args.batch_rows, progress=True)
+    try:
+        with _iteration_bar(args.iterations) as bar:
+            opt.callback = lambda row: (_print_row(row), bar.update(row["iteration"] > 0))
+            opt.fit(source if not source.in_memory else source.data)
+    finally:
+        source.close()
     print(f"stopped: {opt.stop_reason_}", file=sys.stderr)
     cap_note = "uncapped" if args.cap is None else f"weights capped at {args.cap:g}"
     print(_summary("logging policy", opt.logging_estimate_), file=sys.stderr)

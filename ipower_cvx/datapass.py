@@ -305,11 +305,24 @@ def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
     return Chunk(data, index)
 
 
+def _bar(items, progress: bool, total: int | None):
+    """A progress bar over one pass (on stderr, only when it is a terminal)."""
+    if not progress:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, total=total, desc="data pass", unit="piece", leave=False, disable=None)
+
+
 class _ParquetSource(DataSource):
-    """Shared by the streamed and the Dask back ends: the opening pass builds the totals."""
+    """Shared by the streamed and the Dask back ends: the opening pass builds the totals.
+
+    ``progress`` shows a bar over the pieces of every pass (when stderr is a terminal).
+    """
 
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
-                 cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS):
+                 cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS,
+                 progress: bool = False):
         import pyarrow as pa
         import pyarrow.dataset as ds
 
@@ -325,6 +338,8 @@ class _ParquetSource(DataSource):
             raise LogValidationError(cost_column, "cost column is missing")
         self.columns = _columns(names, features, cost_column)
         self.features, self.cost_column, self.batch_rows = features, cost_column, batch_rows
+        self.progress = progress
+        self._n_batches = None
         self._ids = None
         self._open()
 
@@ -335,6 +350,7 @@ class _ParquetSource(DataSource):
         ids = np.concatenate([p[0] for p in parts])
         unique, inverse = np.unique(ids, return_inverse=True)
         n = unique.size
+        self._n_batches = len(parts)
 
         def total(k: int) -> np.ndarray:
             return np.bincount(inverse, weights=np.concatenate([p[k] for p in parts]), minlength=n)
@@ -367,7 +383,7 @@ class ParquetStream(_ParquetSource):
             offset += batch.num_rows
 
     def _map(self, fn, *args):
-        return [fn(chunk, *args) for chunk in self._chunks()]
+        return [fn(chunk, *args) for chunk in _bar(self._chunks(), self.progress, self._n_batches)]
 
 
 def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids, fn, args):
@@ -394,7 +410,7 @@ class DaskSource(_ParquetSource):
     """
 
     def __init__(self, path, features=None, cost_column="cost", scheduler: str = "local",
-                 workers: int = 2, batch_rows: int = BATCH_ROWS):
+                 workers: int = 2, batch_rows: int = BATCH_ROWS, progress: bool = False):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
@@ -411,7 +427,7 @@ class DaskSource(_ParquetSource):
             except OSError as exc:
                 raise LogReadError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         try:
-            super().__init__(path, features, cost_column, batch_rows)
+            super().__init__(path, features, cost_column, batch_rows, progress)
         except BaseException:
             self.close()
             raise
@@ -436,6 +452,10 @@ class DaskSource(_ParquetSource):
         futures = [self.client.submit(_dask_piece, piece, self.columns, self.features,
                                       self.cost_column, ids, fn, tuple(shipped), pure=False)
                    for piece in self._pieces()]
+        from dask.distributed import as_completed
+
+        for _ in _bar(as_completed(futures), self.progress, len(futures)):
+            pass
         return self.client.gather(futures)
 
     def close(self) -> None:
@@ -449,7 +469,7 @@ class DaskSource(_ParquetSource):
 def open_source(logs: Any, *, features: Sequence[str] | None = None,
                 cost_column: str | None = "cost", stream: bool = False,
                 scheduler: str | None = None, workers: int = 2,
-                batch_rows: int = BATCH_ROWS) -> DataSource:
+                batch_rows: int = BATCH_ROWS, progress: bool = False) -> DataSource:
     """A :class:`DataSource` for ``logs``: a DataSource (returned as is), a LoggedData, or a
     Parquet path (read into memory, streamed with ``stream=True``, or on Dask with
     ``scheduler``)."""
@@ -458,8 +478,8 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
     if isinstance(logs, LoggedData):
         return InMemory(logs, batch_rows=batch_rows)
     if scheduler is not None:
-        return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows)
+        return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows, progress)
     if stream:
-        return ParquetStream(logs, features, cost_column, batch_rows)
+        return ParquetStream(logs, features, cost_column, batch_rows, progress)
     return InMemory(LoggedData.from_parquet(logs, features=features, cost_column=cost_column),
                     batch_rows=batch_rows)

@@ -102,3 +102,21 @@ def test_bad_input_exits_2_with_one_line_and_no_output(sample_path, tmp_path, ar
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
     assert not (tmp_path / "out.json").exists() and not list(tmp_path.glob(".*tmp"))
+
+
+def test_fit_streamed_and_on_dask_equal_in_memory(sample_path):
+    common = ("fit", sample_path, "--policy", "softmax", "--iterations", 2, "--strategy", "model",
+              "--json")
+    memory = json.loads(run(*common).stdout)
+    for extra in (("--stream", "--batch-rows", 700), ("--scheduler", "local", "--workers", 2)):
+        proc = run(*common, *extra)
+        assert proc.returncode == 0, proc.stderr
+        other = json.loads(proc.stdout)
+        np.testing.assert_allclose(other["policy"]["theta"], memory["policy"]["theta"],
+                                   rtol=0, atol=1e-9)
+
+
+def test_exact_strategy_on_a_streamed_log_is_a_usage_error(sample_path):
+    proc = run("fit", sample_path, "--policy", "softmax", "--strategy", "exact", "--stream")
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "strategy = 'exact'" in proc.stderr
