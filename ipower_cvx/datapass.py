@@ -49,6 +49,18 @@ class Chunk:
 
     data: LoggedData
     index: np.ndarray
+    #: keep the design matrix between passes (in memory: the same chunk every pass)
+    cache_design: bool = False
+
+    def design(self, policy: Policy) -> np.ndarray:
+        """The policy's design matrix of these steps (features, then 1 with an intercept)."""
+        if not self.cache_design:
+            return policy.design(self.data.features)
+        cache = self.__dict__.setdefault("_designs", {})
+        key = (policy.features, policy.intercept)
+        if key not in cache:
+            cache[key] = policy.design(self.data.features)
+        return cache[key]
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,7 +97,7 @@ def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
 
 def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray, np.ndarray]:
     d = chunk.data
-    return chunk.index, d.rollout_sum(policy.log_prob(policy.design(d.features), d.actions))
+    return chunk.index, d.rollout_sum(policy.log_prob(chunk.design(policy), d.actions))
 
 
 def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tuple:
@@ -110,11 +122,12 @@ def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
     p = policy.n_params
     if not rows.any():
         return 0.0, np.zeros(p), np.zeros((p, p))
-    phi, actions, u = policy.design(d.features[rows]), d.actions[rows], u[rows]
-    value = float(u @ policy.log_prob(phi, actions)) if order != 1 else 0.0
-    grad = u @ policy.grad_log_prob(phi, actions) if order >= 1 else np.zeros(p)
-    hess = policy.weighted_hessian(phi, actions, u) if order == 2 else np.zeros((p, p))
-    return value, grad, hess
+    phi, actions = chunk.design(policy), d.actions
+    if not rows.all():
+        phi, actions, u = phi[rows], actions[rows], u[rows]
+    value, grad, hess = policy.weighted_terms(phi, actions, u, order)
+    return (value, np.zeros(p) if grad is None else grad,
+            np.zeros((p, p)) if hess is None else hess)
 
 
 def _chunk_action_moments(chunk: Chunk, counts: np.ndarray) -> np.ndarray:
@@ -234,7 +247,7 @@ class InMemory(DataSource):
                  batch_rows: int = BATCH_ROWS):
         self.data = data
         self.feature_names = data.feature_names
-        self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1))
+        self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1), cache_design=True)
                        for r0, r1 in _slices(data, batch_rows)]
         counts = np.ones(data.n_rollouts) if counts is None else np.asarray(counts, float)
         self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,

@@ -133,6 +133,8 @@ class LoggedData:
 
     def per_step(self, values: np.ndarray) -> np.ndarray:
         """Broadcast per-rollout values (shape (n_rollouts,)) to the steps: shape (n_steps,)."""
+        if self.n_rollouts == self.n_steps:  # a bandit log: one step per rollout
+            return values
         return np.repeat(values, self.lengths)
 
     @property

@@ -106,6 +106,15 @@ class Policy(ABC):
     def weighted_hessian(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """sum_t weights_t * Hessian of log pi(a_t | x_t) in ``params``, shape (n_params, n_params)."""
 
+    def weighted_terms(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray,
+                       order: int = 2) -> tuple[float, np.ndarray | None, np.ndarray | None]:
+        """sum_t w_t log pi(a_t|x_t), and for ``order`` >= 1 its gradient, for 2 its Hessian
+        (None where not asked for). Families override it to share work between the three."""
+        value = float(weights @ self.log_prob(phi, actions))
+        grad = weights @ self.grad_log_prob(phi, actions) if order >= 1 else None
+        hess = self.weighted_hessian(phi, actions, weights) if order >= 2 else None
+        return value, grad, hess
+
     @abstractmethod
     def log_prob_expr(self, params: Any, phi: np.ndarray, actions: np.ndarray) -> Any:
         """The concave CVXPY expression of ``log_prob`` at the variable ``params``, shape (n,)."""
@@ -219,6 +228,18 @@ class LogisticPolicy(Policy):
         z = phi @ self.theta
         curvature = weights * _sigmoid(z) * _sigmoid(-z)
         return -(phi.T * curvature) @ phi
+
+    def weighted_terms(self, phi, actions, weights, order=2):
+        sign, z = self._signed_logits(phi, actions)
+        value = -float(weights @ np.logaddexp(0.0, -z))
+        if order == 0:
+            return value, None, None
+        miss = _sigmoid(-z)  # 1 - pi(a|x)
+        grad = (weights * sign * miss) @ phi
+        if order == 1:
+            return value, grad, None
+        curvature = weights * miss * (1.0 - miss)
+        return value, grad, -(phi.T * curvature) @ phi
 
     def log_prob_expr(self, params, phi, actions):
         import cvxpy as cp
