@@ -21,7 +21,7 @@ from ._atomic import atomic_path
 from .bounds import OffPolicyObjective
 from .errors import IPowerError, LogReadError, SolverError
 from .estimators import LEVEL, Estimate, estimate
-from .logs import SCHEMA, LoggedData
+from .logs import SCHEMA, LoggedData, write_parquet
 from .datapass import BATCH_ROWS, open_source
 from .optimizer import STRATEGIES, IPower
 from .policies import FAMILIES, Policy
@@ -102,7 +102,79 @@ def _parser() -> _Parser:
     ev.add_argument("logs", help="Parquet file (or directory) of logged steps")
     ev.add_argument("--cap", type=_cap, default=None, help="weight cap, or 'none' (default none)")
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+    cart = sub.add_parser("cartpole", help="Cartpole through gymnasium: log, evaluate, reproduce "
+                          "the paper's experiment (needs the 'cartpole' extra)")
+    csub = cart.add_subparsers(dest="cartpole_command", required=True, parser_class=_Parser)
+    log = csub.add_parser("log", help="roll a policy out and write its steps to Parquet")
+    who = log.add_mutually_exclusive_group(required=True)
+    who.add_argument("--theta", type=_floats, help="the linear policy sigmoid(s . theta): A,B,C,D")
+    who.add_argument("--policy", help="a saved logistic policy over x_0..x_3 (JSON)")
+    log.add_argument("--rollouts", type=int, required=True)
+    log.add_argument("--horizon", type=int, required=True)
+    log.add_argument("--seed", type=int, required=True)
+    log.add_argument("--out", required=True, help="Parquet file to write")
+    cev = csub.add_parser("evaluate", help="mean return of a saved policy over fresh rollouts")
+    cev.add_argument("policy", help="a saved logistic policy over x_0..x_3 (JSON)")
+    cev.add_argument("--rollouts", type=int, required=True)
+    cev.add_argument("--seed", type=int, required=True)
+    cev.add_argument("--horizon", type=int, default=400, help="steps per rollout (default 400)")
+    cev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    rep = csub.add_parser("reproduce", help="the paper's Cartpole grid (resumable)")
+    rep.add_argument("--iterations", type=lambda t: _floats(t, int), default=[1, 2, 5, 20],
+                     help="values of T (default 1,2,5,20)")
+    rep.add_argument("--cv", type=_floats, default=[0.0, 0.25, 0.5, 0.99],
+                     help="control-variate fractions (default 0,0.25,0.5,0.99)")
+    rep.add_argument("--repetitions", type=int, default=350, help="default 350")
+    rep.add_argument("--batches", type=int, default=10, help="default 10")
+    rep.add_argument("--rollouts", type=int, default=25, help="rollouts per batch (default 25)")
+    rep.add_argument("--horizon", type=int, default=400, help="default 400")
+    rep.add_argument("--data", choices=("all", "last"), default="all",
+                     help="retrain on every batch so far (default) or on the last one")
+    rep.add_argument("--seed", type=int, default=2016)
+    rep.add_argument("--jobs", type=int, default=1, help="processes (default 1)")
+    rep.add_argument("--out", required=True, help="directory for the runs, CSVs and figures")
     return parser
+
+
+def _floats(text: str, kind=float) -> list:
+    try:
+        values = [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated numbers") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return values
+
+
+def _cartpole(args: argparse.Namespace) -> int:
+    from .adapters import cartpole
+
+    if args.cartpole_command == "log":
+        policy = (cartpole.linear_policy(args.theta) if args.theta is not None
+                  else Policy.load(args.policy))
+        logged = cartpole.roll_out(policy, args.rollouts, args.horizon, args.seed)
+        write_parquet(logged.steps, args.out)
+        print(f"{len(logged.steps)} steps of {args.rollouts} rollouts (mean return "
+              f"{logged.returns.mean():.4g}) written to {args.out}", file=sys.stderr)
+        return 0
+    if args.cartpole_command == "evaluate":
+        result = cartpole.evaluate(Policy.load(args.policy), args.rollouts, args.seed, args.horizon)
+        if args.json:
+            print(json.dumps(_finite(result)))
+        else:
+            print(f"mean return {result['mean_return']:.4g} +- {result['stderr']:.3g} (standard "
+                  f"error) over {args.rollouts} rollouts of at most {args.horizon} steps")
+        return 0
+    from .experiments.cartpole import Protocol, reproduce
+
+    protocol = Protocol(batches=args.batches, rollouts=args.rollouts, horizon=args.horizon,
+                        data=args.data, seed=args.seed)
+    frame = reproduce(args.out, args.iterations, args.cv, args.repetitions, protocol,
+                      jobs=args.jobs, progress=True)
+    print(f"{frame['repetition'].nunique()} repetitions x {len(args.iterations) * len(args.cv)} "
+          f"cells: {args.out}/cartpole.csv, summary.csv, by_cv.png, by_T.png", file=sys.stderr)
+    return 0
 
 
 def _iteration_bar(total: int):
@@ -234,6 +306,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = _fit(args)
         elif args.command == "evaluate":
             code = _evaluate(args)
+        elif args.command == "cartpole":
+            code = _cartpole(args)
         else:
             code = _schema()
     except _UsageError as exc:
@@ -245,8 +319,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (IPowerError, ValueError, LogReadError) as exc:
         print(f"ipower-cvx: {exc}", file=sys.stderr)
         code = 2
+    except ImportError as exc:  # an optional extra that is not installed
+        print(f"ipower-cvx: {exc}", file=sys.stderr)
+        code = 2
     except KeyboardInterrupt:
-        print("ipower-cvx: interrupted; no output written", file=sys.stderr)
+        print("ipower-cvx: interrupted; no partial output written (finished Cartpole "
+              "repetitions are kept: run the same command to resume)", file=sys.stderr)
         code = 130
     if argv is None:
         sys.exit(code)
