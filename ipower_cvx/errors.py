@@ -37,6 +37,9 @@ class LogValidationError(IPowerError, ValueError):
             where = f": {n_bad} row{'s' if n_bad != 1 else ''} break it, the first is row {first_row}"
         super().__init__(f"column '{column}': {rule}{where}")
 
+    def __reduce__(self):  # picklable across processes (Dask, process pools)
+        return type(self), (self.column, self.rule, self.n_bad, self.first_row)
+
 
 class PolicyFileError(IPowerError, ValueError):
     """A saved policy is malformed, of an unknown family, or does not fit the data."""
@@ -59,5 +62,8 @@ class SolverError(IPowerError, RuntimeError):
     """
 
     def __init__(self, message: str, status: str, advice: str):
-        self.status, self.advice = status, advice
+        self.message, self.status, self.advice = message, status, advice
         super().__init__(f"{message} (last status: {status}). {advice}")
+
+    def __reduce__(self):  # picklable across processes (Dask, process pools)
+        return type(self), (self.message, self.status, self.advice)

@@ -54,6 +54,8 @@ CLARABEL_ATTEMPTS: tuple[dict, ...] = (
 VERIFY_TOL = 1e-20
 #: relative decrement under which Newton's method converges quadratically (full steps)
 _NEWTON_REGION = 1e-8
+#: a stalled decrement under this is the rounding noise of the sums (see _at_noise_floor)
+_NOISE_FLOOR = 1e-14
 _MAX_POLISH_STEPS = 30
 #: the largest Newton decrement (relative, an estimate of L* - L) accepted at the solver's point
 SOLVER_TOL = 1e-6
@@ -132,6 +134,15 @@ def build_problem(surrogate: Surrogate, constraint: AffineConstraint | None = No
     return problem, theta
 
 
+def _at_noise_floor(decrement: float, previous: float | None) -> bool:
+    """Newton's decrement stopped shrinking at a level float sums cannot resolve further.
+
+    Near the optimum each Newton step squares the decrement; once the gradient is at the
+    rounding noise of its sum over many steps, it stalls instead. Under ``_NOISE_FLOOR`` a
+    stall is the end: nothing smaller can be verified."""
+    return previous is not None and decrement <= _NOISE_FLOOR and decrement > 0.1 * previous
+
+
 def _active(constraint: AffineConstraint | None, theta: np.ndarray | None) -> np.ndarray | None:
     """The rows of ``constraint`` that bind at theta (equalities always), or None."""
     if constraint is None or theta is None:
@@ -157,7 +168,7 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
         value = surrogate.value(params)
     except ValueError:  # outside the family's domain (a learned sigma <= 0)
         return None
-    first = None
+    first = previous = None
     for step in range(_MAX_POLISH_STEPS + 1):
         grad, hess = surrogate.gradient(params), surrogate.hessian(params)
         if basis is None:
@@ -173,8 +184,9 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
             if first > SOLVER_TOL:
                 # verification, not a second solver: the solver's own point must be near-optimal
                 return None
-        if decrement <= VERIFY_TOL:
+        if decrement <= VERIFY_TOL or _at_noise_floor(decrement, previous):
             return params, value, first, step
+        previous = decrement
         if step == _MAX_POLISH_STEPS:
             return None
         # backtracking on the exact surrogate (Armijo); this close to the optimum the increase
@@ -361,7 +373,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
 
     value, grad, hess = evaluate(params)
     radius = 1.0 + float(np.linalg.norm(params))
-    solves, status, predicted = 0, cp.OPTIMAL, np.inf
+    solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
     for k in range(1, _MAX_MODEL_STEPS + 1):
         d, predicted, status, used = program.step(grad, hess, radius, params, constraint, solver)
         solves += used
@@ -371,7 +383,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                                   "Loosen the constraints (a larger budget) or check the cost column")
             radius *= 4.0
             continue
-        if predicted <= MODEL_TOL * scale:
+        if predicted <= MODEL_TOL * scale or _at_noise_floor(predicted / scale, previous):
             return InnerSolution(params=params, value=value, status=status, attempts=solves,
                                  newton_decrement=predicted / scale, polish_steps=k - 1,
                                  solve_seconds=time.perf_counter() - started)
@@ -387,6 +399,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
             radius *= 2.0
         if ratio >= 1e-4:
             params, value, grad, hess = trial, trial_value, trial_grad, trial_hess
+            previous = predicted / scale
         if radius < 1e-14 * (1.0 + float(np.linalg.norm(params))):
             break
     raise SolverError(f"the model strategy did not converge in {_MAX_MODEL_STEPS} steps "
