@@ -129,6 +129,16 @@ class Surrogate:
         total = float(np.abs(self.coef).sum())
         return total if total > 0 else max(self.l2, 1.0)
 
+    @cached_property
+    def rounding(self) -> float:
+        """How far float rounding can move a computed value of L_nu: L is a difference of
+        large sums (b + sum c_i (1 - l_i(nu)) against sum c_i l_i(theta), with l_i of a long
+        rollout in the hundreds), so its error scales with their size, not with L's."""
+        m = self.log_mask
+        size = (abs(self.baseline) + float(self.coef[m] @ (1.0 + np.abs(self.anchor_loglik[m])))
+                + float(np.abs(self.exp_coef).sum()))
+        return 1e-13 * max(size, self.scale)
+
     def model(self, params: np.ndarray, order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
         """The data terms of L_nu at theta -- everything but the l2 penalty -- with their
         gradient and Hessian (``order`` 0, 1 or 2 of them meaningful), in one pass over the data.

@@ -199,7 +199,7 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
                 trial_value = surrogate.value(trial)
             except ValueError:
                 trial_value = -np.inf
-            slack = 0.0 if sufficient else 1e-14 * max(1.0, abs(value))
+            slack = 0.0 if sufficient else surrogate.rounding
             if trial_value >= value + sufficient * t * float(grad @ direction) - slack:
                 break
             t /= 2
@@ -390,7 +390,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         trial = params + d
         trial_value, trial_grad, trial_hess = evaluate(trial)
         ratio = (trial_value - value) / predicted
-        if predicted <= _NEWTON_REGION * scale and trial_value >= value - 1e-14 * max(1.0, abs(value)):
+        if predicted <= _NEWTON_REGION * scale and trial_value >= value - surrogate.rounding:
             ratio = 1.0  # the increase is below float resolution: judge the step by not losing value
         step_norm = float(np.linalg.norm(d))
         if not ratio >= 0.25:  # also NaN: a trial outside the domain
