@@ -388,12 +388,19 @@ class ParquetStream(_ParquetSource):
     """
 
     def _chunks(self) -> Iterator[Chunk]:
+        import pyarrow.parquet as pq
+
         offset = 0
-        for batch in self._dataset.to_batches(columns=self.columns, batch_size=self.batch_rows):
-            if batch.num_rows == 0:
-                continue
-            yield _read_chunk(batch.to_pandas(), offset, self.features, self.cost_column, self._ids)
-            offset += batch.num_rows
+        for path in sorted(self._dataset.files):
+            # no pre-buffering: it would read a whole row group's byte ranges at once, and with
+            # it peak memory follows the row-group size instead of the batch size
+            file = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 22)
+            for batch in file.iter_batches(batch_size=self.batch_rows, columns=self.columns):
+                if batch.num_rows == 0:
+                    continue
+                yield _read_chunk(batch.to_pandas(), offset, self.features, self.cost_column,
+                                  self._ids)
+                offset += batch.num_rows
 
     def _map(self, fn, *args):
         return [fn(chunk, *args) for chunk in _bar(self._chunks(), self.progress, self._n_batches)]
