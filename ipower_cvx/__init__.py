@@ -7,7 +7,7 @@ re-anchors the bound at the new policy (N. Le Roux, *Efficient iterative policy 
 2016).
 """
 
-from .errors import (IPowerError, LogReadError, LogValidationError, NotFittedError,
+from .errors import (BudgetError, IPowerError, LogReadError, LogValidationError, NotFittedError,
                      PolicyFileError, SolverError)
 from .estimators import Estimate, estimate
 from .logs import LoggedData
@@ -15,7 +15,7 @@ from .optimizer import IPower
 from .policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy
 
 __all__ = [
-    "Estimate", "GaussianPolicy", "IPower", "IPowerError", "LogReadError", "LogValidationError",
+    "BudgetError", "Estimate", "GaussianPolicy", "IPower", "IPowerError", "LogReadError", "LogValidationError",
     "LoggedData", "LogisticPolicy", "NotFittedError", "Policy", "PolicyFileError", "SoftmaxPolicy",
     "SolverError", "estimate",
 ]

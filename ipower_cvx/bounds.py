@@ -168,6 +168,79 @@ class Surrogate:
         return self.model(params)[2] - 2.0 * self.l2 * np.eye(params.size)
 
 
+@dataclass(frozen=True)
+class AffineConstraint:
+    """``coef @ theta <= rhs`` (or ``==`` with ``equality``), kept exact by both strategies."""
+
+    coef: np.ndarray
+    rhs: np.ndarray
+    equality: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class CostBound:
+    r"""The cost estimator C_hat(theta) = (1/N) sum_i S_i w_i(theta) around the anchor nu, and the
+    budget B it must meet (paper, Extensions). With k_i = S_i w_i(nu) / N:
+
+    * linearised: C_hat(nu) + a . (theta - nu) (= or <=) B, a = sum_i k_i g_i. Affine and exact
+      at nu, so at convergence (theta = nu) the estimated cost meets B.
+    * conservative: sum_{k_i >= 0} k_i exp(g_i . (theta - nu))
+      + sum_{k_i < 0} k_i (1 + l_i(theta) - l_i(nu)) <= B, a convex upper bound of C_hat (the
+      mirror of Lemmas 3-4; exact without a cap), so every iterate is feasible for the estimator.
+
+    Attributes
+    ----------
+    coef : ndarray (n_rollouts,)
+        k_i.
+    gradient : ndarray (n_params,)
+        a = grad C_hat(nu).
+    exp_grad : ndarray (n_pos, n_params)
+        g_i of the rollouts with k_i > 0 (the exp-affine terms of the conservative form).
+    """
+
+    objective: "OffPolicyObjective"
+    anchor: np.ndarray
+    budget: float
+    coef: np.ndarray
+    gradient: np.ndarray
+    anchor_loglik: np.ndarray
+    exp_grad: np.ndarray
+
+    @property
+    def anchor_cost(self) -> float:
+        """C_hat(nu)."""
+        return float(self.coef.sum())
+
+    def linearised(self, equality: bool = False) -> AffineConstraint:
+        """a . theta (= or <=) B - C_hat(nu) + a . nu."""
+        rhs = self.budget - self.anchor_cost + float(self.gradient @ self.anchor)
+        return AffineConstraint(coef=self.gradient[None, :], rhs=np.array([rhs]), equality=equality)
+
+    @property
+    def exp_mask(self) -> np.ndarray:
+        return self.coef > 0
+
+    @property
+    def log_term_weights(self) -> np.ndarray:
+        """|k_i| of the rollouts with k_i < 0 (0 elsewhere): weights of the log terms."""
+        return np.maximum(-self.coef, 0.0)
+
+    @property
+    def constant(self) -> float:
+        """The part of the conservative bound free of theta: sum_{k<0} k_i (1 - l_i(nu))."""
+        m = self.coef < 0
+        return float(self.coef[m] @ (1.0 - self.anchor_loglik[m]))
+
+    def conservative(self, params: np.ndarray, order: int = 1) -> tuple[float, np.ndarray | None]:
+        """The conservative bound at theta and (``order`` 1) its gradient, in one pass."""
+        policy = self.objective.policy.with_params(params)
+        value, grad, _ = self.objective.source.weighted_loglik(policy, self.log_term_weights,
+                                                               min(order, 1))
+        value, grad = self.constant - value, -grad
+        e = self.coef[self.exp_mask] * np.exp(self.exp_grad @ (params - self.anchor))
+        return float(value + e.sum()), grad + e @ self.exp_grad
+
+
 class OffPolicyObjective:
     """The importance-sampled estimator of one logged data set, as a function of ``params``.
 
@@ -242,3 +315,27 @@ class OffPolicyObjective:
                     else np.zeros((0, anchor.size)))
         return Surrogate(objective=self, anchor=anchor, baseline=b, coef=coef,
                          anchor_loglik=loglik, exp_grad=exp_grad, l2=float(l2))
+
+    @property
+    def costs(self) -> np.ndarray | None:
+        """S_i, or None without a cost column."""
+        return self.source.totals.costs
+
+    def cost_bound(self, anchor: np.ndarray, budget: float, *, cap: float | None,
+                   anchor_log_weights: np.ndarray | None = None,
+                   conservative: bool = False) -> CostBound:
+        """The cost estimator's bounds at ``anchor`` (weights capped as the rewards' are)."""
+        if self.costs is None:
+            raise LogValidationError("cost", "a budget needs a cost column")
+        anchor = np.asarray(anchor, dtype=np.float64)
+        loglik = (self.loglik(anchor) if anchor_log_weights is None
+                  else anchor_log_weights + self.logging_loglik)
+        w = importance_weights(loglik - self.logging_loglik, cap)
+        coef = self.counts * self.costs * w / self.n_logged
+        policy = self.policy.with_params(anchor)
+        gradient = self.source.weighted_loglik(policy, coef, order=1)[1]
+        exp = coef > 0
+        exp_grad = (self.loglik_grad(anchor, exp) if conservative and exp.any()
+                    else np.zeros((0, anchor.size)))
+        return CostBound(objective=self, anchor=anchor, budget=float(budget), coef=coef,
+                         gradient=gradient, anchor_loglik=loglik, exp_grad=exp_grad)

@@ -23,7 +23,7 @@ from .errors import IPowerError, LogReadError, SolverError
 from .estimators import LEVEL, Estimate, estimate
 from .logs import SCHEMA, LoggedData, write_parquet
 from .datapass import BATCH_ROWS, open_source
-from .optimizer import STRATEGIES, IPower
+from .optimizer import CONSTRAINTS, STRATEGIES, IPower
 from .policies import FAMILIES, Policy
 
 #: (history column, label, width, format) of the table ``fit`` prints as it goes
@@ -32,6 +32,8 @@ _COLUMNS = (("iteration", "iter", 4, "d"), ("status", "status", 18, "s"),
             ("snips", "snips", 10, ".5g"), ("ess", "ess", 9, ".1f"),
             ("max_weight", "max_w", 8, ".4g"), ("baseline", "baseline", 9, ".4g"),
             ("solve_seconds", "seconds", 8, ".2f"))
+#: with a budget, also these
+_BUDGET_COLUMNS = (("cost", "cost", 9, ".5g"), ("dual", "dual", 9, ".4g"))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -95,6 +97,16 @@ def _parser() -> _Parser:
     fit.add_argument("--out", help="write the learned policy here (JSON)")
     fit.add_argument("--history", help="write the per-iteration history here (CSV; default: "
                      "next to --out as NAME.history.csv)")
+    budget = fit.add_mutually_exclusive_group()
+    budget.add_argument("--budget", type=float, help="keep the estimated cost per rollout at or "
+                        "under B")
+    budget.add_argument("--budget-ratio", type=float, help="B = R x the logging policy's mean "
+                        "cost per rollout")
+    fit.add_argument("--cost-column", default="cost", help="the cost column (default cost)")
+    fit.add_argument("--constraint", choices=CONSTRAINTS, default="linearised",
+                     help="budget form: affine, met at convergence (linearised, the default), or "
+                     "an upper bound met at every iterate (conservative; exact strategy)")
+    fit.add_argument("--equality", action="store_true", help="linearised: hold the cost at B")
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     ev = sub.add_parser("evaluate", help="estimate a saved policy's value on logs")
@@ -192,15 +204,12 @@ def _err(line: str) -> None:
     tqdm.write(line, file=sys.stderr)
 
 
-def _header() -> None:
-    _err(" ".join(f"{label:>{width}}" for _, label, width, _ in _COLUMNS))
-
-
 def _print_row(row: dict) -> None:
+    columns = _COLUMNS + (_BUDGET_COLUMNS if "cost" in row else ())
     if row["iteration"] == 0:
-        _header()
+        _err(" ".join(f"{label:>{width}}" for _, label, width, _ in columns))
     cells = []
-    for name, _, width, fmt in _COLUMNS:
+    for name, _, width, fmt in columns:
         value = row[name]
         missing = isinstance(value, float) and math.isnan(value)
         cells.append(f"{'-':>{width}}" if missing else f"{value:>{width}{fmt}}")
@@ -235,9 +244,16 @@ def _fit(args: argparse.Namespace) -> int:
     opt = IPower(policy=args.policy, iterations=args.iterations, cap=args.cap, cv=args.cv,
                  baseline=args.baseline, l2=args.l2, min_ess=args.min_ess, tol=args.tol, init=init,
                  sigma=args.sigma, n_actions=args.n_actions, intercept=not args.no_intercept,
-                 solver=args.solver, strategy=args.strategy, callback=_print_row)
+                 solver=args.solver, strategy=args.strategy, budget=args.budget,
+                 budget_ratio=args.budget_ratio, constraint=args.constraint,
+                 equality=args.equality, callback=_print_row)
     opt._validate()  # a bad argument is reported before a cluster starts or a file is read
-    source = open_source(args.logs, features=args.features, stream=args.stream,
+    if (args.budget is None and args.budget_ratio is None) and (
+            args.equality or args.constraint != "linearised"):
+        raise _UsageError("ipower-cvx fit: --constraint and --equality need --budget or "
+                          "--budget-ratio")
+    source = open_source(args.logs, features=args.features, cost_column=args.cost_column,
+                         stream=args.stream,
                          scheduler=args.scheduler, workers=args.workers,
                          batch_rows=args.batch_rows, progress=True)
     try:
@@ -250,6 +266,11 @@ def _fit(args: argparse.Namespace) -> int:
     cap_note = "uncapped" if args.cap is None else f"weights capped at {args.cap:g}"
     print(_summary("logging policy", opt.logging_estimate_), file=sys.stderr)
     print(_summary(f"new policy ({cap_note})", opt.estimate_), file=sys.stderr)
+    if opt.budget_level_ is not None:
+        print(f"budget {opt.budget_level_:.5g} per rollout ({args.constraint}"
+              f"{', equality' if args.equality else ''})", file=sys.stderr)
+        print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
+        print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
 
     history_path = args.history
     if history_path is None and args.out:
@@ -267,10 +288,13 @@ def _fit(args: argparse.Namespace) -> int:
     elif history_path:
         print(f"history written to {history_path}", file=sys.stderr)
     if args.json:
+        estimates = {"logging": opt.logging_estimate_.to_dict(), "new": opt.estimate_.to_dict()}
+        if opt.budget_level_ is not None:
+            estimates.update(budget=opt.budget_level_,
+                             logging_cost=opt.logging_cost_estimate_.to_dict(),
+                             new_cost=opt.cost_estimate_.to_dict())
         payload = {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
-                   "estimates": {"logging": opt.logging_estimate_.to_dict(),
-                                 "new": opt.estimate_.to_dict()},
-                   "stop_reason": opt.stop_reason_}
+                   "estimates": estimates, "stop_reason": opt.stop_reason_}
         print(json.dumps(_finite(payload)))
     return 0
 

@@ -468,7 +468,9 @@ class DaskSource(_ParquetSource):
     def _map(self, fn, *args):
         shipped = [self.client.scatter(a, broadcast=True, hash=False) if isinstance(a, np.ndarray) else a
                    for a in args]
-        ids = self.client.scatter(self._ids, broadcast=True, hash=False) if self._ids is not None else None
+        if self._ids is not None and getattr(self, "_ids_future", None) is None:
+            self._ids_future = self.client.scatter(self._ids, broadcast=True, hash=False)
+        ids = getattr(self, "_ids_future", None)
         futures = [self.client.submit(_dask_piece, piece, self.columns, self.features,
                                       self.cost_column, ids, fn, tuple(shipped), pure=False)
                    for piece in self._pieces()]

@@ -67,3 +67,21 @@ class SolverError(IPowerError, RuntimeError):
 
     def __reduce__(self):  # picklable across processes (Dask, process pools)
         return type(self), (self.message, self.status, self.advice)
+
+
+class BudgetError(IPowerError, ValueError):
+    """No policy near the data meets the budget: the constrained inner program is infeasible.
+
+    Attributes
+    ----------
+    budget : float
+    cost_low, cost_high : float
+        The range of per-rollout costs in the data.
+    """
+
+    def __init__(self, message: str, budget: float, cost_low: float, cost_high: float):
+        self.message, self.budget, self.cost_low, self.cost_high = message, budget, cost_low, cost_high
+        super().__init__(message)
+
+    def __reduce__(self):
+        return type(self), (self.message, self.budget, self.cost_low, self.cost_high)

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from .bounds import OffPolicyObjective, importance_weights
-from .errors import NotFittedError
+from .errors import BudgetError, LogValidationError, NotFittedError, SolverError
 from .estimators import Estimate, estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
@@ -30,6 +30,7 @@ from .program import ModelProgram, solve_model, solve_surrogate
 #: ``strategy="auto"`` takes the exact program up to this many logged steps, the model beyond
 AUTO_EXACT_MAX_STEPS = 200
 STRATEGIES = ("exact", "model", "auto")
+CONSTRAINTS = ("linearised", "conservative")
 
 
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
@@ -89,6 +90,15 @@ class IPower:
     compress : bool
         Merge identical bandit rows before the loop (exact; see
         :func:`ipower_cvx.datapass.compress`).
+    budget, budget_ratio : float, optional
+        Keep the estimated cost per rollout at (or under) B = ``budget``, or B = ``budget_ratio``
+        x the logging policy's mean cost (paper, Extensions; needs a cost column).
+    constraint : {"linearised", "conservative"}
+        The budget's form (:class:`~ipower_cvx.bounds.CostBound`): affine and exact at the
+        anchor, so met at convergence (either strategy); or a convex upper bound, met at every
+        iterate (exact strategy only).
+    equality : bool
+        Linearised only: hold the cost at B rather than under it.
     callback : callable, optional
         Called with each history row (a dict) as soon as it exists.
 
@@ -105,6 +115,12 @@ class IPower:
         The strategy used ("exact" or "model").
     n_rows_ : int
         Rollouts the loop ran over (after merging identical rows).
+    budget_level_ : float or None
+        B.
+    logging_cost_estimate_, cost_estimate_ : Estimate
+        With a cost column: the estimated cost per rollout of the logging policy and of
+        ``policy_``. With a budget each history row also has ``cost`` and ``dual`` (the
+        Lagrange multiplier: surrogate value gained per unit of extra budget).
     logging_estimate_, estimate_ : Estimate
         Estimates of the logging policy and of ``policy_`` on the training log (with ``cap``).
     """
@@ -114,11 +130,15 @@ class IPower:
                  min_ess: float | None = None, tol: float = 1e-9, init: Policy | None = None,
                  sigma: float | None = None, n_actions: int | None = None, intercept: bool = True,
                  solver: str = "CLARABEL", strategy: str = "auto", compress: bool = True,
+                 budget: float | None = None, budget_ratio: float | None = None,
+                 constraint: str = "linearised", equality: bool = False,
                  callback: Callable[[dict], None] | None = None):
         self.policy, self.iterations, self.cap, self.cv = policy, iterations, cap, cv
         self.baseline, self.l2, self.min_ess, self.tol, self.init = baseline, l2, min_ess, tol, init
         self.sigma, self.n_actions, self.intercept = sigma, n_actions, intercept
         self.solver, self.strategy, self.compress, self.callback = solver, strategy, compress, callback
+        self.budget, self.budget_ratio, self.constraint, self.equality = (budget, budget_ratio,
+                                                                          constraint, equality)
 
     # ---------------------------------------------------------------- set-up
     def _validate(self) -> None:
@@ -137,6 +157,15 @@ class IPower:
         _check_number("n_actions", self.n_actions, 2, integer=True, allow_none=True)
         if self.strategy not in STRATEGIES:
             raise ValueError(f"strategy = {self.strategy!r}: must be one of {', '.join(STRATEGIES)}")
+        _check_number("budget", self.budget, allow_none=True)
+        _check_number("budget_ratio", self.budget_ratio, allow_none=True)
+        if self.budget is not None and self.budget_ratio is not None:
+            raise ValueError("give budget or budget_ratio, not both")
+        if self.constraint not in CONSTRAINTS:
+            raise ValueError(f"constraint = {self.constraint!r}: must be one of {', '.join(CONSTRAINTS)}")
+        if self.equality and self.constraint != "linearised":
+            raise ValueError("equality = True needs constraint = 'linearised' (the conservative "
+                             "bound is convex: only '<=' keeps the program convex)")
         installed = cp.installed_solvers()
         if not isinstance(self.solver, str) or self.solver.upper() not in installed:
             raise ValueError(f"solver = {self.solver!r}: not an installed CVXPY solver; "
@@ -177,12 +206,38 @@ class IPower:
         return InMemory(*merged) if merged is not None else InMemory(data)
 
     def _resolve_strategy(self, source: DataSource) -> str:
+        conservative = self._has_budget and self.constraint == "conservative"
         if self.strategy == "exact" and not source.in_memory:
             raise ValueError("strategy = 'exact' needs the log in memory: use 'model' (or "
                              "'auto') for a streamed or distributed log")
+        if conservative and (self.strategy == "model" or not source.in_memory):
+            raise ValueError("the conservative budget constraint needs strategy = 'exact' on an "
+                             "in-memory log: its bound is curved, and the model strategy keeps "
+                             "only affine constraints exact (use constraint = 'linearised')")
         if self.strategy != "auto":
             return self.strategy
+        if conservative:
+            return "exact"
         return "exact" if source.in_memory and source.n_steps <= AUTO_EXACT_MAX_STEPS else "model"
+
+    @property
+    def _has_budget(self) -> bool:
+        return self.budget is not None or self.budget_ratio is not None
+
+    def _budget_level(self, objective: OffPolicyObjective) -> float | None:
+        """B: the budget, or budget_ratio x the logged mean cost per rollout."""
+        if not self._has_budget:
+            return None
+        if objective.costs is None:
+            raise LogValidationError("cost", "a budget needs a cost column (name it with "
+                                     "cost_column / --cost-column)")
+        costs = objective.costs
+        level = (float(self.budget) if self.budget is not None else
+                 float(self.budget_ratio * (objective.counts @ costs) / objective.n_logged))
+        # a policy's mean cost is a mixture of the logged rollouts' costs: it cannot leave their range
+        if level < costs.min() or (self.equality and level > costs.max()):
+            raise self._infeasible(level, objective, None)
+        return level
 
     # ---------------------------------------------------------------- the loop
     def fit(self, data: "LoggedData | DataSource") -> "IPower":
@@ -197,7 +252,13 @@ class IPower:
         self.n_rows_ = source.n_rollouts
         self.logging_estimate_: Estimate = estimate(returns, np.zeros_like(returns), self.cap,
                                                     counts)
-        program = ModelProgram(start.n_params) if self.strategy_ == "model" else None
+        budget = self.budget_level_ = self._budget_level(objective)
+        costs = objective.costs
+        program = None
+        if self.strategy_ == "model":
+            program = ModelProgram(start.n_params, 0 if budget is None else 1, self.equality)
+        if costs is not None:
+            self.logging_cost_estimate_ = estimate(costs, np.zeros_like(costs), self.cap, counts)
 
         def regularised(log_w: np.ndarray, params: np.ndarray, b: float) -> float:
             """J_hat(theta) - l2 ||theta||^2 with baseline b, from the iterate's log weights."""
@@ -215,14 +276,28 @@ class IPower:
             surrogate = objective.surrogate(params, cap=self.cap, cv=self.cv,
                                             baseline=self.baseline, l2=self.l2,
                                             anchor_log_weights=log_w)
-            if self.strategy_ == "exact":
-                solution = solve_surrogate(surrogate, self.solver)
-            else:
-                solution = solve_model(surrogate, self.solver, program=program)
+            constraint = None
+            if budget is not None:
+                bound = objective.cost_bound(params, budget, cap=self.cap, anchor_log_weights=log_w,
+                                             conservative=self.constraint == "conservative")
+                constraint = (bound if self.constraint == "conservative"
+                              else bound.linearised(self.equality))
+            try:
+                if self.strategy_ == "exact":
+                    solution = solve_surrogate(surrogate, self.solver, constraint)
+                else:
+                    solution = solve_model(surrogate, self.solver, constraint, program)
+            except SolverError as exc:
+                if budget is not None and "infeasible" in exc.status:
+                    raise self._infeasible(budget, objective, t) from None
+                raise
             new_log_w = objective.log_weights(solution.params)
             row = self._row(t, solution.status, returns, counts, solution.params, new_log_w,
                             solution.value, solution)
             row["baseline"] = surrogate.baseline
+            if budget is not None:
+                row["cost"] = estimate(costs, new_log_w, self.cap, counts).ips
+                row["dual"] = solution.dual
             rows.append(row)
             path.append(solution.params)
             if self.min_ess is not None and row["ess"] < self.min_ess:
@@ -243,18 +318,33 @@ class IPower:
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
         self.estimate_: Estimate = estimate(returns, log_w, self.cap, counts)
+        if costs is not None:
+            self.cost_estimate_: Estimate = estimate(costs, log_w, self.cap, counts)
         return self
+
+    def _infeasible(self, budget: float, objective: OffPolicyObjective, t: int | None) -> BudgetError:
+        costs, m = objective.costs, objective.counts
+        mean = float(m @ costs / objective.n_logged)
+        where = (f"the {self.constraint} constraint is infeasible at iteration {t}" if t
+                 else "it lies outside the logged costs")
+        return BudgetError(
+            f"budget {budget:g}: no policy near the data meets it ({where}); the data support "
+            f"mean costs per rollout between {costs.min():g} and {costs.max():g}, the logging "
+            f"policy's is {mean:g}", budget, float(costs.min()), float(costs.max()))
 
     def _row(self, t: int, status: str, returns: np.ndarray, counts: np.ndarray,
              params: np.ndarray, log_w: np.ndarray, surrogate_value: float, solution) -> dict:
         est = estimate(returns, log_w, self.cap, counts)
-        return {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
+        row = {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
                 "ips": est.ips, "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
                 "max_weight": est.max_weight, "baseline": float("nan"),
                 "solve_seconds": solution.solve_seconds if solution else 0.0,
                 "solver_attempts": solution.attempts if solution else 0,
                 "newton_decrement": solution.newton_decrement if solution else float("nan"),
                 "param_norm": float(np.linalg.norm(params))}
+        if self._has_budget:
+            row.update(cost=float("nan"), dual=float("nan"))
+        return row
 
     def _emit(self, row: dict) -> None:
         if self.callback is not None:

@@ -22,7 +22,9 @@ order:
 3. Clarabel with a shorter maximum step (0.8 of the way to the cone boundary) and more
    iterations: this rescues the learned-sigma Gaussian surrogates on which the defaults stop
    with InsufficientProgress;
-4. shorter still (0.5), without equilibration.
+4. shorter still (0.5), without equilibration;
+5. SCS at tight tolerances (``SCS_FALLBACK``), when installed: slower, but it solves the
+   conservative budget programs on which every Clarabel setting above stops early.
 
 A candidate counts when CVXPY reports ``optimal`` or ``optimal_inaccurate`` *and* verification
 passes; otherwise the next attempt runs. ``infeasible``, ``unbounded`` or no verified point after
@@ -39,7 +41,7 @@ import cvxpy as cp
 import numpy as np
 from scipy.linalg import null_space
 
-from .bounds import Surrogate
+from .bounds import AffineConstraint, CostBound, Surrogate
 from .errors import SolverError
 
 #: Clarabel settings tried in order (see the module docstring).
@@ -50,12 +52,17 @@ CLARABEL_ATTEMPTS: tuple[dict, ...] = (
     {"max_step_fraction": 0.5, "max_iter": 1000, "equilibrate_enable": False},
 )
 
+#: the exact strategy's last resort after Clarabel's attempts: SCS (first-order, slower) at
+#: tight tolerances; seen needed on conservative budget programs of the auction simulator,
+#: where every Clarabel setting stops at InsufficientProgress
+SCS_FALLBACK = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000}
+
 #: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale
 VERIFY_TOL = 1e-20
 #: relative decrement under which Newton's method converges quadratically (full steps)
 _NEWTON_REGION = 1e-8
 #: a stalled decrement under this is the rounding noise of the sums (see _at_noise_floor)
-_NOISE_FLOOR = 1e-14
+_NOISE_FLOOR = 1e-16
 _MAX_POLISH_STEPS = 30
 #: the largest Newton decrement (relative, an estimate of L* - L) accepted at the solver's point
 SOLVER_TOL = 1e-6
@@ -82,6 +89,9 @@ class InnerSolution:
         Newton steps taken in verification (exact strategy) or trust-region steps (model).
     solve_seconds : float
         Wall time of the build, the solves and the verification.
+    dual : float
+        The constraint's Lagrange multiplier at theta_t: the increase of the optimal L_nu per
+        unit of extra budget (0 when the constraint does not bind; NaN without a constraint).
     """
 
     params: np.ndarray
@@ -91,18 +101,36 @@ class InnerSolution:
     newton_decrement: float
     polish_steps: int
     solve_seconds: float
+    dual: float = float("nan")
 
 
-@dataclass(frozen=True)
-class AffineConstraint:
-    """``coef @ theta <= rhs`` (or ``==`` with ``equality``), kept exact by both strategies."""
-
-    coef: np.ndarray
-    rhs: np.ndarray
-    equality: bool = False
+#: a budget constraint as the programs take it: affine (linearised) or the conservative bound
+Constraint = AffineConstraint | CostBound
 
 
-def build_problem(surrogate: Surrogate, constraint: AffineConstraint | None = None
+def _kkt_dual(grad_objective: np.ndarray, grad_constraint: np.ndarray, binding: bool) -> float:
+    """The multiplier alpha of grad L = alpha grad C at a constrained optimum (least squares)."""
+    if not binding:
+        return 0.0
+    return float(grad_constraint @ grad_objective / (grad_constraint @ grad_constraint))
+
+
+def _conservative_expr(theta: cp.Variable, bound: CostBound):
+    """The conservative cost bound as a convex CVXPY expression (in-memory logs)."""
+    obj = bound.objective
+    terms = [cp.Constant(bound.constant)]
+    if bound.exp_grad.shape[0]:
+        g = bound.exp_grad
+        terms.append(bound.coef[bound.exp_mask] @ cp.exp(g @ theta - g @ bound.anchor))
+    weights = obj.data.per_step(bound.log_term_weights)
+    rows = weights > 0
+    if rows.any():
+        terms.append(-obj.policy.weighted_log_prob_expr(theta, obj.phi[rows], obj.actions[rows],
+                                                        weights[rows]))
+    return cp.sum(cp.hstack(terms))
+
+
+def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
                   ) -> tuple[cp.Problem, cp.Variable]:
     """The CVXPY problem of the inner step (scaled), and its parameter variable."""
     obj = surrogate.objective
@@ -123,7 +151,9 @@ def build_problem(surrogate: Surrogate, constraint: AffineConstraint | None = No
     if surrogate.l2 > 0:
         terms.append(-(surrogate.l2 / scale) * cp.sum_squares(theta))
     constraints = []
-    if constraint is not None:
+    if isinstance(constraint, CostBound):
+        constraints.append(_conservative_expr(theta, constraint) <= constraint.budget)
+    elif constraint is not None:
         lhs = constraint.coef @ theta
         constraints.append(lhs == constraint.rhs if constraint.equality else lhs <= constraint.rhs)
     problem = cp.Problem(cp.Maximize(cp.sum(cp.hstack(terms)) if terms else cp.Constant(0.0)),
@@ -140,7 +170,18 @@ def _at_noise_floor(decrement: float, previous: float | None) -> bool:
     Near the optimum each Newton step squares the decrement; once the gradient is at the
     rounding noise of its sum over many steps, it stalls instead. Under ``_NOISE_FLOOR`` a
     stall is the end: nothing smaller can be verified."""
-    return previous is not None and decrement <= _NOISE_FLOOR and decrement > 0.1 * previous
+    return previous is not None and decrement <= _NOISE_FLOOR and decrement > 0.5 * previous
+
+
+def _violation(constraint: AffineConstraint | None, theta: np.ndarray) -> float:
+    """By how much theta breaks the constraint beyond rounding (0 when it holds)."""
+    if constraint is None:
+        return 0.0
+    excess = constraint.coef @ theta - constraint.rhs
+    if constraint.equality:
+        excess = np.abs(excess)
+    tolerance = 1e-9 * (1.0 + np.abs(constraint.rhs) + np.abs(constraint.coef) @ np.abs(theta))
+    return float(np.max(np.maximum(excess - tolerance, 0.0)))
 
 
 def _active(constraint: AffineConstraint | None, theta: np.ndarray | None) -> np.ndarray | None:
@@ -209,42 +250,85 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
     return None
 
 
+def _verify_conservative(surrogate: Surrogate, bound: CostBound, theta: np.ndarray
+                         ) -> tuple[np.ndarray, float, float, int, float] | None:
+    """Check a solver's point under the (curved) conservative constraint, without moving it:
+    feasible, and a stationary point of the Lagrangian L - alpha C (concave) to SOLVER_TOL."""
+    try:
+        value = surrogate.value(theta)
+        cost, cost_grad = bound.conservative(theta)
+    except ValueError:
+        return None
+    slack = bound.budget - cost
+    if slack < -1e-7 * max(1.0, abs(bound.budget)):
+        return None
+    binding = slack <= 1e-6 * max(1.0, abs(bound.budget))
+    grad = surrogate.gradient(theta)
+    alpha = max(_kkt_dual(grad, cost_grad, binding), 0.0)
+    # the conservative bound's Hessian is PSD; leaving it out of the Newton system only makes
+    # the check stricter (a smaller curvature, a larger decrement)
+    lagrangian = grad - alpha * cost_grad
+    hess = surrogate.hessian(theta)
+    decrement = float(lagrangian @ np.linalg.lstsq(-hess, lagrangian, rcond=None)[0]) / 2
+    decrement /= surrogate.scale
+    if not np.isfinite(decrement) or decrement > SOLVER_TOL:
+        return None
+    return theta, value, decrement, 0, alpha
+
+
 def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
-                    constraint: AffineConstraint | None = None) -> InnerSolution:
+                    constraint: Constraint | None = None) -> InnerSolution:
     """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`.
 
-    Under a ``constraint`` the solver's point is verified by the projected Newton decrement
-    (the Newton step restricted to the constraint's null space when it binds)."""
+    Under an affine ``constraint`` the solver's point is verified and polished by the projected
+    Newton decrement (the Newton step restricted to the constraint's null space when it binds);
+    under the conservative one by the Lagrangian's stationarity, unpolished. The multiplier is
+    recomputed from the KKT condition at the returned point."""
     started = time.perf_counter()
     problem, theta = build_problem(surrogate, constraint)
     anchor_value = surrogate.anchor_value
     solver = solver.upper()
-    attempts = CLARABEL_ATTEMPTS if solver == "CLARABEL" else ({},)
+    attempts = [(solver, settings) for settings in
+                (CLARABEL_ATTEMPTS if solver == "CLARABEL" else ({},))]
+    if solver == "CLARABEL" and "SCS" in cp.installed_solvers():
+        attempts.append(("SCS", SCS_FALLBACK))
     statuses = []
-    for attempt, settings in enumerate(attempts, start=1):
+    for attempt, (name, settings) in enumerate(attempts, start=1):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # an inaccurate status is handled below
                 # no warm start: after a failed solve CVXPY would reuse the failed state
-                problem.solve(solver=solver, warm_start=False, **settings)
+                problem.solve(solver=name, warm_start=False, **settings)
         except cp.error.SolverError as exc:
             statuses.append(f"solver_error ({str(exc).splitlines()[0]})")
             continue
         statuses.append(problem.status)
-        if problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
-            raise SolverError("the inner program is infeasible", problem.status,
-                              "Loosen the constraints (a larger budget) or check the cost column")
+        # an "infeasible" verdict is not trusted at once: the next settings get their chance
+        # (seen: Clarabel calling an always-feasible affine equality infeasible)
         if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or theta.value is None:
             continue
-        checked = _polish(surrogate, theta.value, _active(constraint, theta.value))
+        if isinstance(constraint, CostBound):
+            checked = _verify_conservative(surrogate, constraint, theta.value)
+        else:
+            active = _active(constraint, theta.value)
+            checked = _polish(surrogate, theta.value, active)
+            if checked is not None:
+                dual = (float("nan") if constraint is None else
+                        _kkt_dual(surrogate.gradient(checked[0]), constraint.coef[0],
+                                  active is not None))
+                checked = (*checked, dual)
         if checked is None:
             continue
-        params, value, decrement, steps = checked
-        if value < anchor_value - 1e-9 * max(1.0, abs(anchor_value)):
+        params, value, decrement, steps, dual = checked
+        if constraint is None and value < anchor_value - 1e-9 * max(1.0, abs(anchor_value)):
             continue  # a maximiser can never be worse than the anchor, which is feasible
         return InnerSolution(params=params, value=value, status=problem.status, attempts=attempt,
                              newton_decrement=decrement, polish_steps=steps,
-                             solve_seconds=time.perf_counter() - started)
+                             solve_seconds=time.perf_counter() - started, dual=dual)
+    if cp.INFEASIBLE in statuses:  # a confident verdict; an inaccurate one is a solver failure
+        raise SolverError(f"the inner program is infeasible (statuses: {', '.join(statuses)})",
+                          "infeasible", "Loosen the constraints (a larger budget) or check the "
+                          "cost column")
     unbounded = any(s in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE) for s in statuses)
     if unbounded or surrogate.l2 == 0:
         advice = ("The surrogate has no finite maximiser" if unbounded else
@@ -383,10 +467,30 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                                   "Loosen the constraints (a larger budget) or check the cost column")
             radius *= 4.0
             continue
+        if _violation(constraint, params) > 0:
+            # the anchor breaks the (affine) constraint: take the step that restores it, whatever
+            # it does to L; every later step keeps it
+            params = params + d
+            value, grad, hess = evaluate(params)
+            continue
         if predicted <= MODEL_TOL * scale or _at_noise_floor(predicted / scale, previous):
+            dual = float("nan")
+            if constraint is not None:
+                active = _active(constraint, params)
+                if active is not None:
+                    # at a binding constraint the gradient does not vanish and the model's last
+                    # steps are at the solver's tolerance: finish as the exact strategy does,
+                    # with Newton steps in the constraint's null space on the exact surrogate
+                    polished = _polish(surrogate, params, active)
+                    if polished is None:
+                        raise SolverError("the model strategy's constrained optimum could not be "
+                                          "verified", status, "Try --strategy exact")
+                    params, value = polished[0], polished[1]
+                    grad = surrogate.gradient(params)
+                dual = _kkt_dual(grad, constraint.coef[0], active is not None)
             return InnerSolution(params=params, value=value, status=status, attempts=solves,
                                  newton_decrement=predicted / scale, polish_steps=k - 1,
-                                 solve_seconds=time.perf_counter() - started)
+                                 solve_seconds=time.perf_counter() - started, dual=dual)
         trial = params + d
         trial_value, trial_grad, trial_hess = evaluate(trial)
         ratio = (trial_value - value) / predicted

@@ -10,7 +10,8 @@ from scipy import optimize
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import IPower
 from ipower_cvx.bounds import OffPolicyObjective
-from ipower_cvx.program import AffineConstraint, solve_model, solve_surrogate
+from ipower_cvx.bounds import AffineConstraint
+from ipower_cvx.program import solve_model, solve_surrogate
 from test_program import _reference_surrogate, _scipy_argmax
 
 

@@ -74,5 +74,5 @@ def test_unbounded_surrogate_is_a_solver_error():
     with pytest.raises(SolverError, match="l2") as info:
         solve_surrogate(s)
     # Clarabel may call such a point optimal or optimal_inaccurate: verification refuses it
-    # under every setting tried
-    assert f"after {len(CLARABEL_ATTEMPTS)} solves" in str(info.value)
+    # under every setting tried, and under the SCS fallback
+    assert f"after {len(CLARABEL_ATTEMPTS) + 1} solves" in str(info.value)
