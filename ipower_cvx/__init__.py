@@ -7,8 +7,8 @@ re-anchors the bound at the new policy (N. Le Roux, *Efficient iterative policy 
 2016).
 """
 
-from .errors import (BudgetError, IPowerError, LogReadError, LogValidationError, NotFittedError,
-                     PolicyFileError, SolverError)
+from .errors import (BudgetError, IPowerError, LogReadError, LogValidationError,
+                     NotFittedError, PolicyFileError, SolverError)
 from .estimators import Estimate, estimate
 from .logs import LoggedData
 from .optimizer import IPower

@@ -26,9 +26,9 @@ from functools import cached_property
 
 import numpy as np
 
+from .datapass import DataSource, open_source
 from .errors import LogValidationError
 from .logs import LoggedData
-from .datapass import DataSource, open_source
 from .policies import Policy
 
 # exp() overflows float64 above this; weights that large mean the estimator is meaningless anyway

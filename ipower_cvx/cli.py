@@ -19,10 +19,10 @@ import numpy as np
 
 from ._atomic import atomic_path
 from .bounds import OffPolicyObjective
+from .datapass import BATCH_ROWS, open_source
 from .errors import IPowerError, LogReadError, SolverError
 from .estimators import LEVEL, Estimate, estimate
 from .logs import SCHEMA, LoggedData, write_parquet
-from .datapass import BATCH_ROWS, open_source
 from .optimizer import CONSTRAINTS, STRATEGIES, IPower
 from .policies import FAMILIES, Policy
 

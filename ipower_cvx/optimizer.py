@@ -20,11 +20,11 @@ import numpy as np
 import pandas as pd
 
 from .bounds import OffPolicyObjective, importance_weights
+from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, NotFittedError, SolverError
 from .estimators import Estimate, estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
-from .datapass import DataSource, InMemory, compress
 from .program import ModelProgram, solve_model, solve_surrogate
 
 #: ``strategy="auto"`` takes the exact program up to this many logged steps, the model beyond

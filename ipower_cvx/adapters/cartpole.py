@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from ..policies import LogisticPolicy, Policy
 from ..errors import PolicyFileError
+from ..policies import LogisticPolicy, Policy
 
 #: the state features, in gymnasium's order: cart position, cart velocity, pole angle, pole
 #: angular velocity

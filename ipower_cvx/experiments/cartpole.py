@@ -29,7 +29,7 @@ import json
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -220,11 +220,3 @@ def plot(table: pd.DataFrame, out: Path) -> list[Path]:
         plt.close(fig)
         paths.append(path)
     return paths
-
-
-def parse_list(text: str, kind=float) -> list:
-    """'1,2,5' -> [1, 2, 5]."""
-    return [kind(v) for v in text.split(",") if v.strip()]
-
-
-__all__: Iterable[str] = ("Protocol", "reproduce", "run_repetition", "summarise", "plot")
