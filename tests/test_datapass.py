@@ -105,3 +105,20 @@ def test_nothing_to_merge_returns_none():
     assert compress(data) is None
     rollouts, _ = make_logs("logistic", seed=2, n_rollouts=30, max_steps=4)
     assert compress(rollouts) is None
+
+
+def test_dask_joins_a_running_scheduler_by_address(rollout_logs):
+    distributed = pytest.importorskip("dask.distributed")
+    data, path = rollout_logs
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        source = open_source(path, scheduler=cluster.scheduler_address)
+        try:
+            np.testing.assert_allclose(source.totals.returns, data.returns, rtol=1e-12)
+            fit = IPower(**{**FIT, "iterations": 1}).fit(source)
+        finally:
+            source.close()
+        assert len(cluster.scheduler.workers) == 1  # closing the client left the cluster up
+    reference = IPower(**{**FIT, "iterations": 1}).fit(data)
+    np.testing.assert_allclose(fit.path_, reference.path_, rtol=0,
+                               atol=1e-9 * np.abs(reference.path_).max())
