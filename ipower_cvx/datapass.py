@@ -107,7 +107,7 @@ def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tu
     if not keep.any():
         return chunk.index[:0], np.zeros((0, policy.n_params))
     steps = d.per_step(keep)
-    grads = policy.grad_log_prob(policy.design(d.features[steps]), d.actions[steps])
+    grads = policy.grad_log_prob(chunk.design(policy)[steps], d.actions[steps])
     starts = np.concatenate([[0], np.cumsum(d.lengths[keep])[:-1]]).astype(np.int64)
     return chunk.index[keep], np.add.reduceat(grads, starts, axis=0)
 
@@ -162,9 +162,8 @@ class DataSource(ABC):
     def n_steps(self) -> int:
         return self.totals.n_steps
 
-    def _per_rollout(self, results: list, width: int | None = None) -> np.ndarray:
-        shape = (self.n_rollouts,) if width is None else (self.n_rollouts, width)
-        out = np.zeros(shape)
+    def _per_rollout(self, results: list, *width: int) -> np.ndarray:
+        out = np.zeros((self.n_rollouts, *width))
         for index, values in results:
             np.add.at(out, index, values)  # add, never assign: rollouts may span pieces
         return out
@@ -176,10 +175,8 @@ class DataSource(ABC):
     def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
         """grad l_i for the selected rollouts, in order, shape (n_selected, n_params)."""
         selected = np.asarray(selected, dtype=bool)
-        out = np.zeros((self.n_rollouts, policy.n_params))
-        for index, values in self._map(_chunk_loglik_grad, policy, selected):
-            np.add.at(out, index, values)
-        return out[selected]
+        results = self._map(_chunk_loglik_grad, policy, selected)
+        return self._per_rollout(results, policy.n_params)[selected]
 
     def weighted_loglik(self, policy: Policy, rollout_weights: np.ndarray,
                         order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
