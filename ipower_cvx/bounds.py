@@ -131,23 +131,22 @@ class Surrogate:
 
     @cached_property
     def rounding(self) -> float:
-        """How far float rounding can move a computed value of L_nu: L is a difference of
-        large sums (b + sum c_i (1 - l_i(nu)) against sum c_i l_i(theta), with l_i of a long
-        rollout in the hundreds), so its error scales with their size, not with L's."""
+        """How far float rounding can move a computed :meth:`varying` value: it sums terms
+        c_i l_i(theta) of the size of c_i |l_i(nu)| (hundreds, for a long rollout), so its error
+        follows their size, not the size of their sum."""
         m = self.log_mask
-        size = (abs(self.baseline) + float(self.coef[m] @ (1.0 + np.abs(self.anchor_loglik[m])))
-                + float(np.abs(self.exp_coef).sum()))
+        size = float(self.coef[m] @ np.abs(self.anchor_loglik[m])) + float(np.abs(self.exp_coef).sum())
         return 1e-13 * max(size, self.scale)
 
     def model(self, params: np.ndarray, order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
-        """The data terms of L_nu at theta -- everything but the l2 penalty -- with their
-        gradient and Hessian (``order`` 0, 1 or 2 of them meaningful), in one pass over the data.
+        """The data terms of L_nu at theta that depend on theta -- everything but the constant
+        and the l2 penalty -- with their gradient and Hessian (``order`` 0, 1 or 2 of them
+        meaningful), in one pass over the data.
 
         Raises ValueError when theta is outside the family's domain (a learned precision <= 0).
         """
         policy = self.objective.policy.with_params(params)
         value, grad, hess = self.objective.source.weighted_loglik(policy, self.log_term_weights, order)
-        value += self.constant
         if self.exp_coef.size:
             e = self.exp_coef * np.exp(self.exp_grad @ (params - self.anchor))
             value += float(e.sum())
@@ -155,9 +154,14 @@ class Surrogate:
             hess = hess + (self.exp_grad * e[:, None]).T @ self.exp_grad
         return float(value), grad, hess
 
+    def varying(self, params: np.ndarray) -> float:
+        """L_nu(theta) - constant: what the solvers compare. Leaving out the constant (of the
+        size of b and of c_i l_i(nu)) keeps differences between nearby thetas accurate."""
+        return self.model(params, order=0)[0] - self.l2 * float(params @ params)
+
     def value(self, params: np.ndarray) -> float:
         """L_nu(theta)."""
-        return self.model(params, order=0)[0] - self.l2 * float(params @ params)
+        return self.constant + self.varying(params)
 
     def gradient(self, params: np.ndarray) -> np.ndarray:
         """grad L_nu(theta), shape (n_params,)."""

@@ -206,7 +206,7 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
     basis = None if active is None else null_space(active)
     params = np.asarray(start, dtype=np.float64).copy()
     try:
-        value = surrogate.value(params)
+        value = surrogate.varying(params)
     except ValueError:  # outside the family's domain (a learned sigma <= 0)
         return None
     first = previous = None
@@ -226,7 +226,7 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
                 # verification, not a second solver: the solver's own point must be near-optimal
                 return None
         if decrement <= VERIFY_TOL or _at_noise_floor(decrement, previous):
-            return params, value, first, step
+            return params, surrogate.constant + value, first, step
         previous = decrement
         if step == _MAX_POLISH_STEPS:
             return None
@@ -237,7 +237,7 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
         while t > 1e-10:
             trial = params + t * direction
             try:
-                trial_value = surrogate.value(trial)
+                trial_value = surrogate.varying(trial)
             except ValueError:
                 trial_value = -np.inf
             slack = 0.0 if sufficient else surrogate.rounding
@@ -485,10 +485,11 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                     if polished is None:
                         raise SolverError("the model strategy's constrained optimum could not be "
                                           "verified", status, "Try --strategy exact")
-                    params, value = polished[0], polished[1]
+                    params, value = polished[0], polished[1] - surrogate.constant
                     grad = surrogate.gradient(params)
                 dual = _kkt_dual(grad, constraint.coef[0], active is not None)
-            return InnerSolution(params=params, value=value, status=status, attempts=solves,
+            return InnerSolution(params=params, value=surrogate.constant + value, status=status,
+                                 attempts=solves,
                                  newton_decrement=predicted / scale, polish_steps=k - 1,
                                  solve_seconds=time.perf_counter() - started, dual=dual)
         trial = params + d

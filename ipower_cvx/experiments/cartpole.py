@@ -36,6 +36,7 @@ import pandas as pd
 
 from .._atomic import atomic_path, write_text
 from ..adapters.cartpole import STATE_FEATURES, linear_policy, roll_out
+from ..errors import SolverError
 from ..logs import LoggedData
 from ..optimizer import IPower
 
@@ -95,7 +96,11 @@ def _run_file(out: Path, iterations: int, cv: float, repetition: int) -> Path:
 
 def _task(out: Path, iterations: int, cv: float, repetition: int, protocol: Protocol) -> Path:
     """In a worker: run one repetition and write it atomically."""
-    frame = run_repetition(iterations, cv, repetition, protocol)
+    try:
+        frame = run_repetition(iterations, cv, repetition, protocol)
+    except SolverError as exc:  # say which cell, so that it can be rerun alone
+        raise SolverError(f"Cartpole T = {iterations}, cv = {cv:g}, repetition {repetition}: "
+                          f"{exc.message}", exc.status, exc.advice) from None
     path = _run_file(out, iterations, cv, repetition)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
