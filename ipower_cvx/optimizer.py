@@ -25,7 +25,7 @@ from .errors import BudgetError, LogValidationError, NotFittedError, SolverError
 from .estimators import Estimate, estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
-from .program import ModelProgram, solve_model, solve_surrogate
+from .program import solve_model, solve_surrogate
 
 #: ``strategy="auto"`` takes the exact program up to this many logged steps, the model beyond
 AUTO_EXACT_MAX_STEPS = 200
@@ -254,9 +254,6 @@ class IPower:
                                                     counts)
         budget = self.budget_level_ = self._budget_level(objective)
         costs = objective.costs
-        program = None
-        if self.strategy_ == "model":
-            program = ModelProgram(start.n_params, 0 if budget is None else 1, self.equality)
         if costs is not None:
             self.logging_cost_estimate_ = estimate(costs, np.zeros_like(costs), self.cap, counts)
 
@@ -286,7 +283,7 @@ class IPower:
                 if self.strategy_ == "exact":
                     solution = solve_surrogate(surrogate, self.solver, constraint)
                 else:
-                    solution = solve_model(surrogate, self.solver, constraint, program)
+                    solution = solve_model(surrogate, self.solver, constraint)
             except SolverError as exc:
                 if budget is not None and "infeasible" in exc.status:
                     raise self._infeasible(budget, objective, t) from None

@@ -36,6 +36,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cvxpy as cp
 import numpy as np
@@ -427,6 +428,13 @@ class ModelProgram:
                           "Try --strategy exact, another --solver, or a larger l2")
 
 
+@lru_cache(maxsize=32)
+def model_program(n_params: int, n_constraints: int = 0, equality: bool = False) -> ModelProgram:
+    """One compiled :class:`ModelProgram` per shape and process, reused by every fit (only its
+    parameter values change between steps). Not for concurrent use from several threads."""
+    return ModelProgram(n_params, n_constraints, equality)
+
+
 def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                 constraint: AffineConstraint | None = None,
                 program: ModelProgram | None = None) -> InnerSolution:
@@ -436,14 +444,14 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     predicted (the ratio test); the radius grows after good steps and shrinks after poor ones.
     It stops when the predicted increase falls under ``MODEL_TOL`` (relative to the bound's
     scale): near the optimum the steps are Newton steps, so this is the exact strategy's optimum.
-    Pass ``program`` to reuse one compiled program across calls of the same size.
+    ``program`` defaults to the process's compiled program of this shape (:func:`model_program`).
     """
     started = time.perf_counter()
     solver = solver.upper()
     n = surrogate.anchor.size
     if program is None:
-        program = ModelProgram(n, 0 if constraint is None else constraint.coef.shape[0],
-                               constraint is not None and constraint.equality)
+        program = model_program(n, 0 if constraint is None else constraint.coef.shape[0],
+                                constraint is not None and constraint.equality)
     scale, l2 = surrogate.scale, surrogate.l2
     params = surrogate.anchor.copy()
 
