@@ -480,6 +480,9 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
             # it does to L; every later step keeps it
             params = params + d
             value, grad, hess = evaluate(params)
+            if grad is None:
+                raise SolverError("restoring the constraint leaves the family's domain", status,
+                                  "Start from a policy that meets the constraint (--init)")
             continue
         if predicted <= MODEL_TOL * scale or _at_noise_floor(predicted / scale, previous):
             dual = float("nan")
@@ -515,6 +518,6 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
             previous = predicted / scale
         if radius < 1e-14 * (1.0 + float(np.linalg.norm(params))):
             break
-    raise SolverError(f"the model strategy did not converge in {_MAX_MODEL_STEPS} steps "
-                      f"(last predicted increase {predicted / scale:.2e} of the bound's scale)",
+    raise SolverError(f"the model strategy did not converge in {k} steps (last predicted "
+                      f"increase {predicted / scale:.2e} of the bound's scale)",
                       status, "Try --strategy exact, or a larger l2")
