@@ -130,13 +130,16 @@ class Surrogate:
         return total if total > 0 else max(self.l2, 1.0)
 
     @cached_property
-    def rounding(self) -> float:
-        """How far float rounding can move a computed :meth:`varying` value: it sums terms
-        c_i l_i(theta) of the size of c_i |l_i(nu)| (hundreds, for a long rollout), so its error
-        follows their size, not the size of their sum."""
+    def _term_size(self) -> float:
         m = self.log_mask
-        size = float(self.coef[m] @ np.abs(self.anchor_loglik[m])) + float(np.abs(self.exp_coef).sum())
-        return 1e-13 * max(size, self.scale)
+        return (float(self.coef[m] @ np.abs(self.anchor_loglik[m]))
+                + float(np.abs(self.exp_coef).sum()))
+
+    def rounding(self, params: np.ndarray) -> float:
+        """How far float rounding can move a computed :meth:`varying` value at theta: it sums
+        terms c_i l_i(theta) of the size of c_i |l_i(nu)| (hundreds, for a long rollout) and the
+        penalty l2 ||theta||^2, so its error follows their size, not the size of their sum."""
+        return 1e-13 * max(self._term_size + self.l2 * float(params @ params), self.scale)
 
     def model(self, params: np.ndarray, order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
         """The data terms of L_nu at theta that depend on theta -- everything but the constant

@@ -241,7 +241,7 @@ def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None =
                 trial_value = surrogate.varying(trial)
             except ValueError:
                 trial_value = -np.inf
-            slack = 0.0 if sufficient else surrogate.rounding
+            slack = 0.0 if sufficient else surrogate.rounding(params)
             if trial_value >= value + sufficient * t * float(grad @ direction) - slack:
                 break
             t /= 2
@@ -506,7 +506,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         trial = params + d
         trial_value, trial_grad, trial_hess = evaluate(trial)
         ratio = (trial_value - value) / predicted
-        if predicted <= _NEWTON_REGION * scale and trial_value >= value - surrogate.rounding:
+        if predicted <= _NEWTON_REGION * scale and trial_value >= value - surrogate.rounding(params):
             ratio = 1.0  # the increase is below float resolution: judge the step by not losing value
         step_norm = float(np.linalg.norm(d))
         if not ratio >= 0.25:  # also NaN: a trial outside the domain
@@ -517,6 +517,16 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
             params, value, grad, hess = trial, trial_value, trial_grad, trial_hess
             previous = predicted / scale
         if radius < 1e-14 * (1.0 + float(np.linalg.norm(params))):
+            if predicted <= _NOISE_FLOOR * scale:
+                # no step can be resolved any more and the model predicts under float resolution:
+                # this is the optimum as far as float64 can tell
+                return InnerSolution(params=params, value=surrogate.constant + value,
+                                     status=status, attempts=solves,
+                                     newton_decrement=predicted / scale, polish_steps=k,
+                                     solve_seconds=time.perf_counter() - started,
+                                     dual=float("nan") if constraint is None else _kkt_dual(
+                                         grad, constraint.coef[0],
+                                         _active(constraint, params) is not None))
             break
     raise SolverError(f"the model strategy did not converge in {k} steps (last predicted "
                       f"increase {predicted / scale:.2e} of the bound's scale)",
