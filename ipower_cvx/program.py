@@ -463,6 +463,26 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         return (value - l2 * float(theta @ theta), grad - 2 * l2 * theta,
                 hess - 2 * l2 * np.eye(n))
 
+    def finish(params, value, grad, predicted, status, solves, steps) -> InnerSolution:
+        dual = float("nan")
+        if constraint is not None:
+            active = _active(constraint, params)
+            if active is not None:
+                # at a binding constraint the gradient does not vanish and the model's last
+                # steps are at the solver's tolerance: finish as the exact strategy does,
+                # with Newton steps in the constraint's null space on the exact surrogate
+                polished = _polish(surrogate, params, active)
+                if polished is None:
+                    raise SolverError("the model strategy's constrained optimum could not be "
+                                      "verified", status, "Try --strategy exact")
+                params, value = polished[0], polished[1] - surrogate.constant
+                grad = surrogate.gradient(params)
+            dual = _kkt_dual(grad, constraint.coef[0], active is not None)
+        return InnerSolution(params=params, value=surrogate.constant + value, status=status,
+                             attempts=solves, newton_decrement=predicted / scale,
+                             polish_steps=steps, solve_seconds=time.perf_counter() - started,
+                             dual=dual)
+
     value, grad, hess = evaluate(params)
     radius = 1.0 + float(np.linalg.norm(params))
     solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
@@ -485,24 +505,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                                   "Start from a policy that meets the constraint (--init)")
             continue
         if predicted <= MODEL_TOL * scale or _at_noise_floor(predicted / scale, previous):
-            dual = float("nan")
-            if constraint is not None:
-                active = _active(constraint, params)
-                if active is not None:
-                    # at a binding constraint the gradient does not vanish and the model's last
-                    # steps are at the solver's tolerance: finish as the exact strategy does,
-                    # with Newton steps in the constraint's null space on the exact surrogate
-                    polished = _polish(surrogate, params, active)
-                    if polished is None:
-                        raise SolverError("the model strategy's constrained optimum could not be "
-                                          "verified", status, "Try --strategy exact")
-                    params, value = polished[0], polished[1] - surrogate.constant
-                    grad = surrogate.gradient(params)
-                dual = _kkt_dual(grad, constraint.coef[0], active is not None)
-            return InnerSolution(params=params, value=surrogate.constant + value, status=status,
-                                 attempts=solves,
-                                 newton_decrement=predicted / scale, polish_steps=k - 1,
-                                 solve_seconds=time.perf_counter() - started, dual=dual)
+            return finish(params, value, grad, predicted, status, solves, k - 1)
         trial = params + d
         trial_value, trial_grad, trial_hess = evaluate(trial)
         ratio = (trial_value - value) / predicted
@@ -520,13 +523,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
             if predicted <= _NOISE_FLOOR * scale:
                 # no step can be resolved any more and the model predicts under float resolution:
                 # this is the optimum as far as float64 can tell
-                return InnerSolution(params=params, value=surrogate.constant + value,
-                                     status=status, attempts=solves,
-                                     newton_decrement=predicted / scale, polish_steps=k,
-                                     solve_seconds=time.perf_counter() - started,
-                                     dual=float("nan") if constraint is None else _kkt_dual(
-                                         grad, constraint.coef[0],
-                                         _active(constraint, params) is not None))
+                return finish(params, value, grad, predicted, status, solves, k)
             break
     raise SolverError(f"the model strategy did not converge in {k} steps (last predicted "
                       f"increase {predicted / scale:.2e} of the bound's scale)",
