@@ -141,21 +141,42 @@ class Surrogate:
         penalty l2 ||theta||^2, so its error follows their size, not the size of their sum."""
         return 1e-13 * max(self._term_size + self.l2 * float(params @ params), self.scale)
 
-    def model(self, params: np.ndarray, order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
+    def model(self, params: np.ndarray, order: int = 2, blocks: bool = False
+              ) -> tuple[float, np.ndarray, np.ndarray]:
         """The data terms of L_nu at theta that depend on theta -- everything but the constant
         and the l2 penalty -- with their gradient and Hessian (``order`` 0, 1 or 2 of them
-        meaningful), in one pass over the data.
+        meaningful; with ``blocks`` only the Hessian's diagonal blocks along the family's
+        :attr:`~ipower_cvx.policies.Policy.param_blocks`), in one pass over the data.
 
         Raises ValueError when theta is outside the family's domain (a learned precision <= 0).
         """
         policy = self.objective.policy.with_params(params)
-        value, grad, hess = self.objective.source.weighted_loglik(policy, self.log_term_weights, order)
+        value, grad, hess = self.objective.source.weighted_loglik(policy, self.log_term_weights,
+                                                                  order, blocks)
         if self.exp_coef.size:
-            e = self.exp_coef * np.exp(self.exp_grad @ (params - self.anchor))
+            e = self._exp_terms(params)
             value += float(e.sum())
             grad = grad + e @ self.exp_grad
-            hess = hess + (self.exp_grad * e[:, None]).T @ self.exp_grad
+            if blocks:
+                g = self.exp_grad[:, policy.param_blocks]  # (n_exp, n_blocks, size)
+                hess = hess + np.einsum("n,nbi,nbj->bij", e, g, g)
+            else:
+                hess = hess + (self.exp_grad * e[:, None]).T @ self.exp_grad
         return float(value), grad, hess
+
+    def _exp_terms(self, params: np.ndarray) -> np.ndarray:
+        """c_i exp(g_i . (theta - nu)) of the exp-affine terms, shape (n_exp,)."""
+        return self.exp_coef * np.exp(self.exp_grad @ (params - self.anchor))
+
+    def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        """The Hessian of :meth:`model`'s data terms at theta times ``vectors`` (n_params, m),
+        in one pass, without forming the Hessian."""
+        policy = self.objective.policy.with_params(params)
+        out = self.objective.source.weighted_hvp(policy, self.log_term_weights, vectors)
+        if self.exp_coef.size:
+            e = self._exp_terms(params)
+            out = out + self.exp_grad.T @ (e[:, None] * (self.exp_grad @ vectors))
+        return out
 
     def varying(self, params: np.ndarray) -> float:
         """L_nu(theta) - constant: what the solvers compare. Leaving out the constant (of the

@@ -112,22 +112,39 @@ def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tu
     return chunk.index[keep], np.add.reduceat(grads, starts, axis=0)
 
 
-def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
-                    order: int) -> tuple:
-    """sum_t u_t log pi(a_t|x_t), its gradient (order >= 1) and Hessian (order 2), where the
-    step weight u_t is ``rollout_weights`` of the step's rollout. Zero-weight steps are skipped."""
+def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
+    """The chunk's design rows, actions and step weights u_t (the weight of the step's
+    rollout), zero-weight steps left out; None when every weight is zero."""
     d = chunk.data
     u = d.per_step(rollout_weights[chunk.index])
     rows = u != 0
-    p = policy.n_params
     if not rows.any():
-        return 0.0, np.zeros(p), np.zeros((p, p))
+        return None
     phi, actions = chunk.design(policy), d.actions
     if not rows.all():
         phi, actions, u = phi[rows], actions[rows], u[rows]
-    value, grad, hess = policy.weighted_terms(phi, actions, u, order)
-    return (value, np.zeros(p) if grad is None else grad,
-            np.zeros((p, p)) if hess is None else hess)
+    return phi, actions, u
+
+
+def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
+                    order: int, blocks: bool = False) -> tuple:
+    """sum_t u_t log pi(a_t|x_t), its gradient (order >= 1) and Hessian (order 2; with
+    ``blocks`` its diagonal blocks, see :meth:`Policy.weighted_hessian_blocks`)."""
+    p = policy.n_params
+    shape = policy.param_blocks.shape
+    no_hess = np.zeros((shape[0], shape[1], shape[1]) if blocks else (p, p))
+    rows = _weighted_rows(chunk, policy, rollout_weights)
+    if rows is None:
+        return 0.0, np.zeros(p), no_hess
+    value, grad, hess = policy.weighted_terms(*rows, order, blocks)
+    return value, np.zeros(p) if grad is None else grad, no_hess if hess is None else hess
+
+
+def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
+               vectors: np.ndarray) -> np.ndarray:
+    """sum_t u_t Hessian_t @ vectors, shape (n_params, m)."""
+    rows = _weighted_rows(chunk, policy, rollout_weights)
+    return np.zeros_like(vectors) if rows is None else policy.weighted_hvp(*rows, vectors)
 
 
 def _chunk_action_moments(chunk: Chunk, counts: np.ndarray) -> np.ndarray:
@@ -178,15 +195,22 @@ class DataSource(ABC):
         results = self._map(_chunk_loglik_grad, policy, selected)
         return self._per_rollout(results, policy.n_params)[selected]
 
-    def weighted_loglik(self, policy: Policy, rollout_weights: np.ndarray,
-                        order: int = 2) -> tuple[float, np.ndarray, np.ndarray]:
+    def weighted_loglik(self, policy: Policy, rollout_weights: np.ndarray, order: int = 2,
+                        blocks: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
         """sum_i u_i l_i(theta) with its gradient and Hessian (``order`` 0: value only, 1:
-        gradient only, 2: all three), in one pass."""
-        value, grad, hess = 0.0, 0.0, 0.0
-        for v, g, h in self._map(_chunk_weighted, policy, np.asarray(rollout_weights, float), order):
-            value, grad, hess = value + v, grad + g, hess + h
-        p = policy.n_params
-        return float(value), grad + np.zeros(p), hess + np.zeros((p, p))
+        gradient only, 2: all three; with ``blocks`` the Hessian's diagonal blocks along
+        :attr:`Policy.param_blocks`, shape (n_blocks, size, size)), in one pass."""
+        results = self._map(_chunk_weighted, policy, np.asarray(rollout_weights, float), order,
+                            blocks)
+        value = float(sum(r[0] for r in results))
+        return value, sum(r[1] for r in results), sum(r[2] for r in results)
+
+    def weighted_hvp(self, policy: Policy, rollout_weights: np.ndarray,
+                     vectors: np.ndarray) -> np.ndarray:
+        """The Hessian of sum_i u_i l_i(theta) times ``vectors`` (n_params, m), in one pass,
+        without forming the Hessian (for families that override :meth:`Policy.weighted_hvp`)."""
+        vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
+        return sum(self._map(_chunk_hvp, policy, np.asarray(rollout_weights, float), vectors))
 
     def action_moments(self) -> tuple[float, float, float]:
         """(mean, standard deviation, max) of the logged actions, in one pass."""

@@ -33,6 +33,8 @@ from ._atomic import write_text
 from .errors import PolicyFileError
 
 FORMAT = "ipower_cvx.policy"
+#: the largest temporary (in floats) a Hessian accumulation forms at once
+_SLICE_ENTRIES = 1 << 22
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -44,6 +46,11 @@ def _softmax(z: np.ndarray) -> np.ndarray:
     z = z - z.max(axis=1, keepdims=True)
     e = np.exp(z)
     return e / e.sum(axis=1, keepdims=True)
+
+
+def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """sum_t weights_tk phi_t phi_t^T for each column k of ``weights`` (n, K): shape (K, d, d)."""
+    return np.stack([(phi.T * weights[:, k]) @ phi for k in range(weights.shape[1])])
 
 
 class Policy(ABC):
@@ -106,13 +113,37 @@ class Policy(ABC):
     def weighted_hessian(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """sum_t weights_t * Hessian of log pi(a_t | x_t) in ``params``, shape (n_params, n_params)."""
 
+    @property
+    def param_blocks(self) -> np.ndarray:
+        """A partition of ``params`` into equal blocks, shape (n_blocks, block_size), whose
+        diagonal Hessian blocks are cheap to form: the model strategy's preconditioner (softmax:
+        one block per action; every other family: one block, the whole Hessian)."""
+        return np.arange(self.n_params)[None, :]
+
+    def weighted_hessian_blocks(self, phi: np.ndarray, actions: np.ndarray,
+                                weights: np.ndarray) -> np.ndarray:
+        """The diagonal blocks of :meth:`weighted_hessian` along :attr:`param_blocks`, shape
+        (n_blocks, block_size, block_size)."""
+        return self.weighted_hessian(phi, actions, weights)[None, :, :]
+
+    def weighted_hvp(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray,
+                     vectors: np.ndarray) -> np.ndarray:
+        """sum_t w_t Hessian_t @ vectors for vectors of shape (n_params, m): (n_params, m).
+        Families with many parameters override it so that no n_params^2 array is formed."""
+        return self.weighted_hessian(phi, actions, weights) @ vectors
+
     def weighted_terms(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray,
-                       order: int = 2) -> tuple[float, np.ndarray | None, np.ndarray | None]:
+                       order: int = 2, blocks: bool = False
+                       ) -> tuple[float, np.ndarray | None, np.ndarray | None]:
         """sum_t w_t log pi(a_t|x_t), and for ``order`` >= 1 its gradient, for 2 its Hessian
-        (None where not asked for). Families override it to share work between the three."""
+        (None where not asked for); with ``blocks`` the Hessian's diagonal blocks instead (see
+        :meth:`weighted_hessian_blocks`). Families override it to share work between the three."""
         value = float(weights @ self.log_prob(phi, actions))
         grad = weights @ self.grad_log_prob(phi, actions) if order >= 1 else None
-        hess = self.weighted_hessian(phi, actions, weights) if order >= 2 else None
+        hess = None
+        if order >= 2:
+            hess = (self.weighted_hessian_blocks(phi, actions, weights) if blocks
+                    else self.weighted_hessian(phi, actions, weights))
         return value, grad, hess
 
     @abstractmethod
@@ -229,7 +260,7 @@ class LogisticPolicy(Policy):
         curvature = weights * _sigmoid(z) * _sigmoid(-z)
         return -(phi.T * curvature) @ phi
 
-    def weighted_terms(self, phi, actions, weights, order=2):
+    def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
         sign, z = self._signed_logits(phi, actions)
         value = -float(weights @ np.logaddexp(0.0, -z))
         if order == 0:
@@ -239,7 +270,8 @@ class LogisticPolicy(Policy):
         if order == 1:
             return value, grad, None
         curvature = weights * miss * (1.0 - miss)
-        return value, grad, -(phi.T * curvature) @ phi
+        hess = -(phi.T * curvature) @ phi
+        return value, grad, hess[None] if blocks else hess
 
     def log_prob_expr(self, params, phi, actions):
         import cvxpy as cp
@@ -325,17 +357,68 @@ class SoftmaxPolicy(Policy):
         resid = self._onehot(actions) - _softmax(phi @ self.theta.T)
         return (resid[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], -1)
 
+    @property
+    def param_blocks(self) -> np.ndarray:
+        return np.arange(self.n_params).reshape(self.theta.shape)
+
     def weighted_hessian(self, phi, actions, weights):
+        return self._hessian(phi, _softmax(phi @ self.theta.T), weights)
+
+    def weighted_hessian_blocks(self, phi, actions, weights):
+        return self._hessian_blocks(phi, _softmax(phi @ self.theta.T), weights)
+
+    @staticmethod
+    def _hessian_blocks(phi, p, weights):
+        """-sum_t w_t p_tk (1 - p_tk) phi_t phi_t^T for each action k: shape (K, d, d)."""
+        return -_weighted_grams(phi, weights[:, None] * p * (1.0 - p))
+
+    def _hessian(self, phi, p, weights):
+        """-sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T, shape (K d, K d): K blocks of
+        d x d on the diagonal (from p_tk phi_t phi_t^T) less one low-rank product M^T M with
+        rows m_t = sqrt(w_t) p_t (x) phi_t, formed over slices of rows so that no temporary
+        exceeds ``_SLICE_ENTRIES`` floats; no per-row (K d)^2 block is ever formed."""
+        k, d = self.theta.shape
+        hess = np.zeros((k * d, k * d))
+        for j, block in enumerate(_weighted_grams(phi, weights[:, None] * p)):
+            hess[j * d:(j + 1) * d, j * d:(j + 1) * d] = block
+        # with nonnegative weights M^T M with M = sqrt(w) p (x) phi, which numpy hands to syrk
+        nonnegative = bool((weights >= 0).all())
+        root = np.sqrt(weights) if nonnegative else weights
+        step = max(1, _SLICE_ENTRIES // (k * d))
+        for s in range(0, phi.shape[0], step):
+            rows = slice(s, s + step)
+            kron = lambda v: (v[:, :, None] * phi[rows, None, :]).reshape(-1, k * d)  # noqa: E731
+            left = kron(root[rows, None] * p[rows])
+            hess -= left.T @ (left if nonnegative else kron(p[rows]))
+        return -hess
+
+    def weighted_hvp(self, phi, actions, weights, vectors):
         k, d = self.theta.shape
         p = _softmax(phi @ self.theta.T)
-        wp = weights[:, None] * p
-        hess = np.zeros((k, d, k, d))
-        for j in range(k):
-            hess[j, :, j, :] = (phi.T * wp[:, j]) @ phi
-        # subtract sum_t w_t (p_t p_t^T) (x) (phi_t phi_t^T), as one matrix product
-        left = (wp[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], k * d)
-        right = (p[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], k * d)
-        return -(hess.reshape(k * d, k * d) - left.T @ right)
+        m = vectors.shape[1]
+        # u_tjk = phi_t . v_jk, for every vector j and action k: one matrix product
+        u = (phi @ vectors.T.reshape(m * k, d).T).reshape(-1, m, k)
+        spread = p[:, None, :] * (u - np.einsum("nk,njk->nj", p, u)[:, :, None])
+        out = (weights[:, None] * spread.reshape(-1, m * k)).T @ phi  # (m K, d)
+        return -out.reshape(m, k * d).T
+
+    def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
+        z = phi @ self.theta.T
+        a = np.asarray(actions).astype(np.int64)
+        top = z.max(axis=1)
+        e = np.exp(z - top[:, None])
+        total = e.sum(axis=1)
+        value = float(weights @ (z[np.arange(z.shape[0]), a] - top - np.log(total)))
+        if order == 0:
+            return value, None, None
+        p = e / total[:, None]
+        resid = -weights[:, None] * p
+        resid[np.arange(z.shape[0]), a] += weights
+        grad = (resid.T @ phi).ravel()
+        if order == 1:
+            return value, grad, None
+        hess = self._hessian_blocks(phi, p, weights) if blocks else self._hessian(phi, p, weights)
+        return value, grad, hess
 
     def _logits_expr(self, params, phi):
         import cvxpy as cp

@@ -40,7 +40,7 @@ from functools import lru_cache
 
 import cvxpy as cp
 import numpy as np
-from scipy.linalg import null_space
+from scipy.linalg import null_space, solve_triangular
 
 from .bounds import AffineConstraint, CostBound, Surrogate
 from .errors import SolverError
@@ -344,67 +344,146 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
 # ---------------------------------------------------------------------------- model strategy
 #: relative predicted increase (of L / scale) under which the trust-region iteration has converged
 MODEL_TOL = 1e-20
-_MAX_MODEL_STEPS = 100
+_MAX_MODEL_STEPS = 200
 _FAR = 1e6
+#: up to this many parameters (or for a family whose parameters form one block) a model step
+#: forms the exact Hessian; beyond, it works from Hessian-vector products (docs/scaling.md)
+DENSE_MAX_PARAMS = 256
+#: the most Krylov directions of one Hessian-free step
+KRYLOV_MAX = 80
+
+
+def _cholesky(block: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of a symmetric positive (semi)definite block; a semidefinite one
+    (l2 = 0 along a direction the family ignores) gets the smallest diagonal shift that works."""
+    block = (block + block.T) / 2
+    size = max(float(np.abs(np.diag(block)).max()), 1e-300)
+    shift = 0.0
+    for _ in range(30):
+        try:
+            return np.linalg.cholesky(block + shift * np.eye(block.shape[0]))
+        except np.linalg.LinAlgError:
+            shift = max(10 * shift, 1e-14 * size)
+    raise SolverError("the surrogate's curvature is not negative semidefinite (no Cholesky "
+                      "factor)", "not_concave", "This is a bug in the family's Hessian")
+
+
+class Curvature:
+    r"""-H at the inner iterate (H the Hessian of L_nu, the l2 penalty included) with a block
+    Cholesky factor C of a preconditioner P = C C^T of -H.
+
+    Dense (``matvec`` None): P = -H itself, so that in the coordinates e = C^T d the model's
+    curvature is the identity. Hessian-free: P is the block diagonal of -H along the family's
+    parameter blocks, and ``matvec(v)`` = -H v is a data pass (:meth:`Surrogate.hvp`).
+    """
+
+    def __init__(self, index: np.ndarray, blocks: np.ndarray, matvec=None):
+        self.index, self.matvec = index, matvec
+        self.factors = [_cholesky(b) for b in blocks]
+
+    def _apply(self, v: np.ndarray, transpose: bool) -> np.ndarray:
+        out = np.empty_like(v)
+        for idx, factor in zip(self.index, self.factors):
+            out[idx] = solve_triangular(factor, v[idx], lower=True, trans=int(transpose),
+                                        check_finite=False)
+        return out
+
+    def whiten(self, v: np.ndarray) -> np.ndarray:
+        """C^{-1} v (a gradient into e-coordinates)."""
+        return self._apply(v, False)
+
+    def unwhiten(self, v: np.ndarray) -> np.ndarray:
+        """C^{-T} v (an e-coordinate step back to theta)."""
+        return self._apply(v, True)
+
+    def tilde(self, v: np.ndarray) -> np.ndarray:
+        """C^{-1} (-H) C^{-T} v: the curvature in e-coordinates (the identity when dense)."""
+        return v if self.matvec is None else self.whiten(self.matvec(self.unwhiten(v)))
+
+
+def _subspace(curvature: Curvature, gradient: np.ndarray, normals: np.ndarray | None,
+              rtol: float) -> tuple[np.ndarray, np.ndarray]:
+    r"""An orthonormal basis Q (p, k) of the directions a step may take, in e-coordinates, and
+    C^{-1}(-H)C^{-T} Q: the Krylov space of the curvature from the gradient (Lanczos with full
+    reorthogonalisation, until the Newton system restricted to it is solved to ``rtol``; one
+    direction when dense, where the curvature is the identity), plus the constraint normals."""
+    norm = float(np.linalg.norm(gradient))
+    basis, images = [gradient / norm], []
+    while True:
+        images.append(curvature.tilde(basis[-1]))
+        if curvature.matvec is None or len(basis) >= min(KRYLOV_MAX, gradient.size):
+            break
+        q, mq = np.column_stack(basis), np.column_stack(images)
+        t = q.T @ mq
+        y = np.linalg.lstsq((t + t.T) / 2, q.T @ gradient, rcond=None)[0]
+        if np.linalg.norm(mq @ y - gradient) <= rtol * norm:
+            break
+        w = images[-1] - q @ (q.T @ images[-1])
+        w -= q @ (q.T @ w)  # twice is enough (Kahan)
+        if np.linalg.norm(w) <= 1e-12 * np.linalg.norm(images[-1]):
+            break  # an invariant subspace: the Newton step lies in it
+        basis.append(w / np.linalg.norm(w))
+    for normal in () if normals is None else normals:
+        q = np.column_stack(basis)
+        w = normal - q @ (q.T @ normal)
+        w -= q @ (q.T @ w)
+        if np.linalg.norm(w) > 1e-10 * np.linalg.norm(normal):
+            basis.append(w / np.linalg.norm(w))
+            images.append(curvature.tilde(basis[-1]))
+    return np.column_stack(basis), np.column_stack(images)
 
 
 class ModelProgram:
-    r"""The model strategy's inner program, over the parameters alone (compiled once, DPP).
+    r"""The model strategy's step as a convex program over k directions (DPP, compiled once per
+    shape and reused: only its parameter values change).
 
-    At the inner iterate theta_k, with the exact gradient g and Hessian H of L_nu there (the
-    data terms summed in one pass, the l2 penalty added exactly), the step d solves
+    At the inner iterate, with the exact gradient g and curvature -H of L_nu (data terms from
+    one pass, the l2 penalty exact) and a Cholesky factor C of a preconditioner of -H, the step
+    d = C^{-T} Q W s u solves
 
     .. math::
 
-        \max_u\; \hat g^\top u - \tfrac12 \|\hat R u\|^2
-        \quad\text{s.t.}\quad \|u\|_2 \le \Delta / s,\;\; s A u \le r
+        \max_u\; \hat c^\top u - \tfrac12 \textstyle\sum_j \tau_j u_j^2
+        \quad\text{s.t.}\quad \|u\|_2 \le \Delta / s,\;\; \hat A u \le \hat r
 
-    with d = s u, -H = R^T R, and the objective divided by s ||g|| so that its optimum is of
-    order one at every iterate (Clarabel's tolerances are absolute as well as relative: a model
-    whose optimum is 1e-10 would be "solved" by u = 0). s = ||g|| / ||H|| is the length of a
-    gradient step. Affine constraints (the linearised budget) are exact: A theta_k + A d <= b.
+    where Q spans the step's subspace in e = C^T d coordinates (:func:`_subspace`), W diag(tau)
+    W^T = Q^T C^{-1}(-H)C^{-T} Q, c = W^T Q^T C^{-1} g, s = ||c / tau|| the length of the Newton
+    step (so the optimum is of order one at every iterate: Clarabel's tolerances are absolute
+    as well as relative), and the rows of A, the affine constraints, are normalised. The trust
+    region is ||C^T d|| <= Delta, the norm the preconditioner defines. The data are O(k) plus
+    the constraint rows, whatever the number of parameters: k is 1 plus the constraint rows
+    with the exact Hessian (where C^{-1}(-H)C^{-T} = I and the KKT conditions put the exact
+    step in that span), at most ``KRYLOV_MAX`` plus them without.
     """
 
-    def __init__(self, n_params: int, n_constraints: int = 0, equality: bool = False):
-        n = n_params
-        self.u = cp.Variable(n, name="u")
-        self.grad = cp.Parameter(n, name="grad")
-        self.factor = cp.Parameter((n, n), name="factor")
+    def __init__(self, k: int, n_constraints: int = 0, equality: bool = False):
+        self.u = cp.Variable(k, name="u")
+        self.grad = cp.Parameter(k, name="grad")
+        self.curv = cp.Parameter(k, nonneg=True, name="curv")
         self.radius = cp.Parameter(nonneg=True, name="radius")
         constraints = [cp.norm(self.u, 2) <= self.radius]
         self.coef = self.rhs = None
         if n_constraints:
-            self.coef = cp.Parameter((n_constraints, n), name="coef")
+            self.coef = cp.Parameter((n_constraints, k), name="coef")
             self.rhs = cp.Parameter(n_constraints, name="rhs")
             lhs = self.coef @ self.u
             constraints.append(lhs == self.rhs if equality else lhs <= self.rhs)
-        objective = self.grad @ self.u - 0.5 * cp.sum_squares(self.factor @ self.u)
+        objective = self.grad @ self.u - 0.5 * cp.sum_squares(cp.multiply(self.curv, self.u))
         self.problem = cp.Problem(cp.Maximize(objective), constraints)
         assert self.problem.is_dcp(dpp=True)
+        self.size = k
 
-    def step(self, grad: np.ndarray, hess: np.ndarray, radius: float, point: np.ndarray,
-             constraint: AffineConstraint | None, solver: str) -> tuple[np.ndarray, float, str, int]:
-        """The model's argmax d within ``radius`` of ``point``; returns (d, predicted increase
-        of L, status, solves). Raises :class:`SolverError` when no attempt returns a step."""
-        eigval, eigvec = np.linalg.eigh(-(hess + hess.T) / 2)
-        norm_h = max(float(eigval.max()), 1e-300)
-        norm_g = float(np.linalg.norm(grad))
-        s = norm_g / norm_h
-        if norm_g == 0 or s == 0:
-            return np.zeros_like(point), 0.0, cp.OPTIMAL, 0
-        objective_scale = s * norm_g
-        self.grad.value = grad * s / objective_scale
-        self.factor.value = (np.sqrt(np.maximum(eigval, 0.0))[:, None] * eigvec.T) * (
-            s / np.sqrt(objective_scale))
-        # u-units: a Newton step has length of order one (up to the conditioning); bounds far
-        # beyond that change nothing and only strain the solver, so they are clipped
-        self.radius.value = min(radius / s, _FAR)
+    def solve(self, grad: np.ndarray, curv: np.ndarray, radius: float, coef, rhs,
+              solver: str) -> tuple[np.ndarray | None, str, int]:
+        """Set the values (padded to the program's size: no gradient, unit curvature) and
+        solve; returns (u or None when infeasible, status, solves) or raises SolverError."""
+        pad = self.size - grad.size
+        self.grad.value = np.append(grad, np.zeros(pad))
+        self.curv.value = np.append(curv, np.ones(pad))
+        self.radius.value = radius
         if self.coef is not None:
-            rows = constraint.coef * s
-            norms = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
-            rhs = (constraint.rhs - constraint.coef @ point) / norms
-            self.coef.value = rows / norms[:, None]
-            self.rhs.value = rhs if constraint.equality else np.minimum(rhs, 2 * _FAR)
+            self.coef.value = np.pad(coef, ((0, 0), (0, pad)))
+            self.rhs.value = rhs
         attempts = CLARABEL_ATTEMPTS[1:] if solver == "CLARABEL" else ({},)
         statuses = []
         for n_solves, settings in enumerate(attempts, start=1):
@@ -417,51 +496,110 @@ class ModelProgram:
                 continue
             statuses.append(self.problem.status)
             if self.problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
-                return None, 0.0, self.problem.status, n_solves
+                return None, self.problem.status, n_solves
             if self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self.u.value is not None:
                 # an inaccurate step is fine here: the ratio test on the exact surrogate judges it
-                d = s * self.u.value
-                predicted = float(grad @ d + 0.5 * d @ hess @ d)
-                return d, predicted, self.problem.status, n_solves
+                return self.u.value[:grad.size], self.problem.status, n_solves
         raise SolverError(f"the model step failed after {len(statuses)} solves with {solver} "
                           f"(statuses: {', '.join(statuses)})", statuses[-1],
                           "Try --strategy exact, another --solver, or a larger l2")
 
 
-@lru_cache(maxsize=32)
-def model_program(n_params: int, n_constraints: int = 0, equality: bool = False) -> ModelProgram:
+def _program_size(k: int) -> int:
+    """Programs are compiled for sizes 1, 2, 4, 8, ...: few compilations, little padding."""
+    return 1 << max(k - 1, 0).bit_length()
+
+
+@lru_cache(maxsize=64)
+def model_program(k: int, n_constraints: int = 0, equality: bool = False) -> ModelProgram:
     """One compiled :class:`ModelProgram` per shape and process, reused by every fit (only its
     parameter values change between steps). Not for concurrent use from several threads."""
-    return ModelProgram(n_params, n_constraints, equality)
+    return ModelProgram(k, n_constraints, equality)
+
+
+@dataclass
+class _Step:
+    d: np.ndarray | None  # None: infeasible within the radius
+    predicted: float
+    status: str
+    solves: int
+    radius: float  # in e-coordinates, as used
+    length: float  # ||C^T d||
+    newton_length: float = 0.0  # ||C^T d|| of the subspace's unconstrained Newton step
+
+
+def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, point: np.ndarray,
+                constraint: AffineConstraint | None, solver: str, rtol: float) -> _Step:
+    """The model's argmax d within ``radius`` (e-coordinates; None: as far as a theta-step of
+    1 + ||point||) of ``point``."""
+    gt = curvature.whiten(grad)
+    if not np.any(gt):
+        return _Step(np.zeros_like(point), 0.0, cp.OPTIMAL, 0, radius or 0.0, 0.0)
+    normals = None
+    if constraint is not None:
+        normals = np.array([curvature.whiten(row) for row in constraint.coef])
+    q, mq = _subspace(curvature, gt, normals, rtol)
+    t = q.T @ mq
+    tau, w = np.linalg.eigh((t + t.T) / 2)
+    tau = np.maximum(tau, 1e-14 * max(float(tau.max()), 1e-300))
+    c = w.T @ (q.T @ gt)
+    newton = c / tau
+    s = float(np.linalg.norm(newton))
+    to_theta = lambda u: curvature.unwhiten(q @ (w @ u))  # noqa: E731
+    if radius is None:
+        radius = s * min(1.0, (1.0 + float(np.linalg.norm(point)))
+                         / max(float(np.linalg.norm(to_theta(newton))), 1e-300))
+    coef = rhs = None
+    if constraint is not None:
+        rows = s * (normals @ q @ w)
+        norms = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
+        rhs = (constraint.rhs - constraint.coef @ point) / norms
+        coef = rows / norms[:, None]
+        rhs = rhs if constraint.equality else np.minimum(rhs, 2 * _FAR)
+    program = model_program(_program_size(c.size), 0 if constraint is None else len(rhs),
+                            constraint is not None and constraint.equality)
+    u, status, solves = program.solve(c / s, np.sqrt(tau), min(radius / s, _FAR), coef, rhs, solver)
+    if u is None:
+        return _Step(None, 0.0, status, solves, radius, 0.0, s)
+    eta = s * u
+    predicted = float(c @ eta - 0.5 * tau @ eta ** 2)
+    return _Step(to_theta(eta), predicted, status, solves, radius, float(np.linalg.norm(eta)), s)
 
 
 def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                 constraint: AffineConstraint | None = None,
-                program: ModelProgram | None = None) -> InnerSolution:
+                hessian: str = "auto") -> InnerSolution:
     """Maximise the surrogate by a trust-region iteration of :class:`ModelProgram` steps.
 
     Each step is accepted when the exact surrogate rises by at least 1e-4 of what the model
     predicted (the ratio test); the radius grows after good steps and shrinks after poor ones.
     It stops when the predicted increase falls under ``MODEL_TOL`` (relative to the bound's
-    scale): near the optimum the steps are Newton steps, so this is the exact strategy's optimum.
-    ``program`` defaults to the process's compiled program of this shape (:func:`model_program`).
+    scale): near the optimum the steps are (inexact, then exact) Newton steps, so this is the
+    exact strategy's optimum. ``hessian``: "dense" forms the exact Hessian at every inner
+    iterate (one pass), "free" only its diagonal blocks and Hessian-vector products (a pass
+    each, in a Krylov subspace solved to a relative residual that shrinks with the gradient);
+    "auto" is dense up to ``DENSE_MAX_PARAMS`` parameters or for a one-block family.
     """
     started = time.perf_counter()
     solver = solver.upper()
     n = surrogate.anchor.size
-    if program is None:
-        program = model_program(n, 0 if constraint is None else constraint.coef.shape[0],
-                                constraint is not None and constraint.equality)
+    blocks_index = surrogate.objective.policy.param_blocks
+    if hessian == "auto":
+        hessian = "dense" if n <= DENSE_MAX_PARAMS or blocks_index.shape[0] == 1 else "free"
     scale, l2 = surrogate.scale, surrogate.l2
     params = surrogate.anchor.copy()
 
     def evaluate(theta: np.ndarray):
         try:
-            value, grad, hess = surrogate.model(theta)
+            value, grad, hess = surrogate.model(theta, blocks=hessian == "free")
         except ValueError:  # outside the family's domain
             return -np.inf, None, None
-        return (value - l2 * float(theta @ theta), grad - 2 * l2 * theta,
-                hess - 2 * l2 * np.eye(n))
+        value, grad = value - l2 * float(theta @ theta), grad - 2 * l2 * theta
+        if hessian == "dense":
+            return value, grad, Curvature(np.arange(n)[None], [2 * l2 * np.eye(n) - hess])
+        ridge = 2 * l2 * np.eye(blocks_index.shape[1])
+        matvec = lambda v: 2 * l2 * v - surrogate.hvp(theta, v[:, None])[:, 0]  # noqa: E731
+        return value, grad, Curvature(blocks_index, ridge - hess, matvec)
 
     def finish(params, value, grad, predicted, status, solves, steps) -> InnerSolution:
         dual = float("nan")
@@ -483,23 +621,31 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                              polish_steps=steps, solve_seconds=time.perf_counter() - started,
                              dual=dual)
 
-    value, grad, hess = evaluate(params)
-    radius = 1.0 + float(np.linalg.norm(params))
+    value, grad, curvature = evaluate(params)
+    if grad is None:
+        raise SolverError("the anchor is outside the family's domain", "domain",
+                          "Start from a valid policy (--init)")
+    first_norm = float(np.linalg.norm(grad)) or 1.0
+    radius = None
     solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
     for k in range(1, _MAX_MODEL_STEPS + 1):
-        d, predicted, status, used = program.step(grad, hess, radius, params, constraint, solver)
-        solves += used
-        if d is None:  # infeasible within the radius: widen it, or give up
-            if radius > 1e6 * (1.0 + float(np.linalg.norm(params))):
+        # forcing term of the inexact Newton steps: the Krylov residual shrinks with the gradient
+        rtol = min(0.1, np.sqrt(float(np.linalg.norm(grad)) / first_norm))
+        step = _model_step(grad, curvature, radius, params, constraint, solver, max(rtol, 1e-12))
+        solves += step.solves
+        predicted, status, radius = step.predicted, step.status, step.radius
+        if step.d is None:  # infeasible within the radius: widen it, or give up
+            if radius >= _FAR * step.newton_length:  # the program's radius is clipped there
                 raise SolverError("the inner program is infeasible", status,
                                   "Loosen the constraints (a larger budget) or check the cost column")
             radius *= 4.0
             continue
+        d = step.d
         if _violation(constraint, params) > 0:
             # the anchor breaks the (affine) constraint: take the step that restores it, whatever
             # it does to L; every later step keeps it
             params = params + d
-            value, grad, hess = evaluate(params)
+            value, grad, curvature = evaluate(params)
             if grad is None:
                 raise SolverError("restoring the constraint leaves the family's domain", status,
                                   "Start from a policy that meets the constraint (--init)")
@@ -507,19 +653,20 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         if predicted <= MODEL_TOL * scale or _at_noise_floor(predicted / scale, previous):
             return finish(params, value, grad, predicted, status, solves, k - 1)
         trial = params + d
-        trial_value, trial_grad, trial_hess = evaluate(trial)
+        trial_value, trial_grad, trial_curvature = evaluate(trial)
         ratio = (trial_value - value) / predicted
         if predicted <= _NEWTON_REGION * scale and trial_value >= value - surrogate.rounding(params):
             ratio = 1.0  # the increase is below float resolution: judge the step by not losing value
-        step_norm = float(np.linalg.norm(d))
         if not ratio >= 0.25:  # also NaN: a trial outside the domain
-            radius = 0.25 * step_norm
-        elif ratio > 0.75 and step_norm >= 0.99 * radius:
+            radius = 0.25 * step.length
+        elif ratio > 0.75 and step.length >= 0.99 * radius:
             radius *= 2.0
         if ratio >= 1e-4:
-            params, value, grad, hess = trial, trial_value, trial_grad, trial_hess
+            params, value, grad, curvature = trial, trial_value, trial_grad, trial_curvature
             previous = predicted / scale
-        if radius < 1e-14 * (1.0 + float(np.linalg.norm(params))):
+        # theta-length of a step of the current radius: once under float resolution, stop
+        theta_length = float(np.linalg.norm(d)) * radius / max(step.length, 1e-300)
+        if theta_length < 1e-14 * (1.0 + float(np.linalg.norm(params))):
             if predicted <= _NOISE_FLOOR * scale:
                 # no step can be resolved any more and the model predicts under float resolution:
                 # this is the optimum as far as float64 can tell
