@@ -20,7 +20,7 @@ import numpy as np
 from ._atomic import atomic_path
 from .bounds import OffPolicyObjective
 from .datapass import BATCH_ROWS, open_source
-from .errors import IPowerError, LogReadError, SolverError
+from .errors import IPowerError, LogReadError, MemoryLimitError, SolverError
 from .estimators import LEVEL, Estimate, estimate
 from .logs import SCHEMA, LoggedData, write_parquet
 from .optimizer import CONSTRAINTS, STRATEGIES, IPower
@@ -252,10 +252,17 @@ def _fit(args: argparse.Namespace) -> int:
             args.equality or args.constraint != "linearised"):
         raise _UsageError("ipower-cvx fit: --constraint and --equality need --budget or "
                           "--budget-ratio")
-    source = open_source(args.logs, features=args.features, cost_column=args.cost_column,
-                         stream=args.stream,
-                         scheduler=args.scheduler, workers=args.workers,
-                         batch_rows=args.batch_rows, progress=True)
+    where = dict(features=args.features, cost_column=args.cost_column,
+                 scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
+                 progress=True)
+    try:
+        source = open_source(args.logs, stream=args.stream, **where)
+    except MemoryLimitError as exc:
+        if args.strategy == "exact" or args.constraint == "conservative":
+            raise  # both need every step in memory
+        _err(f"ipower-cvx: {exc.what} needs about {exc.needed / 2**30:.1f} GiB, "
+             f"{exc.available / 2**30:.1f} GiB available: streaming it instead (--stream)")
+        source = open_source(args.logs, stream=True, **where)
     try:
         with _iteration_bar(args.iterations) as bar:
             opt.callback = lambda row: (_print_row(row), bar.update(row["iteration"] > 0))

@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import LogReadError, LogValidationError
-from .logs import LoggedData
+from .logs import LoggedData, schema_columns
 from .policies import Policy
 
 #: steps per piece for the in-memory and streamed back ends
@@ -142,9 +142,21 @@ def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
 
 def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
                vectors: np.ndarray) -> np.ndarray:
-    """sum_t u_t Hessian_t @ vectors, shape (n_params, m)."""
-    rows = _weighted_rows(chunk, policy, rollout_weights)
-    return np.zeros_like(vectors) if rows is None else policy.weighted_hvp(*rows, vectors)
+    """sum_t u_t Hessian_t @ vectors, shape (n_params, m).
+
+    A Krylov subspace takes many products at one point with one set of weights: in memory,
+    the chunk keeps its weighted rows and the family's :meth:`~Policy.hvp_state` for the
+    latest (weights, point), so each further product is two matrix products and no more."""
+    point = policy.params.tobytes()
+    cached = chunk.__dict__.get("_hvp") if chunk.cache_design else None
+    if cached is None or cached[0] is not rollout_weights or cached[1] != point:
+        rows = _weighted_rows(chunk, policy, rollout_weights)
+        state = None if rows is None else policy.hvp_state(*rows)
+        cached = (rollout_weights, point, rows, state)
+        if chunk.cache_design:
+            chunk.__dict__["_hvp"] = cached
+    _, _, rows, state = cached
+    return np.zeros_like(vectors) if rows is None else policy.weighted_hvp(*rows, vectors, state)
 
 
 def _chunk_action_moments(chunk: Chunk, counts: np.ndarray) -> np.ndarray:
@@ -182,7 +194,8 @@ class DataSource(ABC):
     def _per_rollout(self, results: list, *width: int) -> np.ndarray:
         out = np.zeros((self.n_rollouts, *width))
         for index, values in results:
-            np.add.at(out, index, values)  # add, never assign: rollouts may span pieces
+            # add, never assign: rollouts may span pieces (inside one piece each is once)
+            out[index] += values
         return out
 
     def loglik(self, policy: Policy) -> np.ndarray:
@@ -190,10 +203,14 @@ class DataSource(ABC):
         return self._per_rollout(self._map(_chunk_loglik, policy))
 
     def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
-        """grad l_i for the selected rollouts, in order, shape (n_selected, n_params)."""
+        """grad l_i for the selected rollouts, in order, shape (n_selected, n_params): only
+        those rows are ever allocated."""
         selected = np.asarray(selected, dtype=bool)
-        results = self._map(_chunk_loglik_grad, policy, selected)
-        return self._per_rollout(results, policy.n_params)[selected]
+        position = np.cumsum(selected) - 1  # global rollout index -> row among the selected
+        out = np.zeros((int(selected.sum()), policy.n_params))
+        for index, values in self._map(_chunk_loglik_grad, policy, selected):
+            out[position[index]] += values  # add, never assign: rollouts may span pieces
+        return out
 
     def weighted_loglik(self, policy: Policy, rollout_weights: np.ndarray, order: int = 2,
                         blocks: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
@@ -210,7 +227,8 @@ class DataSource(ABC):
         """The Hessian of sum_i u_i l_i(theta) times ``vectors`` (n_params, m), in one pass,
         without forming the Hessian (for families that override :meth:`Policy.weighted_hvp`)."""
         vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
-        return sum(self._map(_chunk_hvp, policy, np.asarray(rollout_weights, float), vectors))
+        return sum(self._map(_chunk_hvp, policy, np.asarray(rollout_weights, dtype=np.float64),
+                             vectors))
 
     def action_moments(self) -> tuple[float, float, float]:
         """(mean, standard deviation, max) of the logged actions, in one pass."""
@@ -279,6 +297,19 @@ class InMemory(DataSource):
         return [fn(chunk, *args) for chunk in self.chunks]
 
 
+def _row_hashes(columns: Sequence[np.ndarray]) -> np.ndarray:
+    """A 64-bit hash of each row of float64 ``columns`` (each of shape (n,) or (n, k)), from
+    their bytes: a multiply-xorshift mix per column, one vectorised pass each."""
+    h = np.zeros(columns[0].shape[0], dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for column in columns:
+            column = np.ascontiguousarray(column, dtype=np.float64).reshape(h.size, -1)
+            for bits in column.view(np.uint64).T:
+                h = (h ^ bits) * np.uint64(0x9E3779B97F4A7C15)
+                h ^= h >> np.uint64(29)
+    return h
+
+
 def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     """Merge identical one-step rollouts exactly; None when nothing would merge.
 
@@ -288,19 +319,32 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     a row enters the bound through a log term or an exp-affine term according to the sign of
     R_i - b, which changes with the control variate b at every anchor.
     Only logs whose rollouts are single steps (bandits) are merged.
+
+    Rows are grouped by a hash of their bytes (a pass over the columns and a sort of one integer
+    per row); rows that share a hash are compared in full, so a collision never merges different
+    rows. A log without repeats costs that and nothing more.
     """
     if data.n_rollouts != data.n_steps:
         return None
-    columns = [data.features, data.actions[:, None], data.log_propensities[:, None],
-               data.rewards[:, None]]
+    columns = [data.features, data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
-        columns.append(data.costs[:, None])
-    keys = np.ascontiguousarray(np.hstack(columns))
-    _, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
-    if first.size == data.n_steps:
+        columns.append(data.costs)
+    codes, groups = pd.factorize(_row_hashes(columns))  # groups in order of first appearance
+    if groups.size == data.n_steps:
         return None
-    order = np.argsort(first)  # keep the input order among the groups
-    first, counts = first[order], counts[order]
+    first = np.empty(groups.size, dtype=np.int64)
+    first[codes[::-1]] = np.arange(data.n_steps - 1, -1, -1)  # the earliest row of each group
+    same = np.ones(data.n_steps, dtype=bool)
+    for column in columns:
+        column = column.reshape(data.n_steps, -1)
+        same &= (column == column[first[codes]]).all(axis=1)
+    if not same.all():  # a hash collision: those rows become groups of their own
+        codes = codes.copy()
+        codes[~same] = groups.size + np.arange(int((~same).sum()))
+        codes = pd.factorize(codes)[0]
+        first = np.empty(int(codes.max()) + 1, dtype=np.int64)
+        first[codes[::-1]] = np.arange(data.n_steps - 1, -1, -1)
+    counts = np.bincount(codes)
     take = lambda v: None if v is None else np.ascontiguousarray(v[first])  # noqa: E731
     merged = LoggedData(features=take(data.features), feature_names=data.feature_names,
                         actions=take(data.actions), log_propensities=take(data.log_propensities),
@@ -311,18 +355,6 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
 
 
 # ------------------------------------------------------------------ Parquet back ends
-def _columns(schema_names: Sequence[str], features: Sequence[str] | None,
-             cost_column: str | None) -> list[str]:
-    wanted = {"rollout", "step", "action", "propensity", "log_propensity", "reward"}
-    if cost_column is not None:
-        wanted.add(cost_column)
-    if features is None:
-        wanted |= {c for c in schema_names if c.startswith("x_")}
-    else:
-        wanted |= set(features)
-    return [c for c in schema_names if c in wanted]
-
-
 def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
                 ids: np.ndarray | None) -> Chunk:
     """Validate a piece that starts at row ``offset`` of the input; index its rollouts."""
@@ -370,7 +402,7 @@ class _ParquetSource(DataSource):
             raise LogReadError(f"{self.path}: not a readable Parquet file ({exc})") from None
         if cost_column is not None and cost_column != "cost" and cost_column not in names:
             raise LogValidationError(cost_column, "cost column is missing")
-        self.columns = _columns(names, features, cost_column)
+        self.columns = schema_columns(names, features, cost_column)
         self.features, self.cost_column, self.batch_rows = features, cost_column, batch_rows
         self.progress = progress
         self._n_batches = None

@@ -85,3 +85,29 @@ class BudgetError(IPowerError, ValueError):
 
     def __reduce__(self):
         return type(self), (self.message, self.budget, self.cost_low, self.cost_high)
+
+
+class MemoryLimitError(IPowerError, MemoryError):
+    """A job would need more memory than the machine has available.
+
+    Attributes
+    ----------
+    what : str
+        What needs the memory, in words (a log read into memory, a model of p parameters).
+    needed, available : int
+        Bytes: the estimate, and what the operating system reports as available.
+    advice : str
+        What to change.
+    """
+
+    def __init__(self, what: str, needed: int, available: int, advice: str):
+        self.what, self.needed, self.available, self.advice = what, needed, available, advice
+        super().__init__(f"{what} needs about {_gib(needed)} of memory, {_gib(available)} "
+                         f"available: {advice}")
+
+    def __reduce__(self):
+        return type(self), (self.what, self.needed, self.available, self.advice)
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**27 else f"{n / 2**20:.0f} MiB"

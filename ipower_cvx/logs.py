@@ -17,8 +17,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from . import _memory
 from ._atomic import atomic_path
-from .errors import LogReadError, LogValidationError
+from .errors import LogReadError, LogValidationError, MemoryLimitError
 
 #: (column, type, required, meaning): the schema, as ``ipower-cvx schema`` prints it.
 SCHEMA: tuple[tuple[str, str, str, str], ...] = (
@@ -57,7 +58,10 @@ def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
         n_bad, first = _first_bad(bad, rows)
         raise LogValidationError(column, f"must be numeric, found dtype {series.dtype}",
                                  n_bad or len(series), first if n_bad else 0)
-    values = series.to_numpy(dtype=np.float64, na_value=np.nan)
+    if isinstance(series.dtype, np.dtype):  # plain numpy storage: NaN is NaN, no copy needed
+        values = series.to_numpy(dtype=np.float64, copy=False)
+    else:  # pandas' nullable types hold missing values apart
+        values = series.to_numpy(dtype=np.float64, na_value=np.nan)
     _require(~np.isfinite(values), rows, column, "must be finite (no NaN, no inf)")
     return values
 
@@ -239,10 +243,12 @@ class LoggedData:
             starts = rows.copy()
             rollout_ids = rows.copy()
 
-        def take(v: np.ndarray | None) -> np.ndarray | None:
-            return None if v is None else np.ascontiguousarray(v[order])
+        identity = bool((order[1:] > order[:-1]).all())  # already in order: no copies
 
-        return cls(features=np.ascontiguousarray(x[order]), feature_names=tuple(features),
+        def take(v: np.ndarray | None) -> np.ndarray | None:
+            return None if v is None else np.ascontiguousarray(v if identity else v[order])
+
+        return cls(features=take(x), feature_names=tuple(features),
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
                    costs=take(costs), rollout_ids=rollout_ids, starts=starts.astype(np.int64),
                    source_rows=order.astype(np.int64))
@@ -255,13 +261,22 @@ class LoggedData:
         import pyarrow.parquet as pq
 
         path = Path(path)
-        if not path.exists():
-            raise LogReadError(f"{path}: no such file")
+        rows, columns = parquet_shape(path, features, cost_column)
+        needed = rows * len(columns) * 8 * IN_MEMORY_FACTOR
+        available = _memory.available_bytes()
+        if needed > available:
+            raise MemoryLimitError(
+                f"{path}: {rows:,} rows x {len(columns)} columns held in memory for a fit",
+                needed, available, "stream it (--stream on the command line, "
+                "ParquetStream(path) in Python): memory then follows the batch size")
         try:
-            table = pq.read_table(path)
+            table = pq.read_table(path, columns=columns)
         except (pa.ArrowException, OSError) as exc:
             raise LogReadError(f"{path}: not a readable Parquet file ({exc})") from None
-        return cls.from_frame(table.to_pandas(), features=features, cost_column=cost_column)
+        # arrow's buffers are released column by column as pandas takes them over
+        frame = table.to_pandas(split_blocks=True, self_destruct=True)
+        del table
+        return cls.from_frame(frame, features=features, cost_column=cost_column)
 
     @classmethod
     def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> "LoggedData":
@@ -301,6 +316,41 @@ class LoggedData:
     def to_parquet(self, path: str | os.PathLike) -> None:
         """Write the data in the schema, atomically."""
         write_parquet(self.to_frame(), path)
+
+
+#: peak bytes of an in-memory fit per 8-byte value of the log's schema columns: the Arrow
+#: table, its pandas frame, the validated arrays, the design matrix kept between passes and a
+#: pass's temporaries (measured: benchmarks/scale.py, peak RSS of the fit from the file)
+IN_MEMORY_FACTOR = 8
+
+
+def schema_columns(names: Sequence[str], features: Sequence[str] | None,
+                   cost_column: str | None) -> list[str]:
+    """The columns of a table with these ``names`` that the schema reads, in table order: the
+    features (the x_* columns by default), the cost column and the schema's own columns."""
+    wanted = {"rollout", "step", "action", "propensity", "log_propensity", "reward"}
+    if cost_column is not None:
+        wanted.add(cost_column)
+    if features is None:
+        wanted |= {c for c in names if c.startswith("x_")}
+    else:
+        wanted |= set(features)
+    return [c for c in names if c in wanted]
+
+
+def parquet_shape(path: Path, features: Sequence[str] | None = None,
+                  cost_column: str | None = "cost") -> tuple[int, list[str]]:
+    """(rows, schema columns) of a Parquet file or directory, from its metadata alone."""
+    import pyarrow as pa
+    import pyarrow.dataset as ds
+
+    if not path.exists():
+        raise LogReadError(f"{path}: no such file")
+    try:
+        dataset = ds.dataset(str(path), format="parquet")
+        return dataset.count_rows(), schema_columns(dataset.schema.names, features, cost_column)
+    except (pa.ArrowException, OSError) as exc:
+        raise LogReadError(f"{path}: not a readable Parquet file ({exc})") from None
 
 
 def write_parquet(frame: pd.DataFrame, path: str | os.PathLike) -> None:

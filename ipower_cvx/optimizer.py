@@ -21,11 +21,12 @@ import pandas as pd
 
 from .bounds import OffPolicyObjective, importance_weights
 from .datapass import DataSource, InMemory, compress
-from .errors import BudgetError, LogValidationError, NotFittedError, SolverError
+from . import _memory
+from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
 from .estimators import Estimate, estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
-from .program import solve_model, solve_surrogate
+from .program import model_memory_bytes, solve_model, solve_surrogate
 
 #: ``strategy="auto"`` takes the exact program up to this many logged steps, the model beyond
 AUTO_EXACT_MAX_STEPS = 200
@@ -249,6 +250,8 @@ class IPower:
         objective = OffPolicyObjective(source, start)
         returns, counts = objective.returns, objective.counts
         self.strategy_ = self._resolve_strategy(source)
+        if self.strategy_ == "model":
+            self._check_memory(start, returns)
         self.n_rows_ = source.n_rollouts
         self.logging_estimate_: Estimate = estimate(returns, np.zeros_like(returns), self.cap,
                                                     counts)
@@ -318,6 +321,21 @@ class IPower:
         if costs is not None:
             self.cost_estimate_: Estimate = estimate(costs, log_w, self.cap, counts)
         return self
+
+    def _check_memory(self, start: Policy, returns: np.ndarray) -> None:
+        """Refuse, before the first pass, a parameter count whose model steps cannot be held."""
+        # b = cv b* lies within cv x [min R, max R]: rollouts under that can be exp-affine terms
+        top = (float(self.baseline) if self.baseline is not None
+               else max(self.cv * float(returns.max()), self.cv * float(returns.min())))
+        n_exp = int((returns < max(top, 0.0) if self.baseline is None else returns < top).sum())
+        needed = model_memory_bytes(start.param_blocks, n_exp)
+        available = _memory.available_bytes()
+        if needed > available:
+            raise MemoryLimitError(
+                f"the model strategy for a {start.family} policy of {start.n_params:,} "
+                f"parameters with up to {n_exp:,} exp-affine rollouts", needed, available,
+                "use fewer features or actions, or cv = 0 with nonnegative rewards (no "
+                "exp-affine terms)")
 
     def _infeasible(self, budget: float, objective: OffPolicyObjective, t: int | None) -> BudgetError:
         costs, m = objective.costs, objective.counts

@@ -35,6 +35,8 @@ from .errors import PolicyFileError
 FORMAT = "ipower_cvx.policy"
 #: the largest temporary (in floats) a Hessian accumulation forms at once
 _SLICE_ENTRIES = 1 << 22
+#: the same for the passes repeated many times at one point: temporaries that stay in cache
+_CACHE_ENTRIES = 1 << 16
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -49,8 +51,17 @@ def _softmax(z: np.ndarray) -> np.ndarray:
 
 
 def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """sum_t weights_tk phi_t phi_t^T for each column k of ``weights`` (n, K): shape (K, d, d)."""
-    return np.stack([(phi.T * weights[:, k]) @ phi for k in range(weights.shape[1])])
+    """sum_t weights_tk phi_t phi_t^T for each column k of ``weights`` (n, K): shape (K, d, d).
+
+    As one matrix product weights^T (phi (x) phi) over slices of rows: K skinny products of
+    d x n by n x d would each run far under the machine's speed."""
+    n, d = phi.shape
+    out = np.zeros((weights.shape[1], d * d))
+    step = max(1, _CACHE_ENTRIES // (d * d))
+    for s in range(0, n, step):
+        rows = phi[s:s + step]
+        out += weights[s:s + step].T @ (rows[:, :, None] * rows[:, None, :]).reshape(-1, d * d)
+    return out.reshape(-1, d, d)
 
 
 class Policy(ABC):
@@ -126,11 +137,19 @@ class Policy(ABC):
         (n_blocks, block_size, block_size)."""
         return self.weighted_hessian(phi, actions, weights)[None, :, :]
 
+    def hvp_state(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray) -> Any:
+        """What :meth:`weighted_hvp` needs of these steps at these parameters, whatever the
+        vectors: computed once and reused by every product at the same point."""
+        return self.weighted_hessian(phi, actions, weights)
+
     def weighted_hvp(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray,
-                     vectors: np.ndarray) -> np.ndarray:
+                     vectors: np.ndarray, state: Any = None) -> np.ndarray:
         """sum_t w_t Hessian_t @ vectors for vectors of shape (n_params, m): (n_params, m).
-        Families with many parameters override it so that no n_params^2 array is formed."""
-        return self.weighted_hessian(phi, actions, weights) @ vectors
+        ``state`` is :meth:`hvp_state` of the same arguments (computed when None). Families
+        with many parameters override both so that no n_params^2 array is formed."""
+        if state is None:
+            state = self.hvp_state(phi, actions, weights)
+        return state @ vectors
 
     def weighted_terms(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray,
                        order: int = 2, blocks: bool = False
@@ -392,14 +411,26 @@ class SoftmaxPolicy(Policy):
             hess -= left.T @ (left if nonnegative else kron(p[rows]))
         return -hess
 
-    def weighted_hvp(self, phi, actions, weights, vectors):
+    def hvp_state(self, phi, actions, weights):
+        # w_t p_t and 1 / w_t: the products need nothing else of the point
+        return weights[:, None] * _softmax(phi @ self.theta.T), 1.0 / weights
+
+    def weighted_hvp(self, phi, actions, weights, vectors, state=None):
+        # -H v = sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v: with u_tk = phi_t . v_k,
+        # row t contributes w_t p_tk (u_tk - p_t . u_t) phi_t to block k
         k, d = self.theta.shape
-        p = _softmax(phi @ self.theta.T)
+        wp, inverse_w = self.hvp_state(phi, actions, weights) if state is None else state
         m = vectors.shape[1]
-        # u_tjk = phi_t . v_jk, for every vector j and action k: one matrix product
-        u = (phi @ vectors.T.reshape(m * k, d).T).reshape(-1, m, k)
-        spread = p[:, None, :] * (u - np.einsum("nk,njk->nj", p, u)[:, :, None])
-        out = (weights[:, None] * spread.reshape(-1, m * k)).T @ phi  # (m K, d)
+        flat = vectors.T.reshape(m * k, d).T  # (d, m K)
+        out = np.zeros((m * k, d))
+        step = max(1, _CACHE_ENTRIES // (m * k))
+        for s in range(0, phi.shape[0], step):
+            rows = slice(s, s + step)
+            u = (phi[rows] @ flat).reshape(-1, m, k)
+            wpu = wp[rows, None, :] * u
+            mean = wpu.sum(axis=2) * inverse_w[rows, None]  # p_t . u_t
+            wpu -= wp[rows, None, :] * mean[:, :, None]
+            out += wpu.reshape(-1, m * k).T @ phi[rows]
         return -out.reshape(m, k * d).T
 
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):

@@ -351,6 +351,24 @@ _FAR = 1e6
 DENSE_MAX_PARAMS = 256
 #: the most Krylov directions of one Hessian-free step
 KRYLOV_MAX = 80
+#: a Hessian-free step that needed more directions than this refreshes the preconditioner
+KRYLOV_REFRESH = 8
+
+
+def uses_dense_hessian(n_params: int, n_blocks: int) -> bool:
+    """Whether ``hessian="auto"`` forms the exact Hessian (else Hessian-vector products)."""
+    return n_params <= DENSE_MAX_PARAMS or n_blocks == 1
+
+
+def model_memory_bytes(param_blocks: np.ndarray, n_exp_rollouts: int) -> int:
+    """Peak bytes of the model strategy's own arrays for a family with these parameter blocks
+    (shape (n_blocks, size)) and at most ``n_exp_rollouts`` exp-affine rollouts, whose
+    gradients g_i (one row of n_params each) the bound keeps: the dense Hessian and its
+    factors, or the Krylov basis, its images and the block preconditioner."""
+    n_blocks, size = param_blocks.shape
+    p = n_blocks * size
+    own = 6 * p * p if uses_dense_hessian(p, n_blocks) else 4 * KRYLOV_MAX * p + 3 * p * size
+    return 8 * (own + n_exp_rollouts * p)
 
 
 def _cholesky(block: np.ndarray) -> np.ndarray:
@@ -379,57 +397,78 @@ class Curvature:
 
     def __init__(self, index: np.ndarray, blocks: np.ndarray, matvec=None):
         self.index, self.matvec = index, matvec
-        self.factors = [_cholesky(b) for b in blocks]
+        blocks = np.asarray(blocks)
+        try:  # every block at once (a softmax's K blocks of d x d)
+            factors = np.linalg.cholesky((blocks + blocks.transpose(0, 2, 1)) / 2)
+        except np.linalg.LinAlgError:
+            factors = np.stack([_cholesky(b) for b in blocks])
+        # small blocks: their inverses are applied as one batched product
+        self._inverse = np.linalg.inv(factors)
 
-    def _apply(self, v: np.ndarray, transpose: bool) -> np.ndarray:
-        out = np.empty_like(v)
-        for idx, factor in zip(self.index, self.factors):
-            out[idx] = solve_triangular(factor, v[idx], lower=True, trans=int(transpose),
-                                        check_finite=False)
-        return out
+    def at(self, matvec) -> "Curvature":
+        """The same preconditioner with the products of another point."""
+        other = object.__new__(Curvature)
+        other.index, other._inverse, other.matvec = self.index, self._inverse, matvec
+        return other
 
     def whiten(self, v: np.ndarray) -> np.ndarray:
         """C^{-1} v (a gradient into e-coordinates)."""
-        return self._apply(v, False)
+        out = np.empty_like(v)
+        out[self.index] = (self._inverse @ v[self.index][:, :, None])[:, :, 0]
+        return out
 
     def unwhiten(self, v: np.ndarray) -> np.ndarray:
         """C^{-T} v (an e-coordinate step back to theta)."""
-        return self._apply(v, True)
+        out = np.empty_like(v)
+        out[self.index] = (v[self.index][:, None, :] @ self._inverse)[:, 0, :]
+        return out
 
     def tilde(self, v: np.ndarray) -> np.ndarray:
         """C^{-1} (-H) C^{-T} v: the curvature in e-coordinates (the identity when dense)."""
         return v if self.matvec is None else self.whiten(self.matvec(self.unwhiten(v)))
 
 
+def _orthonormal_extension(basis: list[np.ndarray], vectors) -> list[np.ndarray]:
+    """The parts of ``vectors`` orthogonal to ``basis`` (and to each other), normalised;
+    parts under 1e-10 of their vector's length are dropped (already in the span)."""
+    added = []
+    for v in vectors:
+        w = v.copy()
+        for _ in range(2):  # twice is enough (Kahan)
+            for q in basis + added:
+                w -= (q @ w) * q
+        if np.linalg.norm(w) > 1e-10 * np.linalg.norm(v):
+            added.append(w / np.linalg.norm(w))
+    return added
+
+
 def _subspace(curvature: Curvature, gradient: np.ndarray, normals: np.ndarray | None,
               rtol: float) -> tuple[np.ndarray, np.ndarray]:
     r"""An orthonormal basis Q (p, k) of the directions a step may take, in e-coordinates, and
-    C^{-1}(-H)C^{-T} Q: the Krylov space of the curvature from the gradient (Lanczos with full
-    reorthogonalisation, until the Newton system restricted to it is solved to ``rtol``; one
-    direction when dense, where the curvature is the identity), plus the constraint normals."""
-    norm = float(np.linalg.norm(gradient))
-    basis, images = [gradient / norm], []
-    while True:
-        images.append(curvature.tilde(basis[-1]))
-        if curvature.matvec is None or len(basis) >= min(KRYLOV_MAX, gradient.size):
-            break
+    C^{-1}(-H)C^{-T} Q.
+
+    The exact step (KKT) lies in the span of M^{-1} g and M^{-1} a_i for the constraint normals
+    a_i (M the curvature): the block Krylov space of M from g and the a_i, grown until each of
+    those systems restricted to it is solved to ``rtol`` (full reorthogonalisation). Dense, M is
+    the identity and the space is the starting block itself."""
+    starts = [gradient] + ([] if normals is None else list(normals))
+    basis = _orthonormal_extension([], starts)
+    images = [curvature.tilde(q) for q in basis]
+    newest = len(basis)
+    while curvature.matvec is not None and len(basis) < min(KRYLOV_MAX, gradient.size):
         q, mq = np.column_stack(basis), np.column_stack(images)
         t = q.T @ mq
-        y = np.linalg.lstsq((t + t.T) / 2, q.T @ gradient, rcond=None)[0]
-        if np.linalg.norm(mq @ y - gradient) <= rtol * norm:
+        rhs = q.T @ np.column_stack(starts)
+        y = np.linalg.lstsq((t + t.T) / 2, rhs, rcond=None)[0]
+        residual = np.linalg.norm(mq @ y - np.column_stack(starts), axis=0)
+        if (residual <= rtol * np.linalg.norm(np.column_stack(starts), axis=0)).all():
             break
-        w = images[-1] - q @ (q.T @ images[-1])
-        w -= q @ (q.T @ w)  # twice is enough (Kahan)
-        if np.linalg.norm(w) <= 1e-12 * np.linalg.norm(images[-1]):
-            break  # an invariant subspace: the Newton step lies in it
-        basis.append(w / np.linalg.norm(w))
-    for normal in () if normals is None else normals:
-        q = np.column_stack(basis)
-        w = normal - q @ (q.T @ normal)
-        w -= q @ (q.T @ w)
-        if np.linalg.norm(w) > 1e-10 * np.linalg.norm(normal):
-            basis.append(w / np.linalg.norm(w))
-            images.append(curvature.tilde(basis[-1]))
+        added = _orthonormal_extension(basis, images[-newest:])
+        if not added:
+            break  # an invariant subspace: the Newton steps lie in it
+        basis += added
+        images += [curvature.tilde(v) for v in added]
+        newest = len(added)
     return np.column_stack(basis), np.column_stack(images)
 
 
@@ -526,6 +565,7 @@ class _Step:
     radius: float  # in e-coordinates, as used
     length: float  # ||C^T d||
     newton_length: float = 0.0  # ||C^T d|| of the subspace's unconstrained Newton step
+    directions: int = 0  # the subspace's dimension
 
 
 def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, point: np.ndarray,
@@ -560,10 +600,11 @@ def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, po
                             constraint is not None and constraint.equality)
     u, status, solves = program.solve(c / s, np.sqrt(tau), min(radius / s, _FAR), coef, rhs, solver)
     if u is None:
-        return _Step(None, 0.0, status, solves, radius, 0.0, s)
+        return _Step(None, 0.0, status, solves, radius, 0.0, s, c.size)
     eta = s * u
     predicted = float(c @ eta - 0.5 * tau @ eta ** 2)
-    return _Step(to_theta(eta), predicted, status, solves, radius, float(np.linalg.norm(eta)), s)
+    return _Step(to_theta(eta), predicted, status, solves, radius, float(np.linalg.norm(eta)), s,
+                 c.size)
 
 
 def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
@@ -585,21 +626,33 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     n = surrogate.anchor.size
     blocks_index = surrogate.objective.policy.param_blocks
     if hessian == "auto":
-        hessian = "dense" if n <= DENSE_MAX_PARAMS or blocks_index.shape[0] == 1 else "free"
+        hessian = "dense" if uses_dense_hessian(n, blocks_index.shape[0]) else "free"
     scale, l2 = surrogate.scale, surrogate.l2
     params = surrogate.anchor.copy()
 
     def evaluate(theta: np.ndarray):
+        """(value, gradient, curvature) at theta: dense, the exact Hessian from the same pass;
+        Hessian-free, the preconditioner is left for :func:`precondition` to fill in."""
         try:
-            value, grad, hess = surrogate.model(theta, blocks=hessian == "free")
+            value, grad, hess = surrogate.model(theta, order=2 if hessian == "dense" else 1)
         except ValueError:  # outside the family's domain
             return -np.inf, None, None
         value, grad = value - l2 * float(theta @ theta), grad - 2 * l2 * theta
         if hessian == "dense":
             return value, grad, Curvature(np.arange(n)[None], [2 * l2 * np.eye(n) - hess])
-        ridge = 2 * l2 * np.eye(blocks_index.shape[1])
+        return value, grad, None
+
+    ridge = 2 * l2 * np.eye(blocks_index.shape[1])
+
+    def precondition(theta: np.ndarray, previous: Curvature | None) -> Curvature:
+        """Hessian-free: products with -H at theta, and the block preconditioner, refreshed
+        (one pass) when there is none yet or the last subspace needed many directions: it
+        only sets the trust region's norm and the Krylov speed, never the answer."""
         matvec = lambda v: 2 * l2 * v - surrogate.hvp(theta, v[:, None])[:, 0]  # noqa: E731
-        return value, grad, Curvature(blocks_index, ridge - hess, matvec)
+        if previous is None or len(basis_sizes) and basis_sizes[-1] > KRYLOV_REFRESH:
+            blocks = surrogate.model(theta, order=2, blocks=True)[2]
+            return Curvature(blocks_index, ridge - blocks, matvec)
+        return previous.at(matvec)
 
     def finish(params, value, grad, predicted, status, solves, steps) -> InnerSolution:
         dual = float("nan")
@@ -621,17 +674,22 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                              polish_steps=steps, solve_seconds=time.perf_counter() - started,
                              dual=dual)
 
+    basis_sizes: list[int] = []
     value, grad, curvature = evaluate(params)
     if grad is None:
         raise SolverError("the anchor is outside the family's domain", "domain",
                           "Start from a valid policy (--init)")
     first_norm = float(np.linalg.norm(grad)) or 1.0
-    radius = None
+    radius = preconditioner = None
     solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
     for k in range(1, _MAX_MODEL_STEPS + 1):
         # forcing term of the inexact Newton steps: the Krylov residual shrinks with the gradient
-        rtol = min(0.1, np.sqrt(float(np.linalg.norm(grad)) / first_norm))
+        rtol = min(0.3, np.sqrt(float(np.linalg.norm(grad)) / first_norm))
+        if hessian == "free":
+            preconditioner = precondition(params, preconditioner)
+            curvature = preconditioner
         step = _model_step(grad, curvature, radius, params, constraint, solver, max(rtol, 1e-12))
+        basis_sizes.append(step.directions)
         solves += step.solves
         predicted, status, radius = step.predicted, step.status, step.radius
         if step.d is None:  # infeasible within the radius: widen it, or give up

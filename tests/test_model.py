@@ -4,11 +4,12 @@ strategy's optimum: unconstrained, under an affine constraint, and through whole
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 from scipy import optimize
 
 from conftest import FAMILY_CASES, make_logs
-from ipower_cvx import IPower
+from ipower_cvx import IPower, LoggedData, SoftmaxPolicy
 from ipower_cvx.bounds import OffPolicyObjective
 from ipower_cvx.bounds import AffineConstraint
 from ipower_cvx.program import solve_model, solve_surrogate
@@ -29,12 +30,42 @@ def _close(a, b, rtol=1e-6):
 
 @pytest.mark.parametrize("case", FAMILY_CASES)
 @pytest.mark.parametrize("signed", [False, True], ids=["positive", "signed"])
-def test_model_reaches_exact_optimum(case, signed):
+@pytest.mark.parametrize("hessian", ["dense", "free"])
+def test_model_reaches_exact_optimum(case, signed, hessian):
     s = _surrogate(case, signed)
-    exact, model = solve_surrogate(s), solve_model(s)
+    exact, model = solve_surrogate(s), solve_model(s, hessian=hessian)
     _close(model.params, exact.params)
     _close(model.params, _scipy_argmax(s))
     assert model.value == pytest.approx(exact.value, rel=1e-10)
+
+
+def _wide_softmax_surrogate(signed: bool):
+    """A softmax over 25 actions and 19 features plus intercept: 500 parameters, 80 rounds."""
+    rng = np.random.default_rng(21)
+    names = [f"x_{j}" for j in range(19)]
+    logging = SoftmaxPolicy(0.3 * rng.normal(size=(25, 20)), features=names, n_actions=25)
+    X = rng.normal(size=(80, 19))
+    actions, logp = logging.sample(X, rng)
+    frame = pd.DataFrame(X, columns=names)
+    frame["action"], frame["log_propensity"] = actions, logp
+    frame["reward"] = rng.normal(size=80) + (0.3 if signed else 3.0)
+    data = LoggedData.from_frame(frame)
+    start = SoftmaxPolicy(features=names, n_actions=25)
+    return OffPolicyObjective(data, start).surrogate(start.params, cap=20.0,
+                                                      cv=0.9 if signed else 0.0, l2=1e-2)
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["positive", "signed"])
+def test_wide_softmax_model_reaches_exact_optimum(signed):
+    """p = 500: the Hessian-free steps (the default at this size) and the dense ones reach the
+    optimum of the exact program, one CVXPY program over every logged row."""
+    s = _wide_softmax_surrogate(signed)
+    assert s.anchor.size == 500 and (s.coef < 0).any() == signed
+    exact = solve_surrogate(s)
+    for hessian in ("auto", "dense"):
+        model = solve_model(s, hessian=hessian)
+        _close(model.params, exact.params)
+        assert model.value == pytest.approx(exact.value, rel=1e-10)
 
 
 def _binding_constraint(s, unconstrained, equality):
@@ -49,11 +80,12 @@ def _binding_constraint(s, unconstrained, equality):
 
 @pytest.mark.parametrize("case", FAMILY_CASES)
 @pytest.mark.parametrize("equality", [False, True], ids=["le", "eq"])
-def test_model_reaches_exact_optimum_under_affine_constraint(case, equality):
+@pytest.mark.parametrize("hessian", ["dense", "free"])
+def test_model_reaches_exact_optimum_under_affine_constraint(case, equality, hessian):
     s = _surrogate(case, signed=True)
     constraint = _binding_constraint(s, solve_surrogate(s).params, equality)
     exact = solve_surrogate(s, constraint=constraint)
-    model = solve_model(s, constraint=constraint)
+    model = solve_model(s, constraint=constraint, hessian=hessian)
     _close(model.params, exact.params)
     np.testing.assert_allclose(constraint.coef @ model.params, constraint.rhs, rtol=1e-8)
 

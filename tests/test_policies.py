@@ -76,6 +76,51 @@ def test_gradient_and_hessian_match_finite_differences(case):
     np.testing.assert_allclose(moved.weighted_hessian(phi, a, w), numeric, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_hessian_blocks_and_products_match_finite_differences(case):
+    """Hessian-vector products and the diagonal blocks along param_blocks, against central
+    differences of the weighted gradient (signed weights: the cost bound's are)."""
+    policy, phi, a, rng = _data(case, 12, n=30)
+    params = random_params(policy, rng)
+    moved = policy.with_params(params)
+    w = rng.uniform(-0.5, 2.0, size=len(a))
+    eps = 1e-6
+    grad_sum = lambda p: w @ policy.with_params(p).grad_log_prob(phi, a)  # noqa: E731
+    vectors = rng.normal(size=(policy.n_params, 3))
+    numeric = np.column_stack([(grad_sum(params + eps * v) - grad_sum(params - eps * v)) / (2 * eps)
+                               for v in vectors.T])
+    np.testing.assert_allclose(moved.weighted_hvp(phi, a, w, vectors), numeric, rtol=1e-5,
+                               atol=1e-6)
+    full = np.column_stack([(grad_sum(params + eps * e) - grad_sum(params - eps * e)) / (2 * eps)
+                            for e in np.eye(policy.n_params)])
+    index = policy.param_blocks
+    assert sorted(index.ravel()) == list(range(policy.n_params))
+    for block, idx in zip(moved.weighted_hessian_blocks(phi, a, w), index):
+        np.testing.assert_allclose(block, full[np.ix_(idx, idx)], rtol=1e-5, atol=1e-6)
+    for blocks in (False, True):
+        value, grad, hess = moved.weighted_terms(phi, a, w, order=2, blocks=blocks)
+        assert value == pytest.approx(w @ _reference_log_prob(policy, params, phi, a), rel=1e-10)
+        np.testing.assert_allclose(grad, grad_sum(params), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(hess, moved.weighted_hessian_blocks(phi, a, w) if blocks
+                                   else moved.weighted_hessian(phi, a, w), rtol=1e-10, atol=1e-12)
+
+
+def test_softmax_hessian_in_slices_equals_one_piece(monkeypatch):
+    """The softmax Hessian is accumulated over slices of rows: slicing changes nothing."""
+    import ipower_cvx.policies as policies
+
+    policy, phi, a, rng = _data("softmax", 13, n=50)
+    moved = policy.with_params(random_params(policy, rng))
+    w = rng.uniform(0.0, 2.0, size=len(a))
+    whole = moved.weighted_hessian(phi, a, w)
+    monkeypatch.setattr(policies, "_SLICE_ENTRIES", 7)
+    monkeypatch.setattr(policies, "_CACHE_ENTRIES", 7)
+    np.testing.assert_allclose(moved.weighted_hessian(phi, a, w), whole, rtol=1e-12, atol=1e-13)
+    vectors = rng.normal(size=(policy.n_params, 2))
+    np.testing.assert_allclose(moved.weighted_hvp(phi, a, w, vectors), whole @ vectors,
+                               rtol=1e-10, atol=1e-12)
+
+
 def test_sampling_matches_probabilities():
     rng = np.random.default_rng(0)
     policy = SoftmaxPolicy(rng.normal(size=(4, 3)), features=["x_0", "x_1"], n_actions=4)
