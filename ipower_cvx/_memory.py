@@ -6,9 +6,28 @@ from __future__ import annotations
 import os
 
 
+#: an environment variable that caps the memory ipower_cvx counts on (bytes, or with a
+#: K, M, G suffix): for a machine shared with other jobs, and for tests of a small machine
+LIMIT_VARIABLE = "IPOWER_CVX_MEMORY"
+
+
 def available_bytes() -> int:
     """Memory available to new allocations: MemAvailable from /proc/meminfo (Linux), else the
-    free physical pages; the tests replace this function to simulate a small machine."""
+    free physical pages; at most ``$IPOWER_CVX_MEMORY`` when that is set."""
+    limit = os.environ.get(LIMIT_VARIABLE)
+    if limit:
+        units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+        scale = units.get(limit[-1].upper(), 1)
+        try:
+            cap = int(float(limit[:-1] if scale > 1 else limit) * scale)
+        except ValueError:
+            raise ValueError(f"{LIMIT_VARIABLE}={limit!r}: must be a number of bytes, "
+                             "optionally with a K, M or G suffix") from None
+        return min(cap, _system_available())
+    return _system_available()
+
+
+def _system_available() -> int:
     try:
         with open("/proc/meminfo") as handle:
             for line in handle:

@@ -20,7 +20,7 @@ import numpy as np
 from ._atomic import atomic_path
 from .bounds import OffPolicyObjective
 from .datapass import BATCH_ROWS, open_source
-from .errors import IPowerError, LogReadError, MemoryLimitError, SolverError
+from .errors import IPowerError, LogReadError, MemoryLimitError, SolverError, gib
 from .estimators import LEVEL, Estimate, estimate
 from .logs import SCHEMA, LoggedData, write_parquet
 from .optimizer import CONSTRAINTS, STRATEGIES, IPower
@@ -260,8 +260,8 @@ def _fit(args: argparse.Namespace) -> int:
     except MemoryLimitError as exc:
         if args.strategy == "exact" or args.constraint == "conservative":
             raise  # both need every step in memory
-        _err(f"ipower-cvx: {exc.what} needs about {exc.needed / 2**30:.1f} GiB, "
-             f"{exc.available / 2**30:.1f} GiB available: streaming it instead (--stream)")
+        _err(f"ipower-cvx: {exc.what} needs about {gib(exc.needed)}, {gib(exc.available)} "
+             "available: streaming it instead (--stream)")
         source = open_source(args.logs, stream=True, **where)
     try:
         with _iteration_bar(args.iterations) as bar:

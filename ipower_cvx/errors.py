@@ -102,12 +102,15 @@ class MemoryLimitError(IPowerError, MemoryError):
 
     def __init__(self, what: str, needed: int, available: int, advice: str):
         self.what, self.needed, self.available, self.advice = what, needed, available, advice
-        super().__init__(f"{what} needs about {_gib(needed)} of memory, {_gib(available)} "
+        super().__init__(f"{what} needs about {gib(needed)} of memory, {gib(available)} "
                          f"available: {advice}")
 
     def __reduce__(self):
         return type(self), (self.what, self.needed, self.available, self.advice)
 
 
-def _gib(n: int) -> str:
-    return f"{n / 2**30:.1f} GiB" if n >= 2**27 else f"{n / 2**20:.0f} MiB"
+def gib(n: int) -> str:
+    for unit, size in (("GiB", 2**30), ("MiB", 2**20)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{n / 2**10:.0f} KiB"
