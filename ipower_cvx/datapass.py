@@ -179,9 +179,17 @@ class DataSource(ABC):
     #: whether the steps are held in memory (the exact strategy needs them)
     in_memory: bool = False
 
+    #: passes over the data so far (each reads every step once)
+    passes: int = 0
+
     @abstractmethod
     def _map(self, fn: Callable, *args) -> list:
         """``[fn(chunk, *args) for chunk in the data]``, in any order."""
+
+    def _pass(self, fn: Callable, *args) -> list:
+        """One counted pass: :meth:`_map`."""
+        self.passes += 1
+        return self._map(fn, *args)
 
     @property
     def n_rollouts(self) -> int:
@@ -200,7 +208,7 @@ class DataSource(ABC):
 
     def loglik(self, policy: Policy) -> np.ndarray:
         """l_i under ``policy``, shape (n_rollouts,)."""
-        return self._per_rollout(self._map(_chunk_loglik, policy))
+        return self._per_rollout(self._pass(_chunk_loglik, policy))
 
     def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
         """grad l_i for the selected rollouts, in order, shape (n_selected, n_params): only
@@ -208,7 +216,7 @@ class DataSource(ABC):
         selected = np.asarray(selected, dtype=bool)
         position = np.cumsum(selected) - 1  # global rollout index -> row among the selected
         out = np.zeros((int(selected.sum()), policy.n_params))
-        for index, values in self._map(_chunk_loglik_grad, policy, selected):
+        for index, values in self._pass(_chunk_loglik_grad, policy, selected):
             out[position[index]] += values  # add, never assign: rollouts may span pieces
         return out
 
@@ -217,7 +225,7 @@ class DataSource(ABC):
         """sum_i u_i l_i(theta) with its gradient and Hessian (``order`` 0: value only, 1:
         gradient only, 2: all three; with ``blocks`` the Hessian's diagonal blocks along
         :attr:`Policy.param_blocks`, shape (n_blocks, size, size)), in one pass."""
-        results = self._map(_chunk_weighted, policy, np.asarray(rollout_weights, float), order,
+        results = self._pass(_chunk_weighted, policy, np.asarray(rollout_weights, float), order,
                             blocks)
         value = float(sum(r[0] for r in results))
         return value, sum(r[1] for r in results), sum(r[2] for r in results)
@@ -227,12 +235,12 @@ class DataSource(ABC):
         """The Hessian of sum_i u_i l_i(theta) times ``vectors`` (n_params, m), in one pass,
         without forming the Hessian (for families that override :meth:`Policy.weighted_hvp`)."""
         vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
-        return sum(self._map(_chunk_hvp, policy, np.asarray(rollout_weights, dtype=np.float64),
+        return sum(self._pass(_chunk_hvp, policy, np.asarray(rollout_weights, dtype=np.float64),
                              vectors))
 
     def action_moments(self) -> tuple[float, float, float]:
         """(mean, standard deviation, max) of the logged actions, in one pass."""
-        parts = np.array(self._map(_chunk_action_moments, self.totals.counts))
+        parts = np.array(self._pass(_chunk_action_moments, self.totals.counts))
         n, s1, s2 = parts[:, :3].sum(axis=0)
         top = parts[:, 3].max()
         mean = s1 / n
@@ -244,7 +252,7 @@ class DataSource(ABC):
         if n_actions is None:
             top = self.action_moments()[2]
             n_actions = max(int(top) + 1, 2) if np.isfinite(top) and top == int(top) else 2
-        self._map(_chunk_discrete, int(n_actions))
+        self._pass(_chunk_discrete, int(n_actions))
         return int(n_actions)
 
     def close(self) -> None:
@@ -410,7 +418,7 @@ class _ParquetSource(DataSource):
         self._open()
 
     def _open(self) -> None:
-        parts = self._map(_chunk_totals)
+        parts = self._pass(_chunk_totals)
         if not parts:
             raise LogValidationError("*", "the logs are empty: at least one row is needed")
         ids = np.concatenate([p[0] for p in parts])

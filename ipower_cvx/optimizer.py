@@ -108,7 +108,8 @@ class IPower:
     policy_ : Policy
         The learned policy.
     history_ : DataFrame
-        One row per iterate, row 0 being the starting policy.
+        One row per iterate, row 0 being the starting policy; ``passes`` counts the passes
+        over the data each iterate took (row 0: those before the loop).
     path_ : ndarray (n_rows, n_params)
         The parameters of each history row.
     stop_reason_ : str
@@ -269,6 +270,7 @@ class IPower:
         # one pass over the data per iterate: its log weights feed the history and the stop test
         params, log_w = start.params, objective.log_weights(start.params)
         rows = [self._row(0, "start", returns, counts, params, log_w, float("nan"), None)]
+        rows[0]["passes"], counted = source.passes, source.passes
         path = [params]
         self._emit(rows[-1])
         reason = f"reached iterations = {self.iterations}"
@@ -295,6 +297,7 @@ class IPower:
             row = self._row(t, solution.status, returns, counts, solution.params, new_log_w,
                             solution.value, solution)
             row["baseline"] = surrogate.baseline
+            row["passes"], counted = source.passes - counted, source.passes
             if budget is not None:
                 row["cost"] = estimate(costs, new_log_w, self.cap, counts).ips
                 row["dual"] = solution.dual
