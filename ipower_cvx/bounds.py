@@ -156,13 +156,21 @@ class Surrogate:
         if self.exp_coef.size:
             e = self._exp_terms(params)
             value += float(e.sum())
-            grad = grad + e @ self.exp_grad
-            if blocks:
-                g = self.exp_grad[:, policy.param_blocks]  # (n_exp, n_blocks, size)
-                hess = hess + np.einsum("n,nbi,nbj->bij", e, g, g)
-            else:
+            if order >= 1:
+                grad = grad + e @ self.exp_grad
+            if order >= 2 and blocks:
+                g = self._exp_grad_by_block
+                hess = hess + (g * e) @ g.transpose(0, 2, 1)
+            elif order >= 2:
                 hess = hess + (self.exp_grad * e[:, None]).T @ self.exp_grad
         return float(value), grad, hess
+
+    @cached_property
+    def _exp_grad_by_block(self) -> np.ndarray:
+        """g_i along the family's parameter blocks, shape (n_blocks, size, n_exp): the layout
+        in which each block's curvature is one batched matrix product."""
+        index = self.objective.policy.param_blocks
+        return np.ascontiguousarray(self.exp_grad[:, index].transpose(1, 2, 0))
 
     def _exp_terms(self, params: np.ndarray) -> np.ndarray:
         """c_i exp(g_i . (theta - nu)) of the exp-affine terms, shape (n_exp,)."""

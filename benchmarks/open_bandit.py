@@ -1,0 +1,155 @@
+"""The real Open Bandit Dataset sample (80 items, 10,000 rounds, uniform random logging policy),
+as Open Bandit Pipeline ships it: ipower_cvx's default fit beside Vowpal Wabbit's contextual
+bandit learner and Open Bandit Pipeline's IPWLearner on the same rows, in one process.
+
+Run:  python benchmarks/open_bandit.py
+
+Needs the peers, which are benchmark-only dependencies, never the package's::
+
+    pip install vowpalwabbit==9.11.9 torch
+    pip install --no-deps --ignore-requires-python obp==0.5.7   # it declares Python < 3.11
+
+Open Bandit Pipeline's own ``OpenBanditDataset.pre_process`` calls ``drop(columns=..., axis=1)``,
+which pandas 3 refuses; :class:`OpenBandit` overrides it with the same feature engineering (the
+user features one-hot encoded, first level dropped). Context: those 20 columns plus the slate
+position (3 positions, one-hot, first dropped) = 22 features, an intercept, and 80 actions: a
+softmax of 1,840 parameters.
+
+What is timed, each from the same logged rows:
+
+* ``ipower_cvx fit``: ``IPower(policy="softmax", iterations=5)`` with every other setting at its
+  default (cap 20, cv 0.99, l2 1e-4, strategy auto), from the Parquet file (read and validation
+  included); and ``ipower-cvx fit FILE --policy softmax --iterations 5`` as a subprocess (Python
+  start-up and imports included);
+* ``vw --cb_explore_adf``: one pass over the rounds in action-dependent-features format (the
+  shared context, one line per item with its item id), epsilon-greedy exploration at VW's
+  default, labels ``chosen:cost:probability`` with cost = -click; building the example strings
+  and VW's learning, both timed;
+* ``obp IPWLearner``: scikit-learn's ``LogisticRegression`` as the base classifier (OBP's
+  example), fit on the rounds with a click, its own reduction of the policy learning problem.
+
+Beside the times: each learned policy's in-sample IPS estimate (the same rows it was learned on:
+optimistic for all three alike; a held-out comparison belongs to the trust issue).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def open_bandit_feedback() -> dict:
+    from obp.dataset import OpenBanditDataset
+    from sklearn.preprocessing import LabelEncoder
+
+    class OpenBandit(OpenBanditDataset):
+        def pre_process(self) -> None:
+            user = self.data.loc[:, self.data.columns.str.contains("user_feature")]
+            self.context = pd.get_dummies(user, drop_first=True).to_numpy(dtype=float)
+            item = self.item_context
+            categorical = item.drop(columns=["item_id", "item_feature_0"]).apply(
+                LabelEncoder().fit_transform)
+            self.action_context = pd.concat([categorical, item[["item_feature_0"]]],
+                                            axis=1).to_numpy()
+
+    return OpenBandit(behavior_policy="random", campaign="all").obtain_batch_bandit_feedback()
+
+
+def to_frame(feedback: dict) -> pd.DataFrame:
+    position = pd.get_dummies(feedback["position"], prefix="position", drop_first=True)
+    context = np.column_stack([feedback["context"], position.to_numpy(dtype=float)])
+    frame = pd.DataFrame(context, columns=[f"x_{j}" for j in range(context.shape[1])])
+    frame["action"] = feedback["action"].astype(np.int64)
+    frame["propensity"] = feedback["pscore"]
+    frame["reward"] = feedback["reward"].astype(np.float64)
+    return frame
+
+
+def ips(frame: pd.DataFrame, proba: np.ndarray) -> float:
+    """IPS of a policy with action probabilities ``proba`` (n, K) on the logged rows."""
+    chosen = proba[np.arange(len(frame)), frame["action"].to_numpy()]
+    return float(np.mean(frame["reward"].to_numpy() * chosen / frame["propensity"].to_numpy()))
+
+
+def run_ipower(path: Path, frame: pd.DataFrame) -> dict:
+    from ipower_cvx import IPower, LoggedData
+
+    t0 = time.perf_counter()
+    fit = IPower(policy="softmax", iterations=5).fit(LoggedData.from_parquet(path))
+    seconds = time.perf_counter() - t0
+    proba = fit.policy_.predict_proba(frame.filter(like="x_").to_numpy())
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "ipower_cvx", "fit", str(path), "--policy",
+                           "softmax", "--iterations", "5"], capture_output=True, text=True)
+    cli = time.perf_counter() - t0
+    if proc.returncode:
+        raise SystemExit(proc.stderr)
+    return {"learner": "ipower_cvx IPower(softmax, T=5)", "seconds": seconds, "cli_seconds": cli,
+            "ips_in_sample": ips(frame, proba), "strategy": fit.strategy_,
+            "passes": int(fit.history_["passes"].sum())}
+
+
+def run_vw(frame: pd.DataFrame, n_actions: int) -> dict:
+    from vowpalwabbit import Workspace
+
+    X = frame.filter(like="x_").to_numpy()
+    t0 = time.perf_counter()
+    vw = Workspace("--cb_explore_adf --quiet")
+    actions, cost, prob = frame["action"].to_numpy(), -frame["reward"].to_numpy(), frame["propensity"].to_numpy()
+    for i in range(len(frame)):
+        shared = "shared |s " + " ".join(f"f{j}:{v:g}" for j, v in enumerate(X[i]) if v)
+        lines = [shared] + [(f"0:{cost[i]:g}:{prob[i]:g} " if k == actions[i] else "") + f"|a item{k}"
+                            for k in range(n_actions)]
+        vw.learn(lines)
+    seconds = time.perf_counter() - t0
+    proba = np.empty((len(frame), n_actions))
+    for i in range(len(frame)):
+        shared = "shared |s " + " ".join(f"f{j}:{v:g}" for j, v in enumerate(X[i]) if v)
+        proba[i] = vw.predict([shared] + [f"|a item{k}" for k in range(n_actions)])
+    vw.finish()
+    return {"learner": "vw --cb_explore_adf", "seconds": seconds, "ips_in_sample": ips(frame, proba)}
+
+
+def run_obp(feedback: dict, frame: pd.DataFrame) -> dict:
+    from obp.policy import IPWLearner
+    from sklearn.linear_model import LogisticRegression
+
+    context = frame.filter(like="x_").to_numpy()
+    t0 = time.perf_counter()
+    learner = IPWLearner(n_actions=feedback["n_actions"],
+                         base_classifier=LogisticRegression(C=100, max_iter=10_000))
+    learner.fit(context=context, action=feedback["action"], reward=feedback["reward"],
+                pscore=feedback["pscore"])
+    seconds = time.perf_counter() - t0
+    proba = learner.predict(context=context)[:, :, 0]  # deterministic: one-hot of its choice
+    return {"learner": "obp IPWLearner(LogisticRegression)", "seconds": seconds,
+            "ips_in_sample": ips(frame, proba)}
+
+
+def main() -> None:
+    feedback = open_bandit_feedback()
+    frame = to_frame(feedback)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "open_bandit.parquet"
+        frame.to_parquet(path, index=False)
+        rows = [run_ipower(path, frame), run_vw(frame, feedback["n_actions"]),
+                run_obp(feedback, frame)]
+    table = pd.DataFrame(rows).set_index("learner")
+    reference = table.loc["vw --cb_explore_adf", "seconds"]
+    table["seconds / vw"] = table["seconds"] / reference
+    print(f"Open Bandit Dataset sample: {len(frame):,} rounds, {feedback['n_actions']} actions, "
+          f"{frame.filter(like='x_').shape[1]} features + intercept; logging policy's IPS "
+          f"{frame['reward'].mean():.5f}")
+    with pd.option_context("display.width", 200, "display.max_columns", 20,
+                           "display.float_format", "{:.4g}".format):
+        print(table)
+
+
+if __name__ == "__main__":
+    main()
