@@ -3,21 +3,28 @@
 Run:  python benchmarks/scale.py                 # 10^5, 10^6, 10^7 steps in memory
       python benchmarks/scale.py --streamed 5e7  # plus a streamed Parquet log of 5x10^7 steps
 
-Each size runs in a fresh subprocess, so its peak RSS is its own (read before any reference
-runs in that process). The log is a logistic bandit: 4 Gaussian features, a logistic logging
-policy, nonnegative rewards. Per size it prints:
+Each size runs in a fresh subprocess, so its peak RSS is its own. The log is a logistic
+bandit: 4 Gaussian features, a logistic logging policy, nonnegative rewards, written to Parquet
+first. Per size it prints, every comparison measured side by side in the same process:
 
-* ``pass_rows_s``: rows per second of one full data pass (value, gradient and Hessian of the log
-  terms, as each model step takes);
-* ``iter_s``: wall time per outer iteration of ``IPower(strategy="model")`` (cap 20, cv 0.99,
-  3 iterations: signed returns, log and exp-affine terms);
-* ``peak_rss_mib`` of that fit;
-* the T = 1, cv = 0 step (nonnegative rewards: a weighted logistic regression) by the model
-  strategy and by scikit-learn's ``LogisticRegression(solver="newton-cholesky")`` with the
-  bound's coefficients as sample weights, ``C = 1 / (2 l2)`` and the intercept as a penalised
-  column (as in ipower_cvx), in the same process: both times, their ratio and the relative
-  distance between the answers;
-* at 10^5 steps, the exact strategy on the same bound, and its ratio to the model strategy.
+* ``load_s``: ``LoggedData.from_parquet`` (read and validation), and its ratio to pyarrow's
+  ``read_table`` of the same file (``arrow_read_s``);
+* ``fit_s``: ``IPower("logistic", iterations=1, cv=0, cap=None).fit(data)`` end to end from a
+  LoggedData, default settings otherwise (duplicate detection included), and ``fit_passes``;
+* ``sklearn_s``: scikit-learn's ``LogisticRegression(solver="newton-cholesky")`` on the same
+  weighted problem (the bound's coefficients as sample weights, ``C = 1 / (2 l2)``, the
+  intercept as a penalised column as in ipower_cvx), handed only the rows of nonzero weight as a
+  user who knows it would; ``glum_s``, glum's binomial GLM on the same rows when installed;
+  ``fit_over_sklearn``; ``file_fit_over_arrow_sklearn``: (load + fit) over (pyarrow read to
+  numpy + scikit-learn); ``rel_gap_sklearn`` between the two answers;
+* ``pass_s``: one data pass (value, gradient and Hessian of the log terms, as each model step
+  takes), against the BLAS floor X^T (h X) + X^T g on the same rows (``pass_over_blas``);
+* ``iter_s``: wall time per outer iteration of ``IPower(strategy="model")`` with cap 20,
+  cv 0.99 (signed returns: log and exp-affine terms), 3 iterations; ``peak_rss_mib``;
+* at 10^5 steps, the exact strategy on the same signed bound, and its ratio to the model one;
+* ``cli_first_row_s``: from launching ``ipower-cvx fit FILE`` to its first history row
+  (read, validation, merging, the logging policy's pass), ``cli_import_s`` (Python start-up and
+  imports alone) and ``cli_first_row_over_arrow`` = (first row - imports) / pyarrow's read.
 
 ``--streamed N`` writes an N-step log of rollouts of 50 steps to Parquet (a temporary directory,
 or ``--path``) and runs 3 outer iterations of the model strategy on it streamed, in a fresh
@@ -68,6 +75,7 @@ def make_frame(n: int, seed: int, rollout_length: int | None = None, offset: int
 
 
 def run_in_memory(n: int) -> dict:
+    import pyarrow.parquet as pq
     from sklearn.linear_model import LogisticRegression
 
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
@@ -75,49 +83,107 @@ def run_in_memory(n: int) -> dict:
     from ipower_cvx.datapass import InMemory
     from ipower_cvx.program import solve_model, solve_surrogate
 
-    data = LoggedData.from_frame(make_frame(n, seed=1))
-    source = InMemory(data)
-    start = LogisticPolicy(features=data.feature_names)
     out = {"steps": n}
+    tmp = tempfile.TemporaryDirectory()
+    path = Path(tmp.name) / "log.parquet"
+    make_frame(n, seed=1).to_parquet(path, index=False)
 
-    weights = np.random.default_rng(0).random(n)
+    # the whole T = 1, cv = 0 fit (nonnegative rewards: a weighted logistic regression), from a
+    # LoggedData and from the file, beside scikit-learn on the same weighted rows
     t0 = time.perf_counter()
-    source.weighted_loglik(start, weights)
-    out["pass_rows_s"] = n / (time.perf_counter() - t0)
+    table = pq.read_table(path)
+    out["arrow_read_s"] = time.perf_counter() - t0
+    columns = {c: table.column(c).to_numpy() for c in table.column_names}
+    out["arrow_read_numpy_s"] = time.perf_counter() - t0
+    del table
+    t0 = time.perf_counter()
+    data = LoggedData.from_parquet(path)
+    out["load_s"] = time.perf_counter() - t0
+    out["load_over_arrow"] = out["load_s"] / out["arrow_read_s"]
+    t0 = time.perf_counter()
+    fit = IPower("logistic", iterations=1, cv=0.0, cap=None, l2=L2).fit(data)
+    out["fit_s"] = time.perf_counter() - t0
+    out["fit_passes"] = int(fit.history_["passes"].sum())
 
-    t0 = time.perf_counter()
-    fit = IPower("logistic", iterations=3, cap=20.0, cv=0.99, l2=L2, strategy="model",
-                 compress=False).fit(source)
-    out["iter_s"] = (time.perf_counter() - t0) / fit.n_iter_
-    out["peak_rss_mib"] = _rss_mib()
-
-    # the T = 1, cv = 0 step against scikit-learn's weighted logistic regression
-    objective = OffPolicyObjective(source, start)
-    surrogate = objective.surrogate(start.params, cap=None, cv=0.0, l2=L2)
-    t0 = time.perf_counter()
-    model = solve_model(surrogate)
-    out["model_step_s"] = time.perf_counter() - t0
-    X1 = np.column_stack([data.features, np.ones(n)])
+    start = LogisticPolicy(features=data.feature_names)
+    source = InMemory(data)
+    surrogate = OffPolicyObjective(source, start).surrogate(start.params, cap=None, cv=0.0, l2=L2)
+    keep = surrogate.coef > 0  # the rows a user who knows scikit-learn would hand it
+    X1 = np.column_stack([np.column_stack([columns[f"x_{j}"] for j in range(N_FEATURES)]),
+                          np.ones(n)])
     t0 = time.perf_counter()
     sk = LogisticRegression(solver="newton-cholesky", C=1 / (2 * L2), fit_intercept=False,
-                            tol=1e-10, max_iter=100).fit(X1, data.actions.astype(int),
-                                                         sample_weight=surrogate.coef)
+                            tol=1e-10, max_iter=100).fit(X1[keep], columns["action"][keep],
+                                                         sample_weight=surrogate.coef[keep])
     out["sklearn_s"] = time.perf_counter() - t0
-    out["model_over_sklearn"] = out["model_step_s"] / out["sklearn_s"]
-    out["rel_gap_sklearn"] = float(np.linalg.norm(model.params - sk.coef_.ravel())
+    out["fit_over_sklearn"] = out["fit_s"] / out["sklearn_s"]
+    out["file_fit_over_arrow_sklearn"] = ((out["load_s"] + out["fit_s"])
+                                          / (out["arrow_read_numpy_s"] + out["sklearn_s"]))
+    out["rel_gap_sklearn"] = float(np.linalg.norm(fit.policy_.params - sk.coef_.ravel())
                                    / np.linalg.norm(sk.coef_))
-    if n <= 100_000:  # the exact program: one exponential cone per step
-        signed = objective.surrogate(start.params, cap=20.0, cv=0.99, l2=L2)
+    try:
+        from glum import GeneralizedLinearRegressor
+
         t0 = time.perf_counter()
-        exact = solve_surrogate(signed)
+        GeneralizedLinearRegressor(family="binomial", alpha=2 * L2 / surrogate.coef[keep].sum(),
+                                   fit_intercept=False, gradient_tol=1e-10).fit(
+            X1[keep], columns["action"][keep], sample_weight=surrogate.coef[keep])
+        out["glum_s"] = time.perf_counter() - t0
+    except ImportError:
+        pass
+
+    # one data pass (value, gradient, Hessian of the log terms) against the BLAS floor on the
+    # same rows: X^T (h X) + X^T g
+    weights = np.random.default_rng(0).random(n)
+    source.weighted_loglik(start, weights)  # the design matrix is then kept, as in a fit
+    t0 = time.perf_counter()
+    source.weighted_loglik(start, weights)
+    out["pass_s"] = time.perf_counter() - t0
+    out["pass_rows_s"] = n / out["pass_s"]
+    h, g = np.random.default_rng(1).random(n), np.random.default_rng(2).random(n)
+    t0 = time.perf_counter()
+    X1.T @ (h[:, None] * X1) + X1.T @ g[:, None]
+    out["blas_floor_s"] = time.perf_counter() - t0
+    out["pass_over_blas"] = out["pass_s"] / out["blas_floor_s"]
+
+    t0 = time.perf_counter()
+    signed = IPower("logistic", iterations=3, cap=20.0, cv=0.99, l2=L2, strategy="model",
+                    compress=False).fit(source)
+    out["iter_s"] = (time.perf_counter() - t0) / signed.n_iter_
+    out["peak_rss_mib"] = _rss_mib()
+    if n <= 100_000:  # the exact program: one exponential cone per step
+        bound = OffPolicyObjective(source, start).surrogate(start.params, cap=20.0, cv=0.99, l2=L2)
+        t0 = time.perf_counter()
+        exact = solve_surrogate(bound)
         out["exact_step_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        fast = solve_model(signed)
+        fast = solve_model(bound)
         out["model_signed_step_s"] = time.perf_counter() - t0
         out["exact_over_model"] = out["exact_step_s"] / out["model_signed_step_s"]
         out["rel_gap_exact"] = float(np.linalg.norm(fast.params - exact.params)
                                      / np.linalg.norm(exact.params))
+    out.update(cli_first_row(path, out["arrow_read_s"]))
+    tmp.cleanup()
     return out
+
+
+def cli_first_row(path: Path, arrow_read_s: float) -> dict:
+    """Seconds from launching ``ipower-cvx fit`` to its first history row (iteration 0: read,
+    validated, merged, the logging policy's pass done), and the ratio to pyarrow's read."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "ipower_cvx", "fit", str(path), "--policy",
+                             "logistic", "--iterations", "1", "--cv", "0", "--cap", "none"],
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    first = None
+    for line in proc.stderr:
+        if first is None and line.split()[:2] == ["0", "start"]:
+            first = time.perf_counter() - t0
+    proc.wait()
+    t1 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import ipower_cvx"], check=True)
+    imports = time.perf_counter() - t1
+    return {"cli_first_row_s": first, "cli_import_s": imports,
+            "cli_first_row_over_arrow": (first - imports) / arrow_read_s}
 
 
 def write_streamed(n: int, path: Path, batch: int = 2_000_000) -> None:

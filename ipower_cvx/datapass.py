@@ -114,16 +114,26 @@ def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tu
 
 def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
     """The chunk's design rows, actions and step weights u_t (the weight of the step's
-    rollout), zero-weight steps left out; None when every weight is zero."""
+    rollout), zero-weight steps left out; None when every weight is zero.
+
+    An inner solve passes over the data many times with one weight vector: in memory, the
+    chunk keeps the selection for the latest vector (the same object) instead of copying it
+    out again on every pass."""
+    cached = chunk.__dict__.get("_rows") if chunk.cache_design else None
+    if cached is not None and cached[0] is rollout_weights and cached[1] == policy.features:
+        return cached[2]
     d = chunk.data
     u = d.per_step(rollout_weights[chunk.index])
     rows = u != 0
-    if not rows.any():
-        return None
-    phi, actions = chunk.design(policy), d.actions
-    if not rows.all():
-        phi, actions, u = phi[rows], actions[rows], u[rows]
-    return phi, actions, u
+    selected = None
+    if rows.any():
+        phi, actions = chunk.design(policy), d.actions
+        if not rows.all():
+            phi, actions, u = phi[rows], actions[rows], u[rows]
+        selected = phi, actions, u
+    if chunk.cache_design:
+        chunk.__dict__["_rows"] = (rollout_weights, policy.features, selected)
+    return selected
 
 
 def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
@@ -147,16 +157,16 @@ def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
     A Krylov subspace takes many products at one point with one set of weights: in memory,
     the chunk keeps its weighted rows and the family's :meth:`~Policy.hvp_state` for the
     latest (weights, point), so each further product is two matrix products and no more."""
+    rows = _weighted_rows(chunk, policy, rollout_weights)
+    if rows is None:
+        return np.zeros_like(vectors)
     point = policy.params.tobytes()
     cached = chunk.__dict__.get("_hvp") if chunk.cache_design else None
-    if cached is None or cached[0] is not rollout_weights or cached[1] != point:
-        rows = _weighted_rows(chunk, policy, rollout_weights)
-        state = None if rows is None else policy.hvp_state(*rows)
-        cached = (rollout_weights, point, rows, state)
+    if cached is None or cached[0] is not rows or cached[1] != point:
+        cached = (rows, point, policy.hvp_state(*rows))
         if chunk.cache_design:
             chunk.__dict__["_hvp"] = cached
-    _, _, rows, state = cached
-    return np.zeros_like(vectors) if rows is None else policy.weighted_hvp(*rows, vectors, state)
+    return policy.weighted_hvp(*rows, vectors, cached[2])
 
 
 def _chunk_action_moments(chunk: Chunk, counts: np.ndarray) -> np.ndarray:
@@ -337,9 +347,11 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     columns = [data.features, data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
         columns.append(data.costs)
-    codes, groups = pd.factorize(_row_hashes(columns))  # groups in order of first appearance
-    if groups.size == data.n_steps:
+    hashes = _row_hashes(columns)
+    ordered = np.sort(hashes)
+    if (ordered[1:] != ordered[:-1]).all():  # no two rows alike: nothing to merge
         return None
+    codes, groups = pd.factorize(hashes)  # groups in order of first appearance
     first = np.empty(groups.size, dtype=np.int64)
     first[codes[::-1]] = np.arange(data.n_steps - 1, -1, -1)  # the earliest row of each group
     same = np.ones(data.n_steps, dtype=bool)

@@ -269,7 +269,8 @@ class IPower:
 
         # one pass over the data per iterate: its log weights feed the history and the stop test
         params, log_w = start.params, objective.log_weights(start.params)
-        rows = [self._row(0, "start", returns, counts, params, log_w, float("nan"), None)]
+        first, kept = self._row(0, "start", returns, counts, params, log_w, float("nan"), None)
+        rows = [first]
         rows[0]["passes"], counted = source.passes, source.passes
         path = [params]
         self._emit(rows[-1])
@@ -294,8 +295,8 @@ class IPower:
                     raise self._infeasible(budget, objective, t) from None
                 raise
             new_log_w = objective.log_weights(solution.params)
-            row = self._row(t, solution.status, returns, counts, solution.params, new_log_w,
-                            solution.value, solution)
+            row, est = self._row(t, solution.status, returns, counts, solution.params,
+                                 new_log_w, solution.value, solution)
             row["baseline"] = surrogate.baseline
             row["passes"], counted = source.passes - counted, source.passes
             if budget is not None:
@@ -309,6 +310,7 @@ class IPower:
                 reason = f"ESS {row['ess']:.1f} fell under min_ess = {self.min_ess:g} at iteration {t}"
                 break
             self._emit(row)
+            kept = est
             before = regularised(log_w, params, surrogate.baseline)
             after = regularised(new_log_w, solution.params, surrogate.baseline)
             params, log_w = solution.params, new_log_w
@@ -320,7 +322,7 @@ class IPower:
         self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
-        self.estimate_: Estimate = estimate(returns, log_w, self.cap, counts)
+        self.estimate_: Estimate = kept  # the returned iterate's
         if costs is not None:
             self.cost_estimate_: Estimate = estimate(costs, log_w, self.cap, counts)
         return self
@@ -351,7 +353,9 @@ class IPower:
             f"policy's is {mean:g}", budget, float(costs.min()), float(costs.max()))
 
     def _row(self, t: int, status: str, returns: np.ndarray, counts: np.ndarray,
-             params: np.ndarray, log_w: np.ndarray, surrogate_value: float, solution) -> dict:
+             params: np.ndarray, log_w: np.ndarray, surrogate_value: float,
+             solution) -> tuple[dict, Estimate]:
+        """The history row of an iterate, and its estimates."""
         est = estimate(returns, log_w, self.cap, counts)
         row = {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
                 "ips": est.ips, "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
@@ -362,7 +366,7 @@ class IPower:
                 "param_norm": float(np.linalg.norm(params))}
         if self._has_budget:
             row.update(cost=float("nan"), dual=float("nan"))
-        return row
+        return row, est
 
     def _emit(self, row: dict) -> None:
         if self.callback is not None:

@@ -50,6 +50,18 @@ def _softmax(z: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
+def _gram(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """sum_t weights_t phi_t phi_t^T, shape (d, d), over slices of rows that stay in cache
+    (one d x n by n x d product runs at a third of the speed for a small d)."""
+    d = phi.shape[1]
+    out = np.zeros((d, d))
+    step = max(256, (_CACHE_ENTRIES >> 1) // d)
+    for s in range(0, phi.shape[0], step):
+        rows = phi[s:s + step]
+        out += (rows.T * weights[s:s + step]) @ rows
+    return out
+
+
 def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """sum_t weights_tk phi_t phi_t^T for each column k of ``weights`` (n, K): shape (K, d, d).
 
@@ -277,19 +289,22 @@ class LogisticPolicy(Policy):
     def weighted_hessian(self, phi, actions, weights):
         z = phi @ self.theta
         curvature = weights * _sigmoid(z) * _sigmoid(-z)
-        return -(phi.T * curvature) @ phi
+        return -_gram(phi, curvature)
 
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
         sign, z = self._signed_logits(phi, actions)
-        value = -float(weights @ np.logaddexp(0.0, -z))
+        # one exp and one log1p per step serve all three: with e = exp(-|z|),
+        # log sigmoid(z) = -log1p(e) - max(-z, 0), and 1 - sigmoid(z) = e / (1 + e) or 1 / (1 + e)
+        e = np.exp(-np.abs(z))
+        value = -float(weights @ (np.log1p(e) + np.maximum(-z, 0.0)))
         if order == 0:
             return value, None, None
-        miss = _sigmoid(-z)  # 1 - pi(a|x)
+        miss = np.where(z >= 0, e, 1.0) / (1.0 + e)  # 1 - pi(a|x)
         grad = (weights * sign * miss) @ phi
         if order == 1:
             return value, grad, None
         curvature = weights * miss * (1.0 - miss)
-        hess = -(phi.T * curvature) @ phi
+        hess = -_gram(phi, curvature)
         return value, grad, hess[None] if blocks else hess
 
     def log_prob_expr(self, params, phi, actions):
@@ -556,12 +571,12 @@ class GaussianPolicy(Policy):
 
     def weighted_hessian(self, phi, actions, weights):
         if not self.learn_sigma:
-            return -(phi.T * weights) @ phi / self.sigma**2
+            return -_gram(phi, weights) / self.sigma**2
         v, tau = self.params[:-1], 1.0 / self.sigma**2
         m = phi @ v
         d = phi.shape[1]
         hess = np.empty((d + 1, d + 1))
-        hess[:d, :d] = -(phi.T * weights) @ phi / tau
+        hess[:d, :d] = -_gram(phi, weights) / tau
         hess[:d, d] = hess[d, :d] = phi.T @ (weights * m) / tau**2
         hess[d, d] = -np.sum(weights * m**2) / tau**3 - 0.5 * np.sum(weights) / tau**2
         return hess
