@@ -67,8 +67,22 @@ def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
 
 
 def _integer_column(frame: pd.DataFrame, column: str) -> np.ndarray:
+    """The column as exact int64: integer storage is taken as it is (never through float64,
+    which holds integers exactly only up to 2^53); whole floats are accepted up to 2^53."""
+    series = frame[column]
+    rows = np.arange(len(series))
+    if pd.api.types.is_integer_dtype(series) and not pd.api.types.is_bool_dtype(series):
+        if series.isna().any():
+            _require(series.isna().to_numpy(), rows, column, "must be a whole number (no missing)")
+        if pd.api.types.is_unsigned_integer_dtype(series):
+            values = series.to_numpy(dtype=np.uint64)
+            _require(values > np.iinfo(np.int64).max, rows, column,
+                     f"must be at most {np.iinfo(np.int64).max} (int64)")
+        return series.to_numpy(dtype=np.int64)
     values = _numeric_column(frame, column)
-    _require(values != np.round(values), np.arange(len(values)), column, "must hold whole numbers")
+    _require(values != np.round(values), rows, column, "must hold whole numbers")
+    _require(np.abs(values) > 2.0**53, rows, column, "a float id above 2^53 cannot be held "
+             "exactly: store the column as integers")
     return values.astype(np.int64)
 
 

@@ -131,3 +131,36 @@ def test_from_obp_dict():
         LoggedData.from_obp({**feedback, "position": np.arange(n) % 2})
     with pytest.raises(LogValidationError, match="pscore"):
         LoggedData.from_obp({k: v for k, v in feedback.items() if k != "pscore"})
+
+
+def _rollout_frame(ids):
+    n = len(ids)
+    return pd.DataFrame({"rollout": ids, "step": np.zeros(n, dtype=np.int64),
+                         "x_0": np.linspace(0, 1, n), "action": np.zeros(n, dtype=np.int64),
+                         "propensity": np.full(n, 0.5), "reward": np.arange(n, dtype=float)})
+
+
+def test_integer_rollout_ids_are_exact_beyond_float_precision(tmp_path):
+    # 2^53 and 2^53 + 1 are one float64: read through floats, these four rollouts became two
+    big = 2**53
+    ids = np.array([big, big + 1, big + 2, big + 3], dtype=np.int64)
+    frame = _rollout_frame(ids)
+    data = LoggedData.from_frame(frame)
+    assert data.n_rollouts == 4 and list(data.rollout_ids) == list(ids)
+    path = tmp_path / "big_ids.parquet"
+    frame.to_parquet(path, index=False)
+    from ipower_cvx.datapass import ParquetStream
+
+    streamed = ParquetStream(path, batch_rows=2)
+    assert streamed.n_rollouts == 4 and list(streamed.totals.ids) == list(ids)
+    np.testing.assert_array_equal(streamed.totals.returns, data.returns)
+
+
+@pytest.mark.parametrize("ids, rule", [
+    (np.array([2**64 - 1, 1], dtype=np.uint64), "at most"),
+    (np.array([2.0**60, 1.0]), r"above 2\^53"),
+])
+def test_ids_that_cannot_be_held_exactly_are_refused(ids, rule):
+    with pytest.raises(LogValidationError, match=rule) as info:
+        LoggedData.from_frame(_rollout_frame(ids))
+    assert info.value.column == "rollout" and info.value.first_row == 0
