@@ -319,12 +319,14 @@ def _row_hashes(columns: Sequence[np.ndarray]) -> np.ndarray:
     """A 64-bit hash of each row of float64 ``columns`` (each of shape (n,) or (n, k)), from
     their bytes: a multiply-xorshift mix per column, one vectorised pass each."""
     h = np.zeros(columns[0].shape[0], dtype=np.uint64)
+    prime = np.uint64(0x9E3779B97F4A7C15)
     with np.errstate(over="ignore"):
         for column in columns:
             column = np.ascontiguousarray(column, dtype=np.float64).reshape(h.size, -1)
             for bits in column.view(np.uint64).T:
-                h = (h ^ bits) * np.uint64(0x9E3779B97F4A7C15)
-                h ^= h >> np.uint64(29)
+                h ^= bits
+                h *= prime
+                h ^= h >> np.uint64(29)  # low input bits reach the high ones before the next
     return h
 
 
