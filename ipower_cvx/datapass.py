@@ -176,8 +176,8 @@ def _chunk_action_moments(chunk: Chunk, counts: np.ndarray) -> np.ndarray:
     return np.array([m.sum(), m @ d.actions, m @ d.actions ** 2, d.actions.max()])
 
 
-def _chunk_discrete(chunk: Chunk, n_actions: int) -> None:
-    chunk.data.discrete_actions(n_actions)
+def _chunk_discrete(chunk: Chunk, n_actions: int | None) -> int:
+    return chunk.data.discrete_actions(n_actions)
 
 
 # ------------------------------------------------------------------ the interface
@@ -259,11 +259,9 @@ class DataSource(ABC):
     def discrete_actions(self, n_actions: int | None = None) -> int:
         """Check that the actions are 0..K-1 with probabilities <= 1 and return K (see
         :meth:`LoggedData.discrete_actions`); K = max action + 1 by default (at least 2)."""
-        if n_actions is None:
-            top = self.action_moments()[2]
-            n_actions = max(int(top) + 1, 2) if np.isfinite(top) and top == int(top) else 2
-        self._pass(_chunk_discrete, int(n_actions))
-        return int(n_actions)
+        # one pass: a piece that infers its own K checks nothing that the largest K would not
+        found = self._pass(_chunk_discrete, None if n_actions is None else int(n_actions))
+        return int(n_actions) if n_actions is not None else max(found)
 
     def close(self) -> None:
         """Release what the back end holds (a Dask client)."""
