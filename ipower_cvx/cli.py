@@ -10,7 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import signal
 import sys
+import threading
 from contextlib import nullcontext
 from pathlib import Path
 from typing import Sequence
@@ -43,6 +46,19 @@ class _Parser(argparse.ArgumentParser):
 
 class _UsageError(Exception):
     pass
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised where the process is, so that it unwinds as an interrupt does: the
+    temporary output files are removed and nothing half-written is left."""
+
+
+#: the subcommand being run, for the interrupt message
+_command: str | None = None
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
 
 
 def _cap(text: str) -> float | None:
@@ -163,6 +179,7 @@ def _cartpole(args: argparse.Namespace) -> int:
     from .adapters import cartpole
 
     if args.cartpole_command == "log":
+        _check_outputs("cartpole log", [args.policy], [("--out", args.out)])
         policy = (cartpole.linear_policy(args.theta) if args.theta is not None
                   else Policy.load(args.policy))
         logged = cartpole.roll_out(policy, args.rollouts, args.horizon, args.seed)
@@ -237,9 +254,49 @@ def _finite(obj):
     return obj
 
 
+def _check_outputs(command: str, inputs: Sequence[str | None],
+                   outputs: Sequence[tuple[str, str | None]]) -> None:
+    """Refuse, before any work, an output that could not be written or would destroy data: a
+    missing or unwritable folder, a path that is a folder, an output that is an input, two
+    outputs that are one file. ``outputs`` are (flag, path) pairs."""
+    seen: dict[Path, str] = {}
+    sources = {Path(p).resolve(): p for p in inputs if p}
+    for flag, path in outputs:
+        if path is None:
+            continue
+        target = Path(path)
+        folder = target.parent
+        if target.is_dir():
+            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: is a folder, not a file")
+        if not folder.is_dir():
+            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: folder {folder} is not "
+                              "writable")
+        resolved = target.resolve()
+        if resolved in sources or any(source in resolved.parents for source in sources):
+            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: would overwrite the input "
+                              f"{sources.get(resolved, path)}")
+        if resolved in seen:
+            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: the same file as "
+                              f"{seen[resolved]}")
+        seen[resolved] = flag
+
+
+def _history_path(args: argparse.Namespace) -> str | None:
+    """--history, or NAME.history.csv beside --out."""
+    if args.history is not None or not args.out:
+        return args.history
+    out = Path(args.out)
+    return str(out.with_name(out.stem + ".history.csv"))
+
+
 def _fit(args: argparse.Namespace) -> int:
     if args.batch_rows < 1 or args.workers < 1:
         raise _UsageError("ipower-cvx fit: --batch-rows and --workers must be >= 1")
+    history_path = _history_path(args)
+    _check_outputs("fit", [args.logs, args.init],
+                   [("--out", args.out), ("--history", history_path)])
     init = Policy.load(args.init) if args.init else None
     opt = IPower(policy=args.policy, iterations=args.iterations, cap=args.cap, cv=args.cv,
                  baseline=args.baseline, l2=args.l2, min_ess=args.min_ess, tol=args.tol, init=init,
@@ -279,10 +336,6 @@ def _fit(args: argparse.Namespace) -> int:
         print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
         print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
 
-    history_path = args.history
-    if history_path is None and args.out:
-        out = Path(args.out)
-        history_path = out.with_name(out.stem + ".history.csv")
     # both files or neither: write to temporaries first, rename together at the end
     with (atomic_path(args.out) if args.out else nullcontext()) as policy_tmp, \
             (atomic_path(history_path) if history_path else nullcontext()) as history_tmp:
@@ -331,8 +384,13 @@ def _schema() -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``ipower-cvx``; returns (and, as a script, exits with) the exit code."""
+    global _command
+    # signal handlers can only be set from the main thread (main() may be called from others)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
     try:
         args = _parser().parse_args(argv)
+        _command = args.command
         if args.command == "fit":
             code = _fit(args)
         elif args.command == "evaluate":
@@ -353,10 +411,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ImportError as exc:  # an optional extra that is not installed
         print(f"ipower-cvx: {exc}", file=sys.stderr)
         code = 2
-    except KeyboardInterrupt:
-        print("ipower-cvx: interrupted; no partial output written (finished Cartpole "
-              "repetitions are kept: run the same command to resume)", file=sys.stderr)
-        code = 130
+    except (KeyboardInterrupt, _Terminated) as exc:
+        terminated = isinstance(exc, _Terminated)
+        resumable = " (finished Cartpole repetitions are kept: run the same command to resume)"
+        print(f"ipower-cvx: {'terminated (SIGTERM)' if terminated else 'interrupted'}; no "
+              f"partial output written{resumable if _command == 'cartpole' else ''}",
+              file=sys.stderr)
+        code = 143 if terminated else 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     if argv is None:
         sys.exit(code)
     return code

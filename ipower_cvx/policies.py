@@ -33,6 +33,9 @@ from ._atomic import write_text
 from .errors import PolicyFileError
 
 FORMAT = "ipower_cvx.policy"
+VERSION = 1
+#: a policy file larger than this is refused unread (a 10^6-parameter policy takes ~25 MB)
+MAX_POLICY_BYTES = 256 << 20
 #: the largest temporary (in floats) a Hessian accumulation forms at once
 _SLICE_ENTRIES = 1 << 22
 #: the same for the passes repeated many times at one point: temporaries that stay in cache
@@ -194,7 +197,7 @@ class Policy(ABC):
     # ---------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
         """The plain JSON form: ``family``, ``theta`` (nested lists), ``features``, ``intercept``..."""
-        return {"format": FORMAT, "version": 1, "family": self.family,
+        return {"format": FORMAT, "version": VERSION, "family": self.family,
                 "features": list(self.features), "intercept": self.intercept,
                 **self._json_fields()}
 
@@ -210,6 +213,12 @@ class Policy(ABC):
         """Rebuild any family from :meth:`to_dict`'s form; a malformed spec is a PolicyFileError."""
         if not isinstance(spec, dict):
             raise PolicyFileError("a policy must be a JSON object")
+        # written by hand, a policy may leave out format and version; present, they must match
+        if spec.get("format", FORMAT) != FORMAT:
+            raise PolicyFileError(f"'format' is {spec['format']!r}: not {FORMAT!r}")
+        if spec.get("version", VERSION) != VERSION or isinstance(spec.get("version"), bool):
+            raise PolicyFileError(f"'version' is {spec['version']!r}: this ipower_cvx reads "
+                                  f"version {VERSION}")
         family = spec.get("family")
         if family not in FAMILIES:
             raise PolicyFileError(f"unknown policy family {family!r}; known: {', '.join(FAMILIES)}")
@@ -232,13 +241,22 @@ class Policy(ABC):
     @staticmethod
     def load(path: str | os.PathLike) -> "Policy":
         """Read a policy saved by :meth:`save` (any family)."""
+        if os.path.isdir(path):
+            raise PolicyFileError(f"{path}: is a folder, not a policy file")
         try:
+            size = os.path.getsize(path)
+            if size > MAX_POLICY_BYTES:
+                raise PolicyFileError(f"{path}: {size:,} bytes, more than a policy file holds "
+                                      f"(at most {MAX_POLICY_BYTES:,})")
             with open(path) as handle:
                 spec = json.load(handle)
         except FileNotFoundError:
             raise PolicyFileError(f"{path}: no such policy file") from None
+        except RecursionError:
+            raise PolicyFileError(f"{path}: not a policy file (JSON nested too deeply)") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise PolicyFileError(f"{path}: not a JSON policy file ({exc})") from None
+            raise PolicyFileError(f"{path}: not a JSON policy file "
+                                  f"({str(exc).splitlines()[0]})") from None
         return Policy.from_dict(spec)
 
     def _check_theta_shape(self, theta: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
