@@ -28,43 +28,41 @@ import numpy as np
 
 from .datapass import DataSource, open_source
 from .errors import LogValidationError
+from .estimators import (Estimate, WeightMoments, capped_log_weights,  # noqa: F401
+                         estimate, importance_weights, optimal_baseline)
 from .logs import LoggedData
 from .policies import Policy
 
-# exp() overflows float64 above this; weights that large mean the estimator is meaningless anyway
-_MAX_LOG_WEIGHT = 700.0
+class _Bound:
+    """What every form of the bound L_nu derives from its data terms (:meth:`model`), its
+    ``constant``, ``l2``, ``scale`` and ``_term_size``: the values the solvers compare."""
 
+    def rounding(self, params: np.ndarray) -> float:
+        """How far float rounding can move a computed :meth:`varying` value at theta: it sums
+        terms c_i l_i(theta) of the size of c_i |l_i(nu)| (hundreds, for a long rollout) and the
+        penalty l2 ||theta||^2, so its error follows their size, not the size of their sum."""
+        return 1e-13 * max(self._term_size + self.l2 * float(params @ params), self.scale)
 
-def importance_weights(log_weights: np.ndarray, cap: float | None) -> np.ndarray:
-    """w_i = min(exp(log_weights_i), cap), computed without overflow when capped.
+    def varying(self, params: np.ndarray) -> float:
+        """L_nu(theta) - constant: what the solvers compare. Leaving out the constant (of the
+        size of b and of c_i l_i(nu)) keeps differences between nearby thetas accurate."""
+        return self.model(params, order=0)[0] - self.l2 * float(params @ params)
 
-    Raises a :class:`LogValidationError` when an uncapped weight would overflow float64.
-    """
-    if cap is not None:
-        return np.exp(np.minimum(log_weights, np.log(cap)))
-    too_big = log_weights > _MAX_LOG_WEIGHT
-    if too_big.any():
-        i = int(np.argmax(too_big))
-        raise LogValidationError(
-            "propensity", f"an importance weight exceeds exp({_MAX_LOG_WEIGHT:.0f}) "
-            f"(log weight {log_weights[i]:.1f} at rollout {i}): set a cap", int(too_big.sum()), i)
-    return np.exp(log_weights)
+    def value(self, params: np.ndarray) -> float:
+        """L_nu(theta)."""
+        return self.constant + self.varying(params)
 
+    def gradient(self, params: np.ndarray) -> np.ndarray:
+        """grad L_nu(theta), shape (n_params,)."""
+        return self.model(params, order=1)[1] - 2.0 * self.l2 * params
 
-def optimal_baseline(returns: np.ndarray, weights: np.ndarray,
-                     counts: np.ndarray | None = None) -> float:
-    """b* = sum_i R_i w_i^2 / sum_i w_i^2, the minimiser of the second moment of (R - b) w.
-
-    It is the mean return when every weight is 1. ``counts`` repeats rollout i ``counts[i]`` times.
-    """
-    w2 = (weights / weights.max()) ** 2  # scale-free, so no overflow
-    if counts is not None:
-        w2 = w2 * counts
-    return float(returns @ w2 / w2.sum())
+    def hessian(self, params: np.ndarray) -> np.ndarray:
+        """Hessian of L_nu at theta, shape (n_params, n_params); negative semidefinite."""
+        return self.model(params)[2] - 2.0 * self.l2 * np.eye(params.size)
 
 
 @dataclass(frozen=True, eq=False)
-class Surrogate:
+class Surrogate(_Bound):
     """The concave lower bound L_nu of the estimator, anchored at ``anchor`` (numpy form).
 
     Attributes
@@ -135,12 +133,6 @@ class Surrogate:
         return (float(self.coef[m] @ np.abs(self.anchor_loglik[m]))
                 + float(np.abs(self.exp_coef).sum()))
 
-    def rounding(self, params: np.ndarray) -> float:
-        """How far float rounding can move a computed :meth:`varying` value at theta: it sums
-        terms c_i l_i(theta) of the size of c_i |l_i(nu)| (hundreds, for a long rollout) and the
-        penalty l2 ||theta||^2, so its error follows their size, not the size of their sum."""
-        return 1e-13 * max(self._term_size + self.l2 * float(params @ params), self.scale)
-
     def model(self, params: np.ndarray, order: int = 2, blocks: bool = False
               ) -> tuple[float, np.ndarray, np.ndarray]:
         """The data terms of L_nu at theta that depend on theta -- everything but the constant
@@ -185,24 +177,6 @@ class Surrogate:
             e = self._exp_terms(params)
             out = out + self.exp_grad.T @ (e[:, None] * (self.exp_grad @ vectors))
         return out
-
-    def varying(self, params: np.ndarray) -> float:
-        """L_nu(theta) - constant: what the solvers compare. Leaving out the constant (of the
-        size of b and of c_i l_i(nu)) keeps differences between nearby thetas accurate."""
-        return self.model(params, order=0)[0] - self.l2 * float(params @ params)
-
-    def value(self, params: np.ndarray) -> float:
-        """L_nu(theta)."""
-        return self.constant + self.varying(params)
-
-    def gradient(self, params: np.ndarray) -> np.ndarray:
-        """grad L_nu(theta), shape (n_params,)."""
-        return self.model(params, order=1)[1] - 2.0 * self.l2 * params
-
-    def hessian(self, params: np.ndarray) -> np.ndarray:
-        """Hessian of L_nu at theta, shape (n_params, n_params); negative semidefinite."""
-        return self.model(params)[2] - 2.0 * self.l2 * np.eye(params.size)
-
 
 @dataclass(frozen=True)
 class AffineConstraint:
@@ -277,6 +251,16 @@ class CostBound:
         return float(value + e.sum()), grad + e @ self.exp_grad
 
 
+@dataclass(frozen=True, eq=False)
+class AnchorState:
+    """What one pass at theta tells the outer loop: the estimates, and (for an objective that
+    keeps per-rollout vectors) the log weights l_i(theta) - l_0i."""
+
+    params: np.ndarray
+    estimate: Estimate
+    log_weights: np.ndarray | None = None
+
+
 class OffPolicyObjective:
     """The importance-sampled estimator of one logged data set, as a function of ``params``.
 
@@ -330,15 +314,36 @@ class OffPolicyObjective:
         """log of the uncapped importance weights l_i(theta) - l_0i, shape (n_rollouts,)."""
         return self.loglik(params) - self.logging_loglik
 
+    @property
+    def return_range(self) -> tuple[float, float]:
+        return float(self.returns.min()), float(self.returns.max())
+
+    def at(self, params: np.ndarray, cap: float | None) -> AnchorState:
+        """One pass at theta: its log weights and estimates."""
+        log_w = self.log_weights(params)
+        return AnchorState(params=np.asarray(params, dtype=np.float64), log_weights=log_w,
+                           estimate=estimate(self.returns, log_w, cap, self.counts))
+
+    def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
+        """The logging policy's estimate (all weights 1) of the returns, or of the costs."""
+        values = self.costs if costs else self.returns
+        return estimate(values, np.zeros_like(values), cap, self.counts)
+
+    def cost_estimate(self, state: AnchorState, cap: float | None) -> Estimate:
+        return estimate(self.costs, state.log_weights, cap, self.counts)
+
     def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
                   baseline: float | None = None, l2: float = 0.0,
-                  anchor_log_weights: np.ndarray | None = None) -> Surrogate:
+                  anchor_log_weights: np.ndarray | None = None,
+                  state: AnchorState | None = None) -> Surrogate:
         """The lower bound L_nu anchored at ``anchor``.
 
         The control variate is ``baseline`` when given, else ``cv * b*`` with b* from the
-        (capped) weights at the anchor. ``anchor_log_weights`` (``log_weights(anchor)``), when the
-        caller has them already, saves a pass over the data.
+        (capped) weights at the anchor. ``anchor_log_weights`` (``log_weights(anchor)``), or the
+        ``state`` of :meth:`at` holding them, when the caller has them already, saves a pass.
         """
+        if state is not None:
+            anchor_log_weights = state.log_weights
         anchor = np.asarray(anchor, dtype=np.float64)
         loglik = (self.loglik(anchor) if anchor_log_weights is None
                   else anchor_log_weights + self.logging_loglik)
@@ -375,3 +380,172 @@ class OffPolicyObjective:
                     else np.zeros((0, anchor.size)))
         return CostBound(objective=self, anchor=anchor, budget=float(budget), coef=coef,
                          gradient=gradient, anchor_loglik=loglik, exp_grad=exp_grad)
+
+
+# ------------------------------------------------------------------ one-step logs, row by row
+@dataclass(frozen=True)
+class RowBound:
+    """What a pass needs to recompute each row's coefficient c_i = (R_i - b) w_i(nu) / N of a
+    one-step log from the row itself: the anchor policy, b, the cap and N."""
+
+    anchor: Policy
+    baseline: float
+    cap: float | None
+    n_logged: float
+
+
+def _row_coefficients(chunk, bound: RowBound):
+    """(design rows, actions, c_i, l_i(nu)) of a one-step piece."""
+    d = chunk.data
+    phi = chunk.design(bound.anchor)
+    anchor_loglik = bound.anchor.log_prob(phi, d.actions)
+    w = importance_weights(anchor_loglik - d.log_propensities, bound.cap)
+    return phi, d.actions, (d.rewards - bound.baseline) * w / bound.n_logged, anchor_loglik
+
+
+def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, costs: bool):
+    """The :class:`WeightMoments` of a one-step piece (policy None: the logging policy)."""
+    d = chunk.data
+    log_w = (np.zeros(d.n_steps) if policy is None
+             else policy.log_prob(chunk.design(policy), d.actions) - d.log_propensities)
+    return WeightMoments.of(d.costs if costs else d.rewards, log_w, cap)
+
+
+def _chunk_row_anchor(chunk, bound: RowBound) -> np.ndarray:
+    """The bound's sums at the anchor: sum |c|, sum c, sum_{c>=0} c (1 - l(nu)),
+    sum_{c>=0} c |l(nu)| + sum_{c<0} |c|, and the number of exp-affine rows."""
+    _, _, c, loglik = _row_coefficients(chunk, bound)
+    pos = c >= 0
+    return np.array([np.abs(c).sum(), c.sum(), c[pos] @ (1.0 - loglik[pos]),
+                     c[pos] @ np.abs(loglik[pos]) + np.abs(c[~pos]).sum(), float((~pos).sum())])
+
+
+def _exp_rows(phi, actions, c, bound: RowBound, policy: Policy):
+    """The exp-affine rows (c_i < 0) and their terms c_i exp(g_i . (theta - nu))."""
+    neg = c < 0
+    phi, actions = phi[neg], actions[neg]
+    delta = (policy.params - bound.anchor.params)[:, None]
+    return phi, actions, c[neg] * np.exp(bound.anchor.grad_dot(phi, actions, delta)[:, 0])
+
+
+def _chunk_row_terms(chunk, bound: RowBound, policy: Policy, order: int, blocks: bool):
+    """The data terms of L_nu at theta on a one-step piece (see :meth:`Surrogate.model`):
+    sum_{c>=0} c log pi_theta + sum_{c<0} c exp(g . (theta - nu)), g_i recomputed."""
+    phi, actions, c, _ = _row_coefficients(chunk, bound)
+    index = policy.param_blocks
+    p = policy.n_params
+    value, grad = 0.0, np.zeros(p)
+    hess = np.zeros((index.shape[0], index.shape[1], index.shape[1]) if blocks else (p, p))
+    pos = c > 0
+    if pos.any():
+        v, g, h = policy.weighted_terms(phi[pos], actions[pos], c[pos], order, blocks)
+        value, grad, hess = value + v, grad + (0.0 if g is None else g), hess + (0.0 if h is None else h)
+    if (c < 0).any():
+        phi, actions, e = _exp_rows(phi, actions, c, bound, policy)
+        value += float(e.sum())
+        if order >= 1:  # sum e_i g_i: the weighted gradient of log pi at nu
+            grad = grad + bound.anchor.weighted_terms(phi, actions, e, order=1)[1]
+        if order >= 2:
+            hess = hess + bound.anchor.weighted_outer(phi, actions, e, blocks)
+    return value, grad, hess
+
+
+def _chunk_row_hvp(chunk, bound: RowBound, policy: Policy, vectors: np.ndarray) -> np.ndarray:
+    phi, actions, c, _ = _row_coefficients(chunk, bound)
+    out = np.zeros_like(vectors)
+    pos = c > 0
+    if pos.any():
+        out += policy.weighted_hvp(phi[pos], actions[pos], c[pos], vectors)
+    if (c < 0).any():
+        phi, actions, e = _exp_rows(phi, actions, c, bound, policy)
+        along = bound.anchor.grad_dot(phi, actions, vectors)  # g_i . v_j
+        for j in range(vectors.shape[1]):  # sum_i e_i g_i (g_i . v_j)
+            out[:, j] += bound.anchor.weighted_terms(phi, actions, e * along[:, j], order=1)[1]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class RowwiseSurrogate(_Bound):
+    """L_nu on a one-step log whose rows are never held (streamed or on Dask): every pass
+    recomputes each row's coefficient and, for the exp-affine rows, g_i = grad log pi_nu(a_i |
+    x_i), so the driver holds the anchor and a few sums, not one float per row. Same interface
+    and same values as :class:`Surrogate` on the same log."""
+
+    objective: "RowwiseObjective"
+    bound: RowBound
+    l2: float
+    scale: float
+    constant: float
+    anchor_value: float
+    _term_size: float
+    n_exp: int
+
+    @property
+    def anchor(self) -> np.ndarray:
+        return self.bound.anchor.params
+
+    @property
+    def baseline(self) -> float:
+        return self.bound.baseline
+
+    def model(self, params: np.ndarray, order: int = 2, blocks: bool = False):
+        policy = self.objective.policy.with_params(params)
+        parts = self.objective.source.run_pass(_chunk_row_terms, self.bound, policy, order, blocks)
+        return (float(sum(p[0] for p in parts)), sum(p[1] for p in parts),
+                sum(p[2] for p in parts))
+
+    def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        policy = self.objective.policy.with_params(params)
+        vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
+        return sum(self.objective.source.run_pass(_chunk_row_hvp, self.bound, policy, vectors))
+
+
+class RowwiseObjective:
+    """The importance-sampled estimator of a one-step log (every rollout a single row) read
+    streamed or on Dask, with nothing of the log's length on the driver: estimates come from
+    :class:`~ipower_cvx.estimators.WeightMoments` summed over the pieces, the bound from
+    :class:`RowwiseSurrogate`. The same interface as :class:`OffPolicyObjective` (``at``,
+    ``surrogate``, ``logging_estimate``, ``cost_estimate``), budgets excepted."""
+
+    def __init__(self, source: DataSource, policy: Policy):
+        if not source.one_step:
+            raise TypeError("RowwiseObjective takes a log whose rollouts are single rows")
+        self.source, self.policy = source, policy
+        self.n_logged = source.n_rollouts
+        self.return_range = source.return_range
+        self.costs = None  # no per-rollout vectors: budgets need OffPolicyObjective
+
+    def _moments(self, params, cap: float | None, costs: bool = False) -> Estimate:
+        policy = None if params is None else self.policy.with_params(params)
+        return WeightMoments.total(
+            self.source.run_pass(_chunk_row_moments, policy, cap, costs)).estimate()
+
+    def at(self, params: np.ndarray, cap: float | None) -> AnchorState:
+        return AnchorState(params=np.asarray(params, dtype=np.float64),
+                           estimate=self._moments(params, cap))
+
+    def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
+        return self._moments(None, cap, costs)
+
+    def cost_estimate(self, state: AnchorState, cap: float | None) -> Estimate:
+        return self._moments(state.params, cap, costs=True)
+
+    def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
+                  baseline: float | None = None, l2: float = 0.0,
+                  state: AnchorState | None = None) -> RowwiseSurrogate:
+        """L_nu at ``anchor``: b from ``state`` (``at(anchor, cap)``, computed when not given),
+        then one pass for the bound's sums."""
+        anchor = np.asarray(anchor, dtype=np.float64)
+        if baseline is None:
+            state = state if state is not None else self.at(anchor, cap)
+            b = cv * state.estimate.baseline
+        else:
+            b = float(baseline)
+        bound = RowBound(self.policy.with_params(anchor), b, cap, float(self.n_logged))
+        total_abs, total, constant, size, n_exp = sum(
+            self.source.run_pass(_chunk_row_anchor, bound))
+        return RowwiseSurrogate(
+            objective=self, bound=bound, l2=float(l2),
+            scale=float(total_abs) if total_abs > 0 else max(float(l2), 1.0),
+            constant=float(b + constant), anchor_value=float(b + total - l2 * anchor @ anchor),
+            _term_size=float(size), n_exp=int(n_exp))

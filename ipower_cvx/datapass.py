@@ -95,6 +95,12 @@ def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
     return (d.rollout_ids, d.returns, d.logging_loglik, costs, d.n_steps)
 
 
+def _chunk_summary(chunk: Chunk, _policy: Policy | None = None) -> tuple:
+    """(rows, smallest and largest reward, whether there are costs) of a one-step piece."""
+    d = chunk.data
+    return d.n_steps, float(d.rewards.min()), float(d.rewards.max()), d.costs is not None
+
+
 def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray, np.ndarray]:
     d = chunk.data
     return chunk.index, d.rollout_sum(policy.log_prob(chunk.design(policy), d.actions))
@@ -169,10 +175,10 @@ def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
     return policy.weighted_hvp(*rows, vectors, cached[2])
 
 
-def _chunk_action_moments(chunk: Chunk, counts: np.ndarray) -> np.ndarray:
+def _chunk_action_moments(chunk: Chunk, counts: np.ndarray | None) -> np.ndarray:
     """(sum m, sum m a, sum m a^2, max a) over the steps, m the rollout's multiplicity."""
     d = chunk.data
-    m = d.per_step(counts[chunk.index])
+    m = np.ones(d.n_steps) if counts is None else d.per_step(counts[chunk.index])
     return np.array([m.sum(), m @ d.actions, m @ d.actions ** 2, d.actions.max()])
 
 
@@ -191,12 +197,17 @@ class DataSource(ABC):
 
     #: passes over the data so far (each reads every step once)
     passes: int = 0
+    #: whether every rollout is a single step (a bandit log)
+    one_step: bool = False
+    #: (smallest, largest) return of a rollout
+    return_range: tuple[float, float]
+    has_costs: bool
 
     @abstractmethod
     def _map(self, fn: Callable, *args) -> list:
         """``[fn(chunk, *args) for chunk in the data]``, in any order."""
 
-    def _pass(self, fn: Callable, *args) -> list:
+    def run_pass(self, fn: Callable, *args) -> list:
         """One counted pass: :meth:`_map`."""
         self.passes += 1
         return self._map(fn, *args)
@@ -218,7 +229,7 @@ class DataSource(ABC):
 
     def loglik(self, policy: Policy) -> np.ndarray:
         """l_i under ``policy``, shape (n_rollouts,)."""
-        return self._per_rollout(self._pass(_chunk_loglik, policy))
+        return self._per_rollout(self.run_pass(_chunk_loglik, policy))
 
     def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
         """grad l_i for the selected rollouts, in order, shape (n_selected, n_params): only
@@ -226,7 +237,7 @@ class DataSource(ABC):
         selected = np.asarray(selected, dtype=bool)
         position = np.cumsum(selected) - 1  # global rollout index -> row among the selected
         out = np.zeros((int(selected.sum()), policy.n_params))
-        for index, values in self._pass(_chunk_loglik_grad, policy, selected):
+        for index, values in self.run_pass(_chunk_loglik_grad, policy, selected):
             out[position[index]] += values  # add, never assign: rollouts may span pieces
         return out
 
@@ -235,7 +246,7 @@ class DataSource(ABC):
         """sum_i u_i l_i(theta) with its gradient and Hessian (``order`` 0: value only, 1:
         gradient only, 2: all three; with ``blocks`` the Hessian's diagonal blocks along
         :attr:`Policy.param_blocks`, shape (n_blocks, size, size)), in one pass."""
-        results = self._pass(_chunk_weighted, policy, np.asarray(rollout_weights, float), order,
+        results = self.run_pass(_chunk_weighted, policy, np.asarray(rollout_weights, float), order,
                             blocks)
         value = float(sum(r[0] for r in results))
         return value, sum(r[1] for r in results), sum(r[2] for r in results)
@@ -245,12 +256,14 @@ class DataSource(ABC):
         """The Hessian of sum_i u_i l_i(theta) times ``vectors`` (n_params, m), in one pass,
         without forming the Hessian (for families that override :meth:`Policy.weighted_hvp`)."""
         vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
-        return sum(self._pass(_chunk_hvp, policy, np.asarray(rollout_weights, dtype=np.float64),
+        return sum(self.run_pass(_chunk_hvp, policy, np.asarray(rollout_weights, dtype=np.float64),
                              vectors))
 
     def action_moments(self) -> tuple[float, float, float]:
         """(mean, standard deviation, max) of the logged actions, in one pass."""
-        parts = np.array(self._pass(_chunk_action_moments, self.totals.counts))
+        totals = self.__dict__.get("totals")  # a streamed one-step log keeps none: counts 1
+        parts = np.array(self.run_pass(_chunk_action_moments,
+                                       None if totals is None else totals.counts))
         n, s1, s2 = parts[:, :3].sum(axis=0)
         top = parts[:, 3].max()
         mean = s1 / n
@@ -260,7 +273,7 @@ class DataSource(ABC):
         """Check that the actions are 0..K-1 with probabilities <= 1 and return K (see
         :meth:`LoggedData.discrete_actions`); K = max action + 1 by default (at least 2)."""
         # one pass: a piece that infers its own K checks nothing that the largest K would not
-        found = self._pass(_chunk_discrete, None if n_actions is None else int(n_actions))
+        found = self.run_pass(_chunk_discrete, None if n_actions is None else int(n_actions))
         return int(n_actions) if n_actions is not None else max(found)
 
     def close(self) -> None:
@@ -305,6 +318,9 @@ class InMemory(DataSource):
         self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1), cache_design=True)
                        for r0, r1 in _slices(data, batch_rows)]
         counts = np.ones(data.n_rollouts) if counts is None else np.asarray(counts, float)
+        self.one_step = data.n_rollouts == data.n_steps
+        self.return_range = (float(data.returns.min()), float(data.returns.max()))
+        self.has_costs = data.costs is not None
         self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,
                                     logging_loglik=data.logging_loglik, costs=data.total_costs,
                                     counts=counts, n_steps=data.n_steps)
@@ -387,6 +403,7 @@ def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
     data = replace(data, source_rows=data.source_rows + offset)
     if "rollout" not in frame.columns:  # a bandit log: rollout = row of the input
         data = replace(data, rollout_ids=data.rollout_ids + offset)
+        return Chunk(data, data.rollout_ids)
     index = None if ids is None else np.searchsorted(ids, data.rollout_ids)
     return Chunk(data, index)
 
@@ -430,7 +447,25 @@ class _ParquetSource(DataSource):
         self._open()
 
     def _open(self) -> None:
-        parts = self._pass(_chunk_totals)
+        # without a rollout column every row is its own rollout: one pass of scalars, and the
+        # per-rollout totals only if someone asks for them (RowwiseObjective never does)
+        self.one_step = "rollout" not in self.columns
+        self.feature_names = self._feature_names()
+        if self.one_step:
+            parts = self.run_pass(_chunk_summary)
+            if not parts:
+                raise LogValidationError("*", "the logs are empty: at least one row is needed")
+            self._n_batches = len(parts)
+            self._rows = int(sum(p[0] for p in parts))
+            self.return_range = (float(min(p[1] for p in parts)), float(max(p[2] for p in parts)))
+            self.has_costs = parts[0][3]
+            return
+        self.totals = self._rollout_totals()
+        self.return_range = (float(self.totals.returns.min()), float(self.totals.returns.max()))
+        self.has_costs = self.totals.costs is not None
+
+    def _rollout_totals(self) -> RolloutTotals:
+        parts = self.run_pass(_chunk_totals)
         if not parts:
             raise LogValidationError("*", "the logs are empty: at least one row is needed")
         ids = np.concatenate([p[0] for p in parts])
@@ -442,11 +477,26 @@ class _ParquetSource(DataSource):
             return np.bincount(inverse, weights=np.concatenate([p[k] for p in parts]), minlength=n)
 
         has_costs = parts[0][3] is not None
-        self._ids = unique
-        self.totals = RolloutTotals(ids=unique, returns=total(1), logging_loglik=total(2),
-                                    costs=total(3) if has_costs else None,
-                                    counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
-        self.feature_names = self._feature_names()
+        if not self.one_step:
+            self._ids = unique
+        return RolloutTotals(ids=unique, returns=total(1), logging_loglik=total(2),
+                             costs=total(3) if has_costs else None,
+                             counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
+
+    def __getattr__(self, name: str):
+        # the per-rollout totals of a one-step log, built on first use (one pass)
+        if name == "totals" and self.__dict__.get("one_step"):
+            self.totals = self._rollout_totals()
+            return self.totals
+        raise AttributeError(name)
+
+    @property
+    def n_rollouts(self) -> int:
+        return self._rows if self.one_step else self.totals.n_rollouts
+
+    @property
+    def n_steps(self) -> int:
+        return self._rows if self.one_step else self.totals.n_steps
 
     def _feature_names(self) -> tuple[str, ...]:
         if self.features is not None:

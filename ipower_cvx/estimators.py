@@ -28,7 +28,45 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import stats
 
-from .bounds import importance_weights, optimal_baseline
+from .errors import LogValidationError
+
+# exp() overflows float64 above this; weights that large mean the estimator is meaningless anyway
+_MAX_LOG_WEIGHT = 700.0
+
+
+def capped_log_weights(log_weights: np.ndarray, cap: float | None) -> np.ndarray:
+    """log w_i = min(log_weights_i, log cap).
+
+    Raises a :class:`LogValidationError` when an uncapped weight would overflow float64.
+    """
+    if cap is not None:
+        return np.minimum(log_weights, np.log(cap))
+    too_big = log_weights > _MAX_LOG_WEIGHT
+    if too_big.any():
+        i = int(np.argmax(too_big))
+        raise LogValidationError(
+            "propensity", f"an importance weight exceeds exp({_MAX_LOG_WEIGHT:.0f}) "
+            f"(log weight {log_weights[i]:.1f} at rollout {i}): set a cap", int(too_big.sum()), i)
+    return log_weights
+
+
+def importance_weights(log_weights: np.ndarray, cap: float | None) -> np.ndarray:
+    """w_i = min(exp(log_weights_i), cap), computed without overflow when capped (see
+    :func:`capped_log_weights`)."""
+    return np.exp(capped_log_weights(log_weights, cap))
+
+
+def optimal_baseline(returns: np.ndarray, weights: np.ndarray,
+                     counts: np.ndarray | None = None) -> float:
+    """b* = sum_i R_i w_i^2 / sum_i w_i^2, the minimiser of the second moment of (R - b) w.
+
+    It is the mean return when every weight is 1. ``counts`` repeats rollout i ``counts[i]`` times.
+    """
+    w2 = (weights / weights.max()) ** 2  # scale-free, so no overflow
+    if counts is not None:
+        w2 = w2 * counts
+    return float(returns @ w2 / w2.sum())
+
 
 #: coverage of the reported confidence intervals
 LEVEL = 0.95
@@ -49,6 +87,8 @@ class Estimate:
     snips_ci_low: float
     snips_ci_high: float
     n_rollouts: int
+    #: (1/N) sum_i w_i: 1 in expectation without a cap
+    mean_weight: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -68,6 +108,93 @@ def _t_quantile(n: int) -> float:
     return float(stats.t.ppf(0.5 + LEVEL / 2, df=n - 1)) if n > 1 else float("nan")
 
 
+@dataclass(frozen=True)
+class WeightMoments:
+    r"""Sufficient statistics of one policy's (capped) importance weights w_i and the values
+    R_i (returns or costs) on a log, from which every estimate of :func:`estimate` follows.
+
+    They are computed piece by piece (:meth:`of`) and added (:meth:`merge`), so a log streamed
+    in batches or spread over Dask workers needs no vector of its length on the driver. Sums
+    are kept relative to ``top``, the largest log weight (no overflow for weights up to
+    e^700), and the second moments as centred sums merged by Chan's formula (no cancellation):
+
+    * n = sum m_i, s_w = sum m_i w_i, s_w2 = sum m_i w_i^2 (m_i the multiplicities);
+    * y_i = R_i w_i: its mean and sum m_i (y_i - mean)^2;
+    * R under the weights m_i w_i^2: its mean (b*) and sum m_i w_i^2 (R_i - b*)^2.
+    """
+
+    n: float
+    top: float
+    s_w: float
+    s_w2: float
+    y_mean: float
+    y_m2: float
+    r_mean: float
+    r_m2: float
+
+    @classmethod
+    def of(cls, values: np.ndarray, log_weights: np.ndarray, cap: float | None = None,
+           counts: np.ndarray | None = None) -> "WeightMoments":
+        """The moments of one piece (arrays of the piece's rollouts)."""
+        m = np.ones_like(values) if counts is None else np.asarray(counts, dtype=np.float64)
+        lw = capped_log_weights(log_weights, cap)
+        top = float(lw.max())
+        w = np.exp(lw - top)
+        n, s_w, s_w2 = float(m.sum()), float(m @ w), float(m @ (w * w))
+        y = values * w
+        y_mean = float(m @ y) / n
+        r_mean = float((m * w * w) @ values) / s_w2
+        return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean,
+                   y_m2=float(m @ (y - y_mean) ** 2), r_mean=r_mean,
+                   r_m2=float((m * w * w) @ (values - r_mean) ** 2))
+
+    def _at(self, top: float) -> "WeightMoments":
+        """The same moments relative to a larger ``top``."""
+        f = float(np.exp(self.top - top))
+        return WeightMoments(n=self.n, top=top, s_w=self.s_w * f, s_w2=self.s_w2 * f * f,
+                             y_mean=self.y_mean * f, y_m2=self.y_m2 * f * f, r_mean=self.r_mean,
+                             r_m2=self.r_m2 * f * f)
+
+    def merge(self, other: "WeightMoments") -> "WeightMoments":
+        """The moments of both pieces together."""
+        top = max(self.top, other.top)
+        a, b = self._at(top), other._at(top)
+        n = a.n + b.n
+        dy = b.y_mean - a.y_mean
+        s_w2 = a.s_w2 + b.s_w2
+        dr = b.r_mean - a.r_mean
+        return WeightMoments(
+            n=n, top=top, s_w=a.s_w + b.s_w, s_w2=s_w2,
+            y_mean=a.y_mean + dy * b.n / n, y_m2=a.y_m2 + b.y_m2 + dy * dy * a.n * b.n / n,
+            r_mean=a.r_mean + dr * b.s_w2 / s_w2,
+            r_m2=a.r_m2 + b.r_m2 + dr * dr * a.s_w2 * b.s_w2 / s_w2)
+
+    @staticmethod
+    def total(pieces) -> "WeightMoments":
+        pieces = list(pieces)
+        out = pieces[0]
+        for piece in pieces[1:]:
+            out = out.merge(piece)
+        return out
+
+    def estimate(self) -> "Estimate":
+        """Every estimate of :func:`estimate`, from the moments alone."""
+        n, scale = int(round(self.n)), float(np.exp(self.top))
+        ips = self.y_mean * scale
+        snips = self.y_mean * self.n / self.s_w
+        b = self.r_mean
+        q = _t_quantile(n)
+        se_ips = float(np.sqrt(self.y_m2 / (n - 1)) * scale / np.sqrt(n)) if n > 1 else float("nan")
+        # sum m w^2 (R - snips)^2 = r_m2 + s_w2 (b* - snips)^2
+        se_snips = float(np.sqrt(self.r_m2 + self.s_w2 * (b - snips) ** 2) / self.s_w)
+        mean_weight = self.s_w * scale / self.n
+        return Estimate(ips=ips, snips=snips, cv=float(b + ips - b * mean_weight), baseline=b,
+                        ess=self.s_w ** 2 / self.s_w2, max_weight=scale,
+                        ci_low=ips - q * se_ips, ci_high=ips + q * se_ips,
+                        snips_ci_low=snips - q * se_snips, snips_ci_high=snips + q * se_snips,
+                        n_rollouts=n, mean_weight=mean_weight)
+
+
 def estimate(returns: np.ndarray, log_weights: np.ndarray, cap: float | None = None,
              counts: np.ndarray | None = None) -> Estimate:
     """Every estimate of :mod:`ipower_cvx.estimators` for one policy.
@@ -84,19 +211,5 @@ def estimate(returns: np.ndarray, log_weights: np.ndarray, cap: float | None = N
         Multiplicity of each rollout (identical rows merged); every sum counts rollout i
         ``counts[i]`` times, so the estimates equal those on the unmerged log.
     """
-    m = np.ones_like(returns) if counts is None else np.asarray(counts, dtype=np.float64)
-    n = int(round(m.sum()))
-    w = importance_weights(log_weights, cap)
-    terms = returns * w
-    ips = float(m @ terms / n)
-    snips = float(m @ terms / (m @ w))
-    b = optimal_baseline(returns, w, m)
-    q = _t_quantile(n)
-    se_ips = (float(np.sqrt(m @ (terms - ips) ** 2 / (n - 1)) / np.sqrt(n)) if n > 1
-              else float("nan"))
-    se_snips = float(np.sqrt(m @ (w * (returns - snips)) ** 2) / (m @ w))
-    return Estimate(ips=ips, snips=snips, cv=float(b + m @ ((returns - b) * w) / n), baseline=b,
-                    ess=effective_sample_size(w, m), max_weight=float(w.max()),
-                    ci_low=ips - q * se_ips, ci_high=ips + q * se_ips,
-                    snips_ci_low=snips - q * se_snips, snips_ci_high=snips + q * se_snips,
-                    n_rollouts=n)
+    return WeightMoments.of(np.asarray(returns, dtype=np.float64),
+                            np.asarray(log_weights, dtype=np.float64), cap, counts).estimate()

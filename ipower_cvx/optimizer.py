@@ -19,11 +19,11 @@ import cvxpy as cp
 import numpy as np
 import pandas as pd
 
-from .bounds import OffPolicyObjective, importance_weights
-from .datapass import DataSource, InMemory, compress
 from . import _memory
+from .bounds import OffPolicyObjective, RowwiseObjective
+from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
-from .estimators import Estimate, estimate
+from .estimators import Estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
 from .program import model_memory_bytes, solve_model, solve_surrogate
@@ -248,40 +248,41 @@ class IPower:
         self._validate()
         source = self._source(data)
         start = self._start(source)
-        objective = OffPolicyObjective(source, start)
-        returns, counts = objective.returns, objective.counts
+        # a streamed or distributed one-step log is kept row by row: nothing of its length on
+        # the driver (a budget needs the per-rollout costs, and so the per-rollout objective)
+        rowwise = source.one_step and not source.in_memory and not self._has_budget
+        objective = (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
         self.strategy_ = self._resolve_strategy(source)
         if self.strategy_ == "model":
-            self._check_memory(start, returns)
+            self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
-        self.logging_estimate_: Estimate = estimate(returns, np.zeros_like(returns), self.cap,
-                                                    counts)
+        self.logging_estimate_: Estimate = objective.logging_estimate(self.cap)
         budget = self.budget_level_ = self._budget_level(objective)
-        costs = objective.costs
-        if costs is not None:
-            self.logging_cost_estimate_ = estimate(costs, np.zeros_like(costs), self.cap, counts)
+        if source.has_costs:
+            self.logging_cost_estimate_ = objective.logging_estimate(self.cap, costs=True)
 
-        def regularised(log_w: np.ndarray, params: np.ndarray, b: float) -> float:
-            """J_hat(theta) - l2 ||theta||^2 with baseline b, from the iterate's log weights."""
-            w = importance_weights(log_w, self.cap)
-            return float(b + counts @ ((returns - b) * w) / counts.sum()
-                         - self.l2 * params @ params)
+        def regularised(state, b: float) -> float:
+            """J_hat(theta) - l2 ||theta||^2 with baseline b: b + IPS - b mean(w), from the
+            iterate's estimates."""
+            est, params = state.estimate, state.params
+            return float(b + est.ips - b * est.mean_weight - self.l2 * params @ params)
 
-        # one pass over the data per iterate: its log weights feed the history and the stop test
-        params, log_w = start.params, objective.log_weights(start.params)
-        first, kept = self._row(0, "start", returns, counts, params, log_w, float("nan"), None)
-        rows = [first]
+        # one pass over the data per iterate: its estimates feed the history and the stop test
+        state = objective.at(start.params, self.cap)
+        rows = [self._row(0, "start", state, float("nan"), None)]
         rows[0]["passes"], counted = source.passes, source.passes
-        path = [params]
+        path = [state.params]
+        kept = state
         self._emit(rows[-1])
         reason = f"reached iterations = {self.iterations}"
         for t in range(1, self.iterations + 1):
+            params = state.params
             surrogate = objective.surrogate(params, cap=self.cap, cv=self.cv,
-                                            baseline=self.baseline, l2=self.l2,
-                                            anchor_log_weights=log_w)
+                                            baseline=self.baseline, l2=self.l2, state=state)
             constraint = None
             if budget is not None:
-                bound = objective.cost_bound(params, budget, cap=self.cap, anchor_log_weights=log_w,
+                bound = objective.cost_bound(params, budget, cap=self.cap,
+                                             anchor_log_weights=state.log_weights,
                                              conservative=self.constraint == "conservative")
                 constraint = (bound if self.constraint == "conservative"
                               else bound.linearised(self.equality))
@@ -294,13 +295,12 @@ class IPower:
                 if budget is not None and "infeasible" in exc.status:
                     raise self._infeasible(budget, objective, t) from None
                 raise
-            new_log_w = objective.log_weights(solution.params)
-            row, est = self._row(t, solution.status, returns, counts, solution.params,
-                                 new_log_w, solution.value, solution)
+            new_state = objective.at(solution.params, self.cap)
+            row = self._row(t, solution.status, new_state, solution.value, solution)
             row["baseline"] = surrogate.baseline
             row["passes"], counted = source.passes - counted, source.passes
             if budget is not None:
-                row["cost"] = estimate(costs, new_log_w, self.cap, counts).ips
+                row["cost"] = objective.cost_estimate(new_state, self.cap).ips
                 row["dual"] = solution.dual
             rows.append(row)
             path.append(solution.params)
@@ -310,29 +310,29 @@ class IPower:
                 reason = f"ESS {row['ess']:.1f} fell under min_ess = {self.min_ess:g} at iteration {t}"
                 break
             self._emit(row)
-            kept = est
-            before = regularised(log_w, params, surrogate.baseline)
-            after = regularised(new_log_w, solution.params, surrogate.baseline)
-            params, log_w = solution.params, new_log_w
+            before, after = regularised(state, surrogate.baseline), regularised(new_state, surrogate.baseline)
+            state = kept = new_state
             if abs(after - before) <= self.tol * max(1.0, abs(before)):
                 reason = f"relative improvement under tol = {self.tol:g} at iteration {t}"
                 break
-        self.policy_ = start.with_params(params)
+        self.policy_ = start.with_params(kept.params)
         self.history_ = pd.DataFrame(rows)
         self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
-        self.estimate_: Estimate = kept  # the returned iterate's
-        if costs is not None:
-            self.cost_estimate_: Estimate = estimate(costs, log_w, self.cap, counts)
+        self.estimate_: Estimate = kept.estimate  # the returned iterate's
+        if source.has_costs:
+            self.cost_estimate_: Estimate = objective.cost_estimate(kept, self.cap)
         return self
 
-    def _check_memory(self, start: Policy, returns: np.ndarray) -> None:
+    def _check_memory(self, start: Policy, objective) -> None:
         """Refuse, before the first pass, a parameter count whose model steps cannot be held."""
-        # b = cv b* lies within cv x [min R, max R]: rollouts under that can be exp-affine terms
-        top = (float(self.baseline) if self.baseline is not None
-               else max(self.cv * float(returns.max()), self.cv * float(returns.min())))
-        n_exp = int((returns < max(top, 0.0) if self.baseline is None else returns < top).sum())
+        # b = cv b* lies within cv x [min R, max R]; rollouts under it can be exp-affine terms,
+        # whose gradients the per-rollout bound keeps (the row-wise one recomputes them)
+        high = objective.return_range[1]
+        top = float(self.baseline) if self.baseline is not None else max(self.cv * high, 0.0)
+        n_exp = (0 if isinstance(objective, RowwiseObjective)
+                 else int((objective.returns < top).sum()))
         needed = model_memory_bytes(start.param_blocks, n_exp)
         available = _memory.available_bytes()
         if needed > available:
@@ -352,11 +352,9 @@ class IPower:
             f"mean costs per rollout between {costs.min():g} and {costs.max():g}, the logging "
             f"policy's is {mean:g}", budget, float(costs.min()), float(costs.max()))
 
-    def _row(self, t: int, status: str, returns: np.ndarray, counts: np.ndarray,
-             params: np.ndarray, log_w: np.ndarray, surrogate_value: float,
-             solution) -> tuple[dict, Estimate]:
-        """The history row of an iterate, and its estimates."""
-        est = estimate(returns, log_w, self.cap, counts)
+    def _row(self, t: int, status: str, state, surrogate_value: float, solution) -> dict:
+        """The history row of an iterate."""
+        est, params = state.estimate, state.params
         row = {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
                 "ips": est.ips, "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
                 "max_weight": est.max_weight, "baseline": float("nan"),
@@ -366,7 +364,7 @@ class IPower:
                 "param_norm": float(np.linalg.norm(params))}
         if self._has_budget:
             row.update(cost=float("nan"), dual=float("nan"))
-        return row, est
+        return row
 
     def _emit(self, row: dict) -> None:
         if self.callback is not None:

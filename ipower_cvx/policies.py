@@ -166,6 +166,31 @@ class Policy(ABC):
             state = self.hvp_state(phi, actions, weights)
         return state @ vectors
 
+    def grad_dot(self, phi: np.ndarray, actions: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        """g_t . v_j for g_t = grad log pi(a_t | x_t) and vectors (n_params, m): (n, m), without
+        forming the (n, n_params) gradients at once (slices of rows)."""
+        step = max(1, _CACHE_ENTRIES // self.n_params)
+        return np.concatenate([self.grad_log_prob(phi[s:s + step], actions[s:s + step]) @ vectors
+                               for s in range(0, phi.shape[0], step)])
+
+    def weighted_outer(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray,
+                       blocks: bool = False) -> np.ndarray:
+        """sum_t w_t g_t g_t^T (the curvature of exp-affine terms), or its diagonal blocks along
+        :attr:`param_blocks`; over slices of rows."""
+        index = self.param_blocks
+        out = np.zeros((index.shape[0], index.shape[1], index.shape[1]) if blocks
+                       else (self.n_params, self.n_params))
+        step = max(1, _CACHE_ENTRIES // self.n_params)
+        for s in range(0, phi.shape[0], step):
+            g = self.grad_log_prob(phi[s:s + step], actions[s:s + step])
+            w = weights[s:s + step]
+            if blocks:
+                gb = g[:, index].transpose(1, 2, 0)  # (n_blocks, size, rows)
+                out += (gb * w) @ gb.transpose(0, 2, 1)
+            else:
+                out += (g.T * w) @ g
+        return out
+
     def weighted_terms(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray,
                        order: int = 2, blocks: bool = False
                        ) -> tuple[float, np.ndarray | None, np.ndarray | None]:
@@ -465,6 +490,23 @@ class SoftmaxPolicy(Policy):
             wpu -= wp[rows, None, :] * mean[:, :, None]
             out += wpu.reshape(-1, m * k).T @ phi[rows]
         return -out.reshape(m, k * d).T
+
+    def grad_dot(self, phi, actions, vectors):
+        # g_t . v = u_{t a_t} - p_t . u_t with u_tk = phi_t . v_k (v as K rows of d)
+        k, d = self.theta.shape
+        m = vectors.shape[1]
+        a = np.asarray(actions).astype(np.int64)
+        p = _softmax(phi @ self.theta.T)
+        u = (phi @ vectors.T.reshape(m * k, d).T).reshape(-1, m, k)
+        return u[np.arange(len(a)), :, a] - np.einsum("nk,njk->nj", p, u)
+
+    def weighted_outer(self, phi, actions, weights, blocks=False):
+        if not blocks:
+            return super().weighted_outer(phi, actions, weights)
+        # block k: sum_t w_t (1[a_t = k] - p_tk)^2 phi_t phi_t^T
+        resid = -_softmax(phi @ self.theta.T)
+        resid[np.arange(phi.shape[0]), np.asarray(actions).astype(np.int64)] += 1.0
+        return _weighted_grams(phi, weights[:, None] * resid ** 2)
 
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
         z = phi @ self.theta.T

@@ -45,3 +45,29 @@ def test_interval_covers_truth_at_its_rate():
         hits += est.ci_low <= truth <= est.ci_high
     # binomial(400, 0.95) has standard deviation 4.4
     assert abs(hits - 380) < 14
+
+
+@pytest.mark.parametrize("cap", [None, 3.0])
+def test_moments_of_pieces_give_the_estimates_of_the_whole(cap):
+    """A log cut into pieces of every size, merged: the same estimates as in one piece, which
+    test_estimates_closed_forms holds to the closed forms (large log weights included)."""
+    from ipower_cvx.estimators import WeightMoments
+
+    rng = np.random.default_rng(4)
+    R = rng.normal(size=500) + 0.5
+    log_w = rng.normal(scale=1.5, size=500) + np.where(rng.random(500) < 0.01, 300.0, 0.0)
+    counts = rng.integers(1, 4, size=500).astype(float)
+    whole = estimate(R, log_w, cap, counts).to_dict()
+    cuts = np.sort(rng.choice(np.arange(1, 500), size=12, replace=False))
+    pieces = [WeightMoments.of(r, lw, cap, m) for r, lw, m in
+              zip(np.split(R, cuts), np.split(log_w, cuts), np.split(counts, cuts))]
+    merged = WeightMoments.total(pieces).estimate().to_dict()
+    for key, value in whole.items():
+        assert merged[key] == pytest.approx(value, rel=1e-10, abs=1e-300), key
+    # and the closed forms with multiplicities, written out
+    w = np.exp(np.minimum(log_w, np.log(cap)) if cap else log_w)
+    assert whole["ips"] == pytest.approx(counts @ (R * w) / counts.sum(), rel=1e-12)
+    assert whole["mean_weight"] == pytest.approx(counts @ w / counts.sum(), rel=1e-12)
+    se = np.sqrt(counts @ (w * (R - whole["snips"])) ** 2) / (counts @ w)
+    assert whole["snips_ci_high"] - whole["snips"] == pytest.approx(
+        stats.t.ppf(0.975, counts.sum() - 1) * se, rel=1e-9)

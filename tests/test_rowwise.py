@@ -1,0 +1,106 @@
+"""One-step logs streamed or on Dask, row by row: the driver holds no vector of the log's
+length, and the bound, the estimates and the fits equal the per-rollout ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import FAMILY_CASES, make_policy, random_params
+from ipower_cvx import IPower, LoggedData
+from ipower_cvx.bounds import OffPolicyObjective, RowwiseObjective
+from ipower_cvx.datapass import ParquetStream
+
+
+def _bandit(case, tmp_path, n=90, signed=True, seed=3):
+    """A one-step log (no rollout column) of a random logging policy, in memory and on disk."""
+    rng = np.random.default_rng(seed)
+    logging = make_policy(case, 2, rng)
+    X = rng.normal(size=(n, 2))
+    actions, logp = logging.sample(X, rng)
+    frame = pd.DataFrame(X, columns=list(logging.features))
+    frame["action"] = actions
+    frame["log_propensity"] = logp
+    frame["reward"] = rng.normal(size=n) + (0.3 if signed else 3.0)
+    frame["cost"] = rng.random(n)
+    path = tmp_path / f"{case}.parquet"
+    frame.to_parquet(path, index=False, row_group_size=17)
+    return LoggedData.from_frame(frame), path, logging
+
+
+def _close(a, b, rtol=1e-10):
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * max(1.0, float(np.abs(b).max())))
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+@pytest.mark.parametrize("cap", [None, 2.0])
+def test_rowwise_bound_equals_the_per_rollout_bound(case, cap, tmp_path):
+    data, path, logging = _bandit(case, tmp_path)
+    rng = np.random.default_rng(8)
+    zero = logging.with_params(np.zeros(logging.n_params)) if case != "gaussian_learned" else logging
+    anchor = random_params(zero, rng, scale=0.3)
+    reference = OffPolicyObjective(data, zero)
+    source = ParquetStream(path, batch_rows=13)
+    rowwise = RowwiseObjective(source, zero)
+    for key, value in reference.at(anchor, cap).estimate.to_dict().items():
+        assert rowwise.at(anchor, cap).estimate.to_dict()[key] == pytest.approx(value, rel=1e-10)
+    a = reference.surrogate(anchor, cap=cap, cv=0.9, l2=1e-2)
+    b = rowwise.surrogate(anchor, cap=cap, cv=0.9, l2=1e-2)
+    assert (a.coef < 0).any() and b.n_exp == int((a.coef < 0).sum())
+    for name in ("baseline", "constant", "scale", "anchor_value", "_term_size"):
+        assert getattr(b, name) == pytest.approx(getattr(a, name), rel=1e-10), name
+    theta = random_params(zero, rng, scale=0.3)
+    vectors = rng.normal(size=(zero.n_params, 2))
+    for blocks in (False, True):
+        for x, y in zip(b.model(theta, 2, blocks), a.model(theta, 2, blocks)):
+            _close(x, y)
+    _close(b.hvp(theta, vectors), a.hvp(theta, vectors))
+    _close(b.hvp(theta, vectors), a.model(theta)[2] @ vectors)
+    assert "totals" not in source.__dict__  # nothing per rollout was ever built
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_rowwise_fit_equals_the_in_memory_fit(case, tmp_path):
+    data, path, _ = _bandit(case, tmp_path, n=150)
+    kwargs = dict(policy=case.split("_")[0], iterations=3, cap=20.0, cv=0.99, l2=1e-2,
+                  sigma=0.8 if case == "gaussian" else None, strategy="model")
+    memory = IPower(compress=False, **kwargs).fit(data)
+    source = ParquetStream(path, batch_rows=11)
+    streamed = IPower(**kwargs).fit(source)
+    assert "totals" not in source.__dict__
+    _close(streamed.path_, memory.path_, rtol=1e-8)
+    for key in ("ips", "snips", "ess", "baseline", "max_weight"):
+        _close(streamed.history_[key].to_numpy(), memory.history_[key].to_numpy(), rtol=1e-9)
+    for a, b in ((streamed.estimate_, memory.estimate_),
+                 (streamed.cost_estimate_, memory.cost_estimate_),
+                 (streamed.logging_estimate_, memory.logging_estimate_)):
+        for key, value in b.to_dict().items():
+            assert a.to_dict()[key] == pytest.approx(value, rel=1e-9), key
+
+
+def test_rowwise_fit_on_dask_equals_the_in_memory_fit(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")  # noqa: F841
+    from ipower_cvx.datapass import DaskSource
+
+    data, path, _ = _bandit("softmax", tmp_path, n=150)
+    kwargs = dict(policy="softmax", iterations=2, cap=20.0, cv=0.99, l2=1e-2, strategy="model")
+    memory = IPower(compress=False, **kwargs).fit(data)
+    source = DaskSource(path, scheduler="local", workers=2)
+    try:
+        fit = IPower(**kwargs).fit(source)
+        assert "totals" not in source.__dict__
+    finally:
+        source.close()
+    _close(fit.path_, memory.path_, rtol=1e-8)
+
+
+def test_a_budget_on_a_streamed_one_step_log_builds_the_per_rollout_totals(tmp_path):
+    data, path, _ = _bandit("logistic", tmp_path, n=150)
+    kwargs = dict(policy="logistic", iterations=2, cap=20.0, cv=0.9, l2=1e-2, budget_ratio=0.95,
+                  strategy="model")
+    memory = IPower(compress=False, **kwargs).fit(data)
+    source = ParquetStream(path, batch_rows=11)
+    streamed = IPower(**kwargs).fit(source)
+    assert "totals" in source.__dict__
+    _close(streamed.path_, memory.path_, rtol=1e-8)
