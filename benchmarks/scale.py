@@ -26,9 +26,12 @@ first. Per size it prints, every comparison measured side by side in the same pr
   (read, validation, merging, the logging policy's pass), ``cli_import_s`` (Python start-up and
   imports alone) and ``cli_first_row_over_arrow`` = (first row - imports) / pyarrow's read.
 
-``--streamed N`` writes an N-step log of rollouts of 50 steps to Parquet (a temporary directory,
-or ``--path``) and runs 3 outer iterations of the model strategy on it streamed, in a fresh
-process: time per iteration and peak RSS (the target is under 2 GiB).
+``--streamed N`` writes an N-row bandit log (one step per rollout; ``--rollout-length L`` for
+rollouts of L steps) to Parquet in row groups of 2^20 rows (a temporary directory, or
+``--path``) and runs 3 outer iterations of the model strategy on it streamed, in a fresh
+process: time per iteration, passes, the driver's peak RSS, and the time per iteration and row
+against the in-memory run at 10^7 rows when it is in ``--sizes``; ``--dask`` also runs it on a
+local Dask cluster of 2 workers: the workers' peak RSS and the largest difference in theta.
 """
 
 from __future__ import annotations
@@ -186,14 +189,17 @@ def cli_first_row(path: Path, arrow_read_s: float) -> dict:
             "cli_first_row_over_arrow": (first - imports) / arrow_read_s}
 
 
-def write_streamed(n: int, path: Path, batch: int = 2_000_000) -> None:
+def write_streamed(n: int, path: Path, rollout_length: int | None = None,
+                   batch: int = 2_000_000) -> None:
+    """An n-step log on disk in row groups of 2^20 rows: a bandit log (no rollout column)
+    unless ``rollout_length`` is given."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     writer = None
     for k, offset in enumerate(range(0, n, batch)):
         table = pa.Table.from_pandas(make_frame(min(batch, n - offset), seed=100 + k,
-                                                rollout_length=50, offset=offset),
+                                                rollout_length=rollout_length, offset=offset),
                                      preserve_index=False)
         if writer is None:
             writer = pq.ParquetWriter(path, table.schema)
@@ -201,20 +207,31 @@ def write_streamed(n: int, path: Path, batch: int = 2_000_000) -> None:
     writer.close()
 
 
-def run_streamed(path: Path) -> dict:
+def run_streamed(path: Path, scheduler: str | None = None) -> dict:
+    """3 outer iterations (cap 20, cv 0.99, model strategy) streamed, or on a local Dask
+    cluster of 2 workers; peak RSS of this process (the driver) and of each worker."""
     from ipower_cvx import IPower
-    from ipower_cvx.datapass import ParquetStream
+    from ipower_cvx.datapass import DaskSource, ParquetStream
 
     t0 = time.perf_counter()
-    source = ParquetStream(path)
+    source = (ParquetStream(path) if scheduler is None
+              else DaskSource(path, scheduler=scheduler, workers=2))
     open_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     fit = IPower("logistic", iterations=3, cap=20.0, cv=0.99, l2=L2, strategy="model").fit(source)
     seconds = time.perf_counter() - t0
-    return {"steps": source.n_steps, "rollouts": source.n_rollouts, "open_s": open_s,
-            "iterations": fit.n_iter_, "fit_s": seconds, "iter_s": seconds / fit.n_iter_,
-            "pass_rows_s": source.n_steps / open_s, "peak_rss_mib": _rss_mib(),
-            "ips_logging": fit.logging_estimate_.ips, "ips_new": fit.estimate_.ips}
+    out = {"steps": source.n_steps, "rollouts": source.n_rollouts,
+           "back_end": scheduler or "streamed", "open_s": open_s, "iterations": fit.n_iter_,
+           "fit_s": seconds, "iter_s": seconds / fit.n_iter_,
+           "passes_per_iteration": float(fit.history_["passes"].iloc[1:].mean()),
+           "open_rows_s": source.n_steps / open_s, "driver_peak_rss_mib": _rss_mib(),
+           "ips_logging": fit.logging_estimate_.ips, "ips_new": fit.estimate_.ips,
+           "theta": fit.policy_.params.tolist()}
+    if scheduler is not None:
+        peaks = source.client.run(_rss_mib)
+        out["worker_peak_rss_mib"] = sorted(peaks.values())
+        source.close()
+    return out
 
 
 def _child(args: list[str]) -> dict:
@@ -228,22 +245,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1e5,1e6,1e7")
     parser.add_argument("--streamed", type=float, help="also run a streamed log of this many steps")
+    parser.add_argument("--rollout-length", type=int, help="steps per rollout of the streamed "
+                        "log (default: a bandit log, one step each)")
+    parser.add_argument("--dask", action="store_true", help="also run the streamed log on a "
+                        "local Dask cluster of 2 workers, and compare the thetas")
     parser.add_argument("--path", help="where to write the streamed log (default: a temp dir)")
     parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--stream-file", help=argparse.SUPPRESS)
+    parser.add_argument("--scheduler", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         print(json.dumps(run_in_memory(int(args.one))))
         return
     if args.stream_file:
-        print(json.dumps(run_streamed(Path(args.stream_file))))
+        print(json.dumps(run_streamed(Path(args.stream_file), args.scheduler)))
         return
 
-    rows = [_child(["--one", str(int(float(s)))]) for s in args.sizes.split(",")]
-    table = pd.DataFrame(rows).set_index("steps")
-    with pd.option_context("display.width", 200, "display.max_columns", 30,
-                           "display.float_format", "{:.4g}".format):
-        print(table.T)
+    rows = [_child(["--one", str(int(float(s)))]) for s in args.sizes.split(",") if s]
+    if rows:
+        table = pd.DataFrame(rows).set_index("steps")
+        with pd.option_context("display.width", 200, "display.max_columns", 30,
+                               "display.float_format", "{:.4g}".format):
+            print(table.T)
     if len(rows) > 1:
         first, last = rows[0], rows[-1]
         growth = (last["iter_s"] / first["iter_s"]) / (last["steps"] / first["steps"])
@@ -255,9 +278,20 @@ def main() -> None:
             path = Path(args.path) if args.path else Path(tmp) / "streamed.parquet"
             t0 = time.perf_counter()
             if not path.exists():
-                write_streamed(n, path)
+                write_streamed(n, path, args.rollout_length)
             print(f"wrote {n:.1e} steps to Parquet in {time.perf_counter() - t0:.0f} s")
-            print(json.dumps(_child(["--stream-file", str(path)]), indent=1))
+            streamed = _child(["--stream-file", str(path)])
+            print(json.dumps({k: v for k, v in streamed.items() if k != "theta"}, indent=1))
+            reference = next((r for r in rows if r["steps"] == 10**7), None)
+            if reference is not None:
+                per_row = streamed["iter_s"] / streamed["steps"]
+                print(f"streamed time per iteration and row / in memory at 10^7: "
+                      f"{per_row / (reference['iter_s'] / reference['steps']):.2f}")
+            if args.dask:
+                dask = _child(["--stream-file", str(path), "--scheduler", "local"])
+                print(json.dumps({k: v for k, v in dask.items() if k != "theta"}, indent=1))
+                gap = np.abs(np.subtract(dask["theta"], streamed["theta"])).max()
+                print(f"Dask theta - streamed theta: {gap:.1e} (largest entry)")
 
 
 if __name__ == "__main__":

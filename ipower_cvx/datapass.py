@@ -391,6 +391,28 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
 
 
 # ------------------------------------------------------------------ Parquet back ends
+def _trusted_chunk(table, offset: int, features, cost_column) -> Chunk:
+    """A piece of a one-step log already validated by an earlier pass, straight from Arrow:
+    validation happens once, at the boundary (the opening pass), not on every pass."""
+    names = table.schema.names
+
+    def column(name: str) -> np.ndarray:
+        return np.asarray(table.column(name).to_numpy(), dtype=np.float64)
+
+    features = tuple(features) if features is not None else tuple(
+        c for c in names if c.startswith("x_"))
+    n = table.num_rows
+    rows = np.arange(offset, offset + n, dtype=np.int64)
+    logp = (column("log_propensity") if "log_propensity" in names
+            else np.log(column("propensity")))
+    data = LoggedData(features=np.column_stack([column(f) for f in features]),
+                      feature_names=features, actions=column("action"), log_propensities=logp,
+                      rewards=column("reward"),
+                      costs=column(cost_column) if cost_column in names else None,
+                      rollout_ids=rows, starts=np.arange(n, dtype=np.int64), source_rows=rows)
+    return Chunk(data, rows)
+
+
 def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
                 ids: np.ndarray | None) -> Chunk:
     """Validate a piece that starts at row ``offset`` of the input; index its rollouts."""
@@ -444,7 +466,9 @@ class _ParquetSource(DataSource):
         self.progress = progress
         self._n_batches = None
         self._ids = None
+        self._validated = False  # every piece is validated until the opening pass is done
         self._open()
+        self._validated = True
 
     def _open(self) -> None:
         # without a rollout column every row is its own rollout: one pass of scalars, and the
@@ -521,21 +545,28 @@ class ParquetStream(_ParquetSource):
             for batch in file.iter_batches(batch_size=self.batch_rows, columns=self.columns):
                 if batch.num_rows == 0:
                     continue
-                yield _read_chunk(batch.to_pandas(), offset, self.features, self.cost_column,
-                                  self._ids)
+                if self._validated and self.one_step:
+                    yield _trusted_chunk(batch, offset, self.features, self.cost_column)
+                else:
+                    yield _read_chunk(batch.to_pandas(), offset, self.features,
+                                      self.cost_column, self._ids)
                 offset += batch.num_rows
 
     def _map(self, fn, *args):
         return [fn(chunk, *args) for chunk in _bar(self._chunks(), self.progress, self._n_batches)]
 
 
-def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids, fn, args):
-    """On a worker: read one row group, validate it, run ``fn`` on it."""
+def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids, trusted,
+                fn, args):
+    """On a worker: read one row group, validate it (unless a one-step log already validated),
+    run ``fn`` on it."""
     import pyarrow.parquet as pq
 
     path, row_group, offset = piece
-    frame = pq.ParquetFile(path).read_row_group(row_group, columns=columns).to_pandas()
-    return fn(_read_chunk(frame, offset, features, cost_column, ids), *args)
+    table = pq.ParquetFile(path).read_row_group(row_group, columns=columns)
+    chunk = (_trusted_chunk(table, offset, features, cost_column) if trusted
+             else _read_chunk(table.to_pandas(), offset, features, cost_column, ids))
+    return fn(chunk, *args)
 
 
 class DaskSource(_ParquetSource):
@@ -594,8 +625,10 @@ class DaskSource(_ParquetSource):
         if self._ids is not None and getattr(self, "_ids_future", None) is None:
             self._ids_future = self.client.scatter(self._ids, broadcast=True, hash=False)
         ids = getattr(self, "_ids_future", None)
+        trusted = self._validated and self.one_step
         futures = [self.client.submit(_dask_piece, piece, self.columns, self.features,
-                                      self.cost_column, ids, fn, tuple(shipped), pure=False)
+                                      self.cost_column, ids, trusted, fn, tuple(shipped),
+                                      pure=False)
                    for piece in self._pieces()]
         from dask.distributed import as_completed
 
