@@ -420,44 +420,37 @@ def _chunk_row_anchor(chunk, bound: RowBound) -> np.ndarray:
                      c[pos] @ np.abs(loglik[pos]) + np.abs(c[~pos]).sum(), float((~pos).sum())])
 
 
-def _exp_rows(phi, actions, c, bound: RowBound, policy: Policy):
-    """The exp-affine rows (c_i < 0) and their terms c_i exp(g_i . (theta - nu))."""
-    neg = c < 0
-    phi, actions = phi[neg], actions[neg]
+def _exp_terms(phi, actions, c, bound: RowBound, policy: Policy) -> np.ndarray:
+    """c_i exp(g_i . (theta - nu)) on the exp-affine rows (c_i < 0), 0 on the others: whole
+    columns, since selecting the rows would copy them on every pass."""
     delta = (policy.params - bound.anchor.params)[:, None]
-    return phi, actions, c[neg] * np.exp(bound.anchor.grad_dot(phi, actions, delta)[:, 0])
+    along = bound.anchor.grad_dot(phi, actions, delta)[:, 0]
+    with np.errstate(over="ignore"):  # far steps overflow: L = -inf there, the step refused
+        return np.where(c < 0, c * np.exp(along), 0.0)
 
 
 def _chunk_row_terms(chunk, bound: RowBound, policy: Policy, order: int, blocks: bool):
     """The data terms of L_nu at theta on a one-step piece (see :meth:`Surrogate.model`):
     sum_{c>=0} c log pi_theta + sum_{c<0} c exp(g . (theta - nu)), g_i recomputed."""
     phi, actions, c, _ = _row_coefficients(chunk, bound)
-    index = policy.param_blocks
-    p = policy.n_params
-    value, grad = 0.0, np.zeros(p)
-    hess = np.zeros((index.shape[0], index.shape[1], index.shape[1]) if blocks else (p, p))
-    pos = c > 0
-    if pos.any():
-        v, g, h = policy.weighted_terms(phi[pos], actions[pos], c[pos], order, blocks)
-        value, grad, hess = value + v, grad + (0.0 if g is None else g), hess + (0.0 if h is None else h)
+    value, grad, hess = policy.weighted_terms(phi, actions, np.maximum(c, 0.0), order, blocks)
     if (c < 0).any():
-        phi, actions, e = _exp_rows(phi, actions, c, bound, policy)
+        e = _exp_terms(phi, actions, c, bound, policy)
         value += float(e.sum())
         if order >= 1:  # sum e_i g_i: the weighted gradient of log pi at nu
             grad = grad + bound.anchor.weighted_terms(phi, actions, e, order=1)[1]
         if order >= 2:
             hess = hess + bound.anchor.weighted_outer(phi, actions, e, blocks)
-    return value, grad, hess
+    p, index = policy.n_params, policy.param_blocks
+    no_hess = np.zeros((index.shape[0], index.shape[1], index.shape[1]) if blocks else (p, p))
+    return value, np.zeros(p) if grad is None else grad, no_hess if hess is None else hess
 
 
 def _chunk_row_hvp(chunk, bound: RowBound, policy: Policy, vectors: np.ndarray) -> np.ndarray:
     phi, actions, c, _ = _row_coefficients(chunk, bound)
-    out = np.zeros_like(vectors)
-    pos = c > 0
-    if pos.any():
-        out += policy.weighted_hvp(phi[pos], actions[pos], c[pos], vectors)
+    out = policy.weighted_hvp(phi, actions, np.maximum(c, 0.0), vectors)
     if (c < 0).any():
-        phi, actions, e = _exp_rows(phi, actions, c, bound, policy)
+        e = _exp_terms(phi, actions, c, bound, policy)
         along = bound.anchor.grad_dot(phi, actions, vectors)  # g_i . v_j
         for j in range(vectors.shape[1]):  # sum_i e_i g_i (g_i . v_j)
             out[:, j] += bound.anchor.weighted_terms(phi, actions, e * along[:, j], order=1)[1]

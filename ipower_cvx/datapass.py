@@ -405,12 +405,18 @@ def _trusted_chunk(table, offset: int, features, cost_column) -> Chunk:
     rows = np.arange(offset, offset + n, dtype=np.int64)
     logp = (column("log_propensity") if "log_propensity" in names
             else np.log(column("propensity")))
-    data = LoggedData(features=np.column_stack([column(f) for f in features]),
-                      feature_names=features, actions=column("action"), log_propensities=logp,
-                      rewards=column("reward"),
+    # the features are written straight into the design matrix with its intercept column, so
+    # that neither a stack of the columns nor the intercept's copy is made again
+    design = np.ones((n, len(features) + 1))
+    for j, name in enumerate(features):
+        design[:, j] = column(name)
+    data = LoggedData(features=design[:, :-1], feature_names=features, actions=column("action"),
+                      log_propensities=logp, rewards=column("reward"),
                       costs=column(cost_column) if cost_column in names else None,
                       rollout_ids=rows, starts=np.arange(n, dtype=np.int64), source_rows=rows)
-    return Chunk(data, rows)
+    chunk = Chunk(data, rows, cache_design=True)  # read for one pass: its cache goes with it
+    chunk.__dict__["_designs"] = {(features, True): design, (features, False): design[:, :-1]}
+    return chunk
 
 
 def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,

@@ -334,6 +334,16 @@ class LogisticPolicy(Policy):
         curvature = weights * _sigmoid(z) * _sigmoid(-z)
         return -_gram(phi, curvature)
 
+    def grad_dot(self, phi, actions, vectors):
+        # g_t = sign_t (1 - pi(a_t | x_t)) phi_t
+        sign, z = self._signed_logits(phi, actions)
+        return (sign * _sigmoid(-z))[:, None] * (phi @ vectors)
+
+    def weighted_outer(self, phi, actions, weights, blocks=False):
+        _, z = self._signed_logits(phi, actions)
+        outer = _gram(phi, weights * _sigmoid(-z) ** 2)
+        return outer[None] if blocks else outer
+
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
         sign, z = self._signed_logits(phi, actions)
         # one exp and one log1p per step serve all three: with e = exp(-|z|),
@@ -470,14 +480,13 @@ class SoftmaxPolicy(Policy):
         return -hess
 
     def hvp_state(self, phi, actions, weights):
-        # w_t p_t and 1 / w_t: the products need nothing else of the point
-        return weights[:, None] * _softmax(phi @ self.theta.T), 1.0 / weights
+        return _softmax(phi @ self.theta.T)  # the products need nothing else of the point
 
     def weighted_hvp(self, phi, actions, weights, vectors, state=None):
         # -H v = sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v: with u_tk = phi_t . v_k,
         # row t contributes w_t p_tk (u_tk - p_t . u_t) phi_t to block k
         k, d = self.theta.shape
-        wp, inverse_w = self.hvp_state(phi, actions, weights) if state is None else state
+        p = self.hvp_state(phi, actions, weights) if state is None else state
         m = vectors.shape[1]
         flat = vectors.T.reshape(m * k, d).T  # (d, m K)
         out = np.zeros((m * k, d))
@@ -485,10 +494,10 @@ class SoftmaxPolicy(Policy):
         for s in range(0, phi.shape[0], step):
             rows = slice(s, s + step)
             u = (phi[rows] @ flat).reshape(-1, m, k)
-            wpu = wp[rows, None, :] * u
-            mean = wpu.sum(axis=2) * inverse_w[rows, None]  # p_t . u_t
-            wpu -= wp[rows, None, :] * mean[:, :, None]
-            out += wpu.reshape(-1, m * k).T @ phi[rows]
+            pu = p[rows, None, :] * u
+            pu -= p[rows, None, :] * pu.sum(axis=2)[:, :, None]  # p_tk (u_tk - p_t . u_t)
+            pu *= weights[rows, None, None]
+            out += pu.reshape(-1, m * k).T @ phi[rows]
         return -out.reshape(m, k * d).T
 
     def grad_dot(self, phi, actions, vectors):
