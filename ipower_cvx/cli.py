@@ -195,14 +195,18 @@ def _cartpole(args: argparse.Namespace) -> int:
             print(f"mean return {result['mean_return']:.4g} +- {result['stderr']:.3g} (standard "
                   f"error) over {args.rollouts} rollouts of at most {args.horizon} steps")
         return 0
-    from .experiments.cartpole import Protocol, reproduce
+    from .experiments.cartpole import FIGURES, Protocol, reproduce
 
     protocol = Protocol(batches=args.batches, rollouts=args.rollouts, horizon=args.horizon,
                         data=args.data, seed=args.seed)
     frame = reproduce(args.out, args.iterations, args.cv, args.repetitions, protocol,
                       jobs=args.jobs, progress=True)
+    figures = [name for name in FIGURES if (Path(args.out) / name).exists()]
+    skipped = ("" if figures else "; figures skipped: they need matplotlib "
+               "(pip install 'ipower-cvx[plot]')")
     print(f"{frame['repetition'].nunique()} repetitions x {len(args.iterations) * len(args.cv)} "
-          f"cells: {args.out}/cartpole.csv, summary.csv, by_cv.png, by_T.png", file=sys.stderr)
+          f"cells: {args.out}/cartpole.csv, summary.csv{''.join(', ' + f for f in figures)}"
+          f"{skipped}", file=sys.stderr)
     return 0
 
 

@@ -198,14 +198,16 @@ class IPower:
                                   sigma=spread if spread > 0 else 1.0, learn_sigma=True)
         return family(features=names, intercept=self.intercept)
 
-    def _source(self, data) -> DataSource:
-        """The data as a pass back end; in-memory bandit logs with repeated rows are merged."""
+    def _source(self, data) -> tuple[DataSource, DataSource]:
+        """The data as a pass back end (in-memory bandit logs with repeated rows merged), and
+        as logged (for checks and messages that count rows)."""
         if isinstance(data, DataSource):
-            return data
+            return data, data
         if not isinstance(data, LoggedData):
             raise TypeError(f"fit takes a LoggedData or a DataSource, not {type(data).__name__}")
+        unmerged = InMemory(data)
         merged = compress(data) if self.compress else None
-        return InMemory(*merged) if merged is not None else InMemory(data)
+        return (InMemory(*merged) if merged is not None else unmerged), unmerged
 
     def _resolve_strategy(self, source: DataSource) -> str:
         conservative = self._has_budget and self.constraint == "conservative"
@@ -246,8 +248,8 @@ class IPower:
         """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         self._validate()
-        source = self._source(data)
-        start = self._start(source)
+        source, unmerged = self._source(data)
+        start = self._start(unmerged)  # its checks count the rows as logged, before merging
         # a streamed or distributed one-step log is kept row by row: nothing of its length on
         # the driver (a budget needs the per-rollout costs, and so the per-rollout objective)
         rowwise = source.one_step and not source.in_memory and not self._has_budget

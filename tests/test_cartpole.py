@@ -147,3 +147,18 @@ def test_reproduce_is_deterministic_parallel_and_resumable(tmp_path):
     pd.testing.assert_frame_equal(again, serial)
     with pytest.raises(ValueError, match="horizon"):
         reproduce(tmp_path / "a", protocol=Protocol(batches=3, rollouts=6, horizon=61), **grid)
+
+
+def test_reproduce_without_matplotlib_says_it_skipped_the_figures(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from ipower_cvx import cli
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now fails
+    code = cli.main(["cartpole", "reproduce", "--iterations", "1", "--cv", "0",
+                     "--repetitions", "1", "--batches", "2", "--rollouts", "3", "--horizon", "20",
+                     "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 0
+    assert "figures skipped: they need matplotlib" in err and "by_cv.png" not in err
+    assert (tmp_path / "summary.csv").exists() and not list(tmp_path.glob("*.png"))

@@ -107,3 +107,14 @@ def test_deeply_nested_and_oversized_policy_files(tmp_path, monkeypatch):
         Policy.load(small)
     with pytest.raises(PolicyFileError, match="is a folder"):
         Policy.load(tmp_path)
+
+
+def test_rows_breaking_a_rule_are_counted_as_logged_before_merging(sample_path):
+    """The bundled sample has 5 actions: fitting a logistic policy breaks 'action < 2' on
+    every row whose action is 2 or more, counted in the file, not among merged rows."""
+    import pandas as pd
+
+    frame = pd.read_parquet(sample_path)
+    bad = frame["action"] >= 2
+    proc = run("fit", sample_path, "--policy", "logistic")
+    _one_line(proc, 2, f"{int(bad.sum())} rows break it", f"the first is row {int(bad.idxmax())}")

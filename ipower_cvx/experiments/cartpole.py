@@ -122,6 +122,10 @@ def _check_protocol(out: Path, protocol: Protocol) -> None:
         write_text(path, json.dumps(asdict(protocol), indent=1) + "\n")
 
 
+#: the figures :func:`plot` writes
+FIGURES = ("by_cv.png", "by_T.png")
+
+
 def reproduce(out: str | Path, iterations: Sequence[int] = (1, 2, 5, 20),
               cvs: Sequence[float] = (0.0, 0.25, 0.5, 0.99), repetitions: int = 350,
               protocol: Protocol = Protocol(), jobs: int = 1, progress: bool = False
@@ -154,8 +158,9 @@ def reproduce(out: str | Path, iterations: Sequence[int] = (1, 2, 5, 20),
         table.to_csv(tmp, index=False)
     try:
         plot(table, out)
-    except ImportError:
-        pass  # the figures need the 'plot' extra; the CSVs are complete without them
+    except ImportError:  # the CSVs are complete without the figures; the caller says so
+        for name in FIGURES:
+            (out / name).unlink(missing_ok=True)  # never a stale figure beside new results
     return frame
 
 
@@ -202,7 +207,7 @@ def plot(table: pd.DataFrame, out: Path) -> list[Path]:
     except ImportError:
         raise ImportError("the figures need the 'plot' extra: pip install 'ipower-cvx[plot]'") from None
     paths = []
-    for panel, line, name in (("cv", "iterations", "by_cv.png"), ("iterations", "cv", "by_T.png")):
+    for (panel, line), name in zip((("cv", "iterations"), ("iterations", "cv")), FIGURES):
         panels = sorted(table[panel].unique())
         fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3), sharey=True,
                                  squeeze=False)
