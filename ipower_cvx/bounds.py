@@ -1,4 +1,5 @@
-r"""Importance weights, the control variate, and the concave lower bound (paper, Sections 4-5).
+r"""The control variate's coefficients and the concave lower bound (paper, Sections 4-5); the
+importance weights themselves are computed in :mod:`ipower_cvx.estimators`.
 
 Notation (DESIGN.md): rollout i has log-likelihood :math:`l_i(\theta) = \sum_t \log\pi_\theta(a_{it}|x_{it})`
 under the policy and :math:`l_{0i}` under the logging policy; its return is :math:`R_i`.
@@ -16,6 +17,10 @@ equality and equal gradients at :math:`\theta = \nu` (Lemmas 1-4). With a cap th
 enter the coefficients as in the paper: a variance-reducing *heuristic*, under which the bound is
 no longer guaranteed to lie below the uncapped estimator.
 
+Two forms hold the same bound: :class:`Surrogate` keeps the per-rollout coefficients (any log);
+:class:`RowwiseSurrogate` recomputes each row's coefficient in every pass, for one-step logs
+streamed or on Dask, so that nothing of the log's length stays on the driver.
+
 Everything here is numpy; :mod:`ipower_cvx.program` turns a :class:`Surrogate` into CVXPY.
 """
 
@@ -28,8 +33,10 @@ import numpy as np
 
 from .datapass import DataSource, open_source
 from .errors import LogValidationError
-from .estimators import (Estimate, WeightMoments, capped_log_weights,  # noqa: F401
-                         estimate, importance_weights, optimal_baseline)
+# importance_weights and optimal_baseline are named here too: this is where the bound's reader
+# looks for them
+from .estimators import (Estimate, WeightMoments, estimate, importance_weights,  # noqa: F401
+                         optimal_baseline)
 from .logs import LoggedData
 from .policies import Policy
 

@@ -9,7 +9,10 @@ With returns :math:`R_i` and importance weights :math:`w_i` (capped or not):
     \mathrm{CV} = b^* + \frac1N \sum_i (R_i - b^*) w_i, \qquad
     \mathrm{ESS} = \frac{(\sum_i w_i)^2}{\sum_i w_i^2}
 
-with :math:`b^* = \sum_i R_i w_i^2 / \sum_i w_i^2` (see :func:`ipower_cvx.bounds.optimal_baseline`).
+with :math:`w_i = \min(e^{l_i(\theta) - l_{0i}}, \mathrm{cap})` (:func:`importance_weights`) and
+:math:`b^* = \sum_i R_i w_i^2 / \sum_i w_i^2` (:func:`optimal_baseline`). Every estimate follows
+from a few moments of the weights (:class:`WeightMoments`), which add up piece by piece: a
+streamed log is estimated without holding one float per rollout.
 
 Confidence intervals (95%) treat the rollouts as independent draws:
 
@@ -92,16 +95,6 @@ class Estimate:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def effective_sample_size(weights: np.ndarray, counts: np.ndarray | None = None) -> float:
-    """(sum w)^2 / sum w^2: N for equal weights, 1 when one weight dominates.
-
-    ``counts`` repeats weight i ``counts[i]`` times (merged identical rows).
-    """
-    w = weights / weights.max()
-    m = np.ones_like(w) if counts is None else counts
-    return float((m @ w) ** 2 / (m @ (w * w)))
 
 
 def _t_quantile(n: int) -> float:

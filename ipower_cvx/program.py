@@ -40,7 +40,7 @@ from functools import lru_cache
 
 import cvxpy as cp
 import numpy as np
-from scipy.linalg import null_space, solve_triangular
+from scipy.linalg import null_space
 
 from .bounds import AffineConstraint, CostBound, Surrogate
 from .errors import SolverError

@@ -80,7 +80,7 @@ def test_rowwise_fit_equals_the_in_memory_fit(case, tmp_path):
 
 
 def test_rowwise_fit_on_dask_equals_the_in_memory_fit(tmp_path):
-    distributed = pytest.importorskip("dask.distributed")  # noqa: F841
+    pytest.importorskip("dask.distributed")
     from ipower_cvx.datapass import DaskSource
 
     data, path, _ = _bandit("softmax", tmp_path, n=150)
