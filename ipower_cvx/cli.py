@@ -1,6 +1,7 @@
 """The ``ipower-cvx`` command.
 
-Exit codes: 0 on success, 2 on bad input or usage, 1 when the inner program cannot be solved.
+Exit codes: 0 on success, 2 on bad input or usage, 1 when the inner program cannot be solved,
+130 on SIGINT and 143 on SIGTERM.
 Every error is one readable line on stderr; with ``--json`` stdout carries exactly one JSON
 object and everything else (the per-iteration table, the summary) goes to stderr.
 """
