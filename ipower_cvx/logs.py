@@ -66,6 +66,19 @@ def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
     return values
 
 
+#: the largest magnitude of a feature, action, reward or cost: the bound's curvature and the
+#: estimates' variances square these values, and float64 overflows past 1.8e308
+MAX_MAGNITUDE = 1e150
+
+
+def _bounded_column(frame: pd.DataFrame, column: str) -> np.ndarray:
+    """A numeric column whose squares float64 can hold."""
+    values = _numeric_column(frame, column)
+    _require(np.abs(values) > MAX_MAGNITUDE, np.arange(len(values)), column,
+             f"magnitude above {MAX_MAGNITUDE:g}: its square overflows float64 (rescale it)")
+    return values
+
+
 def _integer_column(frame: pd.DataFrame, column: str) -> np.ndarray:
     """The column as exact int64: integer storage is taken as it is (never through float64,
     which holds integers exactly only up to 2^53); whole floats are accepted up to 2^53."""
@@ -228,9 +241,9 @@ class LoggedData:
             raise LogValidationError(cost_column, "cost column is missing")
 
         rows = np.arange(len(frame))
-        x = np.column_stack([_numeric_column(frame, name) for name in features])
-        actions = _numeric_column(frame, "action")
-        rewards = _numeric_column(frame, "reward")
+        x = np.column_stack([_bounded_column(frame, name) for name in features])
+        actions = _bounded_column(frame, "action")
+        rewards = _bounded_column(frame, "reward")
         if has_p:
             p = _numeric_column(frame, "propensity")
             _require(p <= 0, rows, "propensity", "must be > 0 (an action the logging policy "
@@ -238,7 +251,7 @@ class LoggedData:
             logp = np.log(p)
         else:
             logp = _numeric_column(frame, "log_propensity")
-        costs = _numeric_column(frame, cost_column) if cost_column in columns else None
+        costs = _bounded_column(frame, cost_column) if cost_column in columns else None
 
         if "rollout" in columns:
             rollout = _integer_column(frame, "rollout")

@@ -35,7 +35,7 @@ CONSTRAINTS = ("linearised", "conservative")
 
 
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
-                  integer: bool = False, allow_none: bool = False):
+                  integer: bool = False, allow_none: bool = False, high: float | None = None):
     """scikit-learn's check_scalar, small: the argument, its value, the rule."""
     if value is None and allow_none:
         return None
@@ -43,11 +43,19 @@ def _check_number(name: str, value, low: float | None = None, *, strict: bool = 
         raise ValueError(f"{name} = {value!r}: must be a number")
     if integer and int(value) != value:
         raise ValueError(f"{name} = {value!r}: must be a whole number")
-    if not np.isfinite(value):
+    if not isinstance(value, (int, np.integer)) and not np.isfinite(value):
         raise ValueError(f"{name} = {value!r}: must be finite")
     if low is not None and (value <= low if strict else value < low):
         raise ValueError(f"{name} = {value!r}: must be {'>' if strict else '>='} {low}")
+    if high is not None and value > high:
+        raise ValueError(f"{name} = {value!r}: must be at most {high:g}")
     return int(value) if integer else float(value)
+
+
+#: more outer iterations than this is a mistake, not a plan (each re-reads the data ~9 times)
+MAX_ITERATIONS = 100_000
+#: a fixed sigma outside this range makes (a - theta . x)^2 / sigma^2 overflow or vanish
+SIGMA_RANGE = (1e-150, 1e150)
 
 
 class IPower:
@@ -146,7 +154,7 @@ class IPower:
     def _validate(self) -> None:
         if self.policy not in FAMILIES:
             raise ValueError(f"policy = {self.policy!r}: must be one of {', '.join(FAMILIES)}")
-        _check_number("iterations", self.iterations, 1, integer=True)
+        _check_number("iterations", self.iterations, 1, integer=True, high=MAX_ITERATIONS)
         _check_number("cap", self.cap, 0, strict=True, allow_none=True)
         cv = _check_number("cv", self.cv, 0)
         if cv > 1:
@@ -155,7 +163,10 @@ class IPower:
         _check_number("l2", self.l2, 0)
         _check_number("min_ess", self.min_ess, 0, allow_none=True)
         _check_number("tol", self.tol, 0)
-        _check_number("sigma", self.sigma, 0, strict=True, allow_none=True)
+        sigma = _check_number("sigma", self.sigma, 0, strict=True, allow_none=True)
+        if sigma is not None and not SIGMA_RANGE[0] <= sigma <= SIGMA_RANGE[1]:
+            raise ValueError(f"sigma = {sigma!r}: must be between {SIGMA_RANGE[0]:g} and "
+                             f"{SIGMA_RANGE[1]:g} (its square must be a float64 number)")
         _check_number("n_actions", self.n_actions, 2, integer=True, allow_none=True)
         if self.strategy not in STRATEGIES:
             raise ValueError(f"strategy = {self.strategy!r}: must be one of {', '.join(STRATEGIES)}")

@@ -117,3 +117,26 @@ def test_rows_breaking_a_rule_are_counted_as_logged_before_merging(sample_path):
     bad = frame["action"] >= 2
     proc = run("fit", sample_path, "--policy", "logistic")
     _one_line(proc, 2, f"{int(bad.sum())} rows break it", f"the first is row {int(bad.idxmax())}")
+
+
+@pytest.mark.parametrize("column", ["x_0", "reward", "action"])
+def test_values_whose_squares_overflow_are_refused_with_column_and_row(column, tmp_path):
+    import numpy as np
+    import pandas as pd
+
+    frame = pd.DataFrame({"x_0": np.linspace(0, 1, 6), "action": np.zeros(6),
+                          "propensity": np.full(6, 0.5), "reward": np.ones(6)})
+    frame.loc[4, column] = 1e308
+    path = tmp_path / "huge.parquet"
+    frame.to_parquet(path, index=False)
+    for extra in ((), ("--stream",)):
+        proc = run("fit", path, "--policy", "gaussian", "--sigma", 1, *extra)
+        _one_line(proc, 2, f"column '{column}'", "overflows float64", "the first is row 4")
+
+
+@pytest.mark.parametrize("args, words", [
+    (("--iterations", "99999999999999999999"), ("iterations", "at most 100000")),
+    (("--sigma", "1e-300"), ("sigma = 1e-300", "between")),
+])
+def test_argument_ranges(args, words, sample_path):
+    _one_line(run("fit", sample_path, "--policy", "gaussian", *args), 2, *words)
