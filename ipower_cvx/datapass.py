@@ -26,6 +26,7 @@ whole input in its errors. Only the schema's per-row rules can be checked piecew
 
 from __future__ import annotations
 
+import logging
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
@@ -36,7 +37,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import LogReadError, LogValidationError
-from .logs import LoggedData, schema_columns
+from .logs import LoggedData, schema_columns, unreadable
 from .policies import Policy
 
 #: steps per piece for the in-memory and streamed back ends
@@ -464,7 +465,7 @@ class _ParquetSource(DataSource):
             self._dataset = ds.dataset(str(self.path), format="parquet")
             names = self._dataset.schema.names
         except (pa.ArrowException, OSError) as exc:
-            raise LogReadError(f"{self.path}: not a readable Parquet file ({exc})") from None
+            raise unreadable(self.path, exc) from None
         if cost_column is not None and cost_column != "cost" and cost_column not in names:
             raise LogValidationError(cost_column, "cost column is missing")
         self.columns = schema_columns(names, features, cost_column)
@@ -534,6 +535,21 @@ class _ParquetSource(DataSource):
         return tuple(c for c in self.columns if c.startswith("x_"))
 
 
+def _batches(path: str, batch_rows: int, columns: list[str]):
+    """The record batches of one file; pyarrow's failures (a corrupt or truncated file) become
+    one :class:`LogReadError` naming it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        # no pre-buffering: it would read a whole row group's byte ranges at once, and with
+        # it peak memory follows the row-group size instead of the batch size
+        file = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 22)
+        yield from file.iter_batches(batch_size=batch_rows, columns=columns)
+    except (pa.ArrowException, OSError) as exc:
+        raise unreadable(path, exc) from None
+
+
 class ParquetStream(_ParquetSource):
     """A Parquet file or directory read batch by batch (``batch_rows`` rows) on every pass.
 
@@ -541,14 +557,9 @@ class ParquetStream(_ParquetSource):
     """
 
     def _chunks(self) -> Iterator[Chunk]:
-        import pyarrow.parquet as pq
-
         offset = 0
         for path in sorted(self._dataset.files):
-            # no pre-buffering: it would read a whole row group's byte ranges at once, and with
-            # it peak memory follows the row-group size instead of the batch size
-            file = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 22)
-            for batch in file.iter_batches(batch_size=self.batch_rows, columns=self.columns):
+            for batch in _batches(path, self.batch_rows, self.columns):
                 if batch.num_rows == 0:
                     continue
                 if self._validated and self.one_step:
@@ -568,8 +579,13 @@ def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids
     run ``fn`` on it."""
     import pyarrow.parquet as pq
 
+    import pyarrow as pa
+
     path, row_group, offset = piece
-    table = pq.ParquetFile(path).read_row_group(row_group, columns=columns)
+    try:
+        table = pq.ParquetFile(path).read_row_group(row_group, columns=columns)
+    except (pa.ArrowException, OSError) as exc:
+        raise unreadable(f"{path} (row group {row_group})", exc) from None
     chunk = (_trusted_chunk(table, offset, features, cost_column) if trusted
              else _read_chunk(table.to_pandas(), offset, features, cost_column, ids))
     return fn(chunk, *args)
@@ -597,8 +613,11 @@ class DaskSource(_ParquetSource):
             raise ImportError("the Dask back end needs the 'dask' extra: "
                               "pip install 'ipower-cvx[dask]'") from None
         if scheduler == "local":
+            # the workers' own logs (a failed task's traceback among them) stay off the
+            # terminal: the error reaches the caller as one typed exception
             self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1,
-                                         processes=True, dashboard_address=None)
+                                         processes=True, dashboard_address=None,
+                                         silence_logs=logging.CRITICAL)
             self.client = Client(self._cluster)
         else:
             self._cluster = None
@@ -614,11 +633,15 @@ class DaskSource(_ParquetSource):
 
     def _pieces(self) -> list[tuple[str, int, int]]:
         if not hasattr(self, "_piece_list"):
+            import pyarrow as pa
             import pyarrow.parquet as pq
 
             pieces, offset = [], 0
             for path in sorted(self._dataset.files):
-                meta = pq.ParquetFile(path).metadata
+                try:
+                    meta = pq.ParquetFile(path).metadata
+                except (pa.ArrowException, OSError) as exc:
+                    raise unreadable(path, exc) from None
                 for g in range(meta.num_row_groups):
                     pieces.append((str(Path(path).resolve()), g, offset))
                     offset += meta.row_group(g).num_rows

@@ -299,7 +299,7 @@ class LoggedData:
         try:
             table = pq.read_table(path, columns=columns)
         except (pa.ArrowException, OSError) as exc:
-            raise LogReadError(f"{path}: not a readable Parquet file ({exc})") from None
+            raise unreadable(path, exc) from None
         # arrow's buffers are released column by column as pandas takes them over
         frame = table.to_pandas(split_blocks=True, self_destruct=True)
         del table
@@ -377,7 +377,16 @@ def parquet_shape(path: Path, features: Sequence[str] | None = None,
         dataset = ds.dataset(str(path), format="parquet")
         return dataset.count_rows(), schema_columns(dataset.schema.names, features, cost_column)
     except (pa.ArrowException, OSError) as exc:
-        raise LogReadError(f"{path}: not a readable Parquet file ({exc})") from None
+        raise unreadable(path, exc) from None
+
+
+def unreadable(path: str | os.PathLike, exc: BaseException) -> LogReadError:
+    """The one-line error for a file pyarrow cannot read: the file, and the first line of
+    pyarrow's reason (its messages run over several lines, and may hold a whole schema)."""
+    reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    if len(reason) > 200:
+        reason = reason[:200] + "..."
+    return LogReadError(f"{path}: not a readable Parquet file ({reason})")
 
 
 def write_parquet(frame: pd.DataFrame, path: str | os.PathLike) -> None:

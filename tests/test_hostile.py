@@ -140,3 +140,24 @@ def test_values_whose_squares_overflow_are_refused_with_column_and_row(column, t
 ])
 def test_argument_ranges(args, words, sample_path):
     _one_line(run("fit", sample_path, "--policy", "gaussian", *args), 2, *words)
+
+
+def _corrupt_logs(tmp_path, sample_path):
+    """Two broken files: bytes that are no Parquet at all, and a Parquet file whose footer is
+    intact but whose data pages were overwritten (it opens, then fails mid-read)."""
+    garbage = tmp_path / "garbage.parquet"
+    garbage.write_bytes(b"PAR1" + os.urandom(4096))
+    data = bytearray(sample_path.read_bytes())
+    for i in range(64, len(data) // 2):
+        data[i] = (data[i] * 7 + 13) % 256
+    pages = tmp_path / "pages.parquet"
+    pages.write_bytes(bytes(data))
+    return garbage, pages
+
+
+@pytest.mark.parametrize("back_end", [(), ("--stream",), ("--scheduler", "local", "--workers", 1)],
+                         ids=["memory", "stream", "dask"])
+def test_corrupt_parquet_is_one_line_naming_the_file(back_end, tmp_path, sample_path):
+    for path in _corrupt_logs(tmp_path, sample_path):
+        proc = run("fit", path, "--policy", "softmax", "--iterations", 1, *back_end)
+        _one_line(proc, 2, str(path), "not a readable Parquet file")
