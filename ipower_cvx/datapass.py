@@ -30,6 +30,7 @@ import logging
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
@@ -514,12 +515,10 @@ class _ParquetSource(DataSource):
                              costs=total(3) if has_costs else None,
                              counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
 
-    def __getattr__(self, name: str):
-        # the per-rollout totals of a one-step log, built on first use (one pass)
-        if name == "totals" and self.__dict__.get("one_step"):
-            self.totals = self._rollout_totals()
-            return self.totals
-        raise AttributeError(name)
+    @cached_property
+    def totals(self) -> RolloutTotals:
+        """The per-rollout totals; a one-step log builds them on first use (one pass)."""
+        return self._rollout_totals()
 
     @property
     def n_rollouts(self) -> int:
