@@ -7,16 +7,32 @@ re-anchors the bound at the new policy (N. Le Roux, *Efficient iterative policy 
 2016).
 """
 
-from .errors import (BudgetError, IPowerError, LogReadError, LogValidationError,
-                     NotFittedError, PolicyFileError, SolverError)
-from .estimators import Estimate, estimate
-from .logs import LoggedData
-from .optimizer import IPower
-from .policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy
+from importlib import import_module
+
+from .errors import (BudgetError, ClusterError, IPowerError, LogReadError, LogValidationError,
+                     MemoryLimitError, NotFittedError, PolicyFileError, SolverError)
+
+#: the public names of the heavy modules, imported on first use: importing the package (and so
+#: starting the command line, which handles Ctrl-C from its first line) does not load CVXPY
+_LAZY = {"Estimate": "estimators", "estimate": "estimators", "LoggedData": "logs",
+         "IPower": "optimizer", "GaussianPolicy": "policies", "LogisticPolicy": "policies",
+         "Policy": "policies", "SoftmaxPolicy": "policies"}
 
 __all__ = [
-    "BudgetError", "Estimate", "GaussianPolicy", "IPower", "IPowerError", "LogReadError", "LogValidationError",
-    "LoggedData", "LogisticPolicy", "NotFittedError", "Policy", "PolicyFileError", "SoftmaxPolicy",
-    "SolverError", "estimate",
+    "BudgetError", "ClusterError", "Estimate", "GaussianPolicy", "IPower", "IPowerError",
+    "LogReadError", "LogValidationError", "LoggedData", "LogisticPolicy", "MemoryLimitError",
+    "NotFittedError", "Policy", "PolicyFileError", "SoftmaxPolicy", "SolverError", "estimate",
 ]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value  # once: later lookups do not come here
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

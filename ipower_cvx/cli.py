@@ -1,7 +1,7 @@
 """The ``ipower-cvx`` command.
 
-Exit codes: 0 on success, 2 on bad input or usage, 1 when the inner program cannot be solved,
-130 on SIGINT and 143 on SIGTERM.
+Exit codes: 0 on success, 2 on bad input or usage, 1 when the inner program cannot be solved or
+the Dask cluster fails, 130 on SIGINT and 143 on SIGTERM.
 Every error is one readable line on stderr; with ``--json`` stdout carries exactly one JSON
 object and everything else (the per-iteration table, the summary) goes to stderr.
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import signal
@@ -19,16 +20,12 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-
+# Only the standard library and the error types at import time: NumPy, pandas and CVXPY are
+# imported inside main(), after the signal handlers are set, so that Ctrl-C or SIGTERM during
+# start-up is the same one line as later.
 from ._atomic import atomic_path
-from .bounds import OffPolicyObjective
-from .datapass import BATCH_ROWS, open_source
-from .errors import IPowerError, LogReadError, MemoryLimitError, SolverError, gib
-from .estimators import LEVEL, Estimate, estimate
-from .logs import SCHEMA, LoggedData, write_parquet
-from .optimizer import CONSTRAINTS, STRATEGIES, IPower
-from .policies import FAMILIES, Policy
+from .errors import (ClusterError, IPowerError, LogReadError, MemoryLimitError, SolverError,
+                     gib)
 
 #: (history column, label, width, format) of the table ``fit`` prints as it goes
 _COLUMNS = (("iteration", "iter", 4, "d"), ("status", "status", 18, "s"),
@@ -79,6 +76,10 @@ def _features(text: str) -> list[str]:
 
 
 def _parser() -> _Parser:
+    from .datapass import BATCH_ROWS, WAIT_WORKERS
+    from .optimizer import CONSTRAINTS, STRATEGIES
+    from .policies import FAMILIES
+
     parser = _Parser(prog="ipower-cvx", description="Offline policy optimisation with Iterative "
                      "PoWER: concave lower bounds solved as convex programs.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -111,6 +112,9 @@ def _parser() -> _Parser:
     fit.add_argument("--scheduler", help="run the passes on Dask: 'local' starts a LocalCluster, "
                      "or the address of a running scheduler (tcp://HOST:PORT)")
     fit.add_argument("--workers", type=int, default=2, help="workers of --scheduler local (default 2)")
+    fit.add_argument("--wait-workers", type=float, default=WAIT_WORKERS, metavar="SECONDS",
+                     help="a running --scheduler with no worker: wait this long for one, then "
+                     f"give up (default {WAIT_WORKERS:g})")
     fit.add_argument("--out", help="write the learned policy here (JSON)")
     fit.add_argument("--history", help="write the per-iteration history here (CSV; default: "
                      "next to --out as NAME.history.csv)")
@@ -178,6 +182,8 @@ def _floats(text: str, kind=float) -> list:
 
 def _cartpole(args: argparse.Namespace) -> int:
     from .adapters import cartpole
+    from .logs import write_parquet
+    from .policies import Policy
 
     if args.cartpole_command == "log":
         _check_outputs("cartpole log", [args.policy], [("--out", args.out)])
@@ -239,7 +245,9 @@ def _print_row(row: dict) -> None:
     _err(" ".join(cells) + note)
 
 
-def _summary(label: str, est: Estimate) -> str:
+def _summary(label: str, est) -> str:
+    from .estimators import LEVEL
+
     pct = round(LEVEL * 100)
     return (f"{label}: IPS {est.ips:.5g} [{pct}% CI {est.ci_low:.5g}, {est.ci_high:.5g}]  "
             f"SNIPS {est.snips:.5g} [{est.snips_ci_low:.5g}, {est.snips_ci_high:.5g}]  "
@@ -248,6 +256,8 @@ def _summary(label: str, est: Estimate) -> str:
 
 def _finite(obj):
     """JSON has no NaN: map NaN and inf to null, recursively."""
+    import numpy as np
+
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
@@ -288,6 +298,19 @@ def _check_outputs(command: str, inputs: Sequence[str | None],
         seen[resolved] = flag
 
 
+def _quiet_dask() -> None:
+    """Keep Dask's own logging off the terminal: its client logs a lost connection as pages of
+    tracebacks, where the CLI says it in one line. (Set after the import: importing
+    ``distributed`` configures its loggers.)"""
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        return  # the Dask back end says which extra to install
+    for name in ["distributed", *logging.root.manager.loggerDict]:
+        if name.split(".")[0] == "distributed":  # its config sets some children's levels too
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
 def _history_path(args: argparse.Namespace) -> str | None:
     """--history, or NAME.history.csv beside --out."""
     if args.history is not None or not args.out:
@@ -297,8 +320,15 @@ def _history_path(args: argparse.Namespace) -> str | None:
 
 
 def _fit(args: argparse.Namespace) -> int:
+    from .datapass import open_source
+    from .optimizer import IPower
+    from .policies import Policy
+
     if args.batch_rows < 1 or args.workers < 1:
         raise _UsageError("ipower-cvx fit: --batch-rows and --workers must be >= 1")
+    if not (math.isfinite(args.wait_workers) and args.wait_workers >= 0):
+        raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
+                          "finite number of seconds >= 0")
     history_path = _history_path(args)
     _check_outputs("fit", [args.logs, args.init],
                    [("--out", args.out), ("--history", history_path)])
@@ -316,7 +346,9 @@ def _fit(args: argparse.Namespace) -> int:
                           "--budget-ratio")
     where = dict(features=args.features, cost_column=args.cost_column,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
-                 progress=True)
+                 progress=True, wait_workers=args.wait_workers)
+    if args.scheduler is not None:
+        _quiet_dask()
     try:
         source = open_source(args.logs, stream=args.stream, **where)
     except MemoryLimitError as exc:
@@ -365,6 +397,11 @@ def _fit(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from .bounds import OffPolicyObjective
+    from .estimators import estimate
+    from .logs import LoggedData
+    from .policies import Policy
+
     policy = Policy.load(args.policy)
     data = LoggedData.from_parquet(args.logs, features=policy.features)
     if policy.discrete:
@@ -379,6 +416,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _schema() -> int:
+    from .logs import SCHEMA
+
     width = max(len(c) for c, *_ in SCHEMA)
     print(f"{'column':<{width}}  {'type':<16}  {'required':<8}  meaning")
     for column, kind, required, meaning in SCHEMA:
@@ -387,12 +426,21 @@ def _schema() -> int:
     return 0
 
 
+class _Lines(logging.Handler):
+    """The library's notices (``logging`` at WARNING and above) as ``ipower-cvx:`` lines."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        _err(f"ipower-cvx: {record.getMessage()}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``ipower-cvx``; returns (and, as a script, exits with) the exit code."""
     global _command
     # signal handlers can only be set from the main thread (main() may be called from others)
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    notices = _Lines(logging.WARNING)
+    logging.getLogger("ipower_cvx").addHandler(notices)
     try:
         args = _parser().parse_args(argv)
         _command = args.command
@@ -410,6 +458,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SolverError as exc:
         print(f"ipower-cvx: solver: {exc}", file=sys.stderr)
         code = 1
+    except ClusterError as exc:
+        print(f"ipower-cvx: dask: {exc}", file=sys.stderr)
+        code = 1
     except (IPowerError, ValueError, LogReadError) as exc:
         print(f"ipower-cvx: {exc}", file=sys.stderr)
         code = 2
@@ -424,6 +475,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         code = 143 if terminated else 130
     finally:
+        logging.getLogger("ipower_cvx").removeHandler(notices)
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
     if argv is None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import os
+from concurrent.futures import CancelledError
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -37,12 +38,21 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from .errors import LogReadError, LogValidationError
-from .logs import LoggedData, schema_columns, unreadable
+from .errors import ClusterError, IPowerError, LogValidationError
+from .logs import LoggedData, parquet_parts, schema_columns, unreadable
 from .policies import Policy
 
 #: steps per piece for the in-memory and streamed back ends
 BATCH_ROWS = 1 << 18
+#: seconds to reach a running Dask scheduler, and to wait for its first worker
+CONNECT_SECONDS = 30
+WAIT_WORKERS = 180
+
+_log = logging.getLogger(__name__)
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,6 +111,10 @@ def _chunk_summary(chunk: Chunk, _policy: Policy | None = None) -> tuple:
     """(rows, smallest and largest reward, whether there are costs) of a one-step piece."""
     d = chunk.data
     return d.n_steps, float(d.rewards.min()), float(d.rewards.max()), d.costs is not None
+
+
+def _chunk_feature_scale(chunk: Chunk) -> np.ndarray:
+    return np.abs(chunk.data.features).max(axis=0)
 
 
 def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray, np.ndarray]:
@@ -188,6 +202,28 @@ def _chunk_discrete(chunk: Chunk, n_actions: int | None) -> int:
     return chunk.data.discrete_actions(n_actions)
 
 
+def _apply(fn: Callable, chunk: "Chunk | LogValidationError", *args):
+    """``fn(chunk, *args)``, with a broken rule returned rather than raised, so that the pass
+    goes on and counts it in every piece; a piece that failed to validate passes through."""
+    if isinstance(chunk, LogValidationError):
+        return chunk
+    try:
+        return fn(chunk, *args)
+    except LogValidationError as exc:
+        return exc
+
+
+def _whole_input(errors: Sequence[LogValidationError]) -> LogValidationError:
+    """One error for the pieces' errors (in input order): the first piece's rule, with the rows
+    that break it counted over every piece and the first of them in the whole input."""
+    first = errors[0]
+    same = [e for e in errors if (e.column, e.rule) == (first.column, first.rule) and e.n_bad]
+    if not same:
+        return first
+    return LogValidationError(first.column, first.rule, sum(e.n_bad for e in same),
+                              min(e.first_row for e in same))
+
+
 # ------------------------------------------------------------------ the interface
 class DataSource(ABC):
     """A log as the optimiser sees it: per-rollout totals, and passes over the steps."""
@@ -210,9 +246,14 @@ class DataSource(ABC):
         """``[fn(chunk, *args) for chunk in the data]``, in any order."""
 
     def run_pass(self, fn: Callable, *args) -> list:
-        """One counted pass: :meth:`_map`."""
+        """One counted pass: :meth:`_map`. A rule broken in some pieces is reported once the
+        pass is over, counted over every piece (see :func:`_whole_input`)."""
         self.passes += 1
-        return self._map(fn, *args)
+        results = self._map(fn, *args)
+        errors = [r for r in results if isinstance(r, LogValidationError)]
+        if errors:
+            raise _whole_input(errors)
+        return results
 
     @property
     def n_rollouts(self) -> int:
@@ -271,6 +312,10 @@ class DataSource(ABC):
         mean = s1 / n
         return float(mean), float(np.sqrt(max(s2 / n - mean ** 2, 0.0))), float(top)
 
+    def feature_scale(self) -> np.ndarray:
+        """The largest magnitude of each feature, in one pass."""
+        return np.max(self.run_pass(_chunk_feature_scale), axis=0)
+
     def discrete_actions(self, n_actions: int | None = None) -> int:
         """Check that the actions are 0..K-1 with probabilities <= 1 and return K (see
         :meth:`LoggedData.discrete_actions`); K = max action + 1 by default (at least 2)."""
@@ -328,7 +373,7 @@ class InMemory(DataSource):
                                     counts=counts, n_steps=data.n_steps)
 
     def _map(self, fn, *args):
-        return [fn(chunk, *args) for chunk in self.chunks]
+        return [_apply(fn, chunk, *args) for chunk in self.chunks]
 
 
 def _row_hashes(columns: Sequence[np.ndarray]) -> np.ndarray:
@@ -438,6 +483,15 @@ def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
     return Chunk(data, index)
 
 
+def _validated_chunk(table, offset: int, features, cost_column,
+                     ids: np.ndarray | None) -> "Chunk | LogValidationError":
+    """:func:`_read_chunk` of an Arrow table, with a broken rule returned (see :func:`_apply`)."""
+    try:
+        return _read_chunk(table.to_pandas(), offset, features, cost_column, ids)
+    except LogValidationError as exc:
+        return exc
+
+
 def _bar(items, progress: bool, total: int | None):
     """A progress bar over one pass (on stderr, only when it is a terminal)."""
     if not progress:
@@ -456,17 +510,9 @@ class _ParquetSource(DataSource):
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
                  cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS,
                  progress: bool = False):
-        import pyarrow as pa
-        import pyarrow.dataset as ds
-
         self.path = Path(path)
-        if not self.path.exists():
-            raise LogReadError(f"{self.path}: no such file")
-        try:
-            self._dataset = ds.dataset(str(self.path), format="parquet")
-            names = self._dataset.schema.names
-        except (pa.ArrowException, OSError) as exc:
-            raise unreadable(self.path, exc) from None
+        self._parts = parquet_parts(self.path)
+        names = self._parts.schema.names
         if cost_column is not None and cost_column != "cost" and cost_column not in names:
             raise LogValidationError(cost_column, "cost column is missing")
         self.columns = schema_columns(names, features, cost_column)
@@ -557,19 +603,20 @@ class ParquetStream(_ParquetSource):
 
     def _chunks(self) -> Iterator[Chunk]:
         offset = 0
-        for path in sorted(self._dataset.files):
+        for path in self._parts.files:
             for batch in _batches(path, self.batch_rows, self.columns):
                 if batch.num_rows == 0:
                     continue
                 if self._validated and self.one_step:
                     yield _trusted_chunk(batch, offset, self.features, self.cost_column)
                 else:
-                    yield _read_chunk(batch.to_pandas(), offset, self.features,
-                                      self.cost_column, self._ids)
+                    yield _validated_chunk(batch, offset, self.features, self.cost_column,
+                                           self._ids)
                 offset += batch.num_rows
 
     def _map(self, fn, *args):
-        return [fn(chunk, *args) for chunk in _bar(self._chunks(), self.progress, self._n_batches)]
+        return [_apply(fn, chunk, *args)
+                for chunk in _bar(self._chunks(), self.progress, self._n_batches)]
 
 
 def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids, trusted,
@@ -586,8 +633,8 @@ def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids
     except (pa.ArrowException, OSError) as exc:
         raise unreadable(f"{path} (row group {row_group})", exc) from None
     chunk = (_trusted_chunk(table, offset, features, cost_column) if trusted
-             else _read_chunk(table.to_pandas(), offset, features, cost_column, ids))
-    return fn(chunk, *args)
+             else _validated_chunk(table, offset, features, cost_column, ids))
+    return _apply(fn, chunk, *args)
 
 
 class DaskSource(_ParquetSource):
@@ -605,12 +652,14 @@ class DaskSource(_ParquetSource):
     """
 
     def __init__(self, path, features=None, cost_column="cost", scheduler: str = "local",
-                 workers: int = 2, batch_rows: int = BATCH_ROWS, progress: bool = False):
+                 workers: int = 2, batch_rows: int = BATCH_ROWS, progress: bool = False,
+                 wait_workers: float = WAIT_WORKERS):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
             raise ImportError("the Dask back end needs the 'dask' extra: "
                               "pip install 'ipower-cvx[dask]'") from None
+        self.scheduler = scheduler
         if scheduler == "local":
             # the workers' own logs (a failed task's traceback among them) stay off the
             # terminal: the error reaches the caller as one typed exception
@@ -621,14 +670,29 @@ class DaskSource(_ParquetSource):
         else:
             self._cluster = None
             try:
-                self.client = Client(scheduler, timeout=30)
-            except OSError as exc:
-                raise LogReadError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+                self.client = Client(scheduler, timeout=CONNECT_SECONDS)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise ClusterError(f"cannot reach the Dask scheduler at {scheduler}: "
+                                   f"{_first_line(exc)}") from None
         try:
+            self._wait_for_workers(wait_workers)
             super().__init__(path, features, cost_column, batch_rows, progress)
         except BaseException:
             self.close()
             raise
+
+    def _wait_for_workers(self, seconds: float) -> None:
+        """Return once a worker has joined; say so when waiting, give up after ``seconds``."""
+        if self.client.scheduler_info(n_workers=1)["workers"]:
+            return
+        _log.warning("waiting up to %g s for a worker to join the Dask scheduler at %s "
+                     "(--wait-workers)", seconds, self.scheduler)
+        try:
+            self.client.wait_for_workers(1, timeout=seconds)
+        except (TimeoutError, OSError):
+            raise ClusterError(f"no worker joined the Dask scheduler at {self.scheduler} in "
+                               f"{seconds:g} s: start one (dask worker {self.scheduler}) or "
+                               "wait longer (--wait-workers)") from None
 
     def _pieces(self) -> list[tuple[str, int, int]]:
         if not hasattr(self, "_piece_list"):
@@ -636,7 +700,7 @@ class DaskSource(_ParquetSource):
             import pyarrow.parquet as pq
 
             pieces, offset = [], 0
-            for path in sorted(self._dataset.files):
+            for path in self._parts.files:
                 try:
                     meta = pq.ParquetFile(path).metadata
                 except (pa.ArrowException, OSError) as exc:
@@ -659,10 +723,21 @@ class DaskSource(_ParquetSource):
                                       pure=False)
                    for piece in self._pieces()]
         from dask.distributed import as_completed
+        from distributed.scheduler import KilledWorker
 
-        for _ in _bar(as_completed(futures), self.progress, len(futures)):
-            pass
-        return self.client.gather(futures)
+        try:
+            for _ in _bar(as_completed(futures), self.progress, len(futures)):
+                pass
+            return self.client.gather(futures)
+        except IPowerError:
+            raise  # a task's own typed error (an unreadable file)
+        except KilledWorker as exc:
+            raise ClusterError(f"Dask workers kept dying while running a pass ({exc.args[0]}): "
+                               "see the workers' logs (memory: lower --batch-rows)") from None
+        except (CancelledError, OSError, TimeoutError) as exc:
+            # the scheduler went away: its connection closed and the pending tasks were cancelled
+            raise ClusterError(f"lost the Dask scheduler at {self.scheduler} during a pass "
+                               f"({type(exc).__name__}); no output written") from None
 
     def close(self) -> None:
         client, cluster = getattr(self, "client", None), getattr(self, "_cluster", None)
@@ -675,7 +750,8 @@ class DaskSource(_ParquetSource):
 def open_source(logs: Any, *, features: Sequence[str] | None = None,
                 cost_column: str | None = "cost", stream: bool = False,
                 scheduler: str | None = None, workers: int = 2,
-                batch_rows: int = BATCH_ROWS, progress: bool = False) -> DataSource:
+                batch_rows: int = BATCH_ROWS, progress: bool = False,
+                wait_workers: float = WAIT_WORKERS) -> DataSource:
     """A :class:`DataSource` for ``logs``: a DataSource (returned as is), a LoggedData, or a
     Parquet path (read into memory, streamed with ``stream=True``, or on Dask with
     ``scheduler``)."""
@@ -684,7 +760,8 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
     if isinstance(logs, LoggedData):
         return InMemory(logs, batch_rows=batch_rows)
     if scheduler is not None:
-        return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows, progress)
+        return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows, progress,
+                          wait_workers)
     if stream:
         return ParquetStream(logs, features, cost_column, batch_rows, progress)
     return InMemory(LoggedData.from_parquet(logs, features=features, cost_column=cost_column),

@@ -69,6 +69,11 @@ class SolverError(IPowerError, RuntimeError):
         return type(self), (self.message, self.status, self.advice)
 
 
+class ClusterError(IPowerError, RuntimeError):
+    """The Dask cluster cannot run the passes: its scheduler cannot be reached or was lost, or
+    no worker joined it in time."""
+
+
 class BudgetError(IPowerError, ValueError):
     """No policy near the data meets the budget: the constrained inner program is infeasible.
 

@@ -284,11 +284,9 @@ class LoggedData:
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
                      cost_column: str | None = "cost") -> "LoggedData":
         """Read and validate a Parquet file (or directory of Parquet files) in the schema."""
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
         path = Path(path)
-        rows, columns = parquet_shape(path, features, cost_column)
+        parts = parquet_parts(path)
+        rows, columns = parts.rows, schema_columns(parts.schema.names, features, cost_column)
         needed = rows * len(columns) * 8 * IN_MEMORY_FACTOR
         available = _memory.available_bytes()
         if needed > available:
@@ -296,10 +294,7 @@ class LoggedData:
                 f"{path}: {rows:,} rows x {len(columns)} columns held in memory for a fit",
                 needed, available, "stream it (--stream on the command line, "
                 "ParquetStream(path) in Python): memory then follows the batch size")
-        try:
-            table = pq.read_table(path, columns=columns)
-        except (pa.ArrowException, OSError) as exc:
-            raise unreadable(path, exc) from None
+        table = parts.read(columns)
         # arrow's buffers are released column by column as pandas takes them over
         frame = table.to_pandas(split_blocks=True, self_destruct=True)
         del table
@@ -365,19 +360,76 @@ def schema_columns(names: Sequence[str], features: Sequence[str] | None,
     return [c for c in names if c in wanted]
 
 
-def parquet_shape(path: Path, features: Sequence[str] | None = None,
-                  cost_column: str | None = "cost") -> tuple[int, list[str]]:
-    """(rows, schema columns) of a Parquet file or directory, from its metadata alone."""
-    import pyarrow as pa
-    import pyarrow.dataset as ds
+@dataclass(frozen=True)
+class ParquetParts:
+    """The files of a Parquet log (one file, or a folder of parts), checked to agree."""
 
+    files: tuple[str, ...]
+    #: the schema every part shares (names and types)
+    schema: Any
+    rows: int
+
+    def read(self, columns: Sequence[str]):
+        """The whole log's ``columns`` as one Arrow table."""
+        import pyarrow as pa
+        import pyarrow.dataset as ds
+
+        try:
+            return ds.dataset(list(self.files), schema=self.schema,
+                              format="parquet").to_table(columns=list(columns))
+        except (pa.ArrowException, OSError) as exc:
+            raise unreadable(self.files[0] if len(self.files) == 1 else Path(self.files[0]).parent,
+                             exc) from None
+
+
+def _part_files(path: Path) -> list[Path]:
+    """A file, or a folder's files in name order (like pyarrow, names starting with '.' or
+    '_' are skipped: Spark's _SUCCESS, hidden files)."""
+    if path.is_file():
+        return [path]
+    return sorted(p for p in path.rglob("*") if p.is_file() and not any(
+        part.startswith((".", "_")) for part in p.relative_to(path).parts))
+
+
+def parquet_parts(path: str | os.PathLike) -> ParquetParts:
+    """Open a Parquet file or folder from its footers alone: every part must be readable, name
+    each column once, and agree with the first part in names and types (the same rules in
+    memory, streamed and on Dask); an error names the file(s) and the column."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
     if not path.exists():
         raise LogReadError(f"{path}: no such file")
-    try:
-        dataset = ds.dataset(str(path), format="parquet")
-        return dataset.count_rows(), schema_columns(dataset.schema.names, features, cost_column)
-    except (pa.ArrowException, OSError) as exc:
-        raise unreadable(path, exc) from None
+    files = _part_files(path)
+    if not files:
+        raise LogReadError(f"{path}: a folder with no Parquet file in it")
+    first_schema, first_file, rows = None, None, 0
+    for file in files:
+        try:
+            meta = pq.read_metadata(file)
+            schema = meta.schema.to_arrow_schema()
+        except (pa.ArrowException, OSError) as exc:
+            raise unreadable(file, exc) from None
+        names = schema.names
+        if len(set(names)) != len(names):
+            twice = next(n for i, n in enumerate(names) if n in names[:i])
+            raise LogValidationError(twice, f"appears twice in {file}: every column needs a "
+                                     "name of its own")
+        rows += meta.num_rows
+        if first_schema is None:
+            first_schema, first_file = schema, file
+            continue
+        for name in dict.fromkeys(first_schema.names + names):
+            if name not in names or name not in first_schema.names:
+                has, lacks = (first_file, file) if name not in names else (file, first_file)
+                raise LogValidationError(name, f"in {has} but not in {lacks}: the parts of a "
+                                         "folder must have the same columns")
+            a, b = first_schema.field(name).type, schema.field(name).type
+            if a != b:
+                raise LogValidationError(name, f"{file} stores it as {b}, {first_file} as {a}: "
+                                         "the parts of a folder must agree in types")
+    return ParquetParts(files=tuple(str(f) for f in files), schema=first_schema, rows=rows)
 
 
 def unreadable(path: str | os.PathLike, exc: BaseException) -> LogReadError:

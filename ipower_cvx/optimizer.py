@@ -34,6 +34,26 @@ STRATEGIES = ("exact", "model", "auto")
 CONSTRAINTS = ("linearised", "conservative")
 
 
+#: a feature or return magnitude past which a failed solve is most likely one of scale: the
+#: program's data then span more orders of magnitude than the solver's tolerances (~1e-8)
+BADLY_SCALED = 1e6
+
+
+def _scale_cause(source: DataSource) -> str | None:
+    """What to rescale, when the data are scaled badly enough to explain a failed solve."""
+    scale = source.feature_scale()
+    j = int(np.argmax(scale))
+    if scale[j] > BADLY_SCALED:
+        return (f"feature '{source.feature_names[j]}' reaches {scale[j]:.3g}, too large for "
+                "the solver's tolerances: standardise the features (subtract the mean, divide "
+                "by the standard deviation)")
+    top = max(abs(r) for r in source.return_range)
+    if top > BADLY_SCALED:
+        return (f"returns reach {top:.3g}, too large for the solver's tolerances: rescale the "
+                "rewards (a positive factor does not change the best policy)")
+    return None
+
+
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
                   integer: bool = False, allow_none: bool = False, high: float | None = None):
     """scikit-learn's check_scalar, small: the argument, its value, the rule."""
@@ -307,7 +327,10 @@ class IPower:
             except SolverError as exc:
                 if budget is not None and "infeasible" in exc.status:
                     raise self._infeasible(budget, objective, t) from None
-                raise
+                cause = _scale_cause(source)
+                if cause is None:
+                    raise
+                raise SolverError(exc.message, exc.status, f"Likely cause: {cause}") from None
             new_state = objective.at(solution.params, self.cap)
             row = self._row(t, solution.status, new_state, solution.value, solution)
             row["baseline"] = surrogate.baseline

@@ -277,6 +277,14 @@ def _verify_conservative(surrogate: Surrogate, bound: CostBound, theta: np.ndarr
     return theta, value, decrement, 0, alpha
 
 
+def _tally(statuses: list[str]) -> str:
+    """The statuses of the attempts, a repeated one counted rather than repeated."""
+    counts = dict.fromkeys(statuses, 0)
+    for status in statuses:
+        counts[status] += 1
+    return ", ".join(s if n == 1 else f"{n} x {s}" for s, n in counts.items())
+
+
 def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
                     constraint: Constraint | None = None) -> InnerSolution:
     """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`.
@@ -327,7 +335,7 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
                              newton_decrement=decrement, polish_steps=steps,
                              solve_seconds=time.perf_counter() - started, dual=dual)
     if cp.INFEASIBLE in statuses:  # a confident verdict; an inaccurate one is a solver failure
-        raise SolverError(f"the inner program is infeasible (statuses: {', '.join(statuses)})",
+        raise SolverError(f"the inner program is infeasible (statuses: {_tally(statuses)})",
                           "infeasible", "Loosen the constraints (a larger budget) or check the "
                           "cost column")
     unbounded = any(s in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE) for s in statuses)
@@ -338,7 +346,7 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
         advice = (f"Try another solver (--solver, e.g. SCS), a larger l2 (now {surrogate.l2:g}), "
                   "a cap on the weights, or rescaled features")
     raise SolverError(f"no verified optimum of the inner program after {len(statuses)} solves "
-                      f"with {solver} (statuses: {', '.join(statuses)})", statuses[-1], advice)
+                      f"with {solver} (statuses: {_tally(statuses)})", statuses[-1], advice)
 
 
 # ---------------------------------------------------------------------------- model strategy
@@ -540,7 +548,7 @@ class ModelProgram:
                 # an inaccurate step is fine here: the ratio test on the exact surrogate judges it
                 return self.u.value[:grad.size], self.problem.status, n_solves
         raise SolverError(f"the model step failed after {len(statuses)} solves with {solver} "
-                          f"(statuses: {', '.join(statuses)})", statuses[-1],
+                          f"(statuses: {_tally(statuses)})", statuses[-1],
                           "Try --strategy exact, another --solver, or a larger l2")
 
 
