@@ -31,7 +31,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .datapass import DataSource, open_source
+from .datapass import DataSource, add_terms, open_source
 from .errors import LogValidationError
 # importance_weights and optimal_baseline are named here too: this is where the bound's reader
 # looks for them
@@ -448,9 +448,7 @@ def _chunk_row_terms(chunk, bound: RowBound, policy: Policy, order: int, blocks:
             grad = grad + bound.anchor.weighted_terms(phi, actions, e, order=1)[1]
         if order >= 2:
             hess = hess + bound.anchor.weighted_outer(phi, actions, e, blocks)
-    p, index = policy.n_params, policy.param_blocks
-    no_hess = np.zeros((index.shape[0], index.shape[1], index.shape[1]) if blocks else (p, p))
-    return value, np.zeros(p) if grad is None else grad, no_hess if hess is None else hess
+    return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess
 
 
 def _chunk_row_hvp(chunk, bound: RowBound, policy: Policy, vectors: np.ndarray) -> np.ndarray:
@@ -491,8 +489,7 @@ class RowwiseSurrogate(_Bound):
     def model(self, params: np.ndarray, order: int = 2, blocks: bool = False):
         policy = self.objective.policy.with_params(params)
         parts = self.objective.source.run_pass(_chunk_row_terms, self.bound, policy, order, blocks)
-        return (float(sum(p[0] for p in parts)), sum(p[1] for p in parts),
-                sum(p[2] for p in parts))
+        return add_terms(parts, policy, order, blocks)
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
         policy = self.objective.policy.with_params(params)

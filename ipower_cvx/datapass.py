@@ -158,18 +158,30 @@ def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
     return selected
 
 
+def add_terms(parts: list, policy: Policy, order: int, blocks: bool) -> tuple:
+    """Add the pieces' (value, gradient, Hessian); a piece without terms gives scalar zeros,
+    so that no p x p array is made for it (nor at all, below order 2)."""
+    value = float(sum(part[0] for part in parts))
+    grad, hess = sum(part[1] for part in parts), sum(part[2] for part in parts)
+    if np.ndim(grad) == 0:
+        grad = np.zeros(policy.n_params)
+    if order < 2:
+        return value, grad, None
+    if np.ndim(hess) == 0:
+        n_blocks, size = policy.param_blocks.shape
+        hess = np.zeros((n_blocks, size, size) if blocks else (n_blocks * size,) * 2)
+    return value, grad, hess
+
+
 def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
                     order: int, blocks: bool = False) -> tuple:
     """sum_t u_t log pi(a_t|x_t), its gradient (order >= 1) and Hessian (order 2; with
     ``blocks`` its diagonal blocks, see :meth:`Policy.weighted_hessian_blocks`)."""
-    p = policy.n_params
-    shape = policy.param_blocks.shape
-    no_hess = np.zeros((shape[0], shape[1], shape[1]) if blocks else (p, p))
     rows = _weighted_rows(chunk, policy, rollout_weights)
-    if rows is None:
-        return 0.0, np.zeros(p), no_hess
+    if rows is None:  # no weighted step here: zeros, added as scalars (no p x p array)
+        return 0.0, 0.0, 0.0
     value, grad, hess = policy.weighted_terms(*rows, order, blocks)
-    return value, np.zeros(p) if grad is None else grad, no_hess if hess is None else hess
+    return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess
 
 
 def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
@@ -239,6 +251,8 @@ class DataSource(ABC):
     one_step: bool = False
     #: (smallest, largest) return of a rollout
     return_range: tuple[float, float]
+    #: the most steps one piece of a pass holds (its temporaries follow it)
+    piece_rows: int
     has_costs: bool
 
     @abstractmethod
@@ -291,8 +305,7 @@ class DataSource(ABC):
         :attr:`Policy.param_blocks`, shape (n_blocks, size, size)), in one pass."""
         results = self.run_pass(_chunk_weighted, policy, np.asarray(rollout_weights, float), order,
                             blocks)
-        value = float(sum(r[0] for r in results))
-        return value, sum(r[1] for r in results), sum(r[2] for r in results)
+        return add_terms(results, policy, order, blocks)
 
     def weighted_hvp(self, policy: Policy, rollout_weights: np.ndarray,
                      vectors: np.ndarray) -> np.ndarray:
@@ -364,6 +377,7 @@ class InMemory(DataSource):
         self.feature_names = data.feature_names
         self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1), cache_design=True)
                        for r0, r1 in _slices(data, batch_rows)]
+        self.piece_rows = max(chunk.data.n_steps for chunk in self.chunks)
         counts = np.ones(data.n_rollouts) if counts is None else np.asarray(counts, float)
         self.one_step = data.n_rollouts == data.n_steps
         self.return_range = (float(data.returns.min()), float(data.returns.max()))
@@ -523,6 +537,10 @@ class _ParquetSource(DataSource):
         self._validated = False  # every piece is validated until the opening pass is done
         self._open()
         self._validated = True
+        self.piece_rows = self._piece_rows()
+
+    def _piece_rows(self) -> int:
+        return min(self.batch_rows, self.n_steps)
 
     def _open(self) -> None:
         # without a rollout column every row is its own rollout: one pass of scalars, and the
@@ -680,6 +698,10 @@ class DaskSource(_ParquetSource):
         except BaseException:
             self.close()
             raise
+
+    def _piece_rows(self) -> int:  # a piece is a row group
+        offsets = [offset for _, _, offset in self._pieces()] + [self._parts.rows]
+        return int(np.diff(offsets).max())
 
     def _wait_for_workers(self, seconds: float) -> None:
         """Return once a worker has joined; say so when waiting, give up after ``seconds``."""

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from . import _memory
-from .bounds import OffPolicyObjective, RowwiseObjective
+from .bounds import CostBound, OffPolicyObjective, RowwiseObjective
 from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
 from .estimators import Estimate
@@ -28,8 +28,13 @@ from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
 from .program import model_memory_bytes, solve_model, solve_surrogate
 
-#: ``strategy="auto"`` takes the exact program up to this many logged steps, the model beyond
+#: ``strategy="auto"`` takes the exact program up to this many logged steps and parameters,
+#: the model beyond (docs/scaling.md): the exact program's canonicalisation grows as p^2
 AUTO_EXACT_MAX_STEPS = 200
+AUTO_EXACT_MAX_PARAMS = 256
+#: peak bytes of the exact program per squared parameter (CVXPY's canonicalisation; measured on
+#: a 3-row softmax log: 0.6 GiB at p = 4,000, 1.7 GiB at p = 8,000)
+EXACT_BYTES_PER_PARAM_SQUARED = 32
 STRATEGIES = ("exact", "model", "auto")
 CONSTRAINTS = ("linearised", "conservative")
 
@@ -52,6 +57,26 @@ def _scale_cause(source: DataSource) -> str | None:
         return (f"returns reach {top:.3g}, too large for the solver's tolerances: rescale the "
                 "rewards (a positive factor does not change the best policy)")
     return None
+
+
+#: peak float64 temporaries per step and policy output (softmax: per action) of one pass:
+#: the scores, probabilities and weighted-gradient factors (measured with tracemalloc on
+#: softmax passes, K = 40 to 1,000: 3 for a log-likelihood, 6 for the Hessian's blocks)
+PASS_FLOATS_PER_OUTPUT = 6
+
+
+def _check_pass_memory(policy: Policy, source: DataSource) -> None:
+    """Refuse, before the first pass, a policy whose pass temporaries cannot be held: a softmax
+    over a number of actions read from an action column that holds ids, not 0..K-1."""
+    outputs = policy.n_actions if isinstance(policy, SoftmaxPolicy) else 1
+    needed = 8 * PASS_FLOATS_PER_OUTPUT * (source.piece_rows * outputs + 2 * policy.n_params)
+    available = _memory.available_bytes()
+    if needed > available:
+        many = f" over {outputs:,} actions" if outputs > 1 else ""
+        raise MemoryLimitError(
+            f"a pass for a {policy.family} policy{many} ({policy.n_params:,} parameters) over "
+            f"pieces of {source.piece_rows:,} rows", needed, available,
+            "number the actions 0..K-1 (K = --n-actions), or use smaller pieces (--batch-rows)")
 
 
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
@@ -115,7 +140,9 @@ class IPower:
         How each inner step is solved (same optimum, see :mod:`ipower_cvx.program`): one
         program holding every logged step ("exact"), or a trust-region sequence of programs over
         the parameters alone ("model"), each fed by one pass over the data. "auto" takes the
-        exact program for in-memory logs of at most ``AUTO_EXACT_MAX_STEPS`` steps.
+        exact program for in-memory logs of at most ``AUTO_EXACT_MAX_STEPS`` steps and
+        ``AUTO_EXACT_MAX_PARAMS`` parameters, and falls back on the model strategy for a step
+        the exact program fails to solve.
     compress : bool
         Merge identical bandit rows before the loop (exact; see
         :func:`ipower_cvx.datapass.compress`).
@@ -240,7 +267,7 @@ class IPower:
         merged = compress(data) if self.compress else None
         return (InMemory(*merged) if merged is not None else unmerged), unmerged
 
-    def _resolve_strategy(self, source: DataSource) -> str:
+    def _resolve_strategy(self, source: DataSource, n_params: int) -> str:
         conservative = self._has_budget and self.constraint == "conservative"
         if self.strategy == "exact" and not source.in_memory:
             raise ValueError("strategy = 'exact' needs the log in memory: use 'model' (or "
@@ -253,7 +280,8 @@ class IPower:
             return self.strategy
         if conservative:
             return "exact"
-        return "exact" if source.in_memory and source.n_steps <= AUTO_EXACT_MAX_STEPS else "model"
+        small = (source.n_steps <= AUTO_EXACT_MAX_STEPS and n_params <= AUTO_EXACT_MAX_PARAMS)
+        return "exact" if source.in_memory and small else "model"
 
     @property
     def _has_budget(self) -> bool:
@@ -281,13 +309,13 @@ class IPower:
         self._validate()
         source, unmerged = self._source(data)
         start = self._start(unmerged)  # its checks count the rows as logged, before merging
+        _check_pass_memory(start, source)
         # a streamed or distributed one-step log is kept row by row: nothing of its length on
         # the driver (a budget needs the per-rollout costs, and so the per-rollout objective)
         rowwise = source.one_step and not source.in_memory and not self._has_budget
         objective = (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
-        self.strategy_ = self._resolve_strategy(source)
-        if self.strategy_ == "model":
-            self._check_memory(start, objective)
+        self.strategy_ = self._resolve_strategy(source, start.n_params)
+        self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
         self.logging_estimate_: Estimate = objective.logging_estimate(self.cap)
         budget = self.budget_level_ = self._budget_level(objective)
@@ -320,10 +348,7 @@ class IPower:
                 constraint = (bound if self.constraint == "conservative"
                               else bound.linearised(self.equality))
             try:
-                if self.strategy_ == "exact":
-                    solution = solve_surrogate(surrogate, self.solver, constraint)
-                else:
-                    solution = solve_model(surrogate, self.solver, constraint)
+                solution = self._solve(surrogate, constraint)
             except SolverError as exc:
                 if budget is not None and "infeasible" in exc.status:
                     raise self._infeasible(budget, objective, t) from None
@@ -361,8 +386,32 @@ class IPower:
             self.cost_estimate_: Estimate = objective.cost_estimate(kept, self.cap)
         return self
 
+    def _solve(self, surrogate, constraint):
+        """One inner step by the chosen strategy; under "auto", a step the exact program fails
+        (an inaccurate or unverified optimum) is taken by the model strategy instead, which
+        reaches the same optimum by other means (an infeasible budget stays an error)."""
+        if self.strategy_ == "model":
+            return solve_model(surrogate, self.solver, constraint)
+        # the model keeps only affine constraints exact: a conservative budget has no fallback
+        fallback = self.strategy == "auto" and not isinstance(constraint, CostBound)
+        try:
+            return solve_surrogate(surrogate, self.solver, constraint, fallback=not fallback)
+        except SolverError as exc:
+            if not fallback or "infeasible" in exc.status:
+                raise
+            return solve_model(surrogate, self.solver, constraint)
+
     def _check_memory(self, start: Policy, objective) -> None:
-        """Refuse, before the first pass, a parameter count whose model steps cannot be held."""
+        """Refuse, before the first pass, a parameter count whose inner steps cannot be held."""
+        available = _memory.available_bytes()
+        if self.strategy_ == "exact":
+            needed = EXACT_BYTES_PER_PARAM_SQUARED * start.n_params ** 2
+            if needed > available:
+                raise MemoryLimitError(
+                    f"the exact strategy for a {start.family} policy of {start.n_params:,} "
+                    "parameters", needed, available, "use the model strategy (--strategy "
+                    "model), whose program does not grow with the parameters")
+            return
         # b = cv b* lies within cv x [min R, max R]; rollouts under it can be exp-affine terms,
         # whose gradients the per-rollout bound keeps (the row-wise one recomputes them)
         high = objective.return_range[1]
@@ -370,7 +419,6 @@ class IPower:
         n_exp = (0 if isinstance(objective, RowwiseObjective)
                  else int((objective.returns < top).sum()))
         needed = model_memory_bytes(start.param_blocks, n_exp)
-        available = _memory.available_bytes()
         if needed > available:
             raise MemoryLimitError(
                 f"the model strategy for a {start.family} policy of {start.n_params:,} "

@@ -286,20 +286,21 @@ def _tally(statuses: list[str]) -> str:
 
 
 def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
-                    constraint: Constraint | None = None) -> InnerSolution:
+                    constraint: Constraint | None = None, fallback: bool = True) -> InnerSolution:
     """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`.
 
     Under an affine ``constraint`` the solver's point is verified and polished by the projected
     Newton decrement (the Newton step restricted to the constraint's null space when it binds);
     under the conservative one by the Lagrangian's stationarity, unpolished. The multiplier is
-    recomputed from the KKT condition at the returned point."""
+    recomputed from the KKT condition at the returned point. After Clarabel's settings, SCS
+    is tried (``fallback``), unless the caller has another way to take the step."""
     started = time.perf_counter()
     problem, theta = build_problem(surrogate, constraint)
     anchor_value = surrogate.anchor_value
     solver = solver.upper()
     attempts = [(solver, settings) for settings in
                 (CLARABEL_ATTEMPTS if solver == "CLARABEL" else ({},))]
-    if solver == "CLARABEL" and "SCS" in cp.installed_solvers():
+    if fallback and solver == "CLARABEL" and "SCS" in cp.installed_solvers():
         attempts.append(("SCS", SCS_FALLBACK))
     statuses = []
     for attempt, (name, settings) in enumerate(attempts, start=1):
@@ -733,9 +734,9 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         # theta-length of a step of the current radius: once under float resolution, stop
         theta_length = float(np.linalg.norm(d)) * radius / max(step.length, 1e-300)
         if theta_length < 1e-14 * (1.0 + float(np.linalg.norm(params))):
-            if predicted <= _NOISE_FLOOR * scale:
-                # no step can be resolved any more and the model predicts under float resolution:
-                # this is the optimum as far as float64 can tell
+            if predicted <= max(_NOISE_FLOOR * scale, surrogate.rounding(params)):
+                # no step can be resolved any more and the model predicts an increase the value
+                # cannot resolve: this is the optimum as far as float64 can tell
                 return finish(params, value, grad, predicted, status, solves, k)
             break
     raise SolverError(f"the model strategy did not converge in {k} steps (last predicted "

@@ -107,3 +107,21 @@ def test_unfitted_and_bad_arguments():
                           ({"l2": -1.0}, "l2"), ({"iterations": 2.5}, "whole")]:
         with pytest.raises(ValueError, match=match):
             IPower(**kwargs).fit(data)
+
+
+def test_auto_falls_back_on_the_model_strategy_when_the_exact_program_fails(monkeypatch):
+    """Under "auto" a step the exact program cannot verify is taken by the model strategy, with
+    the model strategy's own answer; asked for "exact", the failure is the caller's to see."""
+    from ipower_cvx import SolverError, optimizer
+
+    data, _ = make_logs("softmax", seed=3)
+    model = IPower(policy="softmax", iterations=2, strategy="model").fit(data)
+
+    def failing(*args, **kwargs):
+        raise SolverError("no verified optimum", "optimal_inaccurate", "Try another solver")
+
+    monkeypatch.setattr(optimizer, "solve_surrogate", failing)
+    auto = IPower(policy="softmax", iterations=2).fit(data)
+    np.testing.assert_allclose(auto.policy_.params, model.policy_.params, rtol=0, atol=1e-12)
+    with pytest.raises(SolverError, match="no verified optimum"):
+        IPower(policy="softmax", iterations=2, strategy="exact").fit(data)

@@ -122,7 +122,9 @@ def _run(*args, env_limit=None):
 
 def test_cli_streams_a_log_that_would_not_fit(tmp_path):
     path = _wide_log(tmp_path, n=3000)  # 2.2 MiB in memory; the model's own arrays 1.1 MiB
-    common = ("fit", path, "--policy", "softmax", "--iterations", 2, "--cv", 0, "--json")
+    # pieces of 500 rows: a pass's temporaries (6 floats per row and action) fit in the limit
+    common = ("fit", path, "--policy", "softmax", "--iterations", 2, "--cv", 0, "--json",
+              "--batch-rows", 500)
     streamed = _run(*common, "--stream")
     guarded = _run(*common, env_limit="1.5M")
     assert guarded.returncode == 0, guarded.stderr
@@ -146,3 +148,50 @@ def test_parameter_count_over_the_memory_limit_is_refused_before_a_pass(tmp_path
     with pytest.raises(MemoryLimitError, match=r"softmax policy of 400 parameters"):
         IPower(policy="softmax", strategy="model", n_actions=40).fit(data)
     assert "_chunk_weighted" not in calls and "_chunk_loglik" not in calls
+
+
+def _ids_as_actions(n_actions: int) -> LoggedData:
+    """Three rows whose largest action is an id, not an index: a softmax over n_actions."""
+    frame = pd.DataFrame({"x_0": [0.1, 0.2, 0.3], "action": [0, 1, n_actions - 1],
+                          "propensity": 0.5, "reward": [1.0, 0.0, 1.0]})
+    return LoggedData.from_frame(frame)
+
+
+def test_pass_and_exact_program_memory_are_checked_before_a_pass(monkeypatch):
+    """A softmax over 37 million actions (action ids in the action column) is refused before
+    the first pass; so is the exact program at a p whose p^2 canonicalisation cannot be held."""
+    calls = []
+    monkeypatch.setattr(datapass.InMemory, "_map",
+                        lambda self, fn, *a: calls.append(fn.__name__) or
+                        [fn(c, *a) for c in self.chunks])
+    monkeypatch.setenv("IPOWER_CVX_MEMORY", "8G")  # the pass needs ~12.6 GB
+    with pytest.raises(MemoryLimitError, match=r"softmax policy over 37,463,509 actions"):
+        IPower(policy="softmax").fit(_ids_as_actions(37_463_509))
+    monkeypatch.setenv("IPOWER_CVX_MEMORY", "64M")  # exact at p = 2,000 needs ~128 MB
+    with pytest.raises(MemoryLimitError, match=r"exact strategy .* 2,000 parameters"):
+        IPower(policy="softmax", strategy="exact").fit(_ids_as_actions(1_000))
+    assert "_chunk_loglik" not in calls and "_chunk_weighted" not in calls
+
+
+def test_auto_takes_the_model_strategy_for_many_parameters():
+    data = _ids_as_actions(200)  # 3 steps, 400 parameters
+    assert IPower(policy="softmax", iterations=1).fit(data).strategy_ == "model"
+    assert IPower(policy="softmax", iterations=1).fit(_ids_as_actions(5)).strategy_ == "exact"
+
+
+def test_gradient_passes_form_no_hessian():
+    """order < 2 returns no Hessian, and a piece without weighted steps adds scalar zeros: no
+    p x p array is made (it was, at p = 40,000, 12.8 GB of zeros)."""
+    from ipower_cvx import SoftmaxPolicy
+
+    data = _ids_as_actions(50)
+    source = datapass.InMemory(data, batch_rows=1)  # three pieces
+    policy = SoftmaxPolicy(features=data.feature_names, n_actions=50)
+    weights = np.array([0.0, 2.0, 0.0])  # two pieces hold no weighted step
+    value, grad, hess = source.weighted_loglik(policy, weights, order=1)
+    assert hess is None and grad.shape == (policy.n_params,)
+    full = datapass.InMemory(data).weighted_loglik(policy, weights, order=2)
+    np.testing.assert_allclose(grad, full[1], rtol=0, atol=1e-15)
+    assert value == pytest.approx(full[0], abs=1e-15)
+    np.testing.assert_allclose(source.weighted_loglik(policy, weights, order=2)[2], full[2],
+                               rtol=0, atol=1e-15)
