@@ -1,7 +1,8 @@
 """The ``ipower-cvx`` command.
 
 Exit codes: 0 on success, 2 on bad input or usage, 1 when the inner program cannot be solved or
-the Dask cluster fails, 130 on SIGINT and 143 on SIGTERM.
+the Dask cluster fails, 3 when the deploy gate (--safety) refuses the policy, 130 on SIGINT and
+143 on SIGTERM.
 Every error is one readable line on stderr; with ``--json`` stdout carries exactly one JSON
 object and everything else (the per-iteration table, the summary) goes to stderr.
 """
@@ -35,6 +36,8 @@ _COLUMNS = (("iteration", "iter", 4, "d"), ("status", "status", 18, "s"),
             ("solve_seconds", "seconds", 8, ".2f"))
 #: with a budget, also these
 _BUDGET_COLUMNS = (("cost", "cost", 9, ".5g"), ("dual", "dual", 9, ".4g"))
+#: with held-out data, also these
+_HOLDOUT_COLUMNS = (("holdout_ips", "ho_ips", 10, ".5g"), ("holdout_ci_low", "ho_low", 10, ".5g"))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -77,7 +80,8 @@ def _features(text: str) -> list[str]:
 
 def _parser() -> _Parser:
     from .datapass import BATCH_ROWS, WAIT_WORKERS
-    from .optimizer import CONSTRAINTS, STRATEGIES
+    from .optimizer import CONSTRAINTS, SELECT, STRATEGIES
+    from .trust import BOUNDS
     from .policies import FAMILIES
 
     parser = _Parser(prog="ipower-cvx", description="Offline policy optimisation with Iterative "
@@ -128,6 +132,23 @@ def _parser() -> _Parser:
                      help="budget form: affine, met at convergence (linearised, the default), or "
                      "an upper bound met at every iterate (conservative; exact strategy)")
     fit.add_argument("--equality", action="store_true", help="linearised: hold the cost at B")
+    held = fit.add_mutually_exclusive_group()
+    held.add_argument("--holdout", type=float, metavar="F", help="hold out this fraction of "
+                      "the rollouts (a seeded split by rollout): every iterate is estimated on "
+                      "them, unseen by the fit")
+    held.add_argument("--holdout-column", metavar="COL", help="hold out the rollouts this "
+                      "boolean or 0/1 column marks (a split by time, say)")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
+    fit.add_argument("--select", choices=SELECT, default="last", help="the policy written: the "
+                     "last iterate, or the one with the highest held-out lower bound")
+    fit.add_argument("--stop-on-holdout", type=int, metavar="K", help="stop when the held-out "
+                     "lower bound has not improved for K iterations")
+    fit.add_argument("--safety", type=float, metavar="DELTA", help="deploy gate: test the "
+                     "policy once on a safety part of the held-out data (half of it; --holdout "
+                     "0.5 by default) and write it only if it beats the logging policy with "
+                     "probability >= 1 - DELTA (else exit 3)")
+    fit.add_argument("--safety-bound", choices=BOUNDS, default="t", help="the gate's bounds: "
+                     "Student-t (default) or empirical Bernstein (conservative)")
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     ev = sub.add_parser("evaluate", help="estimate a saved policy's value on logs")
@@ -233,7 +254,8 @@ def _err(line: str) -> None:
 
 
 def _print_row(row: dict) -> None:
-    columns = _COLUMNS + (_BUDGET_COLUMNS if "cost" in row else ())
+    columns = (_COLUMNS + (_BUDGET_COLUMNS if "cost" in row else ())
+               + (_HOLDOUT_COLUMNS if "holdout_ips" in row else ()))
     if row["iteration"] == 0:
         _err(" ".join(f"{label:>{width}}" for _, label, width, _ in columns))
     cells = []
@@ -338,7 +360,10 @@ def _fit(args: argparse.Namespace) -> int:
                  sigma=args.sigma, n_actions=args.n_actions, intercept=not args.no_intercept,
                  solver=args.solver, strategy=args.strategy, budget=args.budget,
                  budget_ratio=args.budget_ratio, constraint=args.constraint,
-                 equality=args.equality, callback=_print_row)
+                 equality=args.equality, holdout=args.holdout, seed=args.seed,
+                 holdout_column=args.holdout_column, select=args.select,
+                 stop_on_holdout=args.stop_on_holdout, safety=args.safety,
+                 safety_bound=args.safety_bound, callback=_print_row)
     opt._validate()  # a bad argument is reported before a cluster starts or a file is read
     if (args.budget is None and args.budget_ratio is None) and (
             args.equality or args.constraint != "linearised"):
@@ -346,7 +371,8 @@ def _fit(args: argparse.Namespace) -> int:
                           "--budget-ratio")
     where = dict(features=args.features, cost_column=args.cost_column,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
-                 progress=True, wait_workers=args.wait_workers)
+                 progress=True, wait_workers=args.wait_workers,
+                 holdout_column=args.holdout_column)
     if args.scheduler is not None:
         _quiet_dask()
     try:
@@ -365,13 +391,29 @@ def _fit(args: argparse.Namespace) -> int:
         source.close()
     print(f"stopped: {opt.stop_reason_}", file=sys.stderr)
     cap_note = "uncapped" if args.cap is None else f"weights capped at {args.cap:g}"
-    print(_summary("logging policy", opt.logging_estimate_), file=sys.stderr)
-    print(_summary(f"new policy ({cap_note})", opt.estimate_), file=sys.stderr)
+    train = "train, " if opt.holdout_estimate_ is not None else ""
+    print(_summary(f"logging policy ({train.rstrip(', ') or 'all data'})", opt.logging_estimate_),
+          file=sys.stderr)
+    print(_summary(f"new policy ({train}{cap_note})", opt.estimate_), file=sys.stderr)
+    if opt.holdout_estimate_ is not None:
+        print(_summary("logging policy (holdout)", opt.logging_holdout_estimate_), file=sys.stderr)
+        print(_summary("new policy (holdout, uncapped)", opt.holdout_estimate_), file=sys.stderr)
+        print(f"selected iterate {opt.selected_iteration_}: {opt.selection_}", file=sys.stderr)
     if opt.budget_level_ is not None:
         print(f"budget {opt.budget_level_:.5g} per rollout ({args.constraint}"
               f"{', equality' if args.equality else ''})", file=sys.stderr)
         print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
         print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
+
+    if opt.gate_ is not None and not opt.gate_.passed:
+        print(f"ipower-cvx: safety gate failed, no policy written: {opt.gate_.describe()}",
+              file=sys.stderr)
+        if args.json:
+            print(json.dumps(_finite({"gate": opt.gate_.to_dict(),
+                                      "stop_reason": opt.stop_reason_})))
+        return 3
+    if opt.gate_ is not None:
+        print(f"safety gate passed: {opt.gate_.describe()}", file=sys.stderr)
 
     # both files or neither: write to temporaries first, rename together at the end
     with (atomic_path(args.out) if args.out else nullcontext()) as policy_tmp, \
@@ -390,8 +432,13 @@ def _fit(args: argparse.Namespace) -> int:
             estimates.update(budget=opt.budget_level_,
                              logging_cost=opt.logging_cost_estimate_.to_dict(),
                              new_cost=opt.cost_estimate_.to_dict())
+        if opt.holdout_estimate_ is not None:
+            estimates.update(holdout_logging=opt.logging_holdout_estimate_.to_dict(),
+                             holdout_new=opt.holdout_estimate_.to_dict())
         payload = {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
-                   "estimates": estimates, "stop_reason": opt.stop_reason_}
+                   "estimates": estimates, "stop_reason": opt.stop_reason_,
+                   "selected_iteration": opt.selected_iteration_,
+                   "gate": None if opt.gate_ is None else opt.gate_.to_dict()}
         print(json.dumps(_finite(payload)))
     return 0
 

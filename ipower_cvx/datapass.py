@@ -26,6 +26,7 @@ whole input in its errors. Only the schema's per-row rules can be checked piecew
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 from concurrent.futures import CancelledError
@@ -41,6 +42,7 @@ import pandas as pd
 from .errors import ClusterError, IPowerError, LogValidationError
 from .logs import LoggedData, parquet_parts, schema_columns, unreadable
 from .policies import Policy
+from .trust import Part
 
 #: steps per piece for the in-memory and streamed back ends
 BATCH_ROWS = 1 << 18
@@ -217,8 +219,8 @@ def _chunk_discrete(chunk: Chunk, n_actions: int | None) -> int:
 def _apply(fn: Callable, chunk: "Chunk | LogValidationError", *args):
     """``fn(chunk, *args)``, with a broken rule returned rather than raised, so that the pass
     goes on and counts it in every piece; a piece that failed to validate passes through."""
-    if isinstance(chunk, LogValidationError):
-        return chunk
+    if chunk is None or isinstance(chunk, LogValidationError):
+        return chunk  # None: a piece with none of the part's rollouts
     try:
         return fn(chunk, *args)
     except LogValidationError as exc:
@@ -263,7 +265,7 @@ class DataSource(ABC):
         """One counted pass: :meth:`_map`. A rule broken in some pieces is reported once the
         pass is over, counted over every piece (see :func:`_whole_input`)."""
         self.passes += 1
-        results = self._map(fn, *args)
+        results = [r for r in self._map(fn, *args) if r is not None]
         errors = [r for r in results if isinstance(r, LogValidationError)]
         if errors:
             raise _whole_input(errors)
@@ -336,6 +338,11 @@ class DataSource(ABC):
         found = self.run_pass(_chunk_discrete, None if n_actions is None else int(n_actions))
         return int(n_actions) if n_actions is not None else max(found)
 
+    def restricted(self, part: Part) -> "DataSource":
+        """The same log restricted to the rollouts of ``part`` (see :mod:`ipower_cvx.trust`)."""
+        raise TypeError(f"{type(self).__name__} cannot be split: pass a LoggedData or a "
+                        "Parquet path")
+
     def close(self) -> None:
         """Release what the back end holds (a Dask client)."""
 
@@ -373,7 +380,7 @@ class InMemory(DataSource):
 
     def __init__(self, data: LoggedData, counts: np.ndarray | None = None,
                  batch_rows: int = BATCH_ROWS):
-        self.data = data
+        self.data, self.batch_rows = data, batch_rows
         self.feature_names = data.feature_names
         self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1), cache_design=True)
                        for r0, r1 in _slices(data, batch_rows)]
@@ -388,6 +395,12 @@ class InMemory(DataSource):
 
     def _map(self, fn, *args):
         return [_apply(fn, chunk, *args) for chunk in self.chunks]
+
+    def restricted(self, part: Part) -> "InMemory":
+        keep = part.keep(self.data.rollout_ids, self.data.marked)
+        if not keep.any():
+            raise LogValidationError("*", "the logs are empty: at least one row is needed")
+        return InMemory(self.data.select(keep), self.totals.counts[keep], self.batch_rows)
 
 
 def _row_hashes(columns: Sequence[np.ndarray]) -> np.ndarray:
@@ -452,10 +465,23 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
 
 
 # ------------------------------------------------------------------ Parquet back ends
-def _trusted_chunk(table, offset: int, features, cost_column) -> Chunk:
+def _trusted_chunk(table, offset: int, features, cost_column, part: Part | None = None
+                   ) -> Chunk | None:
     """A piece of a one-step log already validated by an earlier pass, straight from Arrow:
-    validation happens once, at the boundary (the opening pass), not on every pass."""
+    validation happens once, at the boundary (the opening pass), not on every pass. With a
+    ``part``, only its rows (None when it has none here)."""
     names = table.schema.names
+    rows = np.arange(offset, offset + table.num_rows, dtype=np.int64)
+    if part is not None:
+        column = part.split.column
+        marked = None if column is None else np.asarray(table.column(column).to_numpy(), bool)
+        keep = part.keep(rows, marked)
+        if not keep.any():
+            return None
+        if not keep.all():
+            import pyarrow as pa
+
+            table, rows = table.filter(pa.array(keep)), rows[keep]
 
     def column(name: str) -> np.ndarray:
         return np.asarray(table.column(name).to_numpy(), dtype=np.float64)
@@ -463,7 +489,6 @@ def _trusted_chunk(table, offset: int, features, cost_column) -> Chunk:
     features = tuple(features) if features is not None else tuple(
         c for c in names if c.startswith("x_"))
     n = table.num_rows
-    rows = np.arange(offset, offset + n, dtype=np.int64)
     logp = (column("log_propensity") if "log_propensity" in names
             else np.log(column("propensity")))
     # the features are written straight into the design matrix with its intercept column, so
@@ -481,27 +506,38 @@ def _trusted_chunk(table, offset: int, features, cost_column) -> Chunk:
 
 
 def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
-                ids: np.ndarray | None) -> Chunk:
-    """Validate a piece that starts at row ``offset`` of the input; index its rollouts."""
+                ids: np.ndarray | None, part: Part | None = None) -> Chunk | None:
+    """Validate a piece that starts at row ``offset`` of the input (every row, whatever its
+    part, so that every back end and part sees the same errors); keep the rollouts of ``part``
+    (None when it has none here); index them."""
+    column = None if part is None else part.split.column
     try:
-        data = LoggedData.from_frame(frame, features=features, cost_column=cost_column)
+        data = LoggedData.from_frame(frame, features=features, cost_column=cost_column,
+                                     holdout_column=column)
     except LogValidationError as exc:
         if exc.first_row is None or exc.n_bad == 0:
             raise
         raise LogValidationError(exc.column, exc.rule, exc.n_bad, exc.first_row + offset) from None
     data = replace(data, source_rows=data.source_rows + offset)
-    if "rollout" not in frame.columns:  # a bandit log: rollout = row of the input
+    bandit = "rollout" not in frame.columns
+    if bandit:  # rollout = row of the input
         data = replace(data, rollout_ids=data.rollout_ids + offset)
+    if part is not None:
+        keep = part.keep(data.rollout_ids, data.marked)
+        if not keep.any():
+            return None
+        data = data.select(keep)
+    if bandit:
         return Chunk(data, data.rollout_ids)
     index = None if ids is None else np.searchsorted(ids, data.rollout_ids)
     return Chunk(data, index)
 
 
-def _validated_chunk(table, offset: int, features, cost_column,
-                     ids: np.ndarray | None) -> "Chunk | LogValidationError":
+def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray | None,
+                     part: Part | None = None) -> "Chunk | LogValidationError | None":
     """:func:`_read_chunk` of an Arrow table, with a broken rule returned (see :func:`_apply`)."""
     try:
-        return _read_chunk(table.to_pandas(), offset, features, cost_column, ids)
+        return _read_chunk(table.to_pandas(), offset, features, cost_column, ids, part)
     except LogValidationError as exc:
         return exc
 
@@ -523,21 +559,41 @@ class _ParquetSource(DataSource):
 
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
                  cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS,
-                 progress: bool = False):
+                 progress: bool = False, holdout_column: str | None = None,
+                 part: Part | None = None):
         self.path = Path(path)
         self._parts = parquet_parts(self.path)
         names = self._parts.schema.names
         if cost_column is not None and cost_column != "cost" and cost_column not in names:
             raise LogValidationError(cost_column, "cost column is missing")
-        self.columns = schema_columns(names, features, cost_column)
+        if holdout_column is not None and holdout_column not in names:
+            raise LogValidationError(holdout_column, "holdout column is missing")
+        self.columns = schema_columns(names, features, cost_column, holdout_column)
         self.features, self.cost_column, self.batch_rows = features, cost_column, batch_rows
         self.progress = progress
+        self._start(part)
+
+    def _start(self, part: Part | None) -> None:
+        """The opening pass: every piece validated, the totals of ``part``'s rollouts built."""
+        self.part, self.passes = part, 0
+        self.__dict__.pop("totals", None)
+        self._ids_future = None
         self._n_batches = None
         self._ids = None
         self._validated = False  # every piece is validated until the opening pass is done
         self._open()
         self._validated = True
         self.piece_rows = self._piece_rows()
+
+    def restricted(self, part: Part) -> "_ParquetSource":
+        """The same log restricted to ``part``'s rollouts (the same client, on Dask)."""
+        if part.split.column is not None and part.split.column not in self.columns:
+            raise ValueError(f"the split follows the column {part.split.column!r}: open the log "
+                             "with holdout_column set to it")
+        other = copy.copy(self)
+        other._owner = False
+        other._start(part)
+        return other
 
     def _piece_rows(self) -> int:
         return min(self.batch_rows, self.n_steps)
@@ -626,10 +682,11 @@ class ParquetStream(_ParquetSource):
                 if batch.num_rows == 0:
                     continue
                 if self._validated and self.one_step:
-                    yield _trusted_chunk(batch, offset, self.features, self.cost_column)
+                    yield _trusted_chunk(batch, offset, self.features, self.cost_column,
+                                         self.part)
                 else:
                     yield _validated_chunk(batch, offset, self.features, self.cost_column,
-                                           self._ids)
+                                           self._ids, self.part)
                 offset += batch.num_rows
 
     def _map(self, fn, *args):
@@ -638,7 +695,7 @@ class ParquetStream(_ParquetSource):
 
 
 def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids, trusted,
-                fn, args):
+                part, fn, args):
     """On a worker: read one row group, validate it (unless a one-step log already validated),
     run ``fn`` on it."""
     import pyarrow.parquet as pq
@@ -650,8 +707,8 @@ def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids
         table = pq.ParquetFile(path).read_row_group(row_group, columns=columns)
     except (pa.ArrowException, OSError) as exc:
         raise unreadable(f"{path} (row group {row_group})", exc) from None
-    chunk = (_trusted_chunk(table, offset, features, cost_column) if trusted
-             else _validated_chunk(table, offset, features, cost_column, ids))
+    chunk = (_trusted_chunk(table, offset, features, cost_column, part) if trusted
+             else _validated_chunk(table, offset, features, cost_column, ids, part))
     return _apply(fn, chunk, *args)
 
 
@@ -671,7 +728,7 @@ class DaskSource(_ParquetSource):
 
     def __init__(self, path, features=None, cost_column="cost", scheduler: str = "local",
                  workers: int = 2, batch_rows: int = BATCH_ROWS, progress: bool = False,
-                 wait_workers: float = WAIT_WORKERS):
+                 wait_workers: float = WAIT_WORKERS, holdout_column: str | None = None):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
@@ -694,7 +751,7 @@ class DaskSource(_ParquetSource):
                                    f"{_first_line(exc)}") from None
         try:
             self._wait_for_workers(wait_workers)
-            super().__init__(path, features, cost_column, batch_rows, progress)
+            super().__init__(path, features, cost_column, batch_rows, progress, holdout_column)
         except BaseException:
             self.close()
             raise
@@ -736,12 +793,13 @@ class DaskSource(_ParquetSource):
     def _map(self, fn, *args):
         shipped = [self.client.scatter(a, broadcast=True, hash=False) if isinstance(a, np.ndarray) else a
                    for a in args]
-        if self._ids is not None and getattr(self, "_ids_future", None) is None:
+        if self._ids is not None and self._ids_future is None:
             self._ids_future = self.client.scatter(self._ids, broadcast=True, hash=False)
-        ids = getattr(self, "_ids_future", None)
+        ids = self._ids_future
         trusted = self._validated and self.one_step
         futures = [self.client.submit(_dask_piece, piece, self.columns, self.features,
-                                      self.cost_column, ids, trusted, fn, tuple(shipped),
+                                      self.cost_column, ids, trusted, self.part, fn,
+                                      tuple(shipped),
                                       pure=False)
                    for piece in self._pieces()]
         from dask.distributed import as_completed
@@ -762,6 +820,8 @@ class DaskSource(_ParquetSource):
                                f"({type(exc).__name__}); no output written") from None
 
     def close(self) -> None:
+        if not getattr(self, "_owner", True):
+            return  # a restricted copy: the source it came from closes the client
         client, cluster = getattr(self, "client", None), getattr(self, "_cluster", None)
         if client is not None:
             client.close()
@@ -773,7 +833,8 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
                 cost_column: str | None = "cost", stream: bool = False,
                 scheduler: str | None = None, workers: int = 2,
                 batch_rows: int = BATCH_ROWS, progress: bool = False,
-                wait_workers: float = WAIT_WORKERS) -> DataSource:
+                wait_workers: float = WAIT_WORKERS,
+                holdout_column: str | None = None) -> DataSource:
     """A :class:`DataSource` for ``logs``: a DataSource (returned as is), a LoggedData, or a
     Parquet path (read into memory, streamed with ``stream=True``, or on Dask with
     ``scheduler``)."""
@@ -783,8 +844,9 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
         return InMemory(logs, batch_rows=batch_rows)
     if scheduler is not None:
         return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows, progress,
-                          wait_workers)
+                          wait_workers, holdout_column)
     if stream:
-        return ParquetStream(logs, features, cost_column, batch_rows, progress)
-    return InMemory(LoggedData.from_parquet(logs, features=features, cost_column=cost_column),
+        return ParquetStream(logs, features, cost_column, batch_rows, progress, holdout_column)
+    return InMemory(LoggedData.from_parquet(logs, features=features, cost_column=cost_column,
+                                            holdout_column=holdout_column),
                     batch_rows=batch_rows)

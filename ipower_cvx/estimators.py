@@ -92,6 +92,9 @@ class Estimate:
     n_rollouts: int
     #: (1/N) sum_i w_i: 1 in expectation without a cap
     mean_weight: float = float("nan")
+    #: sample standard deviations of the terms R_i w_i and of the weights w_i (for bounds)
+    y_sd: float = float("nan")
+    w_sd: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -181,11 +184,15 @@ class WeightMoments:
         # sum m w^2 (R - snips)^2 = r_m2 + s_w2 (b* - snips)^2
         se_snips = float(np.sqrt(self.r_m2 + self.s_w2 * (b - snips) ** 2) / self.s_w)
         mean_weight = self.s_w * scale / self.n
+        y_sd = w_sd = float("nan")
+        if n > 1:
+            y_sd = float(np.sqrt(self.y_m2 / (n - 1))) * scale
+            w_sd = float(np.sqrt(max(self.s_w2 - self.s_w ** 2 / self.n, 0.0) / (n - 1))) * scale
         return Estimate(ips=ips, snips=snips, cv=float(b + ips - b * mean_weight), baseline=b,
                         ess=self.s_w ** 2 / self.s_w2, max_weight=scale,
                         ci_low=ips - q * se_ips, ci_high=ips + q * se_ips,
                         snips_ci_low=snips - q * se_snips, snips_ci_high=snips + q * se_snips,
-                        n_rollouts=n, mean_weight=mean_weight)
+                        n_rollouts=n, mean_weight=mean_weight, y_sd=y_sd, w_sd=w_sd)
 
 
 def estimate(returns: np.ndarray, log_weights: np.ndarray, cap: float | None = None,

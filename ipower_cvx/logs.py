@@ -99,6 +99,22 @@ def _integer_column(frame: pd.DataFrame, column: str) -> np.ndarray:
     return values.astype(np.int64)
 
 
+def _marks(frame: pd.DataFrame, column: str, order: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The holdout column per rollout: booleans or 0/1, the same on every step of a rollout."""
+    series = frame[column]
+    rows = np.arange(len(series))
+    if pd.api.types.is_bool_dtype(series) and not series.isna().any():
+        values = series.to_numpy(dtype=bool)
+    else:
+        numbers = _numeric_column(frame, column)
+        _require((numbers != 0) & (numbers != 1), rows, column, "must be a boolean or 0/1")
+        values = numbers == 1
+    in_order = values[order]
+    first = np.repeat(in_order[starts], np.diff(np.append(starts, len(order))))
+    _require(in_order != first, order, column, "must be the same on every step of a rollout")
+    return in_order[starts]
+
+
 @dataclass(frozen=True, eq=False)
 class LoggedData:
     """Validated logged decisions, sorted by (rollout, step).
@@ -124,6 +140,8 @@ class LoggedData:
         Offset of each rollout's first step; rollout i spans ``starts[i]:starts[i+1]``.
     source_rows : ndarray of shape (n_steps,)
         The row each step came from in the input, for messages.
+    marked : ndarray of shape (n_rollouts,) or None
+        Whether each rollout is marked held out, when a holdout column was read.
     """
 
     features: np.ndarray
@@ -135,6 +153,8 @@ class LoggedData:
     rollout_ids: np.ndarray
     starts: np.ndarray
     source_rows: np.ndarray
+    #: per rollout, the value of the holdout column, when one was read (see trust.Split)
+    marked: np.ndarray | None = None
     lengths: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -183,6 +203,25 @@ class LoggedData:
         """l_0i = sum_t log p0_it, shape (n_rollouts,)."""
         return self.rollout_sum(self.log_propensities)
 
+    def select(self, rollouts: np.ndarray) -> "LoggedData":
+        """The rollouts where the boolean mask ``rollouts`` (shape (n_rollouts,)) is True."""
+        rollouts = np.asarray(rollouts, dtype=bool)
+        if rollouts.all():
+            return self
+        steps = np.repeat(rollouts, self.lengths)
+
+        def take(v):
+            return None if v is None else np.ascontiguousarray(v[steps])
+
+        lengths = self.lengths[rollouts]
+        return LoggedData(features=take(self.features), feature_names=self.feature_names,
+                          actions=take(self.actions), log_propensities=take(self.log_propensities),
+                          rewards=take(self.rewards), costs=take(self.costs),
+                          rollout_ids=self.rollout_ids[rollouts],
+                          starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
+                          source_rows=self.source_rows[steps],
+                          marked=None if self.marked is None else self.marked[rollouts])
+
     # ---------------------------------------------------------------- family checks
     def discrete_actions(self, n_actions: int | None = None) -> int:
         """Check that actions are discrete (0..K-1, propensities <= 1) and return K.
@@ -201,7 +240,8 @@ class LoggedData:
     # ---------------------------------------------------------------- construction
     @classmethod
     def from_frame(cls, frame: pd.DataFrame, features: Sequence[str] | None = None,
-                   cost_column: str | None = "cost") -> "LoggedData":
+                   cost_column: str | None = "cost",
+                   holdout_column: str | None = None) -> "LoggedData":
         """Validate a table in the schema (see :data:`SCHEMA`) into :class:`LoggedData`.
 
         Parameters
@@ -211,6 +251,9 @@ class LoggedData:
             Feature columns; by default every column whose name starts with ``x_``.
         cost_column : str or None
             The cost column, used when present; a named column other than ``cost`` must exist.
+        holdout_column : str or None
+            A boolean or 0/1 column marking held-out rollouts, constant within a rollout
+            (kept as :attr:`marked`).
         """
         if len(frame) == 0:
             raise LogValidationError("*", "the logs are empty: at least one row is needed")
@@ -239,6 +282,8 @@ class LoggedData:
                 raise LogValidationError("features", "a feature column is named twice")
         if cost_column is not None and cost_column != "cost" and cost_column not in columns:
             raise LogValidationError(cost_column, "cost column is missing")
+        if holdout_column is not None and holdout_column not in columns:
+            raise LogValidationError(holdout_column, "holdout column is missing")
 
         rows = np.arange(len(frame))
         x = np.column_stack([_bounded_column(frame, name) for name in features])
@@ -275,18 +320,23 @@ class LoggedData:
         def take(v: np.ndarray | None) -> np.ndarray | None:
             return None if v is None else np.ascontiguousarray(v if identity else v[order])
 
+        marked = None
+        if holdout_column is not None:
+            marked = _marks(frame, holdout_column, order, starts)
         return cls(features=take(x), feature_names=tuple(features),
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
                    costs=take(costs), rollout_ids=rollout_ids, starts=starts.astype(np.int64),
-                   source_rows=order.astype(np.int64))
+                   source_rows=order.astype(np.int64), marked=marked)
 
     @classmethod
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
-                     cost_column: str | None = "cost") -> "LoggedData":
+                     cost_column: str | None = "cost",
+                     holdout_column: str | None = None) -> "LoggedData":
         """Read and validate a Parquet file (or directory of Parquet files) in the schema."""
         path = Path(path)
         parts = parquet_parts(path)
-        rows, columns = parts.rows, schema_columns(parts.schema.names, features, cost_column)
+        rows, columns = parts.rows, schema_columns(parts.schema.names, features, cost_column,
+                                                   holdout_column)
         needed = rows * len(columns) * 8 * IN_MEMORY_FACTOR
         available = _memory.available_bytes()
         if needed > available:
@@ -298,7 +348,8 @@ class LoggedData:
         # arrow's buffers are released column by column as pandas takes them over
         frame = table.to_pandas(split_blocks=True, self_destruct=True)
         del table
-        return cls.from_frame(frame, features=features, cost_column=cost_column)
+        return cls.from_frame(frame, features=features, cost_column=cost_column,
+                              holdout_column=holdout_column)
 
     @classmethod
     def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> "LoggedData":
@@ -347,12 +398,11 @@ IN_MEMORY_FACTOR = 8
 
 
 def schema_columns(names: Sequence[str], features: Sequence[str] | None,
-                   cost_column: str | None) -> list[str]:
+                   cost_column: str | None, holdout_column: str | None = None) -> list[str]:
     """The columns of a table with these ``names`` that the schema reads, in table order: the
-    features (the x_* columns by default), the cost column and the schema's own columns."""
+    features (the x_* columns by default), the cost and holdout columns and the schema's own."""
     wanted = {"rollout", "step", "action", "propensity", "log_propensity", "reward"}
-    if cost_column is not None:
-        wanted.add(cost_column)
+    wanted |= {c for c in (cost_column, holdout_column) if c is not None}
     if features is None:
         wanted |= {c for c in names if c.startswith("x_")}
     else:

@@ -27,6 +27,7 @@ from .estimators import Estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
 from .program import model_memory_bytes, solve_model, solve_surrogate
+from .trust import BOUNDS, PART_NAMES, SAFETY, SELECTION, TRAIN, GateResult, Part, Split, gate
 
 #: ``strategy="auto"`` takes the exact program up to this many logged steps and parameters,
 #: the model beyond (docs/scaling.md): the exact program's canonicalisation grows as p^2
@@ -36,6 +37,13 @@ AUTO_EXACT_MAX_PARAMS = 256
 #: a 3-row softmax log: 0.6 GiB at p = 4,000, 1.7 GiB at p = 8,000)
 EXACT_BYTES_PER_PARAM_SQUARED = 32
 STRATEGIES = ("exact", "model", "auto")
+SELECT = ("last", "holdout")
+#: the held-out part when only a deploy gate is asked for: half for selection, half for safety
+SAFETY_HOLDOUT = 0.5
+#: held-out estimates are uncapped (unbiased); this only keeps e^700 weights from overflowing
+HOLDOUT_CAP = 1e300
+#: the weight cap of the gate's lower bound when the fit has none (the bound needs one)
+GATE_CAP = 20.0
 CONSTRAINTS = ("linearised", "conservative")
 
 
@@ -77,6 +85,24 @@ def _check_pass_memory(policy: Policy, source: DataSource) -> None:
             f"a pass for a {policy.family} policy{many} ({policy.n_params:,} parameters) over "
             f"pieces of {source.piece_rows:,} rows", needed, available,
             "number the actions 0..K-1 (K = --n-actions), or use smaller pieces (--batch-rows)")
+
+
+def _part(whole: DataSource, split: Split, code: int) -> DataSource:
+    """One part of the log; an empty one is an error that says which and what to change."""
+    try:
+        return whole.restricted(Part(split, (code,)))
+    except LogValidationError as exc:
+        if exc.column != "*":
+            raise
+        raise LogValidationError("*", f"the {PART_NAMES[code]} part of the split is empty: "
+                                 "hold out another fraction (holdout) or mark other rollouts "
+                                 "(holdout_column)") from None
+
+
+def _stalled(rows: list[dict], patience: int) -> bool:
+    """The held-out lower bound's best is more than ``patience`` iterations old."""
+    lows = [np.nan_to_num(r["holdout_ci_low"], nan=-np.inf) for r in rows if r["accepted"]]
+    return len(lows) - 1 - int(np.argmax(lows)) >= patience
 
 
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
@@ -155,6 +181,28 @@ class IPower:
         iterate (exact strategy only).
     equality : bool
         Linearised only: hold the cost at B rather than under it.
+    holdout : float in (0, 1), optional
+        Hold out this fraction of the rollouts (a seeded split by rollout, see
+        :class:`~ipower_cvx.trust.Split`): the loop never sees them, and every history row
+        gains their estimates (``holdout_*``: uncapped IPS, SNIPS, ESS, 95% interval).
+    seed : int
+        The split's seed.
+    holdout_column : str, optional
+        Hold out the rollouts this boolean or 0/1 column marks instead (a LoggedData must be
+        read with the same ``holdout_column``).
+    select : {"last", "holdout"}
+        The iterate returned: the last accepted one, or the one whose held-out lower
+        confidence bound is highest.
+    stop_on_holdout : int, optional
+        Stop when the held-out lower bound has not improved for this many iterations.
+    safety : float in (0, 1), optional
+        delta of the deploy gate (:func:`~ipower_cvx.trust.gate`): half of the held-out part
+        (holdout 0.5 when not given) is kept apart, and the returned policy is tested once on
+        it; ``gate_.passed`` says whether it is better than the logging policy with
+        probability at least 1 - delta (and, with a budget, within it).
+    safety_bound : {"t", "bernstein"}
+        The gate's bounds: Student-t (approximate) or empirical Bernstein (conservative); see
+        :mod:`ipower_cvx.trust`.
     callback : callable, optional
         Called with each history row (a dict) as soon as it exists.
 
@@ -179,7 +227,14 @@ class IPower:
         ``policy_``. With a budget each history row also has ``cost`` and ``dual`` (the
         Lagrange multiplier: surrogate value gained per unit of extra budget).
     logging_estimate_, estimate_ : Estimate
-        Estimates of the logging policy and of ``policy_`` on the training log (with ``cap``).
+        Estimates of the logging policy and of ``policy_`` on the training part (with ``cap``).
+    holdout_estimate_, logging_holdout_estimate_ : Estimate or None
+        With a held-out part: the uncapped estimates of ``policy_`` and of the logging policy
+        (its mean return) on it.
+    selected_iteration_ : int
+        The history row ``policy_`` comes from; ``selection_`` says why.
+    gate_ : GateResult or None
+        With ``safety``: the deploy gate's verdict and bounds (on the safety part).
     """
 
     def __init__(self, policy: str = "softmax", iterations: int = 10, cap: float | None = 20.0,
@@ -189,6 +244,9 @@ class IPower:
                  solver: str = "CLARABEL", strategy: str = "auto", compress: bool = True,
                  budget: float | None = None, budget_ratio: float | None = None,
                  constraint: str = "linearised", equality: bool = False,
+                 holdout: float | None = None, seed: int = 0, holdout_column: str | None = None,
+                 select: str = "last", stop_on_holdout: int | None = None,
+                 safety: float | None = None, safety_bound: str = "t",
                  callback: Callable[[dict], None] | None = None):
         self.policy, self.iterations, self.cap, self.cv = policy, iterations, cap, cv
         self.baseline, self.l2, self.min_ess, self.tol, self.init = baseline, l2, min_ess, tol, init
@@ -196,6 +254,9 @@ class IPower:
         self.solver, self.strategy, self.compress, self.callback = solver, strategy, compress, callback
         self.budget, self.budget_ratio, self.constraint, self.equality = (budget, budget_ratio,
                                                                           constraint, equality)
+        self.holdout, self.seed, self.holdout_column = holdout, seed, holdout_column
+        self.select, self.stop_on_holdout, self.safety = select, stop_on_holdout, safety
+        self.safety_bound = safety_bound
 
     # ---------------------------------------------------------------- set-up
     def _validate(self) -> None:
@@ -226,6 +287,26 @@ class IPower:
         if self.equality and self.constraint != "linearised":
             raise ValueError("equality = True needs constraint = 'linearised' (the conservative "
                              "bound is convex: only '<=' keeps the program convex)")
+        if self.holdout is not None:
+            fraction = _check_number("holdout", self.holdout, 0, strict=True)
+            if fraction >= 1:
+                raise ValueError(f"holdout = {fraction!r}: must be in (0, 1)")
+            if self.holdout_column is not None:
+                raise ValueError("give holdout or holdout_column, not both")
+        _check_number("seed", self.seed, integer=True)
+        if self.select not in SELECT:
+            raise ValueError(f"select = {self.select!r}: must be one of {', '.join(SELECT)}")
+        _check_number("stop_on_holdout", self.stop_on_holdout, 1, integer=True, allow_none=True)
+        if self.safety is not None:
+            delta = _check_number("safety", self.safety, 0, strict=True)
+            if delta >= 1:
+                raise ValueError(f"safety = {delta!r}: must be in (0, 1)")
+        if self.safety_bound not in BOUNDS:
+            raise ValueError(f"safety_bound = {self.safety_bound!r}: must be one of "
+                             f"{', '.join(BOUNDS)}")
+        if self._split() is None and (self.select == "holdout" or self.stop_on_holdout):
+            raise ValueError("select = 'holdout' and stop_on_holdout need held-out data: set "
+                             "holdout (or holdout_column)")
         installed = cp.installed_solvers()
         if not isinstance(self.solver, str) or self.solver.upper() not in installed:
             raise ValueError(f"solver = {self.solver!r}: not an installed CVXPY solver; "
@@ -256,16 +337,36 @@ class IPower:
                                   sigma=spread if spread > 0 else 1.0, learn_sigma=True)
         return family(features=names, intercept=self.intercept)
 
-    def _source(self, data) -> tuple[DataSource, DataSource]:
-        """The data as a pass back end (in-memory bandit logs with repeated rows merged), and
-        as logged (for checks and messages that count rows)."""
-        if isinstance(data, DataSource):
-            return data, data
-        if not isinstance(data, LoggedData):
+    def _split(self) -> Split | None:
+        if self.holdout is None and self.holdout_column is None and self.safety is None:
+            return None
+        fraction = self.holdout
+        if fraction is None and self.holdout_column is None:
+            fraction = SAFETY_HOLDOUT
+        return Split(holdout=fraction or 0.0, seed=int(self.seed), column=self.holdout_column,
+                     safety=self.safety is not None)
+
+    def _source(self, data, split: Split | None
+                ) -> tuple[DataSource, DataSource, DataSource, dict[int, DataSource]]:
+        """The data as the loop's pass back end (the training part; in memory, bandit rows
+        repeated merged), the training part as logged, the whole log as logged (for checks and
+        messages that count rows), and the held-out parts by code."""
+        if isinstance(data, LoggedData):
+            if split is not None and split.column is not None and data.marked is None:
+                raise ValueError(f"holdout_column = {split.column!r}: read the log with "
+                                 f"LoggedData.from_parquet(..., holdout_column={split.column!r})")
+            whole = InMemory(data)
+        elif isinstance(data, DataSource):
+            whole = data
+        else:
             raise TypeError(f"fit takes a LoggedData or a DataSource, not {type(data).__name__}")
-        unmerged = InMemory(data)
-        merged = compress(data) if self.compress else None
-        return (InMemory(*merged) if merged is not None else unmerged), unmerged
+        train, held = whole, {}
+        if split is not None:
+            codes = (SELECTION, SAFETY) if split.safety else (SELECTION,)
+            train = _part(whole, split, TRAIN)
+            held = {code: _part(whole, split, code) for code in codes}
+        merged = compress(train.data) if train.in_memory and self.compress else None
+        return (InMemory(*merged) if merged is not None else train), train, whole, held
 
     def _resolve_strategy(self, source: DataSource, n_params: int) -> str:
         conservative = self._has_budget and self.constraint == "conservative"
@@ -307,13 +408,11 @@ class IPower:
         """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         self._validate()
-        source, unmerged = self._source(data)
-        start = self._start(unmerged)  # its checks count the rows as logged, before merging
+        split = self._split()
+        source, train, whole, held = self._source(data, split)
+        start = self._start(whole)  # its checks count the rows as logged, before merging
         _check_pass_memory(start, source)
-        # a streamed or distributed one-step log is kept row by row: nothing of its length on
-        # the driver (a budget needs the per-rollout costs, and so the per-rollout objective)
-        rowwise = source.one_step and not source.in_memory and not self._has_budget
-        objective = (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
+        objective = self._objective(source, start)
         self.strategy_ = self._resolve_strategy(source, start.n_params)
         self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
@@ -321,6 +420,9 @@ class IPower:
         budget = self.budget_level_ = self._budget_level(objective)
         if source.has_costs:
             self.logging_cost_estimate_ = objective.logging_estimate(self.cap, costs=True)
+        selection = self._objective(held[SELECTION], start) if held else None
+        self.logging_holdout_estimate_ = (None if selection is None else
+                                          selection.logging_estimate(HOLDOUT_CAP))
 
         def regularised(state, b: float) -> float:
             """J_hat(theta) - l2 ||theta||^2 with baseline b: b + IPS - b mean(w), from the
@@ -328,9 +430,18 @@ class IPower:
             est, params = state.estimate, state.params
             return float(b + est.ips - b * est.mean_weight - self.l2 * params @ params)
 
+        def held_out(row: dict, params: np.ndarray) -> None:
+            """The iterate's held-out estimates (uncapped), beside the training ones."""
+            if selection is None:
+                return
+            est = selection.at(params, HOLDOUT_CAP).estimate
+            row.update(holdout_ips=est.ips, holdout_snips=est.snips, holdout_ess=est.ess,
+                       holdout_ci_low=est.ci_low, holdout_ci_high=est.ci_high)
+
         # one pass over the data per iterate: its estimates feed the history and the stop test
         state = objective.at(start.params, self.cap)
         rows = [self._row(0, "start", state, float("nan"), None)]
+        held_out(rows[0], state.params)
         rows[0]["passes"], counted = source.passes, source.passes
         path = [state.params]
         kept = state
@@ -363,6 +474,7 @@ class IPower:
             if budget is not None:
                 row["cost"] = objective.cost_estimate(new_state, self.cap).ips
                 row["dual"] = solution.dual
+            held_out(row, solution.params)
             rows.append(row)
             path.append(solution.params)
             if self.min_ess is not None and row["ess"] < self.min_ess:
@@ -376,15 +488,56 @@ class IPower:
             if abs(after - before) <= self.tol * max(1.0, abs(before)):
                 reason = f"relative improvement under tol = {self.tol:g} at iteration {t}"
                 break
-        self.policy_ = start.with_params(kept.params)
+            if self.stop_on_holdout and _stalled(rows, self.stop_on_holdout):
+                reason = (f"the held-out lower bound has not improved for {self.stop_on_holdout} "
+                          f"iterations (at iteration {t})")
+                break
         self.history_ = pd.DataFrame(rows)
         self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
-        self.estimate_: Estimate = kept.estimate  # the returned iterate's
+        self.selected_iteration_, self.selection_ = self._selected(rows)
+        params = path[self.selected_iteration_]
+        self.policy_ = start.with_params(params)
+        chosen = kept if np.array_equal(params, kept.params) else objective.at(params, self.cap)
+        self.estimate_: Estimate = chosen.estimate  # the returned iterate's, on the train part
         if source.has_costs:
-            self.cost_estimate_: Estimate = objective.cost_estimate(kept, self.cap)
+            self.cost_estimate_: Estimate = objective.cost_estimate(chosen, self.cap)
+        self.holdout_estimate_ = (None if selection is None else
+                                  selection.at(params, HOLDOUT_CAP).estimate)
+        self.gate_ = None
+        if SAFETY in held:
+            self.gate_ = self._gate(self._objective(held[SAFETY], start), params, budget,
+                                    (train, *held.values()))
         return self
+
+    def _objective(self, source: DataSource, start: Policy):
+        # a streamed or distributed one-step log is kept row by row: nothing of its length on
+        # the driver (a budget needs the per-rollout costs, and so the per-rollout objective)
+        rowwise = source.one_step and not source.in_memory and not self._has_budget
+        return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
+
+    def _selected(self, rows: list[dict]) -> tuple[int, str]:
+        """The history row to return, and why."""
+        accepted = [r["iteration"] for r in rows if r["accepted"]]
+        if self.select == "last":
+            return accepted[-1], "the last accepted iterate"
+        best = max(accepted, key=lambda t: (np.nan_to_num(rows[t]["holdout_ci_low"], nan=-np.inf), -t))
+        return best, (f"the highest held-out lower bound ({rows[best]['holdout_ci_low']:.5g}) "
+                      f"among {len(accepted)} iterates")
+
+    def _gate(self, safety, params: np.ndarray, budget: float | None,
+              parts: tuple[DataSource, ...]) -> GateResult:
+        """The deploy gate: the one candidate tested once on the safety part."""
+        low = min(p.return_range[0] for p in parts)
+        high = max(p.return_range[1] for p in parts)
+        cap = self.cap if self.cap is not None else GATE_CAP
+        state = safety.at(params, cap)
+        cost = None
+        if budget is not None:
+            cost = safety.cost_estimate(safety.at(params, HOLDOUT_CAP), HOLDOUT_CAP)
+        return gate(state.estimate, safety.logging_estimate(HOLDOUT_CAP), (low, high), cap,
+                    self.safety, cost, budget, self.safety_bound)
 
     def _solve(self, surrogate, constraint):
         """One inner step by the chosen strategy; under "auto", a step the exact program fails

@@ -1,0 +1,83 @@
+"""The deploy gate's error rate and power, by simulation, and held-out against train estimates.
+
+Run:  python benchmarks/safety.py [--seeds 500] [--delta 0.05]
+
+1. Error rate: bandit logs from ``ipower_cvx.simulators.bandit`` whose rewards do not depend on
+   the context or the action, so every policy has the logging policy's value and any pass of the
+   gate claims an improvement that does not exist. Over ``--seeds`` seeds, the fraction of runs
+   that pass must be at most delta; printed with its Clopper-Pearson 95% interval, for both
+   bounds.
+2. Power: the bundled sample's setting (its simulator and seed), the fraction of seeds whose
+   gate passes, by number of logged rows.
+3. On the bundled sample itself: train estimate, held-out estimate and true value per iteration,
+   and how much closer to the truth the held-out one is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from scipy import stats
+
+from ipower_cvx import IPower, LoggedData
+from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
+
+
+def null_logs(seed: int, n: int) -> LoggedData:
+    sim = BanditSimulator("softmax", n_features=3, n_actions=4, seed=seed)
+    sim.beta[:] = 0.0
+    sim.alpha[:] = -0.4
+    return LoggedData.from_frame(sim.sample(n, seed=seed + 1))
+
+
+def rate(passes: int, runs: int) -> str:
+    ci = stats.binomtest(passes, runs).proportion_ci(0.95)
+    return f"{passes}/{runs} = {passes / runs:.3f} [95% CI {ci.low:.3f}, {ci.high:.3f}]"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=500)
+    parser.add_argument("--delta", type=float, default=0.05)
+    parser.add_argument("--rows", type=int, default=3000, help="rows of each null log")
+    args = parser.parse_args()
+    started = time.perf_counter()
+    fit = dict(policy="softmax", iterations=5, safety=args.delta)
+
+    print(f"1. error rate, rewards independent of the action ({args.rows} rows, delta "
+          f"{args.delta:g}, T = 5, holdout 0.5 of which half safety)")
+    for bound in ("t", "bernstein"):
+        passes = sum(IPower(**fit, safety_bound=bound, seed=s).fit(null_logs(s, args.rows))
+                     .gate_.passed for s in range(args.seeds))
+        print(f"   {bound:9s}: passes {rate(passes, args.seeds)}")
+
+    print("2. power on the bundled sample's setting (fraction of seeds that pass)")
+    sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
+                          SAMPLE["n_contexts"], seed=SAMPLE["seed"])
+    power_seeds = max(args.seeds // 10, 20)
+    for rows in (500, 1000, 3000, 10000):
+        for bound in ("t", "bernstein"):
+            passes = sum(IPower(**fit, safety_bound=bound, seed=s).fit(
+                LoggedData.from_frame(sim.sample(rows, seed=s))).gate_.passed
+                for s in range(power_seeds))
+            print(f"   {rows:6d} rows, {bound:9s}: {rate(passes, power_seeds)}")
+
+    print("3. the bundled sample (seed 0 split, holdout 0.3): estimates per iteration")
+    data = LoggedData.from_frame(sim.sample(SAMPLE["n_rounds"], seed=SAMPLE["seed"]))
+    opt = IPower(policy="softmax", iterations=10, holdout=0.3).fit(data)
+    truth = [sim.true_value(opt.policy_.with_params(p)) for p in opt.path_]
+    history = opt.history_
+    print("   iter    train  holdout    truth")
+    for t, (train, held, true) in enumerate(zip(history["ips"], history["holdout_ips"], truth)):
+        print(f"   {t:4d} {train:8.4f} {held:8.4f} {true:8.4f}")
+    train_gap = np.abs(history["ips"] - truth).mean()
+    held_gap = np.abs(history["holdout_ips"] - truth).mean()
+    print(f"   mean |estimate - truth|: train {train_gap:.4f}, holdout {held_gap:.4f} "
+          f"(ratio {train_gap / held_gap:.2f})")
+    print(f"({time.perf_counter() - started:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

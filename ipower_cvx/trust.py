@@ -1,0 +1,224 @@
+r"""Trust in a learned policy: held-out data, the choice of the iterate, and a deploy gate.
+
+Everything :class:`~ipower_cvx.optimizer.IPower` fits is measured on the data it was fitted to,
+which overstates it. This module splits the logged rollouts into parts that play one role each:
+
+* **train**: the bound is built and maximised on it;
+* **selection** (the held-out part): every iterate is estimated on it (uncapped IPS, unbiased),
+  and ``select="holdout"`` returns the iterate whose lower confidence bound is highest there;
+* **safety** (half of the held-out part, with ``safety=delta``): used once, to test the one
+  candidate chosen on the other two parts, in the manner of high-confidence off-policy
+  improvement (Thomas, Theocharous and Ghavamzadeh, 2015).
+
+The split (:class:`Split`) is a pure function of a rollout's id and the seed (or of a column the
+user marks), so every back end applies it piece by piece without materialising it.
+
+The gate (:func:`gate`) passes when a (1 - delta/2) lower bound on the candidate's value exceeds a
+(1 - delta/2) upper bound on the logging policy's value, both on the safety part; by the union
+bound both hold together with probability at least 1 - delta, so a pass wrongly claims an
+improvement at most a fraction delta of the time. Both bounds are on the means of
+
+.. math:: X_i = \min(w_i, c) (R_i - R_{lo}) / (R_{hi} - R_{lo}) \in [0, c]
+
+for the candidate (weights capped at c, which only lowers the mean, since the shifted returns are
+nonnegative: the capped estimator's expectation is at most the true value) and of
+:math:`(R_i - R_{lo}) / (R_{hi} - R_{lo}) \in [0, 1]` for the logging policy, with [R_lo, R_hi]
+the range of every logged return (an assumption: no return lies outside it). Two bounds:
+
+* ``"t"`` (the default): one-sided Student-t, as high-confidence policy improvement does in
+  practice. It assumes the mean of the X_i is close to normal: the capped X_i are bounded, so
+  the central limit theorem makes this accurate once the safety part holds a few hundred
+  rollouts, but not exact, most of all when the weights are skewed (a few at the cap);
+* ``"bernstein"``: Maurer and Pontil's (2009) empirical Bernstein bound for variables in [0, b],
+
+  .. math:: \mathbb{E} X \ge \bar X - \sqrt{2 V \ln(2/\delta) / n} - 7 b \ln(2/\delta) / (3 (n - 1)),
+
+  which assumes only independent rollouts and bounded returns (no normality), at the price of
+  a range term 7 c ln(2/delta) / 3n: with c = 20 it needs thousands of safety rollouts to pass.
+
+The sample standard deviation is replaced by an upper bound from the moments of w R and w
+(sd(w (R - R_lo)) <= sd(w R) + |R_lo| sd(w)), which only lowers the bound.
+
+With a budget B the gate also needs a (1 - delta/3) upper bound on the candidate's cost at or
+under B (the three bounds then share delta). Costs have no cap that keeps an upper bound valid,
+so that one is a one-sided Student-t bound on the uncapped cost IPS: approximate, and optimistic
+when the weights are heavy-tailed (see docs/safety.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from .estimators import Estimate
+
+#: the parts of a split
+TRAIN, SELECTION, SAFETY = 0, 1, 2
+PART_NAMES = {TRAIN: "train", SELECTION: "holdout", SAFETY: "safety"}
+
+_MASK64 = (1 << 64) - 1
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """A 64-bit mixing function (Steele, Lea and Flood's SplitMix64 finaliser), vectorised."""
+    with np.errstate(over="ignore"):
+        z = x + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+@dataclass(frozen=True)
+class Split:
+    """Which part each rollout belongs to.
+
+    Parameters
+    ----------
+    holdout : float
+        Fraction of rollouts held out (0 < holdout < 1), unless ``column`` marks them.
+    seed : int
+        The split's seed: the same seed gives the same parts, in every back end.
+    column : str, optional
+        A boolean or 0/1 column marking the held-out rollouts (a split by time, chosen by the
+        user); it must be constant within a rollout.
+    safety : bool
+        Split the held-out part once more, in halves: selection and safety.
+    """
+
+    holdout: float = 0.0
+    seed: int = 0
+    column: str | None = None
+    safety: bool = False
+
+    def uniform(self, rollout_ids: np.ndarray) -> np.ndarray:
+        """A uniform draw in [0, 1) per rollout, a pure function of (id, seed)."""
+        ids = np.asarray(rollout_ids).astype(np.int64).view(np.uint64)
+        salt = _splitmix64(np.array([self.seed & _MASK64], dtype=np.uint64))[0]
+        return (_splitmix64(ids ^ salt) >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+    def parts(self, rollout_ids: np.ndarray, marked: np.ndarray | None = None) -> np.ndarray:
+        """The part (TRAIN, SELECTION or SAFETY) of each rollout; ``marked`` is the holdout
+        column's value per rollout when the split follows a column."""
+        u = self.uniform(rollout_ids)
+        if self.column is not None:
+            held = np.asarray(marked, dtype=bool)
+            half = u < 0.5  # within the marked rollouts: which half is the safety part
+        else:
+            held = u < self.holdout
+            half = u < self.holdout / 2
+        out = np.where(held, SELECTION, TRAIN).astype(np.int8)
+        if self.safety:
+            out[held & half] = SAFETY
+        return out
+
+
+@dataclass(frozen=True)
+class Part:
+    """One or more parts of a split: what a back end keeps of each piece."""
+
+    split: Split
+    codes: tuple[int, ...]
+
+    def keep(self, rollout_ids: np.ndarray, marked: np.ndarray | None = None) -> np.ndarray:
+        return np.isin(self.split.parts(rollout_ids, marked), self.codes)
+
+    @property
+    def name(self) -> str:
+        return "+".join(PART_NAMES[c] for c in self.codes)
+
+
+# ------------------------------------------------------------------ bounds
+def bernstein_lower(mean: float, sd_bound: float, n: int, b: float, delta: float) -> float:
+    """Maurer-Pontil empirical Bernstein lower bound on E X for X in [0, b], n draws, given the
+    sample mean and an upper bound on the sample standard deviation; holds w.p. >= 1 - delta."""
+    if n < 2:
+        return -math.inf
+    log_term = math.log(2.0 / delta)
+    return mean - math.sqrt(2.0 * sd_bound ** 2 * log_term / n) - 7.0 * b * log_term / (3.0 * (n - 1))
+
+
+def t_lower(mean: float, sd: float, n: int, delta: float) -> float:
+    """One-sided (1 - delta) Student-t lower bound on a mean: exact for normal draws, and by the
+    central limit theorem approximately so for bounded ones."""
+    if n < 2:
+        return -math.inf
+    return mean - float(stats.t.ppf(1 - delta, df=n - 1)) * sd / math.sqrt(n)
+
+
+BOUNDS = ("t", "bernstein")
+
+
+def _lower(mean: float, sd: float, n: int, b: float, delta: float, bound: str) -> float:
+    return bernstein_lower(mean, sd, n, b, delta) if bound == "bernstein" else t_lower(mean, sd, n, delta)
+
+
+def value_lower_bound(est: Estimate, low: float, high: float, cap: float, delta: float,
+                      bound: str = "t") -> float:
+    """(1 - delta) lower bound on a policy's true value from its estimate with weights capped
+    at ``cap`` on returns within [low, high] (see the module's docstring)."""
+    width = max(high - low, 1e-300)
+    mean = (est.ips - low * est.mean_weight) / width
+    sd = (est.y_sd + abs(low) * est.w_sd) / width  # sd(w (R - low)) <= sd(w R) + |low| sd(w)
+    return low + width * _lower(mean, sd, est.n_rollouts, cap, delta, bound)
+
+
+def logging_upper_bound(est: Estimate, low: float, high: float, delta: float,
+                        bound: str = "t") -> float:
+    """(1 - delta) upper bound on the logging policy's value from its on-policy estimate (all
+    weights 1), returns within [low, high]."""
+    width = max(high - low, 1e-300)
+    mean = (high - est.ips) / width  # 1 - X, also in [0, 1]: its lower bound is X's upper one
+    return high - width * _lower(mean, est.y_sd / width, est.n_rollouts, 1.0, delta, bound)
+
+
+def cost_upper_bound(est: Estimate, delta: float) -> float:
+    """One-sided (1 - delta) Student-t upper bound on the mean of the terms w_i S_i."""
+    return -t_lower(-est.ips, est.y_sd, est.n_rollouts, delta)
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """The deploy gate's verdict, and the bounds it compared (all on the safety part)."""
+
+    passed: bool
+    delta: float
+    value_lower: float
+    logging_upper: float
+    cost_upper: float | None = None
+    budget: float | None = None
+    n_rollouts: int = 0
+
+    def describe(self) -> str:
+        pct = f"{100 * (1 - self.delta):g}%"
+        text = (f"{pct} lower bound on the new policy's value {self.value_lower:.5g} "
+                f"{'>' if self.value_lower > self.logging_upper else '<='} the logging policy's "
+                f"upper bound {self.logging_upper:.5g}")
+        if self.cost_upper is not None:
+            text += (f"; cost upper bound {self.cost_upper:.5g} "
+                     f"{'<=' if self.cost_upper <= self.budget else '>'} budget {self.budget:.5g}")
+        return text + f" (safety data: {self.n_rollouts} rollouts)"
+
+    def to_dict(self) -> dict:
+        return dict(passed=self.passed, delta=self.delta, value_lower=self.value_lower,
+                    logging_upper=self.logging_upper, cost_upper=self.cost_upper,
+                    budget=self.budget, n_rollouts=self.n_rollouts)
+
+
+def gate(candidate: Estimate, logging: Estimate, return_range: tuple[float, float],
+         cap: float, delta: float, cost: Estimate | None = None,
+         budget: float | None = None, bound: str = "t") -> GateResult:
+    """Test one candidate once on the safety part (see the module's docstring)."""
+    share = delta / (3 if budget is not None else 2)
+    low, high = return_range
+    lower = value_lower_bound(candidate, low, high, cap, share, bound)
+    upper = logging_upper_bound(logging, low, high, share, bound)
+    passed = lower > upper
+    cost_upper = None
+    if budget is not None:
+        cost_upper = cost_upper_bound(cost, share)
+        passed = passed and cost_upper <= budget
+    return GateResult(passed=bool(passed), delta=delta, value_lower=lower, logging_upper=upper,
+                      cost_upper=cost_upper, budget=budget, n_rollouts=candidate.n_rollouts)

@@ -1,0 +1,183 @@
+"""Held-out data, the choice of the iterate and the deploy gate (ipower_cvx.trust), each
+checked against its definition recomputed here with numpy and scipy."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from ipower_cvx import IPower, LoggedData
+from ipower_cvx.estimators import estimate
+from ipower_cvx.simulators.bandit import BanditSimulator
+from ipower_cvx.trust import (SAFETY, SELECTION, TRAIN, Split, bernstein_lower,
+                              logging_upper_bound, value_lower_bound)
+
+
+def _rollout_logs(n_rollouts=400, seed=0) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(1, 4, n_rollouts)
+    n = int(lengths.sum())
+    ids = rng.choice(10**12, size=n_rollouts, replace=False)  # large, sparse ids
+    frame = pd.DataFrame({"rollout": np.repeat(ids, lengths),
+                          "x_0": rng.normal(size=n), "action": rng.integers(0, 2, n),
+                          "propensity": 0.5, "reward": rng.random(n)})
+    frame["step"] = frame.groupby("rollout").cumcount()
+    return frame
+
+
+def test_the_split_is_by_rollout_seeded_and_of_the_asked_fraction():
+    frame = _rollout_logs()
+    data = LoggedData.from_frame(frame)
+    split = Split(holdout=0.3, seed=7, safety=True)
+    parts = split.parts(data.rollout_ids)
+    # a pure function of (id, seed): the same on any subset, in any order
+    order = np.random.default_rng(1).permutation(data.n_rollouts)
+    np.testing.assert_array_equal(split.parts(data.rollout_ids[order]), parts[order])
+    assert not np.array_equal(Split(holdout=0.3, seed=8, safety=True).parts(data.rollout_ids),
+                              parts)
+    # fractions within 4 binomial standard deviations of 0.7 / 0.15 / 0.15
+    n = data.n_rollouts
+    for code, p in ((TRAIN, 0.7), (SELECTION, 0.15), (SAFETY, 0.15)):
+        assert abs((parts == code).sum() - n * p) < 4 * math.sqrt(n * p * (1 - p))
+    # by rollout: every step of a rollout lands in its rollout's part
+    held = data.select(parts == SELECTION)
+    assert set(held.rollout_ids) == set(data.rollout_ids[parts == SELECTION])
+    assert held.n_steps == int(data.lengths[parts == SELECTION].sum())
+
+
+def test_a_holdout_column_is_honoured_and_checked(tmp_path):
+    frame = _rollout_logs()
+    marked_ids = frame["rollout"].drop_duplicates().sample(frac=0.25, random_state=0)
+    frame["late"] = frame["rollout"].isin(marked_ids).astype(int)
+    data = LoggedData.from_frame(frame, holdout_column="late")
+    parts = Split(column="late").parts(data.rollout_ids, data.marked)
+    np.testing.assert_array_equal(parts == SELECTION, np.isin(data.rollout_ids, marked_ids))
+    frame.loc[frame.index[frame["step"] == 1][0], "late"] = 2
+    with pytest.raises(Exception, match="'late': must be a boolean or 0/1"):
+        LoggedData.from_frame(frame, holdout_column="late")
+    frame["late"] = (frame["step"] == 1).astype(int)  # not constant within a rollout
+    with pytest.raises(Exception, match="must be the same on every step of a rollout"):
+        LoggedData.from_frame(frame, holdout_column="late")
+
+
+@pytest.fixture
+def sample_data(sample_path):
+    return LoggedData.from_parquet(sample_path)
+
+
+def test_held_out_estimates_are_ips_on_the_held_out_rollouts(sample_data):
+    opt = IPower(policy="softmax", iterations=3, holdout=0.3, seed=5).fit(sample_data)
+    held = sample_data.select(Split(holdout=0.3, seed=5).parts(sample_data.rollout_ids)
+                              == SELECTION)
+    last = opt.history_.iloc[-1]
+    policy = opt.policy_.with_params(opt.path_[-1])
+    w = np.exp(policy.log_prob(policy.design(held.features), held.actions)
+               - held.log_propensities)
+    y = held.rewards * w
+    assert last["holdout_ips"] == pytest.approx(y.mean(), rel=1e-10)
+    half = stats.t.ppf(0.975, y.size - 1) * y.std(ddof=1) / math.sqrt(y.size)
+    assert last["holdout_ci_low"] == pytest.approx(y.mean() - half, rel=1e-9)
+    assert last["holdout_ess"] == pytest.approx(w.sum() ** 2 / (w ** 2).sum(), rel=1e-10)
+    # the loop never saw them: the train estimates are on the other rollouts
+    assert opt.n_rows_ + held.n_rollouts <= sample_data.n_rollouts
+
+
+def test_select_holdout_returns_the_best_held_out_lower_bound(sample_data):
+    opt = IPower(policy="softmax", iterations=8, holdout=0.3, select="holdout",
+                 cv=0.0, cap=None).fit(sample_data)
+    history = opt.history_
+    best = int(history.loc[history["accepted"], "holdout_ci_low"].idxmax())
+    assert opt.selected_iteration_ == history.loc[best, "iteration"]
+    np.testing.assert_array_equal(opt.policy_.params, opt.path_[opt.selected_iteration_])
+
+
+def test_stop_on_holdout_stops_once_the_lower_bound_stalls(sample_data):
+    opt = IPower(policy="softmax", iterations=60, tol=0, holdout=0.3, cap=None, cv=0.0,
+                 l2=0.0, stop_on_holdout=2).fit(sample_data)
+    lows = opt.history_["holdout_ci_low"].to_numpy()
+    if "held-out lower bound" in opt.stop_reason_:
+        assert len(lows) - 1 - int(np.argmax(lows)) == 2
+        assert all(len(lows[:k]) - 1 - int(np.argmax(lows[:k])) < 2 for k in range(1, len(lows)))
+    else:  # ran to the end: the best was never two iterations old
+        assert len(lows) == 61
+
+
+def test_bounds_equal_their_definitions():
+    """With returns in [0, 1] the standard deviation used is the sample one, exactly."""
+    rng = np.random.default_rng(0)
+    n, cap, delta = 500, 5.0, 0.1
+    r = rng.random(n)
+    log_w = rng.normal(scale=0.7, size=n)
+    est = estimate(r, log_w, cap)
+    x = np.minimum(np.exp(log_w), cap) * r  # (R - 0) / (1 - 0)
+    assert value_lower_bound(est, 0.0, 1.0, cap, delta, "t") == pytest.approx(
+        x.mean() - stats.t.ppf(1 - delta, n - 1) * x.std(ddof=1) / math.sqrt(n), rel=1e-10)
+    log = math.log(2 / delta)
+    assert value_lower_bound(est, 0.0, 1.0, cap, delta, "bernstein") == pytest.approx(
+        x.mean() - math.sqrt(2 * x.var(ddof=1) * log / n) - 7 * cap * log / (3 * (n - 1)),
+        rel=1e-10)
+    on_policy = estimate(r, np.zeros(n))
+    assert logging_upper_bound(on_policy, 0.0, 1.0, delta, "t") == pytest.approx(
+        r.mean() + stats.t.ppf(1 - delta, n - 1) * r.std(ddof=1) / math.sqrt(n), rel=1e-10)
+    assert bernstein_lower(0.5, 0.1, 1, 1.0, delta) == -math.inf
+
+
+def _null_logs(seed: int, n: int = 1200) -> LoggedData:
+    """Rewards independent of context and action: every policy has the logging policy's value,
+    so any pass of the gate claims an improvement that does not exist."""
+    sim = BanditSimulator("softmax", n_features=3, n_actions=4, seed=seed)
+    sim.beta[:] = 0.0
+    sim.alpha[:] = -0.4
+    return LoggedData.from_frame(sim.sample(n, seed=seed + 1))
+
+
+def test_the_gate_passes_no_more_often_than_delta_when_nothing_can_be_improved():
+    """40 seeds at delta = 0.2: passes ~ Binomial(40, <= 0.2); more than 16 has probability
+    under 0.1% (benchmarks/safety.py runs 500 seeds)."""
+    delta, passes = 0.2, 0
+    for seed in range(40):
+        opt = IPower(policy="softmax", iterations=3, safety=delta, seed=seed).fit(_null_logs(seed))
+        passes += opt.gate_.passed
+    assert stats.binom.sf(16, 40, delta) < 1e-3
+    assert passes <= 16
+
+
+def test_a_failed_gate_exits_3_and_writes_nothing(sample_path, tmp_path):
+    out = tmp_path / "p.json"
+    run = lambda *a: subprocess.run([sys.executable, "-m", "ipower_cvx", "fit", str(sample_path),
+                                     "--policy", "softmax", "--iterations", "4", "--out",
+                                     str(out), *a], capture_output=True, text=True, timeout=300)
+    refused = run("--safety", "0.05", "--safety-bound", "bernstein")
+    assert refused.returncode == 3, refused.stderr
+    messages = [l for l in refused.stderr.splitlines() if l.startswith("ipower-cvx:")]
+    assert len(messages) == 1 and "safety gate failed" in messages[0]
+    assert "lower bound on the new policy's value" in messages[0]
+    assert "the logging policy's upper bound" in messages[0]
+    assert list(tmp_path.iterdir()) == []
+    passed = run("--safety", "0.05", "--json")
+    assert passed.returncode == 0, passed.stderr
+    payload = json.loads(passed.stdout)
+    assert payload["gate"]["passed"] and payload["gate"]["value_lower"] > payload["gate"]["logging_upper"]
+    assert out.exists()
+
+
+def test_the_split_and_held_out_estimates_agree_in_every_back_end(sample_path):
+    run = lambda *a: json.loads(subprocess.run(
+        [sys.executable, "-m", "ipower_cvx", "fit", str(sample_path), "--policy", "softmax",
+         "--iterations", "3", "--holdout", "0.25", "--seed", "3", "--json", *a],
+        capture_output=True, text=True, timeout=300, check=True).stdout)
+    memory = run()
+    for other in (run("--stream", "--batch-rows", "700"),
+                  run("--scheduler", "local", "--workers", "1", "--batch-rows", "700")):
+        for a, b in zip(memory["history"], other["history"]):
+            assert b["holdout_ips"] == pytest.approx(a["holdout_ips"], rel=1e-7)
+            assert b["holdout_ess"] == pytest.approx(a["holdout_ess"], rel=1e-7)
+        assert other["estimates"]["holdout_logging"]["n_rollouts"] == \
+            memory["estimates"]["holdout_logging"]["n_rollouts"]
