@@ -9,20 +9,23 @@ Run:  python benchmarks/safety.py [--seeds 500] [--delta 0.05]
    bounds.
 2. Power: the bundled sample's setting (its simulator and seed), the fraction of seeds whose
    gate passes, by number of logged rows.
-3. On the bundled sample itself: train estimate, held-out estimate and true value per iteration,
-   and how much closer to the truth the held-out one is.
+3. On the bundled sample itself: train and held-out estimates against the true value per
+   iteration (the simulator's), averaged over split seeds: how much closer the held-out one is.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
 from ipower_cvx import IPower, LoggedData
 from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
+
+SAMPLE_PATH = Path(__file__).resolve().parent.parent / "data_samples" / "bandit_logs.parquet"
 
 
 def null_logs(seed: int, n: int) -> LoggedData:
@@ -42,10 +45,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=500)
     parser.add_argument("--delta", type=float, default=0.05)
     parser.add_argument("--rows", type=int, default=3000, help="rows of each null log")
+    parser.add_argument("--only-sample", action="store_true", help="part 3 alone")
     args = parser.parse_args()
     started = time.perf_counter()
     fit = dict(policy="softmax", iterations=5, safety=args.delta)
 
+    sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
+                          SAMPLE["n_contexts"], seed=SAMPLE["seed"])
+    if args.only_sample:
+        return _sample(sim, started)
     print(f"1. error rate, rewards independent of the action ({args.rows} rows, delta "
           f"{args.delta:g}, T = 5, holdout 0.5 of which half safety)")
     for bound in ("t", "bernstein"):
@@ -54,8 +62,6 @@ def main() -> None:
         print(f"   {bound:9s}: passes {rate(passes, args.seeds)}")
 
     print("2. power on the bundled sample's setting (fraction of seeds that pass)")
-    sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
-                          SAMPLE["n_contexts"], seed=SAMPLE["seed"])
     power_seeds = max(args.seeds // 10, 20)
     for rows in (500, 1000, 3000, 10000):
         for bound in ("t", "bernstein"):
@@ -64,18 +70,27 @@ def main() -> None:
                 for s in range(power_seeds))
             print(f"   {rows:6d} rows, {bound:9s}: {rate(passes, power_seeds)}")
 
-    print("3. the bundled sample (seed 0 split, holdout 0.3): estimates per iteration")
-    data = LoggedData.from_frame(sim.sample(SAMPLE["n_rounds"], seed=SAMPLE["seed"]))
-    opt = IPower(policy="softmax", iterations=10, holdout=0.3).fit(data)
-    truth = [sim.true_value(opt.policy_.with_params(p)) for p in opt.path_]
-    history = opt.history_
-    print("   iter    train  holdout    truth")
-    for t, (train, held, true) in enumerate(zip(history["ips"], history["holdout_ips"], truth)):
-        print(f"   {t:4d} {train:8.4f} {held:8.4f} {true:8.4f}")
-    train_gap = np.abs(history["ips"] - truth).mean()
-    held_gap = np.abs(history["holdout_ips"] - truth).mean()
-    print(f"   mean |estimate - truth|: train {train_gap:.4f}, holdout {held_gap:.4f} "
-          f"(ratio {train_gap / held_gap:.2f})")
+    _sample(sim, started)
+
+
+def _sample(sim: BanditSimulator, started: float) -> None:
+    print("3. the bundled sample (data_samples/bandit_logs.parquet), T = 10, holdout 0.3: "
+          "estimate - truth per iteration, averaged over 20 split seeds")
+    data = LoggedData.from_parquet(SAMPLE_PATH)
+    train_err, held_err = [], []
+    for seed in range(20):
+        opt = IPower(policy="softmax", iterations=10, holdout=0.3, seed=seed).fit(data)
+        truth = np.array([sim.true_value(opt.policy_.with_params(p)) for p in opt.path_])
+        train_err.append(opt.history_["ips"].to_numpy() - truth)
+        held_err.append(opt.history_["holdout_ips"].to_numpy() - truth)
+    train_err, held_err = np.array(train_err), np.array(held_err)
+    print("   iter  train-truth (mean, |mean|)  holdout-truth (mean, |mean|)")
+    for t in range(train_err.shape[1]):
+        print(f"   {t:4d}  {train_err[:, t].mean():+.4f} {np.abs(train_err[:, t]).mean():.4f}"
+              f"              {held_err[:, t].mean():+.4f} {np.abs(held_err[:, t]).mean():.4f}")
+    print(f"   over iterations 1-10: mean signed error train {train_err[:, 1:].mean():+.4f}, "
+          f"holdout {held_err[:, 1:].mean():+.4f}; mean |error| train "
+          f"{np.abs(train_err[:, 1:]).mean():.4f}, holdout {np.abs(held_err[:, 1:]).mean():.4f}")
     print(f"({time.perf_counter() - started:.0f} s)")
 
 

@@ -331,6 +331,12 @@ class OffPolicyObjective:
         return AnchorState(params=np.asarray(params, dtype=np.float64), log_weights=log_w,
                            estimate=estimate(self.returns, log_w, cap, self.counts))
 
+    def estimate_of(self, policy: Policy, cap: float | None, costs: bool = False) -> Estimate:
+        """The estimates of any policy over the same features (a greedy one among them), of the
+        returns or of the costs."""
+        return estimate(self.costs if costs else self.returns,
+                        self.source.loglik(policy) - self.logging_loglik, cap, self.counts)
+
     def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
         """The logging policy's estimate (all weights 1) of the returns, or of the costs."""
         values = self.costs if costs else self.returns
@@ -514,6 +520,10 @@ class RowwiseObjective:
 
     def _moments(self, params, cap: float | None, costs: bool = False) -> Estimate:
         policy = None if params is None else self.policy.with_params(params)
+        return self.estimate_of(policy, cap, costs)
+
+    def estimate_of(self, policy: Policy | None, cap: float | None, costs: bool = False) -> Estimate:
+        """The estimates of any policy over the same features (None: the logging policy)."""
         return WeightMoments.total(
             self.source.run_pass(_chunk_row_moments, policy, cap, costs)).estimate()
 

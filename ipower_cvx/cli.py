@@ -80,7 +80,7 @@ def _features(text: str) -> list[str]:
 
 def _parser() -> _Parser:
     from .datapass import BATCH_ROWS, WAIT_WORKERS
-    from .optimizer import CONSTRAINTS, SELECT, STRATEGIES
+    from .optimizer import CONSTRAINTS, DEPLOY, SELECT, STRATEGIES
     from .trust import BOUNDS
     from .policies import FAMILIES
 
@@ -141,6 +141,9 @@ def _parser() -> _Parser:
     fit.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     fit.add_argument("--select", choices=SELECT, default="last", help="the policy written: the "
                      "last iterate, or the one with the highest held-out lower bound")
+    fit.add_argument("--deploy", choices=DEPLOY, default="stochastic", help="discrete "
+                     "policies: write the iterate, its argmax (greedy) form, or whichever has "
+                     "the higher held-out lower bound (auto)")
     fit.add_argument("--stop-on-holdout", type=int, metavar="K", help="stop when the held-out "
                      "lower bound has not improved for K iterations")
     fit.add_argument("--safety", type=float, metavar="DELTA", help="deploy gate: test the "
@@ -156,6 +159,10 @@ def _parser() -> _Parser:
     ev.add_argument("logs", help="Parquet file (or directory) of logged steps")
     ev.add_argument("--cap", type=_cap, default=None, help="weight cap, or 'none' (default none)")
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+    plot = sub.add_parser("plot", help="a figure of a fit's history (needs matplotlib)")
+    plot.add_argument("history", help="the history CSV that fit wrote")
+    plot.add_argument("--out", required=True, help="the figure to write (PNG, PDF, SVG)")
 
     cart = sub.add_parser("cartpole", help="Cartpole through gymnasium: log, evaluate, reproduce "
                           "the paper's experiment (needs the 'cartpole' extra)")
@@ -363,7 +370,7 @@ def _fit(args: argparse.Namespace) -> int:
                  equality=args.equality, holdout=args.holdout, seed=args.seed,
                  holdout_column=args.holdout_column, select=args.select,
                  stop_on_holdout=args.stop_on_holdout, safety=args.safety,
-                 safety_bound=args.safety_bound, callback=_print_row)
+                 safety_bound=args.safety_bound, deploy=args.deploy, callback=_print_row)
     opt._validate()  # a bad argument is reported before a cluster starts or a file is read
     if (args.budget is None and args.budget_ratio is None) and (
             args.equality or args.constraint != "linearised"):
@@ -391,14 +398,15 @@ def _fit(args: argparse.Namespace) -> int:
         source.close()
     print(f"stopped: {opt.stop_reason_}", file=sys.stderr)
     cap_note = "uncapped" if args.cap is None else f"weights capped at {args.cap:g}"
-    train = "train, " if opt.holdout_estimate_ is not None else ""
-    print(_summary(f"logging policy ({train.rstrip(', ') or 'all data'})", opt.logging_estimate_),
+    train = "train, " if opt.holdout_estimate_ is not None else ""  # else: all the data
+    print(_summary("logging policy" + (" (train)" if train else ""), opt.logging_estimate_),
           file=sys.stderr)
     print(_summary(f"new policy ({train}{cap_note})", opt.estimate_), file=sys.stderr)
     if opt.holdout_estimate_ is not None:
         print(_summary("logging policy (holdout)", opt.logging_holdout_estimate_), file=sys.stderr)
         print(_summary("new policy (holdout, uncapped)", opt.holdout_estimate_), file=sys.stderr)
-        print(f"selected iterate {opt.selected_iteration_}: {opt.selection_}", file=sys.stderr)
+        print(f"selected iterate {opt.selected_iteration_} ({opt.deployed_}): {opt.selection_}",
+              file=sys.stderr)
     if opt.budget_level_ is not None:
         print(f"budget {opt.budget_level_:.5g} per rollout ({args.constraint}"
               f"{', equality' if args.equality else ''})", file=sys.stderr)
@@ -437,7 +445,7 @@ def _fit(args: argparse.Namespace) -> int:
                              holdout_new=opt.holdout_estimate_.to_dict())
         payload = {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
                    "estimates": estimates, "stop_reason": opt.stop_reason_,
-                   "selected_iteration": opt.selected_iteration_,
+                   "selected_iteration": opt.selected_iteration_, "deployed": opt.deployed_,
                    "gate": None if opt.gate_ is None else opt.gate_.to_dict()}
         print(json.dumps(_finite(payload)))
     return 0
@@ -459,6 +467,17 @@ def _evaluate(args: argparse.Namespace) -> int:
         print(json.dumps(_finite(est.to_dict())))
     else:
         print(_summary("policy", est))
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from .plot import save_history_plot
+
+    _check_outputs("plot", [args.history], [("--out", args.out)])
+    if not Path(args.history).is_file():
+        raise _UsageError(f"ipower-cvx plot: {args.history}: no such history file")
+    save_history_plot(args.history, args.out)
+    print(f"figure written to {args.out}", file=sys.stderr)
     return 0
 
 
@@ -497,6 +516,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = _evaluate(args)
         elif args.command == "cartpole":
             code = _cartpole(args)
+        elif args.command == "plot":
+            code = _plot(args)
         else:
             code = _schema()
     except _UsageError as exc:

@@ -135,11 +135,13 @@ class WeightMoments:
         m = np.ones_like(values) if counts is None else np.asarray(counts, dtype=np.float64)
         lw = capped_log_weights(log_weights, cap)
         top = float(lw.max())
+        if not np.isfinite(top):  # every weight 0 (a greedy policy that takes no logged action)
+            top = 0.0
         w = np.exp(lw - top)
         n, s_w, s_w2 = float(m.sum()), float(m @ w), float(m @ (w * w))
         y = values * w
         y_mean = float(m @ y) / n
-        r_mean = float((m * w * w) @ values) / s_w2
+        r_mean = float((m * w * w) @ values) / s_w2 if s_w2 > 0 else 0.0
         return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean,
                    y_m2=float(m @ (y - y_mean) ** 2), r_mean=r_mean,
                    r_m2=float((m * w * w) @ (values - r_mean) ** 2))
@@ -159,11 +161,15 @@ class WeightMoments:
         dy = b.y_mean - a.y_mean
         s_w2 = a.s_w2 + b.s_w2
         dr = b.r_mean - a.r_mean
+        if s_w2 == 0:
+            dr, s_w2_share = 0.0, 0.0
+        else:
+            s_w2_share = b.s_w2 / s_w2
         return WeightMoments(
             n=n, top=top, s_w=a.s_w + b.s_w, s_w2=s_w2,
             y_mean=a.y_mean + dy * b.n / n, y_m2=a.y_m2 + b.y_m2 + dy * dy * a.n * b.n / n,
-            r_mean=a.r_mean + dr * b.s_w2 / s_w2,
-            r_m2=a.r_m2 + b.r_m2 + dr * dr * a.s_w2 * b.s_w2 / s_w2)
+            r_mean=a.r_mean + dr * s_w2_share,
+            r_m2=a.r_m2 + b.r_m2 + dr * dr * a.s_w2 * s_w2_share)
 
     @staticmethod
     def total(pieces) -> "WeightMoments":
@@ -177,6 +183,11 @@ class WeightMoments:
         """Every estimate of :func:`estimate`, from the moments alone."""
         n, scale = int(round(self.n)), float(np.exp(self.top))
         ips = self.y_mean * scale
+        if self.s_w == 0:  # no weight at all: IPS is 0, the ratios are undefined
+            nan = float("nan")
+            return Estimate(ips=ips, snips=nan, cv=nan, baseline=nan, ess=0.0, max_weight=0.0,
+                            ci_low=ips, ci_high=ips, snips_ci_low=nan, snips_ci_high=nan,
+                            n_rollouts=n, mean_weight=0.0, y_sd=0.0, w_sd=0.0)
         snips = self.y_mean * self.n / self.s_w
         b = self.r_mean
         q = _t_quantile(n)

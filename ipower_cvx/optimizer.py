@@ -25,7 +25,7 @@ from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
 from .estimators import Estimate
 from .logs import LoggedData
-from .policies import FAMILIES, GaussianPolicy, Policy, SoftmaxPolicy
+from .policies import FAMILIES, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .trust import BOUNDS, PART_NAMES, SAFETY, SELECTION, TRAIN, GateResult, Part, Split, gate
 
@@ -38,6 +38,7 @@ AUTO_EXACT_MAX_PARAMS = 256
 EXACT_BYTES_PER_PARAM_SQUARED = 32
 STRATEGIES = ("exact", "model", "auto")
 SELECT = ("last", "holdout")
+DEPLOY = ("stochastic", "greedy", "auto")
 #: the held-out part when only a deploy gate is asked for: half for selection, half for safety
 SAFETY_HOLDOUT = 0.5
 #: held-out estimates are uncapped (unbiased); this only keeps e^700 weights from overflowing
@@ -200,6 +201,10 @@ class IPower:
         (holdout 0.5 when not given) is kept apart, and the returned policy is tested once on
         it; ``gate_.passed`` says whether it is better than the logging policy with
         probability at least 1 - delta (and, with a budget, within it).
+    deploy : {"stochastic", "greedy", "auto"}
+        Discrete families: return the iterate itself, its argmax form
+        (:class:`~ipower_cvx.policies.GreedyPolicy`), or whichever has the higher held-out
+        lower bound ("auto"; the stochastic form without held-out data).
     safety_bound : {"t", "bernstein"}
         The gate's bounds: Student-t (approximate) or empirical Bernstein (conservative); see
         :mod:`ipower_cvx.trust`.
@@ -232,7 +237,8 @@ class IPower:
         With a held-out part: the uncapped estimates of ``policy_`` and of the logging policy
         (its mean return) on it.
     selected_iteration_ : int
-        The history row ``policy_`` comes from; ``selection_`` says why.
+        The history row ``policy_`` comes from; ``deployed_`` is its form ("stochastic" or
+        "greedy") and ``selection_`` says why.
     gate_ : GateResult or None
         With ``safety``: the deploy gate's verdict and bounds (on the safety part).
     """
@@ -247,6 +253,7 @@ class IPower:
                  holdout: float | None = None, seed: int = 0, holdout_column: str | None = None,
                  select: str = "last", stop_on_holdout: int | None = None,
                  safety: float | None = None, safety_bound: str = "t",
+                 deploy: str = "stochastic",
                  callback: Callable[[dict], None] | None = None):
         self.policy, self.iterations, self.cap, self.cv = policy, iterations, cap, cv
         self.baseline, self.l2, self.min_ess, self.tol, self.init = baseline, l2, min_ess, tol, init
@@ -256,7 +263,7 @@ class IPower:
                                                                           constraint, equality)
         self.holdout, self.seed, self.holdout_column = holdout, seed, holdout_column
         self.select, self.stop_on_holdout, self.safety = select, stop_on_holdout, safety
-        self.safety_bound = safety_bound
+        self.safety_bound, self.deploy = safety_bound, deploy
 
     # ---------------------------------------------------------------- set-up
     def _validate(self) -> None:
@@ -301,6 +308,11 @@ class IPower:
             delta = _check_number("safety", self.safety, 0, strict=True)
             if delta >= 1:
                 raise ValueError(f"safety = {delta!r}: must be in (0, 1)")
+        if self.deploy not in DEPLOY:
+            raise ValueError(f"deploy = {self.deploy!r}: must be one of {', '.join(DEPLOY)}")
+        if self.deploy != "stochastic" and not FAMILIES[self.policy].discrete:
+            raise ValueError(f"deploy = {self.deploy!r}: only a discrete policy (logistic, "
+                             "softmax) has a greedy form")
         if self.safety_bound not in BOUNDS:
             raise ValueError(f"safety_bound = {self.safety_bound!r}: must be one of "
                              f"{', '.join(BOUNDS)}")
@@ -437,6 +449,10 @@ class IPower:
             est = selection.at(params, HOLDOUT_CAP).estimate
             row.update(holdout_ips=est.ips, holdout_snips=est.snips, holdout_ess=est.ess,
                        holdout_ci_low=est.ci_low, holdout_ci_high=est.ci_high)
+            if self.deploy != "stochastic":  # the iterate's argmax form, a candidate too
+                greedy = selection.estimate_of(GreedyPolicy(start.with_params(params)),
+                                               HOLDOUT_CAP)
+                row.update(holdout_greedy_ips=greedy.ips, holdout_greedy_ci_low=greedy.ci_low)
 
         # one pass over the data per iterate: its estimates feed the history and the stop test
         state = objective.at(start.params, self.cap)
@@ -496,18 +512,22 @@ class IPower:
         self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
-        self.selected_iteration_, self.selection_ = self._selected(rows)
+        self.selected_iteration_, self.deployed_, self.selection_ = self._selected(rows)
+        self.history_["selected"] = self.history_["iteration"] == self.selected_iteration_
         params = path[self.selected_iteration_]
-        self.policy_ = start.with_params(params)
-        chosen = kept if np.array_equal(params, kept.params) else objective.at(params, self.cap)
-        self.estimate_: Estimate = chosen.estimate  # the returned iterate's, on the train part
+        stochastic = start.with_params(params)
+        self.policy_ = stochastic if self.deployed_ == "stochastic" else GreedyPolicy(stochastic)
+        if self.deployed_ == "stochastic" and np.array_equal(params, kept.params):
+            self.estimate_: Estimate = kept.estimate  # the returned policy's, on the train part
+        else:
+            self.estimate_ = objective.estimate_of(self.policy_, self.cap)
         if source.has_costs:
-            self.cost_estimate_: Estimate = objective.cost_estimate(chosen, self.cap)
+            self.cost_estimate_: Estimate = objective.estimate_of(self.policy_, self.cap, True)
         self.holdout_estimate_ = (None if selection is None else
-                                  selection.at(params, HOLDOUT_CAP).estimate)
+                                  selection.estimate_of(self.policy_, HOLDOUT_CAP))
         self.gate_ = None
         if SAFETY in held:
-            self.gate_ = self._gate(self._objective(held[SAFETY], start), params, budget,
+            self.gate_ = self._gate(self._objective(held[SAFETY], start), self.policy_, budget,
                                     (train, *held.values()))
         return self
 
@@ -517,27 +537,37 @@ class IPower:
         rowwise = source.one_step and not source.in_memory and not self._has_budget
         return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
 
-    def _selected(self, rows: list[dict]) -> tuple[int, str]:
-        """The history row to return, and why."""
+    def _selected(self, rows: list[dict]) -> tuple[int, str, str]:
+        """The history row to return, its form (stochastic or greedy), and why."""
         accepted = [r["iteration"] for r in rows if r["accepted"]]
-        if self.select == "last":
-            return accepted[-1], "the last accepted iterate"
-        best = max(accepted, key=lambda t: (np.nan_to_num(rows[t]["holdout_ci_low"], nan=-np.inf), -t))
-        return best, (f"the highest held-out lower bound ({rows[best]['holdout_ci_low']:.5g}) "
-                      f"among {len(accepted)} iterates")
+        forms = {"stochastic": ("stochastic",), "greedy": ("greedy",),
+                 "auto": ("stochastic", "greedy")}[self.deploy]
+        if "holdout_ci_low" not in rows[0]:  # no held-out data: the last iterate, as asked
+            return accepted[-1], forms[0], "the last accepted iterate"
+        column = {"stochastic": "holdout_ci_low", "greedy": "holdout_greedy_ci_low"}
+        candidates = [(t, form) for t in (accepted if self.select == "holdout" else accepted[-1:])
+                      for form in forms]
 
-    def _gate(self, safety, params: np.ndarray, budget: float | None,
+        def low(candidate):  # ties: the earlier iterate, the stochastic form
+            t, form = candidate
+            return np.nan_to_num(rows[t][column[form]], nan=-np.inf), -t, form == "stochastic"
+
+        t, form = max(candidates, key=low)
+        if len(candidates) == 1:
+            return t, form, f"the last accepted iterate ({form})"
+        which = "iterates and forms" if len(forms) > 1 else "iterates"
+        return t, form, (f"the highest held-out lower bound ({rows[t][column[form]]:.5g}) among "
+                         f"{len(candidates)} {which} ({form})")
+
+    def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:
         """The deploy gate: the one candidate tested once on the safety part."""
         low = min(p.return_range[0] for p in parts)
         high = max(p.return_range[1] for p in parts)
         cap = self.cap if self.cap is not None else GATE_CAP
-        state = safety.at(params, cap)
-        cost = None
-        if budget is not None:
-            cost = safety.cost_estimate(safety.at(params, HOLDOUT_CAP), HOLDOUT_CAP)
-        return gate(state.estimate, safety.logging_estimate(HOLDOUT_CAP), (low, high), cap,
-                    self.safety, cost, budget, self.safety_bound)
+        cost = None if budget is None else safety.estimate_of(policy, HOLDOUT_CAP, True)
+        return gate(safety.estimate_of(policy, cap), safety.logging_estimate(HOLDOUT_CAP),
+                    (low, high), cap, self.safety, cost, budget, self.safety_bound)
 
     def _solve(self, surrogate, constraint):
         """One inner step by the chosen strategy; under "auto", a step the exact program fails
@@ -593,7 +623,8 @@ class IPower:
         """The history row of an iterate."""
         est, params = state.estimate, state.params
         row = {"iteration": t, "status": status, "accepted": True, "surrogate": surrogate_value,
-                "ips": est.ips, "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
+                "ips": est.ips, "ci_low": est.ci_low, "ci_high": est.ci_high,
+                "snips": est.snips, "cv_estimate": est.cv, "ess": est.ess,
                 "max_weight": est.max_weight, "baseline": float("nan"),
                 "solve_seconds": solution.solve_seconds if solution else 0.0,
                 "solver_attempts": solution.attempts if solution else 0,

@@ -261,7 +261,11 @@ class Policy(ABC):
             raise PolicyFileError("'theta' must be a (nested) list of numbers") from None
         if not np.all(np.isfinite(theta)):
             raise PolicyFileError("'theta' holds a NaN or infinite value")
-        return FAMILIES[family]._from_spec(theta, features, spec["intercept"], spec)
+        policy = FAMILIES[family]._from_spec(theta, features, spec["intercept"], spec)
+        deploy = spec.get("deploy", "stochastic")
+        if deploy not in ("stochastic", "greedy"):
+            raise PolicyFileError(f"'deploy' is {deploy!r}: 'stochastic' or 'greedy'")
+        return GreedyPolicy(policy) if deploy == "greedy" else policy
 
     @staticmethod
     def load(path: str | os.PathLike) -> "Policy":
@@ -698,3 +702,59 @@ class GaussianPolicy(Policy):
 
 FAMILIES: dict[str, type[Policy]] = {
     "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy}
+
+
+class GreedyPolicy(Policy):
+    """The deterministic form of a discrete policy: a = argmax_k pi(k | x) (ties to the
+    smaller action), so pi(a | x) is 1 for that action and 0 for the others. It is deployed
+    and evaluated (its importance weights are 1{a = argmax} / p0), never optimised: the bound's
+    log terms need a log-concave pi > 0.
+
+    Saved as its base policy's JSON with ``"deploy": "greedy"``.
+    """
+
+    discrete = True
+
+    def __init__(self, base: Policy):
+        if not base.discrete or isinstance(base, GreedyPolicy):
+            raise PolicyFileError(f"only a stochastic discrete policy has a greedy form, not "
+                                  f"{base.family}")
+        super().__init__(base.features, base.intercept)
+        self.base, self.family, self.n_actions = base, base.family, base.n_actions
+
+    @property
+    def params(self) -> np.ndarray:
+        return self.base.params
+
+    def with_params(self, params: np.ndarray) -> "GreedyPolicy":
+        return GreedyPolicy(self.base.with_params(params))
+
+    def _choice(self, phi: np.ndarray) -> np.ndarray:
+        # the base's most probable action: the largest logit (softmax), or the sign (logistic)
+        if isinstance(self.base, LogisticPolicy):
+            return (phi @ self.base.theta > 0).astype(np.int64)
+        return np.argmax(phi @ self.base.theta.T, axis=1)
+
+    def log_prob(self, phi, actions):
+        hit = self._choice(phi) == np.asarray(actions).astype(np.int64)
+        return np.where(hit, 0.0, -np.inf)
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        choice = self._choice(self.design(X))
+        return np.eye(self.n_actions)[choice]
+
+    def action_dist(self, X: np.ndarray) -> np.ndarray:
+        return self.predict_proba(X)[:, :, None]
+
+    def sample(self, X, rng):
+        actions = self._choice(self.design(X)).astype(np.float64)
+        return actions, np.zeros(actions.shape[0])
+
+    def _not_optimised(self, *args, **kwargs):
+        raise TypeError("a greedy policy is deployed and evaluated, not optimised: fit its "
+                        "stochastic base")
+
+    grad_log_prob = weighted_hessian = log_prob_expr = _not_optimised
+
+    def _json_fields(self):
+        return {**self.base._json_fields(), "deploy": "greedy"}

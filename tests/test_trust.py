@@ -181,3 +181,69 @@ def test_the_split_and_held_out_estimates_agree_in_every_back_end(sample_path):
             assert b["holdout_ess"] == pytest.approx(a["holdout_ess"], rel=1e-7)
         assert other["estimates"]["holdout_logging"]["n_rollouts"] == \
             memory["estimates"]["holdout_logging"]["n_rollouts"]
+
+
+def test_plot_writes_the_history_figure(sample_path, tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "p.json"
+    fit = subprocess.run([sys.executable, "-m", "ipower_cvx", "fit", str(sample_path),
+                          "--policy", "softmax", "--iterations", "3", "--holdout", "0.3",
+                          "--select", "holdout", "--out", str(out)], capture_output=True,
+                         text=True, timeout=300)
+    assert fit.returncode == 0, fit.stderr
+    history = pd.read_csv(tmp_path / "p.history.csv")
+    assert history["selected"].sum() == 1  # the selected iterate is marked in the history
+    figure = tmp_path / "fig.png"
+    plot = subprocess.run([sys.executable, "-m", "ipower_cvx", "plot",
+                           str(tmp_path / "p.history.csv"), "--out", str(figure)],
+                          capture_output=True, text=True, timeout=300)
+    assert plot.returncode == 0, plot.stderr
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    missing = subprocess.run([sys.executable, "-m", "ipower_cvx", "plot", str(tmp_path / "no.csv"),
+                              "--out", str(tmp_path / "f.png")], capture_output=True, text=True)
+    assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
+
+
+def test_the_greedy_form_is_the_argmax_and_round_trips(tmp_path):
+    from ipower_cvx import Policy, SoftmaxPolicy
+    from ipower_cvx.policies import GreedyPolicy, LogisticPolicy
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(50, 2))
+    base = SoftmaxPolicy(rng.normal(size=(4, 3)), features=["a", "b"], n_actions=4)
+    greedy = GreedyPolicy(base)
+    choice = base.predict_proba(X).argmax(axis=1)
+    np.testing.assert_array_equal(greedy.predict_proba(X), np.eye(4)[choice])
+    phi = base.design(X)
+    np.testing.assert_array_equal(greedy.log_prob(phi, choice), np.zeros(50))
+    assert np.isneginf(greedy.log_prob(phi, (choice + 1) % 4)).all()
+    greedy.save(tmp_path / "g.json")
+    loaded = Policy.load(tmp_path / "g.json")
+    assert isinstance(loaded, GreedyPolicy)
+    np.testing.assert_array_equal(loaded.predict_proba(X), greedy.predict_proba(X))
+    logistic = LogisticPolicy(rng.normal(size=3), features=["a", "b"])
+    np.testing.assert_array_equal(GreedyPolicy(logistic).predict_proba(X)[:, 1],
+                                  logistic.predict_proba(X)[:, 1] > 0.5)
+    with pytest.raises(Exception, match="'deploy'"):
+        Policy.from_dict({**greedy.to_dict(), "deploy": "sometimes"})
+
+
+def test_deploy_auto_returns_the_better_held_out_form(sample_data):
+    opt = IPower(policy="softmax", iterations=5, holdout=0.4, select="holdout",
+                 deploy="auto").fit(sample_data)
+    h = opt.history_
+    # every candidate's held-out lower bound, stochastic and greedy, recomputed from the history
+    lows = {(t, form): h.loc[t, col] for t in h["iteration"]
+            for form, col in (("stochastic", "holdout_ci_low"), ("greedy", "holdout_greedy_ci_low"))}
+    best = max(lows.values())
+    assert lows[opt.selected_iteration_, opt.deployed_] == best
+    # the greedy estimate is IPS with indicator weights on the held-out rollouts
+    held = sample_data.select(Split(holdout=0.4).parts(sample_data.rollout_ids) == SELECTION)
+    base = opt.policy_ if opt.deployed_ == "stochastic" else opt.policy_.base
+    for t in h["iteration"]:
+        choice = base.with_params(opt.path_[t]).predict_proba(held.features).argmax(axis=1)
+        w = (choice == held.actions) / np.exp(held.log_propensities)
+        assert h.loc[t, "holdout_greedy_ips"] == pytest.approx(np.mean(w * held.rewards),
+                                                               rel=1e-10, abs=1e-15)
+    with pytest.raises(ValueError, match="only a discrete policy"):
+        IPower(policy="gaussian", deploy="greedy").fit(sample_data)
