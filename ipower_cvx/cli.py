@@ -158,6 +158,12 @@ def _parser() -> _Parser:
     ev.add_argument("policy", help="saved policy (JSON)")
     ev.add_argument("logs", help="Parquet file (or directory) of logged steps")
     ev.add_argument("--cap", type=_cap, default=None, help="weight cap, or 'none' (default none)")
+    ev_held = ev.add_mutually_exclusive_group()
+    ev_held.add_argument("--holdout", type=float, metavar="F", help="estimate on the held-out "
+                         "part of the split fit --holdout F --seed S made (rollouts it never saw)")
+    ev_held.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts COL "
+                         "marks")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     plot = sub.add_parser("plot", help="a figure of a fit's history (needs matplotlib)")
@@ -453,20 +459,29 @@ def _fit(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from .bounds import OffPolicyObjective
-    from .estimators import estimate
     from .logs import LoggedData
     from .policies import Policy
+    from .trust import TRAIN, Split
 
     policy = Policy.load(args.policy)
-    data = LoggedData.from_parquet(args.logs, features=policy.features)
+    data = LoggedData.from_parquet(args.logs, features=policy.features,
+                                   holdout_column=args.holdout_column)
     if policy.discrete:
         data.discrete_actions(policy.n_actions)
-    log_w = OffPolicyObjective(data, policy).log_weights(policy.params)
-    est = estimate(data.returns, log_w, args.cap)
+    part = "all"
+    if args.holdout is not None or args.holdout_column is not None:
+        if args.holdout is not None and not 0 < args.holdout < 1:
+            raise _UsageError(f"ipower-cvx evaluate: --holdout {args.holdout:g}: must be in (0, 1)")
+        split = Split(holdout=args.holdout or 0.0, seed=args.seed, column=args.holdout_column)
+        held = split.parts(data.rollout_ids, data.marked) != TRAIN
+        if not held.any():
+            raise _UsageError("ipower-cvx evaluate: the held-out part is empty")
+        data, part = data.select(held), "holdout"
+    est = OffPolicyObjective(data, policy).estimate_of(policy, args.cap)
     if args.json:
-        print(json.dumps(_finite(est.to_dict())))
+        print(json.dumps(_finite({**est.to_dict(), "data": part})))
     else:
-        print(_summary("policy", est))
+        print(_summary(f"policy ({part} rollouts of {args.logs})", est))
     return 0
 
 

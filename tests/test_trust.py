@@ -247,3 +247,33 @@ def test_deploy_auto_returns_the_better_held_out_form(sample_data):
                                                                rel=1e-10, abs=1e-15)
     with pytest.raises(ValueError, match="only a discrete policy"):
         IPower(policy="gaussian", deploy="greedy").fit(sample_data)
+
+
+def test_evaluate_on_the_held_out_part_is_the_fits_held_out_estimate(sample_path, tmp_path):
+    out = tmp_path / "p.json"
+    run = lambda *a: subprocess.run([sys.executable, "-m", "ipower_cvx", *a], capture_output=True,
+                                    text=True, timeout=300, check=True).stdout
+    fit = json.loads(run("fit", str(sample_path), "--policy", "softmax", "--iterations", "3",
+                         "--holdout", "0.4", "--seed", "9", "--out", str(out), "--json"))
+    held = json.loads(run("evaluate", str(out), str(sample_path), "--holdout", "0.4", "--seed",
+                          "9", "--json"))
+    assert held["data"] == "holdout"
+    assert held["n_rollouts"] == fit["estimates"]["holdout_new"]["n_rollouts"]
+    assert held["ips"] == pytest.approx(fit["estimates"]["holdout_new"]["ips"], rel=1e-10)
+    whole = json.loads(run("evaluate", str(out), str(sample_path), "--json"))
+    assert whole["data"] == "all" and whole["n_rollouts"] == 3000
+
+
+def test_a_holdout_column_splits_alike_in_memory_and_streamed(sample_path, tmp_path):
+    frame = pd.read_parquet(sample_path)
+    frame["late"] = (np.arange(len(frame)) >= 2000).astype(int)  # the last third, by time
+    path = tmp_path / "timed.parquet"
+    frame.to_parquet(path, index=False)
+    run = lambda *a: json.loads(subprocess.run(
+        [sys.executable, "-m", "ipower_cvx", "fit", str(path), "--policy", "softmax",
+         "--iterations", "2", "--holdout-column", "late", "--json", *a],
+        capture_output=True, text=True, timeout=300, check=True).stdout)
+    memory, streamed = run(), run("--stream", "--batch-rows", "700")
+    assert memory["estimates"]["holdout_new"]["n_rollouts"] == 1000
+    for a, b in zip(memory["history"], streamed["history"]):
+        assert b["holdout_ips"] == pytest.approx(a["holdout_ips"], rel=1e-7)
