@@ -27,7 +27,8 @@ from .estimators import Estimate
 from .logs import LoggedData
 from .policies import FAMILIES, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
 from .program import model_memory_bytes, solve_model, solve_surrogate
-from .trust import BOUNDS, PART_NAMES, SAFETY, SELECTION, TRAIN, GateResult, Part, Split, gate
+from .trust import (BOUNDS, SAFETY, SELECTION, TRAIN, GateResult, Split, choose, gate,
+                    part_of, stalled)
 
 #: ``strategy="auto"`` takes the exact program up to this many logged steps and parameters,
 #: the model beyond (docs/scaling.md): the exact program's canonicalisation grows as p^2
@@ -86,24 +87,6 @@ def _check_pass_memory(policy: Policy, source: DataSource) -> None:
             f"a pass for a {policy.family} policy{many} ({policy.n_params:,} parameters) over "
             f"pieces of {source.piece_rows:,} rows", needed, available,
             "number the actions 0..K-1 (K = --n-actions), or use smaller pieces (--batch-rows)")
-
-
-def _part(whole: DataSource, split: Split, code: int) -> DataSource:
-    """One part of the log; an empty one is an error that says which and what to change."""
-    try:
-        return whole.restricted(Part(split, (code,)))
-    except LogValidationError as exc:
-        if exc.column != "*":
-            raise
-        raise LogValidationError("*", f"the {PART_NAMES[code]} part of the split is empty: "
-                                 "hold out another fraction (holdout) or mark other rollouts "
-                                 "(holdout_column)") from None
-
-
-def _stalled(rows: list[dict], patience: int) -> bool:
-    """The held-out lower bound's best is more than ``patience`` iterations old."""
-    lows = [np.nan_to_num(r["holdout_ci_low"], nan=-np.inf) for r in rows if r["accepted"]]
-    return len(lows) - 1 - int(np.argmax(lows)) >= patience
 
 
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
@@ -375,8 +358,8 @@ class IPower:
         train, held = whole, {}
         if split is not None:
             codes = (SELECTION, SAFETY) if split.safety else (SELECTION,)
-            train = _part(whole, split, TRAIN)
-            held = {code: _part(whole, split, code) for code in codes}
+            train = part_of(whole, split, TRAIN)
+            held = {code: part_of(whole, split, code) for code in codes}
         merged = compress(train.data) if train.in_memory and self.compress else None
         return (InMemory(*merged) if merged is not None else train), train, whole, held
 
@@ -504,7 +487,7 @@ class IPower:
             if abs(after - before) <= self.tol * max(1.0, abs(before)):
                 reason = f"relative improvement under tol = {self.tol:g} at iteration {t}"
                 break
-            if self.stop_on_holdout and _stalled(rows, self.stop_on_holdout):
+            if self.stop_on_holdout and stalled(rows, self.stop_on_holdout):
                 reason = (f"the held-out lower bound has not improved for {self.stop_on_holdout} "
                           f"iterations (at iteration {t})")
                 break
@@ -512,7 +495,8 @@ class IPower:
         self.path_ = np.array(path)
         self.stop_reason_ = reason
         self.n_iter_ = int(self.history_["accepted"].sum()) - 1
-        self.selected_iteration_, self.deployed_, self.selection_ = self._selected(rows)
+        self.selected_iteration_, self.deployed_, self.selection_ = choose(
+            rows, self.select, self.deploy)
         self.history_["selected"] = self.history_["iteration"] == self.selected_iteration_
         params = path[self.selected_iteration_]
         stochastic = start.with_params(params)
@@ -536,28 +520,6 @@ class IPower:
         # the driver (a budget needs the per-rollout costs, and so the per-rollout objective)
         rowwise = source.one_step and not source.in_memory and not self._has_budget
         return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
-
-    def _selected(self, rows: list[dict]) -> tuple[int, str, str]:
-        """The history row to return, its form (stochastic or greedy), and why."""
-        accepted = [r["iteration"] for r in rows if r["accepted"]]
-        forms = {"stochastic": ("stochastic",), "greedy": ("greedy",),
-                 "auto": ("stochastic", "greedy")}[self.deploy]
-        if "holdout_ci_low" not in rows[0]:  # no held-out data: the last iterate, as asked
-            return accepted[-1], forms[0], "the last accepted iterate"
-        column = {"stochastic": "holdout_ci_low", "greedy": "holdout_greedy_ci_low"}
-        candidates = [(t, form) for t in (accepted if self.select == "holdout" else accepted[-1:])
-                      for form in forms]
-
-        def low(candidate):  # ties: the earlier iterate, the stochastic form
-            t, form = candidate
-            return np.nan_to_num(rows[t][column[form]], nan=-np.inf), -t, form == "stochastic"
-
-        t, form = max(candidates, key=low)
-        if len(candidates) == 1:
-            return t, form, f"the last accepted iterate ({form})"
-        which = "iterates and forms" if len(forms) > 1 else "iterates"
-        return t, form, (f"the highest held-out lower bound ({rows[t][column[form]]:.5g}) among "
-                         f"{len(candidates)} {which} ({form})")
 
     def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:

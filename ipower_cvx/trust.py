@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
+from .errors import LogValidationError
 from .estimators import Estimate
 
 #: the parts of a split
@@ -128,6 +129,55 @@ class Part:
     @property
     def name(self) -> str:
         return "+".join(PART_NAMES[c] for c in self.codes)
+
+
+def part_of(whole, split: Split, code: int):
+    """One part of a log (a :class:`~ipower_cvx.datapass.DataSource`); an empty one is an
+    error that says which and what to change."""
+    try:
+        return whole.restricted(Part(split, (code,)))
+    except LogValidationError as exc:
+        if exc.column != "*":
+            raise
+        raise LogValidationError("*", f"the {PART_NAMES[code]} part of the split is empty: "
+                                 "hold out another fraction (holdout) or mark other rollouts "
+                                 "(holdout_column)") from None
+
+
+# ------------------------------------------------------------------ choosing the iterate
+#: the history column holding each form's held-out lower bound
+_LOWER = {"stochastic": "holdout_ci_low", "greedy": "holdout_greedy_ci_low"}
+_FORMS = {"stochastic": ("stochastic",), "greedy": ("greedy",), "auto": ("stochastic", "greedy")}
+
+
+def choose(rows: list[dict], select: str, deploy: str) -> tuple[int, str, str]:
+    """The history row to return, its form (stochastic or greedy), and why: with ``select``
+    "holdout" the accepted iterate (and, under ``deploy`` "auto", form) whose held-out lower
+    bound is highest, ties to the earlier iterate and the stochastic form; with "last" the
+    last accepted iterate ("auto" choosing its form on held-out data)."""
+    accepted = [r["iteration"] for r in rows if r["accepted"]]
+    forms = _FORMS[deploy]
+    if "holdout_ci_low" not in rows[0]:  # no held-out data: the last iterate, as asked
+        return accepted[-1], forms[0], "the last accepted iterate"
+    candidates = [(t, form) for t in (accepted if select == "holdout" else accepted[-1:])
+                  for form in forms]
+
+    def lower(candidate):
+        t, form = candidate
+        return np.nan_to_num(rows[t][_LOWER[form]], nan=-np.inf), -t, form == "stochastic"
+
+    t, form = max(candidates, key=lower)
+    if len(candidates) == 1:
+        return t, form, f"the last accepted iterate ({form})"
+    which = "iterates and forms" if len(forms) > 1 else "iterates"
+    return t, form, (f"the highest held-out lower bound ({rows[t][_LOWER[form]]:.5g}) among "
+                     f"{len(candidates)} {which}")
+
+
+def stalled(rows: list[dict], patience: int) -> bool:
+    """The held-out lower bound's best is at least ``patience`` iterations old."""
+    lows = [np.nan_to_num(r["holdout_ci_low"], nan=-np.inf) for r in rows if r["accepted"]]
+    return len(lows) - 1 - int(np.argmax(lows)) >= patience
 
 
 # ------------------------------------------------------------------ bounds
