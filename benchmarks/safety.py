@@ -2,9 +2,10 @@
 
 Run:  python benchmarks/safety.py [--seeds 500] [--delta 0.05]
 
-1. Error rate: bandit logs from ``ipower_cvx.simulators.bandit`` whose rewards do not depend on
-   the context or the action, so every policy has the logging policy's value and any pass of the
-   gate claims an improvement that does not exist. Over ``--seeds`` seeds, the fraction of runs
+1. Error rate: bandit logs from ``ipower_cvx.simulators.bandit`` where nothing can be improved:
+   rewards that do not depend on the context or the action (every policy has the logging
+   policy's value), and a Gaussian logging policy at the reward's peak (with sigma fixed, the
+   best of its family). Any pass of the gate claims an improvement that does not exist. Over ``--seeds`` seeds, the fraction of runs
    that pass must be at most delta; printed with its Clopper-Pearson 95% interval, for both
    bounds.
 2. Power: the bundled sample's setting (its simulator and seed), the fraction of seeds whose
@@ -35,6 +36,16 @@ def null_logs(seed: int, n: int) -> LoggedData:
     return LoggedData.from_frame(sim.sample(n, seed=seed + 1))
 
 
+def optimal_logs(seed: int, n: int) -> LoggedData:
+    """A Gaussian logging policy at the reward's peak: with sigma fixed, none is better."""
+    from ipower_cvx import GaussianPolicy
+
+    sim = BanditSimulator("gaussian", n_features=3, seed=seed)
+    sim.logging_policy = GaussianPolicy(np.append(sim.gamma, 0.0), features=sim.features,
+                                        sigma=1.0)
+    return LoggedData.from_frame(sim.sample(n, seed=seed + 1))
+
+
 def rate(passes: int, runs: int) -> str:
     ci = stats.binomtest(passes, runs).proportion_ci(0.95)
     return f"{passes}/{runs} = {passes / runs:.3f} [95% CI {ci.low:.3f}, {ci.high:.3f}]"
@@ -54,12 +65,16 @@ def main() -> None:
                           SAMPLE["n_contexts"], seed=SAMPLE["seed"])
     if args.only_sample:
         return _sample(sim, started)
-    print(f"1. error rate, rewards independent of the action ({args.rows} rows, delta "
-          f"{args.delta:g}, T = 5, holdout 0.5 of which half safety)")
-    for bound in ("t", "bernstein"):
-        passes = sum(IPower(**fit, safety_bound=bound, seed=s).fit(null_logs(s, args.rows))
-                     .gate_.passed for s in range(args.seeds))
-        print(f"   {bound:9s}: passes {rate(passes, args.seeds)}")
+    print(f"1. error rate ({args.rows} rows, delta {args.delta:g}, T = 5, holdout 0.5 of which "
+          "half safety): any pass claims an improvement that does not exist")
+    for setting, logs, family in (
+            ("rewards independent of the action (softmax)", null_logs, dict(policy="softmax")),
+            ("logging policy optimal (gaussian, sigma 1)", optimal_logs,
+             dict(policy="gaussian", sigma=1.0))):
+        for bound in ("t", "bernstein"):
+            passes = sum(IPower(**{**fit, **family}, safety_bound=bound, seed=s)
+                         .fit(logs(s, args.rows)).gate_.passed for s in range(args.seeds))
+            print(f"   {setting}, {bound:9s}: passes {rate(passes, args.seeds)}")
 
     print("2. power on the bundled sample's setting (fraction of seeds that pass)")
     power_seeds = max(args.seeds // 10, 20)

@@ -138,15 +138,30 @@ def _null_logs(seed: int, n: int = 1200) -> LoggedData:
     return LoggedData.from_frame(sim.sample(n, seed=seed + 1))
 
 
-def test_the_gate_passes_no_more_often_than_delta_when_nothing_can_be_improved():
-    """40 seeds at delta = 0.2: passes ~ Binomial(40, <= 0.2); more than 16 has probability
+def _optimal_logs(seed: int, n: int = 1200) -> LoggedData:
+    """A Gaussian logging policy whose mean is the reward's peak: with sigma fixed at the
+    logging policy's, no policy of the family is better."""
+    from ipower_cvx import GaussianPolicy
+
+    sim = BanditSimulator("gaussian", n_features=3, seed=seed)
+    sim.logging_policy = GaussianPolicy(np.append(sim.gamma, 0.0), features=sim.features,
+                                        sigma=1.0)
+    return LoggedData.from_frame(sim.sample(n, seed=seed + 1))
+
+
+@pytest.mark.parametrize("logs, fit", [
+    (_null_logs, dict(policy="softmax")),
+    (_optimal_logs, dict(policy="gaussian", sigma=1.0)),
+], ids=["rewards independent of the action", "logging policy optimal"])
+def test_the_gate_passes_no_more_often_than_delta_when_nothing_can_be_improved(logs, fit):
+    """30 seeds at delta = 0.2: passes ~ Binomial(30, <= 0.2); more than 13 has probability
     under 0.1% (benchmarks/safety.py runs 500 seeds)."""
     delta, passes = 0.2, 0
-    for seed in range(40):
-        opt = IPower(policy="softmax", iterations=3, safety=delta, seed=seed).fit(_null_logs(seed))
+    for seed in range(30):
+        opt = IPower(**fit, iterations=3, safety=delta, seed=seed).fit(logs(seed))
         passes += opt.gate_.passed
-    assert stats.binom.sf(16, 40, delta) < 1e-3
-    assert passes <= 16
+    assert stats.binom.sf(13, 30, delta) < 1e-3
+    assert passes <= 13
 
 
 def test_a_failed_gate_exits_3_and_writes_nothing(sample_path, tmp_path):
