@@ -183,7 +183,9 @@ def cli_first_row(path: Path, arrow_read_s: float) -> dict:
             first = time.perf_counter() - t0
     proc.wait()
     t1 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import ipower_cvx"], check=True)
+    # what fit imports (the package itself loads its heavy modules lazily)
+    subprocess.run([sys.executable, "-c", "import ipower_cvx.optimizer, ipower_cvx.datapass"],
+                   check=True)
     imports = time.perf_counter() - t1
     return {"cli_first_row_s": first, "cli_import_s": imports,
             "cli_first_row_over_arrow": (first - imports) / arrow_read_s}

@@ -132,19 +132,23 @@ class WeightMoments:
     def of(cls, values: np.ndarray, log_weights: np.ndarray, cap: float | None = None,
            counts: np.ndarray | None = None) -> "WeightMoments":
         """The moments of one piece (arrays of the piece's rollouts)."""
-        m = np.ones_like(values) if counts is None else np.asarray(counts, dtype=np.float64)
         lw = capped_log_weights(log_weights, cap)
         top = float(lw.max())
         if not np.isfinite(top):  # every weight 0 (a greedy policy that takes no logged action)
             top = 0.0
         w = np.exp(lw - top)
-        n, s_w, s_w2 = float(m.sum()), float(m @ w), float(m @ (w * w))
+        # m w and m w^2 (m the multiplicities); without counts, plain sums (no vector of ones)
+        mw = w if counts is None else np.asarray(counts, dtype=np.float64) * w
+        mw2 = mw * w
+        n = float(values.size if counts is None else np.sum(counts))
+        s_w, s_w2 = float(mw.sum()), float(mw2.sum())
         y = values * w
-        y_mean = float(m @ y) / n
-        r_mean = float((m * w * w) @ values) / s_w2 if s_w2 > 0 else 0.0
-        return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean,
-                   y_m2=float(m @ (y - y_mean) ** 2), r_mean=r_mean,
-                   r_m2=float((m * w * w) @ (values - r_mean) ** 2))
+        y_mean = float(mw @ values) / n
+        r_mean = float(mw2 @ values) / s_w2 if s_w2 > 0 else 0.0
+        dy, dr = y - y_mean, values - r_mean
+        y_m2 = float(dy @ dy) if counts is None else float((counts * dy) @ dy)
+        return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean, y_m2=y_m2, r_mean=r_mean,
+                   r_m2=float((mw2 * dr) @ dr))
 
     def _at(self, top: float) -> "WeightMoments":
         """The same moments relative to a larger ``top``."""

@@ -180,6 +180,8 @@ class LoggedData:
 
     def rollout_sum(self, values: np.ndarray) -> np.ndarray:
         """Sum per-step values (shape (n_steps, ...)) over each rollout: shape (n_rollouts, ...)."""
+        if self.n_rollouts == self.n_steps:  # a bandit log: each sum is its one step
+            return values
         return np.add.reduceat(values, self.starts, axis=0)
 
     def per_step(self, values: np.ndarray) -> np.ndarray:
