@@ -89,6 +89,13 @@ def _check_pass_memory(policy: Policy, source: DataSource) -> None:
             "number the actions 0..K-1 (K = --n-actions), or use smaller pieces (--batch-rows)")
 
 
+def _same(a, b) -> bool:
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError):  # arrays, policies: compared by identity
+        return a is b
+
+
 def _check_number(name: str, value, low: float | None = None, *, strict: bool = False,
                   integer: bool = False, allow_none: bool = False, high: float | None = None):
     """scikit-learn's check_scalar, small: the argument, its value, the rule."""
@@ -247,6 +254,32 @@ class IPower:
         self.holdout, self.seed, self.holdout_column = holdout, seed, holdout_column
         self.select, self.stop_on_holdout, self.safety = select, stop_on_holdout, safety
         self.safety_bound, self.deploy = safety_bound, deploy
+
+    # ---------------------------------------------------------------- scikit-learn protocol
+    @classmethod
+    def _param_names(cls) -> list[str]:
+        import inspect
+
+        return [name for name in inspect.signature(cls.__init__).parameters if name != "self"]
+
+    def get_params(self, deep: bool = True) -> dict:
+        """The constructor's arguments, as scikit-learn's estimators give them (``clone`` works)."""
+        return {name: getattr(self, name) for name in self._param_names()}
+
+    def set_params(self, **params) -> "IPower":
+        """Set constructor arguments by name; returns ``self``."""
+        known = self._param_names()
+        for name, value in params.items():
+            if name not in known:
+                raise ValueError(f"IPower has no parameter {name!r}; known: {', '.join(known)}")
+            setattr(self, name, value)
+        return self
+
+    def __repr__(self) -> str:
+        defaults = type(self)().get_params()
+        changed = {k: v for k, v in self.get_params().items()
+                   if k != "callback" and not _same(v, defaults[k])}
+        return f"IPower({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
 
     # ---------------------------------------------------------------- set-up
     def _validate(self) -> None:
@@ -413,6 +446,7 @@ class IPower:
         self.n_rows_ = source.n_rollouts
         self.logging_estimate_: Estimate = objective.logging_estimate(self.cap)
         budget = self.budget_level_ = self._budget_level(objective)
+        self.logging_cost_estimate_ = self.cost_estimate_ = None  # without a cost column
         if source.has_costs:
             self.logging_cost_estimate_ = objective.logging_estimate(self.cap, costs=True)
         selection = self._objective(held[SELECTION], start) if held else None
@@ -506,7 +540,7 @@ class IPower:
         else:
             self.estimate_ = objective.estimate_of(self.policy_, self.cap)
         if source.has_costs:
-            self.cost_estimate_: Estimate = objective.estimate_of(self.policy_, self.cap, True)
+            self.cost_estimate_ = objective.estimate_of(self.policy_, self.cap, True)
         self.holdout_estimate_ = (None if selection is None else
                                   selection.estimate_of(self.policy_, HOLDOUT_CAP))
         self.gate_ = None

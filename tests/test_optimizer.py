@@ -125,3 +125,21 @@ def test_auto_falls_back_on_the_model_strategy_when_the_exact_program_fails(monk
     np.testing.assert_allclose(auto.policy_.params, model.policy_.params, rtol=0, atol=1e-12)
     with pytest.raises(SolverError, match="no verified optimum"):
         IPower(policy="softmax", iterations=2, strategy="exact").fit(data)
+
+
+def test_the_scikit_learn_estimator_protocol():
+    from sklearn.base import clone
+
+    opt = IPower(policy="logistic", iterations=3, cap=None, holdout=0.3, select="holdout")
+    params = opt.get_params()
+    assert params["policy"] == "logistic" and params["holdout"] == 0.3 and params["cap"] is None
+    twin = clone(opt)
+    assert twin is not opt and twin.get_params() == params
+    assert opt.set_params(iterations=5) is opt and opt.iterations == 5
+    with pytest.raises(ValueError, match="no parameter 'iteration'"):
+        opt.set_params(iteration=5)
+    assert repr(IPower(policy="logistic", cap=None)) == "IPower(policy='logistic', cap=None)"
+    data, _ = make_logs("logistic", seed=2)
+    fitted = IPower(policy="logistic", iterations=1).fit(data)
+    assert fitted.cost_estimate_ is None and fitted.logging_cost_estimate_ is None  # no costs
+    assert fitted.gate_ is None and fitted.holdout_estimate_ is None
