@@ -15,13 +15,17 @@ from .errors import (BudgetError, ClusterError, IPowerError, LogReadError, LogVa
 #: the public names of the heavy modules, imported on first use: importing the package (and so
 #: starting the command line, which handles Ctrl-C from its first line) does not load CVXPY
 _LAZY = {"Estimate": "estimators", "estimate": "estimators", "LoggedData": "logs",
-         "IPower": "optimizer", "GaussianPolicy": "policies", "LogisticPolicy": "policies",
-         "Policy": "policies", "SoftmaxPolicy": "policies"}
+         "IPower": "optimizer", "GaussianPolicy": "policies", "GreedyPolicy": "policies",
+         "LogisticPolicy": "policies", "Policy": "policies", "SoftmaxPolicy": "policies",
+         "evaluate": "evaluation", "ParquetStream": "datapass", "DaskSource": "datapass",
+         "open_source": "datapass", "plot_history": "plot"}
 
 __all__ = [
-    "BudgetError", "ClusterError", "Estimate", "GaussianPolicy", "IPower", "IPowerError",
-    "LogReadError", "LogValidationError", "LoggedData", "LogisticPolicy", "MemoryLimitError",
-    "NotFittedError", "Policy", "PolicyFileError", "SoftmaxPolicy", "SolverError", "estimate",
+    "BudgetError", "ClusterError", "DaskSource", "Estimate", "GaussianPolicy", "GreedyPolicy",
+    "IPower", "IPowerError", "LogReadError", "LogValidationError", "LoggedData",
+    "LogisticPolicy", "MemoryLimitError", "NotFittedError", "ParquetStream", "Policy",
+    "PolicyFileError", "SoftmaxPolicy", "SolverError", "estimate", "evaluate", "open_source",
+    "plot_history",
 ]
 __version__ = "0.1.0"
 

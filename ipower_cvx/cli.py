@@ -458,26 +458,11 @@ def _fit(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from .bounds import OffPolicyObjective
-    from .logs import LoggedData
+    from .evaluation import evaluate
     from .policies import Policy
-    from .trust import TRAIN, Split
 
-    policy = Policy.load(args.policy)
-    data = LoggedData.from_parquet(args.logs, features=policy.features,
-                                   holdout_column=args.holdout_column)
-    if policy.discrete:
-        data.discrete_actions(policy.n_actions)
-    part = "all"
-    if args.holdout is not None or args.holdout_column is not None:
-        if args.holdout is not None and not 0 < args.holdout < 1:
-            raise _UsageError(f"ipower-cvx evaluate: --holdout {args.holdout:g}: must be in (0, 1)")
-        split = Split(holdout=args.holdout or 0.0, seed=args.seed, column=args.holdout_column)
-        held = split.parts(data.rollout_ids, data.marked) != TRAIN
-        if not held.any():
-            raise _UsageError("ipower-cvx evaluate: the held-out part is empty")
-        data, part = data.select(held), "holdout"
-    est = OffPolicyObjective(data, policy).estimate_of(policy, args.cap)
+    est, part = evaluate(Policy.load(args.policy), args.logs, args.cap, args.holdout, args.seed,
+                         args.holdout_column)
     if args.json:
         print(json.dumps(_finite({**est.to_dict(), "data": part})))
     else:

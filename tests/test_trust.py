@@ -292,3 +292,18 @@ def test_a_holdout_column_splits_alike_in_memory_and_streamed(sample_path, tmp_p
     assert memory["estimates"]["holdout_new"]["n_rollouts"] == 1000
     for a, b in zip(memory["history"], streamed["history"]):
         assert b["holdout_ips"] == pytest.approx(a["holdout_ips"], rel=1e-7)
+
+
+def test_the_public_evaluate(sample_data):
+    from ipower_cvx import evaluate
+
+    opt = IPower(policy="softmax", iterations=2, holdout=0.3, seed=4).fit(sample_data)
+    est, part = evaluate(opt.policy_, sample_data, holdout=0.3, seed=4)
+    assert part == "holdout" and est.ips == pytest.approx(opt.holdout_estimate_.ips, rel=1e-12)
+    whole, part = evaluate(opt.policy_, sample_data)
+    policy = opt.policy_
+    w = np.exp(policy.log_prob(policy.design(sample_data.features), sample_data.actions)
+               - sample_data.log_propensities)
+    assert part == "all" and whole.ips == pytest.approx(np.mean(w * sample_data.rewards), rel=1e-10)
+    with pytest.raises(ValueError, match="read the log with"):
+        evaluate(opt.policy_, sample_data, holdout_column="late")

@@ -1,0 +1,38 @@
+"""Estimating a saved policy on logs: the whole log, or the held-out part of a fit's split."""
+
+from __future__ import annotations
+
+import os
+
+from .bounds import OffPolicyObjective
+from .estimators import Estimate
+from .logs import LoggedData
+from .policies import Policy
+from .trust import TRAIN, Split
+
+
+def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float | None = None,
+             holdout: float | None = None, seed: int = 0,
+             holdout_column: str | None = None) -> tuple[Estimate, str]:
+    """IPS, SNIPS, ESS and their intervals for ``policy`` on ``logs`` (a LoggedData or a
+    Parquet path), with weights capped at ``cap`` (None: unbiased). With ``holdout`` (and the
+    fit's ``seed``) or ``holdout_column``, on the held-out rollouts of that split only: the ones
+    a fit with the same arguments never saw. Returns (the estimate, "all" or "holdout")."""
+    if not isinstance(logs, LoggedData):
+        logs = LoggedData.from_parquet(logs, features=policy.features,
+                                       holdout_column=holdout_column)
+    if policy.discrete:
+        logs.discrete_actions(getattr(policy, "n_actions", None))
+    part = "all"
+    if holdout is not None or holdout_column is not None:
+        if holdout is not None and not 0 < holdout < 1:
+            raise ValueError(f"holdout = {holdout!r}: must be in (0, 1)")
+        if holdout_column is not None and logs.marked is None:
+            raise ValueError(f"holdout_column = {holdout_column!r}: read the log with "
+                             f"LoggedData.from_parquet(..., holdout_column={holdout_column!r})")
+        split = Split(holdout=holdout or 0.0, seed=seed, column=holdout_column)
+        held = split.parts(logs.rollout_ids, logs.marked) != TRAIN
+        if not held.any():
+            raise ValueError("the held-out part of the split is empty")
+        logs, part = logs.select(held), "holdout"
+    return OffPolicyObjective(logs, policy).estimate_of(policy, cap), part
