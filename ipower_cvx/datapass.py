@@ -39,7 +39,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from .errors import ClusterError, IPowerError, LogValidationError
+from .errors import ClusterError, IPowerError, LogValidationError, first_line
 from .logs import LoggedData, parquet_parts, schema_columns, unreadable
 from .policies import Policy
 from .trust import Part
@@ -51,10 +51,6 @@ CONNECT_SECONDS = 30
 WAIT_WORKERS = 180
 
 _log = logging.getLogger(__name__)
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -748,7 +744,7 @@ class DaskSource(_ParquetSource):
                 self.client = Client(scheduler, timeout=CONNECT_SECONDS)
             except (OSError, TimeoutError, ValueError) as exc:
                 raise ClusterError(f"cannot reach the Dask scheduler at {scheduler}: "
-                                   f"{_first_line(exc)}") from None
+                                   f"{first_line(exc)}") from None
         try:
             self._wait_for_workers(wait_workers)
             super().__init__(path, features, cost_column, batch_rows, progress, holdout_column)

@@ -119,3 +119,8 @@ def gib(n: int) -> str:
         if n >= size:
             return f"{n / size:.1f} {unit}"
     return f"{n / 2**10:.0f} KiB"
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (pyarrow's and Dask's run over several)."""
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]

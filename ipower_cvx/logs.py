@@ -19,7 +19,7 @@ import pandas as pd
 
 from . import _memory
 from ._atomic import atomic_path
-from .errors import LogReadError, LogValidationError, MemoryLimitError
+from .errors import LogReadError, LogValidationError, MemoryLimitError, first_line
 
 #: (column, type, required, meaning): the schema, as ``ipower-cvx schema`` prints it.
 SCHEMA: tuple[tuple[str, str, str, str], ...] = (
@@ -487,7 +487,7 @@ def parquet_parts(path: str | os.PathLike) -> ParquetParts:
 def unreadable(path: str | os.PathLike, exc: BaseException) -> LogReadError:
     """The one-line error for a file pyarrow cannot read: the file, and the first line of
     pyarrow's reason (its messages run over several lines, and may hold a whole schema)."""
-    reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    reason = first_line(exc)
     if len(reason) > 200:
         reason = reason[:200] + "..."
     return LogReadError(f"{path}: not a readable Parquet file ({reason})")

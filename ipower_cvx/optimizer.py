@@ -459,16 +459,20 @@ class IPower:
             est, params = state.estimate, state.params
             return float(b + est.ips - b * est.mean_weight - self.l2 * params @ params)
 
+        held_estimates: dict[tuple[int, str], Estimate] = {}  # (iteration, form): kept for
+        # the returned policy, so that its held-out estimate takes no pass of its own
+
         def held_out(row: dict, params: np.ndarray) -> None:
             """The iterate's held-out estimates (uncapped), beside the training ones."""
             if selection is None:
                 return
-            est = selection.at(params, HOLDOUT_CAP).estimate
+            t = row["iteration"]
+            est = held_estimates[t, "stochastic"] = selection.at(params, HOLDOUT_CAP).estimate
             row.update(holdout_ips=est.ips, holdout_snips=est.snips, holdout_ess=est.ess,
                        holdout_ci_low=est.ci_low, holdout_ci_high=est.ci_high)
             if self.deploy != "stochastic":  # the iterate's argmax form, a candidate too
-                greedy = selection.estimate_of(GreedyPolicy(start.with_params(params)),
-                                               HOLDOUT_CAP)
+                greedy = held_estimates[t, "greedy"] = selection.estimate_of(
+                    GreedyPolicy(start.with_params(params)), HOLDOUT_CAP)
                 row.update(holdout_greedy_ips=greedy.ips, holdout_greedy_ci_low=greedy.ci_low)
 
         # one pass over the data per iterate: its estimates feed the history and the stop test
@@ -536,13 +540,15 @@ class IPower:
         stochastic = start.with_params(params)
         self.policy_ = stochastic if self.deployed_ == "stochastic" else GreedyPolicy(stochastic)
         if self.deployed_ == "stochastic" and np.array_equal(params, kept.params):
-            self.estimate_: Estimate = kept.estimate  # the returned policy's, on the train part
+            # the returned policy's estimates on the train part, from the pass already made
+            self.estimate_: Estimate = kept.estimate
+            if source.has_costs:
+                self.cost_estimate_ = objective.cost_estimate(kept, self.cap)
         else:
             self.estimate_ = objective.estimate_of(self.policy_, self.cap)
-        if source.has_costs:
-            self.cost_estimate_ = objective.estimate_of(self.policy_, self.cap, True)
-        self.holdout_estimate_ = (None if selection is None else
-                                  selection.estimate_of(self.policy_, HOLDOUT_CAP))
+            if source.has_costs:
+                self.cost_estimate_ = objective.estimate_of(self.policy_, self.cap, True)
+        self.holdout_estimate_ = held_estimates.get((self.selected_iteration_, self.deployed_))
         self.gate_ = None
         if SAFETY in held:
             self.gate_ = self._gate(self._objective(held[SAFETY], start), self.policy_, budget,

@@ -30,7 +30,7 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 
 from ._atomic import write_text
-from .errors import PolicyFileError
+from .errors import PolicyFileError, first_line
 
 FORMAT = "ipower_cvx.policy"
 VERSION = 1
@@ -285,7 +285,7 @@ class Policy(ABC):
             raise PolicyFileError(f"{path}: not a policy file (JSON nested too deeply)") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise PolicyFileError(f"{path}: not a JSON policy file "
-                                  f"({str(exc).splitlines()[0]})") from None
+                                  f"({first_line(exc)})") from None
         return Policy.from_dict(spec)
 
     def _check_theta_shape(self, theta: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

@@ -43,7 +43,7 @@ import numpy as np
 from scipy.linalg import null_space
 
 from .bounds import AffineConstraint, CostBound, Surrogate
-from .errors import SolverError
+from .errors import SolverError, first_line
 
 #: Clarabel settings tried in order (see the module docstring).
 CLARABEL_ATTEMPTS: tuple[dict, ...] = (
@@ -310,7 +310,7 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
                 # no warm start: after a failed solve CVXPY would reuse the failed state
                 problem.solve(solver=name, warm_start=False, **settings)
         except cp.error.SolverError as exc:
-            statuses.append(f"solver_error ({str(exc).splitlines()[0]})")
+            statuses.append(f"solver_error ({first_line(exc)})")
             continue
         statuses.append(problem.status)
         # an "infeasible" verdict is not trusted at once: the next settings get their chance
@@ -540,7 +540,7 @@ class ModelProgram:
                     warnings.simplefilter("ignore")
                     self.problem.solve(solver=solver, warm_start=False, **settings)
             except cp.error.SolverError as exc:
-                statuses.append(f"solver_error ({str(exc).splitlines()[0]})")
+                statuses.append(f"solver_error ({first_line(exc)})")
                 continue
             statuses.append(self.problem.status)
             if self.problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):

@@ -126,10 +126,6 @@ class Part:
     def keep(self, rollout_ids: np.ndarray, marked: np.ndarray | None = None) -> np.ndarray:
         return np.isin(self.split.parts(rollout_ids, marked), self.codes)
 
-    @property
-    def name(self) -> str:
-        return "+".join(PART_NAMES[c] for c in self.codes)
-
 
 def part_of(whole, split: Split, code: int):
     """One part of a log (a :class:`~ipower_cvx.datapass.DataSource`); an empty one is an
