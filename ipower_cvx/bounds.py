@@ -39,6 +39,7 @@ from .estimators import (Estimate, WeightMoments, estimate, importance_weights, 
                          optimal_baseline)
 from .logs import LoggedData
 from .policies import Policy
+from .terms import ExpAffineTerms, Term
 
 class _Bound:
     """What every form of the bound L_nu derives from its data terms (:meth:`model`), its
@@ -87,6 +88,11 @@ class Surrogate(_Bound):
     exp_grad : ndarray (n_exp, n_params)
         g_i = grad l_i(nu) for the rollouts with c_i < 0 (the exp-affine terms), in order.
     l2 : float
+    extra : tuple of Term
+        Terms beyond the logged rollouts' own (:mod:`ipower_cvx.terms`): the doubly robust
+        bound's virtual rows, the variance penalty's squared ratios.
+    offset : float
+        A constant beyond b (the variance penalty's).
     """
 
     objective: "OffPolicyObjective"
@@ -96,6 +102,8 @@ class Surrogate(_Bound):
     anchor_loglik: np.ndarray
     exp_grad: np.ndarray
     l2: float
+    extra: tuple[Term, ...] = ()
+    offset: float = 0.0
 
     @property
     def log_mask(self) -> np.ndarray:
@@ -121,24 +129,39 @@ class Surrogate(_Bound):
     def constant(self) -> float:
         """The part of L_nu that does not depend on theta: b + sum_{c>=0} c_i (1 - l_i(nu))."""
         m = self.log_mask
-        return float(self.baseline + self.coef[m] @ (1.0 - self.anchor_loglik[m]))
+        return float(self.baseline + self.offset + self.coef[m] @ (1.0 - self.anchor_loglik[m])
+                     + sum(term.constant for term in self.extra))
 
     @property
     def anchor_value(self) -> float:
-        """L_nu(nu) = b + sum_i c_i - l2 ||nu||^2 (every log term is c_i, every exp term c_i)."""
-        return float(self.baseline + self.coef.sum() - self.l2 * self.anchor @ self.anchor)
+        """L_nu(nu) = b + sum_i c_i - l2 ||nu||^2 (every log term is c_i, every exp term c_i),
+        plus the extra terms' values at nu."""
+        return float(self.baseline + self.offset + self.coef.sum()
+                     + sum(term.anchor_value for term in self.extra)
+                     - self.l2 * self.anchor @ self.anchor)
 
     @property
     def scale(self) -> float:
-        """sum_i |c_i|: the size of the bound, by which the programs divide it."""
-        total = float(np.abs(self.coef).sum())
+        """sum_i |c_i| (and the extra terms' coefficients): the size of the bound, by which the
+        programs divide it."""
+        total = float(np.abs(self.coef).sum()) + sum(term.size for term in self.extra)
         return total if total > 0 else max(self.l2, 1.0)
 
     @cached_property
     def _term_size(self) -> float:
         m = self.log_mask
         return (float(self.coef[m] @ np.abs(self.anchor_loglik[m]))
-                + float(np.abs(self.exp_coef).sum()))
+                + float(np.abs(self.exp_coef).sum()) + sum(t.term_size for t in self.extra))
+
+    @cached_property
+    def exp_terms(self) -> ExpAffineTerms:
+        """The logged rollouts' exp-affine terms c_i exp(g_i . (theta - nu)), c_i < 0."""
+        return ExpAffineTerms(self.exp_coef, self.exp_grad, self.anchor)
+
+    @property
+    def terms(self) -> tuple[Term, ...]:
+        """Every term but the logged rollouts' log terms (which take a pass over the log)."""
+        return (self.exp_terms, *self.extra) if self.exp_coef.size else self.extra
 
     def model(self, params: np.ndarray, order: int = 2, blocks: bool = False
               ) -> tuple[float, np.ndarray, np.ndarray]:
@@ -152,37 +175,23 @@ class Surrogate(_Bound):
         policy = self.objective.policy.with_params(params)
         value, grad, hess = self.objective.source.weighted_loglik(policy, self.log_term_weights,
                                                                   order, blocks)
-        if self.exp_coef.size:
-            e = self._exp_terms(params)
-            value += float(e.sum())
+        index = policy.param_blocks if blocks else None
+        for term in self.terms:
+            v, g, h = term.model(params, order, index)
+            value += v
             if order >= 1:
-                grad = grad + e @ self.exp_grad
-            if order >= 2 and blocks:
-                g = self._exp_grad_by_block
-                hess = hess + (g * e) @ g.transpose(0, 2, 1)
-            elif order >= 2:
-                hess = hess + (self.exp_grad * e[:, None]).T @ self.exp_grad
+                grad = grad + g
+            if order >= 2:
+                hess = hess + h
         return float(value), grad, hess
-
-    @cached_property
-    def _exp_grad_by_block(self) -> np.ndarray:
-        """g_i along the family's parameter blocks, shape (n_blocks, size, n_exp): the layout
-        in which each block's curvature is one batched matrix product."""
-        index = self.objective.policy.param_blocks
-        return np.ascontiguousarray(self.exp_grad[:, index].transpose(1, 2, 0))
-
-    def _exp_terms(self, params: np.ndarray) -> np.ndarray:
-        """c_i exp(g_i . (theta - nu)) of the exp-affine terms, shape (n_exp,)."""
-        return self.exp_coef * np.exp(self.exp_grad @ (params - self.anchor))
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
         """The Hessian of :meth:`model`'s data terms at theta times ``vectors`` (n_params, m),
         in one pass, without forming the Hessian."""
         policy = self.objective.policy.with_params(params)
         out = self.objective.source.weighted_hvp(policy, self.log_term_weights, vectors)
-        if self.exp_coef.size:
-            e = self._exp_terms(params)
-            out = out + self.exp_grad.T @ (e[:, None] * (self.exp_grad @ vectors))
+        for term in self.terms:
+            out = out + term.hvp(params, vectors)
         return out
 
 @dataclass(frozen=True)

@@ -146,9 +146,7 @@ def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
     if rows.any():
         terms.append(policy.weighted_log_prob_expr(theta, obj.phi[rows], obj.actions[rows],
                                                    weights[rows] / scale))
-    if surrogate.exp_coef.size:
-        g = surrogate.exp_grad
-        terms.append((surrogate.exp_coef / scale) @ cp.exp(g @ theta - g @ nu))
+    terms += [term.expr(theta) / scale for term in surrogate.terms]
     if surrogate.l2 > 0:
         terms.append(-(surrogate.l2 / scale) * cp.sum_squares(theta))
     constraints = []

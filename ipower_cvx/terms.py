@@ -1,0 +1,122 @@
+r"""The bound's terms as objects: each gives its value, gradient and Hessian (or Hessian-vector
+products) at theta for the model strategy, its CVXPY expression for the exact one, and its
+share of the bound's constant, value at the anchor and scale. A bound is a constant plus a list
+of them (:class:`~ipower_cvx.bounds.Surrogate`), so a new objective is a new list, not a new
+program.
+
+Both kinds rest on the two inequalities of the paper (Lemmas 1-4), for a ratio
+r(theta) = pi_theta / pi_nu of a row (or a rollout) and l = log pi:
+
+* r >= 1 + log r, so v r >= v (1 + l(theta) - l(nu)) for v >= 0 (:class:`RowLogTerms`; the
+  logged rows' own log terms are :class:`~ipower_cvx.bounds.Surrogate`'s);
+* l concave, so r <= exp(g . (theta - nu)) with g = grad l(nu), and c r >= c exp(g . (theta -
+  nu)) for c < 0; the same for r^2 with slope 2 g (:class:`ExpAffineTerms`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .policies import Policy
+
+
+@dataclass(frozen=True, eq=False)
+class ExpAffineTerms:
+    r"""sum_j coef_j exp(slopes_j . (theta - nu)) with every coef_j < 0: the concave minorant of
+    a negative coefficient times a ratio pi_theta / pi_nu along the rows' log-likelihoods
+    (slope g_j = grad l_j(nu), by the concavity of l_j), or times its square (slope 2 g_j).
+    Exact, with its gradient, at theta = nu."""
+
+    coef: np.ndarray  # (m,)
+    slopes: np.ndarray  # (m, n_params)
+    anchor: np.ndarray
+
+    def values(self, params: np.ndarray) -> np.ndarray:
+        """Each term at theta, shape (m,)."""
+        with np.errstate(over="ignore"):  # far steps overflow: -inf there, the step refused
+            return self.coef * np.exp(self.slopes @ (params - self.anchor))
+
+    def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
+        """(value, gradient, Hessian) at theta; ``param_blocks``: the Hessian's diagonal blocks
+        along them instead of the whole matrix."""
+        e = self.values(params)
+        grad = e @ self.slopes if order >= 1 else None
+        hess = None
+        if order >= 2 and param_blocks is not None:
+            g = self.slopes[:, param_blocks].transpose(1, 2, 0)  # (n_blocks, size, m)
+            hess = (g * e) @ g.transpose(0, 2, 1)
+        elif order >= 2:
+            hess = (self.slopes * e[:, None]).T @ self.slopes
+        return float(e.sum()), grad, hess
+
+    def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        return self.slopes.T @ (self.values(params)[:, None] * (self.slopes @ vectors))
+
+    def expr(self, theta):
+        """The concave CVXPY expression (coef < 0 times a convex exp) at the variable theta."""
+        import cvxpy as cp
+
+        return self.coef @ cp.exp(self.slopes @ theta - self.slopes @ self.anchor)
+
+    @property
+    def constant(self) -> float:
+        return 0.0
+
+    @property
+    def anchor_value(self) -> float:
+        return float(self.coef.sum())
+
+    @property
+    def size(self) -> float:
+        """sum_j |coef_j|, the terms' share of the bound's scale (and of its rounding)."""
+        return float(np.abs(self.coef).sum())
+
+    term_size = size
+
+
+@dataclass(frozen=True, eq=False)
+class RowLogTerms:
+    r"""sum_j v_j (1 + log pi_theta(a_j | x_j) - log pi_nu(a_j | x_j)) with every v_j >= 0, over
+    rows held in memory (not logged steps: the doubly robust bound's virtual rows (x_i, a)):
+    the minorant r >= 1 + log r of v_j times the ratio pi_theta / pi_nu of row j."""
+
+    policy: Policy  # the family; its own parameters are not used
+    phi: np.ndarray  # (m, n_inputs)
+    actions: np.ndarray  # (m,)
+    weights: np.ndarray  # (m,) v_j >= 0
+    anchor_logprob: np.ndarray  # (m,) log pi_nu(a_j | x_j)
+
+    def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
+        """sum_j v_j log pi_theta(a_j | x_j) with its gradient and Hessian (the part that
+        varies; the rest is :attr:`constant`)."""
+        return self.policy.with_params(params).weighted_terms(
+            self.phi, self.actions, self.weights, order, param_blocks is not None)
+
+    def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        return self.policy.with_params(params).weighted_hvp(self.phi, self.actions,
+                                                            self.weights, vectors)
+
+    def expr(self, theta):
+        return self.policy.weighted_log_prob_expr(theta, self.phi, self.actions, self.weights)
+
+    @property
+    def constant(self) -> float:
+        return float(self.weights @ (1.0 - self.anchor_logprob))
+
+    @property
+    def anchor_value(self) -> float:
+        return float(self.weights.sum())
+
+    @property
+    def size(self) -> float:
+        return float(self.weights.sum())
+
+    @property
+    def term_size(self) -> float:
+        return float(self.weights @ np.abs(self.anchor_logprob))
+
+
+#: a term of the bound beyond the logged rows' own (see :attr:`Surrogate.extra`)
+Term = ExpAffineTerms | RowLogTerms
