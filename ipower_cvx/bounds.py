@@ -373,11 +373,21 @@ class OffPolicyObjective:
         b = (float(baseline) if baseline is not None
              else cv * optimal_baseline(self.returns, w, self.counts))
         coef = self.counts * (self.returns - b) * w / self.n_logged
+        return self.bound(anchor, loglik, coef, b, l2)
+
+    def bound(self, anchor: np.ndarray, anchor_loglik: np.ndarray, coef: np.ndarray,
+              baseline: float, l2: float, extra: tuple[Term, ...] = (), offset: float = 0.0,
+              exp_grad: np.ndarray | None = None) -> Surrogate:
+        """The bound b + offset + sum_i c_i r_i(theta) (each ratio r_i bounded by the sign of
+        c_i) + the ``extra`` terms - l2 ||theta||^2, for any per-rollout coefficients c_i;
+        ``exp_grad``, grad l_i(nu) of the rollouts with c_i < 0, when the caller has them."""
         exp_rollouts = coef < 0
-        exp_grad = (self.loglik_grad(anchor, exp_rollouts) if exp_rollouts.any()
-                    else np.zeros((0, anchor.size)))
-        return Surrogate(objective=self, anchor=anchor, baseline=b, coef=coef,
-                         anchor_loglik=loglik, exp_grad=exp_grad, l2=float(l2))
+        if exp_grad is None:
+            exp_grad = (self.loglik_grad(anchor, exp_rollouts) if exp_rollouts.any()
+                        else np.zeros((0, anchor.size)))
+        return Surrogate(objective=self, anchor=anchor, baseline=float(baseline), coef=coef,
+                         anchor_loglik=anchor_loglik, exp_grad=exp_grad, l2=float(l2),
+                         extra=tuple(extra), offset=float(offset))
 
     @property
     def costs(self) -> np.ndarray | None:

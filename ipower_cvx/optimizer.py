@@ -25,7 +25,9 @@ from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
 from .estimators import Estimate
 from .logs import LoggedData
+from .objectives import OBJECTIVES, DoublyRobust, Objective, doubly_robust
 from .policies import FAMILIES, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
+from .reward_models import REWARD_MODELS, QTable, RewardModel
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .trust import (BOUNDS, SAFETY, SELECTION, TRAIN, GateResult, Split, choose, gate,
                     part_of, stalled)
@@ -198,6 +200,17 @@ class IPower:
     safety_bound : {"t", "bernstein"}
         The gate's bounds: Student-t (approximate) or empirical Bernstein (conservative); see
         :mod:`ipower_cvx.trust`.
+    objective : {"ips", "snips", "dr", "crm"}
+        The estimator maximised (:mod:`ipower_cvx.objectives`): importance sampling with the
+        control variate (the paper's), self-normalised, doubly robust (one-step logs,
+        discrete actions, needs ``reward_model``) or variance-penalised.
+    variance_penalty : float
+        crm's lambda: maximise mu - lambda sqrt(V / N).
+    reward_model : {"ridge", "logistic", "hgb"} or QTable, optional
+        q(x, a) for the doubly robust objective and estimates (:mod:`ipower_cvx.reward_models`):
+        a scikit-learn model cross-fitted on the training part, or precomputed columns. With
+        one, every history row gains ``dr``, ``dr_ci_low``, ``dr_ci_high`` (and held out,
+        ``holdout_dr...``), whatever the objective.
     callback : callable, optional
         Called with each history row (a dict) as soon as it exists.
 
@@ -231,6 +244,9 @@ class IPower:
         "greedy") and ``selection_`` says why.
     gate_ : GateResult or None
         With ``safety``: the deploy gate's verdict and bounds (on the safety part).
+    dr_estimate_, holdout_dr_estimate_ : DoublyRobust or None
+        With a reward model: the doubly robust estimate of ``policy_`` (training part, capped
+        as the fit; held-out part, uncapped), with its 95% interval.
     """
 
     def __init__(self, policy: str = "softmax", iterations: int = 10, cap: float | None = 20.0,
@@ -243,7 +259,8 @@ class IPower:
                  holdout: float | None = None, seed: int = 0, holdout_column: str | None = None,
                  select: str = "last", stop_on_holdout: int | None = None,
                  safety: float | None = None, safety_bound: str = "t",
-                 deploy: str = "stochastic",
+                 deploy: str = "stochastic", objective: str = "ips",
+                 variance_penalty: float = 1.0, reward_model=None,
                  callback: Callable[[dict], None] | None = None):
         self.policy, self.iterations, self.cap, self.cv = policy, iterations, cap, cv
         self.baseline, self.l2, self.min_ess, self.tol, self.init = baseline, l2, min_ess, tol, init
@@ -254,6 +271,8 @@ class IPower:
         self.holdout, self.seed, self.holdout_column = holdout, seed, holdout_column
         self.select, self.stop_on_holdout, self.safety = select, stop_on_holdout, safety
         self.safety_bound, self.deploy = safety_bound, deploy
+        self.objective, self.variance_penalty = objective, variance_penalty
+        self.reward_model = reward_model
 
     # ---------------------------------------------------------------- scikit-learn protocol
     @classmethod
@@ -335,6 +354,20 @@ class IPower:
         if self._split() is None and (self.select == "holdout" or self.stop_on_holdout):
             raise ValueError("select = 'holdout' and stop_on_holdout need held-out data: set "
                              "holdout (or holdout_column)")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective = {self.objective!r}: must be one of "
+                             f"{', '.join(OBJECTIVES)}")
+        _check_number("variance_penalty", self.variance_penalty, 0)
+        if self.reward_model is not None or self.objective == "dr":
+            if not FAMILIES[self.policy].discrete:
+                raise ValueError("a reward model (objective = 'dr' or the DR estimates) needs a "
+                                 f"discrete policy (logistic, softmax), not {self.policy!r}")
+            if self.reward_model is None:
+                raise ValueError("objective = 'dr' needs reward_model: one of "
+                                 f"{', '.join(REWARD_MODELS)}, or a QTable of precomputed q "
+                                 "columns")
+            if not isinstance(self.reward_model, QTable):
+                RewardModel(self.reward_model)  # checks the name and that scikit-learn is there
         installed = cp.installed_solvers()
         if not isinstance(self.solver, str) or self.solver.upper() not in installed:
             raise ValueError(f"solver = {self.solver!r}: not an installed CVXPY solver; "
@@ -393,7 +426,9 @@ class IPower:
             codes = (SELECTION, SAFETY) if split.safety else (SELECTION,)
             train = part_of(whole, split, TRAIN)
             held = {code: part_of(whole, split, code) for code in codes}
-        merged = compress(train.data) if train.in_memory and self.compress else None
+        # precomputed q columns belong to input rows: identical rows may carry different q
+        merge = self.compress and not isinstance(self.reward_model, QTable)
+        merged = compress(train.data) if train.in_memory and merge else None
         return (InMemory(*merged) if merged is not None else train), train, whole, held
 
     def _resolve_strategy(self, source: DataSource, n_params: int) -> str:
@@ -409,7 +444,10 @@ class IPower:
             return self.strategy
         if conservative:
             return "exact"
-        small = (source.n_steps <= AUTO_EXACT_MAX_STEPS and n_params <= AUTO_EXACT_MAX_PARAMS)
+        rows = source.n_steps
+        if self.objective == "dr":  # and the virtual rows (x_i, a), one per action
+            rows *= 1 + getattr(self._start_policy, "n_actions", 1)
+        small = (rows <= AUTO_EXACT_MAX_STEPS and n_params <= AUTO_EXACT_MAX_PARAMS)
         return "exact" if source.in_memory and small else "model"
 
     @property
@@ -438,9 +476,11 @@ class IPower:
         self._validate()
         split = self._split()
         source, train, whole, held = self._source(data, split)
-        start = self._start(whole)  # its checks count the rows as logged, before merging
+        start = self._start_policy = self._start(whole)  # its checks count the rows as
+        # logged, before merging
         _check_pass_memory(start, source)
         objective = self._objective(source, start)
+        goal, held_q = self._goal(source, start, held)
         self.strategy_ = self._resolve_strategy(source, start.n_params)
         self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
@@ -454,13 +494,21 @@ class IPower:
                                           selection.logging_estimate(HOLDOUT_CAP))
 
         def regularised(state, b: float) -> float:
-            """J_hat(theta) - l2 ||theta||^2 with baseline b: b + IPS - b mean(w), from the
-            iterate's estimates."""
-            est, params = state.estimate, state.params
-            return float(b + est.ips - b * est.mean_weight - self.l2 * params @ params)
+            """The objective at the iterate minus l2 ||theta||^2 (ips: with baseline b)."""
+            params = state.params
+            return goal.value(objective, state, self.cap, b) - self.l2 * float(params @ params)
+
+        def add_estimates(row: dict, state, b: float) -> None:
+            """The objective's value, and with a reward model the DR estimate, of an iterate."""
+            row["objective"] = goal.value(objective, state, self.cap, b)
+            if goal.q is not None:
+                dr = doubly_robust(objective, start.with_params(state.params), goal.q,
+                                   self.cap, state.log_weights)
+                row.update(dr=dr.value, dr_ci_low=dr.ci_low, dr_ci_high=dr.ci_high)
 
         held_estimates: dict[tuple[int, str], Estimate] = {}  # (iteration, form): kept for
         # the returned policy, so that its held-out estimate takes no pass of its own
+        held_dr: dict[int, DoublyRobust] = {}
 
         def held_out(row: dict, params: np.ndarray) -> None:
             """The iterate's held-out estimates (uncapped), beside the training ones."""
@@ -470,6 +518,11 @@ class IPower:
             est = held_estimates[t, "stochastic"] = selection.at(params, HOLDOUT_CAP).estimate
             row.update(holdout_ips=est.ips, holdout_snips=est.snips, holdout_ess=est.ess,
                        holdout_ci_low=est.ci_low, holdout_ci_high=est.ci_high)
+            if SELECTION in held_q:
+                dr = held_dr[t] = doubly_robust(selection, start.with_params(params),
+                                                held_q[SELECTION], HOLDOUT_CAP)
+                row.update(holdout_dr=dr.value, holdout_dr_ci_low=dr.ci_low,
+                           holdout_dr_ci_high=dr.ci_high)
             if self.deploy != "stochastic":  # the iterate's argmax form, a candidate too
                 greedy = held_estimates[t, "greedy"] = selection.estimate_of(
                     GreedyPolicy(start.with_params(params)), HOLDOUT_CAP)
@@ -478,6 +531,9 @@ class IPower:
         # one pass over the data per iterate: its estimates feed the history and the stop test
         state = objective.at(start.params, self.cap)
         rows = [self._row(0, "start", state, float("nan"), None)]
+        first_b = (float(self.baseline) if self.baseline is not None
+                   else self.cv * state.estimate.baseline)
+        add_estimates(rows[0], state, first_b)
         held_out(rows[0], state.params)
         rows[0]["passes"], counted = source.passes, source.passes
         path = [state.params]
@@ -486,8 +542,8 @@ class IPower:
         reason = f"reached iterations = {self.iterations}"
         for t in range(1, self.iterations + 1):
             params = state.params
-            surrogate = objective.surrogate(params, cap=self.cap, cv=self.cv,
-                                            baseline=self.baseline, l2=self.l2, state=state)
+            surrogate = goal.surrogate(objective, state, cap=self.cap, cv=self.cv,
+                                       baseline=self.baseline, l2=self.l2)
             constraint = None
             if budget is not None:
                 bound = objective.cost_bound(params, budget, cap=self.cap,
@@ -507,6 +563,7 @@ class IPower:
             new_state = objective.at(solution.params, self.cap)
             row = self._row(t, solution.status, new_state, solution.value, solution)
             row["baseline"] = surrogate.baseline
+            add_estimates(row, new_state, surrogate.baseline)
             row["passes"], counted = source.passes - counted, source.passes
             if budget is not None:
                 row["cost"] = objective.cost_estimate(new_state, self.cap).ips
@@ -549,6 +606,13 @@ class IPower:
             if source.has_costs:
                 self.cost_estimate_ = objective.estimate_of(self.policy_, self.cap, True)
         self.holdout_estimate_ = held_estimates.get((self.selected_iteration_, self.deployed_))
+        self.dr_estimate_ = self.holdout_dr_estimate_ = None
+        if goal.q is not None:
+            self.dr_estimate_ = doubly_robust(objective, self.policy_, goal.q, self.cap)
+            self.holdout_dr_estimate_ = (
+                held_dr.get(self.selected_iteration_) if self.deployed_ == "stochastic"
+                else None if selection is None
+                else doubly_robust(selection, self.policy_, held_q[SELECTION], HOLDOUT_CAP))
         self.gate_ = None
         if SAFETY in held:
             self.gate_ = self._gate(self._objective(held[SAFETY], start), self.policy_, budget,
@@ -557,9 +621,36 @@ class IPower:
 
     def _objective(self, source: DataSource, start: Policy):
         # a streamed or distributed one-step log is kept row by row: nothing of its length on
-        # the driver (a budget needs the per-rollout costs, and so the per-rollout objective)
-        rowwise = source.one_step and not source.in_memory and not self._has_budget
+        # the driver (a budget needs the per-rollout costs, crm the rollouts' gradients, and
+        # so the per-rollout objective)
+        rowwise = (source.one_step and not source.in_memory and not self._has_budget
+                   and self.objective in ("ips", "snips"))
         return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
+
+    def _goal(self, source: DataSource, start: Policy, held: dict[int, DataSource]
+              ) -> tuple[Objective, dict[int, np.ndarray]]:
+        """The objective maximised and, with a reward model, q on the training rows
+        (cross-fitted) and on each held-out part (from the model fitted on the training rows,
+        which never saw them)."""
+        penalty = float(self.variance_penalty)
+        if self.reward_model is None:
+            return Objective(self.objective, penalty), {}
+        if not (source.in_memory and source.one_step):
+            raise ValueError("a reward model (objective = 'dr' or the DR estimates) needs a "
+                             "one-step (bandit) log in memory")
+        k, counts = start.n_actions, source.totals.counts
+        if isinstance(self.reward_model, QTable):
+            table = self.reward_model
+            if table.values.shape[1] != k:
+                raise ValueError(f"the q columns give {table.values.shape[1]} actions, the "
+                                 f"policy has {k}")
+            return (Objective(self.objective, penalty, table.q(source.data)),
+                    {code: table.q(part.data) for code, part in held.items()})
+        model = RewardModel(self.reward_model, seed=int(self.seed))
+        q = model.cross_fitted(source.data, k, counts)
+        predict = model.fitted(source.data, k, counts) if held else None
+        return (Objective(self.objective, penalty, q),
+                {code: predict(part.data) for code, part in held.items()})
 
     def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:
@@ -602,6 +693,7 @@ class IPower:
         high = objective.return_range[1]
         top = float(self.baseline) if self.baseline is not None else max(self.cv * high, 0.0)
         n_exp = (0 if isinstance(objective, RowwiseObjective)
+                 else objective.n_rollouts if self.objective in ("crm", "dr")
                  else int((objective.returns < top).sum()))
         needed = model_memory_bytes(start.param_blocks, n_exp)
         if needed > available:
@@ -645,3 +737,4 @@ class IPower:
         if name.endswith("_") and not name.startswith("__"):
             raise NotFittedError(f"this IPower is not fitted yet: call fit(data) before reading {name}")
         raise AttributeError(name)
+

@@ -300,13 +300,33 @@ class Policy(ABC):
         return f"{type(self).__name__}(features={list(self.features)}, intercept={self.intercept})"
 
 
-class LogisticPolicy(Policy):
+class DiscretePolicy(Policy):
+    """A policy over the actions 0..K-1 (``n_actions`` = K): it owns the probabilities of every
+    action, the scikit-learn and OBP views of them, and the greedy form."""
+
+    discrete = True
+    n_actions: int
+
+    @abstractmethod
+    def probabilities(self, phi: np.ndarray) -> np.ndarray:
+        """pi(a | x) for every action, from design rows: shape (n, K)."""
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """Action probabilities, shape (n, K)."""
+        return self.probabilities(self.design(X))
+
+    def action_dist(self, X: np.ndarray) -> np.ndarray:
+        """Action distribution in OBP's shape (n_rounds, n_actions, len_list=1)."""
+        return self.predict_proba(X)[:, :, None]
+
+
+class LogisticPolicy(DiscretePolicy):
     """Two actions: pi(1 | x) = sigmoid(theta . x), pi(0 | x) = sigmoid(-theta . x).
 
     log pi(a | x) = log sigmoid((2a - 1) theta . x), CVXPY: ``-cp.logistic(-z)``.
     """
 
-    family, discrete = "logistic", True
+    family = "logistic"
     n_actions = 2
 
     def __init__(self, theta: np.ndarray | None = None, *, features: Sequence[str], intercept: bool = True):
@@ -376,14 +396,10 @@ class LogisticPolicy(Policy):
         sign = 2.0 * np.asarray(actions, dtype=np.float64) - 1.0
         return -(weights @ cp.logistic(-cp.multiply(sign, phi @ params)))
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        """Action probabilities, shape (n, 2): columns pi(0 | x), pi(1 | x)."""
-        p1 = _sigmoid(self.design(X) @ self.theta)
+    def probabilities(self, phi):
+        """Columns pi(0 | x), pi(1 | x)."""
+        p1 = _sigmoid(phi @ self.theta)
         return np.column_stack([1.0 - p1, p1])
-
-    def action_dist(self, X: np.ndarray) -> np.ndarray:
-        """Action distribution in OBP's shape (n_rounds, n_actions, len_list=1)."""
-        return self.predict_proba(X)[:, :, None]
 
     def sample(self, X, rng):
         phi = self.design(X)
@@ -400,14 +416,14 @@ class LogisticPolicy(Policy):
         return cls(theta, features=features, intercept=intercept)
 
 
-class SoftmaxPolicy(Policy):
+class SoftmaxPolicy(DiscretePolicy):
     """K actions: z_k = theta_k . x, pi(a | x) = exp(z_a) / sum_k exp(z_k).
 
     ``theta`` has one row per action, shape (K, d); ``params`` is it flattened row-major.
     CVXPY: ``z_a - cp.log_sum_exp(Z, axis=1)``.
     """
 
-    family, discrete = "softmax", True
+    family = "softmax"
 
     def __init__(self, theta: np.ndarray | None = None, *, features: Sequence[str],
                  intercept: bool = True, n_actions: int | None = None):
@@ -559,13 +575,8 @@ class SoftmaxPolicy(Policy):
         z = phi @ theta.T
         return cp.sum(cp.multiply(theta, chosen)) - weights @ cp.log_sum_exp(z, axis=1)
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        """Action probabilities, shape (n, K)."""
-        return _softmax(self.design(X) @ self.theta.T)
-
-    def action_dist(self, X: np.ndarray) -> np.ndarray:
-        """Action distribution in OBP's shape (n_rounds, n_actions, len_list=1)."""
-        return self.predict_proba(X)[:, :, None]
+    def probabilities(self, phi):
+        return _softmax(phi @ self.theta.T)
 
     def sample(self, X, rng):
         phi = self.design(X)
@@ -704,7 +715,7 @@ FAMILIES: dict[str, type[Policy]] = {
     "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy}
 
 
-class GreedyPolicy(Policy):
+class GreedyPolicy(DiscretePolicy):
     """The deterministic form of a discrete policy: a = argmax_k pi(k | x) (ties to the
     smaller action), so pi(a | x) is 1 for that action and 0 for the others. It is deployed
     and evaluated (its importance weights are 1{a = argmax} / p0), never optimised: the bound's
@@ -712,8 +723,6 @@ class GreedyPolicy(Policy):
 
     Saved as its base policy's JSON with ``"deploy": "greedy"``.
     """
-
-    discrete = True
 
     def __init__(self, base: Policy):
         if not base.discrete or isinstance(base, GreedyPolicy):
@@ -739,12 +748,8 @@ class GreedyPolicy(Policy):
         hit = self._choice(phi) == np.asarray(actions).astype(np.int64)
         return np.where(hit, 0.0, -np.inf)
 
-    def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        choice = self._choice(self.design(X))
-        return np.eye(self.n_actions)[choice]
-
-    def action_dist(self, X: np.ndarray) -> np.ndarray:
-        return self.predict_proba(X)[:, :, None]
+    def probabilities(self, phi):
+        return np.eye(self.n_actions)[self._choice(phi)]
 
     def sample(self, X, rng):
         actions = self._choice(self.design(X)).astype(np.float64)

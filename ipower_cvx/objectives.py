@@ -1,0 +1,160 @@
+r"""The estimators the outer loop can maximise, each with its concave lower bound at an anchor
+nu (derived in docs/design.md). With w_i = w_i(theta) the (capped) importance weights,
+m_i the multiplicities, N = sum m_i and b the control variate:
+
+* ``ips``: J(theta) = b + (1/N) sum_i m_i (R_i - b) w_i, the paper's objective;
+* ``snips``: S(theta) = sum_i m_i R_i w_i / sum_i m_i w_i, maximised by Dinkelbach's method: the
+  IPS bound with b = S(nu) recomputed at every anchor; any theta whose bound beats its value
+  at nu has S(theta) > S(nu) (uncapped);
+* ``dr`` (bandits, discrete actions, a reward model q): (1/N) sum_i m_i [w_i (R_i - q(x_i, a_i))
+  + sum_a pi_theta(a | x_i) q(x_i, a)]; the second sum is bounded by log terms on virtual rows
+  (x_i, a) after subtracting min_a q(x_i, a), which leaves it unchanged since the
+  probabilities sum to one;
+* ``crm``: mu(theta) - lambda sqrt(V(theta) / N), with X_i = (R_i - b) w_i, mu = b + mean X and
+  V = mean X^2 - (mean X)^2 (counterfactual risk minimisation, as in POEM); bounded through
+  sqrt(V) <= V / (2 s) + s / 2 (s = sqrt V(nu)), mean(X)^2 >= its tangent at nu and
+  X_i^2 <= X_i(nu)^2 exp(2 g_i . (theta - nu)).
+
+Every bound equals its objective at nu and lies below it everywhere without a cap, so the
+objective never decreases across outer iterations (the MM property).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .bounds import AnchorState, OffPolicyObjective, Surrogate
+from .estimators import _t_quantile, importance_weights
+from .terms import ExpAffineTerms, RowLogTerms
+
+OBJECTIVES = ("ips", "snips", "dr", "crm")
+
+
+@dataclass(frozen=True)
+class DoublyRobust:
+    """The doubly robust estimate of one policy, with its 95% Student-t interval (the rows'
+    terms y_i = w_i (R_i - q_i) + sum_a pi(a | x_i) q(x_i, a) taken as independent draws)."""
+
+    value: float
+    ci_low: float
+    ci_high: float
+
+
+def doubly_robust(objective: OffPolicyObjective, policy, q: np.ndarray, cap: float | None,
+                  log_weights: np.ndarray | None = None) -> DoublyRobust:
+    """DR of any discrete ``policy`` (a greedy one too) on the one-step log of ``objective``,
+    with the reward model's q(x_i, a) (n, K); ``log_weights`` l(theta) - l_0 when known."""
+    if log_weights is None:
+        log_weights = objective.source.loglik(policy) - objective.logging_loglik
+    w = importance_weights(log_weights, cap)
+    logged_q = q[np.arange(q.shape[0]), objective.actions.astype(np.int64)]
+    y = (w * (objective.returns - logged_q)
+         + np.einsum("ik,ik->i", policy.probabilities(objective.phi), q))
+    m, n = objective.counts, float(objective.n_logged)
+    mean = float(m @ y) / n
+    sd = float(np.sqrt(m @ (y - mean) ** 2 / (n - 1))) if n > 1 else float("nan")
+    half = _t_quantile(int(round(n))) * sd / np.sqrt(n)
+    return DoublyRobust(mean, mean - half, mean + half)
+
+
+@dataclass(frozen=True)
+class Objective:
+    """Which estimator the loop maximises (``name`` in :data:`OBJECTIVES`); ``variance_penalty``
+    is crm's lambda; ``q`` (n_rollouts, K) the reward model's q(x_i, a) on the loop's rows,
+    for dr (cross-fitted: no row scored by a model that saw it)."""
+
+    name: str = "ips"
+    variance_penalty: float = 0.0
+    q: np.ndarray | None = None
+
+    def value(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+              baseline: float) -> float:
+        """The objective at the iterate of ``state`` (its estimates and log weights), with the
+        control variate ``baseline`` for ips and crm."""
+        est = state.estimate
+        if self.name == "ips":
+            return float(baseline + est.ips - baseline * est.mean_weight)
+        if self.name == "snips":
+            return float(est.snips)
+        if self.name == "dr":
+            return doubly_robust(objective, objective.policy.with_params(state.params), self.q,
+                                 cap, state.log_weights).value
+        x = self._centred_terms(objective, state, cap, baseline)
+        mean, second = _moments(x, objective)
+        return float(baseline + mean - self.variance_penalty
+                     * np.sqrt(max(second - mean ** 2, 0.0) / objective.n_logged))
+
+    @staticmethod
+    def _centred_terms(objective, state: AnchorState, cap: float | None, b: float) -> np.ndarray:
+        """X_i = (R_i - b) w_i."""
+        return (objective.returns - b) * importance_weights(state.log_weights, cap)
+
+    def surrogate(self, objective: OffPolicyObjective, state: AnchorState, *, cap: float | None,
+                  cv: float, baseline: float | None, l2: float) -> Surrogate:
+        """The bound at the iterate of ``state``."""
+        anchor = state.params
+        if self.name == "ips":
+            return objective.surrogate(anchor, cap=cap, cv=cv, baseline=baseline, l2=l2,
+                                       state=state)
+        if self.name == "snips":
+            return objective.surrogate(anchor, cap=cap, baseline=state.estimate.snips, l2=l2,
+                                       state=state)
+        if self.name == "dr":
+            return self._dr_bound(objective, state, cap, l2)
+        b = (float(baseline) if baseline is not None else cv * state.estimate.baseline)
+        return self._crm_bound(objective, state, cap, b, l2)
+
+    def _crm_bound(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+                   b: float, l2: float) -> Surrogate:
+        n = objective.n_logged
+        x = self._centred_terms(objective, state, cap, b)
+        mean, second = _moments(x, objective)
+        s = float(np.sqrt(max(second - mean ** 2, 0.0)))
+        # sqrt(V) <= V / (2 s) + s / 2 holds for any s > 0; a zero variance (every X_i equal)
+        # takes the smallest s float64 resolves on the terms' scale (tight up to it)
+        s = max(s, 1e-12 * max(float(np.abs(x).max()), 1e-300))
+        alpha = self.variance_penalty / (2.0 * s * np.sqrt(n))
+        kappa = 1.0 + 2.0 * alpha * mean
+        m = objective.counts
+        coef = kappa * m * x / n
+        square = -alpha * m * x * x / n
+        exp_rows = coef < 0
+        squared_rows = square < 0
+        anchor = state.params
+        grads = objective.loglik_grad(anchor, exp_rows | squared_rows)
+        index = np.cumsum(exp_rows | squared_rows) - 1
+        loglik = state.log_weights + objective.logging_loglik
+        extra = (ExpAffineTerms(square[squared_rows], 2.0 * grads[index[squared_rows]], anchor),)
+        offset = -alpha * mean ** 2 - self.variance_penalty * s / (2.0 * np.sqrt(n))
+        return objective.bound(anchor, loglik, coef, b, l2, extra, offset,
+                               exp_grad=grads[index[exp_rows]])
+
+    def _dr_bound(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+                  l2: float) -> Surrogate:
+        anchor, n, m = state.params, objective.n_logged, objective.counts
+        actions = objective.actions.astype(np.int64)
+        q = self.q
+        rows = np.arange(q.shape[0])
+        w = importance_weights(state.log_weights, cap)
+        coef = m * (objective.returns - q[rows, actions]) * w / n
+        # sum_a pi(a|x) q(x, a) = min_a q + sum_a pi(a|x) (q(x, a) - min_a q): every virtual
+        # coefficient >= 0, so the virtual rows are log terms only
+        low = q.min(axis=1)
+        phi = objective.phi
+        probabilities = objective.policy.with_params(anchor).probabilities(phi)
+        virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
+        context, action = np.nonzero(virtual > 0)
+        vphi, vactions = phi[context], action.astype(np.float64)
+        extra = (RowLogTerms(objective.policy, vphi, vactions, virtual[context, action],
+                             np.log(probabilities[context, action])),)
+        loglik = state.log_weights + objective.logging_loglik
+        return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
+
+
+def _moments(x: np.ndarray, objective: OffPolicyObjective) -> tuple[float, float]:
+    """(sum m_i X_i / N, sum m_i X_i^2 / N)."""
+    m, n = objective.counts, objective.n_logged
+    return float(m @ x) / n, float(m @ (x * x)) / n
+
