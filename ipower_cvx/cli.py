@@ -38,6 +38,11 @@ _COLUMNS = (("iteration", "iter", 4, "d"), ("status", "status", 18, "s"),
 _BUDGET_COLUMNS = (("cost", "cost", 9, ".5g"), ("dual", "dual", 9, ".4g"))
 #: with held-out data, also these
 _HOLDOUT_COLUMNS = (("holdout_ips", "ho_ips", 10, ".5g"), ("holdout_ci_low", "ho_low", 10, ".5g"))
+#: with a reward model, also these
+_DR_COLUMNS = (("dr", "dr", 10, ".5g"),)
+_HOLDOUT_DR_COLUMNS = (("holdout_dr", "ho_dr", 10, ".5g"),)
+#: for an objective other than ips, its value
+_OBJECTIVE_COLUMNS = (("objective", "objective", 10, ".5g"),)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,8 +59,9 @@ class _Terminated(BaseException):
     temporary output files are removed and nothing half-written is left."""
 
 
-#: the subcommand being run, for the interrupt message
+#: the subcommand being run, for the interrupt message; fit's objective, for its table
 _command: str | None = None
+_objective = "ips"
 
 
 def _on_sigterm(signum, frame):
@@ -78,8 +84,20 @@ def _features(text: str) -> list[str]:
     return names
 
 
+def _reward_flags(parser: argparse.ArgumentParser) -> None:
+    from .reward_models import REWARD_MODELS
+
+    model = parser.add_mutually_exclusive_group()
+    model.add_argument("--reward-model", choices=REWARD_MODELS, help="a reward model q(x, a), "
+                       "cross-fitted on the log (scikit-learn; the 'reward' extra): adds doubly "
+                       "robust estimates (discrete policies, one-step logs)")
+    model.add_argument("--q-columns", type=_features, metavar="COLS", help="precomputed "
+                       "q(x, a) columns, one per action in action order (q_0,q_1,...)")
+
+
 def _parser() -> _Parser:
     from .datapass import BATCH_ROWS, WAIT_WORKERS
+    from .objectives import OBJECTIVES
     from .optimizer import CONSTRAINTS, DEPLOY, SELECT, STRATEGIES
     from .trust import BOUNDS
     from .policies import FAMILIES
@@ -152,6 +170,13 @@ def _parser() -> _Parser:
                      "probability >= 1 - DELTA (else exit 3)")
     fit.add_argument("--safety-bound", choices=BOUNDS, default="t", help="the gate's bounds: "
                      "Student-t (default) or empirical Bernstein (conservative)")
+    fit.add_argument("--objective", choices=OBJECTIVES, default="ips", help="the estimator "
+                     "maximised: importance sampling with the control variate (ips, the "
+                     "default), self-normalised (snips), doubly robust (dr: needs "
+                     "--reward-model or --q-columns) or variance-penalised (crm)")
+    fit.add_argument("--variance-penalty", type=float, default=1.0, metavar="LAMBDA",
+                     help="crm: maximise mean - LAMBDA sqrt(variance / N) (default 1)")
+    _reward_flags(fit)
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     ev = sub.add_parser("evaluate", help="estimate a saved policy's value on logs")
@@ -164,6 +189,7 @@ def _parser() -> _Parser:
     ev_held.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts COL "
                          "marks")
     ev.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
+    _reward_flags(ev)
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     plot = sub.add_parser("plot", help="a figure of a fit's history (needs matplotlib)")
@@ -267,8 +293,11 @@ def _err(line: str) -> None:
 
 
 def _print_row(row: dict) -> None:
-    columns = (_COLUMNS + (_BUDGET_COLUMNS if "cost" in row else ())
-               + (_HOLDOUT_COLUMNS if "holdout_ips" in row else ()))
+    columns = (_COLUMNS + (_OBJECTIVE_COLUMNS if _objective != "ips" else ())
+               + (_BUDGET_COLUMNS if "cost" in row else ())
+               + (_DR_COLUMNS if "dr" in row else ())
+               + (_HOLDOUT_COLUMNS if "holdout_ips" in row else ())
+               + (_HOLDOUT_DR_COLUMNS if "holdout_dr" in row else ()))
     if row["iteration"] == 0:
         _err(" ".join(f"{label:>{width}}" for _, label, width, _ in columns))
     cells = []
@@ -284,8 +313,10 @@ def _summary(label: str, est) -> str:
     from .estimators import LEVEL
 
     pct = round(LEVEL * 100)
+    dr = ("" if math.isnan(est.dr) else
+          f"  DR {est.dr:.5g} [{est.dr_ci_low:.5g}, {est.dr_ci_high:.5g}]")
     return (f"{label}: IPS {est.ips:.5g} [{pct}% CI {est.ci_low:.5g}, {est.ci_high:.5g}]  "
-            f"SNIPS {est.snips:.5g} [{est.snips_ci_low:.5g}, {est.snips_ci_high:.5g}]  "
+            f"SNIPS {est.snips:.5g} [{est.snips_ci_low:.5g}, {est.snips_ci_high:.5g}]{dr}  "
             f"ESS {est.ess:.1f} of {est.n_rollouts}")
 
 
@@ -354,7 +385,17 @@ def _history_path(args: argparse.Namespace) -> str | None:
     return str(out.with_name(out.stem + ".history.csv"))
 
 
+def _reward_model(args: argparse.Namespace):
+    """--reward-model's name, or --q-columns read from the log (a QTable), or None."""
+    if args.q_columns is None:
+        return args.reward_model
+    from .reward_models import QTable
+
+    return QTable.from_parquet(args.logs, args.q_columns)
+
+
 def _fit(args: argparse.Namespace) -> int:
+    global _objective
     from .datapass import open_source
     from .optimizer import IPower
     from .policies import Policy
@@ -365,6 +406,7 @@ def _fit(args: argparse.Namespace) -> int:
         raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
                           "finite number of seconds >= 0")
     history_path = _history_path(args)
+    _objective = args.objective
     _check_outputs("fit", [args.logs, args.init],
                    [("--out", args.out), ("--history", history_path)])
     init = Policy.load(args.init) if args.init else None
@@ -376,7 +418,9 @@ def _fit(args: argparse.Namespace) -> int:
                  equality=args.equality, holdout=args.holdout, seed=args.seed,
                  holdout_column=args.holdout_column, select=args.select,
                  stop_on_holdout=args.stop_on_holdout, safety=args.safety,
-                 safety_bound=args.safety_bound, deploy=args.deploy, callback=_print_row)
+                 safety_bound=args.safety_bound, deploy=args.deploy, objective=args.objective,
+                 variance_penalty=args.variance_penalty,
+                 reward_model=_reward_model(args), callback=_print_row)
     opt._validate()  # a bad argument is reported before a cluster starts or a file is read
     if (args.budget is None and args.budget_ratio is None) and (
             args.equality or args.constraint != "linearised"):
@@ -462,7 +506,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .policies import Policy
 
     est, part = evaluate(Policy.load(args.policy), args.logs, args.cap, args.holdout, args.seed,
-                         args.holdout_column)
+                         args.holdout_column, _reward_model(args))
     if args.json:
         print(json.dumps(_finite({**est.to_dict(), "data": part})))
     else:

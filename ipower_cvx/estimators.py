@@ -95,6 +95,11 @@ class Estimate:
     #: sample standard deviations of the terms R_i w_i and of the weights w_i (for bounds)
     y_sd: float = float("nan")
     w_sd: float = float("nan")
+    #: the doubly robust estimate and its interval, when a reward model was given (see
+    #: :func:`ipower_cvx.objectives.doubly_robust`)
+    dr: float = float("nan")
+    dr_ci_low: float = float("nan")
+    dr_ci_high: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)

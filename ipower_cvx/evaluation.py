@@ -7,23 +7,31 @@ import os
 from .bounds import OffPolicyObjective
 from .estimators import Estimate
 from .logs import LoggedData
+from .objectives import doubly_robust, with_dr
 from .policies import Policy
+from .reward_models import QTable, reward_q
 from .trust import TRAIN, Split
 
 
 def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float | None = None,
              holdout: float | None = None, seed: int = 0,
-             holdout_column: str | None = None) -> tuple[Estimate, str]:
+             holdout_column: str | None = None, reward_model: "str | QTable | None" = None
+             ) -> tuple[Estimate, str]:
     """IPS, SNIPS, ESS and their intervals for ``policy`` on ``logs`` (a LoggedData or a
     Parquet path), with weights capped at ``cap`` (None: unbiased). With ``holdout`` (and the
     fit's ``seed``) or ``holdout_column``, on the held-out rollouts of that split only: the ones
-    a fit with the same arguments never saw. Returns (the estimate, "all" or "holdout")."""
+    a fit with the same arguments never saw. With a ``reward_model`` (discrete policies,
+    one-step logs; see :mod:`ipower_cvx.reward_models`) the estimate's DR fields are set: q
+    cross-fitted on the whole log, or on a held-out part fitted on the rest of it.
+    Returns (the estimate, "all" or "holdout")."""
     if not isinstance(logs, LoggedData):
         logs = LoggedData.from_parquet(logs, features=policy.features,
                                        holdout_column=holdout_column)
     if policy.discrete:
         logs.discrete_actions(getattr(policy, "n_actions", None))
-    part = "all"
+    if reward_model is not None and not policy.discrete:
+        raise ValueError(f"a reward model needs a discrete policy, not {policy.family}")
+    part, rest = "all", None
     if holdout is not None or holdout_column is not None:
         if holdout is not None and not 0 < holdout < 1:
             raise ValueError(f"holdout = {holdout!r}: must be in (0, 1)")
@@ -34,5 +42,12 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
         held = split.parts(logs.rollout_ids, logs.marked) != TRAIN
         if not held.any():
             raise ValueError("the held-out part of the split is empty")
-        logs, part = logs.select(held), "holdout"
-    return OffPolicyObjective(logs, policy).estimate_of(policy, cap), part
+        logs, rest, part = logs.select(held), logs.select(~held), "holdout"
+    objective = OffPolicyObjective(logs, policy)
+    est = objective.estimate_of(policy, cap)
+    if reward_model is not None:
+        k = policy.n_actions
+        q = (reward_q(reward_model, logs, k, seed=seed)[0] if rest is None
+             else reward_q(reward_model, rest, k, [logs], seed=seed, own=False)[1][0])
+        est = with_dr(est, doubly_robust(objective, policy, q, cap))
+    return est, part

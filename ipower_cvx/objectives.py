@@ -21,31 +21,23 @@ objective never decreases across outer iterations (the MM property).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .bounds import AnchorState, OffPolicyObjective, Surrogate
-from .estimators import _t_quantile, importance_weights
+from .estimators import Estimate, _t_quantile, importance_weights
 from .terms import ExpAffineTerms, RowLogTerms
 
 OBJECTIVES = ("ips", "snips", "dr", "crm")
 
 
-@dataclass(frozen=True)
-class DoublyRobust:
-    """The doubly robust estimate of one policy, with its 95% Student-t interval (the rows'
-    terms y_i = w_i (R_i - q_i) + sum_a pi(a | x_i) q(x_i, a) taken as independent draws)."""
-
-    value: float
-    ci_low: float
-    ci_high: float
-
-
 def doubly_robust(objective: OffPolicyObjective, policy, q: np.ndarray, cap: float | None,
-                  log_weights: np.ndarray | None = None) -> DoublyRobust:
+                  log_weights: np.ndarray | None = None) -> tuple[float, float, float]:
     """DR of any discrete ``policy`` (a greedy one too) on the one-step log of ``objective``,
-    with the reward model's q(x_i, a) (n, K); ``log_weights`` l(theta) - l_0 when known."""
+    with the reward model's q(x_i, a) (n, K), and its 95% Student-t interval (the rows' terms
+    y_i = w_i (R_i - q_i) + sum_a pi(a | x_i) q(x_i, a) taken as independent draws):
+    (value, low, high). ``log_weights`` are l(theta) - l_0, when known."""
     if log_weights is None:
         log_weights = objective.source.loglik(policy) - objective.logging_loglik
     w = importance_weights(log_weights, cap)
@@ -55,8 +47,13 @@ def doubly_robust(objective: OffPolicyObjective, policy, q: np.ndarray, cap: flo
     m, n = objective.counts, float(objective.n_logged)
     mean = float(m @ y) / n
     sd = float(np.sqrt(m @ (y - mean) ** 2 / (n - 1))) if n > 1 else float("nan")
-    half = _t_quantile(int(round(n))) * sd / np.sqrt(n)
-    return DoublyRobust(mean, mean - half, mean + half)
+    half = float(_t_quantile(int(round(n))) * sd / np.sqrt(n))
+    return mean, mean - half, mean + half
+
+
+def with_dr(est: Estimate, dr: tuple[float, float, float]) -> Estimate:
+    """``est`` with its DR fields set."""
+    return replace(est, dr=dr[0], dr_ci_low=dr[1], dr_ci_high=dr[2])
 
 
 @dataclass(frozen=True)
@@ -80,7 +77,7 @@ class Objective:
             return float(est.snips)
         if self.name == "dr":
             return doubly_robust(objective, objective.policy.with_params(state.params), self.q,
-                                 cap, state.log_weights).value
+                                 cap, state.log_weights)[0]
         x = self._centred_terms(objective, state, cap, baseline)
         mean, second = _moments(x, objective)
         return float(baseline + mean - self.variance_penalty

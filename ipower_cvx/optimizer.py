@@ -25,9 +25,9 @@ from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
 from .estimators import Estimate
 from .logs import LoggedData
-from .objectives import OBJECTIVES, DoublyRobust, Objective, doubly_robust
+from .objectives import OBJECTIVES, Objective, doubly_robust, with_dr
 from .policies import FAMILIES, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
-from .reward_models import REWARD_MODELS, QTable, RewardModel
+from .reward_models import REWARD_MODELS, QTable, RewardModel, reward_q
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .trust import (BOUNDS, SAFETY, SELECTION, TRAIN, GateResult, Split, choose, gate,
                     part_of, stalled)
@@ -210,7 +210,8 @@ class IPower:
         q(x, a) for the doubly robust objective and estimates (:mod:`ipower_cvx.reward_models`):
         a scikit-learn model cross-fitted on the training part, or precomputed columns. With
         one, every history row gains ``dr``, ``dr_ci_low``, ``dr_ci_high`` (and held out,
-        ``holdout_dr...``), whatever the objective.
+        ``holdout_dr...``), whatever the objective, and so do ``estimate_`` and
+        ``holdout_estimate_`` (fields ``dr``, ``dr_ci_low``, ``dr_ci_high``).
     callback : callable, optional
         Called with each history row (a dict) as soon as it exists.
 
@@ -244,9 +245,6 @@ class IPower:
         "greedy") and ``selection_`` says why.
     gate_ : GateResult or None
         With ``safety``: the deploy gate's verdict and bounds (on the safety part).
-    dr_estimate_, holdout_dr_estimate_ : DoublyRobust or None
-        With a reward model: the doubly robust estimate of ``policy_`` (training part, capped
-        as the fit; held-out part, uncapped), with its 95% interval.
     """
 
     def __init__(self, policy: str = "softmax", iterations: int = 10, cap: float | None = 20.0,
@@ -502,30 +500,36 @@ class IPower:
             """The objective's value, and with a reward model the DR estimate, of an iterate."""
             row["objective"] = goal.value(objective, state, self.cap, b)
             if goal.q is not None:
-                dr = doubly_robust(objective, start.with_params(state.params), goal.q,
-                                   self.cap, state.log_weights)
-                row.update(dr=dr.value, dr_ci_low=dr.ci_low, dr_ci_high=dr.ci_high)
+                row["dr"], row["dr_ci_low"], row["dr_ci_high"] = doubly_robust(
+                    objective, start.with_params(state.params), goal.q, self.cap,
+                    state.log_weights)
 
         held_estimates: dict[tuple[int, str], Estimate] = {}  # (iteration, form): kept for
         # the returned policy, so that its held-out estimate takes no pass of its own
-        held_dr: dict[int, DoublyRobust] = {}
 
         def held_out(row: dict, params: np.ndarray) -> None:
             """The iterate's held-out estimates (uncapped), beside the training ones."""
             if selection is None:
                 return
             t = row["iteration"]
-            est = held_estimates[t, "stochastic"] = selection.at(params, HOLDOUT_CAP).estimate
+            held_state = selection.at(params, HOLDOUT_CAP)
+            est = held_state.estimate
+            if SELECTION in held_q:
+                est = with_dr(est, doubly_robust(selection, start.with_params(params),
+                                                 held_q[SELECTION], HOLDOUT_CAP,
+                                                 held_state.log_weights))
+                row.update(holdout_dr=est.dr, holdout_dr_ci_low=est.dr_ci_low,
+                           holdout_dr_ci_high=est.dr_ci_high)
+            held_estimates[t, "stochastic"] = est
             row.update(holdout_ips=est.ips, holdout_snips=est.snips, holdout_ess=est.ess,
                        holdout_ci_low=est.ci_low, holdout_ci_high=est.ci_high)
-            if SELECTION in held_q:
-                dr = held_dr[t] = doubly_robust(selection, start.with_params(params),
-                                                held_q[SELECTION], HOLDOUT_CAP)
-                row.update(holdout_dr=dr.value, holdout_dr_ci_low=dr.ci_low,
-                           holdout_dr_ci_high=dr.ci_high)
             if self.deploy != "stochastic":  # the iterate's argmax form, a candidate too
-                greedy = held_estimates[t, "greedy"] = selection.estimate_of(
-                    GreedyPolicy(start.with_params(params)), HOLDOUT_CAP)
+                form = GreedyPolicy(start.with_params(params))
+                greedy = selection.estimate_of(form, HOLDOUT_CAP)
+                if SELECTION in held_q:
+                    greedy = with_dr(greedy, doubly_robust(selection, form, held_q[SELECTION],
+                                                           HOLDOUT_CAP))
+                held_estimates[t, "greedy"] = greedy
                 row.update(holdout_greedy_ips=greedy.ips, holdout_greedy_ci_low=greedy.ci_low)
 
         # one pass over the data per iterate: its estimates feed the history and the stop test
@@ -606,13 +610,9 @@ class IPower:
             if source.has_costs:
                 self.cost_estimate_ = objective.estimate_of(self.policy_, self.cap, True)
         self.holdout_estimate_ = held_estimates.get((self.selected_iteration_, self.deployed_))
-        self.dr_estimate_ = self.holdout_dr_estimate_ = None
         if goal.q is not None:
-            self.dr_estimate_ = doubly_robust(objective, self.policy_, goal.q, self.cap)
-            self.holdout_dr_estimate_ = (
-                held_dr.get(self.selected_iteration_) if self.deployed_ == "stochastic"
-                else None if selection is None
-                else doubly_robust(selection, self.policy_, held_q[SELECTION], HOLDOUT_CAP))
+            self.estimate_ = with_dr(self.estimate_, doubly_robust(objective, self.policy_,
+                                                                   goal.q, self.cap))
         self.gate_ = None
         if SAFETY in held:
             self.gate_ = self._gate(self._objective(held[SAFETY], start), self.policy_, budget,
@@ -638,19 +638,10 @@ class IPower:
         if not (source.in_memory and source.one_step):
             raise ValueError("a reward model (objective = 'dr' or the DR estimates) needs a "
                              "one-step (bandit) log in memory")
-        k, counts = start.n_actions, source.totals.counts
-        if isinstance(self.reward_model, QTable):
-            table = self.reward_model
-            if table.values.shape[1] != k:
-                raise ValueError(f"the q columns give {table.values.shape[1]} actions, the "
-                                 f"policy has {k}")
-            return (Objective(self.objective, penalty, table.q(source.data)),
-                    {code: table.q(part.data) for code, part in held.items()})
-        model = RewardModel(self.reward_model, seed=int(self.seed))
-        q = model.cross_fitted(source.data, k, counts)
-        predict = model.fitted(source.data, k, counts) if held else None
-        return (Objective(self.objective, penalty, q),
-                {code: predict(part.data) for code, part in held.items()})
+        q, held_q = reward_q(self.reward_model, source.data, start.n_actions,
+                             [part.data for part in held.values()], source.totals.counts,
+                             int(self.seed))
+        return Objective(self.objective, penalty, q), dict(zip(held, held_q))
 
     def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:

@@ -11,12 +11,14 @@ with a shared ridge penalty, evaluated for every action without building the (n 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from .errors import LogValidationError
-from .logs import LoggedData
+from .logs import LoggedData, _bounded_column, parquet_parts
 
 REWARD_MODELS = ("ridge", "logistic", "hgb")
 #: folds of the cross-fitting
@@ -40,7 +42,29 @@ class QTable:
 
     def q(self, data: LoggedData) -> np.ndarray:
         """q(x_i, a) on the rows of ``data`` (any part of the log it was read from)."""
+        if self.values.shape[0] <= int(data.source_rows.max()):
+            raise ValueError(f"the q columns have {self.values.shape[0]:,} rows, the log "
+                             f"{int(data.source_rows.max()) + 1:,}: read them from the same log")
         return self.values[data.source_rows]
+
+    @classmethod
+    def from_frame(cls, frame, columns: Sequence[str]) -> "QTable":
+        """The ``columns`` (q_0 .. q_{K-1}, in action order) of a frame in the log's schema."""
+        if len(columns) < 2:
+            raise ValueError("q columns: give one per action (at least 2)")
+        missing = [c for c in columns if c not in frame.columns]
+        if missing:
+            raise LogValidationError(missing[0], "q column is missing")
+        return cls(np.column_stack([_bounded_column(frame, c) for c in columns]), tuple(columns))
+
+    @classmethod
+    def from_parquet(cls, path: str | os.PathLike, columns: Sequence[str]) -> "QTable":
+        """The ``columns`` of a Parquet log (a file or a folder of parts), row for row."""
+        parts = parquet_parts(path)
+        missing = [c for c in columns if c not in parts.schema.names]
+        if missing:
+            raise LogValidationError(missing[0], "q column is missing")
+        return cls.from_frame(parts.read(list(columns)).to_pandas(), columns)
 
 
 def _linear_design(features: np.ndarray, actions: np.ndarray, k: int) -> np.ndarray:
@@ -122,3 +146,22 @@ class RewardModel:
         model = self._fit(data.features, data.actions.astype(np.int64), data.rewards,
                           counts, k)
         return lambda other: self._predict(model, other.features, k)
+
+
+def reward_q(model: "str | QTable", data: LoggedData, k: int, others: Sequence[LoggedData] = (),
+             counts: np.ndarray | None = None, seed: int = 0, own: bool = True
+             ) -> tuple[np.ndarray | None, list[np.ndarray]]:
+    """q(x, a) (n, K) on the one-step log ``data``, cross-fitted (``own``; None otherwise), and
+    on each log of ``others`` from the model fitted on all of ``data``, which never saw them."""
+    if data.n_rollouts != data.n_steps:
+        raise ValueError("a reward model needs a one-step (bandit) log: every rollout a "
+                         "single row")
+    if isinstance(model, QTable):
+        if model.values.shape[1] != k:
+            raise ValueError(f"the q columns give {model.values.shape[1]} actions, the policy "
+                             f"has {k}")
+        return (model.q(data) if own else None), [model.q(other) for other in others]
+    fitted = RewardModel(model, seed=seed)
+    q = fitted.cross_fitted(data, k, counts) if own else None
+    predict = fitted.fitted(data, k, counts) if others else None
+    return q, [predict(other) for other in others]
