@@ -18,13 +18,15 @@ _LAZY = {"Estimate": "estimators", "estimate": "estimators", "LoggedData": "logs
          "IPower": "optimizer", "GaussianPolicy": "policies", "GreedyPolicy": "policies",
          "LogisticPolicy": "policies", "Policy": "policies", "SoftmaxPolicy": "policies",
          "evaluate": "evaluation", "ParquetStream": "datapass", "DaskSource": "datapass",
-         "open_source": "datapass", "plot_history": "plot"}
+         "open_source": "datapass", "plot_history": "plot", "QTable": "reward_models",
+         "DiscretePolicy": "policies"}
 
 __all__ = [
-    "BudgetError", "ClusterError", "DaskSource", "Estimate", "GaussianPolicy", "GreedyPolicy",
+    "BudgetError", "ClusterError", "DaskSource", "DiscretePolicy", "Estimate", "GaussianPolicy",
+    "GreedyPolicy",
     "IPower", "IPowerError", "LogReadError", "LogValidationError", "LoggedData",
     "LogisticPolicy", "MemoryLimitError", "NotFittedError", "ParquetStream", "Policy",
-    "PolicyFileError", "SoftmaxPolicy", "SolverError", "estimate", "evaluate", "open_source",
+    "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "estimate", "evaluate", "open_source",
     "plot_history",
 ]
 __version__ = "0.1.0"

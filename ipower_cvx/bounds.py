@@ -1,7 +1,7 @@
 r"""The control variate's coefficients and the concave lower bound (paper, Sections 4-5); the
 importance weights themselves are computed in :mod:`ipower_cvx.estimators`.
 
-Notation (DESIGN.md): rollout i has log-likelihood :math:`l_i(\theta) = \sum_t \log\pi_\theta(a_{it}|x_{it})`
+Notation (docs/design.md): rollout i has log-likelihood :math:`l_i(\theta) = \sum_t \log\pi_\theta(a_{it}|x_{it})`
 under the policy and :math:`l_{0i}` under the logging policy; its return is :math:`R_i`.
 
 .. math::

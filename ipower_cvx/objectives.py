@@ -67,21 +67,24 @@ class Objective:
     q: np.ndarray | None = None
 
     def value(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
-              baseline: float) -> float:
+              baseline: float, l2: float = 0.0) -> float:
         """The objective at the iterate of ``state`` (its estimates and log weights), with the
-        control variate ``baseline`` for ips and crm."""
-        est = state.estimate
-        if self.name == "ips":
-            return float(baseline + est.ips - baseline * est.mean_weight)
+        control variate ``baseline`` for ips and crm, minus ``l2`` ||theta||^2."""
+        est, params = state.estimate, state.params
+        ridge = l2 * params @ params
+        if self.name == "ips":  # one expression: the stop test compares these to 1e-13
+            return float(baseline + est.ips - baseline * est.mean_weight - ridge)
         if self.name == "snips":
-            return float(est.snips)
-        if self.name == "dr":
-            return doubly_robust(objective, objective.policy.with_params(state.params), self.q,
-                                 cap, state.log_weights)[0]
-        x = self._centred_terms(objective, state, cap, baseline)
-        mean, second = _moments(x, objective)
-        return float(baseline + mean - self.variance_penalty
-                     * np.sqrt(max(second - mean ** 2, 0.0) / objective.n_logged))
+            value = est.snips
+        elif self.name == "dr":
+            value = doubly_robust(objective, objective.policy.with_params(params), self.q, cap,
+                                  state.log_weights)[0]
+        else:
+            x = self._centred_terms(objective, state, cap, baseline)
+            mean, second = _moments(x, objective)
+            value = baseline + mean - self.variance_penalty * np.sqrt(
+                max(second - mean ** 2, 0.0) / objective.n_logged)
+        return float(value - ridge)
 
     @staticmethod
     def _centred_terms(objective, state: AnchorState, cap: float | None, b: float) -> np.ndarray:

@@ -493,8 +493,7 @@ class IPower:
 
         def regularised(state, b: float) -> float:
             """The objective at the iterate minus l2 ||theta||^2 (ips: with baseline b)."""
-            params = state.params
-            return goal.value(objective, state, self.cap, b) - self.l2 * float(params @ params)
+            return goal.value(objective, state, self.cap, b, self.l2)
 
         def add_estimates(row: dict, state, b: float) -> None:
             """The objective's value, and with a reward model the DR estimate, of an iterate."""

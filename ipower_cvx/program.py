@@ -146,7 +146,7 @@ def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
     if rows.any():
         terms.append(policy.weighted_log_prob_expr(theta, obj.phi[rows], obj.actions[rows],
                                                    weights[rows] / scale))
-    terms += [term.expr(theta) / scale for term in surrogate.terms]
+    terms += [term.expr(theta, scale) for term in surrogate.terms]
     if surrogate.l2 > 0:
         terms.append(-(surrogate.l2 / scale) * cp.sum_squares(theta))
     constraints = []

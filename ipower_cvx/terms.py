@@ -54,11 +54,12 @@ class ExpAffineTerms:
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
         return self.slopes.T @ (self.values(params)[:, None] * (self.slopes @ vectors))
 
-    def expr(self, theta):
-        """The concave CVXPY expression (coef < 0 times a convex exp) at the variable theta."""
+    def expr(self, theta, scale: float = 1.0):
+        """The concave CVXPY expression (coef < 0 times a convex exp) at the variable theta,
+        divided by ``scale``."""
         import cvxpy as cp
 
-        return self.coef @ cp.exp(self.slopes @ theta - self.slopes @ self.anchor)
+        return (self.coef / scale) @ cp.exp(self.slopes @ theta - self.slopes @ self.anchor)
 
     @property
     def constant(self) -> float:
@@ -98,8 +99,9 @@ class RowLogTerms:
         return self.policy.with_params(params).weighted_hvp(self.phi, self.actions,
                                                             self.weights, vectors)
 
-    def expr(self, theta):
-        return self.policy.weighted_log_prob_expr(theta, self.phi, self.actions, self.weights)
+    def expr(self, theta, scale: float = 1.0):
+        return self.policy.weighted_log_prob_expr(theta, self.phi, self.actions,
+                                                  self.weights / scale)
 
     @property
     def constant(self) -> float:

@@ -96,8 +96,8 @@ def test_merging_identical_rows_is_exact():
     for key in ("ips", "snips", "cv_estimate", "ess", "baseline"):
         np.testing.assert_allclose(small.history_[key], full.history_[key], rtol=1e-9)
     a, b = small.estimate_.to_dict(), full.estimate_.to_dict()
-    for key in a:
-        assert a[key] == pytest.approx(b[key], rel=1e-9), key
+    for key in a:  # the DR fields are NaN in both: no reward model
+        assert a[key] == pytest.approx(b[key], rel=1e-9, nan_ok=True), key
 
 
 def test_nothing_to_merge_returns_none():

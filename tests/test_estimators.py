@@ -63,7 +63,7 @@ def test_moments_of_pieces_give_the_estimates_of_the_whole(cap):
               zip(np.split(R, cuts), np.split(log_w, cuts), np.split(counts, cuts))]
     merged = WeightMoments.total(pieces).estimate().to_dict()
     for key, value in whole.items():
-        assert merged[key] == pytest.approx(value, rel=1e-10, abs=1e-300), key
+        assert merged[key] == pytest.approx(value, rel=1e-10, abs=1e-300, nan_ok=True), key
     # and the closed forms with multiplicities, written out
     w = np.exp(np.minimum(log_w, np.log(cap)) if cap else log_w)
     assert whole["ips"] == pytest.approx(counts @ (R * w) / counts.sum(), rel=1e-12)

@@ -14,7 +14,7 @@ from test_policies import _reference_log_prob
 
 
 def _reference_surrogate(s):
-    """L_nu(theta) written again from DESIGN.md's formula, with scipy's log-densities."""
+    """L_nu(theta) written again from docs/design.md's formula, with scipy's log-densities."""
     obj = s.objective
     data = obj.data
 

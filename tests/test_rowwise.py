@@ -44,7 +44,7 @@ def test_rowwise_bound_equals_the_per_rollout_bound(case, cap, tmp_path):
     source = ParquetStream(path, batch_rows=13)
     rowwise = RowwiseObjective(source, zero)
     for key, value in reference.at(anchor, cap).estimate.to_dict().items():
-        assert rowwise.at(anchor, cap).estimate.to_dict()[key] == pytest.approx(value, rel=1e-10)
+        assert rowwise.at(anchor, cap).estimate.to_dict()[key] == pytest.approx(value, rel=1e-10, nan_ok=True)
     a = reference.surrogate(anchor, cap=cap, cv=0.9, l2=1e-2)
     b = rowwise.surrogate(anchor, cap=cap, cv=0.9, l2=1e-2)
     assert (a.coef < 0).any() and b.n_exp == int((a.coef < 0).sum())
@@ -76,7 +76,7 @@ def test_rowwise_fit_equals_the_in_memory_fit(case, tmp_path):
                  (streamed.cost_estimate_, memory.cost_estimate_),
                  (streamed.logging_estimate_, memory.logging_estimate_)):
         for key, value in b.to_dict().items():
-            assert a.to_dict()[key] == pytest.approx(value, rel=1e-9), key
+            assert a.to_dict()[key] == pytest.approx(value, rel=1e-9, nan_ok=True), key
 
 
 def test_rowwise_fit_on_dask_equals_the_in_memory_fit(tmp_path):
