@@ -196,11 +196,19 @@ class Surrogate(_Bound):
 
 @dataclass(frozen=True)
 class AffineConstraint:
-    """``coef @ theta <= rhs`` (or ``==`` with ``equality``), kept exact by both strategies."""
+    """``coef @ theta <= rhs`` (or ``==`` with ``equality``), one row per constraint, kept exact
+    by both strategies."""
 
-    coef: np.ndarray
-    rhs: np.ndarray
+    coef: np.ndarray  # (m, n_params)
+    rhs: np.ndarray  # (m,)
     equality: bool = False
+    #: both strategies take it (the model strategy keeps only affine constraints exact)
+    affine = True
+
+    def expr(self, theta):
+        """The constraint on the CVXPY variable theta."""
+        lhs = self.coef @ theta
+        return lhs == self.rhs if self.equality else lhs <= self.rhs
 
 
 @dataclass(frozen=True, eq=False)
@@ -256,6 +264,25 @@ class CostBound:
         """The part of the conservative bound free of theta: sum_{k<0} k_i (1 - l_i(nu))."""
         m = self.coef < 0
         return float(self.coef[m] @ (1.0 - self.anchor_loglik[m]))
+
+    #: the conservative form is curved: the exact strategy only
+    affine = False
+
+    def expr(self, theta):
+        """The conservative bound <= B on the CVXPY variable theta (in-memory logs)."""
+        import cvxpy as cp
+
+        obj = self.objective
+        terms = [cp.Constant(self.constant)]
+        if self.exp_grad.shape[0]:
+            g = self.exp_grad
+            terms.append(self.coef[self.exp_mask] @ cp.exp(g @ theta - g @ self.anchor))
+        weights = obj.data.per_step(self.log_term_weights)
+        rows = weights > 0
+        if rows.any():
+            terms.append(-obj.policy.weighted_log_prob_expr(theta, obj.phi[rows],
+                                                            obj.actions[rows], weights[rows]))
+        return cp.sum(cp.hstack(terms)) <= self.budget
 
     def conservative(self, params: np.ndarray, order: int = 1) -> tuple[float, np.ndarray | None]:
         """The conservative bound at theta and (``order`` 1) its gradient, in one pass."""

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from . import _memory
-from .bounds import CostBound, OffPolicyObjective, RowwiseObjective
+from .bounds import OffPolicyObjective, RowwiseObjective
 from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
 from .estimators import Estimate
@@ -659,7 +659,7 @@ class IPower:
         if self.strategy_ == "model":
             return solve_model(surrogate, self.solver, constraint)
         # the model keeps only affine constraints exact: a conservative budget has no fallback
-        fallback = self.strategy == "auto" and not isinstance(constraint, CostBound)
+        fallback = self.strategy == "auto" and (constraint is None or constraint.affine)
         try:
             return solve_surrogate(surrogate, self.solver, constraint, fallback=not fallback)
         except SolverError as exc:

@@ -130,3 +130,28 @@ def test_model_starts_outside_the_constraint(case):
     flipped = AffineConstraint(coef=-inside.coef, rhs=-inside.rhs)
     assert (flipped.coef @ s.anchor > flipped.rhs).all()
     _close(solve_model(s, constraint=flipped).params, unconstrained)
+
+
+@pytest.mark.parametrize("case", ["logistic", "softmax"])
+def test_two_binding_rows_have_a_multiplier_each(case):
+    """Every row of an affine constraint gets its own multiplier, from either strategy: each is
+    the derivative of the optimal value in that row's right-hand side (a central finite
+    difference of exact solves). Equalities, so that both rows bind."""
+    s = _surrogate(case, signed=True)
+    free = solve_surrogate(s).params
+    rng = np.random.default_rng(4)
+    coef = rng.normal(size=(2, s.anchor.size))
+    coef *= np.sign(coef @ (free - s.anchor))[:, None]  # both rows cut the free optimum off
+    rhs = coef @ (s.anchor + free) / 2
+    rows = AffineConstraint(coef=coef, rhs=rhs, equality=True)
+    exact, model = solve_surrogate(s, constraint=rows), solve_model(s, constraint=rows)
+    np.testing.assert_allclose(coef @ exact.params, rhs, rtol=1e-7)
+    assert exact.duals.shape == model.duals.shape == (2,)
+    np.testing.assert_allclose(model.duals, exact.duals, rtol=1e-5)
+    h = 1e-5 * (1 + np.abs(rhs))
+    for j in range(2):
+        step = np.eye(2)[j] * h[j]
+        up = solve_surrogate(s, constraint=AffineConstraint(coef, rhs + step, True)).value
+        down = solve_surrogate(s, constraint=AffineConstraint(coef, rhs - step, True)).value
+        assert exact.duals[j] == pytest.approx((up - down) / (2 * h[j]), rel=1e-3)
+    assert exact.dual == exact.duals[0] and np.abs(exact.duals).min() > 1e-6  # both matter

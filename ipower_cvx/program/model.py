@@ -1,354 +1,23 @@
-"""The inner step: argmax_theta L_nu(theta) as a disciplined convex program, solved by Clarabel.
-
-The program is built from a :class:`~ipower_cvx.bounds.Surrogate` (it never reads files):
-
-    maximize   sum_t w_t log pi_theta(a_t | x_t)           (log terms, w_t = max(c_i, 0) >= 0)
-             + sum_{c_i < 0} c_i exp(g_i . (theta - nu))    (exp-affine terms)
-             - l2 ||theta||^2
-
-divided by ``sum_i |c_i|`` so that its scale does not depend on the returns or the weights.
-Steps whose weight is zero are left out. The problem is checked to be DCP before it is solved.
-
-Why it does not simply trust the solver: on realistic surrogates Clarabel with default settings
-can stop at InsufficientProgress or report ``optimal_inaccurate``. Each accepted solution is
-therefore *verified* in numpy on the exact surrogate, which is smooth and concave. The solver's
-point must already be near-optimal (relative Newton decrement, an estimate of L* - L, at most
-``SOLVER_TOL``); damped Newton steps from it must then bring the decrement under ``VERIFY_TOL``;
-and the value may not fall below the anchor's. The verified point is returned. The attempts, in
-order:
-
-1. Clarabel without iterative refinement (about half the time of the default on large logs);
-2. Clarabel with its default settings;
-3. Clarabel with a shorter maximum step (0.8 of the way to the cone boundary) and more
-   iterations: this rescues the learned-sigma Gaussian surrogates on which the defaults stop
-   with InsufficientProgress;
-4. shorter still (0.5), without equilibration;
-5. SCS at tight tolerances (``SCS_FALLBACK``), when installed: slower, but it solves the
-   conservative budget programs on which every Clarabel setting above stops early.
-
-A candidate counts when CVXPY reports ``optimal`` or ``optimal_inaccurate`` *and* verification
-passes; otherwise the next attempt runs. ``infeasible``, ``unbounded`` or no verified point after
-every attempt raise :class:`~ipower_cvx.errors.SolverError`, saying what to change.
-"""
+"""The model strategy: a trust-region sequence of small convex programs over the parameters
+(:class:`ModelProgram`, of a size that does not grow with them), each fed by one pass over the
+data for the bound's value, gradient and curvature (docs/scaling.md). The steps are judged on
+the exact surrogate, so the optimum is the exact strategy's."""
 
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 
 import cvxpy as cp
 import numpy as np
-from scipy.linalg import null_space
 
-from .bounds import AffineConstraint, CostBound, Surrogate
-from .errors import SolverError, first_line
+from ..bounds import AffineConstraint, Surrogate
+from ..errors import SolverError
+from .solves import INFEASIBLE_ADVICE, InnerSolution, attempts, failure, solve_in_turn
+from .verify import (NEWTON_REGION, NOISE_FLOOR, active, affine_duals, at_noise_floor, polish,
+                     violation)
 
-#: Clarabel settings tried in order (see the module docstring).
-CLARABEL_ATTEMPTS: tuple[dict, ...] = (
-    {"iterative_refinement_enable": False},
-    {},
-    {"max_step_fraction": 0.8, "max_iter": 500},
-    {"max_step_fraction": 0.5, "max_iter": 1000, "equilibrate_enable": False},
-)
-
-#: the exact strategy's last resort after Clarabel's attempts: SCS (first-order, slower) at
-#: tight tolerances; seen needed on conservative budget programs of the auction simulator,
-#: where every Clarabel setting stops at InsufficientProgress
-SCS_FALLBACK = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000}
-
-#: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale
-VERIFY_TOL = 1e-20
-#: relative decrement under which Newton's method converges quadratically (full steps)
-_NEWTON_REGION = 1e-8
-#: a stalled decrement under this is the rounding noise of the sums (see _at_noise_floor)
-_NOISE_FLOOR = 1e-16
-_MAX_POLISH_STEPS = 30
-#: the largest Newton decrement (relative, an estimate of L* - L) accepted at the solver's point
-SOLVER_TOL = 1e-6
-
-
-@dataclass(frozen=True)
-class InnerSolution:
-    """The verified argmax of one surrogate.
-
-    Attributes
-    ----------
-    params : ndarray (n_params,)
-        theta_t.
-    value : float
-        L_nu(theta_t).
-    status : str
-        CVXPY's status for the accepted solve (``optimal`` or ``optimal_inaccurate``).
-    attempts : int
-        Solves it took (1 when the first settings worked).
-    newton_decrement : float
-        lambda^2 / 2 at the solver's point before polishing, relative to the objective's scale:
-        how far from optimal the solver's own answer was.
-    polish_steps : int
-        Newton steps taken in verification (exact strategy) or trust-region steps (model).
-    solve_seconds : float
-        Wall time of the build, the solves and the verification.
-    dual : float
-        The constraint's Lagrange multiplier at theta_t: the increase of the optimal L_nu per
-        unit of extra budget (0 when the constraint does not bind; NaN without a constraint).
-    """
-
-    params: np.ndarray
-    value: float
-    status: str
-    attempts: int
-    newton_decrement: float
-    polish_steps: int
-    solve_seconds: float
-    dual: float = float("nan")
-
-
-#: a budget constraint as the programs take it: affine (linearised) or the conservative bound
-Constraint = AffineConstraint | CostBound
-
-
-def _kkt_dual(grad_objective: np.ndarray, grad_constraint: np.ndarray, binding: bool) -> float:
-    """The multiplier alpha of grad L = alpha grad C at a constrained optimum (least squares)."""
-    if not binding:
-        return 0.0
-    return float(grad_constraint @ grad_objective / (grad_constraint @ grad_constraint))
-
-
-def _conservative_expr(theta: cp.Variable, bound: CostBound):
-    """The conservative cost bound as a convex CVXPY expression (in-memory logs)."""
-    obj = bound.objective
-    terms = [cp.Constant(bound.constant)]
-    if bound.exp_grad.shape[0]:
-        g = bound.exp_grad
-        terms.append(bound.coef[bound.exp_mask] @ cp.exp(g @ theta - g @ bound.anchor))
-    weights = obj.data.per_step(bound.log_term_weights)
-    rows = weights > 0
-    if rows.any():
-        terms.append(-obj.policy.weighted_log_prob_expr(theta, obj.phi[rows], obj.actions[rows],
-                                                        weights[rows]))
-    return cp.sum(cp.hstack(terms))
-
-
-def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
-                  ) -> tuple[cp.Problem, cp.Variable]:
-    """The CVXPY problem of the inner step (scaled), and its parameter variable."""
-    obj = surrogate.objective
-    policy = obj.policy
-    nu = surrogate.anchor
-    scale = surrogate.scale
-    theta = cp.Variable(nu.size, name="theta")
-
-    weights = surrogate.step_weights
-    rows = weights > 0
-    terms = []
-    if rows.any():
-        terms.append(policy.weighted_log_prob_expr(theta, obj.phi[rows], obj.actions[rows],
-                                                   weights[rows] / scale))
-    terms += [term.expr(theta, scale) for term in surrogate.terms]
-    if surrogate.l2 > 0:
-        terms.append(-(surrogate.l2 / scale) * cp.sum_squares(theta))
-    constraints = []
-    if isinstance(constraint, CostBound):
-        constraints.append(_conservative_expr(theta, constraint) <= constraint.budget)
-    elif constraint is not None:
-        lhs = constraint.coef @ theta
-        constraints.append(lhs == constraint.rhs if constraint.equality else lhs <= constraint.rhs)
-    problem = cp.Problem(cp.Maximize(cp.sum(cp.hstack(terms)) if terms else cp.Constant(0.0)),
-                         constraints)
-    if not problem.is_dcp():
-        raise SolverError("the inner program is not DCP", "not_dcp",
-                          f"this is a bug in the {policy.family} family's CVXPY expression")
-    return problem, theta
-
-
-def _at_noise_floor(decrement: float, previous: float | None) -> bool:
-    """Newton's decrement stopped shrinking at a level float sums cannot resolve further.
-
-    Near the optimum each Newton step squares the decrement; once the gradient is at the
-    rounding noise of its sum over many steps, it stalls instead. Under ``_NOISE_FLOOR`` a
-    stall is the end: nothing smaller can be verified."""
-    return previous is not None and decrement <= _NOISE_FLOOR and decrement > 0.5 * previous
-
-
-def _violation(constraint: AffineConstraint | None, theta: np.ndarray) -> float:
-    """By how much theta breaks the constraint beyond rounding (0 when it holds)."""
-    if constraint is None:
-        return 0.0
-    excess = constraint.coef @ theta - constraint.rhs
-    if constraint.equality:
-        excess = np.abs(excess)
-    tolerance = 1e-9 * (1.0 + np.abs(constraint.rhs) + np.abs(constraint.coef) @ np.abs(theta))
-    return float(np.max(np.maximum(excess - tolerance, 0.0)))
-
-
-def _active(constraint: AffineConstraint | None, theta: np.ndarray | None) -> np.ndarray | None:
-    """The rows of ``constraint`` that bind at theta (equalities always), or None."""
-    if constraint is None or theta is None:
-        return None
-    slack = constraint.rhs - constraint.coef @ theta
-    binding = (np.ones_like(slack, dtype=bool) if constraint.equality
-               else slack <= 1e-6 * (1.0 + np.abs(constraint.rhs)))
-    return constraint.coef[binding] if binding.any() else None
-
-
-def _polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None = None
-            ) -> tuple[np.ndarray, float, float, int] | None:
-    """Damped Newton steps on the exact surrogate from ``start`` (within the null space of the
-    ``active`` constraint rows, so that binding constraints stay as they are).
-
-    Returns (params, value, initial relative decrement, steps), or None when the point cannot
-    be verified (the decrement stays above tolerance, or the value is not finite).
-    """
-    scale = surrogate.scale
-    basis = None if active is None else null_space(active)
-    params = np.asarray(start, dtype=np.float64).copy()
-    try:
-        value = surrogate.varying(params)
-    except ValueError:  # outside the family's domain (a learned sigma <= 0)
-        return None
-    first = previous = None
-    for step in range(_MAX_POLISH_STEPS + 1):
-        grad, hess = surrogate.gradient(params), surrogate.hessian(params)
-        if basis is None:
-            direction = np.linalg.lstsq(-hess, grad, rcond=None)[0]
-        else:
-            direction = basis @ np.linalg.lstsq(-basis.T @ hess @ basis, basis.T @ grad,
-                                                rcond=None)[0]
-        decrement = float(grad @ direction) / 2 / scale
-        if not np.isfinite(value) or not np.isfinite(decrement):
-            return None
-        if first is None:
-            first = decrement
-            if first > SOLVER_TOL:
-                # verification, not a second solver: the solver's own point must be near-optimal
-                return None
-        if decrement <= VERIFY_TOL or _at_noise_floor(decrement, previous):
-            return params, surrogate.constant + value, first, step
-        previous = decrement
-        if step == _MAX_POLISH_STEPS:
-            return None
-        # backtracking on the exact surrogate (Armijo); this close to the optimum the increase
-        # is below float resolution, so a full Newton step only has to not lose value
-        sufficient = 0.25 if decrement > _NEWTON_REGION else 0.0
-        t = 1.0
-        while t > 1e-10:
-            trial = params + t * direction
-            try:
-                trial_value = surrogate.varying(trial)
-            except ValueError:
-                trial_value = -np.inf
-            slack = 0.0 if sufficient else surrogate.rounding(params)
-            if trial_value >= value + sufficient * t * float(grad @ direction) - slack:
-                break
-            t /= 2
-        else:
-            return None
-        params, value = trial, trial_value
-    return None
-
-
-def _verify_conservative(surrogate: Surrogate, bound: CostBound, theta: np.ndarray
-                         ) -> tuple[np.ndarray, float, float, int, float] | None:
-    """Check a solver's point under the (curved) conservative constraint, without moving it:
-    feasible, and a stationary point of the Lagrangian L - alpha C (concave) to SOLVER_TOL."""
-    try:
-        value = surrogate.value(theta)
-        cost, cost_grad = bound.conservative(theta)
-    except ValueError:
-        return None
-    slack = bound.budget - cost
-    if slack < -1e-7 * max(1.0, abs(bound.budget)):
-        return None
-    binding = slack <= 1e-6 * max(1.0, abs(bound.budget))
-    grad = surrogate.gradient(theta)
-    alpha = max(_kkt_dual(grad, cost_grad, binding), 0.0)
-    # the conservative bound's Hessian is PSD; leaving it out of the Newton system only makes
-    # the check stricter (a smaller curvature, a larger decrement)
-    lagrangian = grad - alpha * cost_grad
-    hess = surrogate.hessian(theta)
-    decrement = float(lagrangian @ np.linalg.lstsq(-hess, lagrangian, rcond=None)[0]) / 2
-    decrement /= surrogate.scale
-    if not np.isfinite(decrement) or decrement > SOLVER_TOL:
-        return None
-    return theta, value, decrement, 0, alpha
-
-
-def _tally(statuses: list[str]) -> str:
-    """The statuses of the attempts, a repeated one counted rather than repeated."""
-    counts = dict.fromkeys(statuses, 0)
-    for status in statuses:
-        counts[status] += 1
-    return ", ".join(s if n == 1 else f"{n} x {s}" for s, n in counts.items())
-
-
-def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
-                    constraint: Constraint | None = None, fallback: bool = True) -> InnerSolution:
-    """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`.
-
-    Under an affine ``constraint`` the solver's point is verified and polished by the projected
-    Newton decrement (the Newton step restricted to the constraint's null space when it binds);
-    under the conservative one by the Lagrangian's stationarity, unpolished. The multiplier is
-    recomputed from the KKT condition at the returned point. After Clarabel's settings, SCS
-    is tried (``fallback``), unless the caller has another way to take the step."""
-    started = time.perf_counter()
-    problem, theta = build_problem(surrogate, constraint)
-    anchor_value = surrogate.anchor_value
-    solver = solver.upper()
-    attempts = [(solver, settings) for settings in
-                (CLARABEL_ATTEMPTS if solver == "CLARABEL" else ({},))]
-    if fallback and solver == "CLARABEL" and "SCS" in cp.installed_solvers():
-        attempts.append(("SCS", SCS_FALLBACK))
-    statuses = []
-    for attempt, (name, settings) in enumerate(attempts, start=1):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # an inaccurate status is handled below
-                # no warm start: after a failed solve CVXPY would reuse the failed state
-                problem.solve(solver=name, warm_start=False, **settings)
-        except cp.error.SolverError as exc:
-            statuses.append(f"solver_error ({first_line(exc)})")
-            continue
-        statuses.append(problem.status)
-        # an "infeasible" verdict is not trusted at once: the next settings get their chance
-        # (seen: Clarabel calling an always-feasible affine equality infeasible)
-        if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or theta.value is None:
-            continue
-        if isinstance(constraint, CostBound):
-            checked = _verify_conservative(surrogate, constraint, theta.value)
-        else:
-            active = _active(constraint, theta.value)
-            checked = _polish(surrogate, theta.value, active)
-            if checked is not None:
-                dual = (float("nan") if constraint is None else
-                        _kkt_dual(surrogate.gradient(checked[0]), constraint.coef[0],
-                                  active is not None))
-                checked = (*checked, dual)
-        if checked is None:
-            continue
-        params, value, decrement, steps, dual = checked
-        if constraint is None and value < anchor_value - 1e-9 * max(1.0, abs(anchor_value)):
-            continue  # a maximiser can never be worse than the anchor, which is feasible
-        return InnerSolution(params=params, value=value, status=problem.status, attempts=attempt,
-                             newton_decrement=decrement, polish_steps=steps,
-                             solve_seconds=time.perf_counter() - started, dual=dual)
-    if cp.INFEASIBLE in statuses:  # a confident verdict; an inaccurate one is a solver failure
-        raise SolverError(f"the inner program is infeasible (statuses: {_tally(statuses)})",
-                          "infeasible", "Loosen the constraints (a larger budget) or check the "
-                          "cost column")
-    unbounded = any(s in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE) for s in statuses)
-    if unbounded or surrogate.l2 == 0:
-        advice = ("The surrogate has no finite maximiser" if unbounded else
-                  "With l2 = 0 the surrogate may have no finite maximiser") + ": set l2 > 0 (--l2)"
-    else:
-        advice = (f"Try another solver (--solver, e.g. SCS), a larger l2 (now {surrogate.l2:g}), "
-                  "a cap on the weights, or rescaled features")
-    raise SolverError(f"no verified optimum of the inner program after {len(statuses)} solves "
-                      f"with {solver} (statuses: {_tally(statuses)})", statuses[-1], advice)
-
-
-# ---------------------------------------------------------------------------- model strategy
 #: relative predicted increase (of L / scale) under which the trust-region iteration has converged
 MODEL_TOL = 1e-20
 _MAX_MODEL_STEPS = 200
@@ -530,26 +199,19 @@ class ModelProgram:
         if self.coef is not None:
             self.coef.value = np.pad(coef, ((0, 0), (0, pad)))
             self.rhs.value = rhs
-        attempts = CLARABEL_ATTEMPTS[1:] if solver == "CLARABEL" else ({},)
-        statuses = []
-        for n_solves, settings in enumerate(attempts, start=1):
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    self.problem.solve(solver=solver, warm_start=False, **settings)
-            except cp.error.SolverError as exc:
-                statuses.append(f"solver_error ({first_line(exc)})")
-                continue
-            statuses.append(self.problem.status)
-            if self.problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
-                return None, self.problem.status, n_solves
-            if self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self.u.value is not None:
+        def accept(status: str):
+            if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+                return (None, status)
+            if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self.u.value is not None:
                 # an inaccurate step is fine here: the ratio test on the exact surrogate judges it
-                return self.u.value[:grad.size], self.problem.status, n_solves
-        raise SolverError(f"the model step failed after {len(statuses)} solves with {solver} "
-                          f"(statuses: {_tally(statuses)})", statuses[-1],
-                          "Try --strategy exact, another --solver, or a larger l2")
+                return (self.u.value[:grad.size], status)
+            return None
 
+        result, statuses = solve_in_turn(self.problem, attempts(solver, first=False), accept)
+        if result is None:
+            raise failure("the model step failed", statuses, solver,
+                          "Try --strategy exact, another --solver, or a larger l2")
+        return result[0], result[1], len(statuses)
 
 def _program_size(k: int) -> int:
     """Programs are compiled for sizes 1, 2, 4, 8, ...: few compilations, little padding."""
@@ -628,6 +290,9 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     each, in a Krylov subspace solved to a relative residual that shrinks with the gradient);
     "auto" is dense up to ``DENSE_MAX_PARAMS`` parameters or for a one-block family.
     """
+    if constraint is not None and not constraint.affine:
+        raise ValueError("the model strategy keeps only affine constraints exact: take the "
+                         "conservative budget with strategy = 'exact'")
     started = time.perf_counter()
     solver = solver.upper()
     n = surrogate.anchor.size
@@ -662,24 +327,25 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         return previous.at(matvec)
 
     def finish(params, value, grad, predicted, status, solves, steps) -> InnerSolution:
-        dual = float("nan")
+        duals = None
         if constraint is not None:
-            active = _active(constraint, params)
-            if active is not None:
+            rows = active(constraint, params)
+            if rows is not None:
                 # at a binding constraint the gradient does not vanish and the model's last
                 # steps are at the solver's tolerance: finish as the exact strategy does,
                 # with Newton steps in the constraint's null space on the exact surrogate
-                polished = _polish(surrogate, params, active)
+                polished = polish(surrogate, params, rows)
                 if polished is None:
                     raise SolverError("the model strategy's constrained optimum could not be "
                                       "verified", status, "Try --strategy exact")
                 params, value = polished[0], polished[1] - surrogate.constant
                 grad = surrogate.gradient(params)
-            dual = _kkt_dual(grad, constraint.coef[0], active is not None)
+            duals = affine_duals(grad, constraint, params)
         return InnerSolution(params=params, value=surrogate.constant + value, status=status,
                              attempts=solves, newton_decrement=predicted / scale,
                              polish_steps=steps, solve_seconds=time.perf_counter() - started,
-                             dual=dual)
+                             dual=float("nan") if duals is None else float(duals[0]),
+                             duals=duals)
 
     basis_sizes: list[int] = []
     value, grad, curvature = evaluate(params)
@@ -701,12 +367,11 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         predicted, status, radius = step.predicted, step.status, step.radius
         if step.d is None:  # infeasible within the radius: widen it, or give up
             if radius >= _FAR * step.newton_length:  # the program's radius is clipped there
-                raise SolverError("the inner program is infeasible", status,
-                                  "Loosen the constraints (a larger budget) or check the cost column")
+                raise SolverError("the inner program is infeasible", status, INFEASIBLE_ADVICE)
             radius *= 4.0
             continue
         d = step.d
-        if _violation(constraint, params) > 0:
+        if violation(constraint, params) > 0:
             # the anchor breaks the (affine) constraint: take the step that restores it, whatever
             # it does to L; every later step keeps it
             params = params + d
@@ -715,12 +380,12 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                 raise SolverError("restoring the constraint leaves the family's domain", status,
                                   "Start from a policy that meets the constraint (--init)")
             continue
-        if predicted <= MODEL_TOL * scale or _at_noise_floor(predicted / scale, previous):
+        if predicted <= MODEL_TOL * scale or at_noise_floor(predicted / scale, previous):
             return finish(params, value, grad, predicted, status, solves, k - 1)
         trial = params + d
         trial_value, trial_grad, trial_curvature = evaluate(trial)
         ratio = (trial_value - value) / predicted
-        if predicted <= _NEWTON_REGION * scale and trial_value >= value - surrogate.rounding(params):
+        if predicted <= NEWTON_REGION * scale and trial_value >= value - surrogate.rounding(params):
             ratio = 1.0  # the increase is below float resolution: judge the step by not losing value
         if not ratio >= 0.25:  # also NaN: a trial outside the domain
             radius = 0.25 * step.length
@@ -732,7 +397,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         # theta-length of a step of the current radius: once under float resolution, stop
         theta_length = float(np.linalg.norm(d)) * radius / max(step.length, 1e-300)
         if theta_length < 1e-14 * (1.0 + float(np.linalg.norm(params))):
-            if predicted <= max(_NOISE_FLOOR * scale, surrogate.rounding(params)):
+            if predicted <= max(NOISE_FLOOR * scale, surrogate.rounding(params)):
                 # no step can be resolved any more and the model predicts an increase the value
                 # cannot resolve: this is the optimum as far as float64 can tell
                 return finish(params, value, grad, predicted, status, solves, k)
