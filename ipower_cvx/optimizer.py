@@ -26,7 +26,7 @@ from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFitted
 from .estimators import Estimate
 from .logs import LoggedData
 from .objectives import OBJECTIVES, Objective, doubly_robust, with_dr
-from .policies import FAMILIES, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
+from .policies import FAMILIES, GreedyPolicy, Policy
 from .reward_models import REWARD_MODELS, QTable, RewardModel, reward_q
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .trust import (BOUNDS, SAFETY, SELECTION, TRAIN, GateResult, Split, choose, gate,
@@ -80,7 +80,7 @@ PASS_FLOATS_PER_OUTPUT = 6
 def _check_pass_memory(policy: Policy, source: DataSource) -> None:
     """Refuse, before the first pass, a policy whose pass temporaries cannot be held: a softmax
     over a number of actions read from an action column that holds ids, not 0..K-1."""
-    outputs = policy.n_actions if isinstance(policy, SoftmaxPolicy) else 1
+    outputs = policy.n_logits
     needed = 8 * PASS_FLOATS_PER_OUTPUT * (source.piece_rows * outputs + 2 * policy.n_params)
     available = _memory.available_bytes()
     if needed > available:
@@ -372,29 +372,17 @@ class IPower:
                              f"installed: {', '.join(installed)}")
 
     def _start(self, source: DataSource) -> Policy:
-        family = FAMILIES[self.policy]
         init = self.init
-        if init is not None:
-            if init.family != self.policy:
-                raise ValueError(f"init is a {init.family} policy, policy = {self.policy!r}")
-            if init.features != source.feature_names:
-                raise ValueError(f"init takes features {list(init.features)}, the data have "
-                                 f"{list(source.feature_names)}")
-        if family.discrete:
-            n_actions = init.n_actions if init is not None else self.n_actions
-            k = source.discrete_actions(2 if self.policy == "logistic" else n_actions)
-        if init is not None:
-            return init
-        names = source.feature_names
-        if self.policy == "softmax":
-            return SoftmaxPolicy(features=names, intercept=self.intercept, n_actions=k)
-        if self.policy == "gaussian":
-            if self.sigma is not None:
-                return GaussianPolicy(features=names, intercept=self.intercept, sigma=self.sigma)
-            spread = source.action_moments()[1]
-            return GaussianPolicy(features=names, intercept=self.intercept,
-                                  sigma=spread if spread > 0 else 1.0, learn_sigma=True)
-        return family(features=names, intercept=self.intercept)
+        if init is None:
+            return FAMILIES[self.policy].starting(source.feature_names, self.intercept, source,
+                                                  n_actions=self.n_actions, sigma=self.sigma)
+        if init.family != self.policy:
+            raise ValueError(f"init is a {init.family} policy, policy = {self.policy!r}")
+        if init.features != source.feature_names:
+            raise ValueError(f"init takes features {list(init.features)}, the data have "
+                             f"{list(source.feature_names)}")
+        init.check_actions(source)
+        return init
 
     def _split(self) -> Split | None:
         if self.holdout is None and self.holdout_column is None and self.safety is None:
@@ -429,7 +417,7 @@ class IPower:
         merged = compress(train.data) if train.in_memory and merge else None
         return (InMemory(*merged) if merged is not None else train), train, whole, held
 
-    def _resolve_strategy(self, source: DataSource, n_params: int) -> str:
+    def _resolve_strategy(self, source: DataSource, start: Policy) -> str:
         conservative = self._has_budget and self.constraint == "conservative"
         if self.strategy == "exact" and not source.in_memory:
             raise ValueError("strategy = 'exact' needs the log in memory: use 'model' (or "
@@ -444,8 +432,8 @@ class IPower:
             return "exact"
         rows = source.n_steps
         if self.objective == "dr":  # and the virtual rows (x_i, a), one per action
-            rows *= 1 + getattr(self._start_policy, "n_actions", 1)
-        small = (rows <= AUTO_EXACT_MAX_STEPS and n_params <= AUTO_EXACT_MAX_PARAMS)
+            rows *= 1 + start.n_actions
+        small = rows <= AUTO_EXACT_MAX_STEPS and start.n_params <= AUTO_EXACT_MAX_PARAMS
         return "exact" if source.in_memory and small else "model"
 
     @property
@@ -474,12 +462,11 @@ class IPower:
         self._validate()
         split = self._split()
         source, train, whole, held = self._source(data, split)
-        start = self._start_policy = self._start(whole)  # its checks count the rows as
-        # logged, before merging
+        start = self._start(whole)  # its checks count the rows as logged, before merging
         _check_pass_memory(start, source)
         objective = self._objective(source, start)
         goal, held_q = self._goal(source, start, held)
-        self.strategy_ = self._resolve_strategy(source, start.n_params)
+        self.strategy_ = self._resolve_strategy(source, start)
         self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
         self.logging_estimate_: Estimate = objective.logging_estimate(self.cap)

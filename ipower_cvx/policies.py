@@ -214,6 +214,20 @@ class Policy(ABC):
         """Concave CVXPY expression of sum_t weights_t log pi(a_t | x_t), for weights >= 0."""
         return weights @ self.log_prob_expr(params, phi, actions)
 
+    # ---------------------------------------------------------------- fitting
+    #: logits per step (a pass's temporaries grow with it)
+    n_logits = 1
+
+    @classmethod
+    def starting(cls, features: Sequence[str], intercept: bool, source: Any, *,
+                 n_actions: int | None = None, sigma: float | None = None) -> "Policy":
+        """The family's default starting point on a log (a data source): theta = 0, after the
+        checks the family needs of the logged actions."""
+        return cls(features=features, intercept=intercept)
+
+    def check_actions(self, source: Any) -> None:
+        """Raise a :class:`LogValidationError` when the logged actions are not this policy's."""
+
     # ---------------------------------------------------------------- use
     @abstractmethod
     def sample(self, X: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -318,6 +332,16 @@ class DiscretePolicy(Policy):
     def action_dist(self, X: np.ndarray) -> np.ndarray:
         """Action distribution in OBP's shape (n_rounds, n_actions, len_list=1)."""
         return self.predict_proba(X)[:, :, None]
+
+    def check_actions(self, source: Any) -> None:
+        """The logged actions are 0..K-1 with propensities <= 1."""
+        source.discrete_actions(self.n_actions)
+
+    @classmethod
+    def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
+        policy = cls(features=features, intercept=intercept)
+        policy.check_actions(source)
+        return policy
 
 
 class LogisticPolicy(DiscretePolicy):
@@ -438,6 +462,16 @@ class SoftmaxPolicy(DiscretePolicy):
             raise PolicyFileError(f"a softmax policy needs n_actions >= 2, got {k}")
         self.theta = self._check_theta_shape(theta, (k, self.n_inputs))
         self.n_actions = k
+
+    @classmethod
+    def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
+        """theta = 0 over K actions: ``n_actions``, or read off the logged actions."""
+        k = source.discrete_actions(n_actions)
+        return cls(features=features, intercept=intercept, n_actions=k)
+
+    @property
+    def n_logits(self) -> int:
+        return self.n_actions
 
     @property
     def params(self) -> np.ndarray:
@@ -621,6 +655,16 @@ class GaussianPolicy(Policy):
         if not (np.isfinite(sigma) and sigma > 0):
             raise PolicyFileError(f"sigma = {sigma}: must be a positive number")
         self.sigma, self.learn_sigma = sigma, bool(learn_sigma)
+
+    @classmethod
+    def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
+        """Mean 0 and the fixed ``sigma``, or (sigma learned) the logged actions' standard
+        deviation: a zero precision is not a policy."""
+        if sigma is not None:
+            return cls(features=features, intercept=intercept, sigma=sigma)
+        spread = source.action_moments()[1]
+        return cls(features=features, intercept=intercept, sigma=spread if spread > 0 else 1.0,
+                   learn_sigma=True)
 
     @property
     def params(self) -> np.ndarray:
