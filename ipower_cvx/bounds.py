@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,6 +45,21 @@ from .terms import ExpAffineTerms, Term
 class _Bound:
     """What every form of the bound L_nu derives from its data terms (:meth:`model`), its
     ``constant``, ``l2``, ``scale`` and ``_term_size``: the values the solvers compare."""
+
+    if TYPE_CHECKING:  # what each form defines (as fields or properties)
+        l2: float
+
+        @property
+        def constant(self) -> float: ...
+
+        @property
+        def scale(self) -> float: ...
+
+        @property
+        def _term_size(self) -> float: ...
+
+        def model(self, params: np.ndarray, order: int = 2, blocks: bool = False
+                  ) -> tuple[float, Any, Any]: ...
 
     def rounding(self, params: np.ndarray) -> float:
         """How far float rounding can move a computed :meth:`varying` value at theta: it sums
@@ -284,11 +300,10 @@ class CostBound:
                                                             obj.actions[rows], weights[rows]))
         return cp.sum(cp.hstack(terms)) <= self.budget
 
-    def conservative(self, params: np.ndarray, order: int = 1) -> tuple[float, np.ndarray | None]:
-        """The conservative bound at theta and (``order`` 1) its gradient, in one pass."""
+    def conservative(self, params: np.ndarray) -> tuple[float, np.ndarray]:
+        """The conservative bound at theta and its gradient, in one pass."""
         policy = self.objective.policy.with_params(params)
-        value, grad, _ = self.objective.source.weighted_loglik(policy, self.log_term_weights,
-                                                               min(order, 1))
+        value, grad, _ = self.objective.source.weighted_loglik(policy, self.log_term_weights, 1)
         value, grad = self.constant - value, -grad
         e = self.coef[self.exp_mask] * np.exp(self.exp_grad @ (params - self.anchor))
         return float(value + e.sum()), grad + e @ self.exp_grad
@@ -327,8 +342,6 @@ class OffPolicyObjective:
     @property
     def data(self) -> LoggedData:
         """The steps, for the exact program (in-memory logs only)."""
-        if not self.source.in_memory:
-            raise TypeError("the steps of a streamed or distributed log are not in memory")
         return self.source.data
 
     @cached_property
@@ -370,16 +383,31 @@ class OffPolicyObjective:
     def estimate_of(self, policy: Policy, cap: float | None, costs: bool = False) -> Estimate:
         """The estimates of any policy over the same features (a greedy one among them), of the
         returns or of the costs."""
-        return estimate(self.costs if costs else self.returns,
-                        self.source.loglik(policy) - self.logging_loglik, cap, self.counts)
+        return estimate(self._values(costs), self.source.loglik(policy) - self.logging_loglik,
+                        cap, self.counts)
 
     def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
         """The logging policy's estimate (all weights 1) of the returns, or of the costs."""
-        values = self.costs if costs else self.returns
+        values = self._values(costs)
         return estimate(values, np.zeros_like(values), cap, self.counts)
 
     def cost_estimate(self, state: AnchorState, cap: float | None) -> Estimate:
-        return estimate(self.costs, state.log_weights, cap, self.counts)
+        return estimate(self._values(True), self.log_weights_of(state), cap, self.counts)
+
+    def _values(self, costs: bool) -> np.ndarray:
+        """R_i, or S_i (``costs``)."""
+        if not costs:
+            return self.returns
+        if self.costs is None:
+            raise LogValidationError("cost", "a cost estimate needs a cost column")
+        return self.costs
+
+    @staticmethod
+    def log_weights_of(state: AnchorState) -> np.ndarray:
+        """The log weights a state of :meth:`at` holds."""
+        if state.log_weights is None:
+            raise TypeError("this state holds no per-rollout log weights (a row-wise objective)")
+        return state.log_weights
 
     def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
                   baseline: float | None = None, l2: float = 0.0,
@@ -496,9 +524,9 @@ def _chunk_row_terms(chunk, bound: RowBound, policy: Policy, order: int, blocks:
     if (c < 0).any():
         e = _exp_terms(phi, actions, c, bound, policy)
         value += float(e.sum())
-        if order >= 1:  # sum e_i g_i: the weighted gradient of log pi at nu
+        if grad is not None:  # + sum e_i g_i: the weighted gradient of log pi at nu
             grad = grad + bound.anchor.weighted_terms(phi, actions, e, order=1)[1]
-        if order >= 2:
+        if hess is not None:
             hess = hess + bound.anchor.weighted_outer(phi, actions, e, blocks)
     return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess
 

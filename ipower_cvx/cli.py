@@ -19,7 +19,7 @@ import sys
 import threading
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Sequence
+from typing import NoReturn, Sequence
 
 # Only the standard library and the error types at import time: NumPy, pandas and CVXPY are
 # imported inside main(), after the signal handlers are set, so that Ctrl-C or SIGTERM during
@@ -46,7 +46,7 @@ _OBJECTIVE_COLUMNS = (("objective", "objective", 10, ".5g"),)
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2 (argparse prints usage too)
+    def error(self, message: str) -> NoReturn:  # one line, exit 2 (argparse adds usage)
         raise _UsageError(f"{self.prog}: {message}")
 
 
@@ -320,6 +320,10 @@ def _summary(label: str, est) -> str:
             f"ESS {est.ess:.1f} of {est.n_rollouts}")
 
 
+def _as_dict(est) -> dict | None:
+    return None if est is None else est.to_dict()
+
+
 def _finite(obj):
     """JSON has no NaN: map NaN and inf to null, recursively."""
     import numpy as np
@@ -442,7 +446,11 @@ def _fit(args: argparse.Namespace) -> int:
         source = open_source(args.logs, stream=True, **where)
     try:
         with _iteration_bar(args.iterations) as bar:
-            opt.callback = lambda row: (_print_row(row), bar.update(row["iteration"] > 0))
+            def progress(row: dict) -> None:
+                _print_row(row)
+                bar.update(row["iteration"] > 0)
+
+            opt.callback = progress
             opt.fit(source if not source.in_memory else source.data)
     finally:
         source.close()
@@ -485,14 +493,15 @@ def _fit(args: argparse.Namespace) -> int:
     elif history_path:
         print(f"history written to {history_path}", file=sys.stderr)
     if args.json:
-        estimates = {"logging": opt.logging_estimate_.to_dict(), "new": opt.estimate_.to_dict()}
+        estimates: dict = {"logging": opt.logging_estimate_.to_dict(),
+                           "new": opt.estimate_.to_dict()}
         if opt.budget_level_ is not None:
             estimates.update(budget=opt.budget_level_,
-                             logging_cost=opt.logging_cost_estimate_.to_dict(),
-                             new_cost=opt.cost_estimate_.to_dict())
+                             logging_cost=_as_dict(opt.logging_cost_estimate_),
+                             new_cost=_as_dict(opt.cost_estimate_))
         if opt.holdout_estimate_ is not None:
-            estimates.update(holdout_logging=opt.logging_holdout_estimate_.to_dict(),
-                             holdout_new=opt.holdout_estimate_.to_dict())
+            estimates.update(holdout_logging=_as_dict(opt.logging_holdout_estimate_),
+                             holdout_new=_as_dict(opt.holdout_estimate_))
         payload = {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
                    "estimates": estimates, "stop_reason": opt.stop_reason_,
                    "selected_iteration": opt.selected_iteration_, "deployed": opt.deployed_,

@@ -58,9 +58,16 @@ class Chunk:
     """A piece of the log: its steps, and the global index of each of its (local) rollouts."""
 
     data: LoggedData
-    index: np.ndarray
+    index: np.ndarray | None  # None: the log's rollouts are not needed (a one-step summary)
     #: keep the design matrix between passes (in memory: the same chunk every pass)
     cache_design: bool = False
+
+    @property
+    def rollouts(self) -> np.ndarray:
+        """The global index of each local rollout (known once the opening pass has run)."""
+        if self.index is None:
+            raise RuntimeError("the opening pass has not numbered the rollouts yet")
+        return self.index
 
     def design(self, policy: Policy) -> np.ndarray:
         """The policy's design matrix of these steps (features, then 1 with an intercept)."""
@@ -117,19 +124,19 @@ def _chunk_feature_scale(chunk: Chunk) -> np.ndarray:
 
 def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray, np.ndarray]:
     d = chunk.data
-    return chunk.index, d.rollout_sum(policy.log_prob(chunk.design(policy), d.actions))
+    return chunk.rollouts, d.rollout_sum(policy.log_prob(chunk.design(policy), d.actions))
 
 
 def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tuple:
     """grad l_i for the rollouts with ``selected[i]`` (a boolean vector over all rollouts)."""
     d = chunk.data
-    keep = selected[chunk.index]
+    keep = selected[chunk.rollouts]
     if not keep.any():
-        return chunk.index[:0], np.zeros((0, policy.n_params))
+        return chunk.rollouts[:0], np.zeros((0, policy.n_params))
     steps = d.per_step(keep)
     grads = policy.grad_log_prob(chunk.design(policy)[steps], d.actions[steps])
     starts = np.concatenate([[0], np.cumsum(d.lengths[keep])[:-1]]).astype(np.int64)
-    return chunk.index[keep], np.add.reduceat(grads, starts, axis=0)
+    return chunk.rollouts[keep], np.add.reduceat(grads, starts, axis=0)
 
 
 def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
@@ -143,7 +150,7 @@ def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
     if cached is not None and cached[0] is rollout_weights and cached[1] == policy.features:
         return cached[2]
     d = chunk.data
-    u = d.per_step(rollout_weights[chunk.index])
+    u = d.per_step(rollout_weights[chunk.rollouts])
     rows = u != 0
     selected = None
     if rows.any():
@@ -178,7 +185,8 @@ def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
     rows = _weighted_rows(chunk, policy, rollout_weights)
     if rows is None:  # no weighted step here: zeros, added as scalars (no p x p array)
         return 0.0, 0.0, 0.0
-    value, grad, hess = policy.weighted_terms(*rows, order, blocks)
+    phi, actions, weights = rows
+    value, grad, hess = policy.weighted_terms(phi, actions, weights, order, blocks)
     return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess
 
 
@@ -198,13 +206,14 @@ def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
         cached = (rows, point, policy.hvp_state(*rows))
         if chunk.cache_design:
             chunk.__dict__["_hvp"] = cached
-    return policy.weighted_hvp(*rows, vectors, cached[2])
+    phi, actions, weights = rows
+    return policy.weighted_hvp(phi, actions, weights, vectors, cached[2])
 
 
 def _chunk_action_moments(chunk: Chunk, counts: np.ndarray | None) -> np.ndarray:
     """(sum m, sum m a, sum m a^2, max a) over the steps, m the rollout's multiplicity."""
     d = chunk.data
-    m = np.ones(d.n_steps) if counts is None else d.per_step(counts[chunk.index])
+    m = np.ones(d.n_steps) if counts is None else d.per_step(counts[chunk.rollouts])
     return np.array([m.sum(), m @ d.actions, m @ d.actions ** 2, d.actions.max()])
 
 
@@ -212,7 +221,7 @@ def _chunk_discrete(chunk: Chunk, n_actions: int | None) -> int:
     return chunk.data.discrete_actions(n_actions)
 
 
-def _apply(fn: Callable, chunk: "Chunk | LogValidationError", *args):
+def _apply(fn: Callable, chunk: "Chunk | LogValidationError | None", *args):
     """``fn(chunk, *args)``, with a broken rule returned rather than raised, so that the pass
     goes on and counts it in every piece; a piece that failed to validate passes through."""
     if chunk is None or isinstance(chunk, LogValidationError):
@@ -230,8 +239,9 @@ def _whole_input(errors: Sequence[LogValidationError]) -> LogValidationError:
     same = [e for e in errors if (e.column, e.rule) == (first.column, first.rule) and e.n_bad]
     if not same:
         return first
+    rows = [e.first_row for e in same if e.first_row is not None]
     return LogValidationError(first.column, first.rule, sum(e.n_bad for e in same),
-                              min(e.first_row for e in same))
+                              min(rows) if rows else None)
 
 
 # ------------------------------------------------------------------ the interface
@@ -252,6 +262,11 @@ class DataSource(ABC):
     #: the most steps one piece of a pass holds (its temporaries follow it)
     piece_rows: int
     has_costs: bool
+
+    @property
+    def data(self) -> LoggedData:
+        """The steps, for back ends that hold them (``in_memory``)."""
+        raise TypeError("the steps of a streamed or distributed log are not in memory")
 
     @abstractmethod
     def _map(self, fn: Callable, *args) -> list:
@@ -376,7 +391,7 @@ class InMemory(DataSource):
 
     def __init__(self, data: LoggedData, counts: np.ndarray | None = None,
                  batch_rows: int = BATCH_ROWS):
-        self.data, self.batch_rows = data, batch_rows
+        self._data, self.batch_rows = data, batch_rows
         self.feature_names = data.feature_names
         self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1), cache_design=True)
                        for r0, r1 in _slices(data, batch_rows)]
@@ -388,6 +403,10 @@ class InMemory(DataSource):
         self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,
                                     logging_loglik=data.logging_loglik, costs=data.total_costs,
                                     counts=counts, n_steps=data.n_steps)
+
+    @property
+    def data(self) -> LoggedData:
+        return self._data
 
     def _map(self, fn, *args):
         return [_apply(fn, chunk, *args) for chunk in self.chunks]
@@ -451,10 +470,11 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
         first = np.empty(int(codes.max()) + 1, dtype=np.int64)
         first[codes[::-1]] = np.arange(data.n_steps - 1, -1, -1)
     counts = np.bincount(codes)
-    take = lambda v: None if v is None else np.ascontiguousarray(v[first])  # noqa: E731
+    take = lambda v: np.ascontiguousarray(v[first])  # noqa: E731
     merged = LoggedData(features=take(data.features), feature_names=data.feature_names,
                         actions=take(data.actions), log_propensities=take(data.log_propensities),
-                        rewards=take(data.rewards), costs=take(data.costs),
+                        rewards=take(data.rewards),
+                        costs=None if data.costs is None else take(data.costs),
                         rollout_ids=take(data.rollout_ids), starts=np.arange(first.size),
                         source_rows=take(data.source_rows))
     return merged, counts.astype(np.float64)
@@ -469,8 +489,8 @@ def _trusted_chunk(table, offset: int, features, cost_column, part: Part | None 
     names = table.schema.names
     rows = np.arange(offset, offset + table.num_rows, dtype=np.int64)
     if part is not None:
-        column = part.split.column
-        marked = None if column is None else np.asarray(table.column(column).to_numpy(), bool)
+        held = part.split.column
+        marked = None if held is None else np.asarray(table.column(held).to_numpy(), bool)
         keep = part.keep(rows, marked)
         if not keep.any():
             return None
@@ -553,6 +573,9 @@ class _ParquetSource(DataSource):
     ``progress`` shows a bar over the pieces of every pass (when stderr is a terminal).
     """
 
+    #: False for a copy restricted to a part (:meth:`restricted`): it closes nothing it shares
+    _owner = True
+
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
                  cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS,
                  progress: bool = False, holdout_column: str | None = None,
@@ -573,9 +596,9 @@ class _ParquetSource(DataSource):
         """The opening pass: every piece validated, the totals of ``part``'s rollouts built."""
         self.part, self.passes = part, 0
         self.__dict__.pop("totals", None)
-        self._ids_future = None
-        self._n_batches = None
-        self._ids = None
+        self._ids_future: Any = None
+        self._n_batches: int | None = None
+        self._ids: np.ndarray | None = None
         self._validated = False  # every piece is validated until the opening pass is done
         self._open()
         self._validated = True
@@ -632,7 +655,7 @@ class _ParquetSource(DataSource):
                              counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
 
     @cached_property
-    def totals(self) -> RolloutTotals:
+    def totals(self) -> RolloutTotals:  # type: ignore[override]  # built on first use
         """The per-rollout totals; a one-step log builds them on first use (one pass)."""
         return self._rollout_totals()
 
@@ -671,7 +694,7 @@ class ParquetStream(_ParquetSource):
     Peak memory is a few batches plus a few floats per rollout, whatever the size of the file.
     """
 
-    def _chunks(self) -> Iterator[Chunk]:
+    def _chunks(self) -> Iterator["Chunk | LogValidationError | None"]:
         offset = 0
         for path in self._parts.files:
             for batch in _batches(path, self.batch_rows, self.columns):
@@ -734,7 +757,7 @@ class DaskSource(_ParquetSource):
         if scheduler == "local":
             # the workers' own logs (a failed task's traceback among them) stay off the
             # terminal: the error reaches the caller as one typed exception
-            self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1,
+            self._cluster: "LocalCluster | None" = LocalCluster(n_workers=workers, threads_per_worker=1,
                                          processes=True, dashboard_address=None,
                                          silence_logs=logging.CRITICAL)
             self.client = Client(self._cluster)
@@ -816,7 +839,7 @@ class DaskSource(_ParquetSource):
                                f"({type(exc).__name__}); no output written") from None
 
     def close(self) -> None:
-        if not getattr(self, "_owner", True):
+        if not self._owner:
             return  # a restricted copy: the source it came from closes the client
         client, cluster = getattr(self, "client", None), getattr(self, "_cluster", None)
         if client is not None:

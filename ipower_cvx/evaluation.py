@@ -8,8 +8,8 @@ from .bounds import OffPolicyObjective
 from .estimators import Estimate
 from .logs import LoggedData
 from .objectives import doubly_robust, with_dr
-from .policies import Policy
-from .reward_models import QTable, reward_q
+from .policies import Policy, discrete
+from .reward_models import QTable, cross_fitted_q, held_out_q
 from .trust import TRAIN, Split
 
 
@@ -29,8 +29,8 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
                                        holdout_column=holdout_column)
     if policy.discrete:
         logs.discrete_actions(getattr(policy, "n_actions", None))
-    if reward_model is not None and not policy.discrete:
-        raise ValueError(f"a reward model needs a discrete policy, not {policy.family}")
+    if reward_model is not None:
+        discrete(policy)  # before any work
     part, rest = "all", None
     if holdout is not None or holdout_column is not None:
         if holdout is not None and not 0 < holdout < 1:
@@ -46,8 +46,8 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
     objective = OffPolicyObjective(logs, policy)
     est = objective.estimate_of(policy, cap)
     if reward_model is not None:
-        k = policy.n_actions
-        q = (reward_q(reward_model, logs, k, seed=seed)[0] if rest is None
-             else reward_q(reward_model, rest, k, [logs], seed=seed, own=False)[1][0])
+        k = discrete(policy).n_actions
+        q = (cross_fitted_q(reward_model, logs, k, seed=seed) if rest is None
+             else held_out_q(reward_model, rest, [logs], k, seed=seed)[0])
         est = with_dr(est, doubly_robust(objective, policy, q, cap))
     return est, part

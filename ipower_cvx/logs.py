@@ -298,7 +298,8 @@ class LoggedData:
             logp = np.log(p)
         else:
             logp = _numeric_column(frame, "log_propensity")
-        costs = _bounded_column(frame, cost_column) if cost_column in columns else None
+        costs = (_bounded_column(frame, cost_column)
+                 if cost_column is not None and cost_column in columns else None)
 
         if "rollout" in columns:
             rollout = _integer_column(frame, "rollout")
@@ -319,15 +320,15 @@ class LoggedData:
 
         identity = bool((order[1:] > order[:-1]).all())  # already in order: no copies
 
-        def take(v: np.ndarray | None) -> np.ndarray | None:
-            return None if v is None else np.ascontiguousarray(v if identity else v[order])
+        def take(v: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(v if identity else v[order])
 
         marked = None
         if holdout_column is not None:
             marked = _marks(frame, holdout_column, order, starts)
         return cls(features=take(x), feature_names=tuple(features),
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
-                   costs=take(costs), rollout_ids=rollout_ids, starts=starts.astype(np.int64),
+                   costs=None if costs is None else take(costs), rollout_ids=rollout_ids, starts=starts.astype(np.int64),
                    source_rows=order.astype(np.int64), marked=marked)
 
     @classmethod

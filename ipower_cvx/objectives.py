@@ -27,12 +27,13 @@ import numpy as np
 
 from .bounds import AnchorState, OffPolicyObjective, Surrogate
 from .estimators import Estimate, _t_quantile, importance_weights
+from .policies import Policy, discrete
 from .terms import ExpAffineTerms, RowLogTerms
 
 OBJECTIVES = ("ips", "snips", "dr", "crm")
 
 
-def doubly_robust(objective: OffPolicyObjective, policy, q: np.ndarray, cap: float | None,
+def doubly_robust(objective: OffPolicyObjective, policy: Policy, q: np.ndarray, cap: float | None,
                   log_weights: np.ndarray | None = None) -> tuple[float, float, float]:
     """DR of any discrete ``policy`` (a greedy one too) on the one-step log of ``objective``,
     with the reward model's q(x_i, a) (n, K), and its 95% Student-t interval (the rows' terms
@@ -43,7 +44,7 @@ def doubly_robust(objective: OffPolicyObjective, policy, q: np.ndarray, cap: flo
     w = importance_weights(log_weights, cap)
     logged_q = q[np.arange(q.shape[0]), objective.actions.astype(np.int64)]
     y = (w * (objective.returns - logged_q)
-         + np.einsum("ik,ik->i", policy.probabilities(objective.phi), q))
+         + np.einsum("ik,ik->i", discrete(policy).probabilities(objective.phi), q))
     m, n = objective.counts, float(objective.n_logged)
     mean = float(m @ y) / n
     sd = float(np.sqrt(m @ (y - mean) ** 2 / (n - 1))) if n > 1 else float("nan")
@@ -66,6 +67,12 @@ class Objective:
     variance_penalty: float = 0.0
     q: np.ndarray | None = None
 
+    @property
+    def _q(self) -> np.ndarray:
+        if self.q is None:
+            raise ValueError("objective = 'dr' needs a reward model's q(x, a)")
+        return self.q
+
     def value(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
               baseline: float, l2: float = 0.0) -> float:
         """The objective at the iterate of ``state`` (its estimates and log weights), with the
@@ -77,8 +84,8 @@ class Objective:
         if self.name == "snips":
             value = est.snips
         elif self.name == "dr":
-            value = doubly_robust(objective, objective.policy.with_params(params), self.q, cap,
-                                  state.log_weights)[0]
+            value = doubly_robust(objective, objective.policy.with_params(params), self._q, cap,
+                                  objective.log_weights_of(state))[0]
         else:
             x = self._centred_terms(objective, state, cap, baseline)
             mean, second = _moments(x, objective)
@@ -89,7 +96,7 @@ class Objective:
     @staticmethod
     def _centred_terms(objective, state: AnchorState, cap: float | None, b: float) -> np.ndarray:
         """X_i = (R_i - b) w_i."""
-        return (objective.returns - b) * importance_weights(state.log_weights, cap)
+        return (objective.returns - b) * importance_weights(objective.log_weights_of(state), cap)
 
     def surrogate(self, objective: OffPolicyObjective, state: AnchorState, *, cap: float | None,
                   cv: float, baseline: float | None, l2: float) -> Surrogate:
@@ -125,7 +132,7 @@ class Objective:
         anchor = state.params
         grads = objective.loglik_grad(anchor, exp_rows | squared_rows)
         index = np.cumsum(exp_rows | squared_rows) - 1
-        loglik = state.log_weights + objective.logging_loglik
+        loglik = objective.log_weights_of(state) + objective.logging_loglik
         extra = (ExpAffineTerms(square[squared_rows], 2.0 * grads[index[squared_rows]], anchor),)
         offset = -alpha * mean ** 2 - self.variance_penalty * s / (2.0 * np.sqrt(n))
         return objective.bound(anchor, loglik, coef, b, l2, extra, offset,
@@ -135,21 +142,21 @@ class Objective:
                   l2: float) -> Surrogate:
         anchor, n, m = state.params, objective.n_logged, objective.counts
         actions = objective.actions.astype(np.int64)
-        q = self.q
+        q = self._q
         rows = np.arange(q.shape[0])
-        w = importance_weights(state.log_weights, cap)
+        w = importance_weights(objective.log_weights_of(state), cap)
         coef = m * (objective.returns - q[rows, actions]) * w / n
         # sum_a pi(a|x) q(x, a) = min_a q + sum_a pi(a|x) (q(x, a) - min_a q): every virtual
         # coefficient >= 0, so the virtual rows are log terms only
         low = q.min(axis=1)
         phi = objective.phi
-        probabilities = objective.policy.with_params(anchor).probabilities(phi)
+        probabilities = discrete(objective.policy.with_params(anchor)).probabilities(phi)
         virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
         context, action = np.nonzero(virtual > 0)
         vphi, vactions = phi[context], action.astype(np.float64)
         extra = (RowLogTerms(objective.policy, vphi, vactions, virtual[context, action],
                              np.log(probabilities[context, action])),)
-        loglik = state.log_weights + objective.logging_loglik
+        loglik = objective.log_weights_of(state) + objective.logging_loglik
         return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
 
 

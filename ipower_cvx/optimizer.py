@@ -26,8 +26,8 @@ from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFitted
 from .estimators import Estimate
 from .logs import LoggedData
 from .objectives import OBJECTIVES, Objective, doubly_robust, with_dr
-from .policies import FAMILIES, GreedyPolicy, Policy
-from .reward_models import REWARD_MODELS, QTable, RewardModel, reward_q
+from .policies import FAMILIES, GreedyPolicy, Policy, discrete
+from .reward_models import REWARD_MODELS, QTable, RewardModel, cross_fitted_q, held_out_q
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .trust import (BOUNDS, SAFETY, SELECTION, TRAIN, GateResult, Split, choose, gate,
                     part_of, stalled)
@@ -402,7 +402,7 @@ class IPower:
             if split is not None and split.column is not None and data.marked is None:
                 raise ValueError(f"holdout_column = {split.column!r}: read the log with "
                                  f"LoggedData.from_parquet(..., holdout_column={split.column!r})")
-            whole = InMemory(data)
+            whole: DataSource = InMemory(data)
         elif isinstance(data, DataSource):
             whole = data
         else:
@@ -432,7 +432,7 @@ class IPower:
             return "exact"
         rows = source.n_steps
         if self.objective == "dr":  # and the virtual rows (x_i, a), one per action
-            rows *= 1 + start.n_actions
+            rows *= 1 + discrete(start).n_actions
         small = rows <= AUTO_EXACT_MAX_STEPS and start.n_params <= AUTO_EXACT_MAX_PARAMS
         return "exact" if source.in_memory and small else "model"
 
@@ -624,14 +624,16 @@ class IPower:
         if not (source.in_memory and source.one_step):
             raise ValueError("a reward model (objective = 'dr' or the DR estimates) needs a "
                              "one-step (bandit) log in memory")
-        q, held_q = reward_q(self.reward_model, source.data, start.n_actions,
-                             [part.data for part in held.values()], source.totals.counts,
-                             int(self.seed))
+        k, counts, seed = discrete(start).n_actions, source.totals.counts, int(self.seed)
+        q = cross_fitted_q(self.reward_model, source.data, k, counts, seed)
+        held_q = held_out_q(self.reward_model, source.data, [p.data for p in held.values()], k,
+                            counts, seed)
         return Objective(self.objective, penalty, q), dict(zip(held, held_q))
 
     def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:
         """The deploy gate: the one candidate tested once on the safety part."""
+        assert self.safety is not None  # a safety part exists only with it
         low = min(p.return_range[0] for p in parts)
         high = max(p.return_range[1] for p in parts)
         cap = self.cap if self.cap is not None else GATE_CAP
@@ -682,6 +684,7 @@ class IPower:
 
     def _infeasible(self, budget: float, objective: OffPolicyObjective, t: int | None) -> BudgetError:
         costs, m = objective.costs, objective.counts
+        assert costs is not None  # a budget level exists only with a cost column
         mean = float(m @ costs / objective.n_logged)
         where = (f"the {self.constraint} constraint is infeasible at iteration {t}" if t
                  else "it lies outside the logged costs")

@@ -243,6 +243,13 @@ class Policy(ABC):
     @abstractmethod
     def _json_fields(self) -> dict: ...
 
+    @classmethod
+    def _from_spec(cls, theta: np.ndarray, features: list[str], intercept: bool,
+                   spec: dict) -> "Policy":
+        """The family's policy from :meth:`from_dict`'s checked fields (each family reads its
+        own: ``n_actions``, ``sigma``)."""
+        raise PolicyFileError(f"a {cls.__name__} is not read from a spec")
+
     def save(self, path: str | os.PathLike) -> None:
         """Write the policy as JSON, atomically."""
         write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
@@ -470,7 +477,7 @@ class SoftmaxPolicy(DiscretePolicy):
         return cls(features=features, intercept=intercept, n_actions=k)
 
     @property
-    def n_logits(self) -> int:
+    def n_logits(self) -> int:  # type: ignore[override]  # K, fixed per instance
         return self.n_actions
 
     @property
@@ -755,6 +762,14 @@ class GaussianPolicy(Policy):
                    learn_sigma=bool(spec.get("learn_sigma", False)))
 
 
+def discrete(policy: Policy) -> DiscretePolicy:
+    """``policy`` itself, checked to be discrete (a reward model's q is over its actions)."""
+    if not isinstance(policy, DiscretePolicy):
+        raise ValueError(f"a reward model needs a discrete policy (logistic, softmax), not "
+                         f"{policy.family}")
+    return policy
+
+
 FAMILIES: dict[str, type[Policy]] = {
     "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy}
 
@@ -769,11 +784,16 @@ class GreedyPolicy(DiscretePolicy):
     """
 
     def __init__(self, base: Policy):
-        if not base.discrete or isinstance(base, GreedyPolicy):
+        if not isinstance(base, (LogisticPolicy, SoftmaxPolicy)):
             raise PolicyFileError(f"only a stochastic discrete policy has a greedy form, not "
                                   f"{base.family}")
         super().__init__(base.features, base.intercept)
-        self.base, self.family, self.n_actions = base, base.family, base.n_actions
+        self.base: LogisticPolicy | SoftmaxPolicy = base
+        self.n_actions = base.n_actions
+
+    @property
+    def family(self) -> str:  # type: ignore[override]  # its base's
+        return self.base.family
 
     @property
     def params(self) -> np.ndarray:

@@ -148,11 +148,7 @@ class RewardModel:
         return lambda other: self._predict(model, other.features, k)
 
 
-def reward_q(model: "str | QTable", data: LoggedData, k: int, others: Sequence[LoggedData] = (),
-             counts: np.ndarray | None = None, seed: int = 0, own: bool = True
-             ) -> tuple[np.ndarray | None, list[np.ndarray]]:
-    """q(x, a) (n, K) on the one-step log ``data``, cross-fitted (``own``; None otherwise), and
-    on each log of ``others`` from the model fitted on all of ``data``, which never saw them."""
+def _checked(model: "str | QTable", data: LoggedData, k: int) -> "RewardModel | QTable":
     if data.n_rollouts != data.n_steps:
         raise ValueError("a reward model needs a one-step (bandit) log: every rollout a "
                          "single row")
@@ -160,8 +156,28 @@ def reward_q(model: "str | QTable", data: LoggedData, k: int, others: Sequence[L
         if model.values.shape[1] != k:
             raise ValueError(f"the q columns give {model.values.shape[1]} actions, the policy "
                              f"has {k}")
-        return (model.q(data) if own else None), [model.q(other) for other in others]
-    fitted = RewardModel(model, seed=seed)
-    q = fitted.cross_fitted(data, k, counts) if own else None
-    predict = fitted.fitted(data, k, counts) if others else None
-    return q, [predict(other) for other in others]
+        return model
+    return RewardModel(model)
+
+
+def cross_fitted_q(model: "str | QTable", data: LoggedData, k: int,
+                   counts: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
+    """q(x, a) (n, K) on the one-step log ``data``, each row from a model that never saw it
+    (cross-fitted; or the precomputed columns)."""
+    checked = _checked(model, data, k)
+    if isinstance(checked, QTable):
+        return checked.q(data)
+    return RewardModel(checked.kind, seed=seed).cross_fitted(data, k, counts)
+
+
+def held_out_q(model: "str | QTable", data: LoggedData, others: Sequence[LoggedData], k: int,
+               counts: np.ndarray | None = None, seed: int = 0) -> list[np.ndarray]:
+    """q(x, a) on each log of ``others`` from the model fitted on all of ``data``, which never
+    saw them (or the precomputed columns)."""
+    checked = _checked(model, data, k)
+    if isinstance(checked, QTable):
+        return [checked.q(other) for other in others]
+    if not others:
+        return []
+    predict = RewardModel(checked.kind, seed=seed).fitted(data, k, counts)
+    return [predict(other) for other in others]

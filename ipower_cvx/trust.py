@@ -242,7 +242,7 @@ class GateResult:
         text = (f"{pct} lower bound on the new policy's value {self.value_lower:.5g} "
                 f"{'>' if self.value_lower > self.logging_upper else '<='} the logging policy's "
                 f"upper bound {self.logging_upper:.5g}")
-        if self.cost_upper is not None:
+        if self.cost_upper is not None and self.budget is not None:
             text += (f"; cost upper bound {self.cost_upper:.5g} "
                      f"{'<=' if self.cost_upper <= self.budget else '>'} budget {self.budget:.5g}")
         return text + f" (safety data: {self.n_rollouts} rollouts)"
@@ -264,6 +264,8 @@ def gate(candidate: Estimate, logging: Estimate, return_range: tuple[float, floa
     passed = lower > upper
     cost_upper = None
     if budget is not None:
+        if cost is None:
+            raise ValueError("a budget gate needs the candidate's cost estimate")
         cost_upper = cost_upper_bound(cost, share)
         passed = passed and cost_upper <= budget
     return GateResult(passed=bool(passed), delta=delta, value_lower=lower, logging_upper=upper,

@@ -51,7 +51,7 @@ def linear_policy(theta) -> LogisticPolicy:
 
 def check_policy(policy: Policy) -> LogisticPolicy:
     """A policy Cartpole can run: logistic over exactly the state features."""
-    if policy.family != "logistic":
+    if not isinstance(policy, LogisticPolicy):
         raise PolicyFileError(f"Cartpole has two actions: it takes a logistic policy, not {policy.family}")
     if tuple(policy.features) != STATE_FEATURES:
         raise PolicyFileError(f"a Cartpole policy takes the features {list(STATE_FEATURES)}, "

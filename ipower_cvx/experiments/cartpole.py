@@ -36,6 +36,7 @@ import pandas as pd
 
 from .._atomic import atomic_path, write_text
 from ..adapters.cartpole import STATE_FEATURES, linear_policy, roll_out
+from ..policies import Policy
 from ..errors import SolverError
 from ..logs import LoggedData
 from ..optimizer import IPower
@@ -70,8 +71,9 @@ def _seed(protocol: Protocol, repetition: int, batch: int) -> int:
 
 def run_repetition(iterations: int, cv: float, repetition: int, protocol: Protocol) -> pd.DataFrame:
     """One repetition of one grid cell: the mean return of each batch."""
-    policy = linear_policy(np.zeros(4))
-    frames, scores = [], []
+    policy: Policy = linear_policy(np.zeros(4))
+    frames: list[pd.DataFrame] = []
+    scores: list[float] = []
     for batch in range(protocol.batches):
         logged = roll_out(policy, protocol.rollouts, protocol.horizon, _seed(protocol, repetition, batch))
         scores.append(float(logged.returns.mean()))

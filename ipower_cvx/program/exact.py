@@ -9,7 +9,7 @@ import time
 import cvxpy as cp
 import numpy as np
 
-from ..bounds import Surrogate
+from ..bounds import CostBound, Surrogate
 from ..errors import SolverError
 from .solves import (INFEASIBLE_ADVICE, Constraint, InnerSolution, _tally, attempts, failure,
                      solve_in_turn)
@@ -67,9 +67,10 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
         # (seen: Clarabel calling an always-feasible affine equality infeasible)
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or theta.value is None:
             return None
-        if constraint is not None and not constraint.affine:
-            checked = verify_conservative(surrogate, constraint, theta.value)
-            return None if checked is None else (*checked[:4], np.array([checked[4]]))
+        if isinstance(constraint, CostBound):  # curved: checked, not moved
+            conservative = verify_conservative(surrogate, constraint, theta.value)
+            return (None if conservative is None
+                    else (*conservative[:4], np.array([conservative[4]])))
         checked = polish(surrogate, theta.value, active(constraint, theta.value))
         if checked is None:
             return None

@@ -107,7 +107,7 @@ class Curvature:
 def _orthonormal_extension(basis: list[np.ndarray], vectors) -> list[np.ndarray]:
     """The parts of ``vectors`` orthogonal to ``basis`` (and to each other), normalised;
     parts under 1e-10 of their vector's length are dropped (already in the span)."""
-    added = []
+    added: list[np.ndarray] = []
     for v in vectors:
         w = v.copy()
         for _ in range(2):  # twice is enough (Kahan)
@@ -185,7 +185,7 @@ class ModelProgram:
             constraints.append(lhs == self.rhs if equality else lhs <= self.rhs)
         objective = self.grad @ self.u - 0.5 * cp.sum_squares(cp.multiply(self.curv, self.u))
         self.problem = cp.Problem(cp.Maximize(objective), constraints)
-        assert self.problem.is_dcp(dpp=True)
+        assert self.problem.is_dcp(dpp=True)  # type: ignore[call-arg]  # (untyped in CVXPY)
         self.size = k
 
     def solve(self, grad: np.ndarray, curv: np.ndarray, radius: float, coef, rhs,
@@ -196,7 +196,7 @@ class ModelProgram:
         self.grad.value = np.append(grad, np.zeros(pad))
         self.curv.value = np.append(curv, np.ones(pad))
         self.radius.value = radius
-        if self.coef is not None:
+        if self.coef is not None and self.rhs is not None:
             self.coef.value = np.pad(coef, ((0, 0), (0, pad)))
             self.rhs.value = rhs
         def accept(status: str):
@@ -258,7 +258,7 @@ def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, po
     if radius is None:
         radius = s * min(1.0, (1.0 + float(np.linalg.norm(point)))
                          / max(float(np.linalg.norm(to_theta(newton))), 1e-300))
-    coef = rhs = None
+    coef = rhs = np.zeros(0)
     if constraint is not None:
         rows = s * (normals @ q @ w)
         norms = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
@@ -311,7 +311,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
             return -np.inf, None, None
         value, grad = value - l2 * float(theta @ theta), grad - 2 * l2 * theta
         if hessian == "dense":
-            return value, grad, Curvature(np.arange(n)[None], [2 * l2 * np.eye(n) - hess])
+            return value, grad, Curvature(np.arange(n)[None], (2 * l2 * np.eye(n) - hess)[None])
         return value, grad, None
 
     ridge = 2 * l2 * np.eye(blocks_index.shape[1])

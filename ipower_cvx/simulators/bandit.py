@@ -20,15 +20,16 @@ Regenerate the bundled sample (``data_samples/bandit_logs.parquet``) with::
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ..logs import write_parquet
-from ..policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy
+from ..policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy, discrete
 
 #: the seed and sizes of the bundled sample
-SAMPLE = {"family": "softmax", "n_rounds": 3000, "n_features": 4, "n_actions": 5,
+SAMPLE: dict[str, Any] = {"family": "softmax", "n_rounds": 3000, "n_features": 4, "n_actions": 5,
           "n_contexts": 200, "seed": 20161229}
 
 
@@ -81,11 +82,12 @@ class BanditSimulator:
     def true_value(self, policy: Policy) -> float:
         """The exact expected reward of ``policy`` over the context population."""
         X = self.contexts
-        if self.family == "gaussian":
+        if isinstance(policy, GaussianPolicy):
             s2 = policy.sigma**2 + self.width**2
             gap = policy.predict_mean(X) - X @ self.gamma
             return float(np.mean(self.width / np.sqrt(s2) * np.exp(-gap**2 / (2 * s2))))
-        return float(np.mean(np.sum(policy.predict_proba(X) * self.mean_rewards(X), axis=1)))
+        return float(np.mean(np.sum(discrete(policy).predict_proba(X) * self.mean_rewards(X),
+                                    axis=1)))
 
     def sample(self, n_rounds: int, seed: int, policy: Policy | None = None) -> pd.DataFrame:
         """Log ``n_rounds`` rounds of ``policy`` (the logging policy by default) in the schema."""

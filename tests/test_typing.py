@@ -1,0 +1,18 @@
+"""The package type-checks (it ships py.typed, so its annotations are part of its interface)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_the_package_is_mypy_clean(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "mypy", str(ROOT / "ipower_cvx"),
+                           "--config-file", str(ROOT / "pyproject.toml"),
+                           "--cache-dir", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (ROOT / "ipower_cvx" / "py.typed").is_file()
