@@ -40,7 +40,7 @@ from .estimators import (Estimate, WeightMoments, estimate, importance_weights, 
                          optimal_baseline)
 from .logs import LoggedData
 from .policies import Policy
-from .terms import ExpAffineTerms, Term
+from .terms import ExpAffineTerms, LoggedLogTerms, Term
 
 class _Bound:
     """What every form of the bound L_nu derives from its data terms (:meth:`model`), its
@@ -137,16 +137,10 @@ class Surrogate(_Bound):
         return np.maximum(self.coef, 0.0)
 
     @property
-    def step_weights(self) -> np.ndarray:
-        """The log-term weights spread over the steps (in-memory logs only)."""
-        return self.objective.data.per_step(self.log_term_weights)
-
-    @property
     def constant(self) -> float:
-        """The part of L_nu that does not depend on theta: b + sum_{c>=0} c_i (1 - l_i(nu))."""
-        m = self.log_mask
-        return float(self.baseline + self.offset + self.coef[m] @ (1.0 - self.anchor_loglik[m])
-                     + sum(term.constant for term in self.extra))
+        """The part of L_nu that does not depend on theta: b + sum_{c>=0} c_i (1 - l_i(nu)),
+        plus the further terms' and the offset."""
+        return float(self.baseline + self.offset + sum(term.constant for term in self.terms))
 
     @property
     def anchor_value(self) -> float:
@@ -170,14 +164,14 @@ class Surrogate(_Bound):
                 + float(np.abs(self.exp_coef).sum()) + sum(t.term_size for t in self.extra))
 
     @cached_property
-    def exp_terms(self) -> ExpAffineTerms:
-        """The logged rollouts' exp-affine terms c_i exp(g_i . (theta - nu)), c_i < 0."""
-        return ExpAffineTerms(self.exp_coef, self.exp_grad, self.anchor)
-
-    @property
     def terms(self) -> tuple[Term, ...]:
-        """Every term but the logged rollouts' log terms (which take a pass over the log)."""
-        return (self.exp_terms, *self.extra) if self.exp_coef.size else self.extra
+        """Every term of the bound: the logged rollouts' log terms (c_i >= 0) and exp-affine
+        terms (c_i < 0, when there are any), then the ``extra`` ones."""
+        own: tuple[Term, ...] = (LoggedLogTerms(self.objective, self.log_term_weights,
+                                                self.log_mask, self.anchor_loglik),)
+        if self.exp_coef.size:
+            own += (ExpAffineTerms(self.exp_coef, self.exp_grad, self.anchor),)
+        return own + self.extra
 
     def model(self, params: np.ndarray, order: int = 2, blocks: bool = False
               ) -> tuple[float, np.ndarray, np.ndarray]:
@@ -188,11 +182,10 @@ class Surrogate(_Bound):
 
         Raises ValueError when theta is outside the family's domain (a learned precision <= 0).
         """
-        policy = self.objective.policy.with_params(params)
-        value, grad, hess = self.objective.source.weighted_loglik(policy, self.log_term_weights,
-                                                                  order, blocks)
-        index = policy.param_blocks if blocks else None
-        for term in self.terms:
+        index = self.objective.policy.param_blocks if blocks else None
+        first, *others = self.terms
+        value, grad, hess = first.model(params, order, index)
+        for term in others:
             v, g, h = term.model(params, order, index)
             value += v
             if order >= 1:
@@ -204,11 +197,12 @@ class Surrogate(_Bound):
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
         """The Hessian of :meth:`model`'s data terms at theta times ``vectors`` (n_params, m),
         in one pass, without forming the Hessian."""
-        policy = self.objective.policy.with_params(params)
-        out = self.objective.source.weighted_hvp(policy, self.log_term_weights, vectors)
-        for term in self.terms:
+        first, *others = self.terms
+        out = first.hvp(params, vectors)
+        for term in others:
             out = out + term.hvp(params, vectors)
         return out
+
 
 @dataclass(frozen=True)
 class AffineConstraint:

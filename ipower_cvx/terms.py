@@ -2,13 +2,13 @@ r"""The bound's terms as objects: each gives its value, gradient and Hessian (or
 products) at theta for the model strategy, its CVXPY expression for the exact one, and its
 share of the bound's constant, value at the anchor and scale. A bound is a constant plus a list
 of them (:class:`~ipower_cvx.bounds.Surrogate`), so a new objective is a new list, not a new
-program.
+program. (The ridge -l2 ||theta||^2 stays apart: both strategies treat it in closed form.)
 
 Both kinds rest on the two inequalities of the paper (Lemmas 1-4), for a ratio
 r(theta) = pi_theta / pi_nu of a row (or a rollout) and l = log pi:
 
-* r >= 1 + log r, so v r >= v (1 + l(theta) - l(nu)) for v >= 0 (:class:`RowLogTerms`; the
-  logged rows' own log terms are :class:`~ipower_cvx.bounds.Surrogate`'s);
+* r >= 1 + log r, so v r >= v (1 + l(theta) - l(nu)) for v >= 0 (:class:`LoggedLogTerms` over
+  the logged rollouts, through a data pass; :class:`RowLogTerms` over rows held in memory);
 * l concave, so r <= exp(g . (theta - nu)) with g = grad l(nu), and c r >= c exp(g . (theta -
   nu)) for c < 0; the same for r^2 with slope 2 g (:class:`ExpAffineTerms`).
 """
@@ -16,10 +16,61 @@ r(theta) = pi_theta / pi_nu of a row (or a rollout) and l = log pi:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from .policies import Policy
+
+
+@dataclass(frozen=True, eq=False)
+class LoggedLogTerms:
+    r"""sum_i v_i (1 + l_i(theta) - l_i(nu)) over the logged rollouts with v_i >= 0 (``mask``),
+    l_i the rollout's log-likelihood: evaluated by one pass over the log in any back end
+    (in memory, streamed, Dask); its expression holds every weighted step (in memory)."""
+
+    objective: Any  # an OffPolicyObjective: the data and the family
+    weights: np.ndarray  # (n_rollouts,) v_i, 0 outside the mask
+    mask: np.ndarray  # (n_rollouts,) the rollouts that enter through log terms
+    anchor_loglik: np.ndarray  # (n_rollouts,) l_i(nu)
+
+    def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
+        policy = self.objective.policy.with_params(params)
+        return self.objective.source.weighted_loglik(policy, self.weights, order,
+                                                     param_blocks is not None)
+
+    def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        policy = self.objective.policy.with_params(params)
+        return self.objective.source.weighted_hvp(policy, self.weights, vectors)
+
+    def expr(self, theta, scale: float = 1.0):
+        import cvxpy as cp
+
+        obj = self.objective
+        steps = obj.data.per_step(self.weights)
+        rows = steps > 0  # steps of zero weight are left out of the program
+        if not rows.any():
+            return cp.Constant(0.0)
+        return obj.policy.weighted_log_prob_expr(theta, obj.phi[rows], obj.actions[rows],
+                                                 steps[rows] / scale)
+
+    @property
+    def constant(self) -> float:
+        m = self.mask
+        return float(self.weights[m] @ (1.0 - self.anchor_loglik[m]))
+
+    @property
+    def anchor_value(self) -> float:
+        return float(self.weights[self.mask].sum())
+
+    @property
+    def size(self) -> float:
+        return float(self.weights[self.mask].sum())
+
+    @property
+    def term_size(self) -> float:
+        m = self.mask
+        return float(self.weights[m] @ np.abs(self.anchor_loglik[m]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,5 +171,5 @@ class RowLogTerms:
         return float(self.weights @ np.abs(self.anchor_logprob))
 
 
-#: a term of the bound beyond the logged rows' own (see :attr:`Surrogate.extra`)
-Term = ExpAffineTerms | RowLogTerms
+#: a term of the bound (see :attr:`~ipower_cvx.bounds.Surrogate.terms`)
+Term = LoggedLogTerms | ExpAffineTerms | RowLogTerms

@@ -51,10 +51,11 @@ def test_fit_json_and_files(sample_path, tmp_path):
     assert list(csv["iteration"]) == [0, 1, 2, 3]
     # the progress table and the summary go to stderr
     assert "logging policy: IPS" in proc.stderr and "new policy" in proc.stderr
-    # the learned policy is truly better on the simulator the sample came from
+    # the learned policy is truly better on the simulator the sample came from, by more than
+    # one iteration gets (T = 1: +0.052, T = 3: +0.161)
     sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
                           SAMPLE["n_contexts"], seed=SAMPLE["seed"])
-    assert sim.true_value(policy) > sim.true_value(sim.logging_policy) + 0.05
+    assert sim.true_value(policy) > sim.true_value(sim.logging_policy) + 0.1
 
 
 def test_evaluate_matches_independent_ips(sample_path, tmp_path):

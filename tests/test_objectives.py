@@ -311,3 +311,19 @@ def test_dr_fit_from_the_cli_with_q_columns_and_a_reward_model(tmp_path):
     assert proc.returncode == 2 and "q_9" in proc.stderr and "Traceback" not in proc.stderr
     proc = run("evaluate", out, path, "--reward-model", "ridge")
     assert proc.returncode == 0 and " DR " in proc.stdout, proc.stderr
+
+
+@pytest.mark.parametrize("name", ["snips", "crm"])
+def test_streamed_fits_equal_the_in_memory_ones(name, sample_path):
+    """snips streams row by row (its bound is the ips one), crm per rollout: both reach the
+    in-memory fit's iterates."""
+    from ipower_cvx import ParquetStream
+
+    memory = IPower(iterations=3, objective=name, compress=False, strategy="model").fit(
+        LoggedData.from_parquet(sample_path))
+    streamed = IPower(iterations=3, objective=name).fit(ParquetStream(sample_path, batch_rows=700))
+    np.testing.assert_allclose(streamed.path_, memory.path_, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(streamed.history_["objective"], memory.history_["objective"],
+                               rtol=1e-10)
+    with pytest.raises(ValueError, match="in memory"):
+        IPower(iterations=1, objective="dr", reward_model="ridge").fit(ParquetStream(sample_path))

@@ -42,7 +42,7 @@ def test_true_value_rises_over_logging_policy():
     data = LoggedData.from_frame(sim.sample(2000, seed=5))
     opt = IPower(policy="softmax", iterations=5, cap=20.0, cv=0.99).fit(data)
     logging_value, new_value = sim.true_value(sim.logging_policy), sim.true_value(opt.policy_)
-    assert new_value > logging_value + 0.02
+    assert new_value > logging_value + 0.08  # one iteration gets +0.028, five +0.118
     # the IPS estimate of the logging policy (weights 1) is the mean return, within its CI of truth
     est = opt.logging_estimate_
     assert est.ci_low < logging_value < est.ci_high

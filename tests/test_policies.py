@@ -97,12 +97,17 @@ def test_hessian_blocks_and_products_match_finite_differences(case):
     assert sorted(index.ravel()) == list(range(policy.n_params))
     for block, idx in zip(moved.weighted_hessian_blocks(phi, a, w), index):
         np.testing.assert_allclose(block, full[np.ix_(idx, idx)], rtol=1e-5, atol=1e-6)
+    # weighted_terms, the families' fused pass, against the reference written with scipy: its
+    # value, central differences of that value, and the Hessian's differences above
+    reference = lambda p: w @ _reference_log_prob(policy, p, phi, a)  # noqa: E731
+    gradient = np.array([(reference(params + eps * e) - reference(params - eps * e)) / (2 * eps)
+                         for e in np.eye(policy.n_params)])
     for blocks in (False, True):
         value, grad, hess = moved.weighted_terms(phi, a, w, order=2, blocks=blocks)
-        assert value == pytest.approx(w @ _reference_log_prob(policy, params, phi, a), rel=1e-10)
-        np.testing.assert_allclose(grad, grad_sum(params), rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(hess, moved.weighted_hessian_blocks(phi, a, w) if blocks
-                                   else moved.weighted_hessian(phi, a, w), rtol=1e-10, atol=1e-12)
+        assert value == pytest.approx(reference(params), rel=1e-10)
+        np.testing.assert_allclose(grad, gradient, rtol=1e-6, atol=1e-7)
+        expected = (np.stack([full[np.ix_(idx, idx)] for idx in index]) if blocks else full)
+        np.testing.assert_allclose(hess, expected, rtol=1e-5, atol=1e-6)
 
 
 def test_softmax_hessian_in_slices_equals_one_piece(monkeypatch):

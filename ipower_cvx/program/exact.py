@@ -20,23 +20,14 @@ def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
                   ) -> tuple[cp.Problem, cp.Variable]:
     """The CVXPY problem of the inner step (divided by the bound's scale), and its variable:
     the logged steps' log terms, each further term's expression, the ridge, the constraint's."""
-    obj = surrogate.objective
-    policy = obj.policy
+    policy = surrogate.objective.policy
     scale = surrogate.scale
     theta = cp.Variable(surrogate.anchor.size, name="theta")
-
-    weights = surrogate.step_weights
-    rows = weights > 0
-    terms = []
-    if rows.any():
-        terms.append(policy.weighted_log_prob_expr(theta, obj.phi[rows], obj.actions[rows],
-                                                   weights[rows] / scale))
-    terms += [term.expr(theta, scale) for term in surrogate.terms]
+    terms = [term.expr(theta, scale) for term in surrogate.terms]
     if surrogate.l2 > 0:
         terms.append(-(surrogate.l2 / scale) * cp.sum_squares(theta))
     constraints = [] if constraint is None else [constraint.expr(theta)]
-    problem = cp.Problem(cp.Maximize(cp.sum(cp.hstack(terms)) if terms else cp.Constant(0.0)),
-                         constraints)
+    problem = cp.Problem(cp.Maximize(cp.sum(cp.hstack(terms))), constraints)
     if not problem.is_dcp():
         raise SolverError("the inner program is not DCP", "not_dcp",
                           f"this is a bug in the {policy.family} family's CVXPY expression")
