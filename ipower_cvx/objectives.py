@@ -21,6 +21,7 @@ objective never decreases across outer iterations (the MM property).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -29,9 +30,6 @@ from .bounds import AnchorState, OffPolicyObjective, Surrogate
 from .estimators import Estimate, _t_quantile, importance_weights
 from .policies import Policy, discrete
 from .terms import ExpAffineTerms, RowLogTerms
-
-OBJECTIVES = ("ips", "snips", "dr", "crm")
-
 
 def doubly_robust(objective: OffPolicyObjective, policy: Policy, q: np.ndarray, cap: float | None,
                   log_weights: np.ndarray | None = None) -> tuple[float, float, float]:
@@ -57,66 +55,100 @@ def with_dr(est: Estimate, dr: tuple[float, float, float]) -> Estimate:
     return replace(est, dr=dr[0], dr_ci_low=dr[1], dr_ci_high=dr[2])
 
 
-@dataclass(frozen=True)
-class Objective:
-    """Which estimator the loop maximises (``name`` in :data:`OBJECTIVES`); ``variance_penalty``
-    is crm's lambda; ``q`` (n_rollouts, K) the reward model's q(x_i, a) on the loop's rows,
-    for dr (cross-fitted: no row scored by a model that saw it)."""
+class Objective(ABC):
+    """An estimator the loop maximises: its value at an iterate and its bound at an anchor.
+    A new objective is a subclass and an entry in :data:`OBJECTIVES`."""
 
-    name: str = "ips"
-    variance_penalty: float = 0.0
-    q: np.ndarray | None = None
+    def penalised(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+                  baseline: float, l2: float = 0.0) -> float:
+        """The objective at the iterate of ``state`` (its estimates and log weights) minus
+        ``l2`` ||theta||^2; ``baseline`` is the control variate of the anchor's bound."""
+        params = state.params
+        return float(self.value(objective, state, cap, baseline) - l2 * params @ params)
 
-    @property
-    def _q(self) -> np.ndarray:
-        if self.q is None:
-            raise ValueError("objective = 'dr' needs a reward model's q(x, a)")
-        return self.q
-
+    @abstractmethod
     def value(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
-              baseline: float, l2: float = 0.0) -> float:
-        """The objective at the iterate of ``state`` (its estimates and log weights), with the
-        control variate ``baseline`` for ips and crm, minus ``l2`` ||theta||^2."""
-        est, params = state.estimate, state.params
-        ridge = l2 * params @ params
-        if self.name == "ips":  # one expression: the stop test compares these to 1e-13
-            return float(baseline + est.ips - baseline * est.mean_weight - ridge)
-        if self.name == "snips":
-            value = est.snips
-        elif self.name == "dr":
-            value = doubly_robust(objective, objective.policy.with_params(params), self._q, cap,
-                                  objective.log_weights_of(state))[0]
-        else:
-            x = self._centred_terms(objective, state, cap, baseline)
-            mean, second = _moments(x, objective)
-            value = baseline + mean - self.variance_penalty * np.sqrt(
-                max(second - mean ** 2, 0.0) / objective.n_logged)
-        return float(value - ridge)
+              baseline: float) -> float:
+        """The objective at the iterate of ``state``."""
 
-    @staticmethod
-    def _centred_terms(objective, state: AnchorState, cap: float | None, b: float) -> np.ndarray:
-        """X_i = (R_i - b) w_i."""
-        return (objective.returns - b) * importance_weights(objective.log_weights_of(state), cap)
-
+    @abstractmethod
     def surrogate(self, objective: OffPolicyObjective, state: AnchorState, *, cap: float | None,
                   cv: float, baseline: float | None, l2: float) -> Surrogate:
-        """The bound at the iterate of ``state``."""
-        anchor = state.params
-        if self.name == "ips":
-            return objective.surrogate(anchor, cap=cap, cv=cv, baseline=baseline, l2=l2,
-                                       state=state)
-        if self.name == "snips":
-            return objective.surrogate(anchor, cap=cap, baseline=state.estimate.snips, l2=l2,
-                                       state=state)
-        if self.name == "dr":
-            return self._dr_bound(objective, state, cap, l2)
-        b = (float(baseline) if baseline is not None else cv * state.estimate.baseline)
-        return self._crm_bound(objective, state, cap, b, l2)
+        """Its concave lower bound at the iterate of ``state``, tight there."""
 
-    def _crm_bound(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
-                   b: float, l2: float) -> Surrogate:
+
+class IPS(Objective):
+    """b + (1/N) sum m_i (R_i - b) w_i: the paper's objective (b = cv b*, or ``baseline``)."""
+
+    def penalised(self, objective, state, cap, baseline, l2=0.0):
+        est, params = state.estimate, state.params  # one expression: the stop test compares
+        # these to 1e-13
+        return float(baseline + est.ips - baseline * est.mean_weight - l2 * params @ params)
+
+    def value(self, objective, state, cap, baseline):
+        return self.penalised(objective, state, cap, baseline)
+
+    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
+        return objective.surrogate(state.params, cap=cap, cv=cv, baseline=baseline, l2=l2,
+                                   state=state)
+
+
+class SNIPS(Objective):
+    """The self-normalised estimate, by Dinkelbach's method: the ips bound with b = SNIPS(nu)."""
+
+    def value(self, objective, state, cap, baseline):
+        return float(state.estimate.snips)
+
+    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
+        return objective.surrogate(state.params, cap=cap, baseline=state.estimate.snips, l2=l2,
+                                   state=state)
+
+
+@dataclass(frozen=True)
+class DoublyRobust(Objective):
+    """(1/N) sum m_i [w_i (R_i - q_i) + sum_a pi(a | x_i) q(x_i, a)], with ``q`` (n_rollouts, K)
+    the reward model's q(x_i, a) on the loop's rows (cross-fitted)."""
+
+    q: np.ndarray
+
+    def value(self, objective, state, cap, baseline):
+        policy = objective.policy.with_params(state.params)
+        return doubly_robust(objective, policy, self.q, cap, objective.log_weights_of(state))[0]
+
+    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
+        anchor, n, m, q = state.params, objective.n_logged, objective.counts, self.q
+        actions = objective.actions.astype(np.int64)
+        w = importance_weights(objective.log_weights_of(state), cap)
+        coef = m * (objective.returns - q[np.arange(q.shape[0]), actions]) * w / n
+        # sum_a pi(a|x) q(x, a) = min_a q + sum_a pi(a|x) (q(x, a) - min_a q): every virtual
+        # coefficient >= 0, so the virtual rows are log terms only
+        low = q.min(axis=1)
+        phi = objective.phi
+        probabilities = discrete(objective.policy.with_params(anchor)).probabilities(phi)
+        virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
+        context, action = np.nonzero(virtual > 0)
+        extra = (RowLogTerms(objective.policy, phi[context], action.astype(np.float64),
+                             virtual[context, action], np.log(probabilities[context, action])),)
+        loglik = objective.log_weights_of(state) + objective.logging_loglik
+        return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
+
+
+@dataclass(frozen=True)
+class VariancePenalised(Objective):
+    """mu - lambda sqrt(V / N) with X_i = (R_i - b) w_i (counterfactual risk minimisation);
+    ``variance_penalty`` is lambda."""
+
+    variance_penalty: float = 1.0
+
+    def value(self, objective, state, cap, baseline):
+        mean, second = _moments(_centred(objective, state, cap, baseline), objective)
+        return float(baseline + mean - self.variance_penalty
+                     * np.sqrt(max(second - mean ** 2, 0.0) / objective.n_logged))
+
+    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
+        b = float(baseline) if baseline is not None else cv * state.estimate.baseline
         n = objective.n_logged
-        x = self._centred_terms(objective, state, cap, b)
+        x = _centred(objective, state, cap, b)
         mean, second = _moments(x, objective)
         s = float(np.sqrt(max(second - mean ** 2, 0.0)))
         # sqrt(V) <= V / (2 s) + s / 2 holds for any s > 0; a zero variance (every X_i equal)
@@ -127,10 +159,9 @@ class Objective:
         m = objective.counts
         coef = kappa * m * x / n
         square = -alpha * m * x * x / n
-        exp_rows = coef < 0
-        squared_rows = square < 0
+        exp_rows, squared_rows = coef < 0, square < 0
         anchor = state.params
-        grads = objective.loglik_grad(anchor, exp_rows | squared_rows)
+        grads = objective.loglik_grad(anchor, exp_rows | squared_rows)  # one pass for both
         index = np.cumsum(exp_rows | squared_rows) - 1
         loglik = objective.log_weights_of(state) + objective.logging_loglik
         extra = (ExpAffineTerms(square[squared_rows], 2.0 * grads[index[squared_rows]], anchor),)
@@ -138,26 +169,28 @@ class Objective:
         return objective.bound(anchor, loglik, coef, b, l2, extra, offset,
                                exp_grad=grads[index[exp_rows]])
 
-    def _dr_bound(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
-                  l2: float) -> Surrogate:
-        anchor, n, m = state.params, objective.n_logged, objective.counts
-        actions = objective.actions.astype(np.int64)
-        q = self._q
-        rows = np.arange(q.shape[0])
-        w = importance_weights(objective.log_weights_of(state), cap)
-        coef = m * (objective.returns - q[rows, actions]) * w / n
-        # sum_a pi(a|x) q(x, a) = min_a q + sum_a pi(a|x) (q(x, a) - min_a q): every virtual
-        # coefficient >= 0, so the virtual rows are log terms only
-        low = q.min(axis=1)
-        phi = objective.phi
-        probabilities = discrete(objective.policy.with_params(anchor)).probabilities(phi)
-        virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
-        context, action = np.nonzero(virtual > 0)
-        vphi, vactions = phi[context], action.astype(np.float64)
-        extra = (RowLogTerms(objective.policy, vphi, vactions, virtual[context, action],
-                             np.log(probabilities[context, action])),)
-        loglik = objective.log_weights_of(state) + objective.logging_loglik
-        return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
+
+#: the objectives by name (``IPower(objective=...)``, ``--objective``)
+OBJECTIVES: dict[str, type[Objective]] = {"ips": IPS, "snips": SNIPS, "dr": DoublyRobust,
+                                          "crm": VariancePenalised}
+
+
+def make_objective(name: str, variance_penalty: float = 1.0, q: np.ndarray | None = None
+                   ) -> Objective:
+    """The objective ``name`` with its parameters: crm's lambda, dr's q."""
+    if name == "crm":
+        return VariancePenalised(variance_penalty)
+    if name == "dr":
+        if q is None:
+            raise ValueError("objective = 'dr' needs a reward model's q(x, a)")
+        return DoublyRobust(q)
+    return OBJECTIVES[name]()
+
+
+def _centred(objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+             b: float) -> np.ndarray:
+    """X_i = (R_i - b) w_i."""
+    return (objective.returns - b) * importance_weights(objective.log_weights_of(state), cap)
 
 
 def _moments(x: np.ndarray, objective: OffPolicyObjective) -> tuple[float, float]:

@@ -25,7 +25,7 @@ from .datapass import DataSource, InMemory, compress
 from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFittedError, SolverError
 from .estimators import Estimate
 from .logs import LoggedData
-from .objectives import OBJECTIVES, Objective, doubly_robust, with_dr
+from .objectives import OBJECTIVES, Objective, doubly_robust, make_objective, with_dr
 from .policies import FAMILIES, GreedyPolicy, Policy, discrete
 from .reward_models import REWARD_MODELS, QTable, RewardModel, cross_fitted_q, held_out_q
 from .program import model_memory_bytes, solve_model, solve_surrogate
@@ -465,7 +465,7 @@ class IPower:
         start = self._start(whole)  # its checks count the rows as logged, before merging
         _check_pass_memory(start, source)
         objective = self._objective(source, start)
-        goal, held_q = self._goal(source, start, held)
+        goal, q, held_q = self._goal(source, start, held)
         self.strategy_ = self._resolve_strategy(source, start)
         self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
@@ -480,14 +480,14 @@ class IPower:
 
         def regularised(state, b: float) -> float:
             """The objective at the iterate minus l2 ||theta||^2 (ips: with baseline b)."""
-            return goal.value(objective, state, self.cap, b, self.l2)
+            return goal.penalised(objective, state, self.cap, b, self.l2)
 
         def add_estimates(row: dict, state, b: float) -> None:
             """The objective's value, and with a reward model the DR estimate, of an iterate."""
             row["objective"] = goal.value(objective, state, self.cap, b)
-            if goal.q is not None:
+            if q is not None:
                 row["dr"], row["dr_ci_low"], row["dr_ci_high"] = doubly_robust(
-                    objective, start.with_params(state.params), goal.q, self.cap,
+                    objective, start.with_params(state.params), q, self.cap,
                     state.log_weights)
 
         held_estimates: dict[tuple[int, str], Estimate] = {}  # (iteration, form): kept for
@@ -596,9 +596,9 @@ class IPower:
             if source.has_costs:
                 self.cost_estimate_ = objective.estimate_of(self.policy_, self.cap, True)
         self.holdout_estimate_ = held_estimates.get((self.selected_iteration_, self.deployed_))
-        if goal.q is not None:
+        if q is not None:
             self.estimate_ = with_dr(self.estimate_, doubly_robust(objective, self.policy_,
-                                                                   goal.q, self.cap))
+                                                                   q, self.cap))
         self.gate_ = None
         if SAFETY in held:
             self.gate_ = self._gate(self._objective(held[SAFETY], start), self.policy_, budget,
@@ -614,13 +614,13 @@ class IPower:
         return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
 
     def _goal(self, source: DataSource, start: Policy, held: dict[int, DataSource]
-              ) -> tuple[Objective, dict[int, np.ndarray]]:
-        """The objective maximised and, with a reward model, q on the training rows
-        (cross-fitted) and on each held-out part (from the model fitted on the training rows,
-        which never saw them)."""
+              ) -> tuple[Objective, np.ndarray | None, dict[int, np.ndarray]]:
+        """The objective maximised; with a reward model, q on the training rows (cross-fitted)
+        and on each held-out part (from the model fitted on the training rows, which never
+        saw them)."""
         penalty = float(self.variance_penalty)
         if self.reward_model is None:
-            return Objective(self.objective, penalty), {}
+            return make_objective(self.objective, penalty), None, {}
         if not (source.in_memory and source.one_step):
             raise ValueError("a reward model (objective = 'dr' or the DR estimates) needs a "
                              "one-step (bandit) log in memory")
@@ -628,7 +628,7 @@ class IPower:
         q = cross_fitted_q(self.reward_model, source.data, k, counts, seed)
         held_q = held_out_q(self.reward_model, source.data, [p.data for p in held.values()], k,
                             counts, seed)
-        return Objective(self.objective, penalty, q), dict(zip(held, held_q))
+        return make_objective(self.objective, penalty, q), q, dict(zip(held, held_q))
 
     def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:

@@ -17,7 +17,7 @@ from scipy import stats
 from conftest import FAMILY_CASES, make_logs, random_params
 from ipower_cvx import IPower, LoggedData
 from ipower_cvx.bounds import OffPolicyObjective
-from ipower_cvx.objectives import Objective, doubly_robust
+from ipower_cvx.objectives import doubly_robust, make_objective
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.reward_models import QTable, RewardModel
 from test_budget import _estimated_cost, _fit_kwargs, _with_costs
@@ -75,10 +75,10 @@ OBJECTIVE_CASES = [(name, case) for name in ("snips", "crm") for case in FAMILY_
 def _setup(name, case, seed):
     if name == "dr":
         data, logging, q = _one_step(case, seed)
-        goal = Objective("dr", q=q)
+        goal = make_objective("dr", q=q)
     else:
         data, logging = make_logs(case, seed=seed, n_rollouts=15)
-        goal, q = Objective(name, variance_penalty=1.5), None
+        goal, q = make_objective(name, variance_penalty=1.5), None
     return data, logging, goal, q
 
 
