@@ -90,7 +90,7 @@ def _reward_flags(parser: argparse.ArgumentParser) -> None:
     model = parser.add_mutually_exclusive_group()
     model.add_argument("--reward-model", choices=REWARD_MODELS, help="a reward model q(x, a), "
                        "cross-fitted on the log (scikit-learn; the 'reward' extra): adds doubly "
-                       "robust estimates (discrete policies, one-step logs)")
+                       "robust estimates (one-step logs)")
     model.add_argument("--q-columns", type=_features, metavar="COLS", help="precomputed "
                        "q(x, a) columns, one per action in action order (q_0,q_1,...)")
 

@@ -8,8 +8,8 @@ from .bounds import OffPolicyObjective
 from .estimators import Estimate
 from .logs import LoggedData
 from .objectives import doubly_robust, with_dr
-from .policies import Policy, discrete
-from .reward_models import QTable, cross_fitted_q, held_out_q
+from .policies import Policy
+from .reward_models import QTable, reward_values
 from .trust import TRAIN, Split
 
 
@@ -20,8 +20,8 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
     """IPS, SNIPS, ESS and their intervals for ``policy`` on ``logs`` (a LoggedData or a
     Parquet path), with weights capped at ``cap`` (None: unbiased). With ``holdout`` (and the
     fit's ``seed``) or ``holdout_column``, on the held-out rollouts of that split only: the ones
-    a fit with the same arguments never saw. With a ``reward_model`` (discrete policies,
-    one-step logs; see :mod:`ipower_cvx.reward_models`) the estimate's DR fields are set: q
+    a fit with the same arguments never saw. With a ``reward_model`` (one-step logs; see
+    :mod:`ipower_cvx.reward_models`) the estimate's DR fields are set: q
     cross-fitted on the whole log, or on a held-out part fitted on the rest of it.
     Returns (the estimate, "all" or "holdout")."""
     if not isinstance(logs, LoggedData):
@@ -29,8 +29,6 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
                                        holdout_column=holdout_column)
     if policy.discrete:
         logs.discrete_actions(getattr(policy, "n_actions", None))
-    if reward_model is not None:
-        discrete(policy)  # before any work
     part, rest = "all", None
     if holdout is not None or holdout_column is not None:
         if holdout is not None and not 0 < holdout < 1:
@@ -46,8 +44,8 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
     objective = OffPolicyObjective(logs, policy)
     est = objective.estimate_of(policy, cap)
     if reward_model is not None:
-        k = discrete(policy).n_actions
-        q = (cross_fitted_q(reward_model, logs, k, seed=seed) if rest is None
-             else held_out_q(reward_model, rest, [logs], k, seed=seed)[0])
+        q = (reward_values(reward_model, policy, logs, seed=seed)[0] if rest is None
+             else reward_values(reward_model, policy, rest, [logs], seed=seed, own=False)[1][0])
+        assert q is not None
         est = with_dr(est, doubly_robust(objective, policy, q, cap))
     return est, part

@@ -6,10 +6,11 @@ m_i the multiplicities, N = sum m_i and b the control variate:
 * ``snips``: S(theta) = sum_i m_i R_i w_i / sum_i m_i w_i, maximised by Dinkelbach's method: the
   IPS bound with b = S(nu) recomputed at every anchor; any theta whose bound beats its value
   at nu has S(theta) > S(nu) (uncapped);
-* ``dr`` (bandits, discrete actions, a reward model q): (1/N) sum_i m_i [w_i (R_i - q(x_i, a_i))
-  + sum_a pi_theta(a | x_i) q(x_i, a)]; the second sum is bounded by log terms on virtual rows
-  (x_i, a) after subtracting min_a q(x_i, a), which leaves it unchanged since the
-  probabilities sum to one;
+* ``dr`` (bandits, a reward model q): (1/N) sum_i m_i [w_i (R_i - q(x_i, a_i))
+  + sum_a pi_theta(a | x_i) q(x_i, a)]; for discrete actions the second sum is bounded by log
+  terms on virtual rows (x_i, a) after subtracting min_a q(x_i, a), which leaves it unchanged
+  since the probabilities sum to one; for real ones it is M draws from pi_nu, importance-
+  weighted, each a log or exp-affine term by the sign of q;
 * ``crm``: mu(theta) - lambda sqrt(V(theta) / N), with X_i = (R_i - b) w_i, mu = b + mean X and
   V = mean X^2 - (mean X)^2 (counterfactual risk minimisation, as in POEM); bounded through
   sqrt(V) <= V / (2 s) + s / 2 (s = sqrt V(nu)), mean(X)^2 >= its tangent at nu and
@@ -28,26 +29,38 @@ import numpy as np
 
 from .bounds import AnchorState, OffPolicyObjective, Surrogate
 from .estimators import Estimate, _t_quantile, importance_weights
-from .policies import Policy, discrete
-from .terms import ExpAffineTerms, RowLogTerms
+from .policies import GaussianPolicy, Policy, discrete
+from .reward_models import ContinuousQ, QValues
+from .terms import ExpAffineTerms, RowLogTerms, Term
 
-def doubly_robust(objective: OffPolicyObjective, policy: Policy, q: np.ndarray, cap: float | None,
+def doubly_robust(objective: OffPolicyObjective, policy: Policy, q: QValues, cap: float | None,
                   log_weights: np.ndarray | None = None) -> tuple[float, float, float]:
-    """DR of any discrete ``policy`` (a greedy one too) on the one-step log of ``objective``,
-    with the reward model's q(x_i, a) (n, K), and its 95% Student-t interval (the rows' terms
-    y_i = w_i (R_i - q_i) + sum_a pi(a | x_i) q(x_i, a) taken as independent draws):
-    (value, low, high). ``log_weights`` are l(theta) - l_0, when known."""
+    """DR of any ``policy`` (a greedy one too) on the one-step log of ``objective``, with the
+    reward model's q (``QValues``: an (n, K) table, or a ContinuousQ whose direct term is a
+    Monte Carlo average), and its 95% Student-t interval (the rows' terms y_i = w_i (R_i - q_i)
+    + sum_a pi(a | x_i) q(x_i, a) taken as independent draws): (value, low, high).
+    ``log_weights`` are l(theta) - l_0, when known."""
     if log_weights is None:
         log_weights = objective.source.loglik(policy) - objective.logging_loglik
     w = importance_weights(log_weights, cap)
-    logged_q = q[np.arange(q.shape[0]), objective.actions.astype(np.int64)]
-    y = (w * (objective.returns - logged_q)
-         + np.einsum("ik,ik->i", discrete(policy).probabilities(objective.phi), q))
+    logged, direct = _logged_and_direct(objective, policy, q)
+    y = w * (objective.returns - logged) + direct
     m, n = objective.counts, float(objective.n_logged)
     mean = float(m @ y) / n
     sd = float(np.sqrt(m @ (y - mean) ** 2 / (n - 1))) if n > 1 else float("nan")
     half = float(_t_quantile(int(round(n))) * sd / np.sqrt(n))
     return mean, mean - half, mean + half
+
+
+def _logged_and_direct(objective: OffPolicyObjective, policy: Policy, q: QValues
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """q(x_i, a_i) at the logged actions, and the direct term sum_a pi(a | x_i) q(x_i, a)."""
+    if isinstance(q, ContinuousQ):
+        return q.logged, q.direct(gaussian(policy), objective.phi)
+    rows = np.arange(q.shape[0])
+    probabilities = discrete(policy).probabilities(objective.phi)
+    return (q[rows, objective.actions.astype(np.int64)],
+            np.einsum("ik,ik->i", probabilities, q))
 
 
 def with_dr(est: Estimate, dr: tuple[float, float, float]) -> Estimate:
@@ -106,31 +119,62 @@ class SNIPS(Objective):
 
 @dataclass(frozen=True)
 class DoublyRobust(Objective):
-    """(1/N) sum m_i [w_i (R_i - q_i) + sum_a pi(a | x_i) q(x_i, a)], with ``q`` (n_rollouts, K)
-    the reward model's q(x_i, a) on the loop's rows (cross-fitted)."""
+    """(1/N) sum m_i [w_i (R_i - q_i) + sum_a pi(a | x_i) q(x_i, a)], with ``q`` the reward
+    model's values on the loop's rows (cross-fitted): an (n, K) table for discrete actions;
+    for real ones a :class:`~ipower_cvx.reward_models.ContinuousQ`, the sum over actions then
+    being M draws from pi_nu at each anchor, importance-weighted (docs/design.md)."""
 
-    q: np.ndarray
+    q: QValues
 
     def value(self, objective, state, cap, baseline):
         policy = objective.policy.with_params(state.params)
         return doubly_robust(objective, policy, self.q, cap, objective.log_weights_of(state))[0]
 
     def surrogate(self, objective, state, *, cap, cv, baseline, l2):
-        anchor, n, m, q = state.params, objective.n_logged, objective.counts, self.q
-        actions = objective.actions.astype(np.int64)
+        anchor, n, m = state.params, objective.n_logged, objective.counts
+        policy = objective.policy.with_params(anchor)
         w = importance_weights(objective.log_weights_of(state), cap)
-        coef = m * (objective.returns - q[np.arange(q.shape[0]), actions]) * w / n
+        loglik = objective.log_weights_of(state) + objective.logging_loglik
+        phi = objective.phi
+        if isinstance(self.q, ContinuousQ):
+            extra, offset = self._sampled_rows(objective, policy, self.q)
+            coef = m * (objective.returns - self.q.logged) * w / n
+            return objective.bound(anchor, loglik, coef, 0.0, l2, extra, offset)
+        q = self.q
+        coef = m * (objective.returns - q[np.arange(q.shape[0]),
+                                          objective.actions.astype(np.int64)]) * w / n
         # sum_a pi(a|x) q(x, a) = min_a q + sum_a pi(a|x) (q(x, a) - min_a q): every virtual
         # coefficient >= 0, so the virtual rows are log terms only
         low = q.min(axis=1)
-        phi = objective.phi
-        probabilities = discrete(objective.policy.with_params(anchor)).probabilities(phi)
+        probabilities = discrete(policy).probabilities(phi)
         virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
         context, action = np.nonzero(virtual > 0)
         extra = (RowLogTerms(objective.policy, phi[context], action.astype(np.float64),
                              virtual[context, action], np.log(probabilities[context, action])),)
-        loglik = objective.log_weights_of(state) + objective.logging_loglik
         return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
+
+    @staticmethod
+    def _sampled_rows(objective: OffPolicyObjective, anchor: Policy, q: "ContinuousQ"
+                      ) -> tuple[tuple[Term, ...], float]:
+        """Real actions: the virtual rows (x_i, a_ij), a_ij the M draws from pi_nu, with
+        coefficients v_ij = m_i q(x_i, a_ij) / (M N) of the ratios pi_theta / pi_nu: log
+        terms where v >= 0, exp-affine ones (slope grad log pi_nu(a_ij | x_i)) where v < 0."""
+        policy = gaussian(anchor)
+        phi = objective.phi
+        draws = q.actions_of(policy, phi)
+        values = q.predict(draws)
+        n, k = draws.shape
+        v = ((objective.counts / (objective.n_logged * k))[:, None] * values).ravel()
+        rows, actions = np.repeat(np.arange(n), k), draws.ravel()
+        extra: tuple[Term, ...] = ()
+        pos, neg = v > 0, v < 0
+        if pos.any():
+            extra += (RowLogTerms(objective.policy, phi[rows[pos]], actions[pos], v[pos],
+                                  policy.log_prob(phi[rows[pos]], actions[pos])),)
+        if neg.any():
+            extra += (ExpAffineTerms(v[neg], policy.grad_log_prob(phi[rows[neg]], actions[neg]),
+                                     policy.params),)
+        return extra, 0.0
 
 
 @dataclass(frozen=True)
@@ -175,7 +219,7 @@ OBJECTIVES: dict[str, type[Objective]] = {"ips": IPS, "snips": SNIPS, "dr": Doub
                                           "crm": VariancePenalised}
 
 
-def make_objective(name: str, variance_penalty: float = 1.0, q: np.ndarray | None = None
+def make_objective(name: str, variance_penalty: float = 1.0, q: QValues | None = None
                    ) -> Objective:
     """The objective ``name`` with its parameters: crm's lambda, dr's q."""
     if name == "crm":
@@ -198,3 +242,9 @@ def _moments(x: np.ndarray, objective: OffPolicyObjective) -> tuple[float, float
     m, n = objective.counts, objective.n_logged
     return float(m @ x) / n, float(m @ (x * x)) / n
 
+
+def gaussian(policy: Policy) -> GaussianPolicy:
+    if not isinstance(policy, GaussianPolicy):
+        raise ValueError(f"a reward model over real actions needs a gaussian policy, not "
+                         f"{policy.family}")
+    return policy

@@ -27,7 +27,8 @@ from .estimators import Estimate
 from .logs import LoggedData
 from .objectives import OBJECTIVES, Objective, doubly_robust, make_objective, with_dr
 from .policies import FAMILIES, GreedyPolicy, Policy, discrete
-from .reward_models import REWARD_MODELS, QTable, RewardModel, cross_fitted_q, held_out_q
+from .reward_models import (REWARD_MODELS, VIRTUAL_ACTIONS, QTable, QValues, RewardModel,
+                            reward_values)
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .trust import (BOUNDS, SAFETY, SELECTION, TRAIN, GateResult, Split, choose, gate,
                     part_of, stalled)
@@ -203,7 +204,7 @@ class IPower:
     objective : {"ips", "snips", "dr", "crm"}
         The estimator maximised (:mod:`ipower_cvx.objectives`): importance sampling with the
         control variate (the paper's), self-normalised, doubly robust (one-step logs,
-        discrete actions, needs ``reward_model``) or variance-penalised.
+        needs ``reward_model``) or variance-penalised.
     variance_penalty : float
         crm's lambda: maximise mu - lambda sqrt(V / N).
     reward_model : {"ridge", "logistic", "hgb"} or QTable, optional
@@ -357,9 +358,10 @@ class IPower:
                              f"{', '.join(OBJECTIVES)}")
         _check_number("variance_penalty", self.variance_penalty, 0)
         if self.reward_model is not None or self.objective == "dr":
-            if not FAMILIES[self.policy].discrete:
-                raise ValueError("a reward model (objective = 'dr' or the DR estimates) needs a "
-                                 f"discrete policy (logistic, softmax), not {self.policy!r}")
+            if isinstance(self.reward_model, QTable) and not FAMILIES[self.policy].discrete:
+                raise ValueError("precomputed q columns give q at each discrete action: a "
+                                 f"{self.policy} policy needs a fitted reward model ("
+                                 f"{', '.join(REWARD_MODELS)})")
             if self.reward_model is None:
                 raise ValueError("objective = 'dr' needs reward_model: one of "
                                  f"{', '.join(REWARD_MODELS)}, or a QTable of precomputed q "
@@ -432,7 +434,7 @@ class IPower:
             return "exact"
         rows = source.n_steps
         if self.objective == "dr":  # and the virtual rows (x_i, a), one per action
-            rows *= 1 + discrete(start).n_actions
+            rows *= 1 + getattr(start, "n_actions", VIRTUAL_ACTIONS)
         small = rows <= AUTO_EXACT_MAX_STEPS and start.n_params <= AUTO_EXACT_MAX_PARAMS
         return "exact" if source.in_memory and small else "model"
 
@@ -614,7 +616,7 @@ class IPower:
         return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
 
     def _goal(self, source: DataSource, start: Policy, held: dict[int, DataSource]
-              ) -> tuple[Objective, np.ndarray | None, dict[int, np.ndarray]]:
+              ) -> tuple[Objective, QValues | None, dict[int, QValues]]:
         """The objective maximised; with a reward model, q on the training rows (cross-fitted)
         and on each held-out part (from the model fitted on the training rows, which never
         saw them)."""
@@ -624,10 +626,9 @@ class IPower:
         if not (source.in_memory and source.one_step):
             raise ValueError("a reward model (objective = 'dr' or the DR estimates) needs a "
                              "one-step (bandit) log in memory")
-        k, counts, seed = discrete(start).n_actions, source.totals.counts, int(self.seed)
-        q = cross_fitted_q(self.reward_model, source.data, k, counts, seed)
-        held_q = held_out_q(self.reward_model, source.data, [p.data for p in held.values()], k,
-                            counts, seed)
+        q, held_q = reward_values(self.reward_model, start, source.data,
+                                  [part.data for part in held.values()], source.totals.counts,
+                                  int(self.seed))
         return make_objective(self.objective, penalty, q), q, dict(zip(held, held_q))
 
     def _gate(self, safety, policy: Policy, budget: float | None,

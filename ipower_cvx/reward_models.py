@@ -1,28 +1,33 @@
-"""Reward models q(x, a) for the doubly robust objective and estimates (discrete actions).
+"""Reward models q(x, a) for the doubly robust objective and estimates.
 
 A model is either fitted here, cross-fitted so that no row is scored by a model that saw it
 (:class:`RewardModel`: scikit-learn's ``Ridge``, ``LogisticRegression`` for 0/1 rewards, or
 ``HistGradientBoostingRegressor``; the ``reward`` extra), or read from the log
 (:class:`QTable`: precomputed columns q_0 .. q_{K-1}, one per action).
 
-The linear models see [x, onehot(a), x * onehot(a)]: one linear function of x per action,
-with a shared ridge penalty, evaluated for every action without building the (n K) rows.
+For discrete actions the linear models see [x, onehot(a), x * onehot(a)]: one linear function
+of x per action, with a shared ridge penalty, evaluated for every action without building the
+(n K) rows; q is an (n, K) table. For real actions they see [x, a, a^2, a x] and q is a
+:class:`ContinuousQ`, evaluated at any actions (the direct term's draws).
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
 from .errors import LogValidationError
 from .logs import LoggedData, _bounded_column, parquet_parts
+from .policies import GaussianPolicy, Policy, discrete
 
 REWARD_MODELS = ("ridge", "logistic", "hgb")
 #: folds of the cross-fitting
 FOLDS = 5
+#: draws per context of a continuous policy's action, for the direct term of DR
+VIRTUAL_ACTIONS = 16
 
 
 def _sklearn():
@@ -65,6 +70,37 @@ class QTable:
         if missing:
             raise LogValidationError(missing[0], "q column is missing")
         return cls.from_frame(parts.read(list(columns)).to_pandas(), columns)
+
+
+@dataclass(frozen=True, eq=False)
+class ContinuousQ:
+    """q(x_i, a) of a continuous action on the rows of one log: ``logged`` at the logged
+    actions, ``predict`` at any others ((n, M) actions to (n, M) values), and the direct term
+    E_{a ~ pi(.|x_i)} q(x_i, a) of a Gaussian policy estimated by M draws a = mean + sigma z
+    with fixed standard normals ``noise`` (n, M): the same draws for every policy, so that
+    estimates of nearby policies are comparable."""
+
+    predict: Callable[[np.ndarray], np.ndarray]
+    logged: np.ndarray
+    noise: np.ndarray
+
+    def actions_of(self, policy: GaussianPolicy, phi: np.ndarray) -> np.ndarray:
+        """The M draws of each context's action under ``policy``, (n, M)."""
+        return (phi @ policy.theta)[:, None] + policy.sigma * self.noise
+
+    def direct(self, policy: GaussianPolicy, phi: np.ndarray) -> np.ndarray:
+        """(1/M) sum_j q(x_i, a_ij), (n,)."""
+        return self.predict(self.actions_of(policy, phi)).mean(axis=1)
+
+
+#: q of a one-step log: (n, K) for discrete actions, a ContinuousQ for real ones
+QValues = np.ndarray | ContinuousQ
+
+
+def _continuous_design(features: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """[x, a, a^2, a x]: a reward peaked in the action (as a bid's or a dose's) is quadratic."""
+    a = actions[:, None]
+    return np.hstack([features, a, a * a, a * features])
 
 
 def _linear_design(features: np.ndarray, actions: np.ndarray, k: int) -> np.ndarray:
@@ -123,13 +159,80 @@ class RewardModel:
         z = z + float(np.ravel(model.intercept_)[0])
         return z if self.kind == "ridge" else 1.0 / (1.0 + np.exp(-z))
 
+    def _fit_continuous(self, features, actions, rewards, weights):
+        from sklearn.ensemble import HistGradientBoostingRegressor
+        from sklearn.linear_model import LogisticRegression, Ridge
+
+        if self.kind == "hgb":
+            return HistGradientBoostingRegressor(random_state=self.seed).fit(
+                np.column_stack([features, actions]), rewards, sample_weight=weights)
+        design = _continuous_design(features, actions)
+        if self.kind == "ridge":
+            return Ridge(alpha=1.0).fit(design, rewards, sample_weight=weights)
+        if np.unique(rewards).size < 2:
+            return float(rewards[0])
+        return LogisticRegression(max_iter=1000).fit(design, rewards, sample_weight=weights)
+
+    def _predict_continuous(self, model, features: np.ndarray, actions: np.ndarray
+                            ) -> np.ndarray:
+        """q(x_i, a_ij) for actions (n, M): (n, M)."""
+        n, m = actions.shape
+        if isinstance(model, float):
+            return np.full((n, m), model)
+        x, a = np.repeat(features, m, axis=0), actions.ravel()
+        if self.kind == "hgb":
+            values = model.predict(np.column_stack([x, a]))
+        elif self.kind == "ridge":
+            values = model.predict(_continuous_design(x, a))
+        else:
+            values = model.predict_proba(_continuous_design(x, a))[:, 1]
+        return values.reshape(n, m)
+
+    def _folds(self, n: int) -> np.ndarray:
+        return np.random.default_rng(self.seed).permutation(n) % max(min(self.folds, n), 2)
+
+    def continuous(self, data: LoggedData, counts: np.ndarray | None = None,
+                   others: Sequence[LoggedData] = ()) -> tuple[ContinuousQ, list[ContinuousQ]]:
+        """Real actions: q on ``data`` cross-fitted (each row through the model of the other
+        folds), and on each of ``others`` through the model fitted on all of ``data``; the
+        draws ``noise`` are seeded."""
+        self._check(data)
+        folds = self._folds(data.n_steps)
+        weight = (lambda rows: None) if counts is None else (lambda rows: counts[rows])
+        models = {fold: self._fit_continuous(data.features[folds != fold],
+                                             data.actions[folds != fold],
+                                             data.rewards[folds != fold], weight(folds != fold))
+                  for fold in np.unique(folds)}
+
+        def predict(actions: np.ndarray) -> np.ndarray:
+            out = np.empty(actions.shape)
+            for fold, model in models.items():
+                rows = folds == fold
+                out[rows] = self._predict_continuous(model, data.features[rows], actions[rows])
+            return out
+
+        rng = np.random.default_rng(self.seed)
+        own = ContinuousQ(predict, predict(data.actions[:, None])[:, 0],
+                          rng.standard_normal((data.n_steps, VIRTUAL_ACTIONS)))
+        if not others:
+            return own, []
+        whole = self._fit_continuous(data.features, data.actions, data.rewards,
+                                     None if counts is None else counts)
+        held = []
+        for other in others:
+            at = (lambda log: lambda actions: self._predict_continuous(whole, log.features,
+                                                                       actions))(other)
+            held.append(ContinuousQ(at, at(other.actions[:, None])[:, 0],
+                                    rng.standard_normal((other.n_steps, VIRTUAL_ACTIONS))))
+        return own, held
+
     def cross_fitted(self, data: LoggedData, k: int, counts: np.ndarray | None = None
                      ) -> np.ndarray:
         """q(x_i, a) (n_steps, K) on a one-step log, each fold's rows scored by the model
         fitted on the other folds (rows split at random, seeded)."""
         self._check(data)
         n = data.n_steps
-        folds = np.random.default_rng(self.seed).permutation(n) % max(min(self.folds, n), 2)
+        folds = self._folds(n)
         actions = data.actions.astype(np.int64)
         q = np.empty((n, k))
         for fold in np.unique(folds):
@@ -148,36 +251,30 @@ class RewardModel:
         return lambda other: self._predict(model, other.features, k)
 
 
-def _checked(model: "str | QTable", data: LoggedData, k: int) -> "RewardModel | QTable":
+def reward_values(model: "str | QTable", policy: Policy, data: LoggedData,
+                  others: Sequence[LoggedData] = (), counts: np.ndarray | None = None,
+                  seed: int = 0, own: bool = True) -> tuple[QValues | None, list[QValues]]:
+    """q of ``policy``'s actions on the one-step log ``data``, cross-fitted (each row from a
+    model that never saw it; None unless ``own``), and on each log of ``others`` from the
+    model fitted on all of ``data``, which never saw them. Discrete policies get (n, K)
+    tables, Gaussian ones :class:`ContinuousQ`; precomputed columns (a QTable) serve
+    discrete policies only."""
     if data.n_rollouts != data.n_steps:
         raise ValueError("a reward model needs a one-step (bandit) log: every rollout a "
                          "single row")
     if isinstance(model, QTable):
+        k = discrete(policy).n_actions
         if model.values.shape[1] != k:
             raise ValueError(f"the q columns give {model.values.shape[1]} actions, the policy "
                              f"has {k}")
-        return model
-    return RewardModel(model)
-
-
-def cross_fitted_q(model: "str | QTable", data: LoggedData, k: int,
-                   counts: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
-    """q(x, a) (n, K) on the one-step log ``data``, each row from a model that never saw it
-    (cross-fitted; or the precomputed columns)."""
-    checked = _checked(model, data, k)
-    if isinstance(checked, QTable):
-        return checked.q(data)
-    return RewardModel(checked.kind, seed=seed).cross_fitted(data, k, counts)
-
-
-def held_out_q(model: "str | QTable", data: LoggedData, others: Sequence[LoggedData], k: int,
-               counts: np.ndarray | None = None, seed: int = 0) -> list[np.ndarray]:
-    """q(x, a) on each log of ``others`` from the model fitted on all of ``data``, which never
-    saw them (or the precomputed columns)."""
-    checked = _checked(model, data, k)
-    if isinstance(checked, QTable):
-        return [checked.q(other) for other in others]
+        return (model.q(data) if own else None), [model.q(other) for other in others]
+    fitted = RewardModel(model, seed=seed)
+    if isinstance(policy, GaussianPolicy):
+        q, held = fitted.continuous(data, counts, others)
+        return (q if own else None), list(held)
+    k = discrete(policy).n_actions
+    table = fitted.cross_fitted(data, k, counts) if own else None
     if not others:
-        return []
-    predict = RewardModel(checked.kind, seed=seed).fitted(data, k, counts)
-    return [predict(other) for other in others]
+        return table, []
+    predict = fitted.fitted(data, k, counts)
+    return table, [predict(other) for other in others]

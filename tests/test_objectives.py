@@ -19,7 +19,7 @@ from ipower_cvx import IPower, LoggedData
 from ipower_cvx.bounds import OffPolicyObjective
 from ipower_cvx.objectives import doubly_robust, make_objective
 from ipower_cvx.program import solve_model, solve_surrogate
-from ipower_cvx.reward_models import QTable, RewardModel
+from ipower_cvx.reward_models import ContinuousQ, QTable, RewardModel
 from test_budget import _estimated_cost, _fit_kwargs, _with_costs
 from test_cli import run
 from test_policies import _reference_log_prob
@@ -53,23 +53,45 @@ def _probabilities(policy, params, phi):
     return np.exp(np.column_stack(logp))
 
 
-def _dr(data, policy, params, q):
+def _dr(data, policy, params, q, nu=None):
+    """DR at params; for real actions, the sum over actions is the M draws from pi_nu
+    (mean(nu) + sigma(nu) z), importance-weighted to params: the function the bound at nu
+    minorises."""
     w = np.exp(_log_weights(data, policy, params))
+    phi = policy.design(data.features)
+    if isinstance(q, ContinuousQ):
+        nu = params if nu is None else nu
+        if policy.learn_sigma:  # natural parameters (v, tau): mean v . x / tau, sd tau^-1/2
+            mean, sd = phi @ nu[:-1] / nu[-1], nu[-1] ** -0.5
+        else:
+            mean, sd = phi @ nu, policy.sigma
+        draws = mean[:, None] + sd * q.noise
+        rows = np.repeat(np.arange(len(phi)), draws.shape[1])
+        ratio = np.exp(_reference_log_prob(policy, params, phi[rows], draws.ravel())
+                       - _reference_log_prob(policy, nu, phi[rows], draws.ravel()))
+        direct = (q.predict(draws) * ratio.reshape(draws.shape)).mean(axis=1)
+        return float(np.mean(w * (data.returns - q.logged) + direct))
     a = data.actions.astype(int)
-    direct = (_probabilities(policy, params, policy.design(data.features)) * q).sum(axis=1)
+    direct = (_probabilities(policy, params, phi) * q).sum(axis=1)
     return float(np.mean(w * (data.returns - q[np.arange(a.size), a]) + direct))
 
 
 def _one_step(case: str, seed: int, n: int = 30):
-    """A bandit log (every rollout one step) with signed rewards, and a random q table."""
+    """A bandit log (every rollout one step) with signed rewards, and q: a random table for
+    discrete actions, a signed smooth function of (x, a) with 8 draws per context for real
+    ones."""
     data, logging = make_logs(case, seed=seed, n_rollouts=n, max_steps=1)
-    k = getattr(logging, "n_actions", 2)
-    q = np.random.default_rng(seed).normal(0.3, 1.0, size=(data.n_steps, k))
+    rng = np.random.default_rng(seed)
+    if logging.discrete:
+        return data, logging, rng.normal(0.3, 1.0, size=(data.n_steps, logging.n_actions))
+    x0 = data.features[:, :1]
+    predict = lambda actions: 0.2 + np.cos(actions) * (1 + 0.5 * x0) - 0.4  # noqa: E731
+    q = ContinuousQ(predict, predict(data.actions[:, None])[:, 0],
+                    rng.standard_normal((data.n_steps, 8)))
     return data, logging, q
 
 
-OBJECTIVE_CASES = [(name, case) for name in ("snips", "crm") for case in FAMILY_CASES] + [
-    ("dr", case) for case in ("logistic", "softmax")]
+OBJECTIVE_CASES = [(name, case) for name in ("snips", "crm", "dr") for case in FAMILY_CASES]
 
 
 def _setup(name, case, seed):
@@ -82,11 +104,11 @@ def _setup(name, case, seed):
     return data, logging, goal, q
 
 
-def _truth(name, data, policy, params, q, b):
-    """The objective at params, from the definitions above (the bound's for snips: the
-    Dinkelbach function b + mean (R - b) w, whose sign decides SNIPS against b)."""
+def _truth(name, data, policy, params, q, b, nu):
+    """The function the bound at nu minorises, at params, from the definitions above (for
+    snips the Dinkelbach function b + mean (R - b) w, whose sign decides SNIPS against b)."""
     if name == "dr":
-        return _dr(data, policy, params, q)
+        return _dr(data, policy, params, q, nu)
     if name == "crm":
         return _crm(data, policy, params, b, 1.5)
     w = np.exp(_log_weights(data, policy, params))
@@ -104,7 +126,7 @@ def test_bound_lies_below_its_objective_and_touches_it_at_the_anchor(name, case,
     state = objective.at(nu, None)
     s = goal.surrogate(objective, state, cap=None, cv=cv, baseline=None, l2=0.0)
     b = s.baseline
-    at_nu = _truth(name, data, logging, nu, q, b)
+    at_nu = _truth(name, data, logging, nu, q, b, nu)
     assert s.value(nu) == pytest.approx(at_nu, rel=1e-9, abs=1e-12)
     assert s.anchor_value == pytest.approx(at_nu, rel=1e-9, abs=1e-12)
     if name == "snips":
@@ -113,13 +135,13 @@ def test_bound_lies_below_its_objective_and_touches_it_at_the_anchor(name, case,
         assert goal.value(objective, state, None, b) == pytest.approx(at_nu, rel=1e-9)
     # tight: equal gradients at nu (central differences of the definition)
     h = 1e-6
-    fd = np.array([(_truth(name, data, logging, nu + h * e, q, b)
-                    - _truth(name, data, logging, nu - h * e, q, b)) / (2 * h)
+    fd = np.array([(_truth(name, data, logging, nu + h * e, q, b, nu)
+                    - _truth(name, data, logging, nu - h * e, q, b, nu)) / (2 * h)
                    for e in np.eye(nu.size)])
     np.testing.assert_allclose(s.gradient(nu), fd, rtol=1e-5, atol=1e-6 * max(1, abs(at_nu)))
     for _ in range(5):
         theta = random_params(logging.with_params(nu), rng, scale=spread)
-        truth = _truth(name, data, logging, theta, q, b)
+        truth = _truth(name, data, logging, theta, q, b, nu)
         assert s.value(theta) <= truth + 1e-9 * max(1.0, abs(truth))
         if name == "snips" and s.value(theta) > s.value(nu) + 1e-12:
             # Dinkelbach: a bound above its anchor value means SNIPS above SNIPS(nu)
@@ -275,14 +297,14 @@ def test_logistic_reward_model_needs_binary_rewards():
         RewardModel("logistic").cross_fitted(data, 3)
 
 
-def test_dr_fit_needs_a_reward_model_and_a_discrete_one_step_log():
+def test_dr_fit_needs_a_reward_model_and_a_one_step_log():
     data, logging = make_logs("softmax", seed=1, n_rollouts=10)
     with pytest.raises(ValueError, match="needs reward_model"):
         IPower(objective="dr").fit(data)
     with pytest.raises(ValueError, match="one-step"):
         IPower(objective="dr", reward_model="ridge").fit(data)
-    with pytest.raises(ValueError, match="discrete"):
-        IPower(policy="gaussian", objective="dr", reward_model="ridge").fit(data)
+    with pytest.raises(ValueError, match="precomputed q columns"):
+        IPower(policy="gaussian", objective="dr", reward_model=QTable(np.zeros((3, 2)))).fit(data)
     with pytest.raises(ValueError, match="objective = 'x'"):
         IPower(objective="x").fit(data)
 
@@ -327,3 +349,40 @@ def test_streamed_fits_equal_the_in_memory_ones(name, sample_path):
                                rtol=1e-10)
     with pytest.raises(ValueError, match="in memory"):
         IPower(iterations=1, objective="dr", reward_model="ridge").fit(ParquetStream(sample_path))
+
+
+def test_real_actions_cross_fit_and_their_dr_is_the_definition():
+    """A Gaussian policy's reward model: q at any action of row i comes from the model fitted
+    on the other folds ([x, a, a^2, a x] ridge, refitted here); the fit's DR column is the
+    definition with the model's draws."""
+    from sklearn.linear_model import Ridge
+
+    from ipower_cvx.simulators.bandit import BanditSimulator
+
+    sim = BanditSimulator("gaussian", n_features=2, n_contexts=60, seed=2)
+    data = LoggedData.from_frame(sim.sample(300, seed=3))
+    q, (held,) = RewardModel("ridge", folds=3, seed=1).continuous(data, others=[data])
+    folds = np.random.default_rng(1).permutation(data.n_steps) % 3
+    probe = np.random.default_rng(0).normal(size=(data.n_steps, 4))
+    x = data.features
+
+    def design(features, actions):
+        a = actions[:, None]
+        return np.hstack([features, a, a * a, a * features])
+
+    for fold in range(3):
+        fit, score = folds != fold, folds == fold
+        ref = Ridge(alpha=1.0).fit(design(x[fit], data.actions[fit]), data.rewards[fit])
+        expected = ref.predict(design(np.repeat(x[score], 4, axis=0),
+                                      probe[score].ravel())).reshape(-1, 4)
+        np.testing.assert_allclose(q.predict(probe)[score], expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(q.logged, q.predict(data.actions[:, None])[:, 0], rtol=1e-12)
+    assert not np.allclose(held.predict(probe), q.predict(probe))  # one model, not the folds'
+
+    opt = IPower(policy="gaussian", sigma=1.0, iterations=3, objective="dr", cap=None,
+                 reward_model="ridge", seed=1).fit(data)
+    fitted = RewardModel("ridge", seed=1).continuous(data)[0]
+    last = opt.policy_
+    expected = _dr(data, last, last.params, fitted)  # draws from the policy itself: ratio 1
+    assert opt.history_["dr"].iloc[-1] == pytest.approx(expected, rel=1e-9)
+    assert opt.history_["objective"].iloc[-1] == pytest.approx(expected, rel=1e-9)
