@@ -13,6 +13,7 @@ high. An iterate under the floor is kept in the history (``accepted`` False) but
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Callable
 
 import cvxpy as cp
@@ -300,27 +301,34 @@ class IPower:
         return f"IPower({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
 
     # ---------------------------------------------------------------- set-up
-    def _validate(self) -> None:
+    def _validate(self) -> SimpleNamespace:
+        """Check every argument; the checked values (whole numbers as int, the others as
+        float) are the ones fit uses, kept as ``_p`` and returned."""
+        checked: dict = {}
         if self.policy not in FAMILIES:
             raise ValueError(f"policy = {self.policy!r}: must be one of {', '.join(FAMILIES)}")
-        _check_number("iterations", self.iterations, 1, integer=True, high=MAX_ITERATIONS)
-        _check_number("cap", self.cap, 0, strict=True, allow_none=True)
-        cv = _check_number("cv", self.cv, 0)
+        checked["iterations"] = _check_number("iterations", self.iterations, 1, integer=True,
+                                              high=MAX_ITERATIONS)
+        checked["cap"] = _check_number("cap", self.cap, 0, strict=True, allow_none=True)
+        cv = checked["cv"] = _check_number("cv", self.cv, 0)
         if cv > 1:
             raise ValueError(f"cv = {cv!r}: must be in [0, 1]")
-        _check_number("baseline", self.baseline, allow_none=True)
-        _check_number("l2", self.l2, 0)
-        _check_number("min_ess", self.min_ess, 0, allow_none=True)
-        _check_number("tol", self.tol, 0)
-        sigma = _check_number("sigma", self.sigma, 0, strict=True, allow_none=True)
+        checked["baseline"] = _check_number("baseline", self.baseline, allow_none=True)
+        checked["l2"] = _check_number("l2", self.l2, 0)
+        checked["min_ess"] = _check_number("min_ess", self.min_ess, 0, allow_none=True)
+        checked["tol"] = _check_number("tol", self.tol, 0)
+        sigma = checked["sigma"] = _check_number("sigma", self.sigma, 0, strict=True,
+                                                 allow_none=True)
         if sigma is not None and not SIGMA_RANGE[0] <= sigma <= SIGMA_RANGE[1]:
             raise ValueError(f"sigma = {sigma!r}: must be between {SIGMA_RANGE[0]:g} and "
                              f"{SIGMA_RANGE[1]:g} (its square must be a float64 number)")
-        _check_number("n_actions", self.n_actions, 2, integer=True, allow_none=True)
+        checked["n_actions"] = _check_number("n_actions", self.n_actions, 2, integer=True,
+                                             allow_none=True)
         if self.strategy not in STRATEGIES:
             raise ValueError(f"strategy = {self.strategy!r}: must be one of {', '.join(STRATEGIES)}")
-        _check_number("budget", self.budget, allow_none=True)
-        _check_number("budget_ratio", self.budget_ratio, allow_none=True)
+        checked["budget"] = _check_number("budget", self.budget, allow_none=True)
+        checked["budget_ratio"] = _check_number("budget_ratio", self.budget_ratio,
+                                                allow_none=True)
         if self.budget is not None and self.budget_ratio is not None:
             raise ValueError("give budget or budget_ratio, not both")
         if self.constraint not in CONSTRAINTS:
@@ -329,17 +337,18 @@ class IPower:
             raise ValueError("equality = True needs constraint = 'linearised' (the conservative "
                              "bound is convex: only '<=' keeps the program convex)")
         if self.holdout is not None:
-            fraction = _check_number("holdout", self.holdout, 0, strict=True)
+            fraction = checked["holdout"] = _check_number("holdout", self.holdout, 0, strict=True)
             if fraction >= 1:
                 raise ValueError(f"holdout = {fraction!r}: must be in (0, 1)")
             if self.holdout_column is not None:
                 raise ValueError("give holdout or holdout_column, not both")
-        _check_number("seed", self.seed, integer=True)
+        checked["seed"] = _check_number("seed", self.seed, integer=True)
         if self.select not in SELECT:
             raise ValueError(f"select = {self.select!r}: must be one of {', '.join(SELECT)}")
-        _check_number("stop_on_holdout", self.stop_on_holdout, 1, integer=True, allow_none=True)
+        checked["stop_on_holdout"] = _check_number("stop_on_holdout", self.stop_on_holdout, 1,
+                                                   integer=True, allow_none=True)
         if self.safety is not None:
-            delta = _check_number("safety", self.safety, 0, strict=True)
+            delta = checked["safety"] = _check_number("safety", self.safety, 0, strict=True)
             if delta >= 1:
                 raise ValueError(f"safety = {delta!r}: must be in (0, 1)")
         if self.deploy not in DEPLOY:
@@ -350,13 +359,14 @@ class IPower:
         if self.safety_bound not in BOUNDS:
             raise ValueError(f"safety_bound = {self.safety_bound!r}: must be one of "
                              f"{', '.join(BOUNDS)}")
+        checked["variance_penalty"] = _check_number("variance_penalty", self.variance_penalty, 0)
+        self._p = SimpleNamespace(**(self.get_params() | checked))
         if self._split() is None and (self.select == "holdout" or self.stop_on_holdout):
             raise ValueError("select = 'holdout' and stop_on_holdout need held-out data: set "
                              "holdout (or holdout_column)")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective = {self.objective!r}: must be one of "
                              f"{', '.join(OBJECTIVES)}")
-        _check_number("variance_penalty", self.variance_penalty, 0)
         if self.reward_model is not None or self.objective == "dr":
             if isinstance(self.reward_model, QTable) and not FAMILIES[self.policy].discrete:
                 raise ValueError("precomputed q columns give q at each discrete action: a "
@@ -372,12 +382,13 @@ class IPower:
         if not isinstance(self.solver, str) or self.solver.upper() not in installed:
             raise ValueError(f"solver = {self.solver!r}: not an installed CVXPY solver; "
                              f"installed: {', '.join(installed)}")
+        return self._p
 
     def _start(self, source: DataSource) -> Policy:
         init = self.init
         if init is None:
             return FAMILIES[self.policy].starting(source.feature_names, self.intercept, source,
-                                                  n_actions=self.n_actions, sigma=self.sigma)
+                                                  n_actions=self._p.n_actions, sigma=self._p.sigma)
         if init.family != self.policy:
             raise ValueError(f"init is a {init.family} policy, policy = {self.policy!r}")
         if init.features != source.feature_names:
@@ -387,13 +398,13 @@ class IPower:
         return init
 
     def _split(self) -> Split | None:
-        if self.holdout is None and self.holdout_column is None and self.safety is None:
+        if self._p.holdout is None and self.holdout_column is None and self._p.safety is None:
             return None
-        fraction = self.holdout
+        fraction = self._p.holdout
         if fraction is None and self.holdout_column is None:
             fraction = SAFETY_HOLDOUT
-        return Split(holdout=fraction or 0.0, seed=int(self.seed), column=self.holdout_column,
-                     safety=self.safety is not None)
+        return Split(holdout=fraction or 0.0, seed=int(self._p.seed), column=self.holdout_column,
+                     safety=self._p.safety is not None)
 
     def _source(self, data, split: Split | None
                 ) -> tuple[DataSource, DataSource, DataSource, dict[int, DataSource]]:
@@ -440,7 +451,7 @@ class IPower:
 
     @property
     def _has_budget(self) -> bool:
-        return self.budget is not None or self.budget_ratio is not None
+        return self._p.budget is not None or self._p.budget_ratio is not None
 
     def _budget_level(self, objective: OffPolicyObjective) -> float | None:
         """B: the budget, or budget_ratio x the logged mean cost per rollout."""
@@ -450,8 +461,8 @@ class IPower:
             raise LogValidationError("cost", "a budget needs a cost column (name it with "
                                      "cost_column / --cost-column)")
         costs = objective.costs
-        level = (float(self.budget) if self.budget is not None else
-                 float(self.budget_ratio * (objective.counts @ costs) / objective.n_logged))
+        level = (float(self._p.budget) if self._p.budget is not None else
+                 float(self._p.budget_ratio * (objective.counts @ costs) / objective.n_logged))
         # a policy's mean cost is a mixture of the logged rollouts' costs: it cannot leave their range
         if level < costs.min() or (self.equality and level > costs.max()):
             raise self._infeasible(level, objective, None)
@@ -471,25 +482,25 @@ class IPower:
         self.strategy_ = self._resolve_strategy(source, start)
         self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
-        self.logging_estimate_: Estimate = objective.logging_estimate(self.cap)
+        self.logging_estimate_: Estimate = objective.logging_estimate(self._p.cap)
         budget = self.budget_level_ = self._budget_level(objective)
         self.logging_cost_estimate_ = self.cost_estimate_ = None  # without a cost column
         if source.has_costs:
-            self.logging_cost_estimate_ = objective.logging_estimate(self.cap, costs=True)
+            self.logging_cost_estimate_ = objective.logging_estimate(self._p.cap, costs=True)
         selection = self._objective(held[SELECTION], start) if held else None
         self.logging_holdout_estimate_ = (None if selection is None else
                                           selection.logging_estimate(HOLDOUT_CAP))
 
         def regularised(state, b: float) -> float:
             """The objective at the iterate minus l2 ||theta||^2 (ips: with baseline b)."""
-            return goal.penalised(objective, state, self.cap, b, self.l2)
+            return goal.penalised(objective, state, self._p.cap, b, self._p.l2)
 
         def add_estimates(row: dict, state, b: float) -> None:
             """The objective's value, and with a reward model the DR estimate, of an iterate."""
-            row["objective"] = goal.value(objective, state, self.cap, b)
+            row["objective"] = goal.value(objective, state, self._p.cap, b)
             if q is not None:
                 row["dr"], row["dr_ci_low"], row["dr_ci_high"] = doubly_robust(
-                    objective, start.with_params(state.params), q, self.cap,
+                    objective, start.with_params(state.params), q, self._p.cap,
                     state.log_weights)
 
         held_estimates: dict[tuple[int, str], Estimate] = {}  # (iteration, form): kept for
@@ -521,24 +532,24 @@ class IPower:
                 row.update(holdout_greedy_ips=greedy.ips, holdout_greedy_ci_low=greedy.ci_low)
 
         # one pass over the data per iterate: its estimates feed the history and the stop test
-        state = objective.at(start.params, self.cap)
+        state = objective.at(start.params, self._p.cap)
         rows = [self._row(0, "start", state, float("nan"), None)]
-        first_b = (float(self.baseline) if self.baseline is not None
-                   else self.cv * state.estimate.baseline)
+        first_b = (float(self._p.baseline) if self._p.baseline is not None
+                   else self._p.cv * state.estimate.baseline)
         add_estimates(rows[0], state, first_b)
         held_out(rows[0], state.params)
         rows[0]["passes"], counted = source.passes, source.passes
         path = [state.params]
         kept = state
         self._emit(rows[-1])
-        reason = f"reached iterations = {self.iterations}"
-        for t in range(1, self.iterations + 1):
+        reason = f"reached iterations = {self._p.iterations}"
+        for t in range(1, self._p.iterations + 1):
             params = state.params
-            surrogate = goal.surrogate(objective, state, cap=self.cap, cv=self.cv,
-                                       baseline=self.baseline, l2=self.l2)
+            surrogate = goal.surrogate(objective, state, cap=self._p.cap, cv=self._p.cv,
+                                       baseline=self._p.baseline, l2=self._p.l2)
             constraint = None
             if budget is not None:
-                bound = objective.cost_bound(params, budget, cap=self.cap,
+                bound = objective.cost_bound(params, budget, cap=self._p.cap,
                                              anchor_log_weights=state.log_weights,
                                              conservative=self.constraint == "conservative")
                 constraint = (bound if self.constraint == "conservative"
@@ -552,30 +563,30 @@ class IPower:
                 if cause is None:
                     raise
                 raise SolverError(exc.message, exc.status, f"Likely cause: {cause}") from None
-            new_state = objective.at(solution.params, self.cap)
+            new_state = objective.at(solution.params, self._p.cap)
             row = self._row(t, solution.status, new_state, solution.value, solution)
             row["baseline"] = surrogate.baseline
             add_estimates(row, new_state, surrogate.baseline)
             row["passes"], counted = source.passes - counted, source.passes
             if budget is not None:
-                row["cost"] = objective.cost_estimate(new_state, self.cap).ips
+                row["cost"] = objective.cost_estimate(new_state, self._p.cap).ips
                 row["dual"] = solution.dual
             held_out(row, solution.params)
             rows.append(row)
             path.append(solution.params)
-            if self.min_ess is not None and row["ess"] < self.min_ess:
+            if self._p.min_ess is not None and row["ess"] < self._p.min_ess:
                 row["accepted"] = False
                 self._emit(row)
-                reason = f"ESS {row['ess']:.1f} fell under min_ess = {self.min_ess:g} at iteration {t}"
+                reason = f"ESS {row['ess']:.1f} fell under min_ess = {self._p.min_ess:g} at iteration {t}"
                 break
             self._emit(row)
             before, after = regularised(state, surrogate.baseline), regularised(new_state, surrogate.baseline)
             state = kept = new_state
-            if abs(after - before) <= self.tol * max(1.0, abs(before)):
-                reason = f"relative improvement under tol = {self.tol:g} at iteration {t}"
+            if abs(after - before) <= self._p.tol * max(1.0, abs(before)):
+                reason = f"relative improvement under tol = {self._p.tol:g} at iteration {t}"
                 break
-            if self.stop_on_holdout and stalled(rows, self.stop_on_holdout):
-                reason = (f"the held-out lower bound has not improved for {self.stop_on_holdout} "
+            if self._p.stop_on_holdout and stalled(rows, self._p.stop_on_holdout):
+                reason = (f"the held-out lower bound has not improved for {self._p.stop_on_holdout} "
                           f"iterations (at iteration {t})")
                 break
         self.history_ = pd.DataFrame(rows)
@@ -592,15 +603,15 @@ class IPower:
             # the returned policy's estimates on the train part, from the pass already made
             self.estimate_: Estimate = kept.estimate
             if source.has_costs:
-                self.cost_estimate_ = objective.cost_estimate(kept, self.cap)
+                self.cost_estimate_ = objective.cost_estimate(kept, self._p.cap)
         else:
-            self.estimate_ = objective.estimate_of(self.policy_, self.cap)
+            self.estimate_ = objective.estimate_of(self.policy_, self._p.cap)
             if source.has_costs:
-                self.cost_estimate_ = objective.estimate_of(self.policy_, self.cap, True)
+                self.cost_estimate_ = objective.estimate_of(self.policy_, self._p.cap, True)
         self.holdout_estimate_ = held_estimates.get((self.selected_iteration_, self.deployed_))
         if q is not None:
             self.estimate_ = with_dr(self.estimate_, doubly_robust(objective, self.policy_,
-                                                                   q, self.cap))
+                                                                   q, self._p.cap))
         self.gate_ = None
         if SAFETY in held:
             self.gate_ = self._gate(self._objective(held[SAFETY], start), self.policy_, budget,
@@ -620,7 +631,7 @@ class IPower:
         """The objective maximised; with a reward model, q on the training rows (cross-fitted)
         and on each held-out part (from the model fitted on the training rows, which never
         saw them)."""
-        penalty = float(self.variance_penalty)
+        penalty = float(self._p.variance_penalty)
         if self.reward_model is None:
             return make_objective(self.objective, penalty), None, {}
         if not (source.in_memory and source.one_step):
@@ -628,19 +639,19 @@ class IPower:
                              "one-step (bandit) log in memory")
         q, held_q = reward_values(self.reward_model, start, source.data,
                                   [part.data for part in held.values()], source.totals.counts,
-                                  int(self.seed))
+                                  int(self._p.seed))
         return make_objective(self.objective, penalty, q), q, dict(zip(held, held_q))
 
     def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:
         """The deploy gate: the one candidate tested once on the safety part."""
-        assert self.safety is not None  # a safety part exists only with it
+        assert self._p.safety is not None  # a safety part exists only with it
         low = min(p.return_range[0] for p in parts)
         high = max(p.return_range[1] for p in parts)
-        cap = self.cap if self.cap is not None else GATE_CAP
+        cap = self._p.cap if self._p.cap is not None else GATE_CAP
         cost = None if budget is None else safety.estimate_of(policy, HOLDOUT_CAP, True)
         return gate(safety.estimate_of(policy, cap), safety.logging_estimate(HOLDOUT_CAP),
-                    (low, high), cap, self.safety, cost, budget, self.safety_bound)
+                    (low, high), cap, self._p.safety, cost, budget, self.safety_bound)
 
     def _solve(self, surrogate, constraint):
         """One inner step by the chosen strategy; under "auto", a step the exact program fails
@@ -671,7 +682,7 @@ class IPower:
         # b = cv b* lies within cv x [min R, max R]; rollouts under it can be exp-affine terms,
         # whose gradients the per-rollout bound keeps (the row-wise one recomputes them)
         high = objective.return_range[1]
-        top = float(self.baseline) if self.baseline is not None else max(self.cv * high, 0.0)
+        top = float(self._p.baseline) if self._p.baseline is not None else max(self._p.cv * high, 0.0)
         n_exp = (0 if isinstance(objective, RowwiseObjective)
                  else objective.n_rollouts if self.objective in ("crm", "dr")
                  else int((objective.returns < top).sum()))

@@ -143,3 +143,9 @@ def test_the_scikit_learn_estimator_protocol():
     fitted = IPower(policy="logistic", iterations=1).fit(data)
     assert fitted.cost_estimate_ is None and fitted.logging_cost_estimate_ is None  # no costs
     assert fitted.gate_ is None and fitted.holdout_estimate_ is None
+    assert fitted.budget_level_ is None and np.isnan(fitted.estimate_.dr)  # no reward model
+    # the checked values are the ones fit uses: a whole float is a count, the arguments stay
+    as_floats = IPower(policy="logistic", iterations=2.0, n_actions=None, seed=3.0).fit(data)
+    as_ints = IPower(policy="logistic", iterations=2, seed=3).fit(data)
+    np.testing.assert_array_equal(as_floats.path_, as_ints.path_)
+    assert as_floats.get_params()["iterations"] == 2.0 and len(as_floats.path_) == 3
