@@ -31,7 +31,8 @@ rollouts of L steps) to Parquet in row groups of 2^20 rows (a temporary director
 ``--path``) and runs 3 outer iterations of the model strategy on it streamed, in a fresh
 process: time per iteration, passes, the driver's peak RSS, and the time per iteration and row
 against the in-memory run at 10^7 rows when it is in ``--sizes``; ``--dask`` also runs it on a
-local Dask cluster of 2 workers: the workers' peak RSS and the largest difference in theta.
+local Dask cluster of 2 workers: the workers' peak RSS and the largest difference in theta;
+``--cache-dir DIR`` also runs it streamed with its decoded pieces cached in DIR.
 """
 
 from __future__ import annotations
@@ -209,21 +210,22 @@ def write_streamed(n: int, path: Path, rollout_length: int | None = None,
     writer.close()
 
 
-def run_streamed(path: Path, scheduler: str | None = None) -> dict:
+def run_streamed(path: Path, scheduler: str | None = None, cache_dir: str | None = None) -> dict:
     """3 outer iterations (cap 20, cv 0.99, model strategy) streamed, or on a local Dask
     cluster of 2 workers; peak RSS of this process (the driver) and of each worker."""
     from ipower_cvx import IPower
     from ipower_cvx.datapass import DaskSource, ParquetStream
 
     t0 = time.perf_counter()
-    source = (ParquetStream(path) if scheduler is None
+    source = (ParquetStream(path, cache_dir=cache_dir) if scheduler is None
               else DaskSource(path, scheduler=scheduler, workers=2))
     open_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     fit = IPower("logistic", iterations=3, cap=20.0, cv=0.99, l2=L2, strategy="model").fit(source)
     seconds = time.perf_counter() - t0
     out = {"steps": source.n_steps, "rollouts": source.n_rollouts,
-           "back_end": scheduler or "streamed", "open_s": open_s, "iterations": fit.n_iter_,
+           "back_end": scheduler or ("streamed, cached" if cache_dir else "streamed"),
+           "open_s": open_s, "iterations": fit.n_iter_,
            "fit_s": seconds, "iter_s": seconds / fit.n_iter_,
            "passes_per_iteration": float(fit.history_["passes"].iloc[1:].mean()),
            "open_rows_s": source.n_steps / open_s, "driver_peak_rss_mib": _rss_mib(),
@@ -252,6 +254,8 @@ def main() -> None:
     parser.add_argument("--dask", action="store_true", help="also run the streamed log on a "
                         "local Dask cluster of 2 workers, and compare the thetas")
     parser.add_argument("--path", help="where to write the streamed log (default: a temp dir)")
+    parser.add_argument("--cache-dir", help="also run the streamed log with its decoded pieces "
+                        "cached in this folder (ParquetStream(cache_dir=...))")
     parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--stream-file", help=argparse.SUPPRESS)
     parser.add_argument("--scheduler", help=argparse.SUPPRESS)
@@ -260,7 +264,7 @@ def main() -> None:
         print(json.dumps(run_in_memory(int(args.one))))
         return
     if args.stream_file:
-        print(json.dumps(run_streamed(Path(args.stream_file), args.scheduler)))
+        print(json.dumps(run_streamed(Path(args.stream_file), args.scheduler, args.cache_dir)))
         return
 
     rows = [_child(["--one", str(int(float(s)))]) for s in args.sizes.split(",") if s]
@@ -284,10 +288,15 @@ def main() -> None:
             print(f"wrote {n:.1e} steps to Parquet in {time.perf_counter() - t0:.0f} s")
             streamed = _child(["--stream-file", str(path)])
             print(json.dumps({k: v for k, v in streamed.items() if k != "theta"}, indent=1))
+            runs = [streamed]
+            if args.cache_dir:
+                cached = _child(["--stream-file", str(path), "--cache-dir", args.cache_dir])
+                print(json.dumps({k: v for k, v in cached.items() if k != "theta"}, indent=1))
+                runs.append(cached)
             reference = next((r for r in rows if r["steps"] == 10**7), None)
-            if reference is not None:
-                per_row = streamed["iter_s"] / streamed["steps"]
-                print(f"streamed time per iteration and row / in memory at 10^7: "
+            for run in runs if reference is not None else ():
+                per_row = run["iter_s"] / run["steps"]
+                print(f"{run['back_end']} time per iteration and row / in memory at 10^7: "
                       f"{per_row / (reference['iter_s'] / reference['steps']):.2f}")
             if args.dask:
                 dask = _child(["--stream-file", str(path), "--scheduler", "local"])

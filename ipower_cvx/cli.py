@@ -129,6 +129,9 @@ def _parser() -> _Parser:
                      "programs over the parameters (model), or by size (auto, the default)")
     fit.add_argument("--stream", action="store_true", help="read the log batch by batch on "
                      "every pass (memory bounded by --batch-rows, not by the file)")
+    fit.add_argument("--cache-dir", metavar="DIR", help="--stream, one-step logs: keep the "
+                     "decoded pieces in a file in DIR between passes (8 bytes per value; "
+                     "removed at the end) instead of decoding the Parquet file every pass")
     fit.add_argument("--batch-rows", type=int, default=BATCH_ROWS,
                      help=f"rows per batch of a streamed or Dask pass (default {BATCH_ROWS})")
     fit.add_argument("--scheduler", help="run the passes on Dask: 'local' starts a LocalCluster, "
@@ -426,6 +429,9 @@ def _fit(args: argparse.Namespace) -> int:
                  variance_penalty=args.variance_penalty,
                  reward_model=_reward_model(args), callback=_print_row)
     opt._validate()  # a bad argument is reported before a cluster starts or a file is read
+    if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
+        raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "
+                          "are decoded once; on Dask each worker reads its own)")
     if (args.budget is None and args.budget_ratio is None) and (
             args.equality or args.constraint != "linearised"):
         raise _UsageError("ipower-cvx fit: --constraint and --equality need --budget or "
@@ -433,7 +439,7 @@ def _fit(args: argparse.Namespace) -> int:
     where = dict(features=args.features, cost_column=args.cost_column,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
                  progress=True, wait_workers=args.wait_workers,
-                 holdout_column=args.holdout_column)
+                 holdout_column=args.holdout_column, cache_dir=args.cache_dir)
     if args.scheduler is not None:
         _quiet_dask()
     try:

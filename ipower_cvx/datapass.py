@@ -512,13 +512,83 @@ def _trusted_chunk(table, offset: int, features, cost_column, part: Part | None 
     design = np.ones((n, len(features) + 1))
     for j, name in enumerate(features):
         design[:, j] = column(name)
-    data = LoggedData(features=design[:, :-1], feature_names=features, actions=column("action"),
-                      log_propensities=logp, rewards=column("reward"),
-                      costs=column(cost_column) if cost_column in names else None,
+    return _one_step_chunk(design, features, column("action"), logp, column("reward"),
+                           column(cost_column) if cost_column in names else None, rows)
+
+
+def _one_step_chunk(design: np.ndarray, features: tuple[str, ...], actions: np.ndarray,
+                    log_propensities: np.ndarray, rewards: np.ndarray,
+                    costs: np.ndarray | None, rows: np.ndarray) -> Chunk:
+    """A piece of a one-step log from its columns, the design matrix (features, then the
+    intercept's 1) given: both designs a policy may ask for are views of it."""
+    n = rows.size
+    data = LoggedData(features=design[:, :-1], feature_names=features, actions=actions,
+                      log_propensities=log_propensities, rewards=rewards, costs=costs,
                       rollout_ids=rows, starts=np.arange(n, dtype=np.int64), source_rows=rows)
     chunk = Chunk(data, rows, cache_design=True)  # read for one pass: its cache goes with it
     chunk.__dict__["_designs"] = {(features, True): design, (features, False): design[:, :-1]}
     return chunk
+
+
+class PieceCache:
+    """A one-step log's pieces as the passes use them (the design matrix, then actions, log
+    propensities, rewards, costs and row numbers), written to one local file by the first
+    trusted pass and read back by the later ones: a read of raw float64 from disk (or the
+    page cache) in place of Parquet decoding. Memory still follows the batch size. The file
+    is removed when the source is closed or collected."""
+
+    def __init__(self, folder: str | os.PathLike, needed_bytes: int):
+        import shutil
+        import tempfile
+        import weakref
+
+        folder = Path(folder)
+        free = shutil.disk_usage(folder).free
+        if needed_bytes > free:
+            raise ValueError(f"cache_dir {folder}: the decoded log needs about "
+                             f"{needed_bytes / 2**30:.1f} GiB, {free / 2**30:.1f} GiB free "
+                             "(choose another folder, or stream without a cache)")
+        handle, self.path = tempfile.mkstemp(prefix="ipower-cvx-", suffix=".f64", dir=folder)
+        self._file: Any = os.fdopen(handle, "wb")
+        self._remove = weakref.finalize(self, _remove_file, self.path)
+        self.pieces: list[tuple[int, int, int, int]] = []  # (byte offset, rows, width, columns)
+        self.complete = False
+
+    def add(self, chunk: Chunk) -> None:
+        d = chunk.data
+        design = chunk.__dict__["_designs"][(d.feature_names, True)]
+        columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
+                                                                else [d.costs])
+        self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns)))
+        self._file.write(np.ascontiguousarray(design).tobytes())
+        self._file.write(np.stack(columns).tobytes())
+        self._file.write(chunk.rollouts.astype(np.int64).tobytes())
+
+    def finish(self) -> None:
+        self._file.close()
+        self.complete = True
+
+    def chunks(self, features: tuple[str, ...]) -> Iterator[Chunk]:
+        with open(self.path, "rb") as file:
+            for offset, n, width, k in self.pieces:
+                file.seek(offset)
+                design = np.fromfile(file, np.float64, n * width).reshape(n, width)
+                columns = np.fromfile(file, np.float64, k * n).reshape(k, n)
+                rows = np.fromfile(file, np.int64, n)
+                yield _one_step_chunk(design, features, columns[0], columns[1], columns[2],
+                                      columns[3] if k > 3 else None, rows)
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+        self._remove()
+
+
+def _remove_file(path: str) -> None:
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
 
 
 def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
@@ -692,21 +762,53 @@ class ParquetStream(_ParquetSource):
     """A Parquet file or directory read batch by batch (``batch_rows`` rows) on every pass.
 
     Peak memory is a few batches plus a few floats per rollout, whatever the size of the file.
+    With ``cache_dir`` a one-step log's decoded pieces are kept in a file there after the
+    first passes (:class:`PieceCache`, 8 bytes per value) and read back instead of decoding
+    the Parquet file again.
     """
 
+    def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
+                 cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS,
+                 progress: bool = False, holdout_column: str | None = None,
+                 cache_dir: str | os.PathLike | None = None):
+        if cache_dir is not None and not Path(cache_dir).is_dir():
+            raise ValueError(f"cache_dir {cache_dir}: no such folder")
+        self.cache_dir = cache_dir
+        super().__init__(path, features, cost_column, batch_rows, progress, holdout_column)
+
+    def _start(self, part: Part | None) -> None:
+        self._cache: PieceCache | None = None  # a restricted copy writes its own
+        super()._start(part)
+
     def _chunks(self) -> Iterator["Chunk | LogValidationError | None"]:
+        if self._cache is not None and self._cache.complete:
+            yield from self._cache.chunks(self.feature_names)
+            return
+        writer = None
+        if self._validated and self.one_step and self.cache_dir is not None:
+            width = len(self.feature_names) + 6  # design with its 1, four columns, row ids
+            writer = self._cache = PieceCache(self.cache_dir, 8 * width * self.n_steps)
         offset = 0
         for path in self._parts.files:
             for batch in _batches(path, self.batch_rows, self.columns):
                 if batch.num_rows == 0:
                     continue
                 if self._validated and self.one_step:
-                    yield _trusted_chunk(batch, offset, self.features, self.cost_column,
-                                         self.part)
+                    chunk = _trusted_chunk(batch, offset, self.features, self.cost_column,
+                                           self.part)
+                    if writer is not None and chunk is not None:
+                        writer.add(chunk)
+                    yield chunk
                 else:
                     yield _validated_chunk(batch, offset, self.features, self.cost_column,
                                            self._ids, self.part)
                 offset += batch.num_rows
+        if writer is not None:
+            writer.finish()
+
+    def close(self) -> None:
+        if self._cache is not None:
+            self._cache.close()
 
     def _map(self, fn, *args):
         return [_apply(fn, chunk, *args)
@@ -852,11 +954,11 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
                 cost_column: str | None = "cost", stream: bool = False,
                 scheduler: str | None = None, workers: int = 2,
                 batch_rows: int = BATCH_ROWS, progress: bool = False,
-                wait_workers: float = WAIT_WORKERS,
-                holdout_column: str | None = None) -> DataSource:
+                wait_workers: float = WAIT_WORKERS, holdout_column: str | None = None,
+                cache_dir: str | os.PathLike | None = None) -> DataSource:
     """A :class:`DataSource` for ``logs``: a DataSource (returned as is), a LoggedData, or a
     Parquet path (read into memory, streamed with ``stream=True``, or on Dask with
-    ``scheduler``)."""
+    ``scheduler``); ``cache_dir`` is :class:`ParquetStream`'s."""
     if isinstance(logs, DataSource):
         return logs
     if isinstance(logs, LoggedData):
@@ -865,7 +967,8 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
         return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows, progress,
                           wait_workers, holdout_column)
     if stream:
-        return ParquetStream(logs, features, cost_column, batch_rows, progress, holdout_column)
+        return ParquetStream(logs, features, cost_column, batch_rows, progress, holdout_column,
+                             cache_dir)
     return InMemory(LoggedData.from_parquet(logs, features=features, cost_column=cost_column,
                                             holdout_column=holdout_column),
                     batch_rows=batch_rows)

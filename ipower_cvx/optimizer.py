@@ -303,7 +303,7 @@ class IPower:
     # ---------------------------------------------------------------- set-up
     def _validate(self) -> SimpleNamespace:
         """Check every argument; the checked values (whole numbers as int, the others as
-        float) are the ones fit uses, kept as ``_p`` and returned."""
+        float) are the ones fit uses, kept as ``_args`` and returned."""
         checked: dict = {}
         if self.policy not in FAMILIES:
             raise ValueError(f"policy = {self.policy!r}: must be one of {', '.join(FAMILIES)}")
@@ -360,7 +360,7 @@ class IPower:
             raise ValueError(f"safety_bound = {self.safety_bound!r}: must be one of "
                              f"{', '.join(BOUNDS)}")
         checked["variance_penalty"] = _check_number("variance_penalty", self.variance_penalty, 0)
-        self._p = SimpleNamespace(**(self.get_params() | checked))
+        self._args = SimpleNamespace(**(self.get_params() | checked))
         if self._split() is None and (self.select == "holdout" or self.stop_on_holdout):
             raise ValueError("select = 'holdout' and stop_on_holdout need held-out data: set "
                              "holdout (or holdout_column)")
@@ -382,13 +382,14 @@ class IPower:
         if not isinstance(self.solver, str) or self.solver.upper() not in installed:
             raise ValueError(f"solver = {self.solver!r}: not an installed CVXPY solver; "
                              f"installed: {', '.join(installed)}")
-        return self._p
+        return self._args
 
     def _start(self, source: DataSource) -> Policy:
         init = self.init
         if init is None:
             return FAMILIES[self.policy].starting(source.feature_names, self.intercept, source,
-                                                  n_actions=self._p.n_actions, sigma=self._p.sigma)
+                                                  n_actions=self._args.n_actions,
+                                                  sigma=self._args.sigma)
         if init.family != self.policy:
             raise ValueError(f"init is a {init.family} policy, policy = {self.policy!r}")
         if init.features != source.feature_names:
@@ -398,13 +399,13 @@ class IPower:
         return init
 
     def _split(self) -> Split | None:
-        if self._p.holdout is None and self.holdout_column is None and self._p.safety is None:
+        if self._args.holdout is None and self.holdout_column is None and self._args.safety is None:
             return None
-        fraction = self._p.holdout
+        fraction = self._args.holdout
         if fraction is None and self.holdout_column is None:
             fraction = SAFETY_HOLDOUT
-        return Split(holdout=fraction or 0.0, seed=int(self._p.seed), column=self.holdout_column,
-                     safety=self._p.safety is not None)
+        return Split(holdout=fraction or 0.0, seed=int(self._args.seed), column=self.holdout_column,
+                     safety=self._args.safety is not None)
 
     def _source(self, data, split: Split | None
                 ) -> tuple[DataSource, DataSource, DataSource, dict[int, DataSource]]:
@@ -451,7 +452,7 @@ class IPower:
 
     @property
     def _has_budget(self) -> bool:
-        return self._p.budget is not None or self._p.budget_ratio is not None
+        return self._args.budget is not None or self._args.budget_ratio is not None
 
     def _budget_level(self, objective: OffPolicyObjective) -> float | None:
         """B: the budget, or budget_ratio x the logged mean cost per rollout."""
@@ -461,8 +462,8 @@ class IPower:
             raise LogValidationError("cost", "a budget needs a cost column (name it with "
                                      "cost_column / --cost-column)")
         costs = objective.costs
-        level = (float(self._p.budget) if self._p.budget is not None else
-                 float(self._p.budget_ratio * (objective.counts @ costs) / objective.n_logged))
+        level = (float(self._args.budget) if self._args.budget is not None else
+                 float(self._args.budget_ratio * (objective.counts @ costs) / objective.n_logged))
         # a policy's mean cost is a mixture of the logged rollouts' costs: it cannot leave their range
         if level < costs.min() or (self.equality and level > costs.max()):
             raise self._infeasible(level, objective, None)
@@ -482,25 +483,25 @@ class IPower:
         self.strategy_ = self._resolve_strategy(source, start)
         self._check_memory(start, objective)
         self.n_rows_ = source.n_rollouts
-        self.logging_estimate_: Estimate = objective.logging_estimate(self._p.cap)
+        self.logging_estimate_: Estimate = objective.logging_estimate(self._args.cap)
         budget = self.budget_level_ = self._budget_level(objective)
         self.logging_cost_estimate_ = self.cost_estimate_ = None  # without a cost column
         if source.has_costs:
-            self.logging_cost_estimate_ = objective.logging_estimate(self._p.cap, costs=True)
+            self.logging_cost_estimate_ = objective.logging_estimate(self._args.cap, costs=True)
         selection = self._objective(held[SELECTION], start) if held else None
         self.logging_holdout_estimate_ = (None if selection is None else
                                           selection.logging_estimate(HOLDOUT_CAP))
 
         def regularised(state, b: float) -> float:
             """The objective at the iterate minus l2 ||theta||^2 (ips: with baseline b)."""
-            return goal.penalised(objective, state, self._p.cap, b, self._p.l2)
+            return goal.penalised(objective, state, self._args.cap, b, self._args.l2)
 
         def add_estimates(row: dict, state, b: float) -> None:
             """The objective's value, and with a reward model the DR estimate, of an iterate."""
-            row["objective"] = goal.value(objective, state, self._p.cap, b)
+            row["objective"] = goal.value(objective, state, self._args.cap, b)
             if q is not None:
                 row["dr"], row["dr_ci_low"], row["dr_ci_high"] = doubly_robust(
-                    objective, start.with_params(state.params), q, self._p.cap,
+                    objective, start.with_params(state.params), q, self._args.cap,
                     state.log_weights)
 
         held_estimates: dict[tuple[int, str], Estimate] = {}  # (iteration, form): kept for
@@ -532,24 +533,24 @@ class IPower:
                 row.update(holdout_greedy_ips=greedy.ips, holdout_greedy_ci_low=greedy.ci_low)
 
         # one pass over the data per iterate: its estimates feed the history and the stop test
-        state = objective.at(start.params, self._p.cap)
+        state = objective.at(start.params, self._args.cap)
         rows = [self._row(0, "start", state, float("nan"), None)]
-        first_b = (float(self._p.baseline) if self._p.baseline is not None
-                   else self._p.cv * state.estimate.baseline)
+        first_b = (float(self._args.baseline) if self._args.baseline is not None
+                   else self._args.cv * state.estimate.baseline)
         add_estimates(rows[0], state, first_b)
         held_out(rows[0], state.params)
         rows[0]["passes"], counted = source.passes, source.passes
         path = [state.params]
         kept = state
         self._emit(rows[-1])
-        reason = f"reached iterations = {self._p.iterations}"
-        for t in range(1, self._p.iterations + 1):
+        reason = f"reached iterations = {self._args.iterations}"
+        for t in range(1, self._args.iterations + 1):
             params = state.params
-            surrogate = goal.surrogate(objective, state, cap=self._p.cap, cv=self._p.cv,
-                                       baseline=self._p.baseline, l2=self._p.l2)
+            surrogate = goal.surrogate(objective, state, cap=self._args.cap, cv=self._args.cv,
+                                       baseline=self._args.baseline, l2=self._args.l2)
             constraint = None
             if budget is not None:
-                bound = objective.cost_bound(params, budget, cap=self._p.cap,
+                bound = objective.cost_bound(params, budget, cap=self._args.cap,
                                              anchor_log_weights=state.log_weights,
                                              conservative=self.constraint == "conservative")
                 constraint = (bound if self.constraint == "conservative"
@@ -563,30 +564,32 @@ class IPower:
                 if cause is None:
                     raise
                 raise SolverError(exc.message, exc.status, f"Likely cause: {cause}") from None
-            new_state = objective.at(solution.params, self._p.cap)
+            new_state = objective.at(solution.params, self._args.cap)
             row = self._row(t, solution.status, new_state, solution.value, solution)
             row["baseline"] = surrogate.baseline
             add_estimates(row, new_state, surrogate.baseline)
             row["passes"], counted = source.passes - counted, source.passes
             if budget is not None:
-                row["cost"] = objective.cost_estimate(new_state, self._p.cap).ips
+                row["cost"] = objective.cost_estimate(new_state, self._args.cap).ips
                 row["dual"] = solution.dual
             held_out(row, solution.params)
             rows.append(row)
             path.append(solution.params)
-            if self._p.min_ess is not None and row["ess"] < self._p.min_ess:
+            if self._args.min_ess is not None and row["ess"] < self._args.min_ess:
                 row["accepted"] = False
                 self._emit(row)
-                reason = f"ESS {row['ess']:.1f} fell under min_ess = {self._p.min_ess:g} at iteration {t}"
+                reason = (f"ESS {row['ess']:.1f} fell under min_ess = {self._args.min_ess:g} at "
+                          f"iteration {t}")
                 break
             self._emit(row)
             before, after = regularised(state, surrogate.baseline), regularised(new_state, surrogate.baseline)
             state = kept = new_state
-            if abs(after - before) <= self._p.tol * max(1.0, abs(before)):
-                reason = f"relative improvement under tol = {self._p.tol:g} at iteration {t}"
+            if abs(after - before) <= self._args.tol * max(1.0, abs(before)):
+                reason = f"relative improvement under tol = {self._args.tol:g} at iteration {t}"
                 break
-            if self._p.stop_on_holdout and stalled(rows, self._p.stop_on_holdout):
-                reason = (f"the held-out lower bound has not improved for {self._p.stop_on_holdout} "
+            if self._args.stop_on_holdout and stalled(rows, self._args.stop_on_holdout):
+                reason = (f"the held-out lower bound has not improved for "
+                          f"{self._args.stop_on_holdout} "
                           f"iterations (at iteration {t})")
                 break
         self.history_ = pd.DataFrame(rows)
@@ -603,15 +606,15 @@ class IPower:
             # the returned policy's estimates on the train part, from the pass already made
             self.estimate_: Estimate = kept.estimate
             if source.has_costs:
-                self.cost_estimate_ = objective.cost_estimate(kept, self._p.cap)
+                self.cost_estimate_ = objective.cost_estimate(kept, self._args.cap)
         else:
-            self.estimate_ = objective.estimate_of(self.policy_, self._p.cap)
+            self.estimate_ = objective.estimate_of(self.policy_, self._args.cap)
             if source.has_costs:
-                self.cost_estimate_ = objective.estimate_of(self.policy_, self._p.cap, True)
+                self.cost_estimate_ = objective.estimate_of(self.policy_, self._args.cap, True)
         self.holdout_estimate_ = held_estimates.get((self.selected_iteration_, self.deployed_))
         if q is not None:
             self.estimate_ = with_dr(self.estimate_, doubly_robust(objective, self.policy_,
-                                                                   q, self._p.cap))
+                                                                   q, self._args.cap))
         self.gate_ = None
         if SAFETY in held:
             self.gate_ = self._gate(self._objective(held[SAFETY], start), self.policy_, budget,
@@ -631,7 +634,7 @@ class IPower:
         """The objective maximised; with a reward model, q on the training rows (cross-fitted)
         and on each held-out part (from the model fitted on the training rows, which never
         saw them)."""
-        penalty = float(self._p.variance_penalty)
+        penalty = float(self._args.variance_penalty)
         if self.reward_model is None:
             return make_objective(self.objective, penalty), None, {}
         if not (source.in_memory and source.one_step):
@@ -639,19 +642,19 @@ class IPower:
                              "one-step (bandit) log in memory")
         q, held_q = reward_values(self.reward_model, start, source.data,
                                   [part.data for part in held.values()], source.totals.counts,
-                                  int(self._p.seed))
+                                  int(self._args.seed))
         return make_objective(self.objective, penalty, q), q, dict(zip(held, held_q))
 
     def _gate(self, safety, policy: Policy, budget: float | None,
               parts: tuple[DataSource, ...]) -> GateResult:
         """The deploy gate: the one candidate tested once on the safety part."""
-        assert self._p.safety is not None  # a safety part exists only with it
+        assert self._args.safety is not None  # a safety part exists only with it
         low = min(p.return_range[0] for p in parts)
         high = max(p.return_range[1] for p in parts)
-        cap = self._p.cap if self._p.cap is not None else GATE_CAP
+        cap = self._args.cap if self._args.cap is not None else GATE_CAP
         cost = None if budget is None else safety.estimate_of(policy, HOLDOUT_CAP, True)
         return gate(safety.estimate_of(policy, cap), safety.logging_estimate(HOLDOUT_CAP),
-                    (low, high), cap, self._p.safety, cost, budget, self.safety_bound)
+                    (low, high), cap, self._args.safety, cost, budget, self.safety_bound)
 
     def _solve(self, surrogate, constraint):
         """One inner step by the chosen strategy; under "auto", a step the exact program fails
@@ -682,7 +685,8 @@ class IPower:
         # b = cv b* lies within cv x [min R, max R]; rollouts under it can be exp-affine terms,
         # whose gradients the per-rollout bound keeps (the row-wise one recomputes them)
         high = objective.return_range[1]
-        top = float(self._p.baseline) if self._p.baseline is not None else max(self._p.cv * high, 0.0)
+        b = self._args.baseline
+        top = float(b) if b is not None else max(self._args.cv * high, 0.0)
         n_exp = (0 if isinstance(objective, RowwiseObjective)
                  else objective.n_rollouts if self.objective in ("crm", "dr")
                  else int((objective.returns < top).sum()))

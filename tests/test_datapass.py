@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import make_logs
+from test_cli import run
 from ipower_cvx import IPower, LoggedData, LogValidationError
 from ipower_cvx.datapass import InMemory, ParquetStream, compress, open_source
 
@@ -122,3 +123,32 @@ def test_dask_joins_a_running_scheduler_by_address(rollout_logs):
     reference = IPower(**{**FIT, "iterations": 1}).fit(data)
     np.testing.assert_allclose(fit.path_, reference.path_, rtol=0,
                                atol=1e-9 * np.abs(reference.path_).max())
+
+
+def test_a_piece_cache_gives_the_same_fit_and_is_removed(sample_path, tmp_path, monkeypatch):
+    """--cache-dir: the later passes read the decoded pieces back from one file (the Parquet
+    file is not decoded again), the fit is the same to the last bit, and the file goes with
+    the source; too little disk is one line before any file is written."""
+    from ipower_cvx import datapass
+
+    plain = IPower(iterations=3).fit(ParquetStream(sample_path, batch_rows=700))
+    source = ParquetStream(sample_path, batch_rows=700, cache_dir=tmp_path)
+    decoded = []
+    real = datapass._batches
+    monkeypatch.setattr(datapass, "_batches", lambda *a: decoded.append(1) or real(*a))
+    cached = IPower(iterations=3).fit(source)
+    np.testing.assert_array_equal(cached.path_, plain.path_)
+    assert len(decoded) == 1  # the Parquet file decoded by the pass that wrote the cache only
+    assert len(list(tmp_path.iterdir())) == 1
+    source.close()
+    assert list(tmp_path.iterdir()) == []
+    import shutil
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(1, 1, 1000))
+    with pytest.raises(ValueError, match="GiB free"):
+        IPower(iterations=1).fit(ParquetStream(sample_path, cache_dir=tmp_path))
+    assert list(tmp_path.iterdir()) == []
+    proc = run("fit", sample_path, "--policy", "softmax", "--cache-dir", tmp_path)
+    assert proc.returncode == 2 and "--cache-dir needs --stream" in proc.stderr
