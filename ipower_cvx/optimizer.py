@@ -27,7 +27,7 @@ from .errors import BudgetError, LogValidationError, MemoryLimitError, NotFitted
 from .estimators import Estimate
 from .logs import LoggedData
 from .objectives import OBJECTIVES, Objective, doubly_robust, make_objective, with_dr
-from .policies import FAMILIES, GreedyPolicy, Policy, discrete
+from .policies import FAMILIES, GreedyPolicy, Policy
 from .reward_models import (REWARD_MODELS, VIRTUAL_ACTIONS, QTable, QValues, RewardModel,
                             reward_values)
 from .program import model_memory_bytes, solve_model, solve_surrogate
