@@ -29,9 +29,9 @@ import numpy as np
 
 from .bounds import AnchorState, OffPolicyObjective, Surrogate
 from .estimators import Estimate, _t_quantile, importance_weights
-from .policies import GaussianPolicy, Policy, discrete
+from .policies import GaussianPolicy, Policy, SoftmaxPolicy, discrete
 from .reward_models import ContinuousQ, QValues
-from .terms import ExpAffineTerms, RowLogTerms, Term
+from .terms import ExpAffineTerms, RowLogTerms, SoftLabelTerms, Term
 
 def doubly_robust(objective: OffPolicyObjective, policy: Policy, q: QValues, cap: float | None,
                   log_weights: np.ndarray | None = None) -> tuple[float, float, float]:
@@ -148,9 +148,15 @@ class DoublyRobust(Objective):
         low = q.min(axis=1)
         probabilities = discrete(policy).probabilities(phi)
         virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
-        context, action = np.nonzero(virtual > 0)
-        extra = (RowLogTerms(objective.policy, phi[context], action.astype(np.float64),
-                             virtual[context, action], np.log(probabilities[context, action])),)
+        extra: tuple[Term, ...]
+        if isinstance(policy, SoftmaxPolicy):  # every action of a context from its one row
+            extra = (SoftLabelTerms(objective.policy, phi, virtual,
+                                    policy.log_probabilities(phi)),)
+        else:
+            context, action = np.nonzero(virtual > 0)
+            extra = (RowLogTerms(objective.policy, phi[context], action.astype(np.float64),
+                                 virtual[context, action],
+                                 np.log(probabilities[context, action])),)
         return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
 
     @staticmethod

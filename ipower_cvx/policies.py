@@ -619,6 +619,12 @@ class SoftmaxPolicy(DiscretePolicy):
     def probabilities(self, phi):
         return _softmax(phi @ self.theta.T)
 
+    def log_probabilities(self, phi: np.ndarray) -> np.ndarray:
+        """log pi(a | x) for every action, (n, K), without underflow to -inf."""
+        z = phi @ self.theta.T
+        top = z.max(axis=1, keepdims=True)
+        return z - top - np.log(np.exp(z - top).sum(axis=1, keepdims=True))
+
     def sample(self, X, rng):
         phi = self.design(X)
         p = _softmax(phi @ self.theta.T)

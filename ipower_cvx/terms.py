@@ -171,5 +171,69 @@ class RowLogTerms:
         return float(self.weights @ np.abs(self.anchor_logprob))
 
 
+@dataclass(frozen=True, eq=False)
+class SoftLabelTerms:
+    r"""sum_i sum_a v_ia (1 + log pi_theta(a | x_i) - log pi_nu(a | x_i)), v >= 0, for a softmax
+    policy: the log terms of every action of each context at once (DR's virtual rows), from
+    one design row per context. With z_i = theta x_i and V_i = sum_a v_ia,
+    sum_a v_ia log pi(a | x_i) = v_i . z_i - V_i logsumexp(z_i): the gradient is
+    (v_i - V_i pi_i) x_i^T and the Hessian the family's own, weighted by V_i (it does not
+    depend on the action), so nothing of size contexts x actions x features is formed."""
+
+    policy: Any  # a SoftmaxPolicy: the family; its own parameters are not used
+    phi: np.ndarray  # (n, d) one design row per context
+    labels: np.ndarray  # (n, K) v_ia >= 0
+    anchor_logprob: np.ndarray  # (n, K) log pi_nu(a | x_i)
+
+    @property
+    def _totals(self) -> np.ndarray:
+        return self.labels.sum(axis=1)
+
+    def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
+        policy = self.policy.with_params(params)
+        z = self.phi @ policy.theta.T
+        top = z.max(axis=1)
+        lse = top + np.log(np.exp(z - top[:, None]).sum(axis=1))
+        totals = self._totals
+        value = float(np.sum(self.labels * z) - totals @ lse)
+        grad = hess = None
+        if order >= 1:
+            p = np.exp(z - lse[:, None])
+            grad = ((self.labels - totals[:, None] * p).T @ self.phi).ravel()
+        if order >= 2:
+            rows = np.zeros(self.phi.shape[0])  # the softmax curvature ignores the action
+            hess = (policy.weighted_hessian_blocks(self.phi, rows, totals)
+                    if param_blocks is not None
+                    else policy.weighted_hessian(self.phi, rows, totals))
+        return value, grad, hess
+
+    def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+        policy = self.policy.with_params(params)
+        return policy.weighted_hvp(self.phi, np.zeros(self.phi.shape[0]), self._totals, vectors)
+
+    def expr(self, theta, scale: float = 1.0):
+        import cvxpy as cp
+
+        z = self.policy._logits_expr(theta, self.phi)
+        return (cp.sum(cp.multiply(self.labels / scale, z))
+                - (self._totals / scale) @ cp.log_sum_exp(z, axis=1))
+
+    @property
+    def constant(self) -> float:
+        return float(np.sum(self.labels * (1.0 - self.anchor_logprob)))
+
+    @property
+    def anchor_value(self) -> float:
+        return float(self.labels.sum())
+
+    @property
+    def size(self) -> float:
+        return float(self.labels.sum())
+
+    @property
+    def term_size(self) -> float:
+        return float(np.sum(self.labels * np.abs(self.anchor_logprob)))
+
+
 #: a term of the bound (see :attr:`~ipower_cvx.bounds.Surrogate.terms`)
-Term = LoggedLogTerms | ExpAffineTerms | RowLogTerms
+Term = LoggedLogTerms | ExpAffineTerms | RowLogTerms | SoftLabelTerms

@@ -386,3 +386,38 @@ def test_real_actions_cross_fit_and_their_dr_is_the_definition():
     expected = _dr(data, last, last.params, fitted)  # draws from the policy itself: ratio 1
     assert opt.history_["dr"].iloc[-1] == pytest.approx(expected, rel=1e-9)
     assert opt.history_["objective"].iloc[-1] == pytest.approx(expected, rel=1e-9)
+
+
+def test_soft_label_terms_equal_one_row_per_action():
+    """The softmax DR terms from one row per context equal the log terms over the (x_i, a)
+    rows written out, in value, gradient, Hessian (and blocks), products and CVXPY value."""
+    import cvxpy as cp
+
+    from ipower_cvx.terms import RowLogTerms, SoftLabelTerms
+
+    data, logging, _ = _one_step("softmax", seed=3, n=20)
+    rng = np.random.default_rng(5)
+    phi = logging.design(data.features)
+    k = logging.n_actions
+    labels = rng.uniform(0, 1, size=(phi.shape[0], k)) * (rng.random((phi.shape[0], k)) < 0.7)
+    nu = random_params(logging, rng)
+    logp = logging.with_params(nu).log_probabilities(phi)
+    soft = SoftLabelTerms(logging, phi, labels, logp)
+    context, action = np.nonzero(labels > 0)
+    rows = RowLogTerms(logging, phi[context], action.astype(float), labels[context, action],
+                       logp[context, action])
+    theta = random_params(logging, rng)
+    for index in (None, logging.param_blocks):
+        a, b = soft.model(theta, 2, index), rows.model(theta, 2, index)
+        assert a[0] == pytest.approx(b[0], rel=1e-12)
+        np.testing.assert_allclose(a[1], b[1], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(a[2], b[2], rtol=1e-10, atol=1e-12)
+    vectors = rng.normal(size=(logging.n_params, 2))
+    np.testing.assert_allclose(soft.hvp(theta, vectors), rows.hvp(theta, vectors), rtol=1e-10,
+                               atol=1e-12)
+    for attr in ("constant", "anchor_value", "size", "term_size"):
+        assert getattr(soft, attr) == pytest.approx(getattr(rows, attr), rel=1e-12)
+    var = cp.Variable(logging.n_params)
+    var.value = theta
+    assert soft.expr(var, 2.0).value == pytest.approx(rows.expr(var, 2.0).value, rel=1e-10)
+    assert soft.expr(var).is_concave()
