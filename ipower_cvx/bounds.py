@@ -383,7 +383,7 @@ class OffPolicyObjective:
     def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
         """The logging policy's estimate (all weights 1) of the returns, or of the costs."""
         values = self._values(costs)
-        return estimate(values, np.zeros_like(values), cap, self.counts)
+        return WeightMoments.of(values, None, cap, self.counts).estimate()
 
     def cost_estimate(self, state: AnchorState, cap: float | None) -> Estimate:
         return estimate(self._values(True), self.log_weights_of(state), cap, self.counts)
@@ -487,7 +487,7 @@ def _row_coefficients(chunk, bound: RowBound):
 def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, costs: bool):
     """The :class:`WeightMoments` of a one-step piece (policy None: the logging policy)."""
     d = chunk.data
-    log_w = (np.zeros(d.n_steps) if policy is None
+    log_w = (None if policy is None
              else policy.log_prob(chunk.design(policy), d.actions) - d.log_propensities)
     return WeightMoments.of(d.costs if costs else d.rewards, log_w, cap)
 

@@ -17,6 +17,7 @@ import os
 import signal
 import sys
 import threading
+import warnings
 from contextlib import nullcontext
 from pathlib import Path
 from typing import NoReturn, Sequence
@@ -382,6 +383,9 @@ def _quiet_dask() -> None:
     for name in ["distributed", *logging.root.manager.loggerDict]:
         if name.split(".")[0] == "distributed":  # its config sets some children's levels too
             logging.getLogger(name).setLevel(logging.CRITICAL)
+    # and its warnings: a second cluster on the machine gets "Port 8787 is already in use",
+    # four lines about a port the fit does not use
+    warnings.filterwarnings("ignore", module=r"distributed(\..*)?$")
 
 
 def _history_path(args: argparse.Namespace) -> str | None:

@@ -134,9 +134,12 @@ class WeightMoments:
     r_m2: float
 
     @classmethod
-    def of(cls, values: np.ndarray, log_weights: np.ndarray, cap: float | None = None,
+    def of(cls, values: np.ndarray, log_weights: np.ndarray | None, cap: float | None = None,
            counts: np.ndarray | None = None) -> "WeightMoments":
-        """The moments of one piece (arrays of the piece's rollouts)."""
+        """The moments of one piece (arrays of the piece's rollouts); ``log_weights`` None is
+        the logging policy (every weight min(1, cap))."""
+        if log_weights is None:
+            return cls._uniform(values, cap, counts)
         lw = capped_log_weights(log_weights, cap)
         top = float(lw.max())
         if not np.isfinite(top):  # every weight 0 (a greedy policy that takes no logged action)
@@ -154,6 +157,19 @@ class WeightMoments:
         y_m2 = float(dy @ dy) if counts is None else float((counts * dy) @ dy)
         return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean, y_m2=y_m2, r_mean=r_mean,
                    r_m2=float((mw2 * dr) @ dr))
+
+    @classmethod
+    def _uniform(cls, values: np.ndarray, cap: float | None, counts: np.ndarray | None
+                 ) -> "WeightMoments":
+        """The moments when every weight is the same (relative weights all 1): plain sums,
+        without a vector of weights."""
+        top = min(0.0, float(np.log(cap))) if cap is not None else 0.0
+        n = float(values.size if counts is None else np.sum(counts))
+        total = float(values.sum() if counts is None else counts @ values)
+        mean = total / n
+        centred = values - mean
+        m2 = float(centred @ centred if counts is None else (counts * centred) @ centred)
+        return cls(n=n, top=top, s_w=n, s_w2=n, y_mean=mean, y_m2=m2, r_mean=mean, r_m2=m2)
 
     def _at(self, top: float) -> "WeightMoments":
         """The same moments relative to a larger ``top``."""

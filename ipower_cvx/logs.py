@@ -35,13 +35,16 @@ SCHEMA: tuple[tuple[str, str, str, str], ...] = (
 )
 
 
-def _first_bad(mask: np.ndarray, rows: np.ndarray) -> tuple[int, int]:
-    """Number of True entries of ``mask`` and the smallest original row number among them."""
+def _first_bad(mask: np.ndarray, rows: np.ndarray | None = None) -> tuple[int, int]:
+    """Number of True entries of ``mask`` and the smallest original row number among them
+    (``rows``: each entry's row; None: the entries are the rows, in order)."""
     bad = np.flatnonzero(mask)
-    return int(bad.size), int(rows[bad].min()) if bad.size else -1
+    if not bad.size:
+        return 0, -1
+    return int(bad.size), int(bad[0] if rows is None else rows[bad].min())
 
 
-def _require(mask: np.ndarray, rows: np.ndarray, column: str, rule: str) -> None:
+def _require(mask: np.ndarray, rows: np.ndarray | None, column: str, rule: str) -> None:
     """Raise a :class:`LogValidationError` if any entry of ``mask`` (True = offending) is set."""
     n_bad, first = _first_bad(mask, rows)
     if n_bad:
@@ -51,7 +54,7 @@ def _require(mask: np.ndarray, rows: np.ndarray, column: str, rule: str) -> None
 def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
     """The column as float64; a clear error names the first row that is not a finite number."""
     series = frame[column]
-    rows = np.arange(len(series))
+    rows = None  # the frame's rows, in order
     if pd.api.types.is_bool_dtype(series) or not pd.api.types.is_numeric_dtype(series):
         bad = pd.to_numeric(series, errors="coerce").isna().to_numpy() | series.map(
             lambda v: isinstance(v, bool)).to_numpy(dtype=bool)
@@ -74,7 +77,7 @@ MAX_MAGNITUDE = 1e150
 def _bounded_column(frame: pd.DataFrame, column: str) -> np.ndarray:
     """A numeric column whose squares float64 can hold."""
     values = _numeric_column(frame, column)
-    _require(np.abs(values) > MAX_MAGNITUDE, np.arange(len(values)), column,
+    _require(np.abs(values) > MAX_MAGNITUDE, None, column,
              f"magnitude above {MAX_MAGNITUDE:g}: its square overflows float64 (rescale it)")
     return values
 
@@ -83,7 +86,7 @@ def _integer_column(frame: pd.DataFrame, column: str) -> np.ndarray:
     """The column as exact int64: integer storage is taken as it is (never through float64,
     which holds integers exactly only up to 2^53); whole floats are accepted up to 2^53."""
     series = frame[column]
-    rows = np.arange(len(series))
+    rows = None  # the frame's rows, in order
     if pd.api.types.is_integer_dtype(series) and not pd.api.types.is_bool_dtype(series):
         if series.isna().any():
             _require(series.isna().to_numpy(), rows, column, "must be a whole number (no missing)")
@@ -102,7 +105,7 @@ def _integer_column(frame: pd.DataFrame, column: str) -> np.ndarray:
 def _marks(frame: pd.DataFrame, column: str, order: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """The holdout column per rollout: booleans or 0/1, the same on every step of a rollout."""
     series = frame[column]
-    rows = np.arange(len(series))
+    rows = None  # the frame's rows, in order
     if pd.api.types.is_bool_dtype(series) and not series.isna().any():
         values = series.to_numpy(dtype=bool)
     else:

@@ -7,6 +7,7 @@ import pytest
 from scipy import stats
 
 from ipower_cvx import estimate
+from ipower_cvx.estimators import WeightMoments
 
 
 def test_estimates_closed_forms():
@@ -51,8 +52,6 @@ def test_interval_covers_truth_at_its_rate():
 def test_moments_of_pieces_give_the_estimates_of_the_whole(cap):
     """A log cut into pieces of every size, merged: the same estimates as in one piece, which
     test_estimates_closed_forms holds to the closed forms (large log weights included)."""
-    from ipower_cvx.estimators import WeightMoments
-
     rng = np.random.default_rng(4)
     R = rng.normal(size=500) + 0.5
     log_w = rng.normal(scale=1.5, size=500) + np.where(rng.random(500) < 0.01, 300.0, 0.0)
@@ -71,3 +70,16 @@ def test_moments_of_pieces_give_the_estimates_of_the_whole(cap):
     se = np.sqrt(counts @ (w * (R - whole["snips"])) ** 2) / (counts @ w)
     assert whole["snips_ci_high"] - whole["snips"] == pytest.approx(
         stats.t.ppf(0.975, counts.sum() - 1) * se, rel=1e-9)
+
+
+@pytest.mark.parametrize("cap", [None, 20.0, 0.5])
+def test_the_logging_policys_moments_are_the_weighted_ones_with_weights_one(cap):
+    """The logging policy's fast path (no weight vector) gives every estimate the general
+    path gives with log weights 0, with and without multiplicities."""
+    rng = np.random.default_rng(1)
+    values, counts = rng.normal(size=301), rng.integers(1, 4, 301).astype(float)
+    for m in (None, counts):
+        fast = WeightMoments.of(values, None, cap, m).estimate().to_dict()
+        general = WeightMoments.of(values, np.zeros(301), cap, m).estimate().to_dict()
+        for key, value in general.items():
+            assert fast[key] == pytest.approx(value, rel=1e-13, nan_ok=True), key

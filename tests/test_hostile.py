@@ -374,3 +374,21 @@ def test_a_scheduler_lost_mid_fit_is_one_line_and_writes_nothing(scheduler, samp
     finally:
         worker.kill()
         worker.wait()
+
+
+def test_a_busy_dashboard_port_adds_no_lines(sample_path):
+    """Another Dask cluster on the machine holds port 8787: the CLI's own local cluster falls
+    back to another port without printing distributed's four-line warning about it."""
+    import socket
+
+    busy = socket.socket()
+    try:
+        busy.bind(("127.0.0.1", 8787))
+        busy.listen()
+    except OSError:
+        pass  # already taken: the condition under test holds anyway
+    try:
+        proc = run(*FIT, "--scheduler", "local", "--features", "x_9", sample_path)
+    finally:
+        busy.close()
+    _one_line(proc, 2, "x_9")
