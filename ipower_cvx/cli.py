@@ -60,9 +60,8 @@ class _Terminated(BaseException):
     temporary output files are removed and nothing half-written is left."""
 
 
-#: the subcommand being run, for the interrupt message; fit's objective, for its table
+#: the subcommand being run, for the interrupt message
 _command: str | None = None
-_objective = "ips"
 
 
 def _on_sigterm(signum, frame):
@@ -296,8 +295,9 @@ def _err(line: str) -> None:
     tqdm.write(line, file=sys.stderr)
 
 
-def _print_row(row: dict) -> None:
-    columns = (_COLUMNS + (_OBJECTIVE_COLUMNS if _objective != "ips" else ())
+def _print_row(row: dict, objective: str = "ips") -> None:
+    """One history row of the table; an objective other than ips adds its value."""
+    columns = (_COLUMNS + (_OBJECTIVE_COLUMNS if objective != "ips" else ())
                + (_BUDGET_COLUMNS if "cost" in row else ())
                + (_DR_COLUMNS if "dr" in row else ())
                + (_HOLDOUT_COLUMNS if "holdout_ips" in row else ())
@@ -406,7 +406,6 @@ def _reward_model(args: argparse.Namespace):
 
 
 def _fit(args: argparse.Namespace) -> int:
-    global _objective
     from .datapass import open_source
     from .optimizer import IPower
     from .policies import Policy
@@ -417,7 +416,6 @@ def _fit(args: argparse.Namespace) -> int:
         raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
                           "finite number of seconds >= 0")
     history_path = _history_path(args)
-    _objective = args.objective
     _check_outputs("fit", [args.logs, args.init],
                    [("--out", args.out), ("--history", history_path)])
     init = Policy.load(args.init) if args.init else None
@@ -431,7 +429,7 @@ def _fit(args: argparse.Namespace) -> int:
                  stop_on_holdout=args.stop_on_holdout, safety=args.safety,
                  safety_bound=args.safety_bound, deploy=args.deploy, objective=args.objective,
                  variance_penalty=args.variance_penalty,
-                 reward_model=_reward_model(args), callback=_print_row)
+                 reward_model=_reward_model(args))
     opt._validate()  # a bad argument is reported before a cluster starts or a file is read
     if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
         raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "
@@ -457,7 +455,7 @@ def _fit(args: argparse.Namespace) -> int:
     try:
         with _iteration_bar(args.iterations) as bar:
             def progress(row: dict) -> None:
-                _print_row(row)
+                _print_row(row, args.objective)
                 bar.update(row["iteration"] > 0)
 
             opt.callback = progress

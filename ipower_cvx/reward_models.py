@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from functools import partial
 from typing import Callable, Sequence
 
 import numpy as np
@@ -43,7 +44,6 @@ class QTable:
     """Precomputed q(x, a): ``values`` (n_input_rows, K), row r for the log's input row r."""
 
     values: np.ndarray
-    columns: tuple[str, ...] = ()
 
     def q(self, data: LoggedData) -> np.ndarray:
         """q(x_i, a) on the rows of ``data`` (any part of the log it was read from)."""
@@ -60,7 +60,7 @@ class QTable:
         missing = [c for c in columns if c not in frame.columns]
         if missing:
             raise LogValidationError(missing[0], "q column is missing")
-        return cls(np.column_stack([_bounded_column(frame, c) for c in columns]), tuple(columns))
+        return cls(np.column_stack([_bounded_column(frame, c) for c in columns]))
 
     @classmethod
     def from_parquet(cls, path: str | os.PathLike, columns: Sequence[str]) -> "QTable":
@@ -216,12 +216,10 @@ class RewardModel:
                           rng.standard_normal((data.n_steps, VIRTUAL_ACTIONS)))
         if not others:
             return own, []
-        whole = self._fit_continuous(data.features, data.actions, data.rewards,
-                                     None if counts is None else counts)
+        whole = self._fit_continuous(data.features, data.actions, data.rewards, counts)
         held = []
         for other in others:
-            at = (lambda log: lambda actions: self._predict_continuous(whole, log.features,
-                                                                       actions))(other)
+            at = partial(self._predict_continuous, whole, other.features)
             held.append(ContinuousQ(at, at(other.actions[:, None])[:, 0],
                                     rng.standard_normal((other.n_steps, VIRTUAL_ACTIONS))))
         return own, held

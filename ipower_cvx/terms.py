@@ -128,8 +128,35 @@ class ExpAffineTerms:
     term_size = size
 
 
+class _HeldLogTerms:
+    """The constant, anchor value and sizes of log terms v (1 + l(theta) - l(nu)) held in
+    memory: from their coefficients v >= 0 and l(nu), arrays of one shape (``_coefficients``)."""
+
+    anchor_logprob: np.ndarray
+
+    @property
+    def _coefficients(self) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def constant(self) -> float:
+        return float(np.sum(self._coefficients * (1.0 - self.anchor_logprob)))
+
+    @property
+    def anchor_value(self) -> float:
+        return float(self._coefficients.sum())
+
+    @property
+    def size(self) -> float:
+        return float(self._coefficients.sum())
+
+    @property
+    def term_size(self) -> float:
+        return float(np.sum(self._coefficients * np.abs(self.anchor_logprob)))
+
+
 @dataclass(frozen=True, eq=False)
-class RowLogTerms:
+class RowLogTerms(_HeldLogTerms):
     r"""sum_j v_j (1 + log pi_theta(a_j | x_j) - log pi_nu(a_j | x_j)) with every v_j >= 0, over
     rows held in memory (not logged steps: the doubly robust bound's virtual rows (x_i, a)):
     the minorant r >= 1 + log r of v_j times the ratio pi_theta / pi_nu of row j."""
@@ -155,24 +182,12 @@ class RowLogTerms:
                                                   self.weights / scale)
 
     @property
-    def constant(self) -> float:
-        return float(self.weights @ (1.0 - self.anchor_logprob))
-
-    @property
-    def anchor_value(self) -> float:
-        return float(self.weights.sum())
-
-    @property
-    def size(self) -> float:
-        return float(self.weights.sum())
-
-    @property
-    def term_size(self) -> float:
-        return float(self.weights @ np.abs(self.anchor_logprob))
+    def _coefficients(self) -> np.ndarray:
+        return self.weights
 
 
 @dataclass(frozen=True, eq=False)
-class SoftLabelTerms:
+class SoftLabelTerms(_HeldLogTerms):
     r"""sum_i sum_a v_ia (1 + log pi_theta(a | x_i) - log pi_nu(a | x_i)), v >= 0, for a softmax
     policy: the log terms of every action of each context at once (DR's virtual rows), from
     one design row per context. With z_i = theta x_i and V_i = sum_a v_ia,
@@ -219,20 +234,8 @@ class SoftLabelTerms:
                 - (self._totals / scale) @ cp.log_sum_exp(z, axis=1))
 
     @property
-    def constant(self) -> float:
-        return float(np.sum(self.labels * (1.0 - self.anchor_logprob)))
-
-    @property
-    def anchor_value(self) -> float:
-        return float(self.labels.sum())
-
-    @property
-    def size(self) -> float:
-        return float(self.labels.sum())
-
-    @property
-    def term_size(self) -> float:
-        return float(np.sum(self.labels * np.abs(self.anchor_logprob)))
+    def _coefficients(self) -> np.ndarray:
+        return self.labels
 
 
 #: a term of the bound (see :attr:`~ipower_cvx.bounds.Surrogate.terms`)
