@@ -26,7 +26,7 @@ Everything here is numpy; :mod:`ipower_cvx.program` turns a :class:`Surrogate` i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
@@ -492,36 +492,34 @@ def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, costs: b
     return WeightMoments.of(d.costs if costs else d.rewards, log_w, cap)
 
 
-def _chunk_row_anchor(chunk, bound: RowBound) -> np.ndarray:
-    """The bound's sums at the anchor: sum |c|, sum c, sum_{c>=0} c (1 - l(nu)),
+def _anchor_sums(c: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+    """The bound's sums at the anchor over some rows: sum |c|, sum c, sum_{c>=0} c (1 - l(nu)),
     sum_{c>=0} c |l(nu)| + sum_{c<0} |c|, and the number of exp-affine rows."""
-    _, _, c, loglik = _row_coefficients(chunk, bound)
     pos = c >= 0
     return np.array([np.abs(c).sum(), c.sum(), c[pos] @ (1.0 - loglik[pos]),
                      c[pos] @ np.abs(loglik[pos]) + np.abs(c[~pos]).sum(), float((~pos).sum())])
 
 
-def _exp_terms(phi, actions, c, bound: RowBound, policy: Policy) -> np.ndarray:
-    """c_i exp(g_i . (theta - nu)) on the exp-affine rows (c_i < 0), 0 on the others: whole
-    columns, since selecting the rows would copy them on every pass."""
-    delta = (policy.params - bound.anchor.params)[:, None]
-    along = bound.anchor.grad_dot(phi, actions, delta)[:, 0]
-    with np.errstate(over="ignore"):  # far steps overflow: L = -inf there, the step refused
-        return np.where(c < 0, c * np.exp(along), 0.0)
+def _chunk_row_anchor(chunk, bound: RowBound) -> np.ndarray:
+    """:func:`_anchor_sums` of a one-step piece."""
+    return _anchor_sums(*_row_coefficients(chunk, bound)[2:])
+
+
+def _chunk_row_anchor_terms(chunk, bound: RowBound, order: int, blocks: bool):
+    """The data terms at theta = nu and the anchor's sums, from one reading of the piece."""
+    phi, actions, c, loglik = _row_coefficients(chunk, bound)
+    value, grad, hess = bound.anchor.row_bound_terms(phi, actions, c, bound.anchor, loglik,
+                                                     order, blocks)
+    return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess, \
+        _anchor_sums(c, loglik)
 
 
 def _chunk_row_terms(chunk, bound: RowBound, policy: Policy, order: int, blocks: bool):
     """The data terms of L_nu at theta on a one-step piece (see :meth:`Surrogate.model`):
     sum_{c>=0} c log pi_theta + sum_{c<0} c exp(g . (theta - nu)), g_i recomputed."""
-    phi, actions, c, _ = _row_coefficients(chunk, bound)
-    value, grad, hess = policy.weighted_terms(phi, actions, np.maximum(c, 0.0), order, blocks)
-    if (c < 0).any():
-        e = _exp_terms(phi, actions, c, bound, policy)
-        value += float(e.sum())
-        if grad is not None:  # + sum e_i g_i: the weighted gradient of log pi at nu
-            grad = grad + bound.anchor.weighted_terms(phi, actions, e, order=1)[1]
-        if hess is not None:
-            hess = hess + bound.anchor.weighted_outer(phi, actions, e, blocks)
+    phi, actions, c, anchor_loglik = _row_coefficients(chunk, bound)
+    value, grad, hess = policy.row_bound_terms(phi, actions, c, bound.anchor, anchor_loglik,
+                                               order, blocks)
     return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess
 
 
@@ -529,7 +527,7 @@ def _chunk_row_hvp(chunk, bound: RowBound, policy: Policy, vectors: np.ndarray) 
     phi, actions, c, _ = _row_coefficients(chunk, bound)
     out = policy.weighted_hvp(phi, actions, np.maximum(c, 0.0), vectors)
     if (c < 0).any():
-        e = _exp_terms(phi, actions, c, bound, policy)
+        e = bound.anchor.exp_affine_values(phi, actions, c, policy.params - bound.anchor.params)
         along = bound.anchor.grad_dot(phi, actions, vectors)  # g_i . v_j
         for j in range(vectors.shape[1]):  # sum_i e_i g_i (g_i . v_j)
             out[:, j] += bound.anchor.weighted_terms(phi, actions, e * along[:, j], order=1)[1]
@@ -546,11 +544,8 @@ class RowwiseSurrogate(_Bound):
     objective: "RowwiseObjective"
     bound: RowBound
     l2: float
-    scale: float
-    constant: float
-    anchor_value: float
-    _term_size: float
-    n_exp: int
+    #: the anchor's sums (:func:`_anchor_sums`), filled by the first pass at the anchor
+    _sums: list = field(default_factory=list, repr=False)
 
     @property
     def anchor(self) -> np.ndarray:
@@ -560,9 +555,41 @@ class RowwiseSurrogate(_Bound):
     def baseline(self) -> float:
         return self.bound.baseline
 
+    def _anchor_sums(self) -> np.ndarray:
+        if not self._sums:
+            self._sums.append(sum(self.objective.source.run_pass(_chunk_row_anchor, self.bound)))
+        return self._sums[0]
+
+    @property
+    def scale(self) -> float:
+        total_abs = float(self._anchor_sums()[0])
+        return total_abs if total_abs > 0 else max(self.l2, 1.0)
+
+    @property
+    def constant(self) -> float:
+        return float(self.baseline + self._anchor_sums()[2])
+
+    @property
+    def anchor_value(self) -> float:
+        return float(self.baseline + self._anchor_sums()[1] - self.l2 * self.anchor @ self.anchor)
+
+    @property
+    def _term_size(self) -> float:
+        return float(self._anchor_sums()[3])
+
+    @property
+    def n_exp(self) -> int:
+        return int(self._anchor_sums()[4])
+
     def model(self, params: np.ndarray, order: int = 2, blocks: bool = False):
         policy = self.objective.policy.with_params(params)
-        parts = self.objective.source.run_pass(_chunk_row_terms, self.bound, policy, order, blocks)
+        source = self.objective.source
+        if not self._sums and np.array_equal(params, self.anchor):
+            # the first pass of a step is at the anchor: its sums come with it
+            parts = source.run_pass(_chunk_row_anchor_terms, self.bound, order, blocks)
+            self._sums.append(sum(part[3] for part in parts))
+        else:
+            parts = source.run_pass(_chunk_row_terms, self.bound, policy, order, blocks)
         return add_terms(parts, policy, order, blocks)
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
@@ -608,8 +635,8 @@ class RowwiseObjective:
     def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
                   baseline: float | None = None, l2: float = 0.0,
                   state: AnchorState | None = None) -> RowwiseSurrogate:
-        """L_nu at ``anchor``: b from ``state`` (``at(anchor, cap)``, computed when not given),
-        then one pass for the bound's sums."""
+        """L_nu at ``anchor``: b from ``state`` (``at(anchor, cap)``, computed when not given);
+        the bound's sums come with its first pass at the anchor."""
         anchor = np.asarray(anchor, dtype=np.float64)
         if baseline is None:
             state = state if state is not None else self.at(anchor, cap)
@@ -617,10 +644,4 @@ class RowwiseObjective:
         else:
             b = float(baseline)
         bound = RowBound(self.policy.with_params(anchor), b, cap, float(self.n_logged))
-        total_abs, total, constant, size, n_exp = sum(
-            self.source.run_pass(_chunk_row_anchor, bound))
-        return RowwiseSurrogate(
-            objective=self, bound=bound, l2=float(l2),
-            scale=float(total_abs) if total_abs > 0 else max(float(l2), 1.0),
-            constant=float(b + constant), anchor_value=float(b + total - l2 * anchor @ anchor),
-            _term_size=float(size), n_exp=int(n_exp))
+        return RowwiseSurrogate(objective=self, bound=bound, l2=float(l2))

@@ -509,7 +509,8 @@ def _trusted_chunk(table, offset: int, features, cost_column, part: Part | None 
             else np.log(column("propensity")))
     # the features are written straight into the design matrix with its intercept column, so
     # that neither a stack of the columns nor the intercept's copy is made again
-    design = np.ones((n, len(features) + 1))
+    design = np.empty((n, len(features) + 1))
+    design[:, -1] = 1.0
     for j, name in enumerate(features):
         design[:, j] = column(name)
     return _one_step_chunk(design, features, column("action"), logp, column("reward"),

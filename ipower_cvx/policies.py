@@ -44,7 +44,13 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return np.exp(-np.logaddexp(0.0, -z))
+    # one exp, of -|z| so that it never overflows (twice as fast as exp(-logaddexp(0, -z)))
+    e = np.exp(-np.abs(z))
+    return np.where(z >= 0, 1.0, e) / (1.0 + e)
+
+
+def _log_sigmoid(z: np.ndarray) -> np.ndarray:
+    return -(np.log1p(np.exp(-np.abs(z))) + np.maximum(-z, 0.0))
 
 
 def _softmax(z: np.ndarray) -> np.ndarray:
@@ -203,6 +209,36 @@ class Policy(ABC):
         if order >= 2:
             hess = (self.weighted_hessian_blocks(phi, actions, weights) if blocks
                     else self.weighted_hessian(phi, actions, weights))
+        return value, grad, hess
+
+    def exp_affine_values(self, phi: np.ndarray, actions: np.ndarray, coef: np.ndarray,
+                          delta: np.ndarray) -> np.ndarray:
+        """c_t exp(g_t . delta) with g_t = grad log pi(a_t | x_t) at these parameters, where
+        c_t < 0 (the exp-affine terms), 0 elsewhere: whole columns, since selecting the rows
+        would copy them."""
+        along = self.grad_dot(phi, actions, delta[:, None])[:, 0]
+        with np.errstate(over="ignore"):  # far steps overflow: L = -inf there, the step refused
+            return np.where(coef < 0, coef * np.exp(along), 0.0)
+
+    def row_bound_terms(self, phi: np.ndarray, actions: np.ndarray, coef: np.ndarray,
+                        anchor: "Policy", anchor_log_prob: np.ndarray, order: int = 2,
+                        blocks: bool = False
+                        ) -> tuple[float, np.ndarray | None, np.ndarray | None]:
+        """The one-step bound's data terms on these rows at these parameters theta, anchored
+        at ``anchor`` (nu): sum_{c_t >= 0} c_t log pi_theta(a_t|x_t)
+        + sum_{c_t < 0} c_t exp(g_t . (theta - nu)), g_t = grad log pi_nu(a_t|x_t), with the
+        gradient and Hessian as :meth:`weighted_terms` gives them; ``anchor_log_prob`` is
+        log pi_nu(a_t|x_t), which the coefficients were computed from. Families override it
+        to share work between the two kinds of term."""
+        value, grad, hess = self.weighted_terms(phi, actions, np.maximum(coef, 0.0), order, blocks)
+        if not (coef < 0).any():
+            return value, grad, hess
+        e = anchor.exp_affine_values(phi, actions, coef, self.params - anchor.params)
+        value += float(e.sum())
+        if grad is not None:  # + sum e_t g_t: the weighted gradient of log pi at nu
+            grad = grad + anchor.weighted_terms(phi, actions, e, order=1)[1]
+        if hess is not None:
+            hess = hess + anchor.weighted_outer(phi, actions, e, blocks)
         return value, grad, hess
 
     @abstractmethod
@@ -377,8 +413,7 @@ class LogisticPolicy(DiscretePolicy):
         return sign, sign * (phi @ self.theta)
 
     def log_prob(self, phi, actions):
-        _, z = self._signed_logits(phi, actions)
-        return -np.logaddexp(0.0, -z)
+        return _log_sigmoid(self._signed_logits(phi, actions)[1])
 
     def grad_log_prob(self, phi, actions):
         sign, z = self._signed_logits(phi, actions)
@@ -413,6 +448,36 @@ class LogisticPolicy(DiscretePolicy):
             return value, grad, None
         curvature = weights * miss * (1.0 - miss)
         hess = -_gram(phi, curvature)
+        return value, grad, hess[None] if blocks else hess
+
+    def row_bound_terms(self, phi, actions, coef, anchor, anchor_log_prob, order=2,
+                        blocks=False):
+        # with s_t = sign_t and m_t = 1 - pi_nu(a_t|x_t), g_t = s_t m_t phi_t and
+        # g_t . (theta - nu) = m_t s_t phi_t . (theta - nu): the gradients and Hessians of both
+        # kinds of term add up to one sum over phi each
+        sign, z = self._signed_logits(phi, actions)
+        log_weights = np.maximum(coef, 0.0)
+        e = np.exp(-np.abs(z))
+        value = -float(log_weights @ (np.log1p(e) + np.maximum(-z, 0.0)))
+        exp_rows = coef < 0
+        if exp_rows.any():
+            miss_nu = -np.expm1(anchor_log_prob)
+            along = miss_nu * sign * (phi @ (self.theta - anchor.params))
+            with np.errstate(over="ignore"):  # far steps overflow: L = -inf, the step refused
+                exp_values = np.where(exp_rows, coef * np.exp(along), 0.0)
+            value += float(exp_values.sum())
+        if order == 0:
+            return value, None, None
+        miss = np.where(z >= 0, e, 1.0) / (1.0 + e)  # 1 - pi_theta(a|x)
+        slope = log_weights * miss
+        curvature = -log_weights * miss * (1.0 - miss)
+        if exp_rows.any():
+            slope += exp_values * miss_nu
+            curvature += exp_values * miss_nu**2
+        grad = (sign * slope) @ phi
+        if order == 1:
+            return value, grad, None
+        hess = _gram(phi, curvature)
         return value, grad, hess[None] if blocks else hess
 
     def log_prob_expr(self, params, phi, actions):

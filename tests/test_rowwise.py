@@ -11,6 +11,7 @@ from conftest import FAMILY_CASES, make_policy, random_params
 from ipower_cvx import IPower, LoggedData
 from ipower_cvx.bounds import OffPolicyObjective, RowwiseObjective
 from ipower_cvx.datapass import ParquetStream
+from ipower_cvx.policies import Policy
 
 
 def _bandit(case, tmp_path, n=90, signed=True, seed=3):
@@ -58,6 +59,43 @@ def test_rowwise_bound_equals_the_per_rollout_bound(case, cap, tmp_path):
     _close(b.hvp(theta, vectors), a.hvp(theta, vectors))
     _close(b.hvp(theta, vectors), a.model(theta)[2] @ vectors)
     assert "totals" not in source.__dict__  # nothing per rollout was ever built
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_the_first_pass_at_the_anchor_brings_the_bounds_sums(case, tmp_path):
+    data, path, logging = _bandit(case, tmp_path)
+    zero = logging.with_params(np.zeros(logging.n_params)) if case != "gaussian_learned" else logging
+    anchor = random_params(zero, np.random.default_rng(5), scale=0.3)
+    reference = OffPolicyObjective(data, zero).surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
+    source = ParquetStream(path, batch_rows=13)
+    bound = RowwiseObjective(source, zero).surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
+    before = source.passes
+    for x, y in zip(bound.model(bound.anchor), reference.model(bound.anchor)):
+        _close(x, y)
+    for name in ("constant", "scale", "anchor_value", "_term_size"):
+        assert getattr(bound, name) == pytest.approx(getattr(reference, name), rel=1e-10), name
+    assert source.passes - before == 1
+
+
+def test_the_logistic_row_terms_equal_the_generic_ones():
+    """LogisticPolicy's one-product row terms against Policy's, which add the log terms at
+    theta and the exp-affine terms of the anchor's gradients separately."""
+    rng = np.random.default_rng(4)
+    policy, anchor = (make_policy("logistic", 3, rng) for _ in range(2))
+    phi = policy.design(rng.normal(size=(200, 3)))
+    actions, _ = anchor.sample(rng.normal(size=(200, 3)), rng)
+    coef = rng.normal(size=200)
+    anchor_log_prob = anchor.log_prob(phi, actions)
+    for order in (0, 1, 2):
+        for blocks in (False, True):
+            own = policy.row_bound_terms(phi, actions, coef, anchor, anchor_log_prob, order, blocks)
+            generic = Policy.row_bound_terms(policy, phi, actions, coef, anchor, anchor_log_prob,
+                                             order, blocks)
+            for x, y in zip(own, generic):
+                if y is None:
+                    assert x is None
+                else:
+                    _close(x, y, rtol=1e-12)
 
 
 @pytest.mark.parametrize("case", FAMILY_CASES)

@@ -299,7 +299,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     blocks_index = surrogate.objective.policy.param_blocks
     if hessian == "auto":
         hessian = "dense" if uses_dense_hessian(n, blocks_index.shape[0]) else "free"
-    scale, l2 = surrogate.scale, surrogate.l2
+    l2 = surrogate.l2
     params = surrogate.anchor.copy()
 
     def evaluate(theta: np.ndarray):
@@ -349,6 +349,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
 
     basis_sizes: list[int] = []
     value, grad, curvature = evaluate(params)
+    scale = surrogate.scale  # after the first pass, which a row-wise bound sums it in
     if grad is None:
         raise SolverError("the anchor is outside the family's domain", "domain",
                           "Start from a valid policy (--init)")
