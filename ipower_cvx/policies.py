@@ -54,9 +54,12 @@ def _log_sigmoid(z: np.ndarray) -> np.ndarray:
 
 
 def _softmax(z: np.ndarray) -> np.ndarray:
-    z = z - z.max(axis=1, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=1, keepdims=True)
+    """Row-wise softmax of the logits z, computed in z's own memory (n x K temporaries would
+    cost more than the arithmetic, twice over)."""
+    z -= z.max(axis=1, keepdims=True)
+    np.exp(z, out=z)
+    z /= z.sum(axis=1, keepdims=True)
+    return z
 
 
 def _gram(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -74,15 +77,20 @@ def _gram(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
 def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """sum_t weights_tk phi_t phi_t^T for each column k of ``weights`` (n, K): shape (K, d, d).
 
-    As one matrix product weights^T (phi (x) phi) over slices of rows: K skinny products of
+    As one matrix product weights^T (phi (x) phi) over slices of rows, of the products on and
+    above the diagonal only (the blocks are symmetric: half the work): K skinny products of
     d x n by n x d would each run far under the machine's speed."""
     n, d = phi.shape
-    out = np.zeros((weights.shape[1], d * d))
-    step = max(1, _CACHE_ENTRIES // (d * d))
+    upper, lower = np.triu_indices(d)
+    sums = np.zeros((weights.shape[1], upper.size))
+    step = max(1, _CACHE_ENTRIES // upper.size)
     for s in range(0, n, step):
         rows = phi[s:s + step]
-        out += weights[s:s + step].T @ (rows[:, :, None] * rows[:, None, :]).reshape(-1, d * d)
-    return out.reshape(-1, d, d)
+        sums += weights[s:s + step].T @ (rows[:, upper] * rows[:, lower])
+    out = np.empty((weights.shape[1], d, d))
+    out[:, upper, lower] = sums
+    out[:, lower, upper] = sums
+    return out
 
 
 class Policy(ABC):
@@ -562,9 +570,10 @@ class SoftmaxPolicy(DiscretePolicy):
     def log_prob(self, phi, actions):
         z = phi @ self.theta.T
         a = np.asarray(actions).astype(np.int64)
-        m = z.max(axis=1)
-        lse = m + np.log(np.exp(z - m[:, None]).sum(axis=1))
-        return z[np.arange(z.shape[0]), a] - lse
+        z -= z.max(axis=1, keepdims=True)  # in place, as in _softmax
+        chosen = z[np.arange(z.shape[0]), a]
+        np.exp(z, out=z)
+        return chosen - np.log(z.sum(axis=1))
 
     def grad_log_prob(self, phi, actions):
         resid = self._onehot(actions) - _softmax(phi @ self.theta.T)
@@ -606,13 +615,15 @@ class SoftmaxPolicy(DiscretePolicy):
         return -hess
 
     def hvp_state(self, phi, actions, weights):
-        return _softmax(phi @ self.theta.T)  # the products need nothing else of the point
+        # the products need nothing else of the point: p_t, and w_t p_t
+        p = _softmax(phi @ self.theta.T)
+        return p, p * weights[:, None]
 
     def weighted_hvp(self, phi, actions, weights, vectors, state=None):
         # -H v = sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v: with u_tk = phi_t . v_k,
         # row t contributes w_t p_tk (u_tk - p_t . u_t) phi_t to block k
         k, d = self.theta.shape
-        p = self.hvp_state(phi, actions, weights) if state is None else state
+        p, weighted = self.hvp_state(phi, actions, weights) if state is None else state
         m = vectors.shape[1]
         flat = vectors.T.reshape(m * k, d).T  # (d, m K)
         out = np.zeros((m * k, d))
@@ -620,10 +631,9 @@ class SoftmaxPolicy(DiscretePolicy):
         for s in range(0, phi.shape[0], step):
             rows = slice(s, s + step)
             u = (phi[rows] @ flat).reshape(-1, m, k)
-            pu = p[rows, None, :] * u
-            pu -= p[rows, None, :] * pu.sum(axis=2)[:, :, None]  # p_tk (u_tk - p_t . u_t)
-            pu *= weights[rows, None, None]
-            out += pu.reshape(-1, m * k).T @ phi[rows]
+            u -= np.einsum("tk,tmk->tm", p[rows], u)[:, :, None]  # u_tk - p_t . u_t
+            u *= weighted[rows, None, :]
+            out += u.reshape(-1, m * k).T @ phi[rows]
         return -out.reshape(m, k * d).T
 
     def grad_dot(self, phi, actions, vectors):
@@ -644,17 +654,21 @@ class SoftmaxPolicy(DiscretePolicy):
         return _weighted_grams(phi, weights[:, None] * resid ** 2)
 
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
+        # in place: the logits become exp(z - max), then the probabilities
         z = phi @ self.theta.T
         a = np.asarray(actions).astype(np.int64)
-        top = z.max(axis=1)
-        e = np.exp(z - top[:, None])
-        total = e.sum(axis=1)
-        value = float(weights @ (z[np.arange(z.shape[0]), a] - top - np.log(total)))
+        rows = np.arange(z.shape[0])
+        z -= z.max(axis=1, keepdims=True)
+        chosen = z[rows, a]
+        np.exp(z, out=z)
+        total = z.sum(axis=1)
+        value = float(weights @ (chosen - np.log(total)))
         if order == 0:
             return value, None, None
-        p = e / total[:, None]
-        resid = -weights[:, None] * p
-        resid[np.arange(z.shape[0]), a] += weights
+        z /= total[:, None]
+        p = z
+        resid = p * -weights[:, None]
+        resid[rows, a] += weights
         grad = (resid.T @ phi).ravel()
         if order == 1:
             return value, grad, None

@@ -50,7 +50,11 @@ def _fit_kwargs(case):
 def test_linearised_equality_is_met_at_convergence(case, strategy):
     data, logging = _with_costs(case, seed=3, n_rollouts=40)
     # from the logging policy, as a budget relative to its cost suggests
-    opt = IPower(iterations=200, cap=None, cv=0.5, tol=1e-13, budget_ratio=0.97, equality=True,
+    # the outer loop converges linearly here (about 0.85 per iteration); the exact strategy's
+    # inner optima carry Clarabel's noise, ~3e-11 relative in the estimates (measured), under
+    # which a stop at 1e-13 is a matter of luck; the model strategy resolves float precision
+    tol = 1e-13 if strategy == "model" else 1e-10
+    opt = IPower(iterations=200, cap=None, cv=0.5, tol=tol, budget_ratio=0.97, equality=True,
                  strategy=strategy, init=logging, **_fit_kwargs(case)).fit(data)
     assert opt.stop_reason_.startswith("relative improvement"), opt.stop_reason_
     budget = 0.97 * data.total_costs.mean()

@@ -13,6 +13,7 @@ from ipower_cvx import IPower, LoggedData, SoftmaxPolicy
 from ipower_cvx.bounds import OffPolicyObjective
 from ipower_cvx.bounds import AffineConstraint
 from ipower_cvx.program import solve_model, solve_surrogate
+from ipower_cvx.program.model import ridge_bound
 from test_program import _reference_surrogate, _scipy_argmax
 
 
@@ -37,6 +38,24 @@ def test_model_reaches_exact_optimum(case, signed, hessian):
     _close(model.params, exact.params)
     _close(model.params, _scipy_argmax(s))
     assert model.value == pytest.approx(exact.value, rel=1e-10)
+
+
+@pytest.mark.parametrize("case", FAMILY_CASES)
+def test_the_ridge_bounds_the_newton_decrement(case):
+    """The certificate the model strategy stops on without building a step: g^T M^{-1} g / 2,
+    solved with the dense curvature, never exceeds ||g||^2 / (4 l2), at random points of a
+    signed bound."""
+    s = _surrogate(case, signed=True)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        theta = s.anchor + 0.3 * rng.normal(size=s.anchor.size)
+        if case == "gaussian_learned":
+            theta[-1] = abs(theta[-1]) + 0.1  # a positive precision
+        g, m = s.gradient(theta), -s.hessian(theta)
+        assert 0.5 * g @ np.linalg.solve(m, g) <= ridge_bound(g, s.l2) * (1 + 1e-12)
+        # and it is the decrement itself where the data add no curvature (M = 2 l2 I)
+        ridge_only = 2 * s.l2 * np.eye(g.size)
+        assert ridge_bound(g, s.l2) == pytest.approx(0.5 * g @ np.linalg.solve(ridge_only, g))
 
 
 def _wide_softmax_surrogate(signed: bool):

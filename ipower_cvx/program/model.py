@@ -276,6 +276,13 @@ def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, po
                  c.size)
 
 
+def ridge_bound(grad: np.ndarray, l2: float) -> float:
+    """An upper bound of the model's largest increase g^T M^{-1} g / 2 from the ridge alone:
+    M = -H is the data terms' curvature (positive semidefinite) plus 2 l2 I, so every
+    eigenvalue of M is at least 2 l2."""
+    return float(grad @ grad) / (4.0 * l2)
+
+
 def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                 constraint: AffineConstraint | None = None,
                 hessian: str = "auto") -> InnerSolution:
@@ -357,6 +364,10 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     radius = preconditioner = None
     solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
     for k in range(1, _MAX_MODEL_STEPS + 1):
+        if constraint is None and l2 > 0 and ridge_bound(grad, l2) <= MODEL_TOL * scale:
+            # converged, as certified without building a step (whose Krylov space, near the
+            # optimum, takes the most products of the whole solve)
+            return finish(params, value, grad, ridge_bound(grad, l2), status, solves, k - 1)
         # forcing term of the inexact Newton steps: the Krylov residual shrinks with the gradient
         rtol = min(0.3, np.sqrt(float(np.linalg.norm(grad)) / first_norm))
         if hessian == "free":
@@ -369,7 +380,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
         if step.d is None:  # infeasible within the radius: widen it, or give up
             if radius >= _FAR * step.newton_length:  # the program's radius is clipped there
                 raise SolverError("the inner program is infeasible", status, INFEASIBLE_ADVICE)
-            radius *= 4.0
+            radius *= 2.0
             continue
         d = step.d
         if violation(constraint, params) > 0:
