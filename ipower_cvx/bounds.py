@@ -510,8 +510,8 @@ def _chunk_row_anchor_terms(chunk, bound: RowBound, order: int, blocks: bool):
     phi, actions, c, loglik = _row_coefficients(chunk, bound)
     value, grad, hess = bound.anchor.row_bound_terms(phi, actions, c, bound.anchor, loglik,
                                                      order, blocks)
-    return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess, \
-        _anchor_sums(c, loglik)
+    sums = _anchor_sums(c, loglik)
+    return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess, sums
 
 
 def _chunk_row_terms(chunk, bound: RowBound, policy: Policy, order: int, blocks: bool):

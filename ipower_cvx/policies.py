@@ -665,8 +665,8 @@ class SoftmaxPolicy(DiscretePolicy):
         value = float(weights @ (chosen - np.log(total)))
         if order == 0:
             return value, None, None
-        z /= total[:, None]
-        p = z
+        p = z  # from here on, the probabilities
+        p /= total[:, None]
         resid = p * -weights[:, None]
         resid[rows, a] += weights
         grad = (resid.T @ phi).ravel()
