@@ -23,11 +23,10 @@ _LAZY = {"Estimate": "estimators", "estimate": "estimators", "LoggedData": "logs
 
 __all__ = [
     "BudgetError", "ClusterError", "DaskSource", "DiscretePolicy", "Estimate", "GaussianPolicy",
-    "GreedyPolicy",
-    "IPower", "IPowerError", "LogReadError", "LogValidationError", "LoggedData",
+    "GreedyPolicy", "IPower", "IPowerError", "LogReadError", "LogValidationError", "LoggedData",
     "LogisticPolicy", "MemoryLimitError", "NotFittedError", "ParquetStream", "Policy",
-    "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "estimate", "evaluate", "open_source",
-    "plot_history",
+    "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "estimate", "evaluate",
+    "open_source", "plot_history",
 ]
 __version__ = "0.1.0"
 

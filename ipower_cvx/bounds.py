@@ -26,7 +26,7 @@ Everything here is numpy; :mod:`ipower_cvx.program` turns a :class:`Surrogate` i
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
@@ -82,7 +82,12 @@ class _Bound:
 
     def hessian(self, params: np.ndarray) -> np.ndarray:
         """Hessian of L_nu at theta, shape (n_params, n_params); negative semidefinite."""
-        return self.model(params)[2] - 2.0 * self.l2 * np.eye(params.size)
+        return self.derivatives(params)[1]
+
+    def derivatives(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(gradient, Hessian) of L_nu at theta, from one pass."""
+        _, grad, hess = self.model(params)
+        return grad - 2.0 * self.l2 * params, hess - 2.0 * self.l2 * np.eye(params.size)
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,22 +151,19 @@ class Surrogate(_Bound):
     def anchor_value(self) -> float:
         """L_nu(nu) = b + sum_i c_i - l2 ||nu||^2 (every log term is c_i, every exp term c_i),
         plus the extra terms' values at nu."""
-        return float(self.baseline + self.offset + self.coef.sum()
-                     + sum(term.anchor_value for term in self.extra)
+        return float(self.baseline + self.offset + sum(term.anchor_value for term in self.terms)
                      - self.l2 * self.anchor @ self.anchor)
 
     @property
     def scale(self) -> float:
         """sum_i |c_i| (and the extra terms' coefficients): the size of the bound, by which the
         programs divide it."""
-        total = float(np.abs(self.coef).sum()) + sum(term.size for term in self.extra)
+        total = float(sum(term.size for term in self.terms))
         return total if total > 0 else max(self.l2, 1.0)
 
     @cached_property
     def _term_size(self) -> float:
-        m = self.log_mask
-        return (float(self.coef[m] @ np.abs(self.anchor_loglik[m]))
-                + float(np.abs(self.exp_coef).sum()) + sum(t.term_size for t in self.extra))
+        return float(sum(term.term_size for term in self.terms))
 
     @cached_property
     def terms(self) -> tuple[Term, ...]:
@@ -544,8 +546,6 @@ class RowwiseSurrogate(_Bound):
     objective: "RowwiseObjective"
     bound: RowBound
     l2: float
-    #: the anchor's sums (:func:`_anchor_sums`), filled by the first pass at the anchor
-    _sums: list = field(default_factory=list, repr=False)
 
     @property
     def anchor(self) -> np.ndarray:
@@ -555,39 +555,40 @@ class RowwiseSurrogate(_Bound):
     def baseline(self) -> float:
         return self.bound.baseline
 
-    def _anchor_sums(self) -> np.ndarray:
-        if not self._sums:
-            self._sums.append(sum(self.objective.source.run_pass(_chunk_row_anchor, self.bound)))
-        return self._sums[0]
+    @cached_property
+    def _sums(self) -> np.ndarray:
+        """The anchor's sums (:func:`_anchor_sums`): a pass of their own, unless the first
+        pass at the anchor (:meth:`model`) brought them."""
+        return sum(self.objective.source.run_pass(_chunk_row_anchor, self.bound))
 
     @property
     def scale(self) -> float:
-        total_abs = float(self._anchor_sums()[0])
+        total_abs = float(self._sums[0])
         return total_abs if total_abs > 0 else max(self.l2, 1.0)
 
     @property
     def constant(self) -> float:
-        return float(self.baseline + self._anchor_sums()[2])
+        return float(self.baseline + self._sums[2])
 
     @property
     def anchor_value(self) -> float:
-        return float(self.baseline + self._anchor_sums()[1] - self.l2 * self.anchor @ self.anchor)
+        return float(self.baseline + self._sums[1] - self.l2 * self.anchor @ self.anchor)
 
     @property
     def _term_size(self) -> float:
-        return float(self._anchor_sums()[3])
+        return float(self._sums[3])
 
     @property
     def n_exp(self) -> int:
-        return int(self._anchor_sums()[4])
+        return int(self._sums[4])
 
     def model(self, params: np.ndarray, order: int = 2, blocks: bool = False):
         policy = self.objective.policy.with_params(params)
         source = self.objective.source
-        if not self._sums and np.array_equal(params, self.anchor):
+        if "_sums" not in self.__dict__ and np.array_equal(params, self.anchor):
             # the first pass of a step is at the anchor: its sums come with it
             parts = source.run_pass(_chunk_row_anchor_terms, self.bound, order, blocks)
-            self._sums.append(sum(part[3] for part in parts))
+            self.__dict__["_sums"] = sum(part[3] for part in parts)
         else:
             parts = source.run_pass(_chunk_row_terms, self.bound, policy, order, blocks)
         return add_terms(parts, policy, order, blocks)

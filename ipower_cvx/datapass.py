@@ -561,9 +561,9 @@ class PieceCache:
         columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
                                                                 else [d.costs])
         self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns)))
-        self._file.write(np.ascontiguousarray(design).tobytes())
-        self._file.write(np.stack(columns).tobytes())
-        self._file.write(chunk.rollouts.astype(np.int64).tobytes())
+        design.tofile(self._file)
+        np.stack(columns).tofile(self._file)
+        chunk.rollouts.astype(np.int64, copy=False).tofile(self._file)
 
     def finish(self) -> None:
         self._file.close()
@@ -860,9 +860,9 @@ class DaskSource(_ParquetSource):
         if scheduler == "local":
             # the workers' own logs (a failed task's traceback among them) stay off the
             # terminal: the error reaches the caller as one typed exception
-            self._cluster: "LocalCluster | None" = LocalCluster(n_workers=workers, threads_per_worker=1,
-                                         processes=True, dashboard_address=None,
-                                         silence_logs=logging.CRITICAL)
+            self._cluster: "LocalCluster | None" = LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                silence_logs=logging.CRITICAL)
             self.client = Client(self._cluster)
         else:
             self._cluster = None

@@ -27,8 +27,7 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
     if not isinstance(logs, LoggedData):
         logs = LoggedData.from_parquet(logs, features=policy.features,
                                        holdout_column=holdout_column)
-    if policy.discrete:
-        logs.discrete_actions(getattr(policy, "n_actions", None))
+    policy.check_actions(logs)
     part, rest = "all", None
     if holdout is not None or holdout_column is not None:
         if holdout is not None and not 0 < holdout < 1:

@@ -404,8 +404,8 @@ class IPower:
         fraction = self._args.holdout
         if fraction is None and self.holdout_column is None:
             fraction = SAFETY_HOLDOUT
-        return Split(holdout=fraction or 0.0, seed=int(self._args.seed), column=self.holdout_column,
-                     safety=self._args.safety is not None)
+        return Split(holdout=fraction or 0.0, seed=int(self._args.seed),
+                     column=self.holdout_column, safety=self._args.safety is not None)
 
     def _source(self, data, split: Split | None
                 ) -> tuple[DataSource, DataSource, DataSource, dict[int, DataSource]]:

@@ -442,21 +442,35 @@ class LogisticPolicy(DiscretePolicy):
         outer = _gram(phi, weights * _sigmoid(-z) ** 2)
         return outer[None] if blocks else outer
 
-    def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
-        sign, z = self._signed_logits(phi, actions)
-        # one exp and one log1p per step serve all three: with e = exp(-|z|),
-        # log sigmoid(z) = -log1p(e) - max(-z, 0), and 1 - sigmoid(z) = e / (1 + e) or 1 / (1 + e)
+    @staticmethod
+    def _log_terms(z: np.ndarray, weights: np.ndarray, order: int):
+        """sum_t w_t log sigmoid(z_t) at the signed logits z, with (order >= 1) each step's
+        derivatives in z_t: w_t (1 - sigmoid(z_t)) and -w_t sigmoid(z_t) (1 - sigmoid(z_t)).
+        One exp and one log1p per step serve all three: with e = exp(-|z|),
+        log sigmoid(z) = -log1p(e) - max(-z, 0), and 1 - sigmoid(z) = e / (1 + e) or 1 / (1 + e)."""
         e = np.exp(-np.abs(z))
         value = -float(weights @ (np.log1p(e) + np.maximum(-z, 0.0)))
         if order == 0:
             return value, None, None
         miss = np.where(z >= 0, e, 1.0) / (1.0 + e)  # 1 - pi(a|x)
-        grad = (weights * sign * miss) @ phi
+        slope = weights * miss
+        return value, slope, -slope * (1.0 - miss)
+
+    def _in_theta(self, phi, sign, slope, curvature, order, blocks):
+        """The gradient and Hessian in theta from the derivatives in the logits: one product
+        and one Gram over phi."""
+        grad = (sign * slope) @ phi
         if order == 1:
-            return value, grad, None
-        curvature = weights * miss * (1.0 - miss)
-        hess = -_gram(phi, curvature)
-        return value, grad, hess[None] if blocks else hess
+            return grad, None
+        hess = _gram(phi, curvature)
+        return grad, hess[None] if blocks else hess
+
+    def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
+        sign, z = self._signed_logits(phi, actions)
+        value, slope, curvature = self._log_terms(z, weights, order)
+        if order == 0:
+            return value, None, None
+        return (value, *self._in_theta(phi, sign, slope, curvature, order, blocks))
 
     def row_bound_terms(self, phi, actions, coef, anchor, anchor_log_prob, order=2,
                         blocks=False):
@@ -464,9 +478,7 @@ class LogisticPolicy(DiscretePolicy):
         # g_t . (theta - nu) = m_t s_t phi_t . (theta - nu): the gradients and Hessians of both
         # kinds of term add up to one sum over phi each
         sign, z = self._signed_logits(phi, actions)
-        log_weights = np.maximum(coef, 0.0)
-        e = np.exp(-np.abs(z))
-        value = -float(log_weights @ (np.log1p(e) + np.maximum(-z, 0.0)))
+        value, slope, curvature = self._log_terms(z, np.maximum(coef, 0.0), order)
         exp_rows = coef < 0
         if exp_rows.any():
             miss_nu = -np.expm1(anchor_log_prob)
@@ -474,19 +486,12 @@ class LogisticPolicy(DiscretePolicy):
             with np.errstate(over="ignore"):  # far steps overflow: L = -inf, the step refused
                 exp_values = np.where(exp_rows, coef * np.exp(along), 0.0)
             value += float(exp_values.sum())
+            if order >= 1:
+                slope += exp_values * miss_nu
+                curvature += exp_values * miss_nu**2
         if order == 0:
             return value, None, None
-        miss = np.where(z >= 0, e, 1.0) / (1.0 + e)  # 1 - pi_theta(a|x)
-        slope = log_weights * miss
-        curvature = -log_weights * miss * (1.0 - miss)
-        if exp_rows.any():
-            slope += exp_values * miss_nu
-            curvature += exp_values * miss_nu**2
-        grad = (sign * slope) @ phi
-        if order == 1:
-            return value, grad, None
-        hess = _gram(phi, curvature)
-        return value, grad, hess[None] if blocks else hess
+        return (value, *self._in_theta(phi, sign, slope, curvature, order, blocks))
 
     def log_prob_expr(self, params, phi, actions):
         import cvxpy as cp
@@ -701,8 +706,9 @@ class SoftmaxPolicy(DiscretePolicy):
     def log_probabilities(self, phi: np.ndarray) -> np.ndarray:
         """log pi(a | x) for every action, (n, K), without underflow to -inf."""
         z = phi @ self.theta.T
-        top = z.max(axis=1, keepdims=True)
-        return z - top - np.log(np.exp(z - top).sum(axis=1, keepdims=True))
+        z -= z.max(axis=1, keepdims=True)  # in place, as in _softmax
+        z -= np.log(np.exp(z).sum(axis=1, keepdims=True))
+        return z
 
     def sample(self, X, rng):
         phi = self.design(X)

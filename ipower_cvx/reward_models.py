@@ -129,16 +129,19 @@ class RewardModel:
                                          "or 1 (use 'ridge' or 'hgb')", int(bad.sum()),
                                          int(data.source_rows[first]))
 
-    def _fit(self, features, actions, rewards, weights, k: int):
+    def _fit(self, features, actions, rewards, weights, k: int | None):
+        """The model on these rows: over K discrete actions, or (``k`` None) real ones."""
         from sklearn.ensemble import HistGradientBoostingRegressor
         from sklearn.linear_model import LogisticRegression, Ridge
 
         if self.kind == "hgb":
-            model = HistGradientBoostingRegressor(categorical_features=[features.shape[1]],
-                                                  random_state=self.seed)
+            model = HistGradientBoostingRegressor(
+                categorical_features="from_dtype" if k is None else [features.shape[1]],
+                random_state=self.seed)
             return model.fit(np.column_stack([features, actions]), rewards,
                              sample_weight=weights)
-        design = _linear_design(features, actions, k)
+        design = (_continuous_design(features, actions) if k is None
+                  else _linear_design(features, actions, k))
         if self.kind == "ridge":
             return Ridge(alpha=1.0).fit(design, rewards, sample_weight=weights)
         if np.unique(rewards).size < 2:  # one class in the fold: q is that reward
@@ -158,20 +161,6 @@ class RewardModel:
         z = (features @ beta[:d])[:, None] + beta[d:d + k] + features @ delta.T
         z = z + float(np.ravel(model.intercept_)[0])
         return z if self.kind == "ridge" else 1.0 / (1.0 + np.exp(-z))
-
-    def _fit_continuous(self, features, actions, rewards, weights):
-        from sklearn.ensemble import HistGradientBoostingRegressor
-        from sklearn.linear_model import LogisticRegression, Ridge
-
-        if self.kind == "hgb":
-            return HistGradientBoostingRegressor(random_state=self.seed).fit(
-                np.column_stack([features, actions]), rewards, sample_weight=weights)
-        design = _continuous_design(features, actions)
-        if self.kind == "ridge":
-            return Ridge(alpha=1.0).fit(design, rewards, sample_weight=weights)
-        if np.unique(rewards).size < 2:
-            return float(rewards[0])
-        return LogisticRegression(max_iter=1000).fit(design, rewards, sample_weight=weights)
 
     def _predict_continuous(self, model, features: np.ndarray, actions: np.ndarray
                             ) -> np.ndarray:
@@ -199,9 +188,8 @@ class RewardModel:
         self._check(data)
         folds = self._folds(data.n_steps)
         weight = (lambda rows: None) if counts is None else (lambda rows: counts[rows])
-        models = {fold: self._fit_continuous(data.features[folds != fold],
-                                             data.actions[folds != fold],
-                                             data.rewards[folds != fold], weight(folds != fold))
+        models = {fold: self._fit(data.features[folds != fold], data.actions[folds != fold],
+                                  data.rewards[folds != fold], weight(folds != fold), None)
                   for fold in np.unique(folds)}
 
         def predict(actions: np.ndarray) -> np.ndarray:
@@ -216,7 +204,7 @@ class RewardModel:
                           rng.standard_normal((data.n_steps, VIRTUAL_ACTIONS)))
         if not others:
             return own, []
-        whole = self._fit_continuous(data.features, data.actions, data.rewards, counts)
+        whole = self._fit(data.features, data.actions, data.rewards, counts, None)
         held = []
         for other in others:
             at = partial(self._predict_continuous, whole, other.features)

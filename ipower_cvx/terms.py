@@ -63,9 +63,7 @@ class LoggedLogTerms:
     def anchor_value(self) -> float:
         return float(self.weights[self.mask].sum())
 
-    @property
-    def size(self) -> float:
-        return float(self.weights[self.mask].sum())
+    size = anchor_value  # every coefficient >= 0: their sum is also their size
 
     @property
     def term_size(self) -> float:
@@ -146,9 +144,7 @@ class _HeldLogTerms:
     def anchor_value(self) -> float:
         return float(self._coefficients.sum())
 
-    @property
-    def size(self) -> float:
-        return float(self._coefficients.sum())
+    size = anchor_value  # every coefficient >= 0: their sum is also their size
 
     @property
     def term_size(self) -> float:
@@ -206,14 +202,12 @@ class SoftLabelTerms(_HeldLogTerms):
 
     def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
         policy = self.policy.with_params(params)
-        z = self.phi @ policy.theta.T
-        top = z.max(axis=1)
-        lse = top + np.log(np.exp(z - top[:, None]).sum(axis=1))
+        log_p = policy.log_probabilities(self.phi)
         totals = self._totals
-        value = float(np.sum(self.labels * z) - totals @ lse)
+        value = float(np.sum(self.labels * log_p))
         grad = hess = None
         if order >= 1:
-            p = np.exp(z - lse[:, None])
+            p = np.exp(log_p)
             grad = ((self.labels - totals[:, None] * p).T @ self.phi).ravel()
         if order >= 2:
             rows = np.zeros(self.phi.shape[0])  # the softmax curvature ignores the action

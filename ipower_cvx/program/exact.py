@@ -78,7 +78,7 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
                              newton_decrement=decrement, polish_steps=steps,
                              solve_seconds=time.perf_counter() - started,
                              dual=float("nan") if duals is None else float(duals[0]),
-                             duals=None if duals is None else duals)
+                             duals=duals)
     if cp.INFEASIBLE in statuses:  # a confident verdict; an inaccurate one is a solver failure
         raise SolverError(f"the inner program is infeasible (statuses: {_tally(statuses)})",
                           "infeasible", INFEASIBLE_ADVICE)

@@ -67,7 +67,6 @@ def _tally(statuses: list[str]) -> str:
     return ", ".join(s if n == 1 else f"{n} x {s}" for s, n in counts.items())
 
 
-
 def failure(what: str, statuses: list[str], solver: str, advice: str) -> SolverError:
     """The typed error after every attempt failed."""
     return SolverError(f"{what} after {len(statuses)} solves with {solver} (statuses: "

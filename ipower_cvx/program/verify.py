@@ -87,7 +87,7 @@ def polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None = 
         return None
     first = previous = None
     for step in range(_MAX_POLISH_STEPS + 1):
-        grad, hess = surrogate.gradient(params), surrogate.hessian(params)
+        grad, hess = surrogate.derivatives(params)
         if basis is None:
             direction = np.linalg.lstsq(-hess, grad, rcond=None)[0]
         else:
@@ -139,12 +139,11 @@ def verify_conservative(surrogate: Surrogate, bound: CostBound, theta: np.ndarra
     if slack < -1e-7 * max(1.0, abs(bound.budget)):
         return None
     binds = np.array([slack <= 1e-6 * max(1.0, abs(bound.budget))])
-    grad = surrogate.gradient(theta)
+    grad, hess = surrogate.derivatives(theta)
     alpha = max(float(kkt_duals(grad, cost_grad[None, :], binds)[0]), 0.0)
     # the conservative bound's Hessian is PSD; leaving it out of the Newton system only makes
     # the check stricter (a smaller curvature, a larger decrement)
     lagrangian = grad - alpha * cost_grad
-    hess = surrogate.hessian(theta)
     decrement = float(lagrangian @ np.linalg.lstsq(-hess, lagrangian, rcond=None)[0]) / 2
     decrement /= surrogate.scale
     if not np.isfinite(decrement) or decrement > SOLVER_TOL:

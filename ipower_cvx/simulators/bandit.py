@@ -29,8 +29,8 @@ from ..logs import write_parquet
 from ..policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy, discrete
 
 #: the seed and sizes of the bundled sample
-SAMPLE: dict[str, Any] = {"family": "softmax", "n_rounds": 3000, "n_features": 4, "n_actions": 5,
-          "n_contexts": 200, "seed": 20161229}
+SAMPLE: dict[str, Any] = {"family": "softmax", "n_rounds": 3000, "n_features": 4,
+                          "n_actions": 5, "n_contexts": 200, "seed": 20161229}
 
 
 class BanditSimulator:
