@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .datapass import DataSource, add_terms, open_source
+from .datapass import DataSource, add_terms, design_of, open_source
 from .errors import LogValidationError
 # importance_weights and optimal_baseline are named here too: this is where the bound's reader
 # looks for them
@@ -333,6 +333,8 @@ class OffPolicyObjective:
         self.returns = totals.returns
         self.logging_loglik = totals.logging_loglik
         self.counts = totals.counts
+        #: the counts as the estimators take them: None when every rollout counts once
+        self.multiplicities = totals.counts if totals.merged else None
         self.n_logged = totals.n_logged
 
     @property
@@ -342,7 +344,7 @@ class OffPolicyObjective:
 
     @cached_property
     def phi(self) -> np.ndarray:
-        return self.policy.design(self.data.features)
+        return design_of(self.policy, self.data)
 
     @property
     def actions(self) -> np.ndarray:
@@ -364,31 +366,34 @@ class OffPolicyObjective:
 
     def log_weights(self, params: np.ndarray) -> np.ndarray:
         """log of the uncapped importance weights l_i(theta) - l_0i, shape (n_rollouts,)."""
-        return self.loglik(params) - self.logging_loglik
+        log_w = self.loglik(params)  # a vector of its own: subtracted in place
+        log_w -= self.logging_loglik
+        return log_w
 
     @property
     def return_range(self) -> tuple[float, float]:
-        return float(self.returns.min()), float(self.returns.max())
+        return self.source.return_range
 
     def at(self, params: np.ndarray, cap: float | None) -> AnchorState:
         """One pass at theta: its log weights and estimates."""
         log_w = self.log_weights(params)
         return AnchorState(params=np.asarray(params, dtype=np.float64), log_weights=log_w,
-                           estimate=estimate(self.returns, log_w, cap, self.counts))
+                           estimate=estimate(self.returns, log_w, cap, self.multiplicities))
 
     def estimate_of(self, policy: Policy, cap: float | None, costs: bool = False) -> Estimate:
         """The estimates of any policy over the same features (a greedy one among them), of the
         returns or of the costs."""
         return estimate(self._values(costs), self.source.loglik(policy) - self.logging_loglik,
-                        cap, self.counts)
+                        cap, self.multiplicities)
 
     def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
         """The logging policy's estimate (all weights 1) of the returns, or of the costs."""
         values = self._values(costs)
-        return WeightMoments.of(values, None, cap, self.counts).estimate()
+        return WeightMoments.of(values, None, cap, self.multiplicities).estimate()
 
     def cost_estimate(self, state: AnchorState, cap: float | None) -> Estimate:
-        return estimate(self._values(True), self.log_weights_of(state), cap, self.counts)
+        return estimate(self._values(True), self.log_weights_of(state), cap,
+                        self.multiplicities)
 
     def _values(self, costs: bool) -> np.ndarray:
         """R_i, or S_i (``costs``)."""

@@ -459,7 +459,7 @@ def _fit(args: argparse.Namespace) -> int:
                 bar.update(row["iteration"] > 0)
 
             opt.callback = progress
-            opt.fit(source if not source.in_memory else source.data)
+            opt.fit(source)
     finally:
         source.close()
     print(f"stopped: {opt.stop_reason_}", file=sys.stderr)

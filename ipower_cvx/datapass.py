@@ -58,26 +58,38 @@ class Chunk:
     """A piece of the log: its steps, and the global index of each of its (local) rollouts."""
 
     data: LoggedData
-    index: np.ndarray | None  # None: the log's rollouts are not needed (a one-step summary)
-    #: keep the design matrix between passes (in memory: the same chunk every pass)
-    cache_design: bool = False
+    #: the global index of each local rollout: positions, or a slice (in memory, where a chunk
+    #: is a range of whole rollouts); None: not needed (a one-step summary)
+    index: np.ndarray | slice | None
+    #: the same chunk serves every pass (in memory): it keeps what one pass selected for the
+    #: next (see :func:`_weighted_rows`)
+    persistent: bool = False
 
     @property
-    def rollouts(self) -> np.ndarray:
-        """The global index of each local rollout (known once the opening pass has run)."""
+    def rollouts(self) -> np.ndarray | slice:
+        """The global index of each local rollout (known once the opening pass has run), to
+        index per-rollout vectors with."""
         if self.index is None:
             raise RuntimeError("the opening pass has not numbered the rollouts yet")
         return self.index
 
+    @property
+    def rollout_positions(self) -> np.ndarray:
+        """:attr:`rollouts` as an array of positions."""
+        index = self.rollouts
+        return np.arange(index.start, index.stop) if isinstance(index, slice) else index
+
     def design(self, policy: Policy) -> np.ndarray:
-        """The policy's design matrix of these steps (features, then 1 with an intercept)."""
-        if not self.cache_design:
-            return policy.design(self.data.features)
-        cache = self.__dict__.setdefault("_designs", {})
-        key = (policy.features, policy.intercept)
-        if key not in cache:
-            cache[key] = policy.design(self.data.features)
-        return cache[key]
+        """The policy's design matrix of these steps (features, then 1 with an intercept),
+        as the log holds it: no copy."""
+        return design_of(policy, self.data)
+
+
+def design_of(policy: Policy, data: LoggedData) -> np.ndarray:
+    """``policy.design(data.features)``, taken from the log's own design matrix."""
+    if len(policy.features) != data.n_features:
+        return policy.design(data.features)  # raises: it names both feature lists
+    return data.design(policy.intercept)
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,6 +106,8 @@ class RolloutTotals:
     costs: np.ndarray | None
     counts: np.ndarray
     n_steps: int
+    #: whether some rollouts stand for several identical ones (counts not all 1)
+    merged: bool = False
 
     @property
     def n_rollouts(self) -> int:
@@ -122,7 +136,7 @@ def _chunk_feature_scale(chunk: Chunk) -> np.ndarray:
     return np.abs(chunk.data.features).max(axis=0)
 
 
-def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray, np.ndarray]:
+def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray | slice, np.ndarray]:
     d = chunk.data
     return chunk.rollouts, d.rollout_sum(policy.log_prob(chunk.design(policy), d.actions))
 
@@ -132,11 +146,11 @@ def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tu
     d = chunk.data
     keep = selected[chunk.rollouts]
     if not keep.any():
-        return chunk.rollouts[:0], np.zeros((0, policy.n_params))
+        return chunk.rollout_positions[:0], np.zeros((0, policy.n_params))
     steps = d.per_step(keep)
     grads = policy.grad_log_prob(chunk.design(policy)[steps], d.actions[steps])
     starts = np.concatenate([[0], np.cumsum(d.lengths[keep])[:-1]]).astype(np.int64)
-    return chunk.rollouts[keep], np.add.reduceat(grads, starts, axis=0)
+    return chunk.rollout_positions[keep], np.add.reduceat(grads, starts, axis=0)
 
 
 def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
@@ -146,7 +160,7 @@ def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
     An inner solve passes over the data many times with one weight vector: in memory, the
     chunk keeps the selection for the latest vector (the same object) instead of copying it
     out again on every pass."""
-    cached = chunk.__dict__.get("_rows") if chunk.cache_design else None
+    cached = chunk.__dict__.get("_rows") if chunk.persistent else None
     if cached is not None and cached[0] is rollout_weights and cached[1] == policy.features:
         return cached[2]
     d = chunk.data
@@ -158,7 +172,7 @@ def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
         if not rows.all():
             phi, actions, u = phi[rows], actions[rows], u[rows]
         selected = phi, actions, u
-    if chunk.cache_design:
+    if chunk.persistent:
         chunk.__dict__["_rows"] = (rollout_weights, policy.features, selected)
     return selected
 
@@ -201,10 +215,10 @@ def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
     if rows is None:
         return np.zeros_like(vectors)
     point = policy.params.tobytes()
-    cached = chunk.__dict__.get("_hvp") if chunk.cache_design else None
+    cached = chunk.__dict__.get("_hvp") if chunk.persistent else None
     if cached is None or cached[0] is not rows or cached[1] != point:
         cached = (rows, point, policy.hvp_state(*rows))
-        if chunk.cache_design:
+        if chunk.persistent:
             chunk.__dict__["_hvp"] = cached
     phi, actions, weights = rows
     return policy.weighted_hvp(phi, actions, weights, vectors, cached[2])
@@ -360,6 +374,10 @@ class DataSource(ABC):
 
 def _slices(data: LoggedData, batch_rows: int) -> Iterator[tuple[int, int]]:
     """Ranges of whole rollouts [r0, r1) holding at most ``batch_rows`` steps (or one rollout)."""
+    if data.n_rollouts == data.n_steps:  # one step each: rollouts are steps
+        for r0 in range(0, data.n_rollouts, batch_rows):
+            yield r0, min(r0 + batch_rows, data.n_rollouts)
+        return
     ends = np.append(data.starts[1:], data.n_steps)
     r0 = 0
     while r0 < data.n_rollouts:
@@ -369,16 +387,14 @@ def _slices(data: LoggedData, batch_rows: int) -> Iterator[tuple[int, int]]:
         r0 = r1
 
 
-def _sub(data: LoggedData, r0: int, r1: int) -> LoggedData:
+def _sub(data: LoggedData, r0: int, r1: int, counting: np.ndarray) -> LoggedData:
+    """Rollouts [r0, r1) of ``data``; ``counting`` is 0, 1, 2, ... (the starts of one-step
+    rollouts, shared by every piece)."""
     s0 = int(data.starts[r0])
     s1 = int(data.starts[r1]) if r1 < data.n_rollouts else data.n_steps
-    cut = slice(s0, s1)
-    return LoggedData(features=data.features[cut], feature_names=data.feature_names,
-                      actions=data.actions[cut], log_propensities=data.log_propensities[cut],
-                      rewards=data.rewards[cut],
-                      costs=None if data.costs is None else data.costs[cut],
-                      rollout_ids=data.rollout_ids[r0:r1], starts=data.starts[r0:r1] - s0,
-                      source_rows=data.source_rows[cut])
+    one_step = data.n_rollouts == data.n_steps
+    return data.steps(slice(s0, s1), rollout_ids=data.rollout_ids[r0:r1],
+                      starts=counting[:r1 - r0] if one_step else data.starts[r0:r1] - s0)
 
 
 class InMemory(DataSource):
@@ -393,16 +409,18 @@ class InMemory(DataSource):
                  batch_rows: int = BATCH_ROWS):
         self._data, self.batch_rows = data, batch_rows
         self.feature_names = data.feature_names
-        self.chunks = [Chunk(_sub(data, r0, r1), np.arange(r0, r1), cache_design=True)
+        counting = np.arange(min(batch_rows, data.n_rollouts))
+        self.chunks = [Chunk(_sub(data, r0, r1, counting), slice(r0, r1), persistent=True)
                        for r0, r1 in _slices(data, batch_rows)]
         self.piece_rows = max(chunk.data.n_steps for chunk in self.chunks)
+        merged = counts is not None
         counts = np.ones(data.n_rollouts) if counts is None else np.asarray(counts, float)
         self.one_step = data.n_rollouts == data.n_steps
         self.return_range = (float(data.returns.min()), float(data.returns.max()))
         self.has_costs = data.costs is not None
         self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,
                                     logging_loglik=data.logging_loglik, costs=data.total_costs,
-                                    counts=counts, n_steps=data.n_steps)
+                                    counts=counts, n_steps=data.n_steps, merged=merged)
 
     @property
     def data(self) -> LoggedData:
@@ -415,22 +433,44 @@ class InMemory(DataSource):
         keep = part.keep(self.data.rollout_ids, self.data.marked)
         if not keep.any():
             raise LogValidationError("*", "the logs are empty: at least one row is needed")
-        return InMemory(self.data.select(keep), self.totals.counts[keep], self.batch_rows)
+        counts = self.totals.counts[keep] if self.totals.merged else None
+        return InMemory(self.data.select(keep), counts, self.batch_rows)
 
 
 def _row_hashes(columns: Sequence[np.ndarray]) -> np.ndarray:
     """A 64-bit hash of each row of float64 ``columns`` (each of shape (n,) or (n, k)), from
     their bytes: a multiply-xorshift mix per column, one vectorised pass each."""
     h = np.zeros(columns[0].shape[0], dtype=np.uint64)
+    shifted = np.empty_like(h)
     prime = np.uint64(0x9E3779B97F4A7C15)
     with np.errstate(over="ignore"):
         for column in columns:
-            column = np.ascontiguousarray(column, dtype=np.float64).reshape(h.size, -1)
-            for bits in column.view(np.uint64).T:
+            for bits in column.reshape(h.size, -1).view(np.uint64).T:
                 h ^= bits
                 h *= prime
-                h ^= h >> np.uint64(29)  # low input bits reach the high ones before the next
+                # low input bits reach the high ones before the next column
+                h ^= np.right_shift(h, np.uint64(29), out=shifted)
     return h
+
+
+#: rows sampled to tell a column that may hold no repeat (a continuous feature) from one that
+#: surely does (a category, an action)
+_SAMPLE_ROWS = 4096
+
+
+def _no_repeated_value(columns: Sequence[np.ndarray]) -> bool:
+    """True when a column holds no value twice, so that no two rows are alike. It sorts the
+    first column whose sample of rows has no repeat (one sort, no hash), and gives up (False)
+    when there is none or that one repeats after all."""
+    # the one-dimensional columns first: contiguous, they sort without a copy of a strided view
+    for column in sorted(columns, key=np.ndim):
+        for values in column.reshape(column.shape[0], -1).T:
+            sample = values[::max(1, values.size // _SAMPLE_ROWS)]
+            if np.unique(sample).size < sample.size:
+                continue
+            ordered = np.sort(values)
+            return bool((ordered[1:] != ordered[:-1]).all())
+    return False
 
 
 def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
@@ -443,15 +483,18 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     R_i - b, which changes with the control variate b at every anchor.
     Only logs whose rollouts are single steps (bandits) are merged.
 
-    Rows are grouped by a hash of their bytes (a pass over the columns and a sort of one integer
-    per row); rows that share a hash are compared in full, so a collision never merges different
-    rows. A log without repeats costs that and nothing more.
+    A log with a continuous column costs one sort of it: when no value repeats, no row does.
+    Otherwise rows are grouped by a hash of their bytes (a pass over the columns and a sort of
+    one integer per row); rows that share a hash are compared in full, so a collision never
+    merges different rows.
     """
     if data.n_rollouts != data.n_steps:
         return None
     columns = [data.features, data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
         columns.append(data.costs)
+    if _no_repeated_value(columns):
+        return None
     hashes = _row_hashes(columns)
     ordered = np.sort(hashes)
     if (ordered[1:] != ordered[:-1]).all():  # no two rows alike: nothing to merge
@@ -470,13 +513,7 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
         first = np.empty(int(codes.max()) + 1, dtype=np.int64)
         first[codes[::-1]] = np.arange(data.n_steps - 1, -1, -1)
     counts = np.bincount(codes)
-    take = lambda v: np.ascontiguousarray(v[first])  # noqa: E731
-    merged = LoggedData(features=take(data.features), feature_names=data.feature_names,
-                        actions=take(data.actions), log_propensities=take(data.log_propensities),
-                        rewards=take(data.rewards),
-                        costs=None if data.costs is None else take(data.costs),
-                        rollout_ids=take(data.rollout_ids), starts=np.arange(first.size),
-                        source_rows=take(data.source_rows))
+    merged = data.steps(first, rollout_ids=data.rollout_ids[first], starts=np.arange(first.size))
     return merged, counts.astype(np.float64)
 
 
@@ -522,13 +559,11 @@ def _one_step_chunk(design: np.ndarray, features: tuple[str, ...], actions: np.n
                     costs: np.ndarray | None, rows: np.ndarray) -> Chunk:
     """A piece of a one-step log from its columns, the design matrix (features, then the
     intercept's 1) given: both designs a policy may ask for are views of it."""
-    n = rows.size
     data = LoggedData(features=design[:, :-1], feature_names=features, actions=actions,
                       log_propensities=log_propensities, rewards=rewards, costs=costs,
-                      rollout_ids=rows, starts=np.arange(n, dtype=np.int64), source_rows=rows)
-    chunk = Chunk(data, rows, cache_design=True)  # read for one pass: its cache goes with it
-    chunk.__dict__["_designs"] = {(features, True): design, (features, False): design[:, :-1]}
-    return chunk
+                      rollout_ids=rows, starts=np.arange(rows.size, dtype=np.int64),
+                      source_rows=rows, design_with_intercept=design)
+    return Chunk(data, rows)
 
 
 class PieceCache:
@@ -557,13 +592,13 @@ class PieceCache:
 
     def add(self, chunk: Chunk) -> None:
         d = chunk.data
-        design = chunk.__dict__["_designs"][(d.feature_names, True)]
+        design = d.design(True)
         columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
                                                                 else [d.costs])
         self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns)))
         design.tofile(self._file)
         np.stack(columns).tofile(self._file)
-        chunk.rollouts.astype(np.int64, copy=False).tofile(self._file)
+        chunk.rollout_positions.astype(np.int64, copy=False).tofile(self._file)
 
     def finish(self) -> None:
         self._file.close()
@@ -592,21 +627,21 @@ def _remove_file(path: str) -> None:
         pass
 
 
-def _read_chunk(frame: pd.DataFrame, offset: int, features, cost_column,
+def _read_chunk(table, offset: int, features, cost_column,
                 ids: np.ndarray | None, part: Part | None = None) -> Chunk | None:
     """Validate a piece that starts at row ``offset`` of the input (every row, whatever its
     part, so that every back end and part sees the same errors); keep the rollouts of ``part``
     (None when it has none here); index them."""
     column = None if part is None else part.split.column
     try:
-        data = LoggedData.from_frame(frame, features=features, cost_column=cost_column,
+        data = LoggedData.from_arrow(table, features=features, cost_column=cost_column,
                                      holdout_column=column)
     except LogValidationError as exc:
         if exc.first_row is None or exc.n_bad == 0:
             raise
         raise LogValidationError(exc.column, exc.rule, exc.n_bad, exc.first_row + offset) from None
     data = replace(data, source_rows=data.source_rows + offset)
-    bandit = "rollout" not in frame.columns
+    bandit = "rollout" not in table.column_names
     if bandit:  # rollout = row of the input
         data = replace(data, rollout_ids=data.rollout_ids + offset)
     if part is not None:
@@ -624,7 +659,7 @@ def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray 
                      part: Part | None = None) -> "Chunk | LogValidationError | None":
     """:func:`_read_chunk` of an Arrow table, with a broken rule returned (see :func:`_apply`)."""
     try:
-        return _read_chunk(table.to_pandas(), offset, features, cost_column, ids, part)
+        return _read_chunk(table, offset, features, cost_column, ids, part)
     except LogValidationError as exc:
         return exc
 

@@ -33,6 +33,8 @@ from scipy import stats
 
 from .errors import LogValidationError
 
+#: rows per block of :meth:`WeightMoments.of`: a block's temporaries stay in cache
+_BLOCK = 1 << 15
 # exp() overflows float64 above this; weights that large mean the estimator is meaningless anyway
 _MAX_LOG_WEIGHT = 700.0
 
@@ -44,8 +46,8 @@ def capped_log_weights(log_weights: np.ndarray, cap: float | None) -> np.ndarray
     """
     if cap is not None:
         return np.minimum(log_weights, np.log(cap))
-    too_big = log_weights > _MAX_LOG_WEIGHT
-    if too_big.any():
+    if log_weights.max(initial=-np.inf) > _MAX_LOG_WEIGHT:  # one reduction decides
+        too_big = log_weights > _MAX_LOG_WEIGHT
         i = int(np.argmax(too_big))
         raise LogValidationError(
             "propensity", f"an importance weight exceeds exp({_MAX_LOG_WEIGHT:.0f}) "
@@ -138,25 +140,39 @@ class WeightMoments:
            counts: np.ndarray | None = None) -> "WeightMoments":
         """The moments of one piece (arrays of the piece's rollouts); ``log_weights`` None is
         the logging policy (every weight min(1, cap))."""
+        if values.size > _BLOCK:  # block by block, merged: each block's temporaries stay in cache
+            if log_weights is not None and cap is None:
+                capped_log_weights(log_weights, None)  # an error names the rollout among all
+            return cls.total(cls.of(values[i:i + _BLOCK],
+                                    None if log_weights is None else log_weights[i:i + _BLOCK],
+                                    cap, None if counts is None else counts[i:i + _BLOCK])
+                             for i in range(0, values.size, _BLOCK))
         if log_weights is None:
             return cls._uniform(values, cap, counts)
         lw = capped_log_weights(log_weights, cap)
         top = float(lw.max())
         if not np.isfinite(top):  # every weight 0 (a greedy policy that takes no logged action)
             top = 0.0
-        w = np.exp(lw - top)
-        # m w and m w^2 (m the multiplicities); without counts, plain sums (no vector of ones)
-        mw = w if counts is None else np.asarray(counts, dtype=np.float64) * w
-        mw2 = mw * w
+        w = lw - top if lw is log_weights else np.subtract(lw, top, out=lw)  # theirs, or ours
+        np.exp(w, out=w)
+        # with m the multiplicities (without counts, plain sums: no vector of ones) and
+        # y = R w: s_w = m.w, s_w2 = (m w).w, sum m y = (m w).R, sum m w^2 R = (m w).y
         n = float(values.size if counts is None else np.sum(counts))
-        s_w, s_w2 = float(mw.sum()), float(mw2.sum())
         y = values * w
+        mw = w if counts is None else counts * w
+        s_w, s_w2 = float(mw.sum()), float(mw @ w)
         y_mean = float(mw @ values) / n
-        r_mean = float(mw2 @ values) / s_w2 if s_w2 > 0 else 0.0
-        dy, dr = y - y_mean, values - r_mean
-        y_m2 = float(dy @ dy) if counts is None else float((counts * dy) @ dy)
+        r_mean = float(mw @ y) / s_w2 if s_w2 > 0 else 0.0
+        y -= y_mean
+        dr = values - r_mean
+        dr *= w  # w (R - b*)
+        if counts is None:
+            return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean, y_m2=float(y @ y),
+                       r_mean=r_mean, r_m2=float(dr @ dr))
+        # sum m (y - mean)^2 and sum m w^2 (R - b*)^2, with m w's memory for the products
+        y_m2 = float(np.multiply(counts, y, out=mw) @ y)
         return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean, y_m2=y_m2, r_mean=r_mean,
-                   r_m2=float((mw2 * dr) @ dr))
+                   r_m2=float(np.multiply(counts, dr, out=mw) @ dr))
 
     @classmethod
     def _uniform(cls, values: np.ndarray, cap: float | None, counts: np.ndarray | None

@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from functools import cached_property, partial
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
 
-from . import _memory
+from . import _memory, _threads
 from ._atomic import atomic_path
 from .errors import LogReadError, LogValidationError, MemoryLimitError, first_line
 
@@ -51,22 +53,39 @@ def _require(mask: np.ndarray, rows: np.ndarray | None, column: str, rule: str) 
         raise LogValidationError(column, rule, n_bad, first)
 
 
-def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
-    """The column as float64; a clear error names the first row that is not a finite number."""
+def _numeric_column(frame: "Mapping[str, Any]", column: str,
+                    limit: float = np.inf) -> np.ndarray:
+    """The column as float64: a clear error names the first row that is not a finite number,
+    or (``limit``) whose magnitude exceeds it. A column read from Arrow as plain numbers comes
+    as a numpy array and is taken as it is; pandas' types (nullable, objects) are handled."""
     series = frame[column]
     rows = None  # the frame's rows, in order
-    if pd.api.types.is_bool_dtype(series) or not pd.api.types.is_numeric_dtype(series):
+    if isinstance(series, np.ndarray) and series.dtype.kind in "iuf":
+        values = series.astype(np.float64, copy=False)
+    elif pd.api.types.is_bool_dtype(series) or not pd.api.types.is_numeric_dtype(series):
         bad = pd.to_numeric(series, errors="coerce").isna().to_numpy() | series.map(
             lambda v: isinstance(v, bool)).to_numpy(dtype=bool)
         n_bad, first = _first_bad(bad, rows)
         raise LogValidationError(column, f"must be numeric, found dtype {series.dtype}",
                                  n_bad or len(series), first if n_bad else 0)
-    if isinstance(series.dtype, np.dtype):  # plain numpy storage: NaN is NaN, no copy needed
+    elif isinstance(series.dtype, np.dtype):  # plain numpy storage: NaN is NaN, no copy needed
         values = series.to_numpy(dtype=np.float64, copy=False)
     else:  # pandas' nullable types hold missing values apart
         values = series.to_numpy(dtype=np.float64, na_value=np.nan)
-    _require(~np.isfinite(values), rows, column, "must be finite (no NaN, no inf)")
+    if not _within(values, limit):  # the offending rows are looked for only then
+        _require(~np.isfinite(values), rows, column, "must be finite (no NaN, no inf)")
+        _require(np.abs(values) > limit, rows, column, f"magnitude above {limit:g}: its square "
+                 "overflows float64 (rescale it)")
     return values
+
+
+def _within(values: np.ndarray, limit: float = np.inf) -> bool:
+    """Whether every value is finite and at most ``limit`` in magnitude: two reductions decide
+    (NaN propagates through min and max)."""
+    if not values.size:
+        return True
+    low, high = float(values.min()), float(values.max())
+    return bool(-limit <= low and high <= limit and np.isfinite(low) and np.isfinite(high))
 
 
 #: the largest magnitude of a feature, action, reward or cost: the bound's curvature and the
@@ -74,20 +93,23 @@ def _numeric_column(frame: pd.DataFrame, column: str) -> np.ndarray:
 MAX_MAGNITUDE = 1e150
 
 
-def _bounded_column(frame: pd.DataFrame, column: str) -> np.ndarray:
+def _bounded_column(frame: "Mapping[str, Any]", column: str) -> np.ndarray:
     """A numeric column whose squares float64 can hold."""
-    values = _numeric_column(frame, column)
-    _require(np.abs(values) > MAX_MAGNITUDE, None, column,
-             f"magnitude above {MAX_MAGNITUDE:g}: its square overflows float64 (rescale it)")
-    return values
+    return _numeric_column(frame, column, MAX_MAGNITUDE)
 
 
-def _integer_column(frame: pd.DataFrame, column: str) -> np.ndarray:
+def _integer_column(frame: "Mapping[str, Any]", column: str) -> np.ndarray:
     """The column as exact int64: integer storage is taken as it is (never through float64,
     which holds integers exactly only up to 2^53); whole floats are accepted up to 2^53."""
     series = frame[column]
     rows = None  # the frame's rows, in order
-    if pd.api.types.is_integer_dtype(series) and not pd.api.types.is_bool_dtype(series):
+    if isinstance(series, np.ndarray) and series.dtype.kind in "iu":  # read from Arrow
+        if series.dtype.kind == "u" and series.size and series.max() > np.iinfo(np.int64).max:
+            _require(series > np.iinfo(np.int64).max, rows, column,
+                     f"must be at most {np.iinfo(np.int64).max} (int64)")
+        return series.astype(np.int64, copy=False)
+    if (not isinstance(series, np.ndarray) and pd.api.types.is_integer_dtype(series)
+            and not pd.api.types.is_bool_dtype(series)):
         if series.isna().any():
             _require(series.isna().to_numpy(), rows, column, "must be a whole number (no missing)")
         if pd.api.types.is_unsigned_integer_dtype(series):
@@ -118,6 +140,87 @@ def _marks(frame: pd.DataFrame, column: str, order: np.ndarray, starts: np.ndarr
     return in_order[starts]
 
 
+class _ArrowColumns(Mapping):
+    """An Arrow table's columns for validation: plain integers and floats without missing
+    values as numpy arrays (converted when asked for, so in the thread that checks them; a
+    single chunk without a copy), every other column as the pandas Series that
+    ``table.to_pandas()`` gives (its types, missing values and objects then judged by the
+    same rules as a frame's)."""
+
+    def __init__(self, table: Any):
+        import pyarrow as pa
+
+        def plain(column) -> bool:
+            kind = column.type
+            return column.null_count == 0 and (pa.types.is_integer(kind)
+                                               or pa.types.is_floating(kind))
+
+        self._table = table
+        others = [name for name in table.column_names if not plain(table.column(name))]
+        self._series = dict(table.select(others).to_pandas().items()) if others else {}
+
+    def __getitem__(self, name: str) -> Any:
+        if name in self._series:
+            return self._series[name]
+        return self._table.column(name).to_numpy()
+
+    def pieces(self, name: str) -> list[np.ndarray] | None:
+        """A column of plain numbers as its chunks, each without a copy (None: not plain)."""
+        if name in self._series:
+            return None
+        column = self._table.column(name)  # a table's is chunked, a record batch's is not
+        return [chunk.to_numpy() for chunk in getattr(column, "chunks", [column])]
+
+    def __iter__(self):
+        return iter(self._table.column_names)
+
+    def __len__(self) -> int:
+        return self._table.num_columns
+
+
+#: rows per block when columns are written into a design matrix (see :func:`design_matrix`)
+_FILL_ROWS = 1 << 13
+
+
+def design_matrix(columns: Sequence[Sequence[np.ndarray]]) -> np.ndarray:
+    """The columns side by side, then a column of ones: the design matrix of a policy with an
+    intercept, which every pass then reads without a copy. Each column comes as consecutive
+    pieces (Arrow's chunks, read without concatenating them; or one array).
+
+    It is written a block of rows at a time, each block while it is in cache (a column at a
+    time would stream the whole matrix through memory once per column: 2-3x slower at 10^7
+    rows), and the cores share the rows."""
+    lengths = [piece.shape[0] for piece in columns[0]]
+    if any([piece.shape[0] for piece in column] != lengths for column in columns[1:]):
+        columns = [[np.concatenate(column)] for column in columns]  # pieces that do not line up
+        lengths = [sum(lengths)]
+    offsets = np.cumsum([0] + lengths).tolist()
+    design = np.empty((offsets[-1], len(columns) + 1))
+
+    def fill(first: int, stop: int) -> None:
+        for k, (p0, p1) in enumerate(zip(offsets[:-1], offsets[1:])):
+            low, high = max(first, p0), min(stop, p1)
+            for start in range(low, high, _FILL_ROWS):
+                end = min(start + _FILL_ROWS, high)
+                block = design[start:end]
+                for j, column in enumerate(columns):
+                    block[:, j] = column[k][start - p0:end - p0]
+                block[:, -1] = 1.0
+
+    _threads.run_all([partial(fill, *rows) for rows in _threads.row_ranges(offsets[-1])],
+                     offsets[-1])
+    return design
+
+
+def _feature_pieces(frame: "Mapping[str, Any]", name: str) -> list[np.ndarray]:
+    """A feature column, checked like :func:`_bounded_column`, as the pieces Arrow holds it
+    in (no concatenation), or as one array."""
+    pieces = frame.pieces(name) if isinstance(frame, _ArrowColumns) else None
+    if pieces is not None and all(_within(piece, MAX_MAGNITUDE) for piece in pieces):
+        return pieces
+    return [_bounded_column(frame, name)]  # a broken rule is found, and named, here
+
+
 @dataclass(frozen=True, eq=False)
 class LoggedData:
     """Validated logged decisions, sorted by (rollout, step).
@@ -145,6 +248,10 @@ class LoggedData:
         The row each step came from in the input, for messages.
     marked : ndarray of shape (n_rollouts,) or None
         Whether each rollout is marked held out, when a holdout column was read.
+    design_with_intercept : ndarray of shape (n_steps, n_features + 1) or None
+        The features, then a column of ones: the design matrix of a policy with an intercept.
+        The readers write the features straight into it (``features`` is a view of it), so
+        that no pass copies them again; None: :meth:`design` makes it on first use.
     """
 
     features: np.ndarray
@@ -158,15 +265,46 @@ class LoggedData:
     source_rows: np.ndarray
     #: per rollout, the value of the holdout column, when one was read (see trust.Split)
     marked: np.ndarray | None = None
-    lengths: np.ndarray = field(init=False, repr=False)
+    design_with_intercept: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        ends = np.append(self.starts[1:], self.n_steps)
-        object.__setattr__(self, "lengths", (ends - self.starts).astype(np.int64))
-        for name in ("features", "actions", "log_propensities", "rewards", "costs", "starts"):
+        for name in ("features", "actions", "log_propensities", "rewards", "costs",
+                     "rollout_ids", "starts", "source_rows", "design_with_intercept"):
             value = getattr(self, name)
             if value is not None:
                 value.setflags(write=False)
+
+    @cached_property
+    def lengths(self) -> np.ndarray:
+        """The number of steps of each rollout, shape (n_rollouts,)."""
+        return np.diff(self.starts, append=self.n_steps).astype(np.int64)
+
+    def design(self, intercept: bool) -> np.ndarray:
+        """phi, the design matrix of these steps: the features, then (``intercept``) a column
+        of ones."""
+        if not intercept:
+            return self.features
+        design = self.design_with_intercept
+        if design is None:
+            design = np.hstack([self.features, np.ones((self.n_steps, 1))])
+            design.setflags(write=False)
+            object.__setattr__(self, "design_with_intercept", design)
+        return design
+
+    def steps(self, index: "slice | np.ndarray", **rollout_fields: Any) -> "LoggedData":
+        """The steps at ``index`` (a slice, a boolean mask or positions), with the per-rollout
+        fields (``rollout_ids``, ``starts``, ``marked``) given for them; the design matrix
+        follows the features, which stay a view of it."""
+        def take(v):
+            return None if v is None else np.ascontiguousarray(v[index])
+
+        design = take(self.design_with_intercept)
+        return LoggedData(features=take(self.features) if design is None else design[:, :-1],
+                          feature_names=self.feature_names, actions=take(self.actions),
+                          log_propensities=take(self.log_propensities),
+                          rewards=take(self.rewards), costs=take(self.costs),
+                          source_rows=take(self.source_rows), design_with_intercept=design,
+                          **rollout_fields)
 
     # ---------------------------------------------------------------- sizes and sums
     @property
@@ -213,18 +351,10 @@ class LoggedData:
         rollouts = np.asarray(rollouts, dtype=bool)
         if rollouts.all():
             return self
-        steps = np.repeat(rollouts, self.lengths)
-
-        def take(v):
-            return None if v is None else np.ascontiguousarray(v[steps])
-
         lengths = self.lengths[rollouts]
-        return LoggedData(features=take(self.features), feature_names=self.feature_names,
-                          actions=take(self.actions), log_propensities=take(self.log_propensities),
-                          rewards=take(self.rewards), costs=take(self.costs),
+        return self.steps(np.repeat(rollouts, self.lengths),
                           rollout_ids=self.rollout_ids[rollouts],
                           starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
-                          source_rows=self.source_rows[steps],
                           marked=None if self.marked is None else self.marked[rollouts])
 
     # ---------------------------------------------------------------- family checks
@@ -235,11 +365,16 @@ class LoggedData:
         """
         a, rows = self.actions, self.source_rows
         _require(a != np.round(a), rows, "action", "must be a whole number for a discrete policy")
-        _require(a < 0, rows, "action", "must be >= 0 for a discrete policy")
-        k = max(int(a.max()) + 1, 2) if n_actions is None else int(n_actions)
-        _require(a >= k, rows, "action", f"must be < n_actions = {k}")
-        _require(self.log_propensities > 1e-12, rows, "propensity",
-                 "must be <= 1 for discrete actions (it is a probability)")
+        # reductions decide; the offending rows are looked for only when a rule is broken
+        low, high = a.min(), a.max()
+        if not low >= 0:
+            _require(a < 0, rows, "action", "must be >= 0 for a discrete policy")
+        k = max(int(high) + 1, 2) if n_actions is None else int(n_actions)
+        if not high < k:
+            _require(a >= k, rows, "action", f"must be < n_actions = {k}")
+        if not self.log_propensities.max() <= 1e-12:
+            _require(self.log_propensities > 1e-12, rows, "propensity",
+                     "must be <= 1 for discrete actions (it is a probability)")
         return k
 
     # ---------------------------------------------------------------- construction
@@ -260,9 +395,33 @@ class LoggedData:
             A boolean or 0/1 column marking held-out rollouts, constant within a rollout
             (kept as :attr:`marked`).
         """
-        if len(frame) == 0:
+        names = list(frame.columns)
+        if len(set(names)) != len(names):
+            twice = next(n for i, n in enumerate(names) if n in names[:i])
+            raise LogValidationError(str(twice), "appears twice: every column needs a name of "
+                                     "its own")
+        # the Series taken out here, once: the checks then read them side by side
+        return cls._from_columns({name: frame[name] for name in names}, names, len(frame),
+                                 features, cost_column, holdout_column)
+
+    @classmethod
+    def from_arrow(cls, table: Any, features: Sequence[str] | None = None,
+                   cost_column: str | None = "cost",
+                   holdout_column: str | None = None) -> "LoggedData":
+        """Validate an Arrow table in the schema, as :meth:`from_frame` does a frame (the same
+        rules and messages): columns of plain numbers without missing values go straight to
+        numpy, any other column through pandas."""
+        return cls._from_columns(_ArrowColumns(table), table.column_names, table.num_rows,
+                                 features, cost_column, holdout_column)
+
+    @classmethod
+    def _from_columns(cls, frame: "Mapping[str, Any]", columns: list, n_rows: int,
+                      features: Sequence[str] | None, cost_column: str | None,
+                      holdout_column: str | None) -> "LoggedData":
+        """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
+        array of plain numbers), ``columns`` the names in order."""
+        if n_rows == 0:
             raise LogValidationError("*", "the logs are empty: at least one row is needed")
-        columns = list(frame.columns)
         for required in ("action", "reward"):
             if required not in columns:
                 raise LogValidationError(required, "required column is missing")
@@ -290,19 +449,30 @@ class LoggedData:
         if holdout_column is not None and holdout_column not in columns:
             raise LogValidationError(holdout_column, "holdout column is missing")
 
-        rows = np.arange(len(frame))
-        x = np.column_stack([_bounded_column(frame, name) for name in features])
-        actions = _bounded_column(frame, "action")
-        rewards = _bounded_column(frame, "reward")
-        if has_p:
+        rows = np.arange(n_rows)
+
+        def log_propensities() -> np.ndarray:
+            if not has_p:
+                return _numeric_column(frame, "log_propensity")
             p = _numeric_column(frame, "propensity")
-            _require(p <= 0, rows, "propensity", "must be > 0 (an action the logging policy "
-                     "could not take cannot be reweighted)")
-            logp = np.log(p)
-        else:
-            logp = _numeric_column(frame, "log_propensity")
-        costs = (_bounded_column(frame, cost_column)
-                 if cost_column is not None and cost_column in columns else None)
+            if not p.min() > 0:
+                _require(p <= 0, rows, "propensity", "must be > 0 (an action the logging policy "
+                         "could not take cannot be reweighted)")
+            return np.log(p)
+
+        # each column is converted and checked on its own, side by side; the first broken
+        # rule in this order is the one reported
+        calls: list[Callable[[], Any]] = [partial(_feature_pieces, frame, name)
+                                          for name in features]
+        calls += [partial(_bounded_column, frame, "action"),
+                  partial(_bounded_column, frame, "reward"), log_propensities]
+        if cost_column is not None and cost_column in columns:
+            calls.append(partial(_bounded_column, frame, cost_column))
+        checked = _threads.run_all(calls, n_rows)
+        has_costs = len(checked) > len(features) + 3
+        design = design_matrix(checked[:len(features)])
+        actions, rewards, logp = checked[len(features):len(features) + 3]
+        costs = checked[-1] if has_costs else None
 
         if "rollout" in columns:
             rollout = _integer_column(frame, "rollout")
@@ -316,12 +486,10 @@ class LoggedData:
                                          int(same.sum()), int(dup_rows[0]))
             starts = np.flatnonzero(np.r_[True, r_sorted[1:] != r_sorted[:-1]])
             rollout_ids = r_sorted[starts]
-        else:
-            order = rows
-            starts = rows.copy()
-            rollout_ids = rows.copy()
+        else:  # every row its own rollout, in order: one read-only vector serves all three
+            order = starts = rollout_ids = rows
 
-        identity = bool((order[1:] > order[:-1]).all())  # already in order: no copies
+        identity = order is rows or bool((order[1:] > order[:-1]).all())  # in order: no copies
 
         def take(v: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(v if identity else v[order])
@@ -329,10 +497,13 @@ class LoggedData:
         marked = None
         if holdout_column is not None:
             marked = _marks(frame, holdout_column, order, starts)
-        return cls(features=take(x), feature_names=tuple(features),
+        design = take(design)
+        return cls(features=design[:, :-1], feature_names=tuple(features),
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
-                   costs=None if costs is None else take(costs), rollout_ids=rollout_ids, starts=starts.astype(np.int64),
-                   source_rows=order.astype(np.int64), marked=marked)
+                   costs=None if costs is None else take(costs), rollout_ids=rollout_ids,
+                   starts=starts.astype(np.int64, copy=False),
+                   source_rows=order.astype(np.int64, copy=False), marked=marked,
+                   design_with_intercept=design)
 
     @classmethod
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
@@ -350,11 +521,7 @@ class LoggedData:
                 f"{path}: {rows:,} rows x {len(columns)} columns held in memory for a fit",
                 needed, available, "stream it (--stream on the command line, "
                 "ParquetStream(path) in Python): memory then follows the batch size")
-        table = parts.read(columns)
-        # arrow's buffers are released column by column as pandas takes them over
-        frame = table.to_pandas(split_blocks=True, self_destruct=True)
-        del table
-        return cls.from_frame(frame, features=features, cost_column=cost_column,
+        return cls.from_arrow(parts.read(columns), features=features, cost_column=cost_column,
                               holdout_column=holdout_column)
 
     @classmethod

@@ -50,7 +50,13 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
 
 
 def _log_sigmoid(z: np.ndarray) -> np.ndarray:
-    return -(np.log1p(np.exp(-np.abs(z))) + np.maximum(-z, 0.0))
+    # min(z, 0) - log1p(exp(-|z|)), in two arrays' memory
+    z = np.asarray(z, dtype=np.float64)
+    e = np.abs(z, out=np.empty_like(z))  # (a 0-d z stays an array: out= works on it)
+    np.negative(e, out=e)
+    np.exp(e, out=e)
+    np.log1p(e, out=e)
+    return np.subtract(np.minimum(z, 0.0), e, out=e)
 
 
 def _softmax(z: np.ndarray) -> np.ndarray:
@@ -371,6 +377,7 @@ class DiscretePolicy(Policy):
 
     discrete = True
     n_actions: int
+    theta: np.ndarray
 
     @abstractmethod
     def probabilities(self, phi: np.ndarray) -> np.ndarray:
@@ -387,6 +394,13 @@ class DiscretePolicy(Policy):
     def check_actions(self, source: Any) -> None:
         """The logged actions are 0..K-1 with propensities <= 1."""
         source.discrete_actions(self.n_actions)
+
+    def _uniform_log_prob(self, actions: np.ndarray) -> np.ndarray | None:
+        """log(1/K) at every step when theta = 0, the uniform policy every fit starts from
+        (no product with the design); None otherwise."""
+        if self.theta.any():
+            return None
+        return np.full(np.shape(actions)[0], -math.log(self.n_actions))
 
     @classmethod
     def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
@@ -417,10 +431,16 @@ class LogisticPolicy(DiscretePolicy):
         return LogisticPolicy(params, features=self.features, intercept=self.intercept)
 
     def _signed_logits(self, phi: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        sign = 2.0 * np.asarray(actions, dtype=np.float64) - 1.0
-        return sign, sign * (phi @ self.theta)
+        sign = 2.0 * np.asarray(actions, dtype=np.float64)
+        sign -= 1.0
+        z = phi @ self.theta
+        z *= sign
+        return sign, z
 
     def log_prob(self, phi, actions):
+        uniform = self._uniform_log_prob(actions)
+        if uniform is not None:
+            return uniform
         return _log_sigmoid(self._signed_logits(phi, actions)[1])
 
     def grad_log_prob(self, phi, actions):
@@ -573,6 +593,9 @@ class SoftmaxPolicy(DiscretePolicy):
         return onehot
 
     def log_prob(self, phi, actions):
+        uniform = self._uniform_log_prob(actions)
+        if uniform is not None:
+            return uniform
         z = phi @ self.theta.T
         a = np.asarray(actions).astype(np.int64)
         z -= z.max(axis=1, keepdims=True)  # in place, as in _softmax
