@@ -23,8 +23,10 @@ first. Per size it prints, every comparison measured side by side in the same pr
   cv 0.99 (signed returns: log and exp-affine terms), 3 iterations; ``peak_rss_mib``;
 * at 10^5 steps, the exact strategy on the same signed bound, and its ratio to the model one;
 * ``cli_first_row_s``: from launching ``ipower-cvx fit FILE`` to its first history row
-  (read, validation, merging, the logging policy's pass), ``cli_import_s`` (Python start-up and
-  imports alone) and ``cli_first_row_over_arrow`` = (first row - imports) / pyarrow's read.
+  (read, validation, merging, the starting policy's pass), ``cli_fixed_s`` (the same on the
+  file's first 1,000 rows: Python start-up, imports, argument checks), ``cli_read_s``
+  (pyarrow's read), each the median of 3 runs, and ``cli_first_row_over_arrow`` = (first row
+  - fixed) / read; ``cli_import_s``, the imports alone.
 
 ``--streamed N`` writes an N-row bandit log (one step per rollout; ``--rollout-length L`` for
 rollouts of L steps) to Parquet in row groups of 2^20 rows (a temporary directory, or
@@ -166,14 +168,13 @@ def run_in_memory(n: int) -> dict:
         out["exact_over_model"] = out["exact_step_s"] / out["model_signed_step_s"]
         out["rel_gap_exact"] = float(np.linalg.norm(fast.params - exact.params)
                                      / np.linalg.norm(exact.params))
-    out.update(cli_first_row(path, out["arrow_read_s"]))
+    out.update(cli_first_row(path))
     tmp.cleanup()
     return out
 
 
-def cli_first_row(path: Path, arrow_read_s: float) -> dict:
-    """Seconds from launching ``ipower-cvx fit`` to its first history row (iteration 0: read,
-    validated, merged, the logging policy's pass done), and the ratio to pyarrow's read."""
+def _seconds_to_first_row(path: Path) -> float:
+    """Seconds from launching ``ipower-cvx fit`` on ``path`` to its first history row."""
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "ipower_cvx", "fit", str(path), "--policy",
                              "logistic", "--iterations", "1", "--cv", "0", "--cap", "none"],
@@ -182,14 +183,38 @@ def cli_first_row(path: Path, arrow_read_s: float) -> dict:
     for line in proc.stderr:
         if first is None and line.split()[:2] == ["0", "start"]:
             first = time.perf_counter() - t0
-    proc.wait()
+    if proc.wait() or first is None:
+        raise SystemExit(f"ipower-cvx fit {path} failed")
+    return first
+
+
+def cli_first_row(path: Path, repeats: int = 3) -> dict:
+    """The CLI's first history row (iteration 0: read, validated, merged, the starting
+    policy's pass and estimates done) against pyarrow's read of the file.
+
+    The fixed cost (Python start-up, imports, argument checks) is the same command's first
+    row on the log's first 1,000 rows; each time is the median of ``repeats`` runs,
+    interleaved: ``cli_first_row_over_arrow`` = (first row - fixed cost) / pyarrow's read.
+    ``cli_import_s`` is the imports alone, for reference."""
+    import pyarrow.parquet as pq
+
+    small = path.with_name("first_rows.parquet")
+    pq.write_table(pq.read_table(path).slice(0, 1000), small)
+    reads, firsts, fixed = [], [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        pq.read_table(path)
+        reads.append(time.perf_counter() - t0)
+        firsts.append(_seconds_to_first_row(path))
+        fixed.append(_seconds_to_first_row(small))
     t1 = time.perf_counter()
     # what fit imports (the package itself loads its heavy modules lazily)
     subprocess.run([sys.executable, "-c", "import ipower_cvx.optimizer, ipower_cvx.datapass"],
                    check=True)
-    imports = time.perf_counter() - t1
-    return {"cli_first_row_s": first, "cli_import_s": imports,
-            "cli_first_row_over_arrow": (first - imports) / arrow_read_s}
+    read, first, base = (float(np.median(v)) for v in (reads, firsts, fixed))
+    return {"cli_first_row_s": first, "cli_fixed_s": base, "cli_read_s": read,
+            "cli_import_s": time.perf_counter() - t1,
+            "cli_first_row_over_arrow": (first - base) / read}
 
 
 def write_streamed(n: int, path: Path, rollout_length: int | None = None,

@@ -5,8 +5,8 @@ and checked by threads at once."""
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Sequence, TypeVar
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Callable, Sequence, TypeVar
 
 T = TypeVar("T")
 
@@ -22,19 +22,47 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
+class Tasks:
+    """Calls run side by side on the cores when ``rows`` makes it worth it, else at once in
+    the calling thread. The queue is first in, first out: by the time a call starts, every
+    call submitted before it has started, so a call may wait on an earlier one's result
+    (never on a later one's). A failure is raised by ``result()``, so reading the results
+    in a fixed order reports the first failure in that order."""
+
+    def __init__(self, rows: int):
+        parallel = rows >= MIN_ROWS and cores() > 1
+        self._pool = ThreadPoolExecutor(cores()) if parallel else None
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> "Future[T]":
+        if self._pool is not None:
+            return self._pool.submit(fn, *args)
+        done: Future[T] = Future()
+        try:
+            done.set_result(fn(*args))
+        except BaseException as exc:  # raised again by result(), as from a thread
+            done.set_exception(exc)
+        return done
+
+    def __enter__(self) -> "Tasks":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def run_all(calls: Sequence[Callable[[], T]], rows: int) -> list[T]:
     """``[call() for call in calls]``, on threads when ``rows`` makes it worth it. A failure
     is raised as the loop would raise it: the first failing call's, in order."""
-    if rows < MIN_ROWS or len(calls) < 2 or cores() < 2:
-        return [call() for call in calls]
-    with ThreadPoolExecutor(min(cores(), len(calls))) as pool:
-        futures = [pool.submit(call) for call in calls]
+    with Tasks(rows if len(calls) > 1 else 0) as tasks:
+        futures = [tasks.submit(call) for call in calls]
         return [future.result() for future in futures]
 
 
-def row_ranges(rows: int) -> list[tuple[int, int]]:
-    """[start, stop) ranges splitting ``rows`` rows evenly over the cores (one range below
-    :data:`MIN_ROWS`)."""
-    parts = cores() if rows >= MIN_ROWS else 1
+def row_ranges(rows: int, per_core: int = 1) -> list[tuple[int, int]]:
+    """[start, stop) ranges splitting ``rows`` rows evenly, ``per_core`` for each core (more
+    than one lets a core that is free first take the next); one range below
+    :data:`MIN_ROWS`."""
+    parts = cores() * per_core if rows >= MIN_ROWS else 1
     bounds = [rows * k // parts for k in range(parts + 1)]
     return list(zip(bounds[:-1], bounds[1:]))

@@ -313,6 +313,8 @@ class DataSource(ABC):
 
     def loglik(self, policy: Policy) -> np.ndarray:
         """l_i under ``policy``, shape (n_rollouts,)."""
+        if self.one_step and policy.uniform_log_prob is not None:  # alike at every step
+            return np.full(self.n_rollouts, policy.uniform_log_prob)
         return self._per_rollout(self.run_pass(_chunk_loglik, policy))
 
     def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
@@ -453,26 +455,6 @@ def _row_hashes(columns: Sequence[np.ndarray]) -> np.ndarray:
     return h
 
 
-#: rows sampled to tell a column that may hold no repeat (a continuous feature) from one that
-#: surely does (a category, an action)
-_SAMPLE_ROWS = 4096
-
-
-def _no_repeated_value(columns: Sequence[np.ndarray]) -> bool:
-    """True when a column holds no value twice, so that no two rows are alike. It sorts the
-    first column whose sample of rows has no repeat (one sort, no hash), and gives up (False)
-    when there is none or that one repeats after all."""
-    # the one-dimensional columns first: contiguous, they sort without a copy of a strided view
-    for column in sorted(columns, key=np.ndim):
-        for values in column.reshape(column.shape[0], -1).T:
-            sample = values[::max(1, values.size // _SAMPLE_ROWS)]
-            if np.unique(sample).size < sample.size:
-                continue
-            ordered = np.sort(values)
-            return bool((ordered[1:] != ordered[:-1]).all())
-    return False
-
-
 def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     """Merge identical one-step rollouts exactly; None when nothing would merge.
 
@@ -493,7 +475,7 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     columns = [data.features, data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
         columns.append(data.costs)
-    if _no_repeated_value(columns):
+    if data.distinct_steps:
         return None
     hashes = _row_hashes(columns)
     ordered = np.sort(hashes)

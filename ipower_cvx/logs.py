@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from functools import cached_property, partial
 from pathlib import Path
 from collections.abc import Mapping
-from typing import Any, Callable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -58,7 +58,7 @@ def _numeric_column(frame: "Mapping[str, Any]", column: str,
     """The column as float64: a clear error names the first row that is not a finite number,
     or (``limit``) whose magnitude exceeds it. A column read from Arrow as plain numbers comes
     as a numpy array and is taken as it is; pandas' types (nullable, objects) are handled."""
-    series = frame[column]
+    series = frame.floats(column) if isinstance(frame, _ArrowColumns) else frame[column]
     rows = None  # the frame's rows, in order
     if isinstance(series, np.ndarray) and series.dtype.kind in "iuf":
         values = series.astype(np.float64, copy=False)
@@ -164,6 +164,19 @@ class _ArrowColumns(Mapping):
             return self._series[name]
         return self._table.column(name).to_numpy()
 
+    def floats(self, name: str) -> Any:
+        """A column of plain numbers as one new float64 array, its chunks cast and copied
+        straight into it; any other column as its Series."""
+        if name in self._series:
+            return self._series[name]
+        column = self._table.column(name)
+        out = np.empty(len(column))
+        start = 0
+        for chunk in getattr(column, "chunks", [column]):
+            out[start:start + len(chunk)] = chunk.to_numpy()
+            start += len(chunk)
+        return out
+
     def pieces(self, name: str) -> list[np.ndarray] | None:
         """A column of plain numbers as its chunks, each without a copy (None: not plain)."""
         if name in self._series:
@@ -185,31 +198,51 @@ _FILL_ROWS = 1 << 13
 def design_matrix(columns: Sequence[Sequence[np.ndarray]]) -> np.ndarray:
     """The columns side by side, then a column of ones: the design matrix of a policy with an
     intercept, which every pass then reads without a copy. Each column comes as consecutive
-    pieces (Arrow's chunks, read without concatenating them; or one array).
+    pieces (Arrow's chunks, read without concatenating them; or one array); the cores share
+    the rows."""
+    n = sum(piece.shape[0] for piece in columns[0])
+    design = np.empty((n, len(columns) + 1))
+    _threads.run_all([partial(_fill_rows, design, columns, *rows)
+                      for rows in _threads.row_ranges(n)], n)
+    return design
 
-    It is written a block of rows at a time, each block while it is in cache (a column at a
-    time would stream the whole matrix through memory once per column: 2-3x slower at 10^7
-    rows), and the cores share the rows."""
+
+def _fill_rows(design: np.ndarray, columns: Sequence[Sequence[np.ndarray]], first: int,
+               stop: int) -> None:
+    """Rows [first, stop) of :func:`design_matrix`, a block of rows at a time, each block
+    while it is in cache: a column at a time would stream the whole matrix through memory
+    once per column (2-3x slower at 10^7 rows)."""
     lengths = [piece.shape[0] for piece in columns[0]]
     if any([piece.shape[0] for piece in column] != lengths for column in columns[1:]):
         columns = [[np.concatenate(column)] for column in columns]  # pieces that do not line up
         lengths = [sum(lengths)]
     offsets = np.cumsum([0] + lengths).tolist()
-    design = np.empty((offsets[-1], len(columns) + 1))
+    for k, (p0, p1) in enumerate(zip(offsets[:-1], offsets[1:])):
+        low, high = max(first, p0), min(stop, p1)
+        for start in range(low, high, _FILL_ROWS):
+            end = min(start + _FILL_ROWS, high)
+            block = design[start:end]
+            for j, column in enumerate(columns):
+                block[:, j] = column[k][start - p0:end - p0]
+            block[:, -1] = 1.0
 
-    def fill(first: int, stop: int) -> None:
-        for k, (p0, p1) in enumerate(zip(offsets[:-1], offsets[1:])):
-            low, high = max(first, p0), min(stop, p1)
-            for start in range(low, high, _FILL_ROWS):
-                end = min(start + _FILL_ROWS, high)
-                block = design[start:end]
-                for j, column in enumerate(columns):
-                    block[:, j] = column[k][start - p0:end - p0]
-                block[:, -1] = 1.0
 
-    _threads.run_all([partial(fill, *rows) for rows in _threads.row_ranges(offsets[-1])],
-                     offsets[-1])
-    return design
+#: rows sampled to tell a column that may hold no repeat (a continuous feature) from one that
+#: surely does (a category, an action)
+_SAMPLE_ROWS = 4096
+
+
+def _no_repeated_value(columns: Iterable[np.ndarray]) -> bool | None:
+    """True when one of the (one-dimensional) ``columns`` holds no value twice. It sorts the
+    first column whose sample of rows has no repeat: False when that one repeats after all,
+    None when no column's sample is free of repeats."""
+    for values in columns:
+        sample = values[::max(1, values.size // _SAMPLE_ROWS)]
+        if np.unique(sample).size < sample.size:
+            continue
+        ordered = np.sort(values)
+        return bool((ordered[1:] != ordered[:-1]).all())
+    return None
 
 
 def _feature_pieces(frame: "Mapping[str, Any]", name: str) -> list[np.ndarray]:
@@ -278,6 +311,15 @@ class LoggedData:
     def lengths(self) -> np.ndarray:
         """The number of steps of each rollout, shape (n_rollouts,)."""
         return np.diff(self.starts, append=self.n_steps).astype(np.int64)
+
+    @cached_property
+    def distinct_steps(self) -> bool:
+        """True when no two steps can be alike: the actions, log propensities, rewards, costs
+        or a feature hold no value twice (one sort of one column; a large one-step log is
+        told while it is read). False: steps may repeat (see ``datapass.compress``)."""
+        extra = [] if self.costs is None else [self.costs]
+        return bool(_no_repeated_value([self.actions, self.log_propensities, self.rewards]
+                                       + extra + list(self.features.T)))
 
     def design(self, intercept: bool) -> np.ndarray:
         """phi, the design matrix of these steps: the features, then (``intercept``) a column
@@ -364,8 +406,10 @@ class LoggedData:
         ``n_actions`` None infers K = max action + 1 (at least 2).
         """
         a, rows = self.actions, self.source_rows
-        _require(a != np.round(a), rows, "action", "must be a whole number for a discrete policy")
         # reductions decide; the offending rows are looked for only when a rule is broken
+        whole = a == np.round(a)
+        if not whole.all():
+            _require(~whole, rows, "action", "must be a whole number for a discrete policy")
         low, high = a.min(), a.max()
         if not low >= 0:
             _require(a < 0, rows, "action", "must be >= 0 for a discrete policy")
@@ -407,17 +451,20 @@ class LoggedData:
     @classmethod
     def from_arrow(cls, table: Any, features: Sequence[str] | None = None,
                    cost_column: str | None = "cost",
-                   holdout_column: str | None = None) -> "LoggedData":
+                   holdout_column: str | None = None, *,
+                   find_repeats: bool = False) -> "LoggedData":
         """Validate an Arrow table in the schema, as :meth:`from_frame` does a frame (the same
         rules and messages): columns of plain numbers without missing values go straight to
-        numpy, any other column through pandas."""
+        numpy, any other column through pandas. ``find_repeats`` also tells
+        :attr:`distinct_steps` while the cores are not all busy (a log to be merged)."""
         return cls._from_columns(_ArrowColumns(table), table.column_names, table.num_rows,
-                                 features, cost_column, holdout_column)
+                                 features, cost_column, holdout_column, find_repeats)
 
     @classmethod
     def _from_columns(cls, frame: "Mapping[str, Any]", columns: list, n_rows: int,
                       features: Sequence[str] | None, cost_column: str | None,
-                      holdout_column: str | None) -> "LoggedData":
+                      holdout_column: str | None, find_repeats: bool = False
+                      ) -> "LoggedData":
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
         array of plain numbers), ``columns`` the names in order."""
         if n_rows == 0:
@@ -449,30 +496,51 @@ class LoggedData:
         if holdout_column is not None and holdout_column not in columns:
             raise LogValidationError(holdout_column, "holdout column is missing")
 
-        rows = np.arange(n_rows)
-
         def log_propensities() -> np.ndarray:
             if not has_p:
                 return _numeric_column(frame, "log_propensity")
             p = _numeric_column(frame, "propensity")
             if not p.min() > 0:
-                _require(p <= 0, rows, "propensity", "must be > 0 (an action the logging policy "
-                         "could not take cannot be reweighted)")
-            return np.log(p)
+                _require(p <= 0, None, "propensity", "must be > 0 (an action the logging "
+                         "policy could not take cannot be reweighted)")
+            # a new array (read from Arrow) takes its logarithm in place; a frame's is kept
+            return np.log(p, out=p if p.base is None and p.flags.writeable else None)
 
-        # each column is converted and checked on its own, side by side; the first broken
-        # rule in this order is the one reported
-        calls: list[Callable[[], Any]] = [partial(_feature_pieces, frame, name)
-                                          for name in features]
-        calls += [partial(_bounded_column, frame, "action"),
-                  partial(_bounded_column, frame, "reward"), log_propensities]
-        if cost_column is not None and cost_column in columns:
-            calls.append(partial(_bounded_column, frame, cost_column))
-        checked = _threads.run_all(calls, n_rows)
-        has_costs = len(checked) > len(features) + 3
-        design = design_matrix(checked[:len(features)])
-        actions, rewards, logp = checked[len(features):len(features) + 3]
-        costs = checked[-1] if has_costs else None
+        # each column is converted and checked on its own, side by side, and the features
+        # written into the design matrix as soon as they are checked; the results are read
+        # in this order, so the first broken rule in it is the one reported
+        design = np.empty((n_rows, len(features) + 1))
+        has_costs = cost_column is not None and cost_column in columns
+        with _threads.Tasks(n_rows) as tasks:
+            # submitted longest path first: the log propensities and the actions feed the
+            # sort that tells whether steps repeat (for compress), which runs while the
+            # design matrix is written; results are read in the schema's order below
+            logp_task = tasks.submit(log_propensities)
+            action_task = tasks.submit(_bounded_column, frame, "action")
+            feature_tasks = [tasks.submit(_feature_pieces, frame, name) for name in features]
+            tell_repeats = (find_repeats and "rollout" not in columns
+                            and n_rows >= _threads.MIN_ROWS)
+            # (its columns in LoggedData.distinct_steps' order; the features only if need be)
+            later = [tasks.submit(_bounded_column, frame, "reward")]
+            if has_costs:
+                later.append(tasks.submit(_bounded_column, frame, cost_column))
+            distinct = tasks.submit(lambda: _no_repeated_value(
+                task.result() for task in [action_task, logp_task] + later)
+            ) if tell_repeats else None
+            column_tasks = [action_task, later[0], logp_task] + later[1:]
+
+            def fill(first: int, stop: int) -> None:
+                _fill_rows(design, [task.result() for task in feature_tasks], first, stop)
+
+            fill_tasks = [tasks.submit(fill, *rows) for rows in _threads.row_ranges(n_rows, 4)]
+            rows = np.arange(n_rows)  # while the cores work
+            for task in feature_tasks + column_tasks + fill_tasks:
+                task.result()
+            actions, rewards, logp = (task.result() for task in column_tasks[:3])
+            costs = column_tasks[3].result() if has_costs else None
+            found = distinct.result() if distinct is not None else None
+            distinct_steps = (found if found is not None or not tell_repeats
+                              else bool(_no_repeated_value(design[:, :-1].T)))
 
         if "rollout" in columns:
             rollout = _integer_column(frame, "rollout")
@@ -498,12 +566,15 @@ class LoggedData:
         if holdout_column is not None:
             marked = _marks(frame, holdout_column, order, starts)
         design = take(design)
-        return cls(features=design[:, :-1], feature_names=tuple(features),
+        data = cls(features=design[:, :-1], feature_names=tuple(features),
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
                    costs=None if costs is None else take(costs), rollout_ids=rollout_ids,
                    starts=starts.astype(np.int64, copy=False),
                    source_rows=order.astype(np.int64, copy=False), marked=marked,
                    design_with_intercept=design)
+        if tell_repeats:
+            data.__dict__["distinct_steps"] = distinct_steps  # the cached property, found above
+        return data
 
     @classmethod
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
@@ -522,7 +593,7 @@ class LoggedData:
                 needed, available, "stream it (--stream on the command line, "
                 "ParquetStream(path) in Python): memory then follows the batch size")
         return cls.from_arrow(parts.read(columns), features=features, cost_column=cost_column,
-                              holdout_column=holdout_column)
+                              holdout_column=holdout_column, find_repeats=True)
 
     @classmethod
     def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> "LoggedData":

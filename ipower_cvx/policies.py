@@ -147,6 +147,12 @@ class Policy(ABC):
         return np.hstack([X, np.ones((X.shape[0], 1))]) if self.intercept else X
 
     # ---------------------------------------------------------------- the math
+    @property
+    def uniform_log_prob(self) -> float | None:
+        """Every step's log-probability when it is one known constant (see
+        :attr:`DiscretePolicy.uniform_log_prob`), else None."""
+        return None
+
     @abstractmethod
     def log_prob(self, phi: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """log pi(a_t | x_t) for each step, shape (n,)."""
@@ -395,12 +401,15 @@ class DiscretePolicy(Policy):
         """The logged actions are 0..K-1 with propensities <= 1."""
         source.discrete_actions(self.n_actions)
 
+    @property
+    def uniform_log_prob(self) -> float | None:
+        """log(1/K) when theta = 0, the uniform policy every fit starts from: every step's
+        log-probability, known without a product with the design (None otherwise)."""
+        return None if self.theta.any() else -math.log(self.n_actions)
+
     def _uniform_log_prob(self, actions: np.ndarray) -> np.ndarray | None:
-        """log(1/K) at every step when theta = 0, the uniform policy every fit starts from
-        (no product with the design); None otherwise."""
-        if self.theta.any():
-            return None
-        return np.full(np.shape(actions)[0], -math.log(self.n_actions))
+        constant = self.uniform_log_prob
+        return None if constant is None else np.full(np.shape(actions)[0], constant)
 
     @classmethod
     def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
@@ -921,6 +930,10 @@ class GreedyPolicy(DiscretePolicy):
         if isinstance(self.base, LogisticPolicy):
             return (phi @ self.base.theta > 0).astype(np.int64)
         return np.argmax(phi @ self.base.theta.T, axis=1)
+
+    @property
+    def uniform_log_prob(self) -> float | None:
+        return None  # deterministic: probabilities 0 and 1
 
     def log_prob(self, phi, actions):
         hit = self._choice(phi) == np.asarray(actions).astype(np.int64)

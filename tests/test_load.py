@@ -63,7 +63,9 @@ def test_arrow_route_equals_the_pandas_route(rollouts, costs, tmp_path, threaded
     path = tmp_path / "log.parquet"
     _write(frame, path, row_group_size=128)  # many chunks, which the design reads as they are
     fast = LoggedData.from_parquet(path)
-    _same(fast, LoggedData.from_frame(pd.read_parquet(path)))
+    slow = LoggedData.from_frame(pd.read_parquet(path))
+    _same(fast, slow)
+    assert fast.distinct_steps == slow.distinct_steps  # told while reading / on first use
     # the design matrix: the features, then ones; the features a view of it
     design = fast.design(True)
     np.testing.assert_array_equal(design, np.column_stack([fast.features, np.ones(1000)]))
