@@ -366,9 +366,7 @@ class OffPolicyObjective:
 
     def log_weights(self, params: np.ndarray) -> np.ndarray:
         """log of the uncapped importance weights l_i(theta) - l_0i, shape (n_rollouts,)."""
-        log_w = self.loglik(params)  # a vector of its own: subtracted in place
-        log_w -= self.logging_loglik
-        return log_w
+        return self.loglik(params) - self.logging_loglik
 
     @property
     def return_range(self) -> tuple[float, float]:

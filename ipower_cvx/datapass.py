@@ -116,7 +116,7 @@ class RolloutTotals:
     @property
     def n_logged(self) -> int:
         """N, the number of logged rollouts before any merging: sum of counts."""
-        return int(self.counts.sum())
+        return int(self.counts.sum()) if self.merged else self.n_rollouts
 
 
 # ------------------------------------------------------------------ chunk functions (picklable)
@@ -313,8 +313,8 @@ class DataSource(ABC):
 
     def loglik(self, policy: Policy) -> np.ndarray:
         """l_i under ``policy``, shape (n_rollouts,)."""
-        if self.one_step and policy.uniform_log_prob is not None:  # alike at every step
-            return np.full(self.n_rollouts, policy.uniform_log_prob)
+        if self.one_step and policy.uniform_log_prob is not None:  # alike at every step:
+            return np.broadcast_to(policy.uniform_log_prob, (self.n_rollouts,))  # no pass
         return self._per_rollout(self.run_pass(_chunk_loglik, policy))
 
     def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
@@ -416,7 +416,9 @@ class InMemory(DataSource):
                        for r0, r1 in _slices(data, batch_rows)]
         self.piece_rows = max(chunk.data.n_steps for chunk in self.chunks)
         merged = counts is not None
-        counts = np.ones(data.n_rollouts) if counts is None else np.asarray(counts, float)
+        # all 1 unless merged: a read-only view of one number, not a vector
+        counts = (np.broadcast_to(1.0, (data.n_rollouts,)) if counts is None
+                  else np.asarray(counts, float))
         self.one_step = data.n_rollouts == data.n_steps
         self.return_range = (float(data.returns.min()), float(data.returns.max()))
         self.has_costs = data.costs is not None

@@ -191,42 +191,6 @@ class _ArrowColumns(Mapping):
         return self._table.num_columns
 
 
-#: rows per block when columns are written into a design matrix (see :func:`design_matrix`)
-_FILL_ROWS = 1 << 13
-
-
-def design_matrix(columns: Sequence[Sequence[np.ndarray]]) -> np.ndarray:
-    """The columns side by side, then a column of ones: the design matrix of a policy with an
-    intercept, which every pass then reads without a copy. Each column comes as consecutive
-    pieces (Arrow's chunks, read without concatenating them; or one array); the cores share
-    the rows."""
-    n = sum(piece.shape[0] for piece in columns[0])
-    design = np.empty((n, len(columns) + 1))
-    _threads.run_all([partial(_fill_rows, design, columns, *rows)
-                      for rows in _threads.row_ranges(n)], n)
-    return design
-
-
-def _fill_rows(design: np.ndarray, columns: Sequence[Sequence[np.ndarray]], first: int,
-               stop: int) -> None:
-    """Rows [first, stop) of :func:`design_matrix`, a block of rows at a time, each block
-    while it is in cache: a column at a time would stream the whole matrix through memory
-    once per column (2-3x slower at 10^7 rows)."""
-    lengths = [piece.shape[0] for piece in columns[0]]
-    if any([piece.shape[0] for piece in column] != lengths for column in columns[1:]):
-        columns = [[np.concatenate(column)] for column in columns]  # pieces that do not line up
-        lengths = [sum(lengths)]
-    offsets = np.cumsum([0] + lengths).tolist()
-    for k, (p0, p1) in enumerate(zip(offsets[:-1], offsets[1:])):
-        low, high = max(first, p0), min(stop, p1)
-        for start in range(low, high, _FILL_ROWS):
-            end = min(start + _FILL_ROWS, high)
-            block = design[start:end]
-            for j, column in enumerate(columns):
-                block[:, j] = column[k][start - p0:end - p0]
-            block[:, -1] = 1.0
-
-
 #: rows sampled to tell a column that may hold no repeat (a continuous feature) from one that
 #: surely does (a category, an action)
 _SAMPLE_ROWS = 4096
@@ -245,13 +209,13 @@ def _no_repeated_value(columns: Iterable[np.ndarray]) -> bool | None:
     return None
 
 
-def _feature_pieces(frame: "Mapping[str, Any]", name: str) -> list[np.ndarray]:
-    """A feature column, checked like :func:`_bounded_column`, as the pieces Arrow holds it
-    in (no concatenation), or as one array."""
+def _feature_into(frame: "Mapping[str, Any]", name: str, out: np.ndarray) -> None:
+    """Check a feature column like :func:`_bounded_column` and write it into ``out`` (a
+    column of the design matrix), from the pieces Arrow holds it in: no other copy."""
     pieces = frame.pieces(name) if isinstance(frame, _ArrowColumns) else None
-    if pieces is not None and all(_within(piece, MAX_MAGNITUDE) for piece in pieces):
-        return pieces
-    return [_bounded_column(frame, name)]  # a broken rule is found, and named, here
+    if pieces is None or not all(_within(piece, MAX_MAGNITUDE) for piece in pieces):
+        pieces = [_bounded_column(frame, name)]  # a broken rule is found, and named, here
+    np.concatenate(pieces, out=out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -337,8 +301,8 @@ class LoggedData:
         """The steps at ``index`` (a slice, a boolean mask or positions), with the per-rollout
         fields (``rollout_ids``, ``starts``, ``marked``) given for them; the design matrix
         follows the features, which stay a view of it."""
-        def take(v):
-            return None if v is None else np.ascontiguousarray(v[index])
+        def take(v):  # a slice is a view (the design keeps its layout), an index a copy
+            return None if v is None else v[index]
 
         design = take(self.design_with_intercept)
         return LoggedData(features=take(self.features) if design is None else design[:, :-1],
@@ -506,41 +470,39 @@ class LoggedData:
             # a new array (read from Arrow) takes its logarithm in place; a frame's is kept
             return np.log(p, out=p if p.base is None and p.flags.writeable else None)
 
-        # each column is converted and checked on its own, side by side, and the features
-        # written into the design matrix as soon as they are checked; the results are read
-        # in this order, so the first broken rule in it is the one reported
-        design = np.empty((n_rows, len(features) + 1))
+        # each column is converted and checked on its own, side by side; the features are
+        # written straight into the design matrix of a policy with an intercept (features,
+        # then ones), column-major so that each is one contiguous copy, and every pass then
+        # reads it without a copy. Results are read in the schema's order below, so the first
+        # broken rule in it is the one reported.
+        design = np.empty((n_rows, len(features) + 1), order="F")
         has_costs = cost_column is not None and cost_column in columns
+        tell_repeats = find_repeats and "rollout" not in columns and n_rows >= _threads.MIN_ROWS
         with _threads.Tasks(n_rows) as tasks:
-            # submitted longest path first: the log propensities and the actions feed the
-            # sort that tells whether steps repeat (for compress), which runs while the
-            # design matrix is written; results are read in the schema's order below
+            # the longest path first: the log propensities and the actions feed the sort that
+            # tells whether steps repeat (for compress), which runs while the features are
+            # written (its columns in LoggedData.distinct_steps' order)
             logp_task = tasks.submit(log_propensities)
             action_task = tasks.submit(_bounded_column, frame, "action")
-            feature_tasks = [tasks.submit(_feature_pieces, frame, name) for name in features]
-            tell_repeats = (find_repeats and "rollout" not in columns
-                            and n_rows >= _threads.MIN_ROWS)
-            # (its columns in LoggedData.distinct_steps' order; the features only if need be)
             later = [tasks.submit(_bounded_column, frame, "reward")]
             if has_costs:
                 later.append(tasks.submit(_bounded_column, frame, cost_column))
             distinct = tasks.submit(lambda: _no_repeated_value(
                 task.result() for task in [action_task, logp_task] + later)
             ) if tell_repeats else None
+            feature_tasks = [tasks.submit(_feature_into, frame, name, design[:, j])
+                             for j, name in enumerate(features)]
+            design[:, -1] = 1.0
+            rows = np.arange(n_rows)
             column_tasks = [action_task, later[0], logp_task] + later[1:]
-
-            def fill(first: int, stop: int) -> None:
-                _fill_rows(design, [task.result() for task in feature_tasks], first, stop)
-
-            fill_tasks = [tasks.submit(fill, *rows) for rows in _threads.row_ranges(n_rows, 4)]
-            rows = np.arange(n_rows)  # while the cores work
-            for task in feature_tasks + column_tasks + fill_tasks:
+            for task in feature_tasks + column_tasks:
                 task.result()
             actions, rewards, logp = (task.result() for task in column_tasks[:3])
             costs = column_tasks[3].result() if has_costs else None
             found = distinct.result() if distinct is not None else None
-            distinct_steps = (found if found is not None or not tell_repeats
-                              else bool(_no_repeated_value(design[:, :-1].T)))
+        # the features are the last columns to try, if no other one settles it
+        distinct_steps = (found if found is not None or not tell_repeats
+                          else bool(_no_repeated_value(design[:, :-1].T)))
 
         if "rollout" in columns:
             rollout = _integer_column(frame, "rollout")
@@ -565,7 +527,7 @@ class LoggedData:
         marked = None
         if holdout_column is not None:
             marked = _marks(frame, holdout_column, order, starts)
-        design = take(design)
+        design = design if identity else design[order]  # (its layout kept in order)
         data = cls(features=design[:, :-1], feature_names=tuple(features),
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
                    costs=None if costs is None else take(costs), rollout_ids=rollout_ids,

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ipower_cvx import LoggedData, LogisticPolicy, LogValidationError, SoftmaxPolicy
-from ipower_cvx import _threads, datapass, estimators, logs
+from ipower_cvx import _threads, datapass, estimators
 from ipower_cvx.datapass import compress
 from ipower_cvx.estimators import WeightMoments, estimate
 
@@ -132,13 +132,6 @@ def test_a_column_named_twice_in_a_frame_is_refused():
     with pytest.raises(LogValidationError, match="twice") as info:
         LoggedData.from_frame(frame)
     assert info.value.column == "x_0"
-
-
-def test_design_matrix_from_pieces_that_do_not_line_up(threaded):
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(size=300), rng.normal(size=300)
-    design = logs.design_matrix([[a[:100], a[100:]], [b[:250], b[250:]]])
-    np.testing.assert_array_equal(design, np.column_stack([a, b, np.ones(300)]))
 
 
 def test_run_all_keeps_order_and_the_first_failure():
