@@ -467,8 +467,10 @@ class LoggedData:
             if not p.min() > 0:
                 _require(p <= 0, None, "propensity", "must be > 0 (an action the logging "
                          "policy could not take cannot be reweighted)")
-            # a new array (read from Arrow) takes its logarithm in place; a frame's is kept
-            return np.log(p, out=p if p.base is None and p.flags.writeable else None)
+            # read from Arrow, p is a new array of ours: its logarithm is taken in place (a
+            # frame's values are the caller's, never written)
+            ours = isinstance(frame, _ArrowColumns) and p.flags.writeable
+            return np.log(p, out=p if ours else None)
 
         # each column is converted and checked on its own, side by side; the features are
         # written straight into the design matrix of a policy with an intercept (features,

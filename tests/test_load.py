@@ -81,6 +81,13 @@ def test_nullable_and_odd_types_take_the_pandas_rules(tmp_path):
     _same(LoggedData.from_parquet(path), LoggedData.from_frame(pd.read_parquet(path)))
 
 
+def test_the_callers_frame_is_never_written(threaded):
+    frame = _frame(300)
+    before = frame.copy()
+    LoggedData.from_frame(frame)
+    pd.testing.assert_frame_equal(frame, before)
+
+
 def _broken(rule: str, n: int = 700) -> pd.DataFrame:
     frame = _frame(n, seed=1)
     row = 517  # in the fifth of six row groups
