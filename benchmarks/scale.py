@@ -25,7 +25,7 @@ first. Per size it prints, every comparison measured side by side in the same pr
 * ``cli_first_row_s``: from launching ``ipower-cvx fit FILE`` to its first history row
   (read, validation, merging, the starting policy's pass), ``cli_fixed_s`` (the same on the
   file's first 1,000 rows: Python start-up, imports, argument checks), ``cli_read_s``
-  (pyarrow's read), each the median of 3 runs, and ``cli_first_row_over_arrow`` = (first row
+  (pyarrow's read), each the median of 5 runs, and ``cli_first_row_over_arrow`` = (first row
   - fixed) / read; ``cli_import_s``, the imports alone.
 
 ``--streamed N`` writes an N-row bandit log (one step per rollout; ``--rollout-length L`` for
@@ -93,6 +93,8 @@ def run_in_memory(n: int) -> dict:
     tmp = tempfile.TemporaryDirectory()
     path = Path(tmp.name) / "log.parquet"
     make_frame(n, seed=1).to_parquet(path, index=False)
+    # first, while this process holds nothing large: the CLI's memory is then its own
+    out.update(cli_first_row(path))
 
     # the whole T = 1, cv = 0 fit (nonnegative rewards: a weighted logistic regression), from a
     # LoggedData and from the file, beside scikit-learn on the same weighted rows
@@ -168,7 +170,6 @@ def run_in_memory(n: int) -> dict:
         out["exact_over_model"] = out["exact_step_s"] / out["model_signed_step_s"]
         out["rel_gap_exact"] = float(np.linalg.norm(fast.params - exact.params)
                                      / np.linalg.norm(exact.params))
-    out.update(cli_first_row(path))
     tmp.cleanup()
     return out
 
@@ -188,7 +189,7 @@ def _seconds_to_first_row(path: Path) -> float:
     return first
 
 
-def cli_first_row(path: Path, repeats: int = 3) -> dict:
+def cli_first_row(path: Path, repeats: int = 5) -> dict:
     """The CLI's first history row (iteration 0: read, validated, merged, the starting
     policy's pass and estimates done) against pyarrow's read of the file.
 

@@ -278,11 +278,11 @@ class LoggedData:
 
     @cached_property
     def distinct_steps(self) -> bool:
-        """True when no two steps can be alike: the actions, log propensities, rewards, costs
+        """True when no two steps can be alike: the log propensities, actions, rewards, costs
         or a feature hold no value twice (one sort of one column; a large one-step log is
         told while it is read). False: steps may repeat (see ``datapass.compress``)."""
         extra = [] if self.costs is None else [self.costs]
-        return bool(_no_repeated_value([self.actions, self.log_propensities, self.rewards]
+        return bool(_no_repeated_value([self.log_propensities, self.actions, self.rewards]
                                        + extra + list(self.features.T)))
 
     def design(self, intercept: bool) -> np.ndarray:
@@ -490,7 +490,7 @@ class LoggedData:
             if has_costs:
                 later.append(tasks.submit(_bounded_column, frame, cost_column))
             distinct = tasks.submit(lambda: _no_repeated_value(
-                task.result() for task in [action_task, logp_task] + later)
+                task.result() for task in [logp_task, action_task] + later)
             ) if tell_repeats else None
             feature_tasks = [tasks.submit(_feature_into, frame, name, design[:, j])
                              for j, name in enumerate(features)]
@@ -631,10 +631,14 @@ class ParquetParts:
         """The whole log's ``columns`` as one Arrow table."""
         import pyarrow as pa
         import pyarrow.dataset as ds
+        from pyarrow import fs
 
         try:
-            return ds.dataset(list(self.files), schema=self.schema,
-                              format="parquet").to_table(columns=list(columns))
+            # memory-mapped: the pages are decoded from the page cache, without a read into
+            # buffers first (a quarter faster); the columns are copied out while validated
+            return ds.dataset(list(self.files), schema=self.schema, format="parquet",
+                              filesystem=fs.LocalFileSystem(use_mmap=True)
+                              ).to_table(columns=list(columns))
         except (pa.ArrowException, OSError) as exc:
             raise unreadable(self.files[0] if len(self.files) == 1 else Path(self.files[0]).parent,
                              exc) from None
