@@ -93,8 +93,9 @@ def run_in_memory(n: int) -> dict:
     tmp = tempfile.TemporaryDirectory()
     path = Path(tmp.name) / "log.parquet"
     make_frame(n, seed=1).to_parquet(path, index=False)
-    # first, while this process holds nothing large: the CLI's memory is then its own
-    out.update(cli_first_row(path))
+    # first, in a process of its own: the CLI runs beside nothing large, and the reads it is
+    # compared with leave nothing in this process's peak memory
+    out.update(_child(["--cli-file", str(path)]))
 
     # the whole T = 1, cv = 0 fit (nonnegative rewards: a weighted logistic regression), from a
     # LoggedData and from the file, beside scikit-learn on the same weighted rows
@@ -284,10 +285,14 @@ def main() -> None:
                         "cached in this folder (ParquetStream(cache_dir=...))")
     parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--stream-file", help=argparse.SUPPRESS)
+    parser.add_argument("--cli-file", help=argparse.SUPPRESS)
     parser.add_argument("--scheduler", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         print(json.dumps(run_in_memory(int(args.one))))
+        return
+    if args.cli_file:
+        print(json.dumps(cli_first_row(Path(args.cli_file))))
         return
     if args.stream_file:
         print(json.dumps(run_streamed(Path(args.stream_file), args.scheduler, args.cache_dir)))
