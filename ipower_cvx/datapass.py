@@ -472,13 +472,11 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     one integer per row); rows that share a hash are compared in full, so a collision never
     merges different rows.
     """
-    if data.n_rollouts != data.n_steps:
+    if data.n_rollouts != data.n_steps or data.distinct_steps:
         return None
     columns = [data.features, data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
         columns.append(data.costs)
-    if data.distinct_steps:
-        return None
     hashes = _row_hashes(columns)
     ordered = np.sort(hashes)
     if (ordered[1:] != ordered[:-1]).all():  # no two rows alike: nothing to merge

@@ -600,8 +600,9 @@ class LoggedData:
 
 
 #: peak bytes of an in-memory fit per 8-byte value of the log's schema columns: the Arrow
-#: table, its pandas frame, the validated arrays, the design matrix kept between passes and a
-#: pass's temporaries (measured: benchmarks/scale.py, peak RSS of the fit from the file)
+#: table, the validated arrays with the design matrix, and the fit's temporaries (measured:
+#: benchmarks/scale.py, 4,043 MiB at 10^7 rows of 7 columns, 7.2 per value, in a process that
+#: also holds scikit-learn's copy of the rows)
 IN_MEMORY_FACTOR = 8
 
 
