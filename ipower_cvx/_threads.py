@@ -1,12 +1,12 @@
 """Independent work on a large log, side by side on the machine's cores: numpy and pyarrow
-release the GIL in their loops, so the columns of a log (or ranges of its rows) are converted
-and checked by threads at once."""
+release the GIL in their loops, so the columns of a log are converted and checked by threads
+at once."""
 
 from __future__ import annotations
 
 import os
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any, Callable, Sequence, TypeVar
+from typing import Any, Callable, TypeVar
 
 T = TypeVar("T")
 
@@ -49,20 +49,3 @@ class Tasks:
     def __exit__(self, *exc: Any) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-def run_all(calls: Sequence[Callable[[], T]], rows: int) -> list[T]:
-    """``[call() for call in calls]``, on threads when ``rows`` makes it worth it. A failure
-    is raised as the loop would raise it: the first failing call's, in order."""
-    with Tasks(rows if len(calls) > 1 else 0) as tasks:
-        futures = [tasks.submit(call) for call in calls]
-        return [future.result() for future in futures]
-
-
-def row_ranges(rows: int, per_core: int = 1) -> list[tuple[int, int]]:
-    """[start, stop) ranges splitting ``rows`` rows evenly, ``per_core`` for each core (more
-    than one lets a core that is free first take the next); one range below
-    :data:`MIN_ROWS`."""
-    parts = cores() * per_core if rows >= MIN_ROWS else 1
-    bounds = [rows * k // parts for k in range(parts + 1)]
-    return list(zip(bounds[:-1], bounds[1:]))

@@ -167,15 +167,8 @@ class _ArrowColumns(Mapping):
     def floats(self, name: str) -> Any:
         """A column of plain numbers as one new float64 array, its chunks cast and copied
         straight into it; any other column as its Series."""
-        if name in self._series:
-            return self._series[name]
-        column = self._table.column(name)
-        out = np.empty(len(column))
-        start = 0
-        for chunk in getattr(column, "chunks", [column]):
-            out[start:start + len(chunk)] = chunk.to_numpy()
-            start += len(chunk)
-        return out
+        pieces = self.pieces(name)
+        return self._series[name] if pieces is None else np.concatenate(pieces, dtype=np.float64)
 
     def pieces(self, name: str) -> list[np.ndarray] | None:
         """A column of plain numbers as its chunks, each without a copy (None: not plain)."""
@@ -502,9 +495,6 @@ class LoggedData:
             actions, rewards, logp = (task.result() for task in column_tasks[:3])
             costs = column_tasks[3].result() if has_costs else None
             found = distinct.result() if distinct is not None else None
-        # the features are the last columns to try, if no other one settles it
-        distinct_steps = (found if found is not None or not tell_repeats
-                          else bool(_no_repeated_value(design[:, :-1].T)))
 
         if "rollout" in columns:
             rollout = _integer_column(frame, "rollout")
@@ -536,8 +526,8 @@ class LoggedData:
                    starts=starts.astype(np.int64, copy=False),
                    source_rows=order.astype(np.int64, copy=False), marked=marked,
                    design_with_intercept=design)
-        if tell_repeats:
-            data.__dict__["distinct_steps"] = distinct_steps  # the cached property, found above
+        if found is not None:  # the cached property, settled above by a column other than
+            data.__dict__["distinct_steps"] = found  # the features (tried on first use)
         return data
 
     @classmethod

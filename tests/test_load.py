@@ -141,16 +141,19 @@ def test_a_column_named_twice_in_a_frame_is_refused():
     assert info.value.column == "x_0"
 
 
-def test_run_all_keeps_order_and_the_first_failure():
+@pytest.mark.parametrize("rows", [1, 1 << 20])  # in the calling thread, and on threads
+def test_tasks_keep_order_and_the_first_failure(rows):
     def fail(message):
         raise ValueError(message)
 
-    assert _threads.run_all([lambda k=k: k * k for k in range(5)], 1 << 20) == [0, 1, 4, 9, 16]
-    with pytest.raises(ValueError, match="first"):
-        _threads.run_all([lambda: 1, lambda: fail("first"), lambda: fail("second")], 1 << 20)
-    ranges = _threads.row_ranges(1_000_003)
-    assert ranges[0][0] == 0 and ranges[-1][1] == 1_000_003
-    assert all(r[1] == s[0] for r, s in zip(ranges, ranges[1:]))
+    with _threads.Tasks(rows) as tasks:
+        squares = [tasks.submit(lambda k=k: k * k) for k in range(5)]
+        assert [task.result() for task in squares] == [0, 1, 4, 9, 16]
+        failures = [tasks.submit(lambda: 1), tasks.submit(fail, "first"),
+                    tasks.submit(fail, "second")]
+        with pytest.raises(ValueError, match="first"):
+            for task in failures:
+                task.result()
 
 
 # ------------------------------------------------------------------ duplicate rows
