@@ -10,7 +10,8 @@ re-anchors the bound at the new policy (N. Le Roux, *Efficient iterative policy 
 from importlib import import_module
 
 from .errors import (BudgetError, ClusterError, IPowerError, LogReadError, LogValidationError,
-                     MemoryLimitError, NotFittedError, PolicyFileError, SolverError)
+                     MemoryLimitError, MissingExtraError, NotFittedError, ParameterError,
+                     PolicyFileError, SolverError)
 
 #: the public names of the heavy modules, imported on first use: importing the package (and so
 #: starting the command line, which handles Ctrl-C from its first line) does not load CVXPY
@@ -24,7 +25,8 @@ _LAZY = {"Estimate": "estimators", "estimate": "estimators", "LoggedData": "logs
 __all__ = [
     "BudgetError", "ClusterError", "DaskSource", "DiscretePolicy", "Estimate", "GaussianPolicy",
     "GreedyPolicy", "IPower", "IPowerError", "LogReadError", "LogValidationError", "LoggedData",
-    "LogisticPolicy", "MemoryLimitError", "NotFittedError", "ParquetStream", "Policy",
+    "LogisticPolicy", "MemoryLimitError", "MissingExtraError", "NotFittedError", "ParameterError",
+    "ParquetStream", "Policy",
     "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "estimate", "evaluate",
     "open_source", "plot_history",
 ]

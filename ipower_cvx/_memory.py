@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import os
 
+from .errors import ParameterError
+
 
 #: an environment variable that caps the memory ipower_cvx counts on (bytes, or with a
 #: K, M, G suffix): for a machine shared with other jobs, and for tests of a small machine
@@ -21,7 +23,7 @@ def available_bytes() -> int:
         try:
             cap = int(float(limit[:-1] if scale > 1 else limit) * scale)
         except ValueError:
-            raise ValueError(f"{LIMIT_VARIABLE}={limit!r}: must be a number of bytes, "
+            raise ParameterError(f"{LIMIT_VARIABLE}={limit!r}: must be a number of bytes, "
                              "optionally with a K, M or G suffix") from None
         return min(cap, _system_available())
     return _system_available()

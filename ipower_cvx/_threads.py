@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
+from collections.abc import Callable
 
 T = TypeVar("T")
 
@@ -33,7 +34,7 @@ class Tasks:
         parallel = rows >= MIN_ROWS and cores() > 1
         self._pool = ThreadPoolExecutor(cores()) if parallel else None
 
-    def submit(self, fn: Callable[..., T], *args: Any) -> "Future[T]":
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
         if self._pool is not None:
             return self._pool.submit(fn, *args)
         done: Future[T] = Future()
@@ -43,7 +44,7 @@ class Tasks:
             done.set_exception(exc)
         return done
 
-    def __enter__(self) -> "Tasks":
+    def __enter__(self) -> Tasks:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -116,7 +116,7 @@ class Surrogate(_Bound):
         A constant beyond b (the variance penalty's).
     """
 
-    objective: "OffPolicyObjective"
+    objective: OffPolicyObjective
     anchor: np.ndarray
     baseline: float
     coef: np.ndarray
@@ -244,7 +244,7 @@ class CostBound:
         g_i of the rollouts with k_i > 0 (the exp-affine terms of the conservative form).
     """
 
-    objective: "OffPolicyObjective"
+    objective: OffPolicyObjective
     anchor: np.ndarray
     budget: float
     coef: np.ndarray
@@ -326,7 +326,7 @@ class OffPolicyObjective:
         Fixes the family, the features and the intercept; its own parameters are not used.
     """
 
-    def __init__(self, logs: "LoggedData | DataSource", policy: Policy):
+    def __init__(self, logs: LoggedData | DataSource, policy: Policy):
         self.source = open_source(logs)
         self.policy = policy
         totals = self.source.totals
@@ -546,7 +546,7 @@ class RowwiseSurrogate(_Bound):
     x_i), so the driver holds the anchor and a few sums, not one float per row. Same interface
     and same values as :class:`Surrogate` on the same log."""
 
-    objective: "RowwiseObjective"
+    objective: RowwiseObjective
     bound: RowBound
     l2: float
 

@@ -1,8 +1,9 @@
 """The ``ipower-cvx`` command.
 
-Exit codes: 0 on success, 2 on bad input or usage, 1 when the inner program cannot be solved or
-the Dask cluster fails, 3 when the deploy gate (--safety) refuses the policy, 130 on SIGINT and
-143 on SIGTERM.
+Exit codes: 0 on success, 2 on bad input or usage (every deliberate refusal is an
+:class:`~ipower_cvx.errors.IPowerError`), 1 when the inner program cannot be solved or the Dask
+cluster fails, 3 when the deploy gate (--safety) refuses the policy, 130 on SIGINT and 143 on
+SIGTERM. Any other exception is a bug: its traceback, a line asking for a report, and exit 1.
 Every error is one readable line on stderr; with ``--json`` stdout carries exactly one JSON
 object and everything else (the per-iteration table, the summary) goes to stderr.
 """
@@ -17,34 +18,18 @@ import os
 import signal
 import sys
 import threading
+import traceback
 import warnings
 from contextlib import nullcontext
 from pathlib import Path
-from typing import NoReturn, Sequence
+from typing import NoReturn
+from collections.abc import Sequence
 
 # Only the standard library and the error types at import time: NumPy, pandas and CVXPY are
 # imported inside main(), after the signal handlers are set, so that Ctrl-C or SIGTERM during
 # start-up is the same one line as later.
 from ._atomic import atomic_path
-from .errors import (ClusterError, IPowerError, LogReadError, MemoryLimitError, SolverError,
-                     gib)
-
-#: (history column, label, width, format) of the table ``fit`` prints as it goes
-_COLUMNS = (("iteration", "iter", 4, "d"), ("status", "status", 18, "s"),
-            ("surrogate", "surrogate", 10, ".5g"), ("ips", "ips", 10, ".5g"),
-            ("snips", "snips", 10, ".5g"), ("ess", "ess", 9, ".1f"),
-            ("max_weight", "max_w", 8, ".4g"), ("baseline", "baseline", 9, ".4g"),
-            ("solve_seconds", "seconds", 8, ".2f"))
-#: with a budget, also these
-_BUDGET_COLUMNS = (("cost", "cost", 9, ".5g"), ("dual", "dual", 9, ".4g"))
-#: with held-out data, also these
-_HOLDOUT_COLUMNS = (("holdout_ips", "ho_ips", 10, ".5g"), ("holdout_ci_low", "ho_low", 10, ".5g"))
-#: with a reward model, also these
-_DR_COLUMNS = (("dr", "dr", 10, ".5g"),)
-_HOLDOUT_DR_COLUMNS = (("holdout_dr", "ho_dr", 10, ".5g"),)
-#: for an objective other than ips, its value
-_OBJECTIVE_COLUMNS = (("objective", "objective", 10, ".5g"),)
-
+from .errors import ClusterError, IPowerError, MemoryLimitError, SolverError, gib
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, exit 2 (argparse adds usage)
@@ -68,15 +53,6 @@ def _on_sigterm(signum, frame):
     raise _Terminated()
 
 
-def _cap(text: str) -> float | None:
-    if text.lower() == "none":
-        return None
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"--cap {text}: must be a positive number or 'none'")
-    return value
-
-
 def _features(text: str) -> list[str]:
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
@@ -97,10 +73,9 @@ def _reward_flags(parser: argparse.ArgumentParser) -> None:
 
 def _parser() -> _Parser:
     from .datapass import BATCH_ROWS, WAIT_WORKERS
-    from .objectives import OBJECTIVES
-    from .optimizer import CONSTRAINTS, DEPLOY, SELECT, STRATEGIES
-    from .trust import BOUNDS
-    from .policies import FAMILIES
+    from .params import PARAMS
+
+    from .params import parse_cap
 
     parser = _Parser(prog="ipower-cvx", description="Offline policy optimisation with Iterative "
                      "PoWER: concave lower bounds solved as convex programs.")
@@ -110,23 +85,16 @@ def _parser() -> _Parser:
 
     fit = sub.add_parser("fit", help="learn a policy from logs")
     fit.add_argument("logs", help="Parquet file (or directory) of logged steps")
-    fit.add_argument("--policy", required=True, choices=sorted(FAMILIES))
     fit.add_argument("--features", type=_features, help="feature columns (default: the x_* columns)")
-    fit.add_argument("--no-intercept", action="store_true", help="do not append a constant feature")
-    fit.add_argument("--sigma", type=float, help="gaussian: fixed standard deviation (default: learned)")
-    fit.add_argument("--n-actions", type=int, help="softmax: number of actions (default: inferred)")
-    fit.add_argument("--iterations", type=int, default=10, help="outer iterations T (default 10)")
-    fit.add_argument("--cap", type=_cap, default=20.0, help="weight cap, or 'none' (default 20)")
-    fit.add_argument("--cv", type=float, default=0.99, help="control variate as a fraction of b* (default 0.99)")
-    fit.add_argument("--baseline", type=float, help="a fixed control variate b (overrides --cv)")
-    fit.add_argument("--l2", type=float, default=1e-4, help="ridge penalty (default 1e-4)")
-    fit.add_argument("--min-ess", type=float, help="stop when the ESS falls under this floor")
-    fit.add_argument("--tol", type=float, default=1e-9, help="relative-improvement tolerance")
     fit.add_argument("--init", help="start from this saved policy (default theta = 0)")
-    fit.add_argument("--solver", default="CLARABEL", help="CVXPY conic solver (default CLARABEL)")
-    fit.add_argument("--strategy", choices=STRATEGIES, default="auto",
-                     help="inner solve: one program over every step (exact), trust-region "
-                     "programs over the parameters (model), or by size (auto, the default)")
+    groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
+    for param in PARAMS.values():  # every estimator parameter that has a flag, from its table
+        if param.cli_flag is None:
+            continue
+        where = (fit if param.group is None else
+                 groups.setdefault(param.group, fit.add_mutually_exclusive_group()))
+        param.add_flag(where)
+    fit._option_string_actions["--policy"].required = True
     fit.add_argument("--stream", action="store_true", help="read the log batch by batch on "
                      "every pass (memory bounded by --batch-rows, not by the file)")
     fit.add_argument("--cache-dir", metavar="DIR", help="--stream, one-step logs: keep the "
@@ -143,49 +111,14 @@ def _parser() -> _Parser:
     fit.add_argument("--out", help="write the learned policy here (JSON)")
     fit.add_argument("--history", help="write the per-iteration history here (CSV; default: "
                      "next to --out as NAME.history.csv)")
-    budget = fit.add_mutually_exclusive_group()
-    budget.add_argument("--budget", type=float, help="keep the estimated cost per rollout at or "
-                        "under B")
-    budget.add_argument("--budget-ratio", type=float, help="B = R x the logging policy's mean "
-                        "cost per rollout")
     fit.add_argument("--cost-column", default="cost", help="the cost column (default cost)")
-    fit.add_argument("--constraint", choices=CONSTRAINTS, default="linearised",
-                     help="budget form: affine, met at convergence (linearised, the default), or "
-                     "an upper bound met at every iterate (conservative; exact strategy)")
-    fit.add_argument("--equality", action="store_true", help="linearised: hold the cost at B")
-    held = fit.add_mutually_exclusive_group()
-    held.add_argument("--holdout", type=float, metavar="F", help="hold out this fraction of "
-                      "the rollouts (a seeded split by rollout): every iterate is estimated on "
-                      "them, unseen by the fit")
-    held.add_argument("--holdout-column", metavar="COL", help="hold out the rollouts this "
-                      "boolean or 0/1 column marks (a split by time, say)")
-    fit.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
-    fit.add_argument("--select", choices=SELECT, default="last", help="the policy written: the "
-                     "last iterate, or the one with the highest held-out lower bound")
-    fit.add_argument("--deploy", choices=DEPLOY, default="stochastic", help="discrete "
-                     "policies: write the iterate, its argmax (greedy) form, or whichever has "
-                     "the higher held-out lower bound (auto)")
-    fit.add_argument("--stop-on-holdout", type=int, metavar="K", help="stop when the held-out "
-                     "lower bound has not improved for K iterations")
-    fit.add_argument("--safety", type=float, metavar="DELTA", help="deploy gate: test the "
-                     "policy once on a safety part of the held-out data (half of it; --holdout "
-                     "0.5 by default) and write it only if it beats the logging policy with "
-                     "probability >= 1 - DELTA (else exit 3)")
-    fit.add_argument("--safety-bound", choices=BOUNDS, default="t", help="the gate's bounds: "
-                     "Student-t (default) or empirical Bernstein (conservative)")
-    fit.add_argument("--objective", choices=OBJECTIVES, default="ips", help="the estimator "
-                     "maximised: importance sampling with the control variate (ips, the "
-                     "default), self-normalised (snips), doubly robust (dr: needs "
-                     "--reward-model or --q-columns) or variance-penalised (crm)")
-    fit.add_argument("--variance-penalty", type=float, default=1.0, metavar="LAMBDA",
-                     help="crm: maximise mean - LAMBDA sqrt(variance / N) (default 1)")
     _reward_flags(fit)
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     ev = sub.add_parser("evaluate", help="estimate a saved policy's value on logs")
     ev.add_argument("policy", help="saved policy (JSON)")
     ev.add_argument("logs", help="Parquet file (or directory) of logged steps")
-    ev.add_argument("--cap", type=_cap, default=None, help="weight cap, or 'none' (default none)")
+    ev.add_argument("--cap", type=parse_cap, default=None, help="weight cap, or 'none' (default none)")
     ev_held = ev.add_mutually_exclusive_group()
     ev_held.add_argument("--holdout", type=float, metavar="F", help="estimate on the held-out "
                          "part of the split fit --holdout F --seed S made (rollouts it never saw)")
@@ -295,24 +228,6 @@ def _err(line: str) -> None:
     tqdm.write(line, file=sys.stderr)
 
 
-def _print_row(row: dict, objective: str = "ips") -> None:
-    """One history row of the table; an objective other than ips adds its value."""
-    columns = (_COLUMNS + (_OBJECTIVE_COLUMNS if objective != "ips" else ())
-               + (_BUDGET_COLUMNS if "cost" in row else ())
-               + (_DR_COLUMNS if "dr" in row else ())
-               + (_HOLDOUT_COLUMNS if "holdout_ips" in row else ())
-               + (_HOLDOUT_DR_COLUMNS if "holdout_dr" in row else ()))
-    if row["iteration"] == 0:
-        _err(" ".join(f"{label:>{width}}" for _, label, width, _ in columns))
-    cells = []
-    for name, _, width, fmt in columns:
-        value = row[name]
-        missing = isinstance(value, float) and math.isnan(value)
-        cells.append(f"{'-':>{width}}" if missing else f"{value:>{width}{fmt}}")
-    note = "" if row["accepted"] else "  (rejected: ESS under min_ess)"
-    _err(" ".join(cells) + note)
-
-
 def _summary(label: str, est) -> str:
     from .estimators import LEVEL
 
@@ -407,7 +322,9 @@ def _reward_model(args: argparse.Namespace):
 
 def _fit(args: argparse.Namespace) -> int:
     from .datapass import open_source
+    from .history import HistoryRow, table_lines
     from .optimizer import IPower
+    from .params import PARAMS
     from .policies import Policy
 
     if args.batch_rows < 1 or args.workers < 1:
@@ -419,25 +336,12 @@ def _fit(args: argparse.Namespace) -> int:
     _check_outputs("fit", [args.logs, args.init],
                    [("--out", args.out), ("--history", history_path)])
     init = Policy.load(args.init) if args.init else None
-    opt = IPower(policy=args.policy, iterations=args.iterations, cap=args.cap, cv=args.cv,
-                 baseline=args.baseline, l2=args.l2, min_ess=args.min_ess, tol=args.tol, init=init,
-                 sigma=args.sigma, n_actions=args.n_actions, intercept=not args.no_intercept,
-                 solver=args.solver, strategy=args.strategy, budget=args.budget,
-                 budget_ratio=args.budget_ratio, constraint=args.constraint,
-                 equality=args.equality, holdout=args.holdout, seed=args.seed,
-                 holdout_column=args.holdout_column, select=args.select,
-                 stop_on_holdout=args.stop_on_holdout, safety=args.safety,
-                 safety_bound=args.safety_bound, deploy=args.deploy, objective=args.objective,
-                 variance_penalty=args.variance_penalty,
-                 reward_model=_reward_model(args))
-    opt._validate()  # a bad argument is reported before a cluster starts or a file is read
+    opt = IPower(init=init, reward_model=_reward_model(args),
+                 **{name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag})
+    opt.check_params()  # a bad argument is reported before a cluster starts or a file is read
     if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
         raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "
                           "are decoded once; on Dask each worker reads its own)")
-    if (args.budget is None and args.budget_ratio is None) and (
-            args.equality or args.constraint != "linearised"):
-        raise _UsageError("ipower-cvx fit: --constraint and --equality need --budget or "
-                          "--budget-ratio")
     where = dict(features=args.features, cost_column=args.cost_column,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
                  progress=True, wait_workers=args.wait_workers,
@@ -454,11 +358,12 @@ def _fit(args: argparse.Namespace) -> int:
         source = open_source(args.logs, stream=True, **where)
     try:
         with _iteration_bar(args.iterations) as bar:
-            def progress(row: dict) -> None:
-                _print_row(row, args.objective)
-                bar.update(row["iteration"] > 0)
+            def progress(row: HistoryRow) -> None:
+                for line in table_lines(row, args.objective):
+                    _err(line)
+                bar.update(row.iteration > 0)
 
-            opt.callback = progress
+            opt.set_params(callback=progress)
             opt.fit(source)
     finally:
         source.close()
@@ -590,10 +495,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ClusterError as exc:
         print(f"ipower-cvx: dask: {exc}", file=sys.stderr)
         code = 1
-    except (IPowerError, ValueError, LogReadError) as exc:
-        print(f"ipower-cvx: {exc}", file=sys.stderr)
-        code = 2
-    except ImportError as exc:  # an optional extra that is not installed
+    except IPowerError as exc:  # a deliberate refusal: bad input, or an extra not installed
         print(f"ipower-cvx: {exc}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, _Terminated) as exc:
@@ -603,6 +505,11 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"partial output written{resumable if _command == 'cartpole' else ''}",
               file=sys.stderr)
         code = 143 if terminated else 130
+    except Exception:  # anything untyped is a bug of ours, not the user's mistake
+        traceback.print_exc()
+        print(f"ipower-cvx: internal error ({_command or 'start-up'}): this is a bug; please "
+              "report it with the traceback above", file=sys.stderr)
+        code = 1
     finally:
         logging.getLogger("ipower_cvx").removeHandler(notices)
         if main_thread:

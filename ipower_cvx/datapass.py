@@ -34,12 +34,14 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import pandas as pd
 
-from .errors import ClusterError, IPowerError, LogValidationError, first_line
+from .errors import (ClusterError, IPowerError, LogValidationError, MissingExtraError,
+                     ParameterError, first_line)
 from .logs import LoggedData, parquet_parts, schema_columns, unreadable
 from .policies import Policy
 from .trust import Part
@@ -235,7 +237,7 @@ def _chunk_discrete(chunk: Chunk, n_actions: int | None) -> int:
     return chunk.data.discrete_actions(n_actions)
 
 
-def _apply(fn: Callable, chunk: "Chunk | LogValidationError | None", *args):
+def _apply(fn: Callable, chunk: Chunk | LogValidationError | None, *args):
     """``fn(chunk, *args)``, with a broken rule returned rather than raised, so that the pass
     goes on and counts it in every piece; a piece that failed to validate passes through."""
     if chunk is None or isinstance(chunk, LogValidationError):
@@ -365,12 +367,12 @@ class DataSource(ABC):
         found = self.run_pass(_chunk_discrete, None if n_actions is None else int(n_actions))
         return int(n_actions) if n_actions is not None else max(found)
 
-    def restricted(self, part: Part) -> "DataSource":
+    def restricted(self, part: Part) -> DataSource:
         """The same log restricted to the rollouts of ``part`` (see :mod:`ipower_cvx.trust`)."""
-        raise TypeError(f"{type(self).__name__} cannot be split: pass a LoggedData or a "
-                        "Parquet path")
+        raise ParameterError(f"{type(self).__name__} cannot be split: pass a LoggedData or a "
+                             "Parquet path")
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (nothing to release by default)
         """Release what the back end holds (a Dask client)."""
 
 
@@ -433,7 +435,7 @@ class InMemory(DataSource):
     def _map(self, fn, *args):
         return [_apply(fn, chunk, *args) for chunk in self.chunks]
 
-    def restricted(self, part: Part) -> "InMemory":
+    def restricted(self, part: Part) -> InMemory:
         keep = part.keep(self.data.rollout_ids, self.data.marked)
         if not keep.any():
             raise LogValidationError("*", "the logs are empty: at least one row is needed")
@@ -563,7 +565,7 @@ class PieceCache:
         folder = Path(folder)
         free = shutil.disk_usage(folder).free
         if needed_bytes > free:
-            raise ValueError(f"cache_dir {folder}: the decoded log needs about "
+            raise ParameterError(f"cache_dir {folder}: the decoded log needs about "
                              f"{needed_bytes / 2**30:.1f} GiB, {free / 2**30:.1f} GiB free "
                              "(choose another folder, or stream without a cache)")
         handle, self.path = tempfile.mkstemp(prefix="ipower-cvx-", suffix=".f64", dir=folder)
@@ -638,7 +640,7 @@ def _read_chunk(table, offset: int, features, cost_column,
 
 
 def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray | None,
-                     part: Part | None = None) -> "Chunk | LogValidationError | None":
+                     part: Part | None = None) -> Chunk | LogValidationError | None:
     """:func:`_read_chunk` of an Arrow table, with a broken rule returned (see :func:`_apply`)."""
     try:
         return _read_chunk(table, offset, features, cost_column, ids, part)
@@ -692,10 +694,10 @@ class _ParquetSource(DataSource):
         self._validated = True
         self.piece_rows = self._piece_rows()
 
-    def restricted(self, part: Part) -> "_ParquetSource":
+    def restricted(self, part: Part) -> _ParquetSource:
         """The same log restricted to ``part``'s rollouts (the same client, on Dask)."""
         if part.split.column is not None and part.split.column not in self.columns:
-            raise ValueError(f"the split follows the column {part.split.column!r}: open the log "
+            raise ParameterError(f"the split follows the column {part.split.column!r}: open the log "
                              "with holdout_column set to it")
         other = copy.copy(self)
         other._owner = False
@@ -790,7 +792,7 @@ class ParquetStream(_ParquetSource):
                  progress: bool = False, holdout_column: str | None = None,
                  cache_dir: str | os.PathLike | None = None):
         if cache_dir is not None and not Path(cache_dir).is_dir():
-            raise ValueError(f"cache_dir {cache_dir}: no such folder")
+            raise ParameterError(f"cache_dir {cache_dir}: no such folder")
         self.cache_dir = cache_dir
         super().__init__(path, features, cost_column, batch_rows, progress, holdout_column)
 
@@ -798,7 +800,7 @@ class ParquetStream(_ParquetSource):
         self._cache: PieceCache | None = None  # a restricted copy writes its own
         super()._start(part)
 
-    def _chunks(self) -> Iterator["Chunk | LogValidationError | None"]:
+    def _chunks(self) -> Iterator[Chunk | LogValidationError | None]:
         if self._cache is not None and self._cache.complete:
             yield from self._cache.chunks(self.feature_names)
             return
@@ -871,13 +873,13 @@ class DaskSource(_ParquetSource):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
-            raise ImportError("the Dask back end needs the 'dask' extra: "
+            raise MissingExtraError("the Dask back end needs the 'dask' extra: "
                               "pip install 'ipower-cvx[dask]'") from None
         self.scheduler = scheduler
         if scheduler == "local":
             # the workers' own logs (a failed task's traceback among them) stay off the
             # terminal: the error reaches the caller as one typed exception
-            self._cluster: "LocalCluster | None" = LocalCluster(
+            self._cluster: LocalCluster | None = LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                 silence_logs=logging.CRITICAL)
             self.client = Client(self._cluster)

@@ -41,6 +41,15 @@ class LogValidationError(IPowerError, ValueError):
         return type(self), (self.column, self.rule, self.n_bad, self.first_row)
 
 
+class ParameterError(IPowerError, ValueError):
+    """An argument breaks its rule (its name, value and the rule are in the message), or two
+    arguments conflict."""
+
+
+class MissingExtraError(IPowerError, ImportError):
+    """An optional part needs an extra that is not installed (the message names it)."""
+
+
 class PolicyFileError(IPowerError, ValueError):
     """A saved policy is malformed, of an unknown family, or does not fit the data."""
 

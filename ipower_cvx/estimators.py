@@ -137,7 +137,7 @@ class WeightMoments:
 
     @classmethod
     def of(cls, values: np.ndarray, log_weights: np.ndarray | None, cap: float | None = None,
-           counts: np.ndarray | None = None) -> "WeightMoments":
+           counts: np.ndarray | None = None) -> WeightMoments:
         """The moments of one piece (arrays of the piece's rollouts); ``log_weights`` None is
         the logging policy (every weight min(1, cap))."""
         if values.size > _BLOCK:  # block by block, merged: each block's temporaries stay in cache
@@ -176,7 +176,7 @@ class WeightMoments:
 
     @classmethod
     def _uniform(cls, values: np.ndarray, cap: float | None, counts: np.ndarray | None
-                 ) -> "WeightMoments":
+                 ) -> WeightMoments:
         """The moments when every weight is the same (relative weights all 1): plain sums,
         without a vector of weights."""
         top = min(0.0, float(np.log(cap))) if cap is not None else 0.0
@@ -187,14 +187,14 @@ class WeightMoments:
         m2 = float(centred @ centred if counts is None else (counts * centred) @ centred)
         return cls(n=n, top=top, s_w=n, s_w2=n, y_mean=mean, y_m2=m2, r_mean=mean, r_m2=m2)
 
-    def _at(self, top: float) -> "WeightMoments":
+    def _at(self, top: float) -> WeightMoments:
         """The same moments relative to a larger ``top``."""
         f = float(np.exp(self.top - top))
         return WeightMoments(n=self.n, top=top, s_w=self.s_w * f, s_w2=self.s_w2 * f * f,
                              y_mean=self.y_mean * f, y_m2=self.y_m2 * f * f, r_mean=self.r_mean,
                              r_m2=self.r_m2 * f * f)
 
-    def merge(self, other: "WeightMoments") -> "WeightMoments":
+    def merge(self, other: WeightMoments) -> WeightMoments:
         """The moments of both pieces together."""
         top = max(self.top, other.top)
         a, b = self._at(top), other._at(top)
@@ -213,14 +213,14 @@ class WeightMoments:
             r_m2=a.r_m2 + b.r_m2 + dr * dr * a.s_w2 * s_w2_share)
 
     @staticmethod
-    def total(pieces) -> "WeightMoments":
+    def total(pieces) -> WeightMoments:
         pieces = list(pieces)
         out = pieces[0]
         for piece in pieces[1:]:
             out = out.merge(piece)
         return out
 
-    def estimate(self) -> "Estimate":
+    def estimate(self) -> Estimate:
         """Every estimate of :func:`estimate`, from the moments alone."""
         n, scale = int(round(self.n)), float(np.exp(self.top))
         ips = self.y_mean * scale

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 from .bounds import OffPolicyObjective
+from .errors import ParameterError
 from .estimators import Estimate
 from .logs import LoggedData
 from .objectives import doubly_robust, with_dr
@@ -13,9 +14,9 @@ from .reward_models import QTable, reward_values
 from .trust import TRAIN, Split
 
 
-def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float | None = None,
+def evaluate(policy: Policy, logs: LoggedData | str | os.PathLike, cap: float | None = None,
              holdout: float | None = None, seed: int = 0,
-             holdout_column: str | None = None, reward_model: "str | QTable | None" = None
+             holdout_column: str | None = None, reward_model: str | QTable | None = None
              ) -> tuple[Estimate, str]:
     """IPS, SNIPS, ESS and their intervals for ``policy`` on ``logs`` (a LoggedData or a
     Parquet path), with weights capped at ``cap`` (None: unbiased). With ``holdout`` (and the
@@ -31,14 +32,14 @@ def evaluate(policy: Policy, logs: "LoggedData | str | os.PathLike", cap: float 
     part, rest = "all", None
     if holdout is not None or holdout_column is not None:
         if holdout is not None and not 0 < holdout < 1:
-            raise ValueError(f"holdout = {holdout!r}: must be in (0, 1)")
+            raise ParameterError(f"holdout = {holdout!r}: must be in (0, 1)")
         if holdout_column is not None and logs.marked is None:
-            raise ValueError(f"holdout_column = {holdout_column!r}: read the log with "
+            raise ParameterError(f"holdout_column = {holdout_column!r}: read the log with "
                              f"LoggedData.from_parquet(..., holdout_column={holdout_column!r})")
         split = Split(holdout=holdout or 0.0, seed=seed, column=holdout_column)
         held = split.parts(logs.rollout_ids, logs.marked) != TRAIN
         if not held.any():
-            raise ValueError("the held-out part of the split is empty")
+            raise ParameterError("the held-out part of the split is empty")
         logs, rest, part = logs.select(held), logs.select(~held), "holdout"
     objective = OffPolicyObjective(logs, policy)
     est = objective.estimate_of(policy, cap)

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from functools import cached_property, partial
+from functools import cached_property
 from pathlib import Path
 from collections.abc import Mapping
-from typing import Any, Iterable, Sequence
+from typing import Any
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -53,7 +54,7 @@ def _require(mask: np.ndarray, rows: np.ndarray | None, column: str, rule: str) 
         raise LogValidationError(column, rule, n_bad, first)
 
 
-def _numeric_column(frame: "Mapping[str, Any]", column: str,
+def _numeric_column(frame: Mapping[str, Any], column: str,
                     limit: float = np.inf) -> np.ndarray:
     """The column as float64: a clear error names the first row that is not a finite number,
     or (``limit``) whose magnitude exceeds it. A column read from Arrow as plain numbers comes
@@ -93,12 +94,12 @@ def _within(values: np.ndarray, limit: float = np.inf) -> bool:
 MAX_MAGNITUDE = 1e150
 
 
-def _bounded_column(frame: "Mapping[str, Any]", column: str) -> np.ndarray:
+def _bounded_column(frame: Mapping[str, Any], column: str) -> np.ndarray:
     """A numeric column whose squares float64 can hold."""
     return _numeric_column(frame, column, MAX_MAGNITUDE)
 
 
-def _integer_column(frame: "Mapping[str, Any]", column: str) -> np.ndarray:
+def _integer_column(frame: Mapping[str, Any], column: str) -> np.ndarray:
     """The column as exact int64: integer storage is taken as it is (never through float64,
     which holds integers exactly only up to 2^53); whole floats are accepted up to 2^53."""
     series = frame[column]
@@ -202,7 +203,7 @@ def _no_repeated_value(columns: Iterable[np.ndarray]) -> bool | None:
     return None
 
 
-def _feature_into(frame: "Mapping[str, Any]", name: str, out: np.ndarray) -> None:
+def _feature_into(frame: Mapping[str, Any], name: str, out: np.ndarray) -> None:
     """Check a feature column like :func:`_bounded_column` and write it into ``out`` (a
     column of the design matrix), from the pieces Arrow holds it in: no other copy."""
     pieces = frame.pieces(name) if isinstance(frame, _ArrowColumns) else None
@@ -290,7 +291,7 @@ class LoggedData:
             object.__setattr__(self, "design_with_intercept", design)
         return design
 
-    def steps(self, index: "slice | np.ndarray", **rollout_fields: Any) -> "LoggedData":
+    def steps(self, index: slice | np.ndarray, **rollout_fields: Any) -> LoggedData:
         """The steps at ``index`` (a slice, a boolean mask or positions), with the per-rollout
         fields (``rollout_ids``, ``starts``, ``marked``) given for them; the design matrix
         follows the features, which stay a view of it."""
@@ -345,7 +346,7 @@ class LoggedData:
         """l_0i = sum_t log p0_it, shape (n_rollouts,)."""
         return self.rollout_sum(self.log_propensities)
 
-    def select(self, rollouts: np.ndarray) -> "LoggedData":
+    def select(self, rollouts: np.ndarray) -> LoggedData:
         """The rollouts where the boolean mask ``rollouts`` (shape (n_rollouts,)) is True."""
         rollouts = np.asarray(rollouts, dtype=bool)
         if rollouts.all():
@@ -382,7 +383,7 @@ class LoggedData:
     @classmethod
     def from_frame(cls, frame: pd.DataFrame, features: Sequence[str] | None = None,
                    cost_column: str | None = "cost",
-                   holdout_column: str | None = None) -> "LoggedData":
+                   holdout_column: str | None = None) -> LoggedData:
         """Validate a table in the schema (see :data:`SCHEMA`) into :class:`LoggedData`.
 
         Parameters
@@ -409,7 +410,7 @@ class LoggedData:
     def from_arrow(cls, table: Any, features: Sequence[str] | None = None,
                    cost_column: str | None = "cost",
                    holdout_column: str | None = None, *,
-                   find_repeats: bool = False) -> "LoggedData":
+                   find_repeats: bool = False) -> LoggedData:
         """Validate an Arrow table in the schema, as :meth:`from_frame` does a frame (the same
         rules and messages): columns of plain numbers without missing values go straight to
         numpy, any other column through pandas. ``find_repeats`` also tells
@@ -418,10 +419,10 @@ class LoggedData:
                                  features, cost_column, holdout_column, find_repeats)
 
     @classmethod
-    def _from_columns(cls, frame: "Mapping[str, Any]", columns: list, n_rows: int,
+    def _from_columns(cls, frame: Mapping[str, Any], columns: list, n_rows: int,
                       features: Sequence[str] | None, cost_column: str | None,
                       holdout_column: str | None, find_repeats: bool = False
-                      ) -> "LoggedData":
+                      ) -> LoggedData:
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
         array of plain numbers), ``columns`` the names in order."""
         if n_rows == 0:
@@ -533,7 +534,7 @@ class LoggedData:
     @classmethod
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
                      cost_column: str | None = "cost",
-                     holdout_column: str | None = None) -> "LoggedData":
+                     holdout_column: str | None = None) -> LoggedData:
         """Read and validate a Parquet file (or directory of Parquet files) in the schema."""
         path = Path(path)
         parts = parquet_parts(path)
@@ -550,7 +551,7 @@ class LoggedData:
                               holdout_column=holdout_column, find_repeats=True)
 
     @classmethod
-    def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> "LoggedData":
+    def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> LoggedData:
         """Read Open Bandit Pipeline's ``bandit_feedback`` dict (one row per round).
 
         Uses ``context`` as features, ``action``, ``pscore`` as the propensity and ``reward``.

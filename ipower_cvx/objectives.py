@@ -28,6 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .bounds import AnchorState, OffPolicyObjective, Surrogate
+from .errors import ParameterError
 from .estimators import Estimate, _t_quantile, importance_weights
 from .policies import GaussianPolicy, Policy, SoftmaxPolicy, discrete
 from .reward_models import ContinuousQ, QValues
@@ -137,9 +138,9 @@ class DoublyRobust(Objective):
         loglik = objective.log_weights_of(state) + objective.logging_loglik
         phi = objective.phi
         if isinstance(self.q, ContinuousQ):
-            extra, offset = self._sampled_rows(objective, policy, self.q)
+            sampled, offset = self._sampled_rows(objective, policy, self.q)
             coef = m * (objective.returns - self.q.logged) * w / n
-            return objective.bound(anchor, loglik, coef, 0.0, l2, extra, offset)
+            return objective.bound(anchor, loglik, coef, 0.0, l2, sampled, offset)
         q = self.q
         coef = m * (objective.returns - q[np.arange(q.shape[0]),
                                           objective.actions.astype(np.int64)]) * w / n
@@ -160,7 +161,7 @@ class DoublyRobust(Objective):
         return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
 
     @staticmethod
-    def _sampled_rows(objective: OffPolicyObjective, anchor: Policy, q: "ContinuousQ"
+    def _sampled_rows(objective: OffPolicyObjective, anchor: Policy, q: ContinuousQ
                       ) -> tuple[tuple[Term, ...], float]:
         """Real actions: the virtual rows (x_i, a_ij), a_ij the M draws from pi_nu, with
         coefficients v_ij = m_i q(x_i, a_ij) / (M N) of the ratios pi_theta / pi_nu: log
@@ -232,7 +233,7 @@ def make_objective(name: str, variance_penalty: float = 1.0, q: QValues | None =
         return VariancePenalised(variance_penalty)
     if name == "dr":
         if q is None:
-            raise ValueError("objective = 'dr' needs a reward model's q(x, a)")
+            raise ParameterError("objective = 'dr' needs a reward model's q(x, a)")
         return DoublyRobust(q)
     return OBJECTIVES[name]()
 
@@ -251,6 +252,6 @@ def _moments(x: np.ndarray, objective: OffPolicyObjective) -> tuple[float, float
 
 def gaussian(policy: Policy) -> GaussianPolicy:
     if not isinstance(policy, GaussianPolicy):
-        raise ValueError(f"a reward model over real actions needs a gaussian policy, not "
+        raise ParameterError(f"a reward model over real actions needs a gaussian policy, not "
                          f"{policy.family}")
     return policy

@@ -7,6 +7,8 @@ import os
 
 import pandas as pd
 
+from .errors import MissingExtraError
+
 
 def plot_history(history: pd.DataFrame, ax=None, truth=None):
     """Draw ``history`` (``IPower.history_``, or its CSV read back) on ``ax`` (a new figure by
@@ -15,7 +17,7 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     try:
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ImportError("plots need matplotlib: pip install 'ipower-cvx[plot]'") from None
+        raise MissingExtraError("plots need matplotlib: pip install 'ipower-cvx[plot]'") from None
     if ax is None:
         _, ax = plt.subplots(figsize=(7, 4))
     t = history["iteration"]

@@ -25,12 +25,13 @@ import json
 import math
 import os
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar, Sequence
+from typing import Any, ClassVar
+from collections.abc import Sequence
 
 import numpy as np
 
 from ._atomic import write_text
-from .errors import PolicyFileError, first_line
+from .errors import ParameterError, PolicyFileError, first_line
 
 FORMAT = "ipower_cvx.policy"
 VERSION = 1
@@ -133,7 +134,7 @@ class Policy(ABC):
         """The flat parameter vector the optimiser works on, shape (n_params,)."""
 
     @abstractmethod
-    def with_params(self, params: np.ndarray) -> "Policy":
+    def with_params(self, params: np.ndarray) -> Policy:
         """A policy of the same family and shape at ``params``."""
 
     def design(self, X: np.ndarray) -> np.ndarray:
@@ -142,7 +143,7 @@ class Policy(ABC):
         if X.ndim == 1:
             X = X[None, :]
         if X.shape[1] != len(self.features):
-            raise ValueError(f"X has {X.shape[1]} columns, the policy takes {len(self.features)} "
+            raise ParameterError(f"X has {X.shape[1]} columns, the policy takes {len(self.features)} "
                              f"({', '.join(self.features)})")
         return np.hstack([X, np.ones((X.shape[0], 1))]) if self.intercept else X
 
@@ -241,7 +242,7 @@ class Policy(ABC):
             return np.where(coef < 0, coef * np.exp(along), 0.0)
 
     def row_bound_terms(self, phi: np.ndarray, actions: np.ndarray, coef: np.ndarray,
-                        anchor: "Policy", anchor_log_prob: np.ndarray, order: int = 2,
+                        anchor: Policy, anchor_log_prob: np.ndarray, order: int = 2,
                         blocks: bool = False
                         ) -> tuple[float, np.ndarray | None, np.ndarray | None]:
         """The one-step bound's data terms on these rows at these parameters theta, anchored
@@ -276,12 +277,12 @@ class Policy(ABC):
 
     @classmethod
     def starting(cls, features: Sequence[str], intercept: bool, source: Any, *,
-                 n_actions: int | None = None, sigma: float | None = None) -> "Policy":
+                 n_actions: int | None = None, sigma: float | None = None) -> Policy:
         """The family's default starting point on a log (a data source): theta = 0, after the
         checks the family needs of the logged actions."""
         return cls(features=features, intercept=intercept)
 
-    def check_actions(self, source: Any) -> None:
+    def check_actions(self, source: Any) -> None:  # noqa: B027 (any action by default)
         """Raise a :class:`LogValidationError` when the logged actions are not this policy's."""
 
     # ---------------------------------------------------------------- use
@@ -301,7 +302,7 @@ class Policy(ABC):
 
     @classmethod
     def _from_spec(cls, theta: np.ndarray, features: list[str], intercept: bool,
-                   spec: dict) -> "Policy":
+                   spec: dict) -> Policy:
         """The family's policy from :meth:`from_dict`'s checked fields (each family reads its
         own: ``n_actions``, ``sigma``)."""
         raise PolicyFileError(f"a {cls.__name__} is not read from a spec")
@@ -311,7 +312,7 @@ class Policy(ABC):
         write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @staticmethod
-    def from_dict(spec: Any) -> "Policy":
+    def from_dict(spec: Any) -> Policy:
         """Rebuild any family from :meth:`to_dict`'s form; a malformed spec is a PolicyFileError."""
         if not isinstance(spec, dict):
             raise PolicyFileError("a policy must be a JSON object")
@@ -345,7 +346,7 @@ class Policy(ABC):
         return GreedyPolicy(policy) if deploy == "greedy" else policy
 
     @staticmethod
-    def load(path: str | os.PathLike) -> "Policy":
+    def load(path: str | os.PathLike) -> Policy:
         """Read a policy saved by :meth:`save` (any family)."""
         if os.path.isdir(path):
             raise PolicyFileError(f"{path}: is a folder, not a policy file")
@@ -436,7 +437,7 @@ class LogisticPolicy(DiscretePolicy):
     def params(self) -> np.ndarray:
         return self.theta.copy()
 
-    def with_params(self, params: np.ndarray) -> "LogisticPolicy":
+    def with_params(self, params: np.ndarray) -> LogisticPolicy:
         return LogisticPolicy(params, features=self.features, intercept=self.intercept)
 
     def _signed_logits(self, phi: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -568,7 +569,7 @@ class SoftmaxPolicy(DiscretePolicy):
         super().__init__(features, intercept)
         if theta is None:
             if n_actions is None or int(n_actions) < 2:
-                raise ValueError(f"n_actions = {n_actions}: a softmax policy needs n_actions >= 2")
+                raise ParameterError(f"n_actions = {n_actions}: a softmax policy needs n_actions >= 2")
             theta = np.zeros((int(n_actions), self.n_inputs))
         theta = np.asarray(theta, dtype=np.float64)
         k = int(n_actions) if n_actions is not None else (theta.shape[0] if theta.ndim == 2 else 0)
@@ -591,7 +592,7 @@ class SoftmaxPolicy(DiscretePolicy):
     def params(self) -> np.ndarray:
         return self.theta.ravel().copy()
 
-    def with_params(self, params: np.ndarray) -> "SoftmaxPolicy":
+    def with_params(self, params: np.ndarray) -> SoftmaxPolicy:
         return SoftmaxPolicy(np.reshape(params, self.theta.shape), features=self.features,
                              intercept=self.intercept, n_actions=self.n_actions)
 
@@ -803,7 +804,7 @@ class GaussianPolicy(Policy):
         tau = 1.0 / self.sigma**2
         return np.append(self.theta * tau, tau)
 
-    def with_params(self, params: np.ndarray) -> "GaussianPolicy":
+    def with_params(self, params: np.ndarray) -> GaussianPolicy:
         params = np.asarray(params, dtype=np.float64)
         if not self.learn_sigma:
             return GaussianPolicy(params, features=self.features, intercept=self.intercept,
@@ -888,7 +889,7 @@ class GaussianPolicy(Policy):
 def discrete(policy: Policy) -> DiscretePolicy:
     """``policy`` itself, checked to be discrete (a reward model's q is over its actions)."""
     if not isinstance(policy, DiscretePolicy):
-        raise ValueError(f"a reward model needs a discrete policy (logistic, softmax), not "
+        raise ParameterError(f"a reward model needs a discrete policy (logistic, softmax), not "
                          f"{policy.family}")
     return policy
 
@@ -922,7 +923,7 @@ class GreedyPolicy(DiscretePolicy):
     def params(self) -> np.ndarray:
         return self.base.params
 
-    def with_params(self, params: np.ndarray) -> "GreedyPolicy":
+    def with_params(self, params: np.ndarray) -> GreedyPolicy:
         return GreedyPolicy(self.base.with_params(params))
 
     def _choice(self, phi: np.ndarray) -> np.ndarray:
@@ -947,7 +948,7 @@ class GreedyPolicy(DiscretePolicy):
         return actions, np.zeros(actions.shape[0])
 
     def _not_optimised(self, *args, **kwargs):
-        raise TypeError("a greedy policy is deployed and evaluated, not optimised: fit its "
+        raise ParameterError("a greedy policy is deployed and evaluated, not optimised: fit its "
                         "stochastic base")
 
     grad_log_prob = weighted_hessian = log_prob_expr = _not_optimised

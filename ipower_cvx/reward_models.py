@@ -16,11 +16,11 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from .errors import LogValidationError
+from .errors import LogValidationError, MissingExtraError, ParameterError
 from .logs import LoggedData, _bounded_column, parquet_parts
 from .policies import GaussianPolicy, Policy, discrete
 
@@ -35,7 +35,7 @@ def _sklearn():
     try:
         import sklearn  # noqa: F401
     except ImportError:
-        raise ImportError("a fitted reward model needs scikit-learn: pip install "
+        raise MissingExtraError("a fitted reward model needs scikit-learn: pip install "
                           "'ipower-cvx[reward]' (or give precomputed q columns)") from None
 
 
@@ -48,22 +48,22 @@ class QTable:
     def q(self, data: LoggedData) -> np.ndarray:
         """q(x_i, a) on the rows of ``data`` (any part of the log it was read from)."""
         if self.values.shape[0] <= int(data.source_rows.max()):
-            raise ValueError(f"the q columns have {self.values.shape[0]:,} rows, the log "
+            raise ParameterError(f"the q columns have {self.values.shape[0]:,} rows, the log "
                              f"{int(data.source_rows.max()) + 1:,}: read them from the same log")
         return self.values[data.source_rows]
 
     @classmethod
-    def from_frame(cls, frame, columns: Sequence[str]) -> "QTable":
+    def from_frame(cls, frame, columns: Sequence[str]) -> QTable:
         """The ``columns`` (q_0 .. q_{K-1}, in action order) of a frame in the log's schema."""
         if len(columns) < 2:
-            raise ValueError("q columns: give one per action (at least 2)")
+            raise ParameterError("q columns: give one per action (at least 2)")
         missing = [c for c in columns if c not in frame.columns]
         if missing:
             raise LogValidationError(missing[0], "q column is missing")
         return cls(np.column_stack([_bounded_column(frame, c) for c in columns]))
 
     @classmethod
-    def from_parquet(cls, path: str | os.PathLike, columns: Sequence[str]) -> "QTable":
+    def from_parquet(cls, path: str | os.PathLike, columns: Sequence[str]) -> QTable:
         """The ``columns`` of a Parquet log (a file or a folder of parts), row for row."""
         parts = parquet_parts(path)
         missing = [c for c in columns if c not in parts.schema.names]
@@ -115,7 +115,7 @@ class RewardModel:
 
     def __init__(self, kind: str, folds: int = FOLDS, seed: int = 0):
         if kind not in REWARD_MODELS:
-            raise ValueError(f"reward_model = {kind!r}: must be one of {', '.join(REWARD_MODELS)}"
+            raise ParameterError(f"reward_model = {kind!r}: must be one of {', '.join(REWARD_MODELS)}"
                              " or precomputed q columns")
         _sklearn()
         self.kind, self.folds, self.seed = kind, int(folds), int(seed)
@@ -237,7 +237,7 @@ class RewardModel:
         return lambda other: self._predict(model, other.features, k)
 
 
-def reward_values(model: "str | QTable", policy: Policy, data: LoggedData,
+def reward_values(model: str | QTable, policy: Policy, data: LoggedData,
                   others: Sequence[LoggedData] = (), counts: np.ndarray | None = None,
                   seed: int = 0, own: bool = True) -> tuple[QValues | None, list[QValues]]:
     """q of ``policy``'s actions on the one-step log ``data``, cross-fitted (each row from a
@@ -246,12 +246,12 @@ def reward_values(model: "str | QTable", policy: Policy, data: LoggedData,
     tables, Gaussian ones :class:`ContinuousQ`; precomputed columns (a QTable) serve
     discrete policies only."""
     if data.n_rollouts != data.n_steps:
-        raise ValueError("a reward model needs a one-step (bandit) log: every rollout a "
+        raise ParameterError("a reward model needs a one-step (bandit) log: every rollout a "
                          "single row")
     if isinstance(model, QTable):
         k = discrete(policy).n_actions
         if model.values.shape[1] != k:
-            raise ValueError(f"the q columns give {model.values.shape[1]} actions, the policy "
+            raise ParameterError(f"the q columns give {model.values.shape[1]} actions, the policy "
                              f"has {k}")
         return (model.q(data) if own else None), [model.q(other) for other in others]
     fitted = RewardModel(model, seed=seed)

@@ -146,34 +146,29 @@ _LOWER = {"stochastic": "holdout_ci_low", "greedy": "holdout_greedy_ci_low"}
 _FORMS = {"stochastic": ("stochastic",), "greedy": ("greedy",), "auto": ("stochastic", "greedy")}
 
 
-def choose(rows: list[dict], select: str, deploy: str) -> tuple[int, str, str]:
-    """The history row to return, its form (stochastic or greedy), and why: with ``select``
-    "holdout" the accepted iterate (and, under ``deploy`` "auto", form) whose held-out lower
-    bound is highest, ties to the earlier iterate and the stochastic form; with "last" the
-    last accepted iterate ("auto" choosing its form on held-out data)."""
-    accepted = [r["iteration"] for r in rows if r["accepted"]]
+def choose(rows: list, select: str, deploy: str, held_out: bool) -> tuple[int, str, str]:
+    """The history row (:class:`~ipower_cvx.history.HistoryRow`) to return, its form
+    (stochastic or greedy), and why: with ``select`` "holdout" the accepted iterate (and, under
+    ``deploy`` "auto", form) whose held-out lower bound is highest, ties to the earlier iterate
+    and the stochastic form; with "last" the last accepted iterate ("auto" choosing its form on
+    held-out data). Without ``held_out`` data, the last iterate in the first form asked."""
+    accepted = [r.iteration for r in rows if r.accepted]
     forms = _FORMS[deploy]
-    if "holdout_ci_low" not in rows[0]:  # no held-out data: the last iterate, as asked
+    if not held_out:
         return accepted[-1], forms[0], "the last accepted iterate"
     candidates = [(t, form) for t in (accepted if select == "holdout" else accepted[-1:])
                   for form in forms]
 
     def lower(candidate):
         t, form = candidate
-        return np.nan_to_num(rows[t][_LOWER[form]], nan=-np.inf), -t, form == "stochastic"
+        return np.nan_to_num(getattr(rows[t], _LOWER[form]), nan=-np.inf), -t, form == "stochastic"
 
     t, form = max(candidates, key=lower)
     if len(candidates) == 1:
         return t, form, f"the last accepted iterate ({form})"
     which = "iterates and forms" if len(forms) > 1 else "iterates"
-    return t, form, (f"the highest held-out lower bound ({rows[t][_LOWER[form]]:.5g}) among "
-                     f"{len(candidates)} {which}")
-
-
-def stalled(rows: list[dict], patience: int) -> bool:
-    """The held-out lower bound's best is at least ``patience`` iterations old."""
-    lows = [np.nan_to_num(r["holdout_ci_low"], nan=-np.inf) for r in rows if r["accepted"]]
-    return len(lows) - 1 - int(np.argmax(lows)) >= patience
+    return t, form, (f"the highest held-out lower bound ({getattr(rows[t], _LOWER[form]):.5g}) "
+                     f"among {len(candidates)} {which}")
 
 
 # ------------------------------------------------------------------ bounds
@@ -270,3 +265,20 @@ def gate(candidate: Estimate, logging: Estimate, return_range: tuple[float, floa
         passed = passed and cost_upper <= budget
     return GateResult(passed=bool(passed), delta=delta, value_lower=lower, logging_upper=upper,
                       cost_upper=cost_upper, budget=budget, n_rollouts=candidate.n_rollouts)
+
+
+#: the weight cap of the gate's lower bound when the fit has none (the bound needs one)
+GATE_CAP = 20.0
+#: held-out estimates are uncapped (unbiased); this only keeps e^700 weights from overflowing
+UNCAPPED = 1e300
+
+
+def deploy_gate(safety, policy, args, budget: float | None, parts: tuple) -> GateResult:
+    """The gate step: the one candidate ``policy`` tested once on the safety part (its
+    estimator ``safety``), with the return range of every part of the log (``parts``)."""
+    low = min(p.return_range[0] for p in parts)
+    high = max(p.return_range[1] for p in parts)
+    cap = args.cap if args.cap is not None else GATE_CAP
+    cost = None if budget is None else safety.estimate_of(policy, UNCAPPED, True)
+    return gate(safety.estimate_of(policy, cap), safety.logging_estimate(UNCAPPED),
+                (low, high), cap, args.safety, cost, budget, args.safety_bound)

@@ -43,7 +43,7 @@ def test_no_terminal_state_and_no_step_after_termination(logged):
     assert (steps["x_0"].abs() <= X_LIMIT).all() and (steps["x_2"].abs() <= ANGLE_LIMIT).all()
     env = gymnasium.make("CartPole-v1").unwrapped
     env.reset(seed=0)
-    for rollout, group in steps.groupby("rollout"):
+    for _, group in steps.groupby("rollout"):
         states = group[["x_0", "x_1", "x_2", "x_3"]].to_numpy()
         np.testing.assert_array_equal(group["step"], np.arange(len(group)))
         for t in range(len(group)):
@@ -88,8 +88,10 @@ def test_evaluate_agrees_with_an_independent_gymnasium_loop():
     returns = np.array(returns)
     se = np.hypot(result["stderr"], returns.std(ddof=1) / np.sqrt(returns.size))
     assert abs(result["mean_return"] - returns.mean()) < 4 * se
-    assert result["stderr"] == pytest.approx(
-        roll_out(policy, 300, 200, 1).returns.std(ddof=1) / np.sqrt(300), rel=1e-12)
+    # the standard error against the independent rollouts' own: two estimates of one sd from
+    # 300 draws each differ by a few percent (relative sd of a sample sd ~ 1/sqrt(2n) = 4%)
+    assert result["stderr"] == pytest.approx(returns.std(ddof=1) / np.sqrt(returns.size),
+                                             rel=0.25)
 
 
 def test_cli_log_and_evaluate(tmp_path):

@@ -100,7 +100,7 @@ def test_init_policy_is_the_starting_point():
 def test_unfitted_and_bad_arguments():
     opt = IPower()
     with pytest.raises(NotFittedError, match="fit"):
-        opt.policy_
+        _ = opt.policy_
     data, _ = make_logs("softmax", seed=1)
     for kwargs, match in [({"cv": 1.5}, "cv"), ({"iterations": 0}, "iterations"),
                           ({"cap": -1.0}, "cap"), ({"policy": "tree"}, "policy"),

@@ -96,6 +96,28 @@ def test_the_logistic_row_terms_equal_the_generic_ones():
                     assert x is None
                 else:
                     _close(x, y, rtol=1e-12)
+    # and both against the definition, written here in plain numpy: the value, and central
+    # finite differences of it for the gradient and the Hessian
+    theta, nu = policy.params, anchor.params
+    sign = 2 * actions - 1
+    slope_nu = (sign / (1 + np.exp(sign * (phi @ nu))))[:, None] * phi  # grad log sigmoid(s z)
+
+    def reference(t):
+        log_prob = -np.logaddexp(0, -sign * (phi @ t))
+        pos, neg = coef >= 0, coef < 0
+        return coef[pos] @ log_prob[pos] + coef[neg] @ np.exp(slope_nu[neg] @ (t - nu))
+
+    value, grad, hess = policy.row_bound_terms(phi, actions, coef, anchor, anchor_log_prob, 2)
+    eye, h = np.eye(theta.size), 1e-5
+    fd_grad = np.array([(reference(theta + h * e) - reference(theta - h * e)) / (2 * h)
+                        for e in eye])
+    k = 1e-4
+    fd_hess = np.array([[(reference(theta + k * (a + b)) - reference(theta + k * (a - b))
+                          - reference(theta - k * (a - b)) + reference(theta - k * (a + b)))
+                         / (4 * k * k) for b in eye] for a in eye])
+    assert value == pytest.approx(reference(theta), rel=1e-12)
+    np.testing.assert_allclose(grad, fd_grad, rtol=1e-7, atol=1e-7 * np.abs(fd_grad).max())
+    np.testing.assert_allclose(hess, fd_hess, rtol=1e-4, atol=1e-4 * np.abs(fd_hess).max())
 
 
 @pytest.mark.parametrize("case", FAMILY_CASES)

@@ -102,11 +102,26 @@ def test_stop_on_holdout_stops_once_the_lower_bound_stalls(sample_data):
     opt = IPower(policy="softmax", iterations=60, tol=0, holdout=0.3, cap=None, cv=0.0,
                  l2=0.0, stop_on_holdout=2).fit(sample_data)
     lows = opt.history_["holdout_ci_low"].to_numpy()
-    if "held-out lower bound" in opt.stop_reason_:
-        assert len(lows) - 1 - int(np.argmax(lows)) == 2
-        assert all(len(lows[:k]) - 1 - int(np.argmax(lows[:k])) < 2 for k in range(1, len(lows)))
-    else:  # ran to the end: the best was never two iterations old
-        assert len(lows) == 61
+    # uncapped at l2 = 0 the held-out bound peaks early and falls: the rule must end the fit,
+    # at the first iterate whose best is two iterations old, and not before
+    assert "held-out lower bound" in opt.stop_reason_ and len(lows) < 61
+    assert len(lows) - 1 - int(np.argmax(lows)) == 2
+    assert all(len(lows[:k]) - 1 - int(np.argmax(lows[:k])) < 2 for k in range(1, len(lows)))
+
+
+def test_the_stall_rule_counts_from_the_best_accepted_iterate():
+    from ipower_cvx.history import HistoryRow
+    from ipower_cvx.loop import HeldOutStall
+
+    def rows(*lows, rejected=()):
+        return [HistoryRow(iteration=t, status="optimal", holdout_ci_low=low,
+                           accepted=t not in rejected) for t, low in enumerate(lows)]
+
+    rule = HeldOutStall(2)
+    assert rule.reason(rows(1.0, 2.0, 3.0, 2.5), 0, 0) is None  # best one iterate old
+    assert "not improved for 2" in rule.reason(rows(1.0, 2.0, 3.0, 2.5, 2.4), 0, 0)
+    assert rule.reason(rows(1.0, 3.0, 2.0, 2.9, rejected=(2,)), 0, 0) is None
+    assert rule.reason(rows(1.0, float("nan"), float("nan")), 0, 0) is not None
 
 
 def test_bounds_equal_their_definitions():
@@ -213,7 +228,21 @@ def test_plot_writes_the_history_figure(sample_path, tmp_path):
                            str(tmp_path / "p.history.csv"), "--out", str(figure)],
                           capture_output=True, text=True, timeout=300)
     assert plot.returncode == 0, plot.stderr
-    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+
+    image = matplotlib.image.imread(figure)  # a whole PNG, not only its magic bytes
+    assert image.shape[0] > 100 and image.shape[1] > 100 and image.std() > 0  # not blank
+    # what is drawn is the history: each curve's points are its column
+    from ipower_cvx.plot import plot_history
+
+    ax = plot_history(history)
+    drawn = {line.get_label(): line.get_ydata() for line in ax.get_lines()}
+    np.testing.assert_array_equal(drawn["train IPS (capped)"], history["ips"])
+    np.testing.assert_array_equal(drawn["held-out IPS (uncapped)"], history["holdout_ips"])
+    chosen = int(history.loc[history["selected"], "iteration"].iloc[0])
+    assert f"selected iterate {chosen}" in drawn
+    ess = {line.get_label(): line.get_ydata() for line in ax.figure.axes[1].get_lines()}
+    np.testing.assert_array_equal(ess["train ESS"], history["ess"])
     missing = subprocess.run([sys.executable, "-m", "ipower_cvx", "plot", str(tmp_path / "no.csv"),
                               "--out", str(tmp_path / "f.png")], capture_output=True, text=True)
     assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from ..errors import PolicyFileError
+from ..errors import MissingExtraError, ParameterError, PolicyFileError
 from ..policies import LogisticPolicy, Policy
 
 #: the state features, in gymnasium's order: cart position, cart velocity, pole angle, pole
@@ -35,7 +35,7 @@ def _vector_env(n: int):
     try:
         from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
     except ImportError:
-        raise ImportError("Cartpole needs the 'cartpole' extra: "
+        raise MissingExtraError("Cartpole needs the 'cartpole' extra: "
                           "pip install 'ipower-cvx[cartpole]'") from None
     # gymnasium's own time limit is set beyond the horizon: the horizon is enforced here
     return CartPoleVectorEnv(num_envs=n, max_episode_steps=10**9)
@@ -45,7 +45,7 @@ def linear_policy(theta) -> LogisticPolicy:
     """The paper's policy: P(right | s) = sigmoid(s . theta), no intercept."""
     theta = np.asarray(theta, dtype=np.float64)
     if theta.shape != (4,) or not np.isfinite(theta).all():
-        raise ValueError(f"theta = {theta.tolist()}: must be 4 finite numbers (one per state feature)")
+        raise ParameterError(f"theta = {theta.tolist()}: must be 4 finite numbers (one per state feature)")
     return LogisticPolicy(theta, features=STATE_FEATURES, intercept=False)
 
 
@@ -71,7 +71,7 @@ def roll_out(policy: Policy, n_rollouts: int, horizon: int, seed: int) -> Rollou
     """Run ``n_rollouts`` episodes of at most ``horizon`` steps; log every step taken."""
     policy = check_policy(policy)
     if n_rollouts < 1 or horizon < 1:
-        raise ValueError(f"rollouts = {n_rollouts}, horizon = {horizon}: both must be >= 1")
+        raise ParameterError(f"rollouts = {n_rollouts}, horizon = {horizon}: both must be >= 1")
     env = _vector_env(n_rollouts)
     rng = np.random.default_rng(seed)
     state, _ = env.reset(seed=seed)

@@ -29,7 +29,7 @@ import json
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
@@ -37,7 +37,7 @@ import pandas as pd
 from .._atomic import atomic_path, write_text
 from ..adapters.cartpole import STATE_FEATURES, linear_policy, roll_out
 from ..policies import Policy
-from ..errors import SolverError
+from ..errors import MissingExtraError, ParameterError, SolverError
 from ..logs import LoggedData
 from ..optimizer import IPower
 
@@ -60,9 +60,9 @@ class Protocol:
     def __post_init__(self):
         for name in ("batches", "rollouts", "horizon"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+                raise ParameterError(f"{name} = {getattr(self, name)}: must be >= 1")
         if self.data not in ("all", "last"):
-            raise ValueError(f"data = {self.data!r}: must be 'all' or 'last'")
+            raise ParameterError(f"data = {self.data!r}: must be 'all' or 'last'")
 
 
 def _seed(protocol: Protocol, repetition: int, batch: int) -> int:
@@ -117,7 +117,7 @@ def _check_protocol(out: Path, protocol: Protocol) -> None:
         before = json.loads(path.read_text())
         for key, value in asdict(protocol).items():
             if before.get(key) != value:
-                raise ValueError(f"{out} holds a run with {key} = {before.get(key)!r}, not "
+                raise ParameterError(f"{out} holds a run with {key} = {before.get(key)!r}, not "
                                  f"{value!r}: use another --out, or the same settings to resume")
     else:
         out.mkdir(parents=True, exist_ok=True)
@@ -139,13 +139,13 @@ def reproduce(out: str | Path, iterations: Sequence[int] = (1, 2, 5, 20),
     """
     out = Path(out)
     if repetitions < 1 or jobs < 1:
-        raise ValueError(f"repetitions = {repetitions}, jobs = {jobs}: both must be >= 1")
+        raise ParameterError(f"repetitions = {repetitions}, jobs = {jobs}: both must be >= 1")
     for cv in cvs:
         if not 0 <= cv <= 1:
-            raise ValueError(f"cv = {cv}: must be in [0, 1]")
+            raise ParameterError(f"cv = {cv}: must be in [0, 1]")
     for t in iterations:
         if int(t) != t or t < 1:
-            raise ValueError(f"iterations = {t}: must be a whole number >= 1")
+            raise ParameterError(f"iterations = {t}: must be a whole number >= 1")
     _check_protocol(out, protocol)
     todo = [(int(t), float(cv), r) for r in range(repetitions) for t in iterations for cv in cvs
             if not _run_file(out, int(t), float(cv), r).exists()]
@@ -207,7 +207,7 @@ def plot(table: pd.DataFrame, out: Path) -> list[Path]:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ImportError("the figures need the 'plot' extra: pip install 'ipower-cvx[plot]'") from None
+        raise MissingExtraError("the figures need the 'plot' extra: pip install 'ipower-cvx[plot]'") from None
     paths = []
     for (panel, line), name in zip((("cv", "iterations"), ("iterations", "cv")), FIGURES):
         panels = sorted(table[panel].unique())

@@ -13,7 +13,7 @@ import cvxpy as cp
 import numpy as np
 
 from ..bounds import AffineConstraint, Surrogate
-from ..errors import SolverError
+from ..errors import ParameterError, SolverError
 from .solves import INFEASIBLE_ADVICE, InnerSolution, attempts, failure, solve_in_turn
 from .verify import (NEWTON_REGION, NOISE_FLOOR, active, affine_duals, at_noise_floor, polish,
                      violation)
@@ -81,7 +81,7 @@ class Curvature:
         # small blocks: their inverses are applied as one batched product
         self._inverse = np.linalg.inv(factors)
 
-    def at(self, matvec) -> "Curvature":
+    def at(self, matvec) -> Curvature:
         """The same preconditioner with the products of another point."""
         other = object.__new__(Curvature)
         other.index, other._inverse, other.matvec = self.index, self._inverse, matvec
@@ -298,7 +298,7 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     "auto" is dense up to ``DENSE_MAX_PARAMS`` parameters or for a one-block family.
     """
     if constraint is not None and not constraint.affine:
-        raise ValueError("the model strategy keeps only affine constraints exact: take the "
+        raise ParameterError("the model strategy keeps only affine constraints exact: take the "
                          "conservative budget with strategy = 'exact'")
     started = time.perf_counter()
     solver = solver.upper()

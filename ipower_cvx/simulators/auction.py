@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 from scipy.special import ndtr
 
+from ..errors import ParameterError
 from ..logs import write_parquet
 from ..policies import GaussianPolicy
 
@@ -55,7 +56,7 @@ class AuctionSimulator:
 
     def __init__(self, n_segments: int = 6, sigma: float = 0.3, seed: int = 0):
         if n_segments < 2:
-            raise ValueError(f"n_segments = {n_segments}: must be >= 2")
+            raise ParameterError(f"n_segments = {n_segments}: must be >= 2")
         rng = np.random.default_rng(seed)
         self.features = tuple(f"x_{s}" for s in range(n_segments))
         self.shares = rng.dirichlet(np.full(n_segments, 3.0))
@@ -71,7 +72,7 @@ class AuctionSimulator:
     # ------------------------------------------------------------------ the truth
     def _segment_means(self, policy: GaussianPolicy) -> tuple[np.ndarray, float]:
         if not isinstance(policy, GaussianPolicy) or tuple(policy.features) != self.features:
-            raise ValueError(f"the auction takes a gaussian policy over {list(self.features)}")
+            raise ParameterError(f"the auction takes a gaussian policy over {list(self.features)}")
         return policy.predict_mean(np.eye(len(self.features))), float(policy.sigma)
 
     def _per_segment(self, policy: GaussianPolicy) -> tuple[np.ndarray, np.ndarray]:

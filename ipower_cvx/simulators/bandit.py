@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..errors import ParameterError
 from ..logs import write_parquet
 from ..policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy, discrete
 
@@ -53,7 +54,7 @@ class BanditSimulator:
     def __init__(self, family: str = "softmax", n_features: int = 4, n_actions: int = 5,
                  n_contexts: int = 200, seed: int = 0, noise: float = 0.1):
         if family not in ("softmax", "logistic", "gaussian"):
-            raise ValueError(f"family = {family!r}: must be softmax, logistic or gaussian")
+            raise ParameterError(f"family = {family!r}: must be softmax, logistic or gaussian")
         rng = np.random.default_rng(seed)
         self.family = family
         self.n_actions = 2 if family == "logistic" else int(n_actions)

@@ -1,0 +1,311 @@
+"""Every parameter of :class:`~ipower_cvx.optimizer.IPower`, declared once: its type, range,
+default and help.
+
+The estimator's constructor signature, its validation, ``get_params`` and its docstring's
+parameter list are read from :data:`PARAMS`, and so are the ``ipower-cvx fit`` flags (in the
+manner of scikit-learn's ``_parameter_constraints``): a new parameter is one entry here. The
+rules that tie two parameters together live in :func:`check_together`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass, field
+from typing import Any
+from collections.abc import Callable
+
+from .errors import ParameterError
+
+#: more outer iterations than this is a mistake, not a plan (each re-reads the data ~9 times)
+MAX_ITERATIONS = 100_000
+#: a fixed sigma outside this range makes (a - theta . x)^2 / sigma^2 overflow or vanish
+SIGMA_RANGE = (1e-150, 1e150)
+STRATEGIES = ("exact", "model", "auto")
+SELECT = ("last", "holdout")
+DEPLOY = ("stochastic", "greedy", "auto")
+CONSTRAINTS = ("linearised", "conservative")
+
+
+def _families() -> tuple[str, ...]:
+    from .policies import FAMILIES
+
+    return tuple(sorted(FAMILIES))
+
+
+def _objectives() -> tuple[str, ...]:
+    from .objectives import OBJECTIVES
+
+    return tuple(OBJECTIVES)
+
+
+def _bounds() -> tuple[str, ...]:
+    from .trust import BOUNDS
+
+    return BOUNDS
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: what it holds, its rule and its command-line flag.
+
+    ``kind`` is "number", "integer", "choice", "bool" or "object" (checked where it is used).
+    A number lies in [low, high], with ``open_low``/``open_high`` excluding an end; ``optional``
+    admits None. ``flag`` is the ``fit`` flag (None: not on the command line, or a flag the CLI
+    builds itself); ``group`` names a set of mutually exclusive flags.
+    """
+
+    name: str
+    default: Any
+    help: str
+    kind: str = "number"
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    open_high: bool = False
+    optional: bool = False
+    choices: Callable[[], tuple[str, ...]] | tuple[str, ...] = ()
+    flag: str | None = ""
+    group: str | None = None
+    metavar: str | None = None
+    #: the whole range in words, where one end alone would mislead ("in [0, 1]")
+    rule: str | None = None
+    parse: Callable[[str], Any] | None = field(default=None, compare=False)
+
+    @property
+    def options(self) -> tuple[str, ...]:
+        return self.choices() if callable(self.choices) else self.choices
+
+    @property
+    def cli_flag(self) -> str | None:
+        """``--name-with-dashes`` unless the entry names another flag (or none)."""
+        if self.flag is None:
+            return None
+        return self.flag or "--" + self.name.replace("_", "-")
+
+    def check(self, value: Any) -> Any:
+        """The value as fit uses it (whole numbers as int, numbers as float), or a
+        :class:`ParameterError` naming the parameter, the value and the rule."""
+        if value is None and (self.optional or self.kind == "object"):
+            return None
+        if self.kind == "object":
+            return value
+        if self.kind == "bool":
+            if not isinstance(value, bool):
+                raise ParameterError(f"{self.name} = {value!r}: must be True or False")
+            return value
+        if self.kind == "choice":
+            if not isinstance(value, str) or value not in self.options:
+                raise ParameterError(f"{self.name} = {value!r}: must be one of "
+                                     f"{', '.join(self.options)}")
+            return value
+        return self._check_number(value)
+
+    def _check_number(self, value: Any) -> int | float:
+        name = self.name
+        if isinstance(value, bool) or not (isinstance(value, (int, float))
+                                           or _is_numpy_number(value)):
+            raise ParameterError(f"{name} = {value!r}: must be a number")
+        if not math.isfinite(float(value)):
+            raise ParameterError(f"{name} = {value!r}: must be finite")
+        if self.kind == "integer" and int(value) != value:
+            raise ParameterError(f"{name} = {value!r}: must be a whole number")
+        low, high = self.low, self.high
+        too_low = low is not None and (value <= low if self.open_low else value < low)
+        too_high = high is not None and (value >= high if self.open_high else value > high)
+        if too_low or too_high:
+            raise ParameterError(f"{name} = {value!r}: must be {self.rule or self._side(too_low)}")
+        return int(value) if self.kind == "integer" else float(value)
+
+    def _side(self, too_low: bool) -> str:
+        """The broken end of a number's range, in words."""
+        if too_low:
+            return f"{'>' if self.open_low else '>='} {self.low:g}"
+        return f"{'<' if self.open_high else 'at most'} {self.high:g}"
+
+    def add_flag(self, parser: argparse.ArgumentParser | argparse._ActionsContainer) -> None:
+        """The parameter's ``fit`` flag on ``parser`` (or on one of its groups)."""
+        flag = self.cli_flag
+        assert flag is not None
+        text = self.help.split(". ")[0].rstrip(".")
+        if self.kind == "bool":
+            negated = self.default is True  # --no-intercept sets intercept = False
+            parser.add_argument(flag, dest=self.name, action="store_false" if negated
+                                else "store_true", help=text)
+            return
+        shown = "none" if self.default is None else self.default
+        default_note = f" (default {shown})" if self.default is not None or self.parse else ""
+        kwargs: dict[str, Any] = dict(dest=self.name, default=self.default,
+                                      help=text + default_note, metavar=self.metavar)
+        if self.kind == "choice":
+            kwargs["choices"] = self.options
+        else:
+            kwargs["type"] = self.parse or {"integer": int, "number": float}.get(self.kind, str)
+        parser.add_argument(flag, **kwargs)
+
+
+def _is_numpy_number(value: Any) -> bool:
+    import numpy as np
+
+    return isinstance(value, (np.integer, np.floating))
+
+
+def parse_cap(text: str) -> float | None:
+    """A weight cap on the command line: a positive number or 'none'."""
+    if text.lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"--cap {text}: must be a positive number or 'none'")
+    return value
+
+
+#: the parameters, in the constructor's order
+PARAMS: dict[str, Param] = {p.name: p for p in (
+    Param("policy", "softmax", "The family to learn: logistic, softmax or gaussian.",
+          kind="choice", choices=_families),
+    Param("iterations", 10, "T, the number of outer iterations (bound re-anchorings).",
+          kind="integer", low=1, high=MAX_ITERATIONS),
+    Param("cap", 20.0, "Cap on the importance weights in the coefficients, or None (the "
+          "exact bound). A cap is a heuristic: the bound then no longer lies below the "
+          "uncapped estimator.", low=0, open_low=True, optional=True, parse=parse_cap),
+    Param("cv", 0.99, "Control variate as a fraction of b* (recomputed at each anchor). "
+          "Ignored when baseline is given.", low=0, high=1, rule="in [0, 1]"),
+    Param("baseline", None, "A fixed control variate b (overrides cv).", optional=True),
+    Param("l2", 1e-4, "Ridge penalty l2 ||params||^2, on every parameter, the intercept "
+          "included.", low=0),
+    Param("min_ess", None, "Stop when an iterate's effective sample size falls under this "
+          "floor.", low=0, optional=True),
+    Param("tol", 1e-9, "Stop when the regularised estimate improves by less than tol, "
+          "relative.", low=0),
+    Param("init", None, "The starting policy (a Policy; on the command line a saved policy "
+          "file). By default theta = 0 (for a learned Gaussian sigma, the standard deviation "
+          "of the logged actions).", kind="object", flag=None),
+    Param("sigma", None, "Gaussian only: a fixed standard deviation; omitted, sigma is "
+          "learned.", low=SIGMA_RANGE[0], high=SIGMA_RANGE[1], optional=True,
+          rule=f"between {SIGMA_RANGE[0]:g} and {SIGMA_RANGE[1]:g} (its square must be a "
+          "float64 number)"),
+    Param("n_actions", None, "Softmax only: the number of actions; inferred from the data by "
+          "default.", kind="integer", low=2, optional=True),
+    Param("intercept", True, "Append a constant feature.", kind="bool", flag="--no-intercept"),
+    Param("solver", "CLARABEL", "A CVXPY conic solver for the inner programs.",
+          kind="object"),
+    Param("strategy", "auto", "How each inner step is solved (same optimum): one program "
+          "over every logged step (exact), a trust-region sequence of programs over the "
+          "parameters fed by data passes (model), or by size (auto).", kind="choice",
+          choices=STRATEGIES),
+    Param("compress", True, "Merge identical bandit rows before the loop (exact).",
+          kind="bool", flag=None),
+    Param("budget", None, "Keep the estimated cost per rollout at or under B.",
+          optional=True, group="budget", metavar="B"),
+    Param("budget_ratio", None, "B = R x the logging policy's mean cost per rollout.",
+          optional=True, group="budget", metavar="R"),
+    Param("constraint", "linearised", "The budget's form: affine and exact at the anchor, "
+          "so met at convergence (linearised), or a convex upper bound met at every iterate "
+          "(conservative; exact strategy, in memory).", kind="choice", choices=CONSTRAINTS),
+    Param("equality", False, "Linearised budget only: hold the cost at B rather than under "
+          "it.", kind="bool"),
+    Param("holdout", None, "Hold out this fraction of the rollouts (a seeded split by "
+          "rollout): the loop never sees them, and every history row gains their estimates.",
+          low=0, high=1, open_low=True, open_high=True, optional=True, group="held",
+          metavar="F", rule="in (0, 1)"),
+    Param("seed", 0, "The split's seed (and the reward model's folds).", kind="integer"),
+    Param("holdout_column", None, "Hold out the rollouts this boolean or 0/1 column marks "
+          "(a split by time, say).", kind="object", group="held", metavar="COL"),
+    Param("select", "last", "The iterate returned: the last accepted one, or the one whose "
+          "held-out lower confidence bound is highest.", kind="choice", choices=SELECT),
+    Param("stop_on_holdout", None, "Stop when the held-out lower bound has not improved for "
+          "this many iterations.", kind="integer", low=1, optional=True, metavar="K"),
+    Param("safety", None, "The deploy gate's delta: half of the held-out part (holdout 0.5 "
+          "when not given) is kept apart and the returned policy tested once on it. It "
+          "passes when the policy beats the logging policy with probability at least "
+          "1 - delta (and, with a budget, stays within it); the command line then exits 3 "
+          "and writes nothing.", low=0, high=1, open_low=True, open_high=True,
+          optional=True, metavar="DELTA", rule="in (0, 1)"),
+    Param("safety_bound", "t", "The gate's bounds: Student-t (approximate) or empirical "
+          "Bernstein (conservative).", kind="choice", choices=_bounds),
+    Param("deploy", "stochastic", "Discrete families: return the iterate itself, its argmax "
+          "form, or whichever has the higher held-out lower bound (auto).", kind="choice",
+          choices=DEPLOY),
+    Param("objective", "ips", "The estimator maximised: importance sampling with the "
+          "control variate (ips), self-normalised (snips), doubly robust (dr: needs a reward "
+          "model) or variance-penalised (crm).", kind="choice", choices=_objectives),
+    Param("variance_penalty", 1.0, "crm's lambda: maximise mean - lambda sqrt(variance / N).",
+          low=0, metavar="LAMBDA"),
+    Param("reward_model", None, "q(x, a) for the doubly robust objective and estimates: "
+          "ridge, logistic or hgb (cross-fitted on the training part), or a QTable of "
+          "precomputed columns.", kind="object", flag=None),
+    Param("callback", None, "Called with each history row as soon as it exists.",
+          kind="object", flag=None),
+)}
+
+
+def check_all(values: dict[str, Any]) -> dict[str, Any]:
+    """Every parameter checked alone, then together: the values fit uses."""
+    checked = {name: PARAMS[name].check(value) for name, value in values.items()}
+    check_together(checked)
+    return checked
+
+
+def check_together(p: dict[str, Any]) -> None:
+    """The rules that tie parameters together: conflicting or useless combinations are
+    refused, as the command line refuses them."""
+    from .policies import FAMILIES
+    from .reward_models import REWARD_MODELS, QTable, RewardModel
+
+    has_budget = p["budget"] is not None or p["budget_ratio"] is not None
+    if p["budget"] is not None and p["budget_ratio"] is not None:
+        raise ParameterError("give budget or budget_ratio, not both")
+    if not has_budget and (p["equality"] or p["constraint"] != "linearised"):
+        raise ParameterError("constraint and equality need a budget: budget or budget_ratio "
+                             "(--budget or --budget-ratio)")
+    if p["equality"] and p["constraint"] != "linearised":
+        raise ParameterError("equality = True needs constraint = 'linearised' (the "
+                             "conservative bound is convex: only '<=' keeps the program convex)")
+    if p["holdout"] is not None and p["holdout_column"] is not None:
+        raise ParameterError("give holdout or holdout_column, not both")
+    split = p["holdout"] is not None or p["holdout_column"] is not None or p["safety"] is not None
+    if not split and (p["select"] == "holdout" or p["stop_on_holdout"]):
+        raise ParameterError("select = 'holdout' and stop_on_holdout need held-out data: set "
+                             "holdout (or holdout_column)")
+    family = FAMILIES[p["policy"]]
+    if p["deploy"] != "stochastic" and not family.discrete:
+        raise ParameterError(f"deploy = {p['deploy']!r}: only a discrete policy (logistic, "
+                             "softmax) has a greedy form")
+    model = p["reward_model"]
+    if model is None and p["objective"] == "dr":
+        raise ParameterError("objective = 'dr' needs reward_model: one of "
+                             f"{', '.join(REWARD_MODELS)}, or a QTable of precomputed q columns")
+    if isinstance(model, QTable) and not family.discrete:
+        raise ParameterError("precomputed q columns give q at each discrete action: a "
+                             f"{p['policy']} policy needs a fitted reward model ("
+                             f"{', '.join(REWARD_MODELS)})")
+    if model is not None and not isinstance(model, QTable):
+        RewardModel(model)  # checks the name and that scikit-learn is there
+    _check_solver(p["solver"])
+
+
+def _check_solver(solver: Any) -> None:
+    import cvxpy as cp
+
+    installed = cp.installed_solvers()
+    if not isinstance(solver, str) or solver.upper() not in installed:
+        raise ParameterError(f"solver = {solver!r}: not an installed CVXPY solver; installed: "
+                             f"{', '.join(installed)}")
+
+
+def numpydoc() -> str:
+    """The "Parameters" section of IPower's docstring, from the table."""
+    import textwrap
+
+    lines = ["Parameters", "----------"]
+    for p in PARAMS.values():
+        kind = {"choice": "{" + ", ".join(repr(o) for o in p.options) + "}",
+                "integer": "int", "number": "float", "bool": "bool"}.get(p.kind, "object")
+        lines.append(f"{p.name} : {kind}{', optional' if p.optional else ''}"
+                     f" (default {p.default!r})")
+        lines += textwrap.wrap(p.help, 88, initial_indent="    ", subsequent_indent="    ")
+    return "\n".join(lines)
