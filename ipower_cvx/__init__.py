@@ -15,15 +15,16 @@ from .errors import (BudgetError, ClusterError, IPowerError, LogReadError, LogVa
 
 #: the public names of the heavy modules, imported on first use: importing the package (and so
 #: starting the command line, which handles Ctrl-C from its first line) does not load CVXPY
-_LAZY = {"Estimate": "estimators", "estimate": "estimators", "LoggedData": "logs",
-         "IPower": "optimizer", "GaussianPolicy": "policies", "GreedyPolicy": "policies",
+_LAZY = {"Budget": "constraints", "Estimate": "estimators", "estimate": "estimators",
+         "LoggedData": "logs",         "IPower": "optimizer", "GaussianPolicy": "policies", "GreedyPolicy": "policies",
          "LogisticPolicy": "policies", "Policy": "policies", "SoftmaxPolicy": "policies",
          "evaluate": "evaluation", "ParquetStream": "datapass", "DaskSource": "datapass",
          "open_source": "datapass", "plot_history": "plot", "QTable": "reward_models",
          "DiscretePolicy": "policies"}
 
 __all__ = [
-    "BudgetError", "ClusterError", "DaskSource", "DiscretePolicy", "Estimate", "GaussianPolicy",
+    "Budget", "BudgetError", "ClusterError", "DaskSource", "DiscretePolicy", "Estimate",
+    "GaussianPolicy",
     "GreedyPolicy", "IPower", "IPowerError", "LogReadError", "LogValidationError", "LoggedData",
     "LogisticPolicy", "MemoryLimitError", "MissingExtraError", "NotFittedError", "ParameterError",
     "ParquetStream", "Policy",

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -206,21 +207,49 @@ class Surrogate(_Bound):
         return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AffineConstraint:
-    """``coef @ theta <= rhs`` (or ``==`` with ``equality``), one row per constraint, kept exact
-    by both strategies."""
+    """``coef @ theta <= rhs`` row by row (``==`` where ``equality``), kept exact by both
+    strategies: the linearised budgets, stacked."""
 
     coef: np.ndarray  # (m, n_params)
     rhs: np.ndarray  # (m,)
-    equality: bool = False
+    #: per row (a bool for every row alike)
+    equality: np.ndarray | bool = False
     #: both strategies take it (the model strategy keeps only affine constraints exact)
     affine = True
 
-    def expr(self, theta):
-        """The constraint on the CVXPY variable theta."""
-        lhs = self.coef @ theta
-        return lhs == self.rhs if self.equality else lhs <= self.rhs
+    def __post_init__(self) -> None:
+        rows = np.broadcast_to(np.asarray(self.equality, dtype=bool), np.shape(self.rhs))
+        object.__setattr__(self, "equality", rows.copy())
+
+    @staticmethod
+    def stack(parts: Sequence[AffineConstraint]) -> AffineConstraint:
+        """Several constraints as one, their rows in order."""
+        return AffineConstraint(np.vstack([p.coef for p in parts]),
+                                np.concatenate([p.rhs for p in parts]),
+                                np.concatenate([p.equality for p in parts]))
+
+    def expr(self, theta) -> list:
+        """The constraints on the CVXPY variable theta: the "==" rows, then the "<=" rows."""
+        eq = np.asarray(self.equality)
+        out = []
+        if eq.any():
+            out.append(self.coef[eq] @ theta == self.rhs[eq])
+        if not eq.all():
+            out.append(self.coef[~eq] @ theta <= self.rhs[~eq])
+        return out
+
+    def verify(self, surrogate: Surrogate, theta: np.ndarray):
+        """The solver's point polished by Newton steps in the null space of the binding rows,
+        with every row's multiplier from the KKT conditions: (params, value, decrement,
+        steps, duals), or None when it cannot be verified."""
+        from .program.verify import active, affine_duals, polish
+
+        checked = polish(surrogate, theta, active(self, theta))
+        if checked is None:
+            return None
+        return (*checked, affine_duals(surrogate.gradient(checked[0]), self, checked[0]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -279,6 +308,8 @@ class CostBound:
 
     #: the conservative form is curved: the exact strategy only
     affine = False
+    #: every bound's row is an inequality
+    equality = np.zeros(1, dtype=bool)
 
     def expr(self, theta):
         """The conservative bound <= B on the CVXPY variable theta (in-memory logs)."""
@@ -303,6 +334,36 @@ class CostBound:
         value, grad = self.constant - value, -grad
         e = self.coef[self.exp_mask] * np.exp(self.exp_grad @ (params - self.anchor))
         return float(value + e.sum()), grad + e @ self.exp_grad
+
+
+@dataclass(frozen=True, eq=False)
+class ConservativeBounds:
+    """Several conservative budgets (:class:`CostBound`), each <= its B: checked at the
+    solver's point, not moved (their curvature would have to enter the Newton system)."""
+
+    bounds: tuple[CostBound, ...]
+    affine = False
+
+    def expr(self, theta) -> list:
+        return [bound.expr(theta) for bound in self.bounds]
+
+    def verify(self, surrogate: Surrogate, theta: np.ndarray):
+        """(params, value, decrement, 0, duals) at a feasible stationary point of the
+        Lagrangian, or None (see :func:`~ipower_cvx.program.verify.verify_conservative`)."""
+        from .program.verify import verify_conservative
+
+        return verify_conservative(surrogate, self.bounds, theta)
+
+
+def combine(parts: Sequence[AffineConstraint | CostBound]
+            ) -> AffineConstraint | ConservativeBounds | None:
+    """The budgets' constraints at one anchor as the one object the programs take: affine
+    rows stacked, or the conservative bounds together (a fit's budgets share one form)."""
+    if not parts:
+        return None
+    if all(part.affine for part in parts):
+        return AffineConstraint.stack(parts)  # type: ignore[arg-type]
+    return ConservativeBounds(tuple(parts))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, eq=False)
@@ -378,28 +439,29 @@ class OffPolicyObjective:
         return AnchorState(params=np.asarray(params, dtype=np.float64), log_weights=log_w,
                            estimate=estimate(self.returns, log_w, cap, self.multiplicities))
 
-    def estimate_of(self, policy: Policy, cap: float | None, costs: bool = False) -> Estimate:
+    def estimate_of(self, policy: Policy, cap: float | None, cost: int | None = None
+                    ) -> Estimate:
         """The estimates of any policy over the same features (a greedy one among them), of the
-        returns or of the costs."""
-        return estimate(self._values(costs), self.source.loglik(policy) - self.logging_loglik,
+        returns or (``cost``, a cost column's index) of the costs."""
+        return estimate(self._values(cost), self.source.loglik(policy) - self.logging_loglik,
                         cap, self.multiplicities)
 
-    def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
-        """The logging policy's estimate (all weights 1) of the returns, or of the costs."""
-        values = self._values(costs)
+    def logging_estimate(self, cap: float | None, cost: int | None = None) -> Estimate:
+        """The logging policy's estimate (all weights 1) of the returns, or of a cost."""
+        values = self._values(cost)
         return WeightMoments.of(values, None, cap, self.multiplicities).estimate()
 
-    def cost_estimate(self, state: AnchorState, cap: float | None) -> Estimate:
-        return estimate(self._values(True), self.log_weights_of(state), cap,
+    def cost_estimate(self, state: AnchorState, cap: float | None, cost: int = 0) -> Estimate:
+        return estimate(self._values(cost), self.log_weights_of(state), cap,
                         self.multiplicities)
 
-    def _values(self, costs: bool) -> np.ndarray:
-        """R_i, or S_i (``costs``)."""
-        if not costs:
+    def _values(self, cost: int | None) -> np.ndarray:
+        """R_i, or S_i of the cost column ``cost``."""
+        if cost is None:
             return self.returns
         if self.costs is None:
             raise LogValidationError("cost", "a cost estimate needs a cost column")
-        return self.costs
+        return self.costs[:, cost]
 
     @staticmethod
     def log_weights_of(state: AnchorState) -> np.ndarray:
@@ -445,20 +507,20 @@ class OffPolicyObjective:
 
     @property
     def costs(self) -> np.ndarray | None:
-        """S_i, or None without a cost column."""
+        """S_i of every cost column, shape (n_rollouts, n_costs), or None without costs."""
         return self.source.totals.costs
 
     def cost_bound(self, anchor: np.ndarray, budget: float, *, cap: float | None,
-                   anchor_log_weights: np.ndarray | None = None,
+                   cost: int = 0, anchor_log_weights: np.ndarray | None = None,
                    conservative: bool = False) -> CostBound:
-        """The cost estimator's bounds at ``anchor`` (weights capped as the rewards' are)."""
-        if self.costs is None:
-            raise LogValidationError("cost", "a budget needs a cost column")
+        """The bounds at ``anchor`` of the estimator of the cost column ``cost`` (weights
+        capped as the rewards' are)."""
+        costs = self._values(cost)
         anchor = np.asarray(anchor, dtype=np.float64)
         loglik = (self.loglik(anchor) if anchor_log_weights is None
                   else anchor_log_weights + self.logging_loglik)
         w = importance_weights(loglik - self.logging_loglik, cap)
-        coef = self.counts * self.costs * w / self.n_logged
+        coef = self.counts * costs * w / self.n_logged
         policy = self.policy.with_params(anchor)
         gradient = self.source.weighted_loglik(policy, coef, order=1)[1]
         exp = coef > 0
@@ -489,12 +551,13 @@ def _row_coefficients(chunk, bound: RowBound):
     return phi, d.actions, (d.rewards - bound.baseline) * w / bound.n_logged, anchor_loglik
 
 
-def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, costs: bool):
-    """The :class:`WeightMoments` of a one-step piece (policy None: the logging policy)."""
+def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, cost: int | None):
+    """The :class:`WeightMoments` of a one-step piece (policy None: the logging policy), of
+    the rewards or of the cost column ``cost``."""
     d = chunk.data
     log_w = (None if policy is None
              else policy.log_prob(chunk.design(policy), d.actions) - d.log_propensities)
-    return WeightMoments.of(d.costs if costs else d.rewards, log_w, cap)
+    return WeightMoments.of(d.rewards if cost is None else d.costs[:, cost], log_w, cap)
 
 
 def _anchor_sums(c: np.ndarray, loglik: np.ndarray) -> np.ndarray:
@@ -617,24 +680,25 @@ class RowwiseObjective:
         self.return_range = source.return_range
         self.costs = None  # no per-rollout vectors: budgets need OffPolicyObjective
 
-    def _moments(self, params, cap: float | None, costs: bool = False) -> Estimate:
+    def _moments(self, params, cap: float | None, cost: int | None = None) -> Estimate:
         policy = None if params is None else self.policy.with_params(params)
-        return self.estimate_of(policy, cap, costs)
+        return self.estimate_of(policy, cap, cost)
 
-    def estimate_of(self, policy: Policy | None, cap: float | None, costs: bool = False) -> Estimate:
+    def estimate_of(self, policy: Policy | None, cap: float | None, cost: int | None = None
+                    ) -> Estimate:
         """The estimates of any policy over the same features (None: the logging policy)."""
         return WeightMoments.total(
-            self.source.run_pass(_chunk_row_moments, policy, cap, costs)).estimate()
+            self.source.run_pass(_chunk_row_moments, policy, cap, cost)).estimate()
 
     def at(self, params: np.ndarray, cap: float | None) -> AnchorState:
         return AnchorState(params=np.asarray(params, dtype=np.float64),
                            estimate=self._moments(params, cap))
 
-    def logging_estimate(self, cap: float | None, costs: bool = False) -> Estimate:
-        return self._moments(None, cap, costs)
+    def logging_estimate(self, cap: float | None, cost: int | None = None) -> Estimate:
+        return self._moments(None, cap, cost)
 
-    def cost_estimate(self, state: AnchorState, cap: float | None) -> Estimate:
-        return self._moments(state.params, cap, costs=True)
+    def cost_estimate(self, state: AnchorState, cap: float | None, cost: int = 0) -> Estimate:
+        return self._moments(state.params, cap, cost)
 
     def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
                   baseline: float | None = None, l2: float = 0.0,

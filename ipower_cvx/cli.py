@@ -72,6 +72,7 @@ def _reward_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> _Parser:
+    from .constraints import FORMS
     from .datapass import BATCH_ROWS, WAIT_WORKERS
     from .params import PARAMS
 
@@ -111,7 +112,20 @@ def _parser() -> _Parser:
     fit.add_argument("--out", help="write the learned policy here (JSON)")
     fit.add_argument("--history", help="write the per-iteration history here (CSV; default: "
                      "next to --out as NAME.history.csv)")
-    fit.add_argument("--cost-column", default="cost", help="the cost column (default cost)")
+    budget = fit.add_mutually_exclusive_group()
+    budget.add_argument("--budget", action="append", metavar="B|COL<=B|COL==B",
+                        help="keep the estimated cost per rollout at or under B (on "
+                        "--cost-column), or of the column COL at or under (<=) or at (==) B; "
+                        "repeat it for several budgets")
+    budget.add_argument("--budget-ratio", type=float, metavar="R", help="one budget: B = R x "
+                        "the logging policy's mean cost per rollout")
+    fit.add_argument("--cost-column", default="cost", help="the cost column of a plain "
+                     "--budget B or --budget-ratio (default cost)")
+    fit.add_argument("--constraint", choices=FORMS, default="linearised", help="the form of "
+                     "every budget: affine, met at convergence (linearised, the default), or an "
+                     "upper bound met at every iterate (conservative; exact strategy)")
+    fit.add_argument("--equality", action="store_true", help="linearised: hold the cost of a "
+                     "plain --budget B or --budget-ratio at B")
     _reward_flags(fit)
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -303,6 +317,19 @@ def _quiet_dask() -> None:
     warnings.filterwarnings("ignore", module=r"distributed(\..*)?$")
 
 
+def _budgets(args: argparse.Namespace) -> list:
+    """The budgets the flags state: each --budget (a number on --cost-column, or COL<=B,
+    COL==B), or --budget-ratio; --constraint is the form of all of them."""
+    from .constraints import parse_budget
+
+    texts = args.budget or ([] if args.budget_ratio is None else [repr(args.budget_ratio)])
+    if not texts and (args.equality or args.constraint != "linearised"):
+        raise _UsageError("ipower-cvx fit: --constraint and --equality need --budget or "
+                          "--budget-ratio")
+    return [parse_budget(text, args.cost_column, args.equality, args.constraint,
+                         ratio=args.budget_ratio is not None) for text in texts]
+
+
 def _history_path(args: argparse.Namespace) -> str | None:
     """--history, or NAME.history.csv beside --out."""
     if args.history is not None or not args.out:
@@ -336,13 +363,15 @@ def _fit(args: argparse.Namespace) -> int:
     _check_outputs("fit", [args.logs, args.init],
                    [("--out", args.out), ("--history", history_path)])
     init = Policy.load(args.init) if args.init else None
-    opt = IPower(init=init, reward_model=_reward_model(args),
+    budgets = _budgets(args)
+    opt = IPower(init=init, reward_model=_reward_model(args), constraints=budgets,
                  **{name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag})
     opt.check_params()  # a bad argument is reported before a cluster starts or a file is read
     if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
         raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "
                           "are decoded once; on Dask each worker reads its own)")
-    where = dict(features=args.features, cost_column=args.cost_column,
+    columns = [b.column for b in budgets] or [args.cost_column]
+    where = dict(features=args.features, cost_column=columns,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
                  progress=True, wait_workers=args.wait_workers,
                  holdout_column=args.holdout_column, cache_dir=args.cache_dir)
@@ -351,7 +380,7 @@ def _fit(args: argparse.Namespace) -> int:
     try:
         source = open_source(args.logs, stream=args.stream, **where)
     except MemoryLimitError as exc:
-        if args.strategy == "exact" or args.constraint == "conservative":
+        if args.strategy == "exact" or any(b.conservative for b in budgets):
             raise  # both need every step in memory
         _err(f"ipower-cvx: {exc.what} needs about {gib(exc.needed)}, {gib(exc.available)} "
              "available: streaming it instead (--stream)")
@@ -378,11 +407,12 @@ def _fit(args: argparse.Namespace) -> int:
         print(_summary("new policy (holdout, uncapped)", opt.holdout_estimate_), file=sys.stderr)
         print(f"selected iterate {opt.selected_iteration_} ({opt.deployed_}): {opt.selection_}",
               file=sys.stderr)
-    if opt.budget_level_ is not None:
-        print(f"budget {opt.budget_level_:.5g} per rollout ({args.constraint}"
-              f"{', equality' if args.equality else ''})", file=sys.stderr)
-        print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
-        print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
+    for i, b in enumerate(opt.budgets_):
+        print(f"budget {b.column}{'==' if b.equality else '<='}{b.level:.5g} per rollout "
+              f"({b.form})", file=sys.stderr)
+        if i == 0:
+            print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
+            print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
 
     if opt.gate_ is not None and not opt.gate_.passed:
         print(f"ipower-cvx: safety gate failed, no policy written: {opt.gate_.describe()}",
@@ -408,8 +438,10 @@ def _fit(args: argparse.Namespace) -> int:
     if args.json:
         estimates: dict = {"logging": opt.logging_estimate_.to_dict(),
                            "new": opt.estimate_.to_dict()}
-        if opt.budget_level_ is not None:
-            estimates.update(budget=opt.budget_level_,
+        if opt.budgets_:
+            estimates.update(budgets=[dict(column=b.column, level=b.level, form=b.form,
+                                           equality=b.equality) for b in opt.budgets_],
+                             budget=opt.budget_level_,
                              logging_cost=_as_dict(opt.logging_cost_estimate_),
                              new_cost=_as_dict(opt.cost_estimate_))
         if opt.holdout_estimate_ is not None:

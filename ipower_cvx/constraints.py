@@ -1,57 +1,99 @@
-"""Budgets: keep the estimated cost per rollout C_hat(theta) = (1/N) sum_i S_i w_i(theta) at or
-under a level B while the reward is maximised (paper, Extensions).
+"""Budgets: keep the estimated cost per rollout C_hat_k(theta) = (1/N) sum_i S_ik w_i(theta) of
+a cost column k at or under a level B_k while the reward is maximised (paper, Extensions).
 
-A :class:`Budget` is what the user states (the level, or a ratio of the logging policy's mean
-cost; the form; equality). At each anchor it gives the inner program its constraint
-(:meth:`Budget.at`): the linearised form, affine and exact at the anchor (so met at
-convergence, by either strategy), or the conservative convex upper bound, met at every iterate
-(exact strategy). The program reads the constraint's expression, linearisation and
-verification from the objects of :mod:`ipower_cvx.bounds`; the multiplier comes back as the
-history's ``dual``.
+A :class:`Budget` is what the user states: the column, the level (or a ratio of the logging
+policy's mean cost), the form, equality. ``IPower(constraints=[...])`` takes any number of them.
+Each one, resolved on the training log (:meth:`Budget.resolved`), gives everything the fit
+needs of it:
+
+* at each anchor, the inner program's constraint (:meth:`Budget.at`): the linearised form,
+  affine and exact at the anchor (so met at convergence, by either strategy), or the
+  conservative convex upper bound, met at every iterate (exact strategy). The program reads
+  its expression, its verification and its multiplier from that object
+  (:class:`~ipower_cvx.bounds.AffineConstraint`, :class:`~ipower_cvx.bounds.CostBound`);
+* its history columns (:meth:`Budget.history`): the cost estimate and the multiplier;
+* its message when no policy near the data meets it (:meth:`Budget.infeasible`);
+* its part of the deploy gate (:meth:`Budget.gate_estimate`): the candidate's cost estimate
+  whose upper bound must stay within B.
+
+A new kind of constraint is a class with these five methods (``docs/design.md``, "How to
+extend").
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
+from typing import Any
 
-from .errors import BudgetError, LogValidationError
+from .errors import BudgetError, LogValidationError, ParameterError
 
 FORMS = ("linearised", "conservative")
 
 
 @dataclass(frozen=True)
 class Budget:
-    """C_hat(theta) <= B (or == B with ``equality``, linearised only).
+    """C_hat(theta) <= B on the cost column ``column`` (== B with ``equality``, linearised).
 
     Parameters
     ----------
+    column : str
+        The cost column (per step; a rollout's cost is the sum).
     level : float, optional
         B.
     ratio : float, optional
         B = ratio x the logging policy's mean cost per rollout (instead of ``level``).
-    form : {"linearised", "conservative"}
     equality : bool
+        Hold the cost at B (the linearised form only: the conservative one is convex).
+    form : {"linearised", "conservative"}
     """
 
+    column: str = "cost"
     level: float | None = None
     ratio: float | None = None
-    form: str = "linearised"
     equality: bool = False
+    form: str = "linearised"
+
+    def __post_init__(self) -> None:
+        where = f"Budget({self.column!r})"
+        if not isinstance(self.column, str) or not self.column:
+            raise ParameterError(f"{where}: column must be a column name")
+        if (self.level is None) == (self.ratio is None):
+            raise ParameterError(f"{where}: give level or ratio, one of them")
+        for name in ("level", "ratio"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not math.isfinite(value)):
+                raise ParameterError(f"{where}: {name} = {value!r}: must be a finite number")
+        if self.form not in FORMS:
+            raise ParameterError(f"{where}: form = {self.form!r}: must be one of "
+                                 f"{', '.join(FORMS)}")
+        if self.equality and self.form != "linearised":
+            raise ParameterError(f"{where}: equality needs form = 'linearised' (the "
+                                 "conservative bound is convex: only '<=' keeps the program "
+                                 "convex)")
 
     @property
     def conservative(self) -> bool:
         return self.form == "conservative"
 
+    def index(self, estimator) -> int:
+        """The position of this budget's column among the log's cost columns."""
+        names = estimator.source.cost_columns
+        if self.column not in names:
+            rule = ("a budget needs a cost column (name it with cost_column / --cost-column)"
+                    if not names else f"a budget's cost column is not among those read "
+                    f"({', '.join(names)}): read it with cost_column=[...]")
+            raise LogValidationError(self.column, rule)
+        return names.index(self.column)
+
     def resolved(self, estimator) -> Budget:
         """This budget with B set from the training log's costs, checked to lie where a
         policy's mean cost can: a mixture of the logged rollouts' costs."""
-        costs = estimator.costs
-        if costs is None:
-            raise LogValidationError("cost", "a budget needs a cost column (name it with "
-                                     "cost_column / --cost-column)")
+        costs = estimator.costs[:, self.index(estimator)]  # index() names a missing column
         level = (float(self.level) if self.level is not None else
                  float(self.ratio * (estimator.counts @ costs) / estimator.n_logged))
-        budget = replace(self, level=level)
+        budget = replace(self, level=level, ratio=None)
         if level < costs.min() or (self.equality and level > costs.max()):
             raise budget.infeasible(estimator, None)
         return budget
@@ -60,20 +102,105 @@ class Budget:
         """The inner program's constraint at the anchor of ``state``."""
         assert self.level is not None  # resolved before the loop
         bound = estimator.cost_bound(state.params, self.level, cap=cap,
+                                     cost=self.index(estimator),
                                      anchor_log_weights=state.log_weights,
                                      conservative=self.conservative)
         return bound if self.conservative else bound.linearised(self.equality)
 
+    def cost_estimate(self, estimator, state, cap: float | None):
+        """The iterate's estimated cost (the training part, weights capped as the fit's)."""
+        return estimator.cost_estimate(state, cap, self.index(estimator))
+
+    def history(self, estimator, state, cap: float | None, dual: float) -> dict[str, Any]:
+        """This budget's history columns at an iterate: its cost estimate and multiplier
+        (the surrogate value gained per unit of extra budget)."""
+        return {f"cost_{self.column}": self.cost_estimate(estimator, state, cap).ips,
+                f"dual_{self.column}": dual}
+
+    def gate_estimate(self, safety, policy):
+        """The candidate's uncapped cost estimate on the safety part, for the gate's bound."""
+        from .trust import UNCAPPED
+
+        return safety.estimate_of(policy, UNCAPPED, self.index(safety))
+
+    def support(self, estimator) -> str:
+        """What the data allow this budget's column: the range of the rollouts' costs, and
+        the logging policy's mean."""
+        costs, m = estimator.costs[:, self.index(estimator)], estimator.counts
+        mean = float(m @ costs / estimator.n_logged)
+        return (f"the data support mean '{self.column}' costs per rollout between "
+                f"{costs.min():g} and {costs.max():g}, the logging policy's is {mean:g}")
+
     def infeasible(self, estimator, t: int | None) -> BudgetError:
         """The typed error when no policy near the data meets B: at iteration ``t``, or
         (``t`` None) before the loop, where B lies outside the logged costs."""
-        costs, m = estimator.costs, estimator.counts
-        assert costs is not None and self.level is not None
-        mean = float(m @ costs / estimator.n_logged)
+        costs = estimator.costs[:, self.index(estimator)]
+        assert self.level is not None
         where = (f"the {self.form} constraint is infeasible at iteration {t}" if t
                  else "it lies outside the logged costs")
-        return BudgetError(
-            f"budget {self.level:g}: no policy near the data meets it ({where}); the data "
-            f"support mean costs per rollout between {costs.min():g} and {costs.max():g}, "
-            f"the logging policy's is {mean:g}", self.level, float(costs.min()),
-            float(costs.max()))
+        return BudgetError(f"budget {self.level:g} on '{self.column}': no policy near the data "
+                           f"meets it ({where}); {self.support(estimator)}", self.level,
+                           float(costs.min()), float(costs.max()))
+
+    def describe(self) -> str:
+        """The budget as the command line states it: ``cost<=0.5``."""
+        op = "==" if self.equality else "<="
+        level = f"{self.level:g}" if self.level is not None else f"{self.ratio:g} x logged mean"
+        return f"{self.column}{op}{level}"
+
+
+def infeasible(budgets: tuple[Budget, ...], estimator, t: int | None) -> BudgetError:
+    """The typed error when the budgets' program is infeasible at iteration ``t``: one
+    budget's own message, or, for several, what each asks beside what the data support."""
+    if len(budgets) == 1:
+        return budgets[0].infeasible(estimator, t)
+    first = budgets[0].infeasible(estimator, t)
+    return BudgetError(f"budgets {', '.join(b.describe() for b in budgets)}: no policy near "
+                       f"the data meets them together (the {budgets[0].form} constraints are "
+                       f"infeasible at iteration {t}); "
+                       f"{'; '.join(b.support(estimator) for b in budgets)}",
+                       first.budget, first.cost_low, first.cost_high)
+
+
+def parse_budget(text: str, cost_column: str = "cost", equality: bool = False,
+                 form: str = "linearised", ratio: bool = False) -> Budget:
+    """A ``--budget`` value: a number (on ``cost_column``), or ``COL<=VALUE`` / ``COL==VALUE``."""
+    for op in ("<=", "=="):
+        if op in text:
+            column, _, value = text.partition(op)
+            column = column.strip()
+            try:
+                number = float(value)
+            except ValueError:
+                raise ParameterError(f"--budget {text!r}: {value.strip()!r} is not a number") from None
+            if not column:
+                raise ParameterError(f"--budget {text!r}: name the cost column before {op}")
+            return Budget(column, **{"ratio" if ratio else "level": number},
+                          equality=op == "==", form=form)
+    try:
+        number = float(text)
+    except ValueError:
+        raise ParameterError(f"--budget {text!r}: must be a number, or COL<=VALUE or "
+                             "COL==VALUE") from None
+    return Budget(cost_column, **{"ratio" if ratio else "level": number}, equality=equality,
+                  form=form)
+
+
+def check_budgets(budgets: Any) -> tuple[Budget, ...]:
+    """``constraints`` checked: Budget objects, one per column, all of one form (the program
+    keeps affine rows and curved bounds apart; mixed forms are refused)."""
+    if budgets is None:
+        return ()
+    if isinstance(budgets, Budget):
+        budgets = (budgets,)
+    out = tuple(budgets)
+    for b in out:
+        if not isinstance(b, Budget):
+            raise ParameterError(f"constraints: {b!r} is not a Budget")
+    columns = [b.column for b in out]
+    if len(set(columns)) != len(columns):
+        raise ParameterError("constraints: one budget per cost column")
+    if len({b.form for b in out}) > 1:
+        raise ParameterError("constraints: every budget must have the same form (all "
+                             "linearised or all conservative)")
+    return out

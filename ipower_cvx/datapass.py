@@ -42,7 +42,7 @@ import pandas as pd
 
 from .errors import (ClusterError, IPowerError, LogValidationError, MissingExtraError,
                      ParameterError, first_line)
-from .logs import LoggedData, parquet_parts, schema_columns, unreadable
+from .logs import LoggedData, parquet_parts, present_costs, schema_columns, unreadable
 from .policies import Policy
 from .trust import Part
 
@@ -277,7 +277,12 @@ class DataSource(ABC):
     return_range: tuple[float, float]
     #: the most steps one piece of a pass holds (its temporaries follow it)
     piece_rows: int
-    has_costs: bool
+    #: the cost columns it holds, in the order of ``totals.costs``' columns
+    cost_columns: tuple[str, ...] = ()
+
+    @property
+    def has_costs(self) -> bool:
+        return bool(self.cost_columns)
 
     @property
     def data(self) -> LoggedData:
@@ -423,7 +428,7 @@ class InMemory(DataSource):
                   else np.asarray(counts, float))
         self.one_step = data.n_rollouts == data.n_steps
         self.return_range = (float(data.returns.min()), float(data.returns.max()))
-        self.has_costs = data.costs is not None
+        self.cost_columns = data.cost_columns
         self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,
                                     logging_loglik=data.logging_loglik, costs=data.total_costs,
                                     counts=counts, n_steps=data.n_steps, merged=merged)
@@ -478,7 +483,7 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
         return None
     columns = [data.features, data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
-        columns.append(data.costs)
+        columns.extend(data.costs.T)
     hashes = _row_hashes(columns)
     ordered = np.sort(hashes)
     if (ordered[1:] != ordered[:-1]).all():  # no two rows alike: nothing to merge
@@ -502,8 +507,8 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
 
 
 # ------------------------------------------------------------------ Parquet back ends
-def _trusted_chunk(table, offset: int, features, cost_column, part: Part | None = None
-                   ) -> Chunk | None:
+def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
+                   part: Part | None = None) -> Chunk | None:
     """A piece of a one-step log already validated by an earlier pass, straight from Arrow:
     validation happens once, at the boundary (the opening pass), not on every pass. With a
     ``part``, only its rows (None when it has none here)."""
@@ -535,16 +540,19 @@ def _trusted_chunk(table, offset: int, features, cost_column, part: Part | None 
     for j, name in enumerate(features):
         design[:, j] = column(name)
     return _one_step_chunk(design, features, column("action"), logp, column("reward"),
-                           column(cost_column) if cost_column in names else None, rows)
+                           np.column_stack([column(c) for c in cost_columns])
+                           if cost_columns else None, rows, cost_columns)
 
 
 def _one_step_chunk(design: np.ndarray, features: tuple[str, ...], actions: np.ndarray,
                     log_propensities: np.ndarray, rewards: np.ndarray,
-                    costs: np.ndarray | None, rows: np.ndarray) -> Chunk:
+                    costs: np.ndarray | None, rows: np.ndarray,
+                    cost_columns: tuple[str, ...] = ()) -> Chunk:
     """A piece of a one-step log from its columns, the design matrix (features, then the
     intercept's 1) given: both designs a policy may ask for are views of it."""
     data = LoggedData(features=design[:, :-1], feature_names=features, actions=actions,
                       log_propensities=log_propensities, rewards=rewards, costs=costs,
+                      cost_columns=cost_columns,
                       rollout_ids=rows, starts=np.arange(rows.size, dtype=np.int64),
                       source_rows=rows, design_with_intercept=design)
     return Chunk(data, rows)
@@ -578,7 +586,7 @@ class PieceCache:
         d = chunk.data
         design = d.design(True)
         columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
-                                                                else [d.costs])
+                                                                else list(d.costs.T))
         self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns)))
         design.tofile(self._file)
         np.stack(columns).tofile(self._file)
@@ -588,7 +596,8 @@ class PieceCache:
         self._file.close()
         self.complete = True
 
-    def chunks(self, features: tuple[str, ...]) -> Iterator[Chunk]:
+    def chunks(self, features: tuple[str, ...], cost_columns: tuple[str, ...]
+               ) -> Iterator[Chunk]:
         with open(self.path, "rb") as file:
             for offset, n, width, k in self.pieces:
                 file.seek(offset)
@@ -596,7 +605,7 @@ class PieceCache:
                 columns = np.fromfile(file, np.float64, k * n).reshape(k, n)
                 rows = np.fromfile(file, np.int64, n)
                 yield _one_step_chunk(design, features, columns[0], columns[1], columns[2],
-                                      columns[3] if k > 3 else None, rows)
+                                      columns[3:].T if k > 3 else None, rows, cost_columns)
 
     def close(self) -> None:
         if not self._file.closed:
@@ -667,18 +676,18 @@ class _ParquetSource(DataSource):
     _owner = True
 
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
-                 cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS,
+                 cost_column: str | Sequence[str] | None = "cost", batch_rows: int = BATCH_ROWS,
                  progress: bool = False, holdout_column: str | None = None,
                  part: Part | None = None):
         self.path = Path(path)
         self._parts = parquet_parts(self.path)
         names = self._parts.schema.names
-        if cost_column is not None and cost_column != "cost" and cost_column not in names:
-            raise LogValidationError(cost_column, "cost column is missing")
+        self.cost_columns = present_costs(cost_column, names)
         if holdout_column is not None and holdout_column not in names:
             raise LogValidationError(holdout_column, "holdout column is missing")
         self.columns = schema_columns(names, features, cost_column, holdout_column)
-        self.features, self.cost_column, self.batch_rows = features, cost_column, batch_rows
+        # the pieces are read with the cost columns the schema has
+        self.features, self.cost_column, self.batch_rows = features, self.cost_columns, batch_rows
         self.progress = progress
         self._start(part)
 
@@ -719,11 +728,9 @@ class _ParquetSource(DataSource):
             self._n_batches = len(parts)
             self._rows = int(sum(p[0] for p in parts))
             self.return_range = (float(min(p[1] for p in parts)), float(max(p[2] for p in parts)))
-            self.has_costs = parts[0][3]
             return
         self.totals = self._rollout_totals()
         self.return_range = (float(self.totals.returns.min()), float(self.totals.returns.max()))
-        self.has_costs = self.totals.costs is not None
 
     def _rollout_totals(self) -> RolloutTotals:
         parts = self.run_pass(_chunk_totals)
@@ -734,14 +741,19 @@ class _ParquetSource(DataSource):
         n = unique.size
         self._n_batches = len(parts)
 
-        def total(k: int) -> np.ndarray:
-            return np.bincount(inverse, weights=np.concatenate([p[k] for p in parts]), minlength=n)
+        def total(values: np.ndarray) -> np.ndarray:
+            return np.bincount(inverse, weights=values, minlength=n)
 
-        has_costs = parts[0][3] is not None
+        def column(k: int) -> np.ndarray:
+            return np.concatenate([p[k] for p in parts])
+
+        costs = None
+        if parts[0][3] is not None:  # (n_rollouts, n_costs), summed column by column
+            costs = np.column_stack([total(c) for c in column(3).T])
         if not self.one_step:
             self._ids = unique
-        return RolloutTotals(ids=unique, returns=total(1), logging_loglik=total(2),
-                             costs=total(3) if has_costs else None,
+        return RolloutTotals(ids=unique, returns=total(column(1)),
+                             logging_loglik=total(column(2)), costs=costs,
                              counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
 
     @cached_property
@@ -788,7 +800,7 @@ class ParquetStream(_ParquetSource):
     """
 
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
-                 cost_column: str | None = "cost", batch_rows: int = BATCH_ROWS,
+                 cost_column: str | Sequence[str] | None = "cost", batch_rows: int = BATCH_ROWS,
                  progress: bool = False, holdout_column: str | None = None,
                  cache_dir: str | os.PathLike | None = None):
         if cache_dir is not None and not Path(cache_dir).is_dir():
@@ -802,7 +814,7 @@ class ParquetStream(_ParquetSource):
 
     def _chunks(self) -> Iterator[Chunk | LogValidationError | None]:
         if self._cache is not None and self._cache.complete:
-            yield from self._cache.chunks(self.feature_names)
+            yield from self._cache.chunks(self.feature_names, self.cost_columns)
             return
         writer = None
         if self._validated and self.one_step and self.cache_dir is not None:
@@ -971,7 +983,7 @@ class DaskSource(_ParquetSource):
 
 
 def open_source(logs: Any, *, features: Sequence[str] | None = None,
-                cost_column: str | None = "cost", stream: bool = False,
+                cost_column: str | Sequence[str] | None = "cost", stream: bool = False,
                 scheduler: str | None = None, workers: int = 2,
                 batch_rows: int = BATCH_ROWS, progress: bool = False,
                 wait_workers: float = WAIT_WORKERS, holdout_column: str | None = None,

@@ -68,15 +68,21 @@ class HistoryRow:
     holdout_dr_ci_high: float = _col(HELD_OUT_DR)
     holdout_greedy_ips: float = _col(GREEDY)
     holdout_greedy_ci_low: float = _col(GREEDY)
+    #: columns a fit names itself: with several budgets, each one's ``cost_COL`` and
+    #: ``dual_COL`` (:meth:`~ipower_cvx.constraints.Budget.history`)
+    extra: dict[str, float] = field(default_factory=dict, repr=False,
+                                    metadata=dict(group=_META, label=None))
     #: the optional groups this fit has (not a column): which of the above it fills
     groups: frozenset[str] = field(default=frozenset(), repr=False,
                                    metadata=dict(group=_META, label=None))
 
     def to_dict(self) -> dict[str, Any]:
-        """The row's columns of the groups that apply (the others' are left out)."""
+        """The row's columns of the groups that apply (the others' are left out), then its
+        extra columns."""
         shown = self.groups | ALWAYS
-        return {f.name: getattr(self, f.name) for f in fields(self)
-                if f.metadata["group"] is None or f.metadata["group"] in shown}
+        return {**{f.name: getattr(self, f.name) for f in fields(self)
+                   if f.metadata["group"] is None or f.metadata["group"] in shown},
+                **self.extra}
 
 
 #: the "objective" group is always in the frame; its table column only for another objective

@@ -230,7 +230,8 @@ class LoggedData:
     log_propensities : ndarray of shape (n_steps,)
         log p0(a | x) of the logging policy at each step.
     rewards : ndarray of shape (n_steps,)
-    costs : ndarray of shape (n_steps,) or None
+    costs : ndarray of shape (n_steps, n_costs) or None
+        The cost columns named in ``cost_columns``, in that order.
     rollout_ids : ndarray of shape (n_rollouts,)
         The ``rollout`` value of each rollout (0..N-1 when the column is absent).
     starts : ndarray of shape (n_rollouts,)
@@ -256,6 +257,8 @@ class LoggedData:
     source_rows: np.ndarray
     #: per rollout, the value of the holdout column, when one was read (see trust.Split)
     marked: np.ndarray | None = None
+    #: the names of the cost columns (``costs``' columns), empty without costs
+    cost_columns: tuple[str, ...] = ()
     design_with_intercept: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -275,7 +278,7 @@ class LoggedData:
         """True when no two steps can be alike: the log propensities, actions, rewards, costs
         or a feature hold no value twice (one sort of one column; a large one-step log is
         told while it is read). False: steps may repeat (see ``datapass.compress``)."""
-        extra = [] if self.costs is None else [self.costs]
+        extra = [] if self.costs is None else list(self.costs.T)
         return bool(_no_repeated_value([self.log_propensities, self.actions, self.rewards]
                                        + extra + list(self.features.T)))
 
@@ -304,7 +307,7 @@ class LoggedData:
                           log_propensities=take(self.log_propensities),
                           rewards=take(self.rewards), costs=take(self.costs),
                           source_rows=take(self.source_rows), design_with_intercept=design,
-                          **rollout_fields)
+                          cost_columns=self.cost_columns, **rollout_fields)
 
     # ---------------------------------------------------------------- sizes and sums
     @property
@@ -338,7 +341,7 @@ class LoggedData:
 
     @property
     def total_costs(self) -> np.ndarray | None:
-        """S_i = sum_t s_it, shape (n_rollouts,), or None without a cost column."""
+        """S_i = sum_t s_it, shape (n_rollouts, n_costs), or None without a cost column."""
         return None if self.costs is None else self.rollout_sum(self.costs)
 
     @property
@@ -382,7 +385,7 @@ class LoggedData:
     # ---------------------------------------------------------------- construction
     @classmethod
     def from_frame(cls, frame: pd.DataFrame, features: Sequence[str] | None = None,
-                   cost_column: str | None = "cost",
+                   cost_column: str | Sequence[str] | None = "cost",
                    holdout_column: str | None = None) -> LoggedData:
         """Validate a table in the schema (see :data:`SCHEMA`) into :class:`LoggedData`.
 
@@ -391,8 +394,9 @@ class LoggedData:
         frame : DataFrame, one row per step
         features : list of str, optional
             Feature columns; by default every column whose name starts with ``x_``.
-        cost_column : str or None
-            The cost column, used when present; a named column other than ``cost`` must exist.
+        cost_column : str, list of str, or None
+            The cost column (or columns, for several budgets), used when present; a named
+            column other than ``cost`` must exist.
         holdout_column : str or None
             A boolean or 0/1 column marking held-out rollouts, constant within a rollout
             (kept as :attr:`marked`).
@@ -408,7 +412,7 @@ class LoggedData:
 
     @classmethod
     def from_arrow(cls, table: Any, features: Sequence[str] | None = None,
-                   cost_column: str | None = "cost",
+                   cost_column: str | Sequence[str] | None = "cost",
                    holdout_column: str | None = None, *,
                    find_repeats: bool = False) -> LoggedData:
         """Validate an Arrow table in the schema, as :meth:`from_frame` does a frame (the same
@@ -420,7 +424,8 @@ class LoggedData:
 
     @classmethod
     def _from_columns(cls, frame: Mapping[str, Any], columns: list, n_rows: int,
-                      features: Sequence[str] | None, cost_column: str | None,
+                      features: Sequence[str] | None,
+                      cost_column: str | Sequence[str] | None,
                       holdout_column: str | None, find_repeats: bool = False
                       ) -> LoggedData:
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
@@ -449,8 +454,7 @@ class LoggedData:
                     raise LogValidationError(name, "feature column named in features is missing")
             if len(set(features)) != len(features):
                 raise LogValidationError("features", "a feature column is named twice")
-        if cost_column is not None and cost_column != "cost" and cost_column not in columns:
-            raise LogValidationError(cost_column, "cost column is missing")
+        cost_names = present_costs(cost_column, columns)
         if holdout_column is not None and holdout_column not in columns:
             raise LogValidationError(holdout_column, "holdout column is missing")
 
@@ -472,7 +476,6 @@ class LoggedData:
         # reads it without a copy. Results are read in the schema's order below, so the first
         # broken rule in it is the one reported.
         design = np.empty((n_rows, len(features) + 1), order="F")
-        has_costs = cost_column is not None and cost_column in columns
         tell_repeats = find_repeats and "rollout" not in columns and n_rows >= _threads.MIN_ROWS
         with _threads.Tasks(n_rows) as tasks:
             # the longest path first: the log propensities and the actions feed the sort that
@@ -481,8 +484,7 @@ class LoggedData:
             logp_task = tasks.submit(log_propensities)
             action_task = tasks.submit(_bounded_column, frame, "action")
             later = [tasks.submit(_bounded_column, frame, "reward")]
-            if has_costs:
-                later.append(tasks.submit(_bounded_column, frame, cost_column))
+            later += [tasks.submit(_bounded_column, frame, name) for name in cost_names]
             distinct = tasks.submit(lambda: _no_repeated_value(
                 task.result() for task in [logp_task, action_task] + later)
             ) if tell_repeats else None
@@ -494,7 +496,8 @@ class LoggedData:
             for task in feature_tasks + column_tasks:
                 task.result()
             actions, rewards, logp = (task.result() for task in column_tasks[:3])
-            costs = column_tasks[3].result() if has_costs else None
+            costs = (np.column_stack([task.result() for task in column_tasks[3:]])
+                     if cost_names else None)
             found = distinct.result() if distinct is not None else None
 
         if "rollout" in columns:
@@ -526,14 +529,14 @@ class LoggedData:
                    costs=None if costs is None else take(costs), rollout_ids=rollout_ids,
                    starts=starts.astype(np.int64, copy=False),
                    source_rows=order.astype(np.int64, copy=False), marked=marked,
-                   design_with_intercept=design)
+                   cost_columns=cost_names, design_with_intercept=design)
         if found is not None:  # the cached property, settled above by a column other than
             data.__dict__["distinct_steps"] = found  # the features (tried on first use)
         return data
 
     @classmethod
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
-                     cost_column: str | None = "cost",
+                     cost_column: str | Sequence[str] | None = "cost",
                      holdout_column: str | None = None) -> LoggedData:
         """Read and validate a Parquet file (or directory of Parquet files) in the schema."""
         path = Path(path)
@@ -582,7 +585,8 @@ class LoggedData:
         frame["log_propensity"] = self.log_propensities
         frame["reward"] = self.rewards
         if self.costs is not None:
-            frame["cost"] = self.costs
+            for j, name in enumerate(self.cost_columns):
+                frame[name] = self.costs[:, j]
         return frame
 
     def to_parquet(self, path: str | os.PathLike) -> None:
@@ -597,12 +601,33 @@ class LoggedData:
 IN_MEMORY_FACTOR = 8
 
 
+def cost_names(cost_column: str | Sequence[str] | None) -> tuple[str, ...]:
+    """The cost columns asked for: none, one name, or several."""
+    if cost_column is None:
+        return ()
+    return (cost_column,) if isinstance(cost_column, str) else tuple(cost_column)
+
+
+def present_costs(cost_column: str | Sequence[str] | None, columns: Sequence[str]
+                  ) -> tuple[str, ...]:
+    """The cost columns a table with these ``columns`` gives: ``cost`` when present, any other
+    named column, which must be there."""
+    names = cost_names(cost_column)
+    for name in names:
+        if name != "cost" and name not in columns:
+            raise LogValidationError(name, "cost column is missing")
+    if len(set(names)) != len(names):
+        raise LogValidationError("cost_column", "a cost column is named twice")
+    return tuple(name for name in names if name in columns)
+
+
 def schema_columns(names: Sequence[str], features: Sequence[str] | None,
-                   cost_column: str | None, holdout_column: str | None = None) -> list[str]:
+                   cost_column: str | Sequence[str] | None,
+                   holdout_column: str | None = None) -> list[str]:
     """The columns of a table with these ``names`` that the schema reads, in table order: the
     features (the x_* columns by default), the cost and holdout columns and the schema's own."""
     wanted = {"rollout", "step", "action", "propensity", "log_propensity", "reward"}
-    wanted |= {c for c in (cost_column, holdout_column) if c is not None}
+    wanted |= set(cost_names(cost_column)) | ({holdout_column} if holdout_column else set())
     if features is None:
         wanted |= {c for c in names if c.startswith("x_")}
     else:

@@ -18,7 +18,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .bounds import AnchorState
+from .bounds import AnchorState, combine
+from .constraints import infeasible
 from .errors import SolverError
 from .estimators import Estimate
 from .history import HistoryRow
@@ -189,15 +190,15 @@ class OuterLoop:
         return LoopResult(rows, path, reason, kept)
 
     def _solve(self, surrogate, state: AnchorState, t: int):
-        """One inner step; solver trouble is re-raised with what to change."""
+        """One inner step under the budgets' constraints at this anchor; solver trouble is
+        re-raised with what to change."""
         fit = self.fit
-        constraint = None if fit.budget is None else fit.budget.at(fit.estimator, state,
-                                                                   fit.args.cap)
+        constraint = combine([b.at(fit.estimator, state, fit.args.cap) for b in fit.budgets])
         try:
             return fit.solve(surrogate, constraint)
         except SolverError as exc:
-            if fit.budget is not None and "infeasible" in exc.status:
-                raise fit.budget.infeasible(fit.estimator, t) from None
+            if fit.budgets and "infeasible" in exc.status:
+                raise infeasible(fit.budgets, fit.estimator, t) from None
             cause = scale_cause(fit.source)
             if cause is None:
                 raise
@@ -217,9 +218,12 @@ class OuterLoop:
             row.surrogate, row.baseline = solution.value, baseline
             row.solve_seconds, row.solver_attempts = solution.solve_seconds, solution.attempts
             row.newton_decrement = solution.newton_decrement
-            if fit.budget is not None:
-                row.cost = fit.estimator.cost_estimate(state, cap).ips
-                row.dual = solution.dual
+            for i, budget in enumerate(fit.budgets):
+                dual = float(solution.duals[i])
+                if i == 0:  # the table's and the plot's columns
+                    row.cost, row.dual = budget.cost_estimate(fit.estimator, state, cap).ips, dual
+                if len(fit.budgets) > 1:
+                    row.extra.update(budget.history(fit.estimator, state, cap, dual))
         if fit.q is not None:
             row.dr, row.dr_ci_low, row.dr_ci_high = doubly_robust(
                 fit.estimator, fit.start.with_params(params), fit.q, cap, state.log_weights)

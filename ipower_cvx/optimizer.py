@@ -67,12 +67,17 @@ _ATTRS = '''    Attributes
         The strategy used ("exact" or "model").
     n_rows_ : int
         Rollouts the loop ran over (after merging identical rows).
+    budgets_ : tuple of Budget
+        The budgets of ``constraints``, with their levels B set (a ratio resolved on the
+        training part).
     budget_level_ : float or None
-        B.
+        The first budget's B.
     logging_cost_estimate_, cost_estimate_ : Estimate
         With a cost column: the estimated cost per rollout of the logging policy and of
-        ``policy_``. With a budget each history row also has ``cost`` and ``dual`` (the
-        Lagrange multiplier: surrogate value gained per unit of extra budget).
+        ``policy_`` (the first budget's cost column). With budgets each history row also
+        has ``cost`` and ``dual`` (the first budget's estimated cost and Lagrange multiplier:
+        surrogate value gained per unit of extra budget), and with several, ``cost_COL`` and
+        ``dual_COL`` for each.
     logging_estimate_, estimate_ : Estimate
         Estimates of the logging policy and of ``policy_`` on the training part (with ``cap``).
     holdout_estimate_, logging_holdout_estimate_ : Estimate or None
@@ -133,11 +138,12 @@ class IPower:
         args = self.check_params()
         fit = prepare(args, data)
         self.strategy_, self.n_rows_ = fit.strategy, fit.source.n_rollouts
-        self.budget_level_ = None if fit.budget is None else fit.budget.level
+        self.budgets_ = fit.budgets
+        self.budget_level_ = fit.budgets[0].level if fit.budgets else None
         self.logging_estimate_: Estimate = fit.estimator.logging_estimate(args.cap)
         self.logging_cost_estimate_ = self.cost_estimate_ = None  # without a cost column
         if fit.source.has_costs:
-            self.logging_cost_estimate_ = fit.estimator.logging_estimate(args.cap, costs=True)
+            self.logging_cost_estimate_ = fit.estimator.logging_estimate(args.cap, fit.cost)
         held_out = fit.held_out()
         self.logging_holdout_estimate_ = None if held_out is None else held_out.logging_estimate()
         rules = stopping_rules(args.tol, args.min_ess, args.stop_on_holdout)
@@ -163,8 +169,9 @@ class IPower:
         self.estimate_: Estimate = (result.kept.estimate if kept else
                                     fit.estimator.estimate_of(self.policy_, args.cap))
         if fit.source.has_costs:
-            self.cost_estimate_ = (fit.estimator.cost_estimate(result.kept, args.cap) if kept
-                                   else fit.estimator.estimate_of(self.policy_, args.cap, True))
+            self.cost_estimate_ = (fit.estimator.cost_estimate(result.kept, args.cap, fit.cost)
+                                   if kept else
+                                   fit.estimator.estimate_of(self.policy_, args.cap, fit.cost))
         self.holdout_estimate_ = (None if held_out is None else
                                   held_out.estimates.get((self.selected_iteration_,
                                                           self.deployed_)))
@@ -174,7 +181,7 @@ class IPower:
         self.gate_ = None
         if SAFETY in fit.held:
             self.gate_ = deploy_gate(estimator_of(args, fit.held[SAFETY], fit.start),
-                                     self.policy_, args, self.budget_level_,
+                                     self.policy_, args, fit.budgets,
                                      (fit.train, *fit.held.values()))
 
     # ---------------------------------------------------------------- after fit
@@ -209,7 +216,12 @@ class Prepared:
     q: QValues | None  # the reward model's values on the loop's rows
     held_q: dict[int, QValues]
     strategy: str
-    budget: Budget | None  # resolved: its level set
+    budgets: tuple[Budget, ...]  # resolved: their levels set
+
+    @property
+    def cost(self) -> int:
+        """The cost column ``cost_estimate_`` follows: the first budget's, else the first."""
+        return self.budgets[0].index(self.estimator) if self.budgets else 0
 
     def solve(self, surrogate, constraint):
         return _solve(self.strategy, self.args, surrogate, constraint)
@@ -223,7 +235,7 @@ class Prepared:
 
     def history_groups(self, held_out: HeldOut | None) -> frozenset[str]:
         """The history's optional columns that this fit has."""
-        groups = {history.BUDGET: self.budget is not None,
+        groups = {history.BUDGET: bool(self.budgets),
                   history.REWARD_MODEL: self.q is not None,
                   history.HELD_OUT: held_out is not None,
                   history.HELD_OUT_DR: SELECTION in self.held_q,
@@ -241,24 +253,16 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
     goal, q, held_q = _goal(args, source, start, held)
     strategy = _resolve_strategy(args, source, start)
     _check_memory(args, strategy, start, estimator)
-    budget = _budget(args)
     return Prepared(args=args, source=source, train=train, held=held, start=start,
                     estimator=estimator, goal=goal, q=q, held_q=held_q, strategy=strategy,
-                    budget=None if budget is None else budget.resolved(estimator))
-
-
-def _budget(args: SimpleNamespace) -> Budget | None:
-    if args.budget is None and args.budget_ratio is None:
-        return None
-    return Budget(level=args.budget, ratio=args.budget_ratio, form=args.constraint,
-                  equality=args.equality)
+                    budgets=tuple(b.resolved(estimator) for b in args.constraints))
 
 
 def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy):
     """The importance-sampled estimator of ``source``: a streamed or distributed one-step log
     is kept row by row, nothing of its length on the driver (a budget needs the per-rollout
     costs, crm the rollouts' gradients, and so the per-rollout estimator)."""
-    rowwise = (source.one_step and not source.in_memory and _budget(args) is None
+    rowwise = (source.one_step and not source.in_memory and not args.constraints
                and args.objective in ("ips", "snips"))
     return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
 
@@ -330,7 +334,7 @@ def _goal(args: SimpleNamespace, source: DataSource, start: Policy,
 
 
 def _resolve_strategy(args: SimpleNamespace, source: DataSource, start: Policy) -> str:
-    conservative = _budget(args) is not None and args.constraint == "conservative"
+    conservative = any(b.conservative for b in args.constraints)
     if args.strategy == "exact" and not source.in_memory:
         raise ParameterError("strategy = 'exact' needs the log in memory: use 'model' (or "
                              "'auto') for a streamed or distributed log")

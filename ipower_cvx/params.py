@@ -24,7 +24,6 @@ SIGMA_RANGE = (1e-150, 1e150)
 STRATEGIES = ("exact", "model", "auto")
 SELECT = ("last", "holdout")
 DEPLOY = ("stochastic", "greedy", "auto")
-CONSTRAINTS = ("linearised", "conservative")
 
 
 def _families() -> tuple[str, ...]:
@@ -199,15 +198,12 @@ PARAMS: dict[str, Param] = {p.name: p for p in (
           choices=STRATEGIES),
     Param("compress", True, "Merge identical bandit rows before the loop (exact).",
           kind="bool", flag=None),
-    Param("budget", None, "Keep the estimated cost per rollout at or under B.",
-          optional=True, group="budget", metavar="B"),
-    Param("budget_ratio", None, "B = R x the logging policy's mean cost per rollout.",
-          optional=True, group="budget", metavar="R"),
-    Param("constraint", "linearised", "The budget's form: affine and exact at the anchor, "
-          "so met at convergence (linearised), or a convex upper bound met at every iterate "
-          "(conservative; exact strategy, in memory).", kind="choice", choices=CONSTRAINTS),
-    Param("equality", False, "Linearised budget only: hold the cost at B rather than under "
-          "it.", kind="bool"),
+    Param("constraints", (), "Budgets, each an ipower_cvx.Budget(column, level or ratio, "
+          "equality, form): keep the estimated cost per rollout of each cost column at or "
+          "under (or at) its B. The linearised form is affine and exact at the anchor, so met "
+          "at convergence; the conservative one is a convex upper bound met at every iterate "
+          "(exact strategy, in memory). On the command line: --budget.", kind="object",
+          flag=None),
     Param("holdout", None, "Hold out this fraction of the rollouts (a seeded split by "
           "rollout): the loop never sees them, and every history row gains their estimates.",
           low=0, high=1, open_low=True, open_high=True, optional=True, group="held",
@@ -253,18 +249,11 @@ def check_all(values: dict[str, Any]) -> dict[str, Any]:
 def check_together(p: dict[str, Any]) -> None:
     """The rules that tie parameters together: conflicting or useless combinations are
     refused, as the command line refuses them."""
+    from .constraints import check_budgets
     from .policies import FAMILIES
     from .reward_models import REWARD_MODELS, QTable, RewardModel
 
-    has_budget = p["budget"] is not None or p["budget_ratio"] is not None
-    if p["budget"] is not None and p["budget_ratio"] is not None:
-        raise ParameterError("give budget or budget_ratio, not both")
-    if not has_budget and (p["equality"] or p["constraint"] != "linearised"):
-        raise ParameterError("constraint and equality need a budget: budget or budget_ratio "
-                             "(--budget or --budget-ratio)")
-    if p["equality"] and p["constraint"] != "linearised":
-        raise ParameterError("equality = True needs constraint = 'linearised' (the "
-                             "conservative bound is convex: only '<=' keeps the program convex)")
+    p["constraints"] = check_budgets(p["constraints"])
     if p["holdout"] is not None and p["holdout_column"] is not None:
         raise ParameterError("give holdout or holdout_column, not both")
     split = p["holdout"] is not None or p["holdout_column"] is not None or p["safety"] is not None

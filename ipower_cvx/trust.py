@@ -39,8 +39,8 @@ the range of every logged return (an assumption: no return lies outside it). Two
 The sample standard deviation is replaced by an upper bound from the moments of w R and w
 (sd(w (R - R_lo)) <= sd(w R) + |R_lo| sd(w)), which only lowers the bound.
 
-With a budget B the gate also needs a (1 - delta/3) upper bound on the candidate's cost at or
-under B (the three bounds then share delta). Costs have no cap that keeps an upper bound valid,
+With budgets B_1..B_m the gate also needs, for each, a (1 - delta/(2 + m)) upper bound on the
+candidate's cost at or under B_k (the 2 + m bounds then share delta). Costs have no cap that keeps an upper bound valid,
 so that one is a one-sided Student-t bound on the uncapped cost IPS: approximate, and optimistic
 when the weights are heavy-tailed (see docs/safety.md).
 """
@@ -48,6 +48,7 @@ when the weights are heavy-tailed (see docs/safety.md).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -228,43 +229,51 @@ class GateResult:
     delta: float
     value_lower: float
     logging_upper: float
-    cost_upper: float | None = None
-    budget: float | None = None
+    #: per budget: (cost column, the cost's upper bound, B)
+    costs: tuple[tuple[str, float, float], ...] = ()
     n_rollouts: int = 0
+
+    @property
+    def cost_upper(self) -> float | None:
+        """The first budget's cost upper bound."""
+        return self.costs[0][1] if self.costs else None
+
+    @property
+    def budget(self) -> float | None:
+        """The first budget's B."""
+        return self.costs[0][2] if self.costs else None
 
     def describe(self) -> str:
         pct = f"{100 * (1 - self.delta):g}%"
         text = (f"{pct} lower bound on the new policy's value {self.value_lower:.5g} "
                 f"{'>' if self.value_lower > self.logging_upper else '<='} the logging policy's "
                 f"upper bound {self.logging_upper:.5g}")
-        if self.cost_upper is not None and self.budget is not None:
-            text += (f"; cost upper bound {self.cost_upper:.5g} "
-                     f"{'<=' if self.cost_upper <= self.budget else '>'} budget {self.budget:.5g}")
+        for column, upper, level in self.costs:
+            named = "" if len(self.costs) == 1 else f" ('{column}')"
+            text += (f"; cost{named} upper bound {upper:.5g} "
+                     f"{'<=' if upper <= level else '>'} budget {level:.5g}")
         return text + f" (safety data: {self.n_rollouts} rollouts)"
 
     def to_dict(self) -> dict:
         return dict(passed=self.passed, delta=self.delta, value_lower=self.value_lower,
                     logging_upper=self.logging_upper, cost_upper=self.cost_upper,
-                    budget=self.budget, n_rollouts=self.n_rollouts)
+                    budget=self.budget, n_rollouts=self.n_rollouts,
+                    costs=[dict(column=c, cost_upper=u, budget=b) for c, u, b in self.costs])
 
 
 def gate(candidate: Estimate, logging: Estimate, return_range: tuple[float, float],
-         cap: float, delta: float, cost: Estimate | None = None,
-         budget: float | None = None, bound: str = "t") -> GateResult:
-    """Test one candidate once on the safety part (see the module's docstring)."""
-    share = delta / (3 if budget is not None else 2)
+         cap: float, delta: float, costs: Sequence[tuple[str, Estimate, float]] = (),
+         bound: str = "t") -> GateResult:
+    """Test one candidate once on the safety part (see the module's docstring); ``costs``
+    holds, per budget, (its column, the candidate's uncapped cost estimate, B)."""
+    share = delta / (2 + len(costs))
     low, high = return_range
     lower = value_lower_bound(candidate, low, high, cap, share, bound)
     upper = logging_upper_bound(logging, low, high, share, bound)
-    passed = lower > upper
-    cost_upper = None
-    if budget is not None:
-        if cost is None:
-            raise ValueError("a budget gate needs the candidate's cost estimate")
-        cost_upper = cost_upper_bound(cost, share)
-        passed = passed and cost_upper <= budget
+    bounds = tuple((column, cost_upper_bound(est, share), level) for column, est, level in costs)
+    passed = lower > upper and all(u <= level for _, u, level in bounds)
     return GateResult(passed=bool(passed), delta=delta, value_lower=lower, logging_upper=upper,
-                      cost_upper=cost_upper, budget=budget, n_rollouts=candidate.n_rollouts)
+                      costs=bounds, n_rollouts=candidate.n_rollouts)
 
 
 #: the weight cap of the gate's lower bound when the fit has none (the bound needs one)
@@ -273,12 +282,13 @@ GATE_CAP = 20.0
 UNCAPPED = 1e300
 
 
-def deploy_gate(safety, policy, args, budget: float | None, parts: tuple) -> GateResult:
+def deploy_gate(safety, policy, args, budgets: Sequence, parts: tuple) -> GateResult:
     """The gate step: the one candidate ``policy`` tested once on the safety part (its
-    estimator ``safety``), with the return range of every part of the log (``parts``)."""
+    estimator ``safety``), with the return range of every part of the log (``parts``) and
+    each budget's cost bound."""
     low = min(p.return_range[0] for p in parts)
     high = max(p.return_range[1] for p in parts)
     cap = args.cap if args.cap is not None else GATE_CAP
-    cost = None if budget is None else safety.estimate_of(policy, UNCAPPED, True)
+    costs = [(b.column, b.gate_estimate(safety, policy), b.level) for b in budgets]
     return gate(safety.estimate_of(policy, cap), safety.logging_estimate(UNCAPPED),
-                (low, high), cap, args.safety, cost, budget, args.safety_bound)
+                (low, high), cap, args.safety, costs, args.safety_bound)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from conftest import FAMILY_CASES, make_logs
-from ipower_cvx import BudgetError, IPower, LoggedData, LogValidationError
-from ipower_cvx.bounds import OffPolicyObjective
+from ipower_cvx import Budget, BudgetError, IPower, LoggedData, LogValidationError
+from ipower_cvx.bounds import OffPolicyObjective, combine
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.simulators.auction import SAMPLE, AuctionSimulator
 from test_cli import run
@@ -34,7 +34,7 @@ def _estimated_cost(data, policy, params, cap=None):
     w = np.exp(l - data.logging_loglik)
     if cap is not None:
         w = np.minimum(w, cap)
-    return float(np.mean(data.total_costs * w))
+    return float(np.mean(data.total_costs[:, 0] * w))
 
 
 FAMILY = {"logistic": "logistic", "softmax": "softmax", "gaussian": "gaussian",
@@ -54,10 +54,10 @@ def test_linearised_equality_is_met_at_convergence(case, strategy):
     # inner optima carry Clarabel's noise, ~3e-11 relative in the estimates (measured), under
     # which a stop at 1e-13 is a matter of luck; the model strategy resolves float precision
     tol = 1e-13 if strategy == "model" else 1e-10
-    opt = IPower(iterations=200, cap=None, cv=0.5, tol=tol, budget_ratio=0.97, equality=True,
+    opt = IPower(iterations=200, cap=None, cv=0.5, tol=tol, constraints=[Budget(ratio=0.97, equality=True)],
                  strategy=strategy, init=logging, **_fit_kwargs(case)).fit(data)
     assert opt.stop_reason_.startswith("relative improvement"), opt.stop_reason_
-    budget = 0.97 * data.total_costs.mean()
+    budget = 0.97 * data.total_costs[:, 0].mean()
     assert opt.budget_level_ == pytest.approx(budget, rel=1e-12)
     cost = _estimated_cost(data, opt.policy_, opt.policy_.params)
     assert cost == pytest.approx(budget, rel=1e-4)
@@ -69,9 +69,9 @@ def test_linearised_equality_is_met_at_convergence(case, strategy):
 def test_conservative_iterates_all_meet_the_budget(case, signed_costs):
     data, _ = _with_costs(case, seed=5, signed_costs=signed_costs, n_rollouts=30)
     if signed_costs:
-        assert (data.total_costs < 0).any() and (data.total_costs > 0).any()
-    budget = 0.95 * data.total_costs.mean()
-    opt = IPower(iterations=6, cap=None, cv=0.9, budget=budget, constraint="conservative",
+        assert (data.total_costs[:, 0] < 0).any() and (data.total_costs[:, 0] > 0).any()
+    budget = 0.95 * data.total_costs[:, 0].mean()
+    opt = IPower(iterations=6, cap=None, cv=0.9, constraints=[Budget(level=budget, form="conservative")],
                  **_fit_kwargs(case)).fit(data)
     assert opt.strategy_ == "exact"
     for params in opt.path_[1:]:
@@ -83,10 +83,10 @@ def _inner(case, budget_factor, strategy, constraint="linearised"):
     data, logging = _with_costs(case, seed=8, n_rollouts=40)
     objective = OffPolicyObjective(data, logging)
     s = objective.surrogate(logging.params, cap=None, cv=0.9, l2=1e-2)
-    budget = budget_factor * data.total_costs.mean()
+    budget = budget_factor * data.total_costs[:, 0].mean()
     bound = objective.cost_bound(logging.params, budget, cap=None,
                                  conservative=constraint == "conservative")
-    c = bound if constraint == "conservative" else bound.linearised()
+    c = combine([bound if constraint == "conservative" else bound.linearised()])
     return (solve_surrogate(s, constraint=c) if strategy == "exact"
             else solve_model(s, constraint=c))
 
@@ -101,7 +101,7 @@ def test_dual_is_the_derivative_of_the_optimum_in_the_budget(case, strategy, con
     at = _inner(case, factor, strategy, constraint)
     assert at.dual > 0  # the budget binds
     data, _ = _with_costs(case, seed=8, n_rollouts=40)
-    step = h * data.total_costs.mean()
+    step = h * data.total_costs[:, 0].mean()
     up, down = (_inner(case, factor * (1 + s * h), strategy, constraint) for s in (1, -1))
     slope = (up.value - down.value) / (2 * factor * step)
     assert at.dual == pytest.approx(slope, rel=1e-3 if constraint == "linearised" else 2e-2)
@@ -110,7 +110,7 @@ def test_dual_is_the_derivative_of_the_optimum_in_the_budget(case, strategy, con
 @pytest.mark.parametrize("case", FAMILY_CASES)
 def test_model_strategy_meets_exact_under_the_linearised_budget(case):
     data, _ = _with_costs(case, seed=9, n_rollouts=40)
-    kwargs = dict(iterations=3, cap=20.0, cv=0.99, budget_ratio=0.95, **_fit_kwargs(case))
+    kwargs = dict(iterations=3, cap=20.0, cv=0.99, constraints=[Budget(ratio=0.95)], **_fit_kwargs(case))
     exact = IPower(strategy="exact", **kwargs).fit(data)
     model = IPower(strategy="model", **kwargs).fit(data)
     scale = np.abs(exact.path_).max()
@@ -120,21 +120,23 @@ def test_model_strategy_meets_exact_under_the_linearised_budget(case):
 
 def test_an_unreachable_budget_is_a_typed_error():
     data, _ = _with_costs("logistic", seed=2, n_rollouts=30)
-    low = data.total_costs.min()
+    low = data.total_costs[:, 0].min()
     with pytest.raises(BudgetError, match=f"between {low:g} and") as info:
-        IPower("logistic", iterations=2, budget=0.5 * low).fit(data)
+        IPower("logistic", iterations=2, constraints=[Budget(level=0.5 * low)]).fit(data)
     assert info.value.budget == 0.5 * low
     # a budget inside the range that the conservative bound cannot reach near the data
     with pytest.raises(BudgetError, match="infeasible at iteration 1"):
-        IPower("logistic", iterations=2, budget=1.0001 * low, constraint="conservative").fit(data)
+        IPower("logistic", iterations=2,
+               constraints=[Budget(level=1.0001 * low, form="conservative")]).fit(data)
 
 
 def test_a_budget_needs_a_cost_column():
     data, _ = make_logs("logistic", seed=1)
     with pytest.raises(LogValidationError, match="'cost'"):
-        IPower("logistic", budget=1.0).fit(data)
+        IPower("logistic", constraints=[Budget(level=1.0)]).fit(data)
     with pytest.raises(ValueError, match="conservative budget constraint needs strategy"):
-        IPower("logistic", budget=1.0, constraint="conservative", strategy="model").fit(
+        IPower("logistic", constraints=[Budget(level=1.0, form="conservative")],
+               strategy="model").fit(
             _with_costs("logistic", 1)[0])
 
 
@@ -158,7 +160,7 @@ def test_on_the_auction_the_true_value_rises_at_constant_true_cost():
     sim = AuctionSimulator(SAMPLE["n_segments"], seed=SAMPLE["seed"])
     data = LoggedData.from_frame(sim.sample(20_000, seed=SAMPLE["seed"] + 1))
     opt = IPower("gaussian", iterations=10, sigma=0.3, intercept=False, cap=20.0, cv=0.99,
-                 budget_ratio=1.0, min_ess=0.5 * data.n_rollouts).fit(data)
+                 constraints=[Budget(ratio=1.0)], min_ess=0.5 * data.n_rollouts).fit(data)
     logging = sim.logging_policy
     assert sim.true_value(opt.policy_) > 1.02 * sim.true_value(logging)
     assert sim.true_cost(opt.policy_) == pytest.approx(sim.true_cost(logging), rel=0.03)

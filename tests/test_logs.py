@@ -76,7 +76,7 @@ def test_named_features_and_costs():
     data = LoggedData.from_frame(frame, features=["speed", "x_0"])
     assert data.feature_names == ("speed", "x_0")
     np.testing.assert_array_equal(data.features[:, 0], np.arange(6.0))
-    np.testing.assert_array_equal(data.total_costs, np.ones(6))
+    np.testing.assert_array_equal(data.total_costs, np.ones((6, 1)))  # one cost column
     with pytest.raises(LogValidationError, match="missing"):
         LoggedData.from_frame(frame, features=["nope"])
 

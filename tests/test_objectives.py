@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from conftest import FAMILY_CASES, make_logs, random_params
-from ipower_cvx import IPower, LoggedData
+from ipower_cvx import Budget, IPower, LoggedData
 from ipower_cvx.bounds import OffPolicyObjective
 from ipower_cvx.objectives import doubly_robust, make_objective
 from ipower_cvx.program import solve_model, solve_surrogate
@@ -205,10 +205,10 @@ def test_a_budget_binds_with_every_objective(name):
         extra["reward_model"] = QTable(np.random.default_rng(0).normal(size=(data.n_steps, 3)))
     # cv = 0: crm's variance is that of R w, fixed, so the iterates settle (a control variate
     # recomputed at each anchor moves crm's objective with it)
-    opt = IPower(iterations=400, cap=None, cv=0.0, tol=1e-13, budget_ratio=0.97, equality=True,
+    opt = IPower(iterations=400, cap=None, cv=0.0, tol=1e-13, constraints=[Budget(ratio=0.97, equality=True)],
                  init=logging, objective=name, **_fit_kwargs("softmax"), **extra).fit(data)
     assert opt.stop_reason_.startswith("relative improvement"), opt.stop_reason_
-    budget = 0.97 * data.total_costs.mean()
+    budget = 0.97 * data.total_costs[:, 0].mean()
     assert _estimated_cost(data, opt.policy_, opt.policy_.params) == pytest.approx(budget, rel=1e-4)
 
 

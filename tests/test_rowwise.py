@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from conftest import FAMILY_CASES, make_policy, random_params
-from ipower_cvx import IPower, LoggedData
+from ipower_cvx import Budget, IPower, LoggedData
 from ipower_cvx.bounds import OffPolicyObjective, RowwiseObjective
 from ipower_cvx.datapass import ParquetStream
 from ipower_cvx.policies import Policy
@@ -157,7 +157,7 @@ def test_rowwise_fit_on_dask_equals_the_in_memory_fit(tmp_path):
 
 def test_a_budget_on_a_streamed_one_step_log_builds_the_per_rollout_totals(tmp_path):
     data, path, _ = _bandit("logistic", tmp_path, n=150)
-    kwargs = dict(policy="logistic", iterations=2, cap=20.0, cv=0.9, l2=1e-2, budget_ratio=0.95,
+    kwargs = dict(policy="logistic", iterations=2, cap=20.0, cv=0.9, l2=1e-2, constraints=[Budget(ratio=0.95)],
                   strategy="model")
     memory = IPower(compress=False, **kwargs).fit(data)
     source = ParquetStream(path, batch_rows=11)

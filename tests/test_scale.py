@@ -20,7 +20,7 @@ from ipower_cvx.errors import MemoryLimitError
 def _reference_groups(data: LoggedData) -> list[list[int]]:
     """Groups of identical rows by np.unique over the rows' values: the exact answer."""
     keys = np.column_stack([data.features, data.actions, data.log_propensities, data.rewards]
-                           + ([] if data.costs is None else [data.costs]))
+                           + ([] if data.costs is None else [data.costs]))  # (n, m) columns
     _, inverse = np.unique(keys, axis=0, return_inverse=True)
     groups: dict[int, list[int]] = {}
     for row, g in enumerate(inverse.ravel()):
@@ -33,11 +33,11 @@ def _groups(data: LoggedData, merged: LoggedData, counts: np.ndarray) -> list[li
     rows = {}
     for i in range(merged.n_steps):
         key = (tuple(merged.features[i]), merged.actions[i], merged.log_propensities[i],
-               merged.rewards[i], None if merged.costs is None else merged.costs[i])
+               merged.rewards[i], None if merged.costs is None else tuple(merged.costs[i]))
         rows[key] = []
     for i in range(data.n_steps):
         key = (tuple(data.features[i]), data.actions[i], data.log_propensities[i],
-               data.rewards[i], None if data.costs is None else data.costs[i])
+               data.rewards[i], None if data.costs is None else tuple(data.costs[i]))
         rows[key].append(i)
     groups = sorted(rows.values())
     assert sorted(len(g) for g in groups) == sorted(counts.astype(int).tolist())
@@ -73,7 +73,7 @@ def test_a_hash_collision_never_merges_different_rows(monkeypatch):
     merged, counts = compress(data)
     # the counts kept for each distinct row add up to how often it occurs: nothing different
     # was merged into it, nothing was lost
-    key = lambda d, i: (tuple(d.features[i]), d.actions[i], d.rewards[i], d.costs[i])  # noqa: E731
+    key = lambda d, i: (tuple(d.features[i]), d.actions[i], d.rewards[i], tuple(d.costs[i]))  # noqa: E731
     kept: dict = {}
     for i, count in enumerate(counts):
         kept[key(merged, i)] = kept.get(key(merged, i), 0) + count

@@ -7,13 +7,12 @@ from __future__ import annotations
 import time
 
 import cvxpy as cp
-import numpy as np
 
-from ..bounds import CostBound, Surrogate
+from ..bounds import Surrogate
 from ..errors import SolverError
 from .solves import (INFEASIBLE_ADVICE, Constraint, InnerSolution, _tally, attempts, failure,
                      solve_in_turn)
-from .verify import active, affine_duals, polish, verify_conservative
+from .verify import polish
 
 
 def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
@@ -26,7 +25,7 @@ def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
     terms = [term.expr(theta, scale) for term in surrogate.terms]
     if surrogate.l2 > 0:
         terms.append(-(surrogate.l2 / scale) * cp.sum_squares(theta))
-    constraints = [] if constraint is None else [constraint.expr(theta)]
+    constraints = [] if constraint is None else constraint.expr(theta)
     problem = cp.Problem(cp.Maximize(cp.sum(cp.hstack(terms))), constraints)
     if not problem.is_dcp():
         raise SolverError("the inner program is not DCP", "not_dcp",
@@ -38,10 +37,10 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
                     constraint: Constraint | None = None, fallback: bool = True) -> InnerSolution:
     """Maximise the surrogate; return a verified optimum or raise :class:`SolverError`.
 
-    Under an affine ``constraint`` the solver's point is verified and polished by the projected
-    Newton decrement (the Newton step restricted to the null space of the binding rows); under
-    the conservative one by the Lagrangian's stationarity, unpolished. The multipliers are
-    recomputed from the KKT conditions at the returned point. After Clarabel's settings, SCS
+    Under a ``constraint`` the point is verified by the constraint itself (``verify``): an
+    affine one polishes it by the projected Newton decrement (the Newton step restricted to
+    the null space of the binding rows), the conservative bounds check the Lagrangian's
+    stationarity, unpolished; both recompute the multipliers from the KKT conditions. After Clarabel's settings, SCS
     is tried (``fallback``), unless the caller has another way to take the step."""
     started = time.perf_counter()
     problem, theta = build_problem(surrogate, constraint)
@@ -58,18 +57,14 @@ def solve_surrogate(surrogate: Surrogate, solver: str = "CLARABEL",
         # (seen: Clarabel calling an always-feasible affine equality infeasible)
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or theta.value is None:
             return None
-        if isinstance(constraint, CostBound):  # curved: checked, not moved
-            conservative = verify_conservative(surrogate, constraint, theta.value)
-            return (None if conservative is None
-                    else (*conservative[:4], np.array([conservative[4]])))
-        checked = polish(surrogate, theta.value, active(constraint, theta.value))
+        if constraint is not None:
+            return constraint.verify(surrogate, theta.value)
+        checked = polish(surrogate, theta.value)
         if checked is None:
             return None
-        if constraint is None:
-            if checked[1] < anchor_value - 1e-9 * max(1.0, abs(anchor_value)):
-                return None  # a maximiser can never be worse than the anchor, which is feasible
-            return (*checked, None)
-        return (*checked, affine_duals(surrogate.gradient(checked[0]), constraint, checked[0]))
+        if checked[1] < anchor_value - 1e-9 * max(1.0, abs(anchor_value)):
+            return None  # a maximiser can never be worse than the anchor, which is feasible
+        return (*checked, None)
 
     result, statuses = solve_in_turn(problem, tries, accept)
     if result is not None:

@@ -171,34 +171,39 @@ class ModelProgram:
     step in that span), at most ``KRYLOV_MAX`` plus them without.
     """
 
-    def __init__(self, k: int, n_constraints: int = 0, equality: bool = False):
+    def __init__(self, k: int, n_inequalities: int = 0, n_equalities: int = 0):
         self.u = cp.Variable(k, name="u")
         self.grad = cp.Parameter(k, name="grad")
         self.curv = cp.Parameter(k, nonneg=True, name="curv")
         self.radius = cp.Parameter(nonneg=True, name="radius")
         constraints = [cp.norm(self.u, 2) <= self.radius]
-        self.coef = self.rhs = None
-        if n_constraints:
-            self.coef = cp.Parameter((n_constraints, k), name="coef")
-            self.rhs = cp.Parameter(n_constraints, name="rhs")
-            lhs = self.coef @ self.u
-            constraints.append(lhs == self.rhs if equality else lhs <= self.rhs)
+        #: (coefficients, right-hand sides) of the "<=" rows (False) and the "==" rows (True)
+        self.rows: dict[bool, tuple[cp.Parameter, cp.Parameter]] = {}
+        for equality, n in ((False, n_inequalities), (True, n_equalities)):
+            if n:
+                coef, rhs = cp.Parameter((n, k)), cp.Parameter(n)
+                lhs = coef @ self.u
+                constraints.append(lhs == rhs if equality else lhs <= rhs)
+                self.rows[equality] = coef, rhs
         objective = self.grad @ self.u - 0.5 * cp.sum_squares(cp.multiply(self.curv, self.u))
         self.problem = cp.Problem(cp.Maximize(objective), constraints)
         assert self.problem.is_dcp(dpp=True)  # type: ignore[call-arg]  # (untyped in CVXPY)
         self.size = k
 
-    def solve(self, grad: np.ndarray, curv: np.ndarray, radius: float, coef, rhs,
-              solver: str) -> tuple[np.ndarray | None, str, int]:
-        """Set the values (padded to the program's size: no gradient, unit curvature) and
-        solve; returns (u or None when infeasible, status, solves) or raises SolverError."""
+    def solve(self, grad: np.ndarray, curv: np.ndarray, radius: float, coef: np.ndarray,
+              rhs: np.ndarray, equality: np.ndarray, solver: str
+              ) -> tuple[np.ndarray | None, str, int]:
+        """Set the values (padded to the program's size: no gradient, unit curvature; the
+        constraint rows split by ``equality``) and solve; returns (u or None when infeasible,
+        status, solves) or raises SolverError."""
         pad = self.size - grad.size
         self.grad.value = np.append(grad, np.zeros(pad))
         self.curv.value = np.append(curv, np.ones(pad))
         self.radius.value = radius
-        if self.coef is not None and self.rhs is not None:
-            self.coef.value = np.pad(coef, ((0, 0), (0, pad)))
-            self.rhs.value = rhs
+        for kind, (coef_param, rhs_param) in self.rows.items():
+            rows = equality == kind
+            coef_param.value = np.pad(coef[rows], ((0, 0), (0, pad)))
+            rhs_param.value = rhs[rows]
         def accept(status: str):
             if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
                 return (None, status)
@@ -219,10 +224,10 @@ def _program_size(k: int) -> int:
 
 
 @lru_cache(maxsize=64)
-def model_program(k: int, n_constraints: int = 0, equality: bool = False) -> ModelProgram:
+def model_program(k: int, n_inequalities: int = 0, n_equalities: int = 0) -> ModelProgram:
     """One compiled :class:`ModelProgram` per shape and process, reused by every fit (only its
     parameter values change between steps). Not for concurrent use from several threads."""
-    return ModelProgram(k, n_constraints, equality)
+    return ModelProgram(k, n_inequalities, n_equalities)
 
 
 @dataclass
@@ -259,15 +264,17 @@ def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, po
         radius = s * min(1.0, (1.0 + float(np.linalg.norm(point)))
                          / max(float(np.linalg.norm(to_theta(newton))), 1e-300))
     coef = rhs = np.zeros(0)
+    equality = np.zeros(0, dtype=bool)
     if constraint is not None:
         rows = s * (normals @ q @ w)
         norms = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
         rhs = (constraint.rhs - constraint.coef @ point) / norms
         coef = rows / norms[:, None]
-        rhs = rhs if constraint.equality else np.minimum(rhs, 2 * _FAR)
-    program = model_program(_program_size(c.size), 0 if constraint is None else len(rhs),
-                            constraint is not None and constraint.equality)
-    u, status, solves = program.solve(c / s, np.sqrt(tau), min(radius / s, _FAR), coef, rhs, solver)
+        equality = np.asarray(constraint.equality, dtype=bool)
+        rhs = np.where(equality, rhs, np.minimum(rhs, 2 * _FAR))
+    program = model_program(_program_size(c.size), int((~equality).sum()), int(equality.sum()))
+    u, status, solves = program.solve(c / s, np.sqrt(tau), min(radius / s, _FAR), coef, rhs,
+                                      equality, solver)
     if u is None:
         return _Step(None, 0.0, status, solves, radius, 0.0, s, c.size)
     eta = s * u

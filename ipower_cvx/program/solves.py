@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Any
 from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import cvxpy as cp
 import numpy as np
 
-from ..bounds import AffineConstraint, CostBound
 from ..errors import SolverError, first_line
+
+if TYPE_CHECKING:
+    from ..bounds import AffineConstraint, ConservativeBounds
 
 #: Clarabel settings tried in order (see the module docstring).
 CLARABEL_ATTEMPTS: tuple[dict, ...] = (
@@ -116,5 +118,6 @@ class InnerSolution:
     duals: np.ndarray | None = None
 
 
-#: a budget constraint as the programs take it: affine (linearised) or the conservative bound
-Constraint = AffineConstraint | CostBound
+#: the budgets at one anchor as the programs take them: affine rows (linearised), or the
+#: conservative bounds (:func:`~ipower_cvx.bounds.combine`)
+Constraint: TypeAlias = "AffineConstraint | ConservativeBounds"

@@ -4,10 +4,14 @@ of the Lagrangian under the conservative one, and the multipliers from the KKT c
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.linalg import null_space
 
-from ..bounds import AffineConstraint, CostBound, Surrogate
+if TYPE_CHECKING:
+    from ..bounds import AffineConstraint, CostBound, Surrogate
 
 #: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale
 VERIFY_TOL = 1e-20
@@ -49,8 +53,7 @@ def violation(constraint: AffineConstraint | None, theta: np.ndarray) -> float:
     if constraint is None:
         return 0.0
     excess = constraint.coef @ theta - constraint.rhs
-    if constraint.equality:
-        excess = np.abs(excess)
+    excess = np.where(constraint.equality, np.abs(excess), excess)
     tolerance = 1e-9 * (1.0 + np.abs(constraint.rhs) + np.abs(constraint.coef) @ np.abs(theta))
     return float(np.max(np.maximum(excess - tolerance, 0.0)))
 
@@ -58,8 +61,7 @@ def violation(constraint: AffineConstraint | None, theta: np.ndarray) -> float:
 def binding(constraint: AffineConstraint, theta: np.ndarray) -> np.ndarray:
     """Which rows of ``constraint`` bind at theta (equalities always)."""
     slack = constraint.rhs - constraint.coef @ theta
-    return (np.ones_like(slack, dtype=bool) if constraint.equality
-            else slack <= 1e-6 * (1.0 + np.abs(constraint.rhs)))
+    return np.asarray(constraint.equality) | (slack <= 1e-6 * (1.0 + np.abs(constraint.rhs)))
 
 
 def active(constraint: AffineConstraint | None, theta: np.ndarray | None) -> np.ndarray | None:
@@ -126,24 +128,27 @@ def polish(surrogate: Surrogate, start: np.ndarray, active: np.ndarray | None = 
     return None
 
 
-def verify_conservative(surrogate: Surrogate, bound: CostBound, theta: np.ndarray
-                         ) -> tuple[np.ndarray, float, float, int, float] | None:
-    """Check a solver's point under the (curved) conservative constraint, without moving it:
-    feasible, and a stationary point of the Lagrangian L - alpha C (concave) to SOLVER_TOL."""
+def verify_conservative(surrogate: Surrogate, bounds: Sequence[CostBound], theta: np.ndarray
+                        ) -> tuple[np.ndarray, float, float, int, np.ndarray] | None:
+    """Check a solver's point under (curved) conservative constraints, without moving it:
+    feasible, and a stationary point of the Lagrangian L - sum_j alpha_j C_j (concave) to
+    SOLVER_TOL. Returns (theta, value, decrement, 0, the multipliers alpha_j)."""
     try:
         value = surrogate.value(theta)
-        cost, cost_grad = bound.conservative(theta)
+        costs = [bound.conservative(theta) for bound in bounds]
     except ValueError:
         return None
-    slack = bound.budget - cost
-    if slack < -1e-7 * max(1.0, abs(bound.budget)):
+    levels = np.array([bound.budget for bound in bounds])
+    slack = levels - np.array([cost for cost, _ in costs])
+    if (slack < -1e-7 * np.maximum(1.0, np.abs(levels))).any():
         return None
-    binds = np.array([slack <= 1e-6 * max(1.0, abs(bound.budget))])
+    binds = slack <= 1e-6 * np.maximum(1.0, np.abs(levels))
+    gradients = np.array([grad for _, grad in costs])
     grad, hess = surrogate.derivatives(theta)
-    alpha = max(float(kkt_duals(grad, cost_grad[None, :], binds)[0]), 0.0)
-    # the conservative bound's Hessian is PSD; leaving it out of the Newton system only makes
-    # the check stricter (a smaller curvature, a larger decrement)
-    lagrangian = grad - alpha * cost_grad
+    alpha = np.maximum(kkt_duals(grad, gradients, binds), 0.0)
+    # the conservative bounds' Hessians are PSD; leaving them out of the Newton system only
+    # makes the check stricter (a smaller curvature, a larger decrement)
+    lagrangian = grad - alpha @ gradients
     decrement = float(lagrangian @ np.linalg.lstsq(-hess, lagrangian, rcond=None)[0]) / 2
     decrement /= surrogate.scale
     if not np.isfinite(decrement) or decrement > SOLVER_TOL:
