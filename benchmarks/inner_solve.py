@@ -31,14 +31,14 @@ def run_case(family: str, n: int, k: int) -> dict:
     from scipy import optimize
 
     from ipower_cvx import LoggedData
-    from ipower_cvx.bounds import OffPolicyObjective
+    from ipower_cvx.bounds import OffPolicyEstimator
     from ipower_cvx.program import solve_surrogate
     from ipower_cvx.simulators.bandit import BanditSimulator
 
     sim = BanditSimulator(family, n_features=5, n_actions=k, n_contexts=max(1000, n // 10), seed=1)
     data = LoggedData.from_frame(sim.sample(n, seed=2))
     start = sim.logging_policy.with_params(np.zeros(sim.logging_policy.n_params))
-    surrogate = OffPolicyObjective(data, start).surrogate(start.params, cap=20.0, cv=0.99, l2=1e-4)
+    surrogate = OffPolicyEstimator(data, start).surrogate(start.params, cap=20.0, cv=0.99, l2=1e-4)
 
     t0 = time.perf_counter()
     solution = solve_surrogate(surrogate)

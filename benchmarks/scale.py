@@ -85,7 +85,7 @@ def run_in_memory(n: int) -> dict:
     from sklearn.linear_model import LogisticRegression
 
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
-    from ipower_cvx.bounds import OffPolicyObjective
+    from ipower_cvx.bounds import OffPolicyEstimator
     from ipower_cvx.datapass import InMemory
     from ipower_cvx.program import solve_model, solve_surrogate
 
@@ -116,7 +116,7 @@ def run_in_memory(n: int) -> dict:
 
     start = LogisticPolicy(features=data.feature_names)
     source = InMemory(data)
-    surrogate = OffPolicyObjective(source, start).surrogate(start.params, cap=None, cv=0.0, l2=L2)
+    surrogate = OffPolicyEstimator(source, start).surrogate(start.params, cap=None, cv=0.0, l2=L2)
     keep = surrogate.coef > 0  # the rows a user who knows scikit-learn would hand it
     X1 = np.column_stack([np.column_stack([columns[f"x_{j}"] for j in range(N_FEATURES)]),
                           np.ones(n)])
@@ -161,7 +161,7 @@ def run_in_memory(n: int) -> dict:
     out["iter_s"] = (time.perf_counter() - t0) / signed.n_iter_
     out["peak_rss_mib"] = _rss_mib()
     if n <= 100_000:  # the exact program: one exponential cone per step
-        bound = OffPolicyObjective(source, start).surrogate(start.params, cap=20.0, cv=0.99, l2=L2)
+        bound = OffPolicyEstimator(source, start).surrogate(start.params, cap=20.0, cv=0.99, l2=L2)
         t0 = time.perf_counter()
         exact = solve_surrogate(bound)
         out["exact_step_s"] = time.perf_counter() - t0

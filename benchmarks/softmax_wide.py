@@ -63,7 +63,7 @@ def run(k: int, d: int, n: int, exact: bool) -> dict:
     from sklearn.linear_model import LogisticRegression
 
     from ipower_cvx import IPower, SoftmaxPolicy
-    from ipower_cvx.bounds import OffPolicyObjective
+    from ipower_cvx.bounds import OffPolicyEstimator
     from ipower_cvx.program import solve_model, solve_surrogate
 
     data = make_data(k, d, n)
@@ -74,7 +74,7 @@ def run(k: int, d: int, n: int, exact: bool) -> dict:
     out["strategy"] = fit.strategy_
 
     start = SoftmaxPolicy(features=data.feature_names, n_actions=k)
-    surrogate = OffPolicyObjective(data, start).surrogate(start.params, cap=None, cv=0.0, l2=L2)
+    surrogate = OffPolicyEstimator(data, start).surrogate(start.params, cap=None, cv=0.0, l2=L2)
     t0 = time.perf_counter()
     step = solve_model(surrogate)
     out["step_s"] = time.perf_counter() - t0

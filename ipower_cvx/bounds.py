@@ -97,7 +97,7 @@ class Surrogate(_Bound):
 
     Attributes
     ----------
-    objective : OffPolicyObjective
+    objective : OffPolicyEstimator
         The data and policy family the bound is built on.
     anchor : ndarray (n_params,)
         nu.
@@ -117,7 +117,7 @@ class Surrogate(_Bound):
         A constant beyond b (the variance penalty's).
     """
 
-    objective: OffPolicyObjective
+    objective: OffPolicyEstimator
     anchor: np.ndarray
     baseline: float
     coef: np.ndarray
@@ -273,7 +273,7 @@ class CostBound:
         g_i of the rollouts with k_i > 0 (the exp-affine terms of the conservative form).
     """
 
-    objective: OffPolicyObjective
+    objective: OffPolicyEstimator
     anchor: np.ndarray
     budget: float
     coef: np.ndarray
@@ -376,7 +376,7 @@ class AnchorState:
     log_weights: np.ndarray | None = None
 
 
-class OffPolicyObjective:
+class OffPolicyEstimator:
     """The importance-sampled estimator of one logged data set, as a function of ``params``.
 
     Parameters
@@ -609,7 +609,7 @@ class RowwiseSurrogate(_Bound):
     x_i), so the driver holds the anchor and a few sums, not one float per row. Same interface
     and same values as :class:`Surrogate` on the same log."""
 
-    objective: RowwiseObjective
+    objective: RowwiseEstimator
     bound: RowBound
     l2: float
 
@@ -665,20 +665,20 @@ class RowwiseSurrogate(_Bound):
         return sum(self.objective.source.run_pass(_chunk_row_hvp, self.bound, policy, vectors))
 
 
-class RowwiseObjective:
+class RowwiseEstimator:
     """The importance-sampled estimator of a one-step log (every rollout a single row) read
     streamed or on Dask, with nothing of the log's length on the driver: estimates come from
     :class:`~ipower_cvx.estimators.WeightMoments` summed over the pieces, the bound from
-    :class:`RowwiseSurrogate`. The same interface as :class:`OffPolicyObjective` (``at``,
+    :class:`RowwiseSurrogate`. The same interface as :class:`OffPolicyEstimator` (``at``,
     ``surrogate``, ``logging_estimate``, ``cost_estimate``), budgets excepted."""
 
     def __init__(self, source: DataSource, policy: Policy):
         if not source.one_step:
-            raise TypeError("RowwiseObjective takes a log whose rollouts are single rows")
+            raise TypeError("RowwiseEstimator takes a log whose rollouts are single rows")
         self.source, self.policy = source, policy
         self.n_logged = source.n_rollouts
         self.return_range = source.return_range
-        self.costs = None  # no per-rollout vectors: budgets need OffPolicyObjective
+        self.costs = None  # no per-rollout vectors: budgets need OffPolicyEstimator
 
     def _moments(self, params, cap: float | None, cost: int | None = None) -> Estimate:
         policy = None if params is None else self.policy.with_params(params)

@@ -22,7 +22,7 @@ import traceback
 import warnings
 from contextlib import nullcontext
 from pathlib import Path
-from typing import NoReturn
+from typing import NoReturn, cast
 from collections.abc import Sequence
 
 # Only the standard library and the error types at import time: NumPy, pandas and CVXPY are
@@ -348,6 +348,7 @@ def _reward_model(args: argparse.Namespace):
 
 
 def _fit(args: argparse.Namespace) -> int:
+    from .constraints import Budget
     from .datapass import open_source
     from .history import HistoryRow, table_lines
     from .optimizer import IPower
@@ -407,9 +408,9 @@ def _fit(args: argparse.Namespace) -> int:
         print(_summary("new policy (holdout, uncapped)", opt.holdout_estimate_), file=sys.stderr)
         print(f"selected iterate {opt.selected_iteration_} ({opt.deployed_}): {opt.selection_}",
               file=sys.stderr)
-    for i, b in enumerate(opt.budgets_):
-        print(f"budget {b.column}{'==' if b.equality else '<='}{b.level:.5g} per rollout "
-              f"({b.form})", file=sys.stderr)
+    resolved = cast("list[Budget]", list(opt.constraints_))  # the flags state budgets only
+    for i, b in enumerate(resolved):
+        print(f"budget {b.describe()} per rollout ({b.form})", file=sys.stderr)
         if i == 0:
             print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
             print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
@@ -438,9 +439,9 @@ def _fit(args: argparse.Namespace) -> int:
     if args.json:
         estimates: dict = {"logging": opt.logging_estimate_.to_dict(),
                            "new": opt.estimate_.to_dict()}
-        if opt.budgets_:
+        if opt.constraints_:
             estimates.update(budgets=[dict(column=b.column, level=b.level, form=b.form,
-                                           equality=b.equality) for b in opt.budgets_],
+                                           equality=b.equality) for b in resolved],
                              budget=opt.budget_level_,
                              logging_cost=_as_dict(opt.logging_cost_estimate_),
                              new_cost=_as_dict(opt.cost_estimate_))

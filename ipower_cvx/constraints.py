@@ -1,34 +1,55 @@
-"""Budgets: keep the estimated cost per rollout C_hat_k(theta) = (1/N) sum_i S_ik w_i(theta) of
-a cost column k at or under a level B_k while the reward is maximised (paper, Extensions).
+"""Constraints of the fit, as objects: budgets, and any other kind a user defines.
 
-A :class:`Budget` is what the user states: the column, the level (or a ratio of the logging
+A budget keeps the estimated cost per rollout C_hat_k(theta) = (1/N) sum_i S_ik w_i(theta) of a
+cost column k at or under a level B_k while the reward is maximised (paper, Extensions). A
+:class:`Budget` is what the user states: the column, the level (or a ratio of the logging
 policy's mean cost), the form, equality. ``IPower(constraints=[...])`` takes any number of them.
-Each one, resolved on the training log (:meth:`Budget.resolved`), gives everything the fit
-needs of it:
 
-* at each anchor, the inner program's constraint (:meth:`Budget.at`): the linearised form,
-  affine and exact at the anchor (so met at convergence, by either strategy), or the
-  conservative convex upper bound, met at every iterate (exact strategy). The program reads
-  its expression, its verification and its multiplier from that object
-  (:class:`~ipower_cvx.bounds.AffineConstraint`, :class:`~ipower_cvx.bounds.CostBound`);
-* its history columns (:meth:`Budget.history`): the cost estimate and the multiplier;
-* its message when no policy near the data meets it (:meth:`Budget.infeasible`);
-* its part of the deploy gate (:meth:`Budget.gate_estimate`): the candidate's cost estimate
-  whose upper bound must stay within B.
+What the fit asks of a constraint (:class:`Constraint`, a protocol: any class with these
+members serves, with no change to the package):
 
-A new kind of constraint is a class with these five methods (``docs/design.md``, "How to
-extend").
+* ``resolved(estimator)``: itself with what depends on the training log settled (a budget's
+  ratio turned into B), checked against the data;
+* ``at(estimator, state, cap)``: at each anchor, the inner program's constraint: an
+  :class:`~ipower_cvx.bounds.AffineConstraint` (both strategies keep it exact; a budget's
+  linearised form, exact at the anchor, so met at convergence) or a curved
+  :class:`~ipower_cvx.bounds.CostBound` (the exact strategy; a budget's conservative form, met
+  at every iterate). The program reads its expression and verification from that object, and
+  gives back one multiplier per constraint;
+* ``value(estimator, state, cap)``: the constrained quantity's estimate at an iterate, for the
+  history (``cost``, or ``cost_NAME`` beside ``dual_NAME`` with several constraints);
+* ``infeasible(estimator, t)`` and ``support(estimator)``: the typed error when no policy near
+  the data meets it, and what the data allow;
+* ``gate_estimate(safety, policy)``: the estimate whose upper bound the deploy gate holds to
+  ``level``, or None when the constraint takes no part in the gate;
+* ``name``, ``level``, ``conservative`` and ``describe()``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Protocol
 
-from .errors import BudgetError, LogValidationError, ParameterError
+from .errors import BudgetError, IPowerError, LogValidationError, ParameterError
 
 FORMS = ("linearised", "conservative")
+
+
+class Constraint(Protocol):
+    """What the fit asks of a constraint (see the module's docstring)."""
+
+    name: str
+    level: float | None
+    conservative: bool
+
+    def resolved(self, estimator) -> Constraint: ...
+    def at(self, estimator, state, cap: float | None) -> Any: ...
+    def value(self, estimator, state, cap: float | None) -> float: ...
+    def infeasible(self, estimator, t: int | None) -> IPowerError: ...
+    def support(self, estimator) -> str: ...
+    def gate_estimate(self, safety, policy) -> Any: ...
+    def describe(self) -> str: ...
 
 
 @dataclass(frozen=True)
@@ -77,6 +98,10 @@ class Budget:
     def conservative(self) -> bool:
         return self.form == "conservative"
 
+    @property
+    def name(self) -> str:
+        return self.column
+
     def index(self, estimator) -> int:
         """The position of this budget's column among the log's cost columns."""
         names = estimator.source.cost_columns
@@ -107,15 +132,9 @@ class Budget:
                                      conservative=self.conservative)
         return bound if self.conservative else bound.linearised(self.equality)
 
-    def cost_estimate(self, estimator, state, cap: float | None):
+    def value(self, estimator, state, cap: float | None) -> float:
         """The iterate's estimated cost (the training part, weights capped as the fit's)."""
-        return estimator.cost_estimate(state, cap, self.index(estimator))
-
-    def history(self, estimator, state, cap: float | None, dual: float) -> dict[str, Any]:
-        """This budget's history columns at an iterate: its cost estimate and multiplier
-        (the surrogate value gained per unit of extra budget)."""
-        return {f"cost_{self.column}": self.cost_estimate(estimator, state, cap).ips,
-                f"dual_{self.column}": dual}
+        return estimator.cost_estimate(state, cap, self.index(estimator)).ips
 
     def gate_estimate(self, safety, policy):
         """The candidate's uncapped cost estimate on the safety part, for the gate's bound."""
@@ -149,17 +168,30 @@ class Budget:
         return f"{self.column}{op}{level}"
 
 
-def infeasible(budgets: tuple[Budget, ...], estimator, t: int | None) -> BudgetError:
-    """The typed error when the budgets' program is infeasible at iteration ``t``: one
-    budget's own message, or, for several, what each asks beside what the data support."""
-    if len(budgets) == 1:
-        return budgets[0].infeasible(estimator, t)
-    first = budgets[0].infeasible(estimator, t)
-    return BudgetError(f"budgets {', '.join(b.describe() for b in budgets)}: no policy near "
-                       f"the data meets them together (the {budgets[0].form} constraints are "
-                       f"infeasible at iteration {t}); "
-                       f"{'; '.join(b.support(estimator) for b in budgets)}",
-                       first.budget, first.cost_low, first.cost_high)
+def infeasible(constraints: tuple[Constraint, ...], estimator, t: int | None) -> IPowerError:
+    """The typed error when the constraints' program is infeasible at iteration ``t``: one
+    constraint's own message, or, for several, what each asks and what the data allow."""
+    if len(constraints) == 1:
+        return constraints[0].infeasible(estimator, t)
+    first = constraints[0].infeasible(estimator, t)
+    message = (f"constraints {', '.join(c.describe() for c in constraints)}: no policy near "
+               f"the data meets them together (infeasible at iteration {t}); "
+               f"{'; '.join(c.support(estimator) for c in constraints)}")
+    if isinstance(first, BudgetError):
+        return BudgetError(message, first.budget, first.cost_low, first.cost_high)
+    return type(first)(message)
+
+
+def history_columns(constraints: tuple[Constraint, ...], estimator, state, cap: float | None,
+                    duals) -> tuple[float, float, dict[str, float]]:
+    """The history's columns of the constraints at an iterate: the first one's value and
+    multiplier (``cost``, ``dual``), and with several, ``cost_NAME`` and ``dual_NAME`` of each."""
+    values = [c.value(estimator, state, cap) for c in constraints]
+    extra: dict[str, float] = {}
+    if len(constraints) > 1:
+        for c, value, dual in zip(constraints, values, duals):
+            extra[f"cost_{c.name}"], extra[f"dual_{c.name}"] = value, float(dual)
+    return values[0], float(duals[0]), extra
 
 
 def parse_budget(text: str, cost_column: str = "cost", equality: bool = False,
@@ -186,21 +218,25 @@ def parse_budget(text: str, cost_column: str = "cost", equality: bool = False,
                   form=form)
 
 
-def check_budgets(budgets: Any) -> tuple[Budget, ...]:
-    """``constraints`` checked: Budget objects, one per column, all of one form (the program
-    keeps affine rows and curved bounds apart; mixed forms are refused)."""
-    if budgets is None:
+def check_constraints(constraints: Any) -> tuple[Constraint, ...]:
+    """``constraints`` checked: objects with a constraint's members, one per name, all of one
+    form (the program keeps affine rows and curved bounds apart; mixed forms are refused)."""
+    if constraints is None:
         return ()
-    if isinstance(budgets, Budget):
-        budgets = (budgets,)
-    out = tuple(budgets)
-    for b in out:
-        if not isinstance(b, Budget):
-            raise ParameterError(f"constraints: {b!r} is not a Budget")
-    columns = [b.column for b in out]
-    if len(set(columns)) != len(columns):
-        raise ParameterError("constraints: one budget per cost column")
-    if len({b.form for b in out}) > 1:
+    if not isinstance(constraints, (list, tuple)):
+        constraints = (constraints,)
+    out = tuple(constraints)
+    for c in out:
+        missing = [m for m in Constraint.__annotations__ if not hasattr(c, m)]
+        missing += [m for m in ("resolved", "at", "value", "infeasible", "support",
+                                "gate_estimate", "describe") if not callable(getattr(c, m, None))]
+        if missing:
+            raise ParameterError(f"constraints: {c!r} is not a constraint (a Budget, or an "
+                                 f"object with {', '.join(missing)})")
+    names = [c.name for c in out]
+    if len(set(names)) != len(names):
+        raise ParameterError("constraints: one budget per cost column (one constraint per name)")
+    if len({c.conservative for c in out}) > 1:
         raise ParameterError("constraints: every budget must have the same form (all "
                              "linearised or all conservative)")
     return out

@@ -718,7 +718,7 @@ class _ParquetSource(DataSource):
 
     def _open(self) -> None:
         # without a rollout column every row is its own rollout: one pass of scalars, and the
-        # per-rollout totals only if someone asks for them (RowwiseObjective never does)
+        # per-rollout totals only if someone asks for them (RowwiseEstimator never does)
         self.one_step = "rollout" not in self.columns
         self.feature_names = self._feature_names()
         if self.one_step:

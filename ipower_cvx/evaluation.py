@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from .bounds import OffPolicyObjective
+from .bounds import OffPolicyEstimator
 from .errors import ParameterError
 from .estimators import Estimate
 from .logs import LoggedData
@@ -41,7 +41,7 @@ def evaluate(policy: Policy, logs: LoggedData | str | os.PathLike, cap: float | 
         if not held.any():
             raise ParameterError("the held-out part of the split is empty")
         logs, rest, part = logs.select(held), logs.select(~held), "holdout"
-    objective = OffPolicyObjective(logs, policy)
+    objective = OffPolicyEstimator(logs, policy)
     est = objective.estimate_of(policy, cap)
     if reward_model is not None:
         q = (reward_values(reward_model, policy, logs, seed=seed)[0] if rest is None

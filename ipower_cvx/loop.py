@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .bounds import AnchorState, combine
-from .constraints import infeasible
+from .constraints import history_columns, infeasible
 from .errors import SolverError
 from .estimators import Estimate
 from .history import HistoryRow
@@ -105,7 +105,7 @@ class HeldOut:
     uncapped; with a reward model, their DR too. Kept by (iteration, form), so that the
     returned policy's held-out estimate takes no pass of its own."""
 
-    estimator: Any  # the selection part's OffPolicyObjective
+    estimator: Any  # the selection part's OffPolicyEstimator
     start: Policy
     greedy: bool  # the argmax form is a candidate too
     q: Any = None
@@ -193,12 +193,12 @@ class OuterLoop:
         """One inner step under the budgets' constraints at this anchor; solver trouble is
         re-raised with what to change."""
         fit = self.fit
-        constraint = combine([b.at(fit.estimator, state, fit.args.cap) for b in fit.budgets])
+        constraint = combine([b.at(fit.estimator, state, fit.args.cap) for b in fit.constraints])
         try:
             return fit.solve(surrogate, constraint)
         except SolverError as exc:
-            if fit.budgets and "infeasible" in exc.status:
-                raise infeasible(fit.budgets, fit.estimator, t) from None
+            if fit.constraints and "infeasible" in exc.status:
+                raise infeasible(fit.constraints, fit.estimator, t) from None
             cause = scale_cause(fit.source)
             if cause is None:
                 raise
@@ -218,12 +218,10 @@ class OuterLoop:
             row.surrogate, row.baseline = solution.value, baseline
             row.solve_seconds, row.solver_attempts = solution.solve_seconds, solution.attempts
             row.newton_decrement = solution.newton_decrement
-            for i, budget in enumerate(fit.budgets):
-                dual = float(solution.duals[i])
-                if i == 0:  # the table's and the plot's columns
-                    row.cost, row.dual = budget.cost_estimate(fit.estimator, state, cap).ips, dual
-                if len(fit.budgets) > 1:
-                    row.extra.update(budget.history(fit.estimator, state, cap, dual))
+            if fit.constraints:
+                row.cost, row.dual, more = history_columns(fit.constraints, fit.estimator, state,
+                                                           cap, solution.duals)
+                row.extra.update(more)
         if fit.q is not None:
             row.dr, row.dr_ci_low, row.dr_ci_high = doubly_robust(
                 fit.estimator, fit.start.with_params(params), fit.q, cap, state.log_weights)

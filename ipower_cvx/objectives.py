@@ -24,17 +24,18 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
+from typing import Any, ClassVar
 
 import numpy as np
 
-from .bounds import AnchorState, OffPolicyObjective, Surrogate
+from .bounds import AnchorState, OffPolicyEstimator, Surrogate
 from .errors import ParameterError
 from .estimators import Estimate, _t_quantile, importance_weights
-from .policies import GaussianPolicy, Policy, SoftmaxPolicy, discrete
-from .reward_models import ContinuousQ, QValues
-from .terms import ExpAffineTerms, RowLogTerms, SoftLabelTerms, Term
+from .policies import Policy, discrete
+from .reward_models import VIRTUAL_ACTIONS, ContinuousQ, QValues
+from .terms import ExpAffineTerms, RowLogTerms, Term
 
-def doubly_robust(objective: OffPolicyObjective, policy: Policy, q: QValues, cap: float | None,
+def doubly_robust(estimator: OffPolicyEstimator, policy: Policy, q: QValues, cap: float | None,
                   log_weights: np.ndarray | None = None) -> tuple[float, float, float]:
     """DR of any ``policy`` (a greedy one too) on the one-step log of ``objective``, with the
     reward model's q (``QValues``: an (n, K) table, or a ContinuousQ whose direct term is a
@@ -42,25 +43,25 @@ def doubly_robust(objective: OffPolicyObjective, policy: Policy, q: QValues, cap
     + sum_a pi(a | x_i) q(x_i, a) taken as independent draws): (value, low, high).
     ``log_weights`` are l(theta) - l_0, when known."""
     if log_weights is None:
-        log_weights = objective.source.loglik(policy) - objective.logging_loglik
+        log_weights = estimator.source.loglik(policy) - estimator.logging_loglik
     w = importance_weights(log_weights, cap)
-    logged, direct = _logged_and_direct(objective, policy, q)
-    y = w * (objective.returns - logged) + direct
-    m, n = objective.counts, float(objective.n_logged)
+    logged, direct = _logged_and_direct(estimator, policy, q)
+    y = w * (estimator.returns - logged) + direct
+    m, n = estimator.counts, float(estimator.n_logged)
     mean = float(m @ y) / n
     sd = float(np.sqrt(m @ (y - mean) ** 2 / (n - 1))) if n > 1 else float("nan")
     half = float(_t_quantile(int(round(n))) * sd / np.sqrt(n))
     return mean, mean - half, mean + half
 
 
-def _logged_and_direct(objective: OffPolicyObjective, policy: Policy, q: QValues
+def _logged_and_direct(estimator: OffPolicyEstimator, policy: Policy, q: QValues
                        ) -> tuple[np.ndarray, np.ndarray]:
     """q(x_i, a_i) at the logged actions, and the direct term sum_a pi(a | x_i) q(x_i, a)."""
     if isinstance(q, ContinuousQ):
-        return q.logged, q.direct(gaussian(policy), objective.phi)
+        return q.logged, q.direct(real_actions(policy), estimator.phi)
     rows = np.arange(q.shape[0])
-    probabilities = discrete(policy).probabilities(objective.phi)
-    return (q[rows, objective.actions.astype(np.int64)],
+    probabilities = discrete(policy).probabilities(estimator.phi)
+    return (q[rows, estimator.actions.astype(np.int64)],
             np.einsum("ik,ik->i", probabilities, q))
 
 
@@ -70,23 +71,51 @@ def with_dr(est: Estimate, dr: tuple[float, float, float]) -> Estimate:
 
 
 class Objective(ABC):
-    """An estimator the loop maximises: its value at an iterate and its bound at an anchor.
-    A new objective is a subclass and an entry in :data:`OBJECTIVES`."""
+    """What the outer loop maximises: its value at an iterate and its concave bound at an
+    anchor, over the training part's importance-sampled estimator (:class:`OffPolicyEstimator`).
 
-    def penalised(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+    An objective describes itself, so that the fit never branches on its name: ``name``,
+    whether it ``needs_reward_model`` (set through :meth:`with_reward_model`), whether it
+    ``streams`` (is maximised row by row on a streamed or distributed one-step log, with no
+    per-rollout vector on the driver), whether its bound may hold an exp-affine term for
+    ``every_rollout`` (the memory guard counts their gradients), and how many rows its bound
+    reads per logged step (:meth:`rows_per_step`). A new objective is a subclass; an entry in
+    :data:`OBJECTIVES` also names it for ``--objective``. ``IPower(objective=...)`` takes a
+    name or an instance."""
+
+    name: ClassVar[str] = ""
+    needs_reward_model: ClassVar[bool] = False
+    streams: ClassVar[bool] = False
+    every_rollout: ClassVar[bool] = False
+
+    @classmethod
+    def from_params(cls, params: Any) -> Objective:
+        """The objective of this class named by ``--objective``, with the fit's arguments
+        (``params``: the checked IPower parameters)."""
+        return cls()
+
+    def with_reward_model(self, q: QValues) -> Objective:
+        """This objective with a reward model's values on the loop's rows (unused by most)."""
+        return self
+
+    def rows_per_step(self, policy: Policy) -> int:
+        """Rows its bound holds per logged step (the exact strategy's size grows with them)."""
+        return 1
+
+    def penalised(self, estimator: OffPolicyEstimator, state: AnchorState, cap: float | None,
                   baseline: float, l2: float = 0.0) -> float:
         """The objective at the iterate of ``state`` (its estimates and log weights) minus
         ``l2`` ||theta||^2; ``baseline`` is the control variate of the anchor's bound."""
         params = state.params
-        return float(self.value(objective, state, cap, baseline) - l2 * params @ params)
+        return float(self.value(estimator, state, cap, baseline) - l2 * params @ params)
 
     @abstractmethod
-    def value(self, objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+    def value(self, estimator: OffPolicyEstimator, state: AnchorState, cap: float | None,
               baseline: float) -> float:
         """The objective at the iterate of ``state``."""
 
     @abstractmethod
-    def surrogate(self, objective: OffPolicyObjective, state: AnchorState, *, cap: float | None,
+    def surrogate(self, estimator: OffPolicyEstimator, state: AnchorState, *, cap: float | None,
                   cv: float, baseline: float | None, l2: float) -> Surrogate:
         """Its concave lower bound at the iterate of ``state``, tight there."""
 
@@ -94,27 +123,31 @@ class Objective(ABC):
 class IPS(Objective):
     """b + (1/N) sum m_i (R_i - b) w_i: the paper's objective (b = cv b*, or ``baseline``)."""
 
-    def penalised(self, objective, state, cap, baseline, l2=0.0):
+    name, streams = "ips", True
+
+    def penalised(self, estimator, state, cap, baseline, l2=0.0):
         est, params = state.estimate, state.params  # one expression: the stop test compares
         # these to 1e-13
         return float(baseline + est.ips - baseline * est.mean_weight - l2 * params @ params)
 
-    def value(self, objective, state, cap, baseline):
-        return self.penalised(objective, state, cap, baseline)
+    def value(self, estimator, state, cap, baseline):
+        return self.penalised(estimator, state, cap, baseline)
 
-    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
-        return objective.surrogate(state.params, cap=cap, cv=cv, baseline=baseline, l2=l2,
+    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
+        return estimator.surrogate(state.params, cap=cap, cv=cv, baseline=baseline, l2=l2,
                                    state=state)
 
 
 class SNIPS(Objective):
     """The self-normalised estimate, by Dinkelbach's method: the ips bound with b = SNIPS(nu)."""
 
-    def value(self, objective, state, cap, baseline):
+    name, streams = "snips", True
+
+    def value(self, estimator, state, cap, baseline):
         return float(state.estimate.snips)
 
-    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
-        return objective.surrogate(state.params, cap=cap, baseline=state.estimate.snips, l2=l2,
+    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
+        return estimator.surrogate(state.params, cap=cap, baseline=state.estimate.snips, l2=l2,
                                    state=state)
 
 
@@ -125,58 +158,67 @@ class DoublyRobust(Objective):
     for real ones a :class:`~ipower_cvx.reward_models.ContinuousQ`, the sum over actions then
     being M draws from pi_nu at each anchor, importance-weighted (docs/design.md)."""
 
-    q: QValues
+    q: QValues | None = None
 
-    def value(self, objective, state, cap, baseline):
-        policy = objective.policy.with_params(state.params)
-        return doubly_robust(objective, policy, self.q, cap, objective.log_weights_of(state))[0]
+    name: ClassVar[str] = "dr"
+    needs_reward_model: ClassVar[bool] = True
+    every_rollout: ClassVar[bool] = True
 
-    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
-        anchor, n, m = state.params, objective.n_logged, objective.counts
-        policy = objective.policy.with_params(anchor)
-        w = importance_weights(objective.log_weights_of(state), cap)
-        loglik = objective.log_weights_of(state) + objective.logging_loglik
-        phi = objective.phi
-        if isinstance(self.q, ContinuousQ):
-            sampled, offset = self._sampled_rows(objective, policy, self.q)
-            coef = m * (objective.returns - self.q.logged) * w / n
-            return objective.bound(anchor, loglik, coef, 0.0, l2, sampled, offset)
-        q = self.q
-        coef = m * (objective.returns - q[np.arange(q.shape[0]),
-                                          objective.actions.astype(np.int64)]) * w / n
+    def with_reward_model(self, q):
+        return replace(self, q=q)
+
+    def _q(self) -> QValues:
+        if self.q is None:
+            raise ParameterError("objective = 'dr' needs a reward model's q(x, a) "
+                                 "(reward_model=...)")
+        return self.q
+
+    def rows_per_step(self, policy):
+        """The logged row and its virtual rows (x_i, a), one per action (or per draw)."""
+        return 1 + getattr(policy, "n_actions", VIRTUAL_ACTIONS)
+
+    def value(self, estimator, state, cap, baseline):
+        policy = estimator.policy.with_params(state.params)
+        return doubly_robust(estimator, policy, self._q(), cap, estimator.log_weights_of(state))[0]
+
+    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
+        anchor, n, m = state.params, estimator.n_logged, estimator.counts
+        policy = estimator.policy.with_params(anchor)
+        w = importance_weights(estimator.log_weights_of(state), cap)
+        loglik = estimator.log_weights_of(state) + estimator.logging_loglik
+        phi = estimator.phi
+        q = self._q()
+        if isinstance(q, ContinuousQ):
+            sampled, offset = self._sampled_rows(estimator, policy, q)
+            coef = m * (estimator.returns - q.logged) * w / n
+            return estimator.bound(anchor, loglik, coef, 0.0, l2, sampled, offset)
+        coef = m * (estimator.returns - q[np.arange(q.shape[0]),
+                                          estimator.actions.astype(np.int64)]) * w / n
         # sum_a pi(a|x) q(x, a) = min_a q + sum_a pi(a|x) (q(x, a) - min_a q): every virtual
         # coefficient >= 0, so the virtual rows are log terms only
         low = q.min(axis=1)
         probabilities = discrete(policy).probabilities(phi)
         virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
-        extra: tuple[Term, ...]
-        if isinstance(policy, SoftmaxPolicy):  # every action of a context from its one row
-            extra = (SoftLabelTerms(objective.policy, phi, virtual,
-                                    policy.log_probabilities(phi)),)
-        else:
-            context, action = np.nonzero(virtual > 0)
-            extra = (RowLogTerms(objective.policy, phi[context], action.astype(np.float64),
-                                 virtual[context, action],
-                                 np.log(probabilities[context, action])),)
-        return objective.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
+        extra = (discrete(policy).virtual_terms(phi, virtual, probabilities),)
+        return estimator.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
 
     @staticmethod
-    def _sampled_rows(objective: OffPolicyObjective, anchor: Policy, q: ContinuousQ
+    def _sampled_rows(estimator: OffPolicyEstimator, anchor: Policy, q: ContinuousQ
                       ) -> tuple[tuple[Term, ...], float]:
         """Real actions: the virtual rows (x_i, a_ij), a_ij the M draws from pi_nu, with
         coefficients v_ij = m_i q(x_i, a_ij) / (M N) of the ratios pi_theta / pi_nu: log
         terms where v >= 0, exp-affine ones (slope grad log pi_nu(a_ij | x_i)) where v < 0."""
-        policy = gaussian(anchor)
-        phi = objective.phi
+        policy = real_actions(anchor)
+        phi = estimator.phi
         draws = q.actions_of(policy, phi)
         values = q.predict(draws)
         n, k = draws.shape
-        v = ((objective.counts / (objective.n_logged * k))[:, None] * values).ravel()
+        v = ((estimator.counts / (estimator.n_logged * k))[:, None] * values).ravel()
         rows, actions = np.repeat(np.arange(n), k), draws.ravel()
         extra: tuple[Term, ...] = ()
         pos, neg = v > 0, v < 0
         if pos.any():
-            extra += (RowLogTerms(objective.policy, phi[rows[pos]], actions[pos], v[pos],
+            extra += (RowLogTerms(estimator.policy, phi[rows[pos]], actions[pos], v[pos],
                                   policy.log_prob(phi[rows[pos]], actions[pos])),)
         if neg.any():
             extra += (ExpAffineTerms(v[neg], policy.grad_log_prob(phi[rows[neg]], actions[neg]),
@@ -191,67 +233,75 @@ class VariancePenalised(Objective):
 
     variance_penalty: float = 1.0
 
-    def value(self, objective, state, cap, baseline):
-        mean, second = _moments(_centred(objective, state, cap, baseline), objective)
-        return float(baseline + mean - self.variance_penalty
-                     * np.sqrt(max(second - mean ** 2, 0.0) / objective.n_logged))
+    name: ClassVar[str] = "crm"
+    every_rollout: ClassVar[bool] = True
 
-    def surrogate(self, objective, state, *, cap, cv, baseline, l2):
+    @classmethod
+    def from_params(cls, params):
+        return cls(float(params.variance_penalty))
+
+    def value(self, estimator, state, cap, baseline):
+        mean, second = _moments(_centred(estimator, state, cap, baseline), estimator)
+        return float(baseline + mean - self.variance_penalty
+                     * np.sqrt(max(second - mean ** 2, 0.0) / estimator.n_logged))
+
+    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
         b = float(baseline) if baseline is not None else cv * state.estimate.baseline
-        n = objective.n_logged
-        x = _centred(objective, state, cap, b)
-        mean, second = _moments(x, objective)
+        n = estimator.n_logged
+        x = _centred(estimator, state, cap, b)
+        mean, second = _moments(x, estimator)
         s = float(np.sqrt(max(second - mean ** 2, 0.0)))
         # sqrt(V) <= V / (2 s) + s / 2 holds for any s > 0; a zero variance (every X_i equal)
         # takes the smallest s float64 resolves on the terms' scale (tight up to it)
         s = max(s, 1e-12 * max(float(np.abs(x).max()), 1e-300))
         alpha = self.variance_penalty / (2.0 * s * np.sqrt(n))
         kappa = 1.0 + 2.0 * alpha * mean
-        m = objective.counts
+        m = estimator.counts
         coef = kappa * m * x / n
         square = -alpha * m * x * x / n
         exp_rows, squared_rows = coef < 0, square < 0
         anchor = state.params
-        grads = objective.loglik_grad(anchor, exp_rows | squared_rows)  # one pass for both
+        grads = estimator.loglik_grad(anchor, exp_rows | squared_rows)  # one pass for both
         index = np.cumsum(exp_rows | squared_rows) - 1
-        loglik = objective.log_weights_of(state) + objective.logging_loglik
+        loglik = estimator.log_weights_of(state) + estimator.logging_loglik
         extra = (ExpAffineTerms(square[squared_rows], 2.0 * grads[index[squared_rows]], anchor),)
         offset = -alpha * mean ** 2 - self.variance_penalty * s / (2.0 * np.sqrt(n))
-        return objective.bound(anchor, loglik, coef, b, l2, extra, offset,
+        return estimator.bound(anchor, loglik, coef, b, l2, extra, offset,
                                exp_grad=grads[index[exp_rows]])
 
 
 #: the objectives by name (``IPower(objective=...)``, ``--objective``)
-OBJECTIVES: dict[str, type[Objective]] = {"ips": IPS, "snips": SNIPS, "dr": DoublyRobust,
-                                          "crm": VariancePenalised}
+OBJECTIVES: dict[str, type[Objective]] = {cls.name: cls for cls in (IPS, SNIPS, DoublyRobust,
+                                                                    VariancePenalised)}
 
 
-def make_objective(name: str, variance_penalty: float = 1.0, q: QValues | None = None
-                   ) -> Objective:
-    """The objective ``name`` with its parameters: crm's lambda, dr's q."""
-    if name == "crm":
-        return VariancePenalised(variance_penalty)
-    if name == "dr":
-        if q is None:
-            raise ParameterError("objective = 'dr' needs a reward model's q(x, a)")
-        return DoublyRobust(q)
-    return OBJECTIVES[name]()
+def resolve_objective(spec: Any, params: Any) -> Objective:
+    """The objective ``spec`` names (with the fit's arguments ``params``), or ``spec`` itself
+    when it is an :class:`Objective`."""
+    if isinstance(spec, Objective):
+        return spec
+    if isinstance(spec, str) and spec in OBJECTIVES:
+        return OBJECTIVES[spec].from_params(params)
+    raise ParameterError(f"objective = {spec!r}: must be one of {', '.join(OBJECTIVES)}, or "
+                         "an Objective")
 
 
-def _centred(objective: OffPolicyObjective, state: AnchorState, cap: float | None,
+def _centred(estimator: OffPolicyEstimator, state: AnchorState, cap: float | None,
              b: float) -> np.ndarray:
     """X_i = (R_i - b) w_i."""
-    return (objective.returns - b) * importance_weights(objective.log_weights_of(state), cap)
+    return (estimator.returns - b) * importance_weights(estimator.log_weights_of(state), cap)
 
 
-def _moments(x: np.ndarray, objective: OffPolicyObjective) -> tuple[float, float]:
+def _moments(x: np.ndarray, estimator: OffPolicyEstimator) -> tuple[float, float]:
     """(sum m_i X_i / N, sum m_i X_i^2 / N)."""
-    m, n = objective.counts, objective.n_logged
+    m, n = estimator.counts, estimator.n_logged
     return float(m @ x) / n, float(m @ (x * x)) / n
 
 
-def gaussian(policy: Policy) -> GaussianPolicy:
-    if not isinstance(policy, GaussianPolicy):
-        raise ParameterError(f"a reward model over real actions needs a gaussian policy, not "
-                         f"{policy.family}")
+def real_actions(policy: Policy) -> Any:
+    """``policy`` itself, checked to be a family of real actions that draws them from noise
+    (``draws``): the doubly robust direct term's Monte Carlo sum needs it."""
+    if policy.discrete or not callable(getattr(policy, "draws", None)):
+        raise ParameterError(f"a reward model over real actions needs a family of real "
+                             f"actions with draws(phi, noise), not {policy.family}")
     return policy

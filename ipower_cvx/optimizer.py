@@ -17,18 +17,18 @@ from typing import Any
 import numpy as np
 
 from . import _memory, history
-from .bounds import OffPolicyObjective, RowwiseObjective
-from .constraints import Budget
+from .bounds import OffPolicyEstimator, RowwiseEstimator
+from .constraints import Budget, Constraint
 from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError
 from .estimators import Estimate
 from .logs import LoggedData
 from .loop import HeldOut, LoopResult, OuterLoop, stopping_rules
-from .objectives import Objective, doubly_robust, make_objective, with_dr
+from .objectives import Objective, doubly_robust, with_dr
 from .params import PARAMS, check_all, numpydoc
 from .policies import FAMILIES, GreedyPolicy, Policy
 from .program import model_memory_bytes, solve_model, solve_surrogate
-from .reward_models import VIRTUAL_ACTIONS, QTable, QValues, reward_values
+from .reward_models import QTable, QValues, reward_values
 from .trust import SAFETY, SELECTION, TRAIN, Split, choose, deploy_gate, part_of
 
 #: ``strategy="auto"`` takes the exact program up to this many logged steps and parameters,
@@ -67,7 +67,7 @@ _ATTRS = '''    Attributes
         The strategy used ("exact" or "model").
     n_rows_ : int
         Rollouts the loop ran over (after merging identical rows).
-    budgets_ : tuple of Budget
+    constraints_ : tuple of Budget
         The budgets of ``constraints``, with their levels B set (a ratio resolved on the
         training part).
     budget_level_ : float or None
@@ -138,8 +138,8 @@ class IPower:
         args = self.check_params()
         fit = prepare(args, data)
         self.strategy_, self.n_rows_ = fit.strategy, fit.source.n_rollouts
-        self.budgets_ = fit.budgets
-        self.budget_level_ = fit.budgets[0].level if fit.budgets else None
+        self.constraints_ = fit.constraints
+        self.budget_level_ = fit.constraints[0].level if fit.constraints else None
         self.logging_estimate_: Estimate = fit.estimator.logging_estimate(args.cap)
         self.logging_cost_estimate_ = self.cost_estimate_ = None  # without a cost column
         if fit.source.has_costs:
@@ -181,7 +181,7 @@ class IPower:
         self.gate_ = None
         if SAFETY in fit.held:
             self.gate_ = deploy_gate(estimator_of(args, fit.held[SAFETY], fit.start),
-                                     self.policy_, args, fit.budgets,
+                                     self.policy_, args, fit.constraints,
                                      (fit.train, *fit.held.values()))
 
     # ---------------------------------------------------------------- after fit
@@ -211,17 +211,20 @@ class Prepared:
     train: DataSource  # the training part as logged
     held: dict[int, DataSource]  # the held-out parts by code (SELECTION, SAFETY)
     start: Policy
-    estimator: Any  # OffPolicyObjective or RowwiseObjective of ``source``
+    estimator: Any  # OffPolicyEstimator or RowwiseEstimator of ``source``
     goal: Objective
     q: QValues | None  # the reward model's values on the loop's rows
     held_q: dict[int, QValues]
     strategy: str
-    budgets: tuple[Budget, ...]  # resolved: their levels set
+    constraints: tuple[Constraint, ...]  # resolved: their levels set
 
     @property
     def cost(self) -> int:
         """The cost column ``cost_estimate_`` follows: the first budget's, else the first."""
-        return self.budgets[0].index(self.estimator) if self.budgets else 0
+        for c in self.constraints:
+            if isinstance(c, Budget):
+                return c.index(self.estimator)
+        return 0
 
     def solve(self, surrogate, constraint):
         return _solve(self.strategy, self.args, surrogate, constraint)
@@ -235,7 +238,7 @@ class Prepared:
 
     def history_groups(self, held_out: HeldOut | None) -> frozenset[str]:
         """The history's optional columns that this fit has."""
-        groups = {history.BUDGET: bool(self.budgets),
+        groups = {history.BUDGET: bool(self.constraints),
                   history.REWARD_MODEL: self.q is not None,
                   history.HELD_OUT: held_out is not None,
                   history.HELD_OUT_DR: SELECTION in self.held_q,
@@ -247,7 +250,7 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
     """Everything the loop needs, checked before its first pass."""
     split = _split(args)
     source, train, whole, held = _sources(args, data, split)
-    start = _start(args, whole)  # its checks count the rows as logged, before merging
+    start = _start(args, whole, train)
     _check_pass_memory(start, source)
     estimator = estimator_of(args, source, start)
     goal, q, held_q = _goal(args, source, start, held)
@@ -255,7 +258,7 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
     _check_memory(args, strategy, start, estimator)
     return Prepared(args=args, source=source, train=train, held=held, start=start,
                     estimator=estimator, goal=goal, q=q, held_q=held_q, strategy=strategy,
-                    budgets=tuple(b.resolved(estimator) for b in args.constraints))
+                    constraints=tuple(b.resolved(estimator) for b in args.constraints))
 
 
 def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy):
@@ -263,8 +266,8 @@ def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy):
     is kept row by row, nothing of its length on the driver (a budget needs the per-rollout
     costs, crm the rollouts' gradients, and so the per-rollout estimator)."""
     rowwise = (source.one_step and not source.in_memory and not args.constraints
-               and args.objective in ("ips", "snips"))
-    return (RowwiseObjective if rowwise else OffPolicyObjective)(source, start)
+               and args.objective.streams)
+    return (RowwiseEstimator if rowwise else OffPolicyEstimator)(source, start)
 
 
 def _split(args: SimpleNamespace) -> Split | None:
@@ -302,11 +305,14 @@ def _sources(args: SimpleNamespace, data: LoggedData | DataSource, split: Split 
     return (InMemory(*merged) if merged is not None else train), train, whole, held
 
 
-def _start(args: SimpleNamespace, source: DataSource) -> Policy:
+def _start(args: SimpleNamespace, source: DataSource, train: DataSource) -> Policy:
+    """The starting policy: ``init``, or the family's default, checked on the whole log as
+    logged (messages count its rows, before merging), with starting values from ``train``."""
     init = args.init
     if init is None:
-        return FAMILIES[args.policy].starting(source.feature_names, args.intercept, source,
-                                              n_actions=args.n_actions, sigma=args.sigma)
+        family = FAMILIES[args.policy]
+        own = {spec["name"]: getattr(args, spec["name"]) for spec in family.hyperparameters}
+        return family.starting(source.feature_names, args.intercept, source, train, **own)
     if init.family != args.policy:
         raise ParameterError(f"init is a {init.family} policy, policy = {args.policy!r}")
     if init.features != source.feature_names:
@@ -321,16 +327,15 @@ def _goal(args: SimpleNamespace, source: DataSource, start: Policy,
     """The objective maximised; with a reward model, q on the training rows (cross-fitted)
     and on each held-out part (from the model fitted on the training rows, which never
     saw them)."""
-    penalty = float(args.variance_penalty)
     if args.reward_model is None:
-        return make_objective(args.objective, penalty), None, {}
+        return args.objective, None, {}
     if not (source.in_memory and source.one_step):
         raise ParameterError("a reward model (objective = 'dr' or the DR estimates) needs a "
                              "one-step (bandit) log in memory")
     q, held_q = reward_values(args.reward_model, start, source.data,
                               [part.data for part in held.values()], source.totals.counts,
                               int(args.seed))
-    return make_objective(args.objective, penalty, q), q, dict(zip(held, held_q))
+    return args.objective.with_reward_model(q), q, dict(zip(held, held_q))
 
 
 def _resolve_strategy(args: SimpleNamespace, source: DataSource, start: Policy) -> str:
@@ -347,9 +352,7 @@ def _resolve_strategy(args: SimpleNamespace, source: DataSource, start: Policy) 
         return args.strategy
     if conservative:
         return "exact"
-    rows = source.n_steps
-    if args.objective == "dr":  # and the virtual rows (x_i, a), one per action
-        rows *= 1 + getattr(start, "n_actions", VIRTUAL_ACTIONS)
+    rows = source.n_steps * args.objective.rows_per_step(start)
     small = rows <= AUTO_EXACT_MAX_STEPS and start.n_params <= AUTO_EXACT_MAX_PARAMS
     return "exact" if source.in_memory and small else "model"
 
@@ -400,8 +403,8 @@ def _check_memory(args: SimpleNamespace, strategy: str, start: Policy, estimator
     high = estimator.return_range[1]
     b = args.baseline
     top = float(b) if b is not None else max(args.cv * high, 0.0)
-    n_exp = (0 if isinstance(estimator, RowwiseObjective)
-             else estimator.n_rollouts if args.objective in ("crm", "dr")
+    n_exp = (0 if isinstance(estimator, RowwiseEstimator)
+             else estimator.n_rollouts if args.objective.every_rollout
              else int((estimator.returns < top).sum()))
     needed = model_memory_bytes(start.param_blocks, n_exp)
     if needed > available:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 from collections.abc import Callable
 
@@ -19,8 +20,6 @@ from .errors import ParameterError
 
 #: more outer iterations than this is a mistake, not a plan (each re-reads the data ~9 times)
 MAX_ITERATIONS = 100_000
-#: a fixed sigma outside this range makes (a - theta . x)^2 / sigma^2 overflow or vanish
-SIGMA_RANGE = (1e-150, 1e150)
 STRATEGIES = ("exact", "model", "auto")
 SELECT = ("last", "holdout")
 DEPLOY = ("stochastic", "greedy", "auto")
@@ -136,9 +135,9 @@ class Param:
         default_note = f" (default {shown})" if self.default is not None or self.parse else ""
         kwargs: dict[str, Any] = dict(dest=self.name, default=self.default,
                                       help=text + default_note, metavar=self.metavar)
-        if self.kind == "choice":
+        if self.options:
             kwargs["choices"] = self.options
-        else:
+        if self.kind != "choice":
             kwargs["type"] = self.parse or {"integer": int, "number": float}.get(self.kind, str)
         parser.add_argument(flag, **kwargs)
 
@@ -162,8 +161,8 @@ def parse_cap(text: str) -> float | None:
     return value
 
 
-#: the parameters, in the constructor's order
-PARAMS: dict[str, Param] = {p.name: p for p in (
+#: the estimator's own parameters; each family's (``Policy.hyperparameters``) follow ``init``
+_CORE = (
     Param("policy", "softmax", "The family to learn: logistic, softmax or gaussian.",
           kind="choice", choices=_families),
     Param("iterations", 10, "T, the number of outer iterations (bound re-anchorings).",
@@ -183,12 +182,6 @@ PARAMS: dict[str, Param] = {p.name: p for p in (
     Param("init", None, "The starting policy (a Policy; on the command line a saved policy "
           "file). By default theta = 0 (for a learned Gaussian sigma, the standard deviation "
           "of the logged actions).", kind="object", flag=None),
-    Param("sigma", None, "Gaussian only: a fixed standard deviation; omitted, sigma is "
-          "learned.", low=SIGMA_RANGE[0], high=SIGMA_RANGE[1], optional=True,
-          rule=f"between {SIGMA_RANGE[0]:g} and {SIGMA_RANGE[1]:g} (its square must be a "
-          "float64 number)"),
-    Param("n_actions", None, "Softmax only: the number of actions; inferred from the data by "
-          "default.", kind="integer", low=2, optional=True),
     Param("intercept", True, "Append a constant feature.", kind="bool", flag="--no-intercept"),
     Param("solver", "CLARABEL", "A CVXPY conic solver for the inner programs.",
           kind="object"),
@@ -228,7 +221,8 @@ PARAMS: dict[str, Param] = {p.name: p for p in (
           choices=DEPLOY),
     Param("objective", "ips", "The estimator maximised: importance sampling with the "
           "control variate (ips), self-normalised (snips), doubly robust (dr: needs a reward "
-          "model) or variance-penalised (crm).", kind="choice", choices=_objectives),
+          "model) or variance-penalised (crm); in Python also an Objective instance "
+          "(VariancePenalised(2.0), or one of your own).", kind="object", choices=_objectives),
     Param("variance_penalty", 1.0, "crm's lambda: maximise mean - lambda sqrt(variance / N).",
           low=0, metavar="LAMBDA"),
     Param("reward_model", None, "q(x, a) for the doubly robust objective and estimates: "
@@ -236,7 +230,18 @@ PARAMS: dict[str, Param] = {p.name: p for p in (
           "precomputed columns.", kind="object", flag=None),
     Param("callback", None, "Called with each history row as soon as it exists.",
           kind="object", flag=None),
-)}
+)
+
+
+def _family_params() -> list[Param]:
+    from .policies import FAMILIES
+
+    return [Param(**spec) for cls in FAMILIES.values() for spec in cls.hyperparameters]
+
+
+#: the parameters, in the constructor's order
+PARAMS: dict[str, Param] = {p.name: p for p in (
+    *_CORE[:9], *_family_params(), *_CORE[9:])}
 
 
 def check_all(values: dict[str, Any]) -> dict[str, Any]:
@@ -249,11 +254,12 @@ def check_all(values: dict[str, Any]) -> dict[str, Any]:
 def check_together(p: dict[str, Any]) -> None:
     """The rules that tie parameters together: conflicting or useless combinations are
     refused, as the command line refuses them."""
-    from .constraints import check_budgets
+    from .constraints import check_constraints
+    from .objectives import resolve_objective
     from .policies import FAMILIES
     from .reward_models import REWARD_MODELS, QTable, RewardModel
 
-    p["constraints"] = check_budgets(p["constraints"])
+    p["constraints"] = check_constraints(p["constraints"])
     if p["holdout"] is not None and p["holdout_column"] is not None:
         raise ParameterError("give holdout or holdout_column, not both")
     split = p["holdout"] is not None or p["holdout_column"] is not None or p["safety"] is not None
@@ -261,11 +267,17 @@ def check_together(p: dict[str, Any]) -> None:
         raise ParameterError("select = 'holdout' and stop_on_holdout need held-out data: set "
                              "holdout (or holdout_column)")
     family = FAMILIES[p["policy"]]
+    own = {spec["name"] for spec in family.hyperparameters}
+    for other in _family_params():
+        if other.name not in own and p.get(other.name) is not None:
+            raise ParameterError(f"{other.name} = {p[other.name]!r}: not a setting of the "
+                                 f"{p['policy']} family ({other.help.split(':')[0]})")
     if p["deploy"] != "stochastic" and not family.discrete:
         raise ParameterError(f"deploy = {p['deploy']!r}: only a discrete policy (logistic, "
                              "softmax) has a greedy form")
+    objective = p["objective"] = resolve_objective(p["objective"], SimpleNamespace(**p))
     model = p["reward_model"]
-    if model is None and p["objective"] == "dr":
+    if model is None and objective.needs_reward_model:
         raise ParameterError("objective = 'dr' needs reward_model: one of "
                              f"{', '.join(REWARD_MODELS)}, or a QTable of precomputed q columns")
     if isinstance(model, QTable) and not family.discrete:

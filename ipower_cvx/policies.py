@@ -44,6 +44,10 @@ _CACHE_ENTRIES = 1 << 16
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
+#: a fixed sigma outside this range makes (a - theta . x)^2 / sigma^2 overflow or vanish
+SIGMA_RANGE = (1e-150, 1e150)
+
+
 def _sigmoid(z: np.ndarray) -> np.ndarray:
     # one exp, of -|z| so that it never overflows (twice as fast as exp(-logaddexp(0, -z)))
     e = np.exp(-np.abs(z))
@@ -113,6 +117,10 @@ class Policy(ABC):
 
     family: ClassVar[str]
     discrete: ClassVar[bool]
+    #: the family's own settings, declared as :class:`~ipower_cvx.params.Param` fields (name,
+    #: default, help, rule): ``IPower``'s arguments, the fit's flags and :meth:`starting`'s
+    #: keywords (``sigma`` of the Gaussian, ``n_actions`` of the softmax)
+    hyperparameters: ClassVar[tuple[dict[str, Any], ...]] = ()
 
     def __init__(self, features: Sequence[str], intercept: bool = True):
         self.features = tuple(str(f) for f in features)
@@ -276,10 +284,13 @@ class Policy(ABC):
     n_logits = 1
 
     @classmethod
-    def starting(cls, features: Sequence[str], intercept: bool, source: Any, *,
-                 n_actions: int | None = None, sigma: float | None = None) -> Policy:
-        """The family's default starting point on a log (a data source): theta = 0, after the
-        checks the family needs of the logged actions."""
+    def starting(cls, features: Sequence[str], intercept: bool, logged: Any, train: Any,
+                 **hyperparameters: Any) -> Policy:
+        """The family's default starting point: theta = 0, after the checks the family needs
+        of the logged actions (``logged``: the whole log as a data source, so that messages
+        count its rows and the action space covers every part); statistics that set a
+        starting value come from the training part ``train`` only. ``hyperparameters`` are
+        the family's own (:attr:`hyperparameters`)."""
         return cls(features=features, intercept=intercept)
 
     def check_actions(self, source: Any) -> None:  # noqa: B027 (any action by default)
@@ -413,10 +424,26 @@ class DiscretePolicy(Policy):
         return None if constant is None else np.full(np.shape(actions)[0], constant)
 
     @classmethod
-    def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
+    def starting(cls, features, intercept, logged, train, **hyperparameters):
         policy = cls(features=features, intercept=intercept)
-        policy.check_actions(source)
+        policy.check_actions(logged)
         return policy
+
+    @abstractmethod
+    def argmax(self, phi: np.ndarray) -> np.ndarray:
+        """The most probable action of each design row (ties to the smaller): shape (n,)."""
+
+    def virtual_terms(self, phi: np.ndarray, weights: np.ndarray, probabilities: np.ndarray):
+        """Log terms sum_{i,a} v_ia log pi_theta(a | x_i) of the rows (x_i, a) for every action
+        a of each context, anchored at this policy (``probabilities``: its pi(a | x_i)): the
+        doubly robust bound's direct term (a :class:`~ipower_cvx.terms.Term`). One row per
+        positive weight; a family that holds every action's probabilities per context does
+        better (softmax)."""
+        from .terms import RowLogTerms
+
+        context, action = np.nonzero(weights > 0)
+        return RowLogTerms(self, phi[context], action.astype(np.float64),
+                           weights[context, action], np.log(probabilities[context, action]))
 
 
 class LogisticPolicy(DiscretePolicy):
@@ -439,6 +466,9 @@ class LogisticPolicy(DiscretePolicy):
 
     def with_params(self, params: np.ndarray) -> LogisticPolicy:
         return LogisticPolicy(params, features=self.features, intercept=self.intercept)
+
+    def argmax(self, phi):
+        return (phi @ self.theta > 0).astype(np.int64)
 
     def _signed_logits(self, phi: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sign = 2.0 * np.asarray(actions, dtype=np.float64)
@@ -578,11 +608,26 @@ class SoftmaxPolicy(DiscretePolicy):
         self.theta = self._check_theta_shape(theta, (k, self.n_inputs))
         self.n_actions = k
 
+    hyperparameters = (dict(name="n_actions", default=None, help="Softmax only: the number "
+                            "of actions; inferred from the data by default.", kind="integer",
+                            low=2, optional=True),)
+
     @classmethod
-    def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
-        """theta = 0 over K actions: ``n_actions``, or read off the logged actions."""
-        k = source.discrete_actions(n_actions)
+    def starting(cls, features, intercept, logged, train, n_actions=None,
+                 **hyperparameters):
+        """theta = 0 over K actions: ``n_actions``, or read off the logged actions (every
+        part's: an action seen only in held-out rows is one of them)."""
+        k = logged.discrete_actions(n_actions)
         return cls(features=features, intercept=intercept, n_actions=k)
+
+    def argmax(self, phi):
+        return np.argmax(phi @ self.theta.T, axis=1)
+
+    def virtual_terms(self, phi, weights, probabilities):
+        """Every action of a context from its one design row (:class:`SoftLabelTerms`)."""
+        from .terms import SoftLabelTerms
+
+        return SoftLabelTerms(self, phi, weights, self.log_probabilities(phi))
 
     @property
     def n_logits(self) -> int:  # type: ignore[override]  # K, fixed per instance
@@ -787,13 +832,20 @@ class GaussianPolicy(Policy):
             raise PolicyFileError(f"sigma = {sigma}: must be a positive number")
         self.sigma, self.learn_sigma = sigma, bool(learn_sigma)
 
+    hyperparameters = (dict(name="sigma", default=None, help="Gaussian only: a fixed "
+                            "standard deviation; omitted, sigma is learned.", low=SIGMA_RANGE[0],
+                            high=SIGMA_RANGE[1], optional=True,
+                            rule=f"between {SIGMA_RANGE[0]:g} and {SIGMA_RANGE[1]:g} (its square "
+                            "must be a float64 number)"),)
+
     @classmethod
-    def starting(cls, features, intercept, source, *, n_actions=None, sigma=None):
-        """Mean 0 and the fixed ``sigma``, or (sigma learned) the logged actions' standard
+    def starting(cls, features, intercept, logged, train, sigma=None,
+                 **hyperparameters):
+        """Mean 0 and the fixed ``sigma``, or (sigma learned) the training actions' standard
         deviation: a zero precision is not a policy."""
         if sigma is not None:
             return cls(features=features, intercept=intercept, sigma=sigma)
-        spread = source.action_moments()[1]
+        spread = train.action_moments()[1]
         return cls(features=features, intercept=intercept, sigma=spread if spread > 0 else 1.0,
                    learn_sigma=True)
 
@@ -869,6 +921,11 @@ class GaussianPolicy(Policy):
         """The mean action theta . x, shape (n,)."""
         return self.design(X) @ self.theta
 
+    def draws(self, phi: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """Actions from standard normal ``noise`` (n, M), M per design row: mean + sigma z
+        (the doubly robust bound's draws for the direct term)."""
+        return (phi @ self.theta)[:, None] + self.sigma * noise
+
     def sample(self, X, rng):
         phi = self.design(X)
         actions = phi @ self.theta + self.sigma * rng.standard_normal(phi.shape[0])
@@ -908,11 +965,11 @@ class GreedyPolicy(DiscretePolicy):
     """
 
     def __init__(self, base: Policy):
-        if not isinstance(base, (LogisticPolicy, SoftmaxPolicy)):
+        if not isinstance(base, DiscretePolicy) or isinstance(base, GreedyPolicy):
             raise PolicyFileError(f"only a stochastic discrete policy has a greedy form, not "
-                                  f"{base.family}")
+                                  f"{base.family}{' (greedy)' if isinstance(base, GreedyPolicy) else ''}")
         super().__init__(base.features, base.intercept)
-        self.base: LogisticPolicy | SoftmaxPolicy = base
+        self.base: DiscretePolicy = base
         self.n_actions = base.n_actions
 
     @property
@@ -927,10 +984,10 @@ class GreedyPolicy(DiscretePolicy):
         return GreedyPolicy(self.base.with_params(params))
 
     def _choice(self, phi: np.ndarray) -> np.ndarray:
-        # the base's most probable action: the largest logit (softmax), or the sign (logistic)
-        if isinstance(self.base, LogisticPolicy):
-            return (phi @ self.base.theta > 0).astype(np.int64)
-        return np.argmax(phi @ self.base.theta.T, axis=1)
+        return self.base.argmax(phi)
+
+    def argmax(self, phi):
+        return self.base.argmax(phi)
 
     @property
     def uniform_log_prob(self) -> float | None:

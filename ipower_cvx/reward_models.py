@@ -16,13 +16,14 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from functools import partial
+from typing import Any
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from .errors import LogValidationError, MissingExtraError, ParameterError
 from .logs import LoggedData, _bounded_column, parquet_parts
-from .policies import GaussianPolicy, Policy, discrete
+from .policies import Policy, discrete
 
 REWARD_MODELS = ("ridge", "logistic", "hgb")
 #: folds of the cross-fitting
@@ -76,7 +77,7 @@ class QTable:
 class ContinuousQ:
     """q(x_i, a) of a continuous action on the rows of one log: ``logged`` at the logged
     actions, ``predict`` at any others ((n, M) actions to (n, M) values), and the direct term
-    E_{a ~ pi(.|x_i)} q(x_i, a) of a Gaussian policy estimated by M draws a = mean + sigma z
+    E_{a ~ pi(.|x_i)} q(x_i, a) of a real-action policy estimated by M draws (Gaussian: a = mean + sigma z)
     with fixed standard normals ``noise`` (n, M): the same draws for every policy, so that
     estimates of nearby policies are comparable."""
 
@@ -84,11 +85,12 @@ class ContinuousQ:
     logged: np.ndarray
     noise: np.ndarray
 
-    def actions_of(self, policy: GaussianPolicy, phi: np.ndarray) -> np.ndarray:
-        """The M draws of each context's action under ``policy``, (n, M)."""
-        return (phi @ policy.theta)[:, None] + policy.sigma * self.noise
+    def actions_of(self, policy: Any, phi: np.ndarray) -> np.ndarray:
+        """The M draws of each context's action under ``policy`` (a real-action family's
+        ``draws`` from the fixed noise), (n, M)."""
+        return policy.draws(phi, self.noise)
 
-    def direct(self, policy: GaussianPolicy, phi: np.ndarray) -> np.ndarray:
+    def direct(self, policy: Any, phi: np.ndarray) -> np.ndarray:
         """(1/M) sum_j q(x_i, a_ij), (n,)."""
         return self.predict(self.actions_of(policy, phi)).mean(axis=1)
 
@@ -255,7 +257,7 @@ def reward_values(model: str | QTable, policy: Policy, data: LoggedData,
                              f"has {k}")
         return (model.q(data) if own else None), [model.q(other) for other in others]
     fitted = RewardModel(model, seed=seed)
-    if isinstance(policy, GaussianPolicy):
+    if not policy.discrete:
         q, held = fitted.continuous(data, counts, others)
         return (q if own else None), list(held)
     k = discrete(policy).n_actions

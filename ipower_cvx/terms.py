@@ -29,7 +29,7 @@ class LoggedLogTerms:
     l_i the rollout's log-likelihood: evaluated by one pass over the log in any back end
     (in memory, streamed, Dask); its expression holds every weighted step (in memory)."""
 
-    objective: Any  # an OffPolicyObjective: the data and the family
+    objective: Any  # an OffPolicyEstimator: the data and the family
     weights: np.ndarray  # (n_rollouts,) v_i, 0 outside the mask
     mask: np.ndarray  # (n_rollouts,) the rollouts that enter through log terms
     anchor_loglik: np.ndarray  # (n_rollouts,) l_i(nu)

@@ -289,6 +289,7 @@ def deploy_gate(safety, policy, args, budgets: Sequence, parts: tuple) -> GateRe
     low = min(p.return_range[0] for p in parts)
     high = max(p.return_range[1] for p in parts)
     cap = args.cap if args.cap is not None else GATE_CAP
-    costs = [(b.column, b.gate_estimate(safety, policy), b.level) for b in budgets]
+    costs = [(c.name, est, c.level) for c in budgets
+             if (est := c.gate_estimate(safety, policy)) is not None]
     return gate(safety.estimate_of(policy, cap), safety.logging_estimate(UNCAPPED),
                 (low, high), cap, args.safety, costs, args.safety_bound)

@@ -12,25 +12,19 @@ from hypothesis import given, settings, strategies as st
 from scipy.optimize import approx_fprime
 
 from conftest import FAMILY_CASES, make_logs, random_params
-from ipower_cvx.bounds import OffPolicyObjective, importance_weights, optimal_baseline
+from ipower_cvx.bounds import OffPolicyEstimator, importance_weights, optimal_baseline
 from ipower_cvx.program import build_problem
-from test_policies import _reference_log_prob
+from reference import reference_log_prob
+from reference import reference_estimate
 
 cases = st.sampled_from(FAMILY_CASES)
 seeds = st.integers(0, 10**6)
 
 
-def _reference_estimate(objective, params, baseline):
-    data = objective.data
-    step = _reference_log_prob(objective.policy, params, objective.phi, data.actions)
-    loglik = np.add.reduceat(step, data.starts)
-    return baseline + np.mean((data.returns - baseline) * np.exp(loglik - data.logging_loglik))
-
-
 def _problem(case, seed, signed=True):
     data, logging = make_logs(case, seed, signed=signed)
     rng = np.random.default_rng(seed + 1)
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     return objective, logging, rng
 
 
@@ -43,7 +37,7 @@ def test_lower_bound_below_estimator_tight_at_anchor(case, seed, cv, l2):
     b = s.baseline
 
     def regularised(p):
-        return _reference_estimate(objective, p, b) - l2 * p @ p
+        return reference_estimate(objective, p, b) - l2 * p @ p
 
     # equality and equal gradients at the anchor (Lemmas 2 and 4)
     assert s.value(anchor) == pytest.approx(regularised(anchor), rel=1e-9, abs=1e-12)
@@ -63,11 +57,11 @@ def test_log_term_below_and_exp_affine_term_above(case, seed):
     objective, logging, rng = _problem(case, seed)
     nu = random_params(logging, rng, scale=0.3)
     data = objective.data
-    l_nu = np.add.reduceat(_reference_log_prob(logging, nu, objective.phi, data.actions), data.starts)
+    l_nu = np.add.reduceat(reference_log_prob(logging, nu, objective.phi, data.actions), data.starts)
     g = objective.loglik_grad(nu)
     for _ in range(10):
         theta = random_params(logging, rng, scale=1.0)
-        l_theta = np.add.reduceat(_reference_log_prob(logging, theta, objective.phi, data.actions),
+        l_theta = np.add.reduceat(reference_log_prob(logging, theta, objective.phi, data.actions),
                                   data.starts)
         p_nu, p_theta = np.exp(l_nu), np.exp(l_theta)
         assert np.all(p_nu * (1 + l_theta - l_nu) <= p_theta * (1 + 1e-10) + 1e-300)

@@ -10,31 +10,11 @@ import pytest
 
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import Budget, BudgetError, IPower, LoggedData, LogValidationError
-from ipower_cvx.bounds import OffPolicyObjective, combine
+from ipower_cvx.bounds import OffPolicyEstimator, combine
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.simulators.auction import SAMPLE, AuctionSimulator
-from test_cli import run
-from test_policies import _reference_log_prob
-
-
-def _with_costs(case: str, seed: int, signed_costs: bool = False, **kwargs):
-    data, logging = make_logs(case, seed=seed, **kwargs)
-    frame = data.to_frame()
-    rng = np.random.default_rng(seed + 100)
-    # costs that depend on the action, so that a policy can move them
-    base = 1.0 + 0.5 * np.tanh(frame["action"].to_numpy()) + 0.2 * rng.random(len(frame))
-    frame["cost"] = base - (1.3 if signed_costs else 0.0)
-    return LoggedData.from_frame(frame), logging
-
-
-def _estimated_cost(data, policy, params, cap=None):
-    """C_hat(theta) = (1/N) sum_i S_i w_i(theta), written again with scipy's log-densities."""
-    phi = policy.design(data.features)
-    l = np.add.reduceat(_reference_log_prob(policy, params, phi, data.actions), data.starts)
-    w = np.exp(l - data.logging_loglik)
-    if cap is not None:
-        w = np.minimum(w, cap)
-    return float(np.mean(data.total_costs[:, 0] * w))
+from reference import run
+from reference import estimated_cost, with_costs
 
 
 FAMILY = {"logistic": "logistic", "softmax": "softmax", "gaussian": "gaussian",
@@ -48,7 +28,7 @@ def _fit_kwargs(case):
 @pytest.mark.parametrize("strategy", ["exact", "model"])
 @pytest.mark.parametrize("case", ["logistic", "softmax", "gaussian"])
 def test_linearised_equality_is_met_at_convergence(case, strategy):
-    data, logging = _with_costs(case, seed=3, n_rollouts=40)
+    data, logging = with_costs(case, seed=3, n_rollouts=40)
     # from the logging policy, as a budget relative to its cost suggests
     # the outer loop converges linearly here (about 0.85 per iteration); the exact strategy's
     # inner optima carry Clarabel's noise, ~3e-11 relative in the estimates (measured), under
@@ -59,7 +39,7 @@ def test_linearised_equality_is_met_at_convergence(case, strategy):
     assert opt.stop_reason_.startswith("relative improvement"), opt.stop_reason_
     budget = 0.97 * data.total_costs[:, 0].mean()
     assert opt.budget_level_ == pytest.approx(budget, rel=1e-12)
-    cost = _estimated_cost(data, opt.policy_, opt.policy_.params)
+    cost = estimated_cost(data, opt.policy_, opt.policy_.params)
     assert cost == pytest.approx(budget, rel=1e-4)
     assert opt.history_["cost"].iloc[-1] == pytest.approx(cost, rel=1e-9)
 
@@ -67,7 +47,7 @@ def test_linearised_equality_is_met_at_convergence(case, strategy):
 @pytest.mark.parametrize("signed_costs", [False, True], ids=["costs>=0", "signed"])
 @pytest.mark.parametrize("case", FAMILY_CASES)
 def test_conservative_iterates_all_meet_the_budget(case, signed_costs):
-    data, _ = _with_costs(case, seed=5, signed_costs=signed_costs, n_rollouts=30)
+    data, _ = with_costs(case, seed=5, signed_costs=signed_costs, n_rollouts=30)
     if signed_costs:
         assert (data.total_costs[:, 0] < 0).any() and (data.total_costs[:, 0] > 0).any()
     budget = 0.95 * data.total_costs[:, 0].mean()
@@ -75,13 +55,13 @@ def test_conservative_iterates_all_meet_the_budget(case, signed_costs):
                  **_fit_kwargs(case)).fit(data)
     assert opt.strategy_ == "exact"
     for params in opt.path_[1:]:
-        assert _estimated_cost(data, opt.policy_, params) <= budget * (1 + 1e-7)
+        assert estimated_cost(data, opt.policy_, params) <= budget * (1 + 1e-7)
     assert (opt.history_["ips"].iloc[-1] > opt.history_["ips"].iloc[0])
 
 
 def _inner(case, budget_factor, strategy, constraint="linearised"):
-    data, logging = _with_costs(case, seed=8, n_rollouts=40)
-    objective = OffPolicyObjective(data, logging)
+    data, logging = with_costs(case, seed=8, n_rollouts=40)
+    objective = OffPolicyEstimator(data, logging)
     s = objective.surrogate(logging.params, cap=None, cv=0.9, l2=1e-2)
     budget = budget_factor * data.total_costs[:, 0].mean()
     bound = objective.cost_bound(logging.params, budget, cap=None,
@@ -100,7 +80,7 @@ def test_dual_is_the_derivative_of_the_optimum_in_the_budget(case, strategy, con
     factor, h = (0.9 if constraint == "linearised" else 0.999), 1e-5
     at = _inner(case, factor, strategy, constraint)
     assert at.dual > 0  # the budget binds
-    data, _ = _with_costs(case, seed=8, n_rollouts=40)
+    data, _ = with_costs(case, seed=8, n_rollouts=40)
     step = h * data.total_costs[:, 0].mean()
     up, down = (_inner(case, factor * (1 + s * h), strategy, constraint) for s in (1, -1))
     slope = (up.value - down.value) / (2 * factor * step)
@@ -109,7 +89,7 @@ def test_dual_is_the_derivative_of_the_optimum_in_the_budget(case, strategy, con
 
 @pytest.mark.parametrize("case", FAMILY_CASES)
 def test_model_strategy_meets_exact_under_the_linearised_budget(case):
-    data, _ = _with_costs(case, seed=9, n_rollouts=40)
+    data, _ = with_costs(case, seed=9, n_rollouts=40)
     kwargs = dict(iterations=3, cap=20.0, cv=0.99, constraints=[Budget(ratio=0.95)], **_fit_kwargs(case))
     exact = IPower(strategy="exact", **kwargs).fit(data)
     model = IPower(strategy="model", **kwargs).fit(data)
@@ -119,7 +99,7 @@ def test_model_strategy_meets_exact_under_the_linearised_budget(case):
 
 
 def test_an_unreachable_budget_is_a_typed_error():
-    data, _ = _with_costs("logistic", seed=2, n_rollouts=30)
+    data, _ = with_costs("logistic", seed=2, n_rollouts=30)
     low = data.total_costs[:, 0].min()
     with pytest.raises(BudgetError, match=f"between {low:g} and") as info:
         IPower("logistic", iterations=2, constraints=[Budget(level=0.5 * low)]).fit(data)
@@ -137,7 +117,7 @@ def test_a_budget_needs_a_cost_column():
     with pytest.raises(ValueError, match="conservative budget constraint needs strategy"):
         IPower("logistic", constraints=[Budget(level=1.0, form="conservative")],
                strategy="model").fit(
-            _with_costs("logistic", 1)[0])
+            with_costs("logistic", 1)[0])
 
 
 def test_cli_budget_json_and_errors(tmp_path, sample_path):

@@ -11,10 +11,10 @@ import pytest
 
 from conftest import make_logs
 from ipower_cvx import Budget, BudgetError, IPower, LoggedData, ParameterError
-from ipower_cvx.bounds import OffPolicyObjective, combine
+from ipower_cvx.bounds import OffPolicyEstimator, combine
 from ipower_cvx.program import solve_model, solve_surrogate
-from test_budget import _estimated_cost
-from test_cli import run
+from reference import estimated_cost
+from reference import run
 
 
 def _two_costs(case: str, seed: int, n_rollouts: int = 40):
@@ -36,7 +36,7 @@ FACTORS = {"linearised": {"logistic": (0.9, 0.9), "softmax": (0.97, 0.93),
 
 
 def _inner(data, logging, levels, strategy, form):
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     s = objective.surrogate(logging.params, cap=None, cv=0.9, l2=1e-2)
     bounds = [objective.cost_bound(logging.params, level, cap=None, cost=k,
                                    conservative=form == "conservative")
@@ -72,7 +72,7 @@ def test_a_fit_meets_an_inequality_and_an_equality_budget_at_convergence(strateg
     assert "tol" in opt.stop_reason_
     params = opt.policy_.params
     # the estimated costs, recomputed from scipy's log-densities, at the returned policy
-    cost = _estimated_cost(data, logging, params)
+    cost = estimated_cost(data, logging, params)
     won = float(np.mean(data.total_costs[:, 1]
                         * _weights(data, logging, params)))
     assert cost <= 0.95 * means[0] * (1 + 1e-6)
@@ -82,14 +82,14 @@ def test_a_fit_meets_an_inequality_and_an_equality_budget_at_convergence(strateg
         assert column in history
     np.testing.assert_allclose(history["cost"], history["cost_cost"])
     assert history["cost_won"].iloc[-1] == pytest.approx(won, rel=1e-9)
-    assert [b.level for b in opt.budgets_] == pytest.approx([0.95 * means[0], 0.97 * means[1]])
+    assert [b.level for b in opt.constraints_] == pytest.approx([0.95 * means[0], 0.97 * means[1]])
 
 
 def _weights(data, policy, params):
-    from test_policies import _reference_log_prob
+    from reference import reference_log_prob
 
     phi = policy.design(data.features)
-    l = np.add.reduceat(_reference_log_prob(policy, params, phi, data.actions), data.starts)
+    l = np.add.reduceat(reference_log_prob(policy, params, phi, data.actions), data.starts)
     return np.exp(l - data.logging_loglik)
 
 
@@ -122,7 +122,7 @@ def test_budgets_are_checked_as_arguments():
     _, data, _ = _two_costs("logistic", seed=3)
     for budgets, match in [([Budget("cost", 1.0), Budget("cost", 2.0)], "one budget per"),
                            ([Budget("cost", 1.0), Budget("won", 1.0, form="conservative")],
-                            "same form"), (["cost<=1"], "not a Budget")]:
+                            "same form"), (["cost<=1"], "not a constraint")]:
         with pytest.raises(ParameterError, match=match):
             IPower(policy="logistic", constraints=budgets).fit(data)
     for kwargs, match in [(dict(), "level or ratio"), (dict(level=1.0, ratio=1.0), "level or ratio"),

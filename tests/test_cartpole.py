@@ -14,7 +14,7 @@ gymnasium = pytest.importorskip("gymnasium")
 from ipower_cvx import LoggedData, LogisticPolicy  # noqa: E402
 from ipower_cvx.adapters.cartpole import evaluate, linear_policy, roll_out  # noqa: E402
 from ipower_cvx.experiments.cartpole import Protocol, reproduce  # noqa: E402
-from test_cli import run  # noqa: E402
+from reference import run  # noqa: E402
 
 THETA = np.array([0.1, 0.5, 4.0, 1.0])  # balances for a while: rollouts of very different lengths
 X_LIMIT, ANGLE_LIMIT = 2.4, 12 * 2 * np.pi / 360  # gymnasium's termination thresholds

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -12,6 +10,7 @@ import pytest
 
 from ipower_cvx import Policy, SoftmaxPolicy
 from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
+from reference import run
 
 
 def softmax_weights(frame, theta, names):
@@ -21,11 +20,6 @@ def softmax_weights(frame, theta, names):
     p = np.exp(z - z.max(1, keepdims=True))
     p /= p.sum(1, keepdims=True)
     return p[np.arange(len(frame)), frame["action"]] / frame["propensity"].to_numpy()
-
-
-def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "ipower_cvx", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=300)
 
 
 def test_fit_json_and_files(sample_path, tmp_path):

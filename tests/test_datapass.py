@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import make_logs
-from test_cli import run
+from reference import run
 from ipower_cvx import IPower, LoggedData, LogValidationError
 from ipower_cvx.datapass import InMemory, ParquetStream, compress, open_source
 

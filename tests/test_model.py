@@ -10,16 +10,16 @@ from scipy import optimize
 
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import IPower, LoggedData, SoftmaxPolicy
-from ipower_cvx.bounds import OffPolicyObjective
+from ipower_cvx.bounds import OffPolicyEstimator
 from ipower_cvx.bounds import AffineConstraint
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.program.model import ridge_bound
-from test_program import _reference_surrogate, _scipy_argmax
+from reference import reference_surrogate, scipy_argmax
 
 
 def _surrogate(case, signed, seed=11, n_rollouts=40):
     data, logging = make_logs(case, seed=seed, n_rollouts=n_rollouts, signed=signed)
-    s = OffPolicyObjective(data, logging).surrogate(logging.params, cap=20.0,
+    s = OffPolicyEstimator(data, logging).surrogate(logging.params, cap=20.0,
                                                     cv=0.9 if signed else 0.0, l2=1e-2)
     assert (s.coef < 0).any() == signed
     return s
@@ -36,7 +36,7 @@ def test_model_reaches_exact_optimum(case, signed, hessian):
     s = _surrogate(case, signed)
     exact, model = solve_surrogate(s), solve_model(s, hessian=hessian)
     _close(model.params, exact.params)
-    _close(model.params, _scipy_argmax(s))
+    _close(model.params, scipy_argmax(s))
     assert model.value == pytest.approx(exact.value, rel=1e-10)
 
 
@@ -70,7 +70,7 @@ def _wide_softmax_surrogate(signed: bool):
     frame["reward"] = rng.normal(size=80) + (0.3 if signed else 3.0)
     data = LoggedData.from_frame(frame)
     start = SoftmaxPolicy(features=names, n_actions=25)
-    return OffPolicyObjective(data, start).surrogate(start.params, cap=20.0,
+    return OffPolicyEstimator(data, start).surrogate(start.params, cap=20.0,
                                                       cv=0.9 if signed else 0.0, l2=1e-2)
 
 
@@ -109,7 +109,7 @@ def test_model_reaches_exact_optimum_under_affine_constraint(case, equality, hes
     np.testing.assert_allclose(constraint.coef @ model.params, constraint.rhs, rtol=1e-8)
 
     # scipy on the surrogate written again, with the constraint as scipy takes it
-    value = _reference_surrogate(s)
+    value = reference_surrogate(s)
     kind = "eq" if equality else "ineq"
     result = optimize.minimize(lambda p: -value(p), s.anchor, jac=lambda p: -s.gradient(p),
                                method="SLSQP", constraints=[{

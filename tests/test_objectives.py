@@ -5,6 +5,8 @@ binds; and the reward models' cross-fitting and the DR estimate's interval."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import json
 
 import numpy as np
@@ -16,13 +18,14 @@ from scipy import stats
 
 from conftest import FAMILY_CASES, make_logs, random_params
 from ipower_cvx import Budget, IPower, LoggedData
-from ipower_cvx.bounds import OffPolicyObjective
-from ipower_cvx.objectives import doubly_robust, make_objective
+from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.objectives import DoublyRobust, VariancePenalised, doubly_robust, resolve_objective
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.reward_models import ContinuousQ, QTable, RewardModel
-from test_budget import _estimated_cost, _fit_kwargs, _with_costs
-from test_cli import run
-from test_policies import _reference_log_prob
+from reference import estimated_cost, with_costs
+from test_budget import _fit_kwargs
+from reference import run
+from reference import reference_log_prob
 
 FAST = settings(max_examples=25, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -31,7 +34,7 @@ FAST = settings(max_examples=25, deadline=None,
 def _log_weights(data, policy, params):
     """l_i(theta) - l_0i per rollout, from scipy's log-densities."""
     phi = policy.design(data.features)
-    steps = _reference_log_prob(policy, params, phi, data.actions)
+    steps = reference_log_prob(policy, params, phi, data.actions)
     return np.add.reduceat(steps, data.starts) - data.logging_loglik
 
 
@@ -48,7 +51,7 @@ def _crm(data, policy, params, b, lam):
 
 def _probabilities(policy, params, phi):
     k = getattr(policy, "n_actions", 2)
-    logp = [_reference_log_prob(policy, params, phi, np.full(phi.shape[0], a, dtype=float))
+    logp = [reference_log_prob(policy, params, phi, np.full(phi.shape[0], a, dtype=float))
             for a in range(k)]
     return np.exp(np.column_stack(logp))
 
@@ -67,8 +70,8 @@ def _dr(data, policy, params, q, nu=None):
             mean, sd = phi @ nu, policy.sigma
         draws = mean[:, None] + sd * q.noise
         rows = np.repeat(np.arange(len(phi)), draws.shape[1])
-        ratio = np.exp(_reference_log_prob(policy, params, phi[rows], draws.ravel())
-                       - _reference_log_prob(policy, nu, phi[rows], draws.ravel()))
+        ratio = np.exp(reference_log_prob(policy, params, phi[rows], draws.ravel())
+                       - reference_log_prob(policy, nu, phi[rows], draws.ravel()))
         direct = (q.predict(draws) * ratio.reshape(draws.shape)).mean(axis=1)
         return float(np.mean(w * (data.returns - q.logged) + direct))
     a = data.actions.astype(int)
@@ -97,10 +100,12 @@ OBJECTIVE_CASES = [(name, case) for name in ("snips", "crm", "dr") for case in F
 def _setup(name, case, seed):
     if name == "dr":
         data, logging, q = _one_step(case, seed)
-        goal = make_objective("dr", q=q)
+        goal = DoublyRobust(q)
     else:
         data, logging = make_logs(case, seed=seed, n_rollouts=15)
-        goal, q = make_objective(name, variance_penalty=1.5), None
+        goal = (VariancePenalised(1.5) if name == "crm"
+                else resolve_objective(name, SimpleNamespace(variance_penalty=1.5)))
+        q = None
     return data, logging, goal, q
 
 
@@ -121,7 +126,7 @@ def _truth(name, data, policy, params, q, b, nu):
 def test_bound_lies_below_its_objective_and_touches_it_at_the_anchor(name, case, seed, spread, cv):
     data, logging, goal, q = _setup(name, case, seed)
     rng = np.random.default_rng(seed + 1)
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     nu = random_params(logging, rng, scale=0.2)
     state = objective.at(nu, None)
     s = goal.surrogate(objective, state, cap=None, cv=cv, baseline=None, l2=0.0)
@@ -187,7 +192,7 @@ def test_the_objective_never_decreases_across_iterations(name, case):
 @pytest.mark.parametrize("name,case", OBJECTIVE_CASES)
 def test_model_and_exact_strategies_agree(name, case):
     data, logging, goal, q = _setup(name, case, seed=11)
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     state = objective.at(logging.params, 20.0)
     s = goal.surrogate(objective, state, cap=20.0, cv=0.5, baseline=None, l2=1e-2)
     exact, model = solve_surrogate(s), solve_model(s)
@@ -199,7 +204,7 @@ def test_model_and_exact_strategies_agree(name, case):
 
 @pytest.mark.parametrize("name", ["snips", "crm", "dr"])
 def test_a_budget_binds_with_every_objective(name):
-    data, logging = _with_costs("softmax", seed=3, n_rollouts=40, max_steps=1 if name == "dr" else 3)
+    data, logging = with_costs("softmax", seed=3, n_rollouts=40, max_steps=1 if name == "dr" else 3)
     extra = {}
     if name == "dr":
         extra["reward_model"] = QTable(np.random.default_rng(0).normal(size=(data.n_steps, 3)))
@@ -209,13 +214,13 @@ def test_a_budget_binds_with_every_objective(name):
                  init=logging, objective=name, **_fit_kwargs("softmax"), **extra).fit(data)
     assert opt.stop_reason_.startswith("relative improvement"), opt.stop_reason_
     budget = 0.97 * data.total_costs[:, 0].mean()
-    assert _estimated_cost(data, opt.policy_, opt.policy_.params) == pytest.approx(budget, rel=1e-4)
+    assert estimated_cost(data, opt.policy_, opt.policy_.params) == pytest.approx(budget, rel=1e-4)
 
 
 # ------------------------------------------------------------------ estimates
 def test_dr_estimate_and_interval_match_their_definition():
     data, logging, q = _one_step("softmax", seed=5, n=50)
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     theta = random_params(logging, np.random.default_rng(2))
     value, low, high = doubly_robust(objective, logging.with_params(theta), q, None)
     w = np.exp(_log_weights(data, logging, theta))
@@ -233,7 +238,7 @@ def test_dr_estimate_and_interval_match_their_definition():
 
 def test_snips_interval_matches_the_delta_method():
     data, logging = make_logs("softmax", seed=8, n_rollouts=60, max_steps=2)
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     theta = random_params(logging, np.random.default_rng(3))
     est = objective.at(theta, None).estimate
     w = np.exp(_log_weights(data, logging, theta))

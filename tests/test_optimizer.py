@@ -8,8 +8,8 @@ import pytest
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import IPower, LoggedData, NotFittedError
 from ipower_cvx.simulators.bandit import BanditSimulator
-from test_bounds import _reference_estimate
-from ipower_cvx.bounds import OffPolicyObjective
+from reference import reference_estimate
+from ipower_cvx.bounds import OffPolicyEstimator
 
 
 def _fit_kwargs(case):
@@ -27,9 +27,9 @@ def test_mm_property_estimate_never_decreases(case, signed):
     data, _ = make_logs(case, seed=3, n_rollouts=20, signed=signed)
     l2 = 1e-2
     opt = IPower(iterations=6, cap=None, baseline=0.0, l2=l2, tol=0.0, **_fit_kwargs(case)).fit(data)
-    objective = OffPolicyObjective(data, opt.policy_)
+    objective = OffPolicyEstimator(data, opt.policy_)
     # recompute the regularised estimate at each iterate from its definition
-    values = np.array([_reference_estimate(objective, p, 0.0) - l2 * p @ p for p in opt.path_])
+    values = np.array([reference_estimate(objective, p, 0.0) - l2 * p @ p for p in opt.path_])
     assert len(values) == 7 and np.all(opt.history_["accepted"])
     assert np.all(np.diff(values) >= -1e-9 * (1 + np.abs(values[:-1]))), values
     assert values[-1] > values[0]

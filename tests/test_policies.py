@@ -8,11 +8,11 @@ import json
 import cvxpy as cp
 import numpy as np
 import pytest
-from scipy import special, stats
 from scipy.optimize import approx_fprime
 
 from conftest import FAMILY_CASES, make_policy, random_params
 from ipower_cvx import GaussianPolicy, LogisticPolicy, Policy, PolicyFileError, SoftmaxPolicy
+from reference import reference_log_prob
 
 
 def _data(case, seed, n=9):
@@ -23,28 +23,13 @@ def _data(case, seed, n=9):
     return policy, policy.design(X), actions, rng
 
 
-def _reference_log_prob(policy, params, phi, a):
-    """log pi written from the formulas with scipy, independent of the family classes."""
-    if isinstance(policy, LogisticPolicy):
-        return special.log_expit((2 * a - 1) * (phi @ params))
-    if isinstance(policy, SoftmaxPolicy):
-        z = phi @ params.reshape(policy.n_actions, -1).T
-        return z[np.arange(len(a)), a.astype(int)] - special.logsumexp(z, axis=1)
-    if policy.learn_sigma:
-        tau = params[-1]
-        mean, sd = phi @ params[:-1] / tau, tau**-0.5
-    else:
-        mean, sd = phi @ params, policy.sigma
-    return stats.norm.logpdf(a, loc=mean, scale=sd)
-
-
 @pytest.mark.parametrize("case", FAMILY_CASES)
 @pytest.mark.parametrize("seed", range(3))
 def test_log_prob_matches_reference_and_cvxpy(case, seed):
     policy, phi, a, rng = _data(case, seed)
     params = random_params(policy, rng)
     moved = policy.with_params(params)
-    expected = _reference_log_prob(policy, params, phi, a)
+    expected = reference_log_prob(policy, params, phi, a)
     np.testing.assert_allclose(moved.log_prob(phi, a), expected, rtol=1e-10, atol=1e-12)
 
     var = cp.Variable(policy.n_params)
@@ -66,7 +51,7 @@ def test_gradient_and_hessian_match_finite_differences(case):
     moved = policy.with_params(params)
     eps = 1e-6
     for t in range(len(a)):
-        f = lambda p: _reference_log_prob(policy, p, phi[t:t + 1], a[t:t + 1])[0]
+        f = lambda p: reference_log_prob(policy, p, phi[t:t + 1], a[t:t + 1])[0]
         np.testing.assert_allclose(moved.grad_log_prob(phi, a)[t], approx_fprime(params, f, eps),
                                    rtol=1e-4, atol=1e-6)
     w = rng.uniform(0.1, 2.0, size=len(a))
@@ -99,7 +84,7 @@ def test_hessian_blocks_and_products_match_finite_differences(case):
         np.testing.assert_allclose(block, full[np.ix_(idx, idx)], rtol=1e-5, atol=1e-6)
     # weighted_terms, the families' fused pass, against the reference written with scipy: its
     # value, central differences of that value, and the Hessian's differences above
-    reference = lambda p: w @ _reference_log_prob(policy, p, phi, a)  # noqa: E731
+    reference = lambda p: w @ reference_log_prob(policy, p, phi, a)  # noqa: E731
     gradient = np.array([(reference(params + eps * e) - reference(params - eps * e)) / (2 * eps)
                          for e in np.eye(policy.n_params)])
     for blocks in (False, True):

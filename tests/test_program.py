@@ -4,55 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import optimize
 
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import SolverError
-from ipower_cvx.bounds import OffPolicyObjective
+from ipower_cvx.bounds import OffPolicyEstimator
 from ipower_cvx.program import CLARABEL_ATTEMPTS, build_problem, solve_surrogate
-from test_policies import _reference_log_prob
-
-
-def _reference_surrogate(s):
-    """L_nu(theta) written again from docs/design.md's formula, with scipy's log-densities."""
-    obj = s.objective
-    data = obj.data
-
-    def value(theta):
-        l = np.add.reduceat(_reference_log_prob(obj.policy, theta, obj.phi, data.actions), data.starts)
-        pos, neg = s.coef >= 0, s.coef < 0
-        out = s.baseline + s.coef[pos] @ (1 + l[pos] - s.anchor_loglik[pos])
-        out += s.coef[neg] @ np.exp(obj.loglik_grad(s.anchor)[neg] @ (theta - s.anchor))
-        return out - s.l2 * theta @ theta
-
-    return value
-
-
-def _scipy_argmax(s):
-    value = _reference_surrogate(s)
-    bounds = None
-    if getattr(s.objective.policy, "learn_sigma", False):  # the precision must stay positive
-        bounds = [(None, None)] * (s.anchor.size - 1) + [(1e-6, None)]
-    result = optimize.minimize(lambda p: -value(p), s.anchor, jac=lambda p: -s.gradient(p),
-                               method="L-BFGS-B", bounds=bounds,
-                               options={"maxiter": 10000, "gtol": 1e-13, "ftol": 1e-15})
-    # finish with exact Newton steps on scipy's side so both ends are converged to 1e-10
-    return optimize.minimize(lambda p: -value(p), result.x, jac=lambda p: -s.gradient(p),
-                             hess=lambda p: -s.hessian(p), method="trust-exact",
-                             options={"gtol": 1e-12}).x
+from reference import reference_surrogate, scipy_argmax
 
 
 @pytest.mark.parametrize("case", FAMILY_CASES)
 @pytest.mark.parametrize("signed", [False, True], ids=["positive", "signed"])
 def test_argmax_matches_scipy(case, signed):
     data, logging = make_logs(case, seed=7, n_rollouts=15, signed=signed)
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     s = objective.surrogate(logging.params, cap=None, cv=0.9 if signed else 0.0, l2=1e-2)
     assert (s.coef < 0).any() == signed
-    value = _reference_surrogate(s)
+    value = reference_surrogate(s)
     assert s.value(s.anchor + 0.1) == pytest.approx(value(s.anchor + 0.1), rel=1e-10)
 
-    expected = _scipy_argmax(s)
+    expected = scipy_argmax(s)
     solution = solve_surrogate(s)
     assert solution.status in ("optimal", "optimal_inaccurate")
     np.testing.assert_allclose(solution.params, expected, rtol=1e-6, atol=1e-6 * np.abs(expected).max())
@@ -68,7 +38,7 @@ def test_unbounded_surrogate_is_a_solver_error():
     """A learned-sigma Gaussian fitted to one positive return with l2 = 0: the density at the
     logged action grows without bound as sigma -> 0, so the program is unbounded."""
     data, logging = make_logs("gaussian_learned", seed=1, n_rollouts=1, max_steps=1, signed=False)
-    objective = OffPolicyObjective(data, logging)
+    objective = OffPolicyEstimator(data, logging)
     s = objective.surrogate(logging.params, cap=None, baseline=0.0, l2=0.0)
     assert (s.coef > 0).all()
     with pytest.raises(SolverError, match="l2") as info:

@@ -9,7 +9,7 @@ import pytest
 
 from conftest import FAMILY_CASES, make_policy, random_params
 from ipower_cvx import Budget, IPower, LoggedData
-from ipower_cvx.bounds import OffPolicyObjective, RowwiseObjective
+from ipower_cvx.bounds import OffPolicyEstimator, RowwiseEstimator
 from ipower_cvx.datapass import ParquetStream
 from ipower_cvx.policies import Policy
 
@@ -41,9 +41,9 @@ def test_rowwise_bound_equals_the_per_rollout_bound(case, cap, tmp_path):
     rng = np.random.default_rng(8)
     zero = logging.with_params(np.zeros(logging.n_params)) if case != "gaussian_learned" else logging
     anchor = random_params(zero, rng, scale=0.3)
-    reference = OffPolicyObjective(data, zero)
+    reference = OffPolicyEstimator(data, zero)
     source = ParquetStream(path, batch_rows=13)
-    rowwise = RowwiseObjective(source, zero)
+    rowwise = RowwiseEstimator(source, zero)
     for key, value in reference.at(anchor, cap).estimate.to_dict().items():
         assert rowwise.at(anchor, cap).estimate.to_dict()[key] == pytest.approx(value, rel=1e-10, nan_ok=True)
     a = reference.surrogate(anchor, cap=cap, cv=0.9, l2=1e-2)
@@ -66,9 +66,9 @@ def test_the_first_pass_at_the_anchor_brings_the_bounds_sums(case, tmp_path):
     data, path, logging = _bandit(case, tmp_path)
     zero = logging.with_params(np.zeros(logging.n_params)) if case != "gaussian_learned" else logging
     anchor = random_params(zero, np.random.default_rng(5), scale=0.3)
-    reference = OffPolicyObjective(data, zero).surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
+    reference = OffPolicyEstimator(data, zero).surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
     source = ParquetStream(path, batch_rows=13)
-    bound = RowwiseObjective(source, zero).surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
+    bound = RowwiseEstimator(source, zero).surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
     before = source.passes
     for x, y in zip(bound.model(bound.anchor), reference.model(bound.anchor)):
         _close(x, y)
