@@ -22,7 +22,7 @@ import traceback
 import warnings
 from contextlib import nullcontext
 from pathlib import Path
-from typing import NoReturn, cast
+from typing import NoReturn
 from collections.abc import Sequence
 
 # Only the standard library and the error types at import time: NumPy, pandas and CVXPY are
@@ -72,17 +72,28 @@ def _reward_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> _Parser:
-    from .constraints import FORMS
-    from .datapass import BATCH_ROWS, WAIT_WORKERS
-    from .params import PARAMS
-
-    from .params import parse_cap
-
     parser = _Parser(prog="ipower-cvx", description="Offline policy optimisation with Iterative "
                      "PoWER: concave lower bounds solved as convex programs.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     sub.add_parser("schema", help="print the logged-data schema")
+
+    _fit_parser(sub)
+    _evaluate_parser(sub)
+    plot = sub.add_parser("plot", help="a figure of a fit's history (needs matplotlib)")
+    plot.add_argument("history", help="the history CSV that fit wrote")
+    plot.add_argument("--out", required=True, help="the figure to write (PNG, PDF, SVG)")
+
+    _cartpole_parser(sub)
+    return parser
+
+
+def _fit_parser(sub) -> None:
+    """``fit``'s flags: the estimator's from its parameter table, then the data's and the
+    outputs'."""
+    from .constraints import FORMS
+    from .datapass import BATCH_ROWS, WAIT_WORKERS
+    from .params import PARAMS
 
     fit = sub.add_parser("fit", help="learn a policy from logs")
     fit.add_argument("logs", help="Parquet file (or directory) of logged steps")
@@ -129,6 +140,10 @@ def _parser() -> _Parser:
     _reward_flags(fit)
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
+
+def _evaluate_parser(sub) -> None:
+    from .params import parse_cap
+
     ev = sub.add_parser("evaluate", help="estimate a saved policy's value on logs")
     ev.add_argument("policy", help="saved policy (JSON)")
     ev.add_argument("logs", help="Parquet file (or directory) of logged steps")
@@ -142,10 +157,8 @@ def _parser() -> _Parser:
     _reward_flags(ev)
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
-    plot = sub.add_parser("plot", help="a figure of a fit's history (needs matplotlib)")
-    plot.add_argument("history", help="the history CSV that fit wrote")
-    plot.add_argument("--out", required=True, help="the figure to write (PNG, PDF, SVG)")
 
+def _cartpole_parser(sub) -> None:
     cart = sub.add_parser("cartpole", help="Cartpole through gymnasium: log, evaluate, reproduce "
                           "the paper's experiment (needs the 'cartpole' extra)")
     csub = cart.add_subparsers(dest="cartpole_command", required=True, parser_class=_Parser)
@@ -177,7 +190,6 @@ def _parser() -> _Parser:
     rep.add_argument("--seed", type=int, default=2016)
     rep.add_argument("--jobs", type=int, default=1, help="processes (default 1)")
     rep.add_argument("--out", required=True, help="directory for the runs, CSVs and figures")
-    return parser
 
 
 def _floats(text: str, kind=float) -> list:
@@ -348,73 +360,16 @@ def _reward_model(args: argparse.Namespace):
 
 
 def _fit(args: argparse.Namespace) -> int:
-    from .constraints import Budget
-    from .datapass import open_source
-    from .history import HistoryRow, table_lines
-    from .optimizer import IPower
-    from .params import PARAMS
-    from .policies import Policy
-
-    if args.batch_rows < 1 or args.workers < 1:
-        raise _UsageError("ipower-cvx fit: --batch-rows and --workers must be >= 1")
-    if not (math.isfinite(args.wait_workers) and args.wait_workers >= 0):
-        raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
-                          "finite number of seconds >= 0")
+    """``fit``: the estimator from the flags, the log, the loop, then the summary and the
+    outputs (both files or neither)."""
     history_path = _history_path(args)
-    _check_outputs("fit", [args.logs, args.init],
-                   [("--out", args.out), ("--history", history_path)])
-    init = Policy.load(args.init) if args.init else None
-    budgets = _budgets(args)
-    opt = IPower(init=init, reward_model=_reward_model(args), constraints=budgets,
-                 **{name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag})
-    opt.check_params()  # a bad argument is reported before a cluster starts or a file is read
-    if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
-        raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "
-                          "are decoded once; on Dask each worker reads its own)")
-    columns = [b.column for b in budgets] or [args.cost_column]
-    where = dict(features=args.features, cost_column=columns,
-                 scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
-                 progress=True, wait_workers=args.wait_workers,
-                 holdout_column=args.holdout_column, cache_dir=args.cache_dir)
-    if args.scheduler is not None:
-        _quiet_dask()
+    opt, budgets = _estimator(args, history_path)
+    source = _open_logs(args, budgets)
     try:
-        source = open_source(args.logs, stream=args.stream, **where)
-    except MemoryLimitError as exc:
-        if args.strategy == "exact" or any(b.conservative for b in budgets):
-            raise  # both need every step in memory
-        _err(f"ipower-cvx: {exc.what} needs about {gib(exc.needed)}, {gib(exc.available)} "
-             "available: streaming it instead (--stream)")
-        source = open_source(args.logs, stream=True, **where)
-    try:
-        with _iteration_bar(args.iterations) as bar:
-            def progress(row: HistoryRow) -> None:
-                for line in table_lines(row, args.objective):
-                    _err(line)
-                bar.update(row.iteration > 0)
-
-            opt.set_params(callback=progress)
-            opt.fit(source)
+        _run(opt, source, args)
     finally:
         source.close()
-    print(f"stopped: {opt.stop_reason_}", file=sys.stderr)
-    cap_note = "uncapped" if args.cap is None else f"weights capped at {args.cap:g}"
-    train = "train, " if opt.holdout_estimate_ is not None else ""  # else: all the data
-    print(_summary("logging policy" + (" (train)" if train else ""), opt.logging_estimate_),
-          file=sys.stderr)
-    print(_summary(f"new policy ({train}{cap_note})", opt.estimate_), file=sys.stderr)
-    if opt.holdout_estimate_ is not None:
-        print(_summary("logging policy (holdout)", opt.logging_holdout_estimate_), file=sys.stderr)
-        print(_summary("new policy (holdout, uncapped)", opt.holdout_estimate_), file=sys.stderr)
-        print(f"selected iterate {opt.selected_iteration_} ({opt.deployed_}): {opt.selection_}",
-              file=sys.stderr)
-    resolved = cast("list[Budget]", list(opt.constraints_))  # the flags state budgets only
-    for i, b in enumerate(resolved):
-        print(f"budget {b.describe()} per rollout ({b.form})", file=sys.stderr)
-        if i == 0:
-            print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
-            print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
-
+    _print_summary(opt, args)
     if opt.gate_ is not None and not opt.gate_.passed:
         print(f"ipower-cvx: safety gate failed, no policy written: {opt.gate_.describe()}",
               file=sys.stderr)
@@ -424,7 +379,6 @@ def _fit(args: argparse.Namespace) -> int:
         return 3
     if opt.gate_ is not None:
         print(f"safety gate passed: {opt.gate_.describe()}", file=sys.stderr)
-
     # both files or neither: write to temporaries first, rename together at the end
     with (atomic_path(args.out) if args.out else nullcontext()) as policy_tmp, \
             (atomic_path(history_path) if history_path else nullcontext()) as history_tmp:
@@ -437,23 +391,108 @@ def _fit(args: argparse.Namespace) -> int:
     elif history_path:
         print(f"history written to {history_path}", file=sys.stderr)
     if args.json:
-        estimates: dict = {"logging": opt.logging_estimate_.to_dict(),
-                           "new": opt.estimate_.to_dict()}
-        if opt.constraints_:
-            estimates.update(budgets=[dict(column=b.column, level=b.level, form=b.form,
-                                           equality=b.equality) for b in resolved],
-                             budget=opt.budget_level_,
-                             logging_cost=_as_dict(opt.logging_cost_estimate_),
-                             new_cost=_as_dict(opt.cost_estimate_))
-        if opt.holdout_estimate_ is not None:
-            estimates.update(holdout_logging=_as_dict(opt.logging_holdout_estimate_),
-                             holdout_new=_as_dict(opt.holdout_estimate_))
-        payload = {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
-                   "estimates": estimates, "stop_reason": opt.stop_reason_,
-                   "selected_iteration": opt.selected_iteration_, "deployed": opt.deployed_,
-                   "gate": None if opt.gate_ is None else opt.gate_.to_dict()}
-        print(json.dumps(_finite(payload)))
+        print(json.dumps(_finite(_fit_payload(opt))))
     return 0
+
+
+def _estimator(args: argparse.Namespace, history_path: str | None):
+    """The IPower the flags state, checked before a cluster starts or a file is read, and the
+    budgets it holds."""
+    from .optimizer import IPower
+    from .params import PARAMS
+    from .policies import Policy
+
+    if args.batch_rows < 1 or args.workers < 1:
+        raise _UsageError("ipower-cvx fit: --batch-rows and --workers must be >= 1")
+    if not (math.isfinite(args.wait_workers) and args.wait_workers >= 0):
+        raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
+                          "finite number of seconds >= 0")
+    _check_outputs("fit", [args.logs, args.init],
+                   [("--out", args.out), ("--history", history_path)])
+    init = Policy.load(args.init) if args.init else None
+    budgets = _budgets(args)
+    opt = IPower(init=init, reward_model=_reward_model(args), constraints=budgets,
+                 **{name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag})
+    opt.check_params()
+    if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
+        raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "
+                          "are decoded once; on Dask each worker reads its own)")
+    return opt, budgets
+
+
+def _open_logs(args: argparse.Namespace, budgets: list):
+    """The log as a data source: in memory, streamed (asked, or when memory is short and
+    nothing needs every step in memory) or on Dask."""
+    from .datapass import open_source
+
+    columns = [b.column for b in budgets] or [args.cost_column]
+    where = dict(features=args.features, cost_column=columns,
+                 scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
+                 progress=True, wait_workers=args.wait_workers,
+                 holdout_column=args.holdout_column, cache_dir=args.cache_dir)
+    if args.scheduler is not None:
+        _quiet_dask()
+    try:
+        return open_source(args.logs, stream=args.stream, **where)
+    except MemoryLimitError as exc:
+        if args.strategy == "exact" or any(b.conservative for b in budgets):
+            raise  # both need every step in memory
+        _err(f"ipower-cvx: {exc.what} needs about {gib(exc.needed)}, {gib(exc.available)} "
+             "available: streaming it instead (--stream)")
+        return open_source(args.logs, stream=True, **where)
+
+
+def _run(opt, source, args: argparse.Namespace) -> None:
+    """The fit, printing the history's table as it goes, under a bar over the iterations."""
+    from .history import HistoryRow, table_lines
+
+    with _iteration_bar(args.iterations) as bar:
+        def progress(row: HistoryRow) -> None:
+            for line in table_lines(row, args.objective):
+                _err(line)
+            bar.update(row.iteration > 0)
+
+        opt.set_params(callback=progress)
+        opt.fit(source)
+
+
+def _print_summary(opt, args: argparse.Namespace) -> None:
+    """Why the loop stopped, and the estimates of the logging and the new policy."""
+    print(f"stopped: {opt.stop_reason_}", file=sys.stderr)
+    cap_note = "uncapped" if args.cap is None else f"weights capped at {args.cap:g}"
+    train = "train, " if opt.holdout_estimate_ is not None else ""  # else: all the data
+    print(_summary("logging policy" + (" (train)" if train else ""), opt.logging_estimate_),
+          file=sys.stderr)
+    print(_summary(f"new policy ({train}{cap_note})", opt.estimate_), file=sys.stderr)
+    if opt.holdout_estimate_ is not None:
+        print(_summary("logging policy (holdout)", opt.logging_holdout_estimate_), file=sys.stderr)
+        print(_summary("new policy (holdout, uncapped)", opt.holdout_estimate_), file=sys.stderr)
+        print(f"selected iterate {opt.selected_iteration_} ({opt.deployed_}): {opt.selection_}",
+              file=sys.stderr)
+    for i, b in enumerate(opt.constraints_):  # the flags state budgets only
+        print(f"budget {b.describe()} per rollout ({b.form})", file=sys.stderr)
+        if i == 0:
+            print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
+            print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
+
+
+def _fit_payload(opt) -> dict:
+    """``fit --json``'s one object."""
+    estimates: dict = {"logging": opt.logging_estimate_.to_dict(),
+                       "new": opt.estimate_.to_dict()}
+    if opt.constraints_:
+        estimates.update(budgets=[dict(column=b.column, level=b.level, form=b.form,
+                                       equality=b.equality) for b in opt.constraints_],
+                         budget=opt.budget_level_,
+                         logging_cost=_as_dict(opt.logging_cost_estimate_),
+                         new_cost=_as_dict(opt.cost_estimate_))
+    if opt.holdout_estimate_ is not None:
+        estimates.update(holdout_logging=_as_dict(opt.logging_holdout_estimate_),
+                         holdout_new=_as_dict(opt.holdout_estimate_))
+    return {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
+            "estimates": estimates, "stop_reason": opt.stop_reason_,
+            "selected_iteration": opt.selected_iteration_, "deployed": opt.deployed_,
+            "gate": None if opt.gate_ is None else opt.gate_.to_dict()}
 
 
 def _evaluate(args: argparse.Namespace) -> int:

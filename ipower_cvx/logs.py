@@ -212,6 +212,116 @@ def _feature_into(frame: Mapping[str, Any], name: str, out: np.ndarray) -> None:
     np.concatenate(pieces, out=out)
 
 
+@dataclass(frozen=True)
+class _SchemaNames:
+    """The columns a table gives the schema: the features, the cost columns present, and
+    whether propensities (else log propensities) are logged."""
+
+    features: tuple[str, ...]
+    costs: tuple[str, ...]
+    has_p: bool
+
+
+def _schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
+                  cost_column: str | Sequence[str] | None, holdout_column: str | None
+                  ) -> _SchemaNames:
+    """The table's names checked against the schema, before any value is read."""
+    if n_rows == 0:
+        raise LogValidationError("*", "the logs are empty: at least one row is needed")
+    for required in ("action", "reward"):
+        if required not in columns:
+            raise LogValidationError(required, "required column is missing")
+    has_p, has_logp = "propensity" in columns, "log_propensity" in columns
+    if not (has_p or has_logp):
+        raise LogValidationError("propensity", "required column is missing (or give log_propensity)")
+    if has_p and has_logp:
+        raise LogValidationError("propensity", "give propensity or log_propensity, not both")
+    if features is None:
+        features = [c for c in columns if isinstance(c, str) and c.startswith("x_")]
+        if not features:
+            raise LogValidationError("x_*", "no feature columns: name them x_0, x_1, ... "
+                                     "or pass features=[...] (--features on the command line)")
+    else:
+        features = list(features)
+        if not features:
+            raise LogValidationError("features", "at least one feature column is needed")
+        for name in features:
+            if name not in columns:
+                raise LogValidationError(name, "feature column named in features is missing")
+        if len(set(features)) != len(features):
+            raise LogValidationError("features", "a feature column is named twice")
+    costs = present_costs(cost_column, columns)
+    if holdout_column is not None and holdout_column not in columns:
+        raise LogValidationError(holdout_column, "holdout column is missing")
+    return _SchemaNames(tuple(features), costs, has_p)
+
+
+def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
+                  tell_repeats: bool) -> tuple:
+    """Each column converted and checked on its own, side by side: (design, actions, rewards,
+    log propensities, costs or None, whether no step repeats or None when not told)."""
+
+    def log_propensities() -> np.ndarray:
+        if not names.has_p:
+            return _numeric_column(frame, "log_propensity")
+        p = _numeric_column(frame, "propensity")
+        if not p.min() > 0:
+            _require(p <= 0, None, "propensity", "must be > 0 (an action the logging "
+                     "policy could not take cannot be reweighted)")
+        # read from Arrow, p is a new array of ours: its logarithm is taken in place (a
+        # frame's values are the caller's, never written)
+        ours = isinstance(frame, _ArrowColumns) and p.flags.writeable
+        return np.log(p, out=p if ours else None)
+
+    # the features are written straight into the design matrix of a policy with an intercept
+    # (features, then ones), column-major so that each is one contiguous copy, and every pass
+    # then reads it without a copy. Results are read in the schema's order below, so the
+    # first broken rule in it is the one reported.
+    design = np.empty((n_rows, len(names.features) + 1), order="F")
+    with _threads.Tasks(n_rows) as tasks:
+        # the longest path first: the log propensities and the actions feed the sort that
+        # tells whether steps repeat (for compress), which runs while the features are
+        # written (its columns in LoggedData.distinct_steps' order)
+        logp_task = tasks.submit(log_propensities)
+        action_task = tasks.submit(_bounded_column, frame, "action")
+        later = [tasks.submit(_bounded_column, frame, "reward")]
+        later += [tasks.submit(_bounded_column, frame, name) for name in names.costs]
+        distinct = tasks.submit(lambda: _no_repeated_value(
+            task.result() for task in [logp_task, action_task] + later)
+        ) if tell_repeats else None
+        feature_tasks = [tasks.submit(_feature_into, frame, name, design[:, j])
+                         for j, name in enumerate(names.features)]
+        design[:, -1] = 1.0
+        column_tasks = [action_task, later[0], logp_task] + later[1:]
+        for task in feature_tasks + column_tasks:
+            task.result()
+        actions, rewards, logp = (task.result() for task in column_tasks[:3])
+        costs = (np.column_stack([task.result() for task in column_tasks[3:]])
+                 if names.costs else None)
+        found = distinct.result() if distinct is not None else None
+    return design, actions, rewards, logp, costs, found
+
+
+def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the input rows in (rollout, step) order, each rollout's first position, its id);
+    without a rollout column every row is its own rollout, in order (one read-only vector
+    serves all three)."""
+    if "rollout" not in columns:
+        return rows, rows, rows
+    rollout = _integer_column(frame, "rollout")
+    step = _integer_column(frame, "step") if "step" in columns else rows
+    order = np.lexsort((step, rollout))
+    r_sorted, s_sorted = rollout[order], step[order]
+    same = (r_sorted[1:] == r_sorted[:-1]) & (s_sorted[1:] == s_sorted[:-1])
+    if same.any():
+        dup_rows = np.sort(np.concatenate([order[1:][same], order[:-1][same]]))
+        raise LogValidationError("step", "each (rollout, step) pair must appear once",
+                                 int(same.sum()), int(dup_rows[0]))
+    starts = np.flatnonzero(np.r_[True, r_sorted[1:] != r_sorted[:-1]])
+    return order, starts, r_sorted[starts]
+
+
 @dataclass(frozen=True, eq=False)
 class LoggedData:
     """Validated logged decisions, sorted by (rollout, step).
@@ -430,91 +540,12 @@ class LoggedData:
                       ) -> LoggedData:
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
         array of plain numbers), ``columns`` the names in order."""
-        if n_rows == 0:
-            raise LogValidationError("*", "the logs are empty: at least one row is needed")
-        for required in ("action", "reward"):
-            if required not in columns:
-                raise LogValidationError(required, "required column is missing")
-        has_p, has_logp = "propensity" in columns, "log_propensity" in columns
-        if not (has_p or has_logp):
-            raise LogValidationError("propensity", "required column is missing (or give log_propensity)")
-        if has_p and has_logp:
-            raise LogValidationError("propensity", "give propensity or log_propensity, not both")
-        if features is None:
-            features = [c for c in columns if isinstance(c, str) and c.startswith("x_")]
-            if not features:
-                raise LogValidationError("x_*", "no feature columns: name them x_0, x_1, ... "
-                                         "or pass features=[...] (--features on the command line)")
-        else:
-            features = list(features)
-            if not features:
-                raise LogValidationError("features", "at least one feature column is needed")
-            for name in features:
-                if name not in columns:
-                    raise LogValidationError(name, "feature column named in features is missing")
-            if len(set(features)) != len(features):
-                raise LogValidationError("features", "a feature column is named twice")
-        cost_names = present_costs(cost_column, columns)
-        if holdout_column is not None and holdout_column not in columns:
-            raise LogValidationError(holdout_column, "holdout column is missing")
-
-        def log_propensities() -> np.ndarray:
-            if not has_p:
-                return _numeric_column(frame, "log_propensity")
-            p = _numeric_column(frame, "propensity")
-            if not p.min() > 0:
-                _require(p <= 0, None, "propensity", "must be > 0 (an action the logging "
-                         "policy could not take cannot be reweighted)")
-            # read from Arrow, p is a new array of ours: its logarithm is taken in place (a
-            # frame's values are the caller's, never written)
-            ours = isinstance(frame, _ArrowColumns) and p.flags.writeable
-            return np.log(p, out=p if ours else None)
-
-        # each column is converted and checked on its own, side by side; the features are
-        # written straight into the design matrix of a policy with an intercept (features,
-        # then ones), column-major so that each is one contiguous copy, and every pass then
-        # reads it without a copy. Results are read in the schema's order below, so the first
-        # broken rule in it is the one reported.
-        design = np.empty((n_rows, len(features) + 1), order="F")
+        names = _schema_names(columns, n_rows, features, cost_column, holdout_column)
         tell_repeats = find_repeats and "rollout" not in columns and n_rows >= _threads.MIN_ROWS
-        with _threads.Tasks(n_rows) as tasks:
-            # the longest path first: the log propensities and the actions feed the sort that
-            # tells whether steps repeat (for compress), which runs while the features are
-            # written (its columns in LoggedData.distinct_steps' order)
-            logp_task = tasks.submit(log_propensities)
-            action_task = tasks.submit(_bounded_column, frame, "action")
-            later = [tasks.submit(_bounded_column, frame, "reward")]
-            later += [tasks.submit(_bounded_column, frame, name) for name in cost_names]
-            distinct = tasks.submit(lambda: _no_repeated_value(
-                task.result() for task in [logp_task, action_task] + later)
-            ) if tell_repeats else None
-            feature_tasks = [tasks.submit(_feature_into, frame, name, design[:, j])
-                             for j, name in enumerate(features)]
-            design[:, -1] = 1.0
-            rows = np.arange(n_rows)
-            column_tasks = [action_task, later[0], logp_task] + later[1:]
-            for task in feature_tasks + column_tasks:
-                task.result()
-            actions, rewards, logp = (task.result() for task in column_tasks[:3])
-            costs = (np.column_stack([task.result() for task in column_tasks[3:]])
-                     if cost_names else None)
-            found = distinct.result() if distinct is not None else None
-
-        if "rollout" in columns:
-            rollout = _integer_column(frame, "rollout")
-            step = _integer_column(frame, "step") if "step" in columns else rows
-            order = np.lexsort((step, rollout))
-            r_sorted, s_sorted = rollout[order], step[order]
-            same = (r_sorted[1:] == r_sorted[:-1]) & (s_sorted[1:] == s_sorted[:-1])
-            if same.any():
-                dup_rows = np.sort(np.concatenate([order[1:][same], order[:-1][same]]))
-                raise LogValidationError("step", "each (rollout, step) pair must appear once",
-                                         int(same.sum()), int(dup_rows[0]))
-            starts = np.flatnonzero(np.r_[True, r_sorted[1:] != r_sorted[:-1]])
-            rollout_ids = r_sorted[starts]
-        else:  # every row its own rollout, in order: one read-only vector serves all three
-            order = starts = rollout_ids = rows
-
+        design, actions, rewards, logp, costs, found = _read_columns(frame, n_rows, names,
+                                                                     tell_repeats)
+        rows = np.arange(n_rows)
+        order, starts, rollout_ids = _rollout_order(frame, columns, rows)
         identity = order is rows or bool((order[1:] > order[:-1]).all())  # in order: no copies
 
         def take(v: np.ndarray) -> np.ndarray:
@@ -524,12 +555,12 @@ class LoggedData:
         if holdout_column is not None:
             marked = _marks(frame, holdout_column, order, starts)
         design = design if identity else design[order]  # (its layout kept in order)
-        data = cls(features=design[:, :-1], feature_names=tuple(features),
+        data = cls(features=design[:, :-1], feature_names=names.features,
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
                    costs=None if costs is None else take(costs), rollout_ids=rollout_ids,
                    starts=starts.astype(np.int64, copy=False),
                    source_rows=order.astype(np.int64, copy=False), marked=marked,
-                   cost_columns=cost_names, design_with_intercept=design)
+                   cost_columns=names.costs, design_with_intercept=design)
         if found is not None:  # the cached property, settled above by a column other than
             data.__dict__["distinct_steps"] = found  # the features (tried on first use)
         return data

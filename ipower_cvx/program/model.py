@@ -306,41 +306,56 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     """
     if constraint is not None and not constraint.affine:
         raise ParameterError("the model strategy keeps only affine constraints exact: take the "
-                         "conservative budget with strategy = 'exact'")
-    started = time.perf_counter()
-    solver = solver.upper()
-    n = surrogate.anchor.size
-    blocks_index = surrogate.objective.policy.param_blocks
-    if hessian == "auto":
-        hessian = "dense" if uses_dense_hessian(n, blocks_index.shape[0]) else "free"
-    l2 = surrogate.l2
-    params = surrogate.anchor.copy()
+                             "conservative budget with strategy = 'exact'")
+    return _TrustRegion(surrogate, solver.upper(), constraint, hessian).run()
 
-    def evaluate(theta: np.ndarray):
+
+class _TrustRegion:
+    """One model-strategy solve: the surrogate's passes, the trust region, the finish."""
+
+    def __init__(self, surrogate: Surrogate, solver: str, constraint: AffineConstraint | None,
+                 hessian: str):
+        self.started = time.perf_counter()
+        self.surrogate, self.solver, self.constraint = surrogate, solver, constraint
+        self.n = surrogate.anchor.size
+        self.blocks_index = surrogate.objective.policy.param_blocks
+        if hessian == "auto":
+            hessian = "dense" if uses_dense_hessian(self.n, self.blocks_index.shape[0]) else "free"
+        self.hessian, self.l2 = hessian, surrogate.l2
+        self.ridge = 2 * self.l2 * np.eye(self.blocks_index.shape[1])
+        self.basis_sizes: list[int] = []
+        self.scale = 1.0
+
+    def evaluate(self, theta: np.ndarray):
         """(value, gradient, curvature) at theta: dense, the exact Hessian from the same pass;
-        Hessian-free, the preconditioner is left for :func:`precondition` to fill in."""
+        Hessian-free, the preconditioner is left for :meth:`precondition` to fill in."""
+        l2, n = self.l2, self.n
         try:
-            value, grad, hess = surrogate.model(theta, order=2 if hessian == "dense" else 1)
+            value, grad, hess = self.surrogate.model(theta, order=2 if self.hessian == "dense"
+                                                     else 1)
         except ValueError:  # outside the family's domain
             return -np.inf, None, None
         value, grad = value - l2 * float(theta @ theta), grad - 2 * l2 * theta
-        if hessian == "dense":
+        if self.hessian == "dense":
             return value, grad, Curvature(np.arange(n)[None], (2 * l2 * np.eye(n) - hess)[None])
         return value, grad, None
 
-    ridge = 2 * l2 * np.eye(blocks_index.shape[1])
-
-    def precondition(theta: np.ndarray, previous: Curvature | None) -> Curvature:
+    def precondition(self, theta: np.ndarray, previous: Curvature | None) -> Curvature:
         """Hessian-free: products with -H at theta, and the block preconditioner, refreshed
         (one pass) when there is none yet or the last subspace needed many directions: it
         only sets the trust region's norm and the Krylov speed, never the answer."""
+        surrogate, l2 = self.surrogate, self.l2
         matvec = lambda v: 2 * l2 * v - surrogate.hvp(theta, v[:, None])[:, 0]  # noqa: E731
-        if previous is None or len(basis_sizes) and basis_sizes[-1] > KRYLOV_REFRESH:
+        sizes = self.basis_sizes
+        if previous is None or len(sizes) and sizes[-1] > KRYLOV_REFRESH:
             blocks = surrogate.model(theta, order=2, blocks=True)[2]
-            return Curvature(blocks_index, ridge - blocks, matvec)
+            return Curvature(self.blocks_index, self.ridge - blocks, matvec)
         return previous.at(matvec)
 
-    def finish(params, value, grad, predicted, status, solves, steps) -> InnerSolution:
+    def finish(self, params, value, grad, predicted, status, solves, steps) -> InnerSolution:
+        """The solution; at a binding constraint, polished as the exact strategy does, with
+        the multipliers from the KKT conditions."""
+        surrogate, constraint = self.surrogate, self.constraint
         duals = None
         if constraint is not None:
             rows = active(constraint, params)
@@ -356,71 +371,80 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                 grad = surrogate.gradient(params)
             duals = affine_duals(grad, constraint, params)
         return InnerSolution(params=params, value=surrogate.constant + value, status=status,
-                             attempts=solves, newton_decrement=predicted / scale,
-                             polish_steps=steps, solve_seconds=time.perf_counter() - started,
+                             attempts=solves, newton_decrement=predicted / self.scale,
+                             polish_steps=steps,
+                             solve_seconds=time.perf_counter() - self.started,
                              dual=float("nan") if duals is None else float(duals[0]),
                              duals=duals)
 
-    basis_sizes: list[int] = []
-    value, grad, curvature = evaluate(params)
-    scale = surrogate.scale  # after the first pass, which a row-wise bound sums it in
-    if grad is None:
-        raise SolverError("the anchor is outside the family's domain", "domain",
-                          "Start from a valid policy (--init)")
-    first_norm = float(np.linalg.norm(grad)) or 1.0
-    radius = preconditioner = None
-    solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
-    for k in range(1, _MAX_MODEL_STEPS + 1):
-        if constraint is None and l2 > 0 and ridge_bound(grad, l2) <= MODEL_TOL * scale:
-            # converged, as certified without building a step (whose Krylov space, near the
-            # optimum, takes the most products of the whole solve)
-            return finish(params, value, grad, ridge_bound(grad, l2), status, solves, k - 1)
-        # forcing term of the inexact Newton steps: the Krylov residual shrinks with the gradient
-        rtol = min(0.3, np.sqrt(float(np.linalg.norm(grad)) / first_norm))
-        if hessian == "free":
-            preconditioner = precondition(params, preconditioner)
-            curvature = preconditioner
-        step = _model_step(grad, curvature, radius, params, constraint, solver, max(rtol, 1e-12))
-        basis_sizes.append(step.directions)
-        solves += step.solves
-        predicted, status, radius = step.predicted, step.status, step.radius
-        if step.d is None:  # infeasible within the radius: widen it, or give up
-            if radius >= _FAR * step.newton_length:  # the program's radius is clipped there
-                raise SolverError("the inner program is infeasible", status, INFEASIBLE_ADVICE)
-            radius *= 2.0
-            continue
-        d = step.d
-        if violation(constraint, params) > 0:
-            # the anchor breaks the (affine) constraint: take the step that restores it, whatever
-            # it does to L; every later step keeps it
-            params = params + d
-            value, grad, curvature = evaluate(params)
-            if grad is None:
-                raise SolverError("restoring the constraint leaves the family's domain", status,
-                                  "Start from a policy that meets the constraint (--init)")
-            continue
-        if predicted <= MODEL_TOL * scale or at_noise_floor(predicted / scale, previous):
-            return finish(params, value, grad, predicted, status, solves, k - 1)
-        trial = params + d
-        trial_value, trial_grad, trial_curvature = evaluate(trial)
-        ratio = (trial_value - value) / predicted
-        if predicted <= NEWTON_REGION * scale and trial_value >= value - surrogate.rounding(params):
-            ratio = 1.0  # the increase is below float resolution: judge the step by not losing value
-        if not ratio >= 0.25:  # also NaN: a trial outside the domain
-            radius = 0.25 * step.length
-        elif ratio > 0.75 and step.length >= 0.99 * radius:
-            radius *= 2.0
-        if ratio >= 1e-4:
-            params, value, grad, curvature = trial, trial_value, trial_grad, trial_curvature
-            previous = predicted / scale
-        # theta-length of a step of the current radius: once under float resolution, stop
-        theta_length = float(np.linalg.norm(d)) * radius / max(step.length, 1e-300)
-        if theta_length < 1e-14 * (1.0 + float(np.linalg.norm(params))):
-            if predicted <= max(NOISE_FLOOR * scale, surrogate.rounding(params)):
-                # no step can be resolved any more and the model predicts an increase the value
-                # cannot resolve: this is the optimum as far as float64 can tell
-                return finish(params, value, grad, predicted, status, solves, k)
-            break
-    raise SolverError(f"the model strategy did not converge in {k} steps (last predicted "
-                      f"increase {predicted / scale:.2e} of the bound's scale)",
-                      status, "Try --strategy exact, or a larger l2")
+    def run(self) -> InnerSolution:
+        surrogate, constraint, l2 = self.surrogate, self.constraint, self.l2
+        params = surrogate.anchor.copy()
+        value, grad, curvature = self.evaluate(params)
+        scale = self.scale = surrogate.scale  # after the first pass, which a row-wise bound
+        if grad is None:                      # sums it in
+            raise SolverError("the anchor is outside the family's domain", "domain",
+                              "Start from a valid policy (--init)")
+        first_norm = float(np.linalg.norm(grad)) or 1.0
+        radius = preconditioner = None
+        solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
+        for k in range(1, _MAX_MODEL_STEPS + 1):
+            if constraint is None and l2 > 0 and ridge_bound(grad, l2) <= MODEL_TOL * scale:
+                # converged, as certified without building a step (whose Krylov space, near
+                # the optimum, takes the most products of the whole solve)
+                return self.finish(params, value, grad, ridge_bound(grad, l2), status, solves,
+                                   k - 1)
+            # forcing term of the inexact Newton steps: the Krylov residual shrinks with the
+            # gradient
+            rtol = min(0.3, np.sqrt(float(np.linalg.norm(grad)) / first_norm))
+            if self.hessian == "free":
+                preconditioner = self.precondition(params, preconditioner)
+                curvature = preconditioner
+            step = _model_step(grad, curvature, radius, params, constraint, self.solver,
+                               max(rtol, 1e-12))
+            self.basis_sizes.append(step.directions)
+            solves += step.solves
+            predicted, status, radius = step.predicted, step.status, step.radius
+            if step.d is None:  # infeasible within the radius: widen it, or give up
+                if radius >= _FAR * step.newton_length:  # the program's radius is clipped there
+                    raise SolverError("the inner program is infeasible", status,
+                                      INFEASIBLE_ADVICE)
+                radius *= 2.0
+                continue
+            d = step.d
+            if violation(constraint, params) > 0:
+                # the anchor breaks the (affine) constraint: take the step that restores it,
+                # whatever it does to L; every later step keeps it
+                params = params + d
+                value, grad, curvature = self.evaluate(params)
+                if grad is None:
+                    raise SolverError("restoring the constraint leaves the family's domain",
+                                      status, "Start from a policy that meets the constraint "
+                                      "(--init)")
+                continue
+            if predicted <= MODEL_TOL * scale or at_noise_floor(predicted / scale, previous):
+                return self.finish(params, value, grad, predicted, status, solves, k - 1)
+            trial = params + d
+            trial_value, trial_grad, trial_curvature = self.evaluate(trial)
+            ratio = (trial_value - value) / predicted
+            if (predicted <= NEWTON_REGION * scale
+                    and trial_value >= value - surrogate.rounding(params)):
+                ratio = 1.0  # the increase is below float resolution: judge it by not losing value
+            if not ratio >= 0.25:  # also NaN: a trial outside the domain
+                radius = 0.25 * step.length
+            elif ratio > 0.75 and step.length >= 0.99 * radius:
+                radius *= 2.0
+            if ratio >= 1e-4:
+                params, value, grad, curvature = trial, trial_value, trial_grad, trial_curvature
+                previous = predicted / scale
+            # theta-length of a step of the current radius: once under float resolution, stop
+            theta_length = float(np.linalg.norm(d)) * radius / max(step.length, 1e-300)
+            if theta_length < 1e-14 * (1.0 + float(np.linalg.norm(params))):
+                if predicted <= max(NOISE_FLOOR * scale, surrogate.rounding(params)):
+                    # no step can be resolved any more and the model predicts an increase the
+                    # value cannot resolve: this is the optimum as far as float64 can tell
+                    return self.finish(params, value, grad, predicted, status, solves, k)
+                break
+        raise SolverError(f"the model strategy did not converge in {k} steps (last predicted "
+                          f"increase {predicted / scale:.2e} of the bound's scale)",
+                          status, "Try --strategy exact, or a larger l2")
