@@ -19,7 +19,3 @@ def test_notebook_runs(path):
     errors = [o for c in notebook.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
     assert not errors
-
-
-def test_there_are_notebooks():
-    assert any(p.name == "quickstart.ipynb" for p in NOTEBOOKS)

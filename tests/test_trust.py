@@ -169,14 +169,15 @@ def _optimal_logs(seed: int, n: int = 1200) -> LoggedData:
     (_optimal_logs, dict(policy="gaussian", sigma=1.0)),
 ], ids=["rewards independent of the action", "logging policy optimal"])
 def test_the_gate_passes_no_more_often_than_delta_when_nothing_can_be_improved(logs, fit):
-    """30 seeds at delta = 0.2: passes ~ Binomial(30, <= 0.2); more than 13 has probability
-    under 0.1% (benchmarks/safety.py runs 500 seeds)."""
-    delta, passes = 0.2, 0
-    for seed in range(30):
-        opt = IPower(**fit, iterations=3, safety=delta, seed=seed).fit(logs(seed))
-        passes += opt.gate_.passed
-    assert stats.binom.sf(13, 30, delta) < 1e-3
-    assert passes <= 13
+    """100 seeds at delta = 0.2: passes ~ Binomial(100, <= 0.2), so more than 33 has
+    probability under 0.1%; a gate that erred twice as often (0.4) would pass more than 33
+    times with probability 0.92, and fail this test (benchmarks/safety.py runs 500 seeds)."""
+    delta, seeds, most = 0.2, 100, 33
+    assert stats.binom.sf(most, seeds, delta) < 1e-3
+    assert stats.binom.cdf(most, seeds, 2 * delta) < 0.1  # the test's power against 2 delta
+    passes = sum(IPower(**fit, iterations=3, safety=delta, seed=seed).fit(logs(seed)).gate_.passed
+                 for seed in range(seeds))
+    assert passes <= most
 
 
 def test_a_failed_gate_exits_3_and_writes_nothing(sample_path, tmp_path):
