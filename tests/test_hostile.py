@@ -97,9 +97,9 @@ def test_deeply_nested_and_oversized_policy_files(tmp_path, monkeypatch):
     deep.write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(PolicyFileError, match="nested too deeply"):
         Policy.load(deep)
-    import ipower_cvx.policies as policies
+    from ipower_cvx.policies import base
 
-    monkeypatch.setattr(policies, "MAX_POLICY_BYTES", 10)
+    monkeypatch.setattr(base, "MAX_POLICY_BYTES", 10)
     small = tmp_path / "p.json"
     small.write_text(json.dumps({"family": "logistic"}))
     with pytest.raises(PolicyFileError, match="more than a policy file holds"):

@@ -97,14 +97,15 @@ def test_hessian_blocks_and_products_match_finite_differences(case):
 
 def test_softmax_hessian_in_slices_equals_one_piece(monkeypatch):
     """The softmax Hessian is accumulated over slices of rows: slicing changes nothing."""
-    import ipower_cvx.policies as policies
+    from ipower_cvx.policies import base, softmax
 
     policy, phi, a, rng = _data("softmax", 13, n=50)
     moved = policy.with_params(random_params(policy, rng))
     w = rng.uniform(0.0, 2.0, size=len(a))
     whole = moved.weighted_hessian(phi, a, w)
-    monkeypatch.setattr(policies, "_SLICE_ENTRIES", 7)
-    monkeypatch.setattr(policies, "_CACHE_ENTRIES", 7)
+    for module in (base, softmax):  # the slice sizes, where the passes read them
+        monkeypatch.setattr(module, "_SLICE_ENTRIES", 7)
+        monkeypatch.setattr(module, "_CACHE_ENTRIES", 7)
     np.testing.assert_allclose(moved.weighted_hessian(phi, a, w), whole, rtol=1e-12, atol=1e-13)
     vectors = rng.normal(size=(policy.n_params, 2))
     np.testing.assert_allclose(moved.weighted_hvp(phi, a, w, vectors), whole @ vectors,

@@ -1,0 +1,36 @@
+"""The policy families: log-concave in their parameters, each in one class.
+
+Each family carries, side by side (as a CVXPY atom carries its value, gradient and curvature):
+
+* numpy log-probabilities ``log_prob``, their gradients ``grad_log_prob`` and the weighted sum of
+  their Hessians ``weighted_hessian``, vectorised over steps;
+* the concave CVXPY expression of the same log-probabilities (``log_prob_expr``) and of their
+  nonnegatively weighted sum (``weighted_log_prob_expr``, the form the inner program uses);
+* sampling, and a plain JSON form (never pickle).
+
+The math methods take the *design matrix* ``phi = policy.design(X)``: the features with a constant
+1 appended as the last column unless ``intercept=False``. The user-facing methods
+(``predict_proba``, ``action_dist``, ``predict_mean``, ``sample``) take raw features ``X``.
+
+Every family is optimised over a flat parameter vector ``params`` (``policy.params``,
+``policy.with_params``). For the logistic, softmax and fixed-sigma Gaussian families it is theta
+itself (softmax: the (K, d) matrix, row-major). For the Gaussian with learned sigma it is the
+natural parametrisation ``(theta / sigma^2, 1 / sigma^2)``, in which the log-density is jointly
+concave.
+"""
+
+from __future__ import annotations
+
+from .base import (FORMAT, MAX_POLICY_BYTES, SIGMA_RANGE, VERSION, DiscretePolicy, Policy,
+                   discrete)
+from .gaussian import GaussianPolicy
+from .greedy import GreedyPolicy
+from .logistic import LogisticPolicy
+from .softmax import SoftmaxPolicy
+
+FAMILIES: dict[str, type[Policy]] = {
+    "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy}
+
+__all__ = ["FAMILIES", "FORMAT", "MAX_POLICY_BYTES", "SIGMA_RANGE", "VERSION", "DiscretePolicy",
+           "GaussianPolicy", "GreedyPolicy", "LogisticPolicy", "Policy", "SoftmaxPolicy",
+           "discrete"]

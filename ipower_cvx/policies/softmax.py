@@ -1,0 +1,232 @@
+"""The softmax family: K actions, one weight row per action."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import ParameterError, PolicyFileError
+from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, DiscretePolicy,
+                   _softmax, _weighted_grams)
+
+
+class SoftmaxPolicy(DiscretePolicy):
+    """K actions: z_k = theta_k . x, pi(a | x) = exp(z_a) / sum_k exp(z_k).
+
+    ``theta`` has one row per action, shape (K, d); ``params`` is it flattened row-major.
+    CVXPY: ``z_a - cp.log_sum_exp(Z, axis=1)``.
+    """
+
+    family = "softmax"
+
+    def __init__(self, theta: np.ndarray | None = None, *, features: Sequence[str],
+                 intercept: bool = True, n_actions: int | None = None):
+        super().__init__(features, intercept)
+        if theta is None:
+            if n_actions is None or int(n_actions) < 2:
+                raise ParameterError(f"n_actions = {n_actions}: a softmax policy needs n_actions >= 2")
+            theta = np.zeros((int(n_actions), self.n_inputs))
+        theta = np.asarray(theta, dtype=np.float64)
+        k = int(n_actions) if n_actions is not None else (theta.shape[0] if theta.ndim == 2 else 0)
+        if k < 2:
+            raise PolicyFileError(f"a softmax policy needs n_actions >= 2, got {k}")
+        self.theta = self._check_theta_shape(theta, (k, self.n_inputs))
+        self.n_actions = k
+
+    hyperparameters = (dict(name="n_actions", default=None, help="Softmax only: the number "
+                            "of actions; inferred from the data by default.", kind="integer",
+                            low=2, optional=True),)
+
+    @classmethod
+    def starting(cls, features, intercept, logged, train, n_actions=None,
+                 **hyperparameters):
+        """theta = 0 over K actions: ``n_actions``, or read off the logged actions (every
+        part's: an action seen only in held-out rows is one of them)."""
+        k = logged.discrete_actions(n_actions)
+        return cls(features=features, intercept=intercept, n_actions=k)
+
+    def argmax(self, phi):
+        return np.argmax(phi @ self.theta.T, axis=1)
+
+    def virtual_terms(self, phi, weights, probabilities):
+        """Every action of a context from its one design row (:class:`SoftLabelTerms`)."""
+        from ..terms import SoftLabelTerms
+
+        return SoftLabelTerms(self, phi, weights, self.log_probabilities(phi))
+
+    @property
+    def n_logits(self) -> int:  # type: ignore[override]  # K, fixed per instance
+        return self.n_actions
+
+    @property
+    def params(self) -> np.ndarray:
+        return self.theta.ravel().copy()
+
+    def with_params(self, params: np.ndarray) -> SoftmaxPolicy:
+        return SoftmaxPolicy(np.reshape(params, self.theta.shape), features=self.features,
+                             intercept=self.intercept, n_actions=self.n_actions)
+
+    def _onehot(self, actions: np.ndarray) -> np.ndarray:
+        a = np.asarray(actions).astype(np.int64)
+        onehot = np.zeros((a.shape[0], self.n_actions))
+        onehot[np.arange(a.shape[0]), a] = 1.0
+        return onehot
+
+    def log_prob(self, phi, actions):
+        uniform = self._uniform_log_prob(actions)
+        if uniform is not None:
+            return uniform
+        z = phi @ self.theta.T
+        a = np.asarray(actions).astype(np.int64)
+        z -= z.max(axis=1, keepdims=True)  # in place, as in _softmax
+        chosen = z[np.arange(z.shape[0]), a]
+        np.exp(z, out=z)
+        return chosen - np.log(z.sum(axis=1))
+
+    def grad_log_prob(self, phi, actions):
+        resid = self._onehot(actions) - _softmax(phi @ self.theta.T)
+        return (resid[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], -1)
+
+    @property
+    def param_blocks(self) -> np.ndarray:
+        return np.arange(self.n_params).reshape(self.theta.shape)
+
+    def weighted_hessian(self, phi, actions, weights):
+        return self._hessian(phi, _softmax(phi @ self.theta.T), weights)
+
+    def weighted_hessian_blocks(self, phi, actions, weights):
+        return self._hessian_blocks(phi, _softmax(phi @ self.theta.T), weights)
+
+    @staticmethod
+    def _hessian_blocks(phi, p, weights):
+        """-sum_t w_t p_tk (1 - p_tk) phi_t phi_t^T for each action k: shape (K, d, d)."""
+        return -_weighted_grams(phi, weights[:, None] * p * (1.0 - p))
+
+    def _hessian(self, phi, p, weights):
+        """-sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T, shape (K d, K d): K blocks of
+        d x d on the diagonal (from p_tk phi_t phi_t^T) less one low-rank product M^T M with
+        rows m_t = sqrt(w_t) p_t (x) phi_t, formed over slices of rows so that no temporary
+        exceeds ``_SLICE_ENTRIES`` floats; no per-row (K d)^2 block is ever formed."""
+        k, d = self.theta.shape
+        hess = np.zeros((k * d, k * d))
+        for j, block in enumerate(_weighted_grams(phi, weights[:, None] * p)):
+            hess[j * d:(j + 1) * d, j * d:(j + 1) * d] = block
+        # with nonnegative weights M^T M with M = sqrt(w) p (x) phi, which numpy hands to syrk
+        nonnegative = bool((weights >= 0).all())
+        root = np.sqrt(weights) if nonnegative else weights
+        step = max(1, _SLICE_ENTRIES // (k * d))
+        for s in range(0, phi.shape[0], step):
+            rows = slice(s, s + step)
+            kron = lambda v: (v[:, :, None] * phi[rows, None, :]).reshape(-1, k * d)  # noqa: E731
+            left = kron(root[rows, None] * p[rows])
+            hess -= left.T @ (left if nonnegative else kron(p[rows]))
+        return -hess
+
+    def hvp_state(self, phi, actions, weights):
+        # the products need nothing else of the point: p_t, and w_t p_t
+        p = _softmax(phi @ self.theta.T)
+        return p, p * weights[:, None]
+
+    def weighted_hvp(self, phi, actions, weights, vectors, state=None):
+        # -H v = sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v: with u_tk = phi_t . v_k,
+        # row t contributes w_t p_tk (u_tk - p_t . u_t) phi_t to block k
+        k, d = self.theta.shape
+        p, weighted = self.hvp_state(phi, actions, weights) if state is None else state
+        m = vectors.shape[1]
+        flat = vectors.T.reshape(m * k, d).T  # (d, m K)
+        out = np.zeros((m * k, d))
+        step = max(1, _CACHE_ENTRIES // (m * k))
+        for s in range(0, phi.shape[0], step):
+            rows = slice(s, s + step)
+            u = (phi[rows] @ flat).reshape(-1, m, k)
+            u -= np.einsum("tk,tmk->tm", p[rows], u)[:, :, None]  # u_tk - p_t . u_t
+            u *= weighted[rows, None, :]
+            out += u.reshape(-1, m * k).T @ phi[rows]
+        return -out.reshape(m, k * d).T
+
+    def grad_dot(self, phi, actions, vectors):
+        # g_t . v = u_{t a_t} - p_t . u_t with u_tk = phi_t . v_k (v as K rows of d)
+        k, d = self.theta.shape
+        m = vectors.shape[1]
+        a = np.asarray(actions).astype(np.int64)
+        p = _softmax(phi @ self.theta.T)
+        u = (phi @ vectors.T.reshape(m * k, d).T).reshape(-1, m, k)
+        return u[np.arange(len(a)), :, a] - np.einsum("nk,njk->nj", p, u)
+
+    def weighted_outer(self, phi, actions, weights, blocks=False):
+        if not blocks:
+            return super().weighted_outer(phi, actions, weights)
+        # block k: sum_t w_t (1[a_t = k] - p_tk)^2 phi_t phi_t^T
+        resid = -_softmax(phi @ self.theta.T)
+        resid[np.arange(phi.shape[0]), np.asarray(actions).astype(np.int64)] += 1.0
+        return _weighted_grams(phi, weights[:, None] * resid ** 2)
+
+    def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
+        # in place: the logits become exp(z - max), then the probabilities
+        z = phi @ self.theta.T
+        a = np.asarray(actions).astype(np.int64)
+        rows = np.arange(z.shape[0])
+        z -= z.max(axis=1, keepdims=True)
+        chosen = z[rows, a]
+        np.exp(z, out=z)
+        total = z.sum(axis=1)
+        value = float(weights @ (chosen - np.log(total)))
+        if order == 0:
+            return value, None, None
+        p = z  # from here on, the probabilities
+        p /= total[:, None]
+        resid = p * -weights[:, None]
+        resid[rows, a] += weights
+        grad = (resid.T @ phi).ravel()
+        if order == 1:
+            return value, grad, None
+        hess = self._hessian_blocks(phi, p, weights) if blocks else self._hessian(phi, p, weights)
+        return value, grad, hess
+
+    def _logits_expr(self, params, phi):
+        import cvxpy as cp
+
+        return phi @ cp.reshape(params, self.theta.shape, order="C").T
+
+    def log_prob_expr(self, params, phi, actions):
+        import cvxpy as cp
+
+        z = self._logits_expr(params, phi)
+        return cp.sum(cp.multiply(z, self._onehot(actions)), axis=1) - cp.log_sum_exp(z, axis=1)
+
+    def weighted_log_prob_expr(self, params, phi, actions, weights):
+        import cvxpy as cp
+
+        # the chosen-logit part is linear in theta: sum_k theta_k . (sum_{t: a_t = k} w_t x_t)
+        chosen = (self._onehot(actions) * weights[:, None]).T @ phi
+        theta = cp.reshape(params, self.theta.shape, order="C")
+        z = phi @ theta.T
+        return cp.sum(cp.multiply(theta, chosen)) - weights @ cp.log_sum_exp(z, axis=1)
+
+    def probabilities(self, phi):
+        return _softmax(phi @ self.theta.T)
+
+    def log_probabilities(self, phi: np.ndarray) -> np.ndarray:
+        """log pi(a | x) for every action, (n, K), without underflow to -inf."""
+        z = phi @ self.theta.T
+        z -= z.max(axis=1, keepdims=True)  # in place, as in _softmax
+        z -= np.log(np.exp(z).sum(axis=1, keepdims=True))
+        return z
+
+    def sample(self, X, rng):
+        phi = self.design(X)
+        p = _softmax(phi @ self.theta.T)
+        actions = (rng.random(phi.shape[0])[:, None] > np.cumsum(p, axis=1)).sum(axis=1)
+        actions = np.minimum(actions, self.n_actions - 1).astype(np.float64)
+        return actions, self.log_prob(phi, actions)
+
+    def _json_fields(self):
+        return {"theta": self.theta.tolist(), "n_actions": self.n_actions}
+
+    @classmethod
+    def _from_spec(cls, theta, features, intercept, spec):
+        n_actions = spec.get("n_actions")
+        if not isinstance(n_actions, int) or isinstance(n_actions, bool):
+            raise PolicyFileError("a softmax policy needs an integer 'n_actions'")
+        return cls(theta, features=features, intercept=intercept, n_actions=n_actions)
