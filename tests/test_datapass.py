@@ -134,8 +134,8 @@ def test_a_piece_cache_gives_the_same_fit_and_is_removed(sample_path, tmp_path, 
     plain = IPower(iterations=3).fit(ParquetStream(sample_path, batch_rows=700))
     source = ParquetStream(sample_path, batch_rows=700, cache_dir=tmp_path)
     decoded = []
-    real = datapass._batches
-    monkeypatch.setattr(datapass, "_batches", lambda *a: decoded.append(1) or real(*a))
+    real = datapass.parquet._batches
+    monkeypatch.setattr(datapass.parquet, "_batches", lambda *a: decoded.append(1) or real(*a))
     cached = IPower(iterations=3).fit(source)
     np.testing.assert_array_equal(cached.path_, plain.path_)
     assert len(decoded) == 1  # the Parquet file decoded by the pass that wrote the cache only

@@ -174,7 +174,7 @@ def test_a_column_without_repeats_settles_it_without_hashing(monkeypatch):
     def no_hash(columns):
         raise AssertionError("hashed")
 
-    monkeypatch.setattr(datapass, "_row_hashes", no_hash)
+    monkeypatch.setattr(datapass.memory, "_row_hashes", no_hash)
     assert compress(LoggedData.from_frame(_frame(5000, seed=4))) is None
 
 

@@ -69,7 +69,7 @@ def test_hashing_merges_exactly_the_identical_rows(seed, with_cost):
 def test_a_hash_collision_never_merges_different_rows(monkeypatch):
     data = _repeating_log(5)
     # every row hashed alike: the full comparison must still tell the rows apart
-    monkeypatch.setattr(datapass, "_row_hashes", lambda columns: np.zeros(len(columns[0]), np.uint64))
+    monkeypatch.setattr(datapass.memory, "_row_hashes", lambda columns: np.zeros(len(columns[0]), np.uint64))
     merged, counts = compress(data)
     # the counts kept for each distinct row add up to how often it occurs: nothing different
     # was merged into it, nothing was lost

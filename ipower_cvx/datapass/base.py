@@ -1,0 +1,349 @@
+"""The pass contract: :class:`DataSource`, the pieces it maps a chunk function over
+(:class:`Chunk`), the per-rollout totals the driver keeps, and the chunk functions every
+back end runs (module-level, so that Dask can send them to its workers)."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import LogValidationError, ParameterError
+from ..logs import LoggedData
+from ..policies import Policy
+from ..trust import Part
+
+#: steps per piece for the in-memory and streamed back ends
+BATCH_ROWS = 1 << 18
+#: seconds to reach a running Dask scheduler, and to wait for its first worker
+CONNECT_SECONDS = 30
+WAIT_WORKERS = 180
+
+
+
+@dataclass(frozen=True, eq=False)
+class Chunk:
+    """A piece of the log: its steps, and the global index of each of its (local) rollouts."""
+
+    data: LoggedData
+    #: the global index of each local rollout: positions, or a slice (in memory, where a chunk
+    #: is a range of whole rollouts); None: not needed (a one-step summary)
+    index: np.ndarray | slice | None
+    #: the same chunk serves every pass (in memory): it keeps what one pass selected for the
+    #: next (see :func:`_weighted_rows`)
+    persistent: bool = False
+
+    @property
+    def rollouts(self) -> np.ndarray | slice:
+        """The global index of each local rollout (known once the opening pass has run), to
+        index per-rollout vectors with."""
+        if self.index is None:
+            raise RuntimeError("the opening pass has not numbered the rollouts yet")
+        return self.index
+
+    @property
+    def rollout_positions(self) -> np.ndarray:
+        """:attr:`rollouts` as an array of positions."""
+        index = self.rollouts
+        return np.arange(index.start, index.stop) if isinstance(index, slice) else index
+
+    def design(self, policy: Policy) -> np.ndarray:
+        """The policy's design matrix of these steps (features, then 1 with an intercept),
+        as the log holds it: no copy."""
+        return design_of(policy, self.data)
+
+
+def design_of(policy: Policy, data: LoggedData) -> np.ndarray:
+    """``policy.design(data.features)``, taken from the log's own design matrix."""
+    if len(policy.features) != data.n_features:
+        return policy.design(data.features)  # raises: it names both feature lists
+    return data.design(policy.intercept)
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutTotals:
+    """What the driver holds: one entry per rollout, in global rollout order.
+
+    ``counts`` is the multiplicity of each rollout (1 unless identical rows were merged by
+    :func:`compress`); every estimator counts rollout i ``counts[i]`` times.
+    """
+
+    ids: np.ndarray
+    returns: np.ndarray
+    logging_loglik: np.ndarray
+    costs: np.ndarray | None
+    counts: np.ndarray
+    n_steps: int
+    #: whether some rollouts stand for several identical ones (counts not all 1)
+    merged: bool = False
+
+    @property
+    def n_rollouts(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def n_logged(self) -> int:
+        """N, the number of logged rollouts before any merging: sum of counts."""
+        return int(self.counts.sum()) if self.merged else self.n_rollouts
+
+
+# ------------------------------------------------------------------ chunk functions (picklable)
+def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
+    d = chunk.data
+    costs = d.total_costs
+    return (d.rollout_ids, d.returns, d.logging_loglik, costs, d.n_steps)
+
+
+def _chunk_summary(chunk: Chunk, _policy: Policy | None = None) -> tuple:
+    """(rows, smallest and largest reward, whether there are costs) of a one-step piece."""
+    d = chunk.data
+    return d.n_steps, float(d.rewards.min()), float(d.rewards.max()), d.costs is not None
+
+
+def _chunk_feature_scale(chunk: Chunk) -> np.ndarray:
+    return np.abs(chunk.data.features).max(axis=0)
+
+
+def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray | slice, np.ndarray]:
+    d = chunk.data
+    return chunk.rollouts, d.rollout_sum(policy.log_prob(chunk.design(policy), d.actions))
+
+
+def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tuple:
+    """grad l_i for the rollouts with ``selected[i]`` (a boolean vector over all rollouts)."""
+    d = chunk.data
+    keep = selected[chunk.rollouts]
+    if not keep.any():
+        return chunk.rollout_positions[:0], np.zeros((0, policy.n_params))
+    steps = d.per_step(keep)
+    grads = policy.grad_log_prob(chunk.design(policy)[steps], d.actions[steps])
+    starts = np.concatenate([[0], np.cumsum(d.lengths[keep])[:-1]]).astype(np.int64)
+    return chunk.rollout_positions[keep], np.add.reduceat(grads, starts, axis=0)
+
+
+def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
+    """The chunk's design rows, actions and step weights u_t (the weight of the step's
+    rollout), zero-weight steps left out; None when every weight is zero.
+
+    An inner solve passes over the data many times with one weight vector: in memory, the
+    chunk keeps the selection for the latest vector (the same object) instead of copying it
+    out again on every pass."""
+    cached = chunk.__dict__.get("_rows") if chunk.persistent else None
+    if cached is not None and cached[0] is rollout_weights and cached[1] == policy.features:
+        return cached[2]
+    d = chunk.data
+    u = d.per_step(rollout_weights[chunk.rollouts])
+    rows = u != 0
+    selected = None
+    if rows.any():
+        phi, actions = chunk.design(policy), d.actions
+        if not rows.all():
+            phi, actions, u = phi[rows], actions[rows], u[rows]
+        selected = phi, actions, u
+    if chunk.persistent:
+        chunk.__dict__["_rows"] = (rollout_weights, policy.features, selected)
+    return selected
+
+
+def add_terms(parts: list, policy: Policy, order: int, blocks: bool) -> tuple:
+    """Add the pieces' (value, gradient, Hessian); a piece without terms gives scalar zeros,
+    so that no p x p array is made for it (nor at all, below order 2)."""
+    value = float(sum(part[0] for part in parts))
+    grad, hess = sum(part[1] for part in parts), sum(part[2] for part in parts)
+    if np.ndim(grad) == 0:
+        grad = np.zeros(policy.n_params)
+    if order < 2:
+        return value, grad, None
+    if np.ndim(hess) == 0:
+        n_blocks, size = policy.param_blocks.shape
+        hess = np.zeros((n_blocks, size, size) if blocks else (n_blocks * size,) * 2)
+    return value, grad, hess
+
+
+def _chunk_weighted(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
+                    order: int, blocks: bool = False) -> tuple:
+    """sum_t u_t log pi(a_t|x_t), its gradient (order >= 1) and Hessian (order 2; with
+    ``blocks`` its diagonal blocks, see :meth:`Policy.weighted_hessian_blocks`)."""
+    rows = _weighted_rows(chunk, policy, rollout_weights)
+    if rows is None:  # no weighted step here: zeros, added as scalars (no p x p array)
+        return 0.0, 0.0, 0.0
+    phi, actions, weights = rows
+    value, grad, hess = policy.weighted_terms(phi, actions, weights, order, blocks)
+    return value, 0.0 if grad is None else grad, 0.0 if hess is None else hess
+
+
+def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
+               vectors: np.ndarray) -> np.ndarray:
+    """sum_t u_t Hessian_t @ vectors, shape (n_params, m).
+
+    A Krylov subspace takes many products at one point with one set of weights: in memory,
+    the chunk keeps its weighted rows and the family's :meth:`~Policy.hvp_state` for the
+    latest (weights, point), so each further product is two matrix products and no more."""
+    rows = _weighted_rows(chunk, policy, rollout_weights)
+    if rows is None:
+        return np.zeros_like(vectors)
+    point = policy.params.tobytes()
+    cached = chunk.__dict__.get("_hvp") if chunk.persistent else None
+    if cached is None or cached[0] is not rows or cached[1] != point:
+        cached = (rows, point, policy.hvp_state(*rows))
+        if chunk.persistent:
+            chunk.__dict__["_hvp"] = cached
+    phi, actions, weights = rows
+    return policy.weighted_hvp(phi, actions, weights, vectors, cached[2])
+
+
+def _chunk_action_moments(chunk: Chunk, counts: np.ndarray | None) -> np.ndarray:
+    """(sum m, sum m a, sum m a^2, max a) over the steps, m the rollout's multiplicity."""
+    d = chunk.data
+    m = np.ones(d.n_steps) if counts is None else d.per_step(counts[chunk.rollouts])
+    return np.array([m.sum(), m @ d.actions, m @ d.actions ** 2, d.actions.max()])
+
+
+def _chunk_discrete(chunk: Chunk, n_actions: int | None) -> int:
+    return chunk.data.discrete_actions(n_actions)
+
+
+def _apply(fn: Callable, chunk: Chunk | LogValidationError | None, *args):
+    """``fn(chunk, *args)``, with a broken rule returned rather than raised, so that the pass
+    goes on and counts it in every piece; a piece that failed to validate passes through."""
+    if chunk is None or isinstance(chunk, LogValidationError):
+        return chunk  # None: a piece with none of the part's rollouts
+    try:
+        return fn(chunk, *args)
+    except LogValidationError as exc:
+        return exc
+
+
+def _whole_input(errors: Sequence[LogValidationError]) -> LogValidationError:
+    """One error for the pieces' errors (in input order): the first piece's rule, with the rows
+    that break it counted over every piece and the first of them in the whole input."""
+    first = errors[0]
+    same = [e for e in errors if (e.column, e.rule) == (first.column, first.rule) and e.n_bad]
+    if not same:
+        return first
+    rows = [e.first_row for e in same if e.first_row is not None]
+    return LogValidationError(first.column, first.rule, sum(e.n_bad for e in same),
+                              min(rows) if rows else None)
+
+
+# ------------------------------------------------------------------ the interface
+class DataSource(ABC):
+    """A log as the optimiser sees it: per-rollout totals, and passes over the steps."""
+
+    feature_names: tuple[str, ...]
+    totals: RolloutTotals
+    #: whether the steps are held in memory (the exact strategy needs them)
+    in_memory: bool = False
+
+    #: passes over the data so far (each reads every step once)
+    passes: int = 0
+    #: whether every rollout is a single step (a bandit log)
+    one_step: bool = False
+    #: (smallest, largest) return of a rollout
+    return_range: tuple[float, float]
+    #: the most steps one piece of a pass holds (its temporaries follow it)
+    piece_rows: int
+    #: the cost columns it holds, in the order of ``totals.costs``' columns
+    cost_columns: tuple[str, ...] = ()
+
+    @property
+    def has_costs(self) -> bool:
+        return bool(self.cost_columns)
+
+    @property
+    def data(self) -> LoggedData:
+        """The steps, for back ends that hold them (``in_memory``)."""
+        raise TypeError("the steps of a streamed or distributed log are not in memory")
+
+    @abstractmethod
+    def _map(self, fn: Callable, *args) -> list:
+        """``[fn(chunk, *args) for chunk in the data]``, in any order."""
+
+    def run_pass(self, fn: Callable, *args) -> list:
+        """One counted pass: :meth:`_map`. A rule broken in some pieces is reported once the
+        pass is over, counted over every piece (see :func:`_whole_input`)."""
+        self.passes += 1
+        results = [r for r in self._map(fn, *args) if r is not None]
+        errors = [r for r in results if isinstance(r, LogValidationError)]
+        if errors:
+            raise _whole_input(errors)
+        return results
+
+    @property
+    def n_rollouts(self) -> int:
+        return self.totals.n_rollouts
+
+    @property
+    def n_steps(self) -> int:
+        return self.totals.n_steps
+
+    def _per_rollout(self, results: list, *width: int) -> np.ndarray:
+        out = np.zeros((self.n_rollouts, *width))
+        for index, values in results:
+            # add, never assign: rollouts may span pieces (inside one piece each is once)
+            out[index] += values
+        return out
+
+    def loglik(self, policy: Policy) -> np.ndarray:
+        """l_i under ``policy``, shape (n_rollouts,)."""
+        if self.one_step and policy.uniform_log_prob is not None:  # alike at every step:
+            return np.broadcast_to(policy.uniform_log_prob, (self.n_rollouts,))  # no pass
+        return self._per_rollout(self.run_pass(_chunk_loglik, policy))
+
+    def loglik_grad(self, policy: Policy, selected: np.ndarray) -> np.ndarray:
+        """grad l_i for the selected rollouts, in order, shape (n_selected, n_params): only
+        those rows are ever allocated."""
+        selected = np.asarray(selected, dtype=bool)
+        position = np.cumsum(selected) - 1  # global rollout index -> row among the selected
+        out = np.zeros((int(selected.sum()), policy.n_params))
+        for index, values in self.run_pass(_chunk_loglik_grad, policy, selected):
+            out[position[index]] += values  # add, never assign: rollouts may span pieces
+        return out
+
+    def weighted_loglik(self, policy: Policy, rollout_weights: np.ndarray, order: int = 2,
+                        blocks: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
+        """sum_i u_i l_i(theta) with its gradient and Hessian (``order`` 0: value only, 1:
+        gradient only, 2: all three; with ``blocks`` the Hessian's diagonal blocks along
+        :attr:`Policy.param_blocks`, shape (n_blocks, size, size)), in one pass."""
+        results = self.run_pass(_chunk_weighted, policy, np.asarray(rollout_weights, float), order,
+                            blocks)
+        return add_terms(results, policy, order, blocks)
+
+    def weighted_hvp(self, policy: Policy, rollout_weights: np.ndarray,
+                     vectors: np.ndarray) -> np.ndarray:
+        """The Hessian of sum_i u_i l_i(theta) times ``vectors`` (n_params, m), in one pass,
+        without forming the Hessian (for families that override :meth:`Policy.weighted_hvp`)."""
+        vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
+        return sum(self.run_pass(_chunk_hvp, policy, np.asarray(rollout_weights, dtype=np.float64),
+                             vectors))
+
+    def action_moments(self) -> tuple[float, float, float]:
+        """(mean, standard deviation, max) of the logged actions, in one pass."""
+        totals = self.__dict__.get("totals")  # a streamed one-step log keeps none: counts 1
+        parts = np.array(self.run_pass(_chunk_action_moments,
+                                       None if totals is None else totals.counts))
+        n, s1, s2 = parts[:, :3].sum(axis=0)
+        top = parts[:, 3].max()
+        mean = s1 / n
+        return float(mean), float(np.sqrt(max(s2 / n - mean ** 2, 0.0))), float(top)
+
+    def feature_scale(self) -> np.ndarray:
+        """The largest magnitude of each feature, in one pass."""
+        return np.max(self.run_pass(_chunk_feature_scale), axis=0)
+
+    def discrete_actions(self, n_actions: int | None = None) -> int:
+        """Check that the actions are 0..K-1 with probabilities <= 1 and return K (see
+        :meth:`LoggedData.discrete_actions`); K = max action + 1 by default (at least 2)."""
+        # one pass: a piece that infers its own K checks nothing that the largest K would not
+        found = self.run_pass(_chunk_discrete, None if n_actions is None else int(n_actions))
+        return int(n_actions) if n_actions is not None else max(found)
+
+    def restricted(self, part: Part) -> DataSource:
+        """The same log restricted to the rollouts of ``part`` (see :mod:`ipower_cvx.trust`)."""
+        raise ParameterError(f"{type(self).__name__} cannot be split: pass a LoggedData or a "
+                             "Parquet path")
+
+    def close(self) -> None:  # noqa: B027 (nothing to release by default)
+        """Release what the back end holds (a Dask client)."""

@@ -1,0 +1,361 @@
+"""The streamed back end: a Parquet file or folder read batch by batch with pyarrow (memory
+follows the batch size), validated once by an opening pass, with an optional cache of
+the decoded pieces on local disk."""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import replace
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import LogValidationError, ParameterError
+from ..logs import LoggedData, parquet_parts, present_costs, schema_columns, unreadable
+from ..trust import Part
+from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_summary,
+                   _chunk_totals)
+
+
+def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
+                   part: Part | None = None) -> Chunk | None:
+    """A piece of a one-step log already validated by an earlier pass, straight from Arrow:
+    validation happens once, at the boundary (the opening pass), not on every pass. With a
+    ``part``, only its rows (None when it has none here)."""
+    names = table.schema.names
+    rows = np.arange(offset, offset + table.num_rows, dtype=np.int64)
+    if part is not None:
+        held = part.split.column
+        marked = None if held is None else np.asarray(table.column(held).to_numpy(), bool)
+        keep = part.keep(rows, marked)
+        if not keep.any():
+            return None
+        if not keep.all():
+            import pyarrow as pa
+
+            table, rows = table.filter(pa.array(keep)), rows[keep]
+
+    def column(name: str) -> np.ndarray:
+        return np.asarray(table.column(name).to_numpy(), dtype=np.float64)
+
+    features = tuple(features) if features is not None else tuple(
+        c for c in names if c.startswith("x_"))
+    n = table.num_rows
+    logp = (column("log_propensity") if "log_propensity" in names
+            else np.log(column("propensity")))
+    # the features are written straight into the design matrix with its intercept column, so
+    # that neither a stack of the columns nor the intercept's copy is made again
+    design = np.empty((n, len(features) + 1))
+    design[:, -1] = 1.0
+    for j, name in enumerate(features):
+        design[:, j] = column(name)
+    return _one_step_chunk(design, features, column("action"), logp, column("reward"),
+                           np.column_stack([column(c) for c in cost_columns])
+                           if cost_columns else None, rows, cost_columns)
+
+
+def _one_step_chunk(design: np.ndarray, features: tuple[str, ...], actions: np.ndarray,
+                    log_propensities: np.ndarray, rewards: np.ndarray,
+                    costs: np.ndarray | None, rows: np.ndarray,
+                    cost_columns: tuple[str, ...] = ()) -> Chunk:
+    """A piece of a one-step log from its columns, the design matrix (features, then the
+    intercept's 1) given: both designs a policy may ask for are views of it."""
+    data = LoggedData(features=design[:, :-1], feature_names=features, actions=actions,
+                      log_propensities=log_propensities, rewards=rewards, costs=costs,
+                      cost_columns=cost_columns,
+                      rollout_ids=rows, starts=np.arange(rows.size, dtype=np.int64),
+                      source_rows=rows, design_with_intercept=design)
+    return Chunk(data, rows)
+
+
+class PieceCache:
+    """A one-step log's pieces as the passes use them (the design matrix, then actions, log
+    propensities, rewards, costs and row numbers), written to one local file by the first
+    trusted pass and read back by the later ones: a read of raw float64 from disk (or the
+    page cache) in place of Parquet decoding. Memory still follows the batch size. The file
+    is removed when the source is closed or collected."""
+
+    def __init__(self, folder: str | os.PathLike, needed_bytes: int):
+        import shutil
+        import tempfile
+        import weakref
+
+        folder = Path(folder)
+        free = shutil.disk_usage(folder).free
+        if needed_bytes > free:
+            raise ParameterError(f"cache_dir {folder}: the decoded log needs about "
+                             f"{needed_bytes / 2**30:.1f} GiB, {free / 2**30:.1f} GiB free "
+                             "(choose another folder, or stream without a cache)")
+        handle, self.path = tempfile.mkstemp(prefix="ipower-cvx-", suffix=".f64", dir=folder)
+        self._file: Any = os.fdopen(handle, "wb")
+        self._remove = weakref.finalize(self, _remove_file, self.path)
+        self.pieces: list[tuple[int, int, int, int]] = []  # (byte offset, rows, width, columns)
+        self.complete = False
+
+    def add(self, chunk: Chunk) -> None:
+        d = chunk.data
+        design = d.design(True)
+        columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
+                                                                else list(d.costs.T))
+        self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns)))
+        design.tofile(self._file)
+        np.stack(columns).tofile(self._file)
+        chunk.rollout_positions.astype(np.int64, copy=False).tofile(self._file)
+
+    def finish(self) -> None:
+        self._file.close()
+        self.complete = True
+
+    def chunks(self, features: tuple[str, ...], cost_columns: tuple[str, ...]
+               ) -> Iterator[Chunk]:
+        with open(self.path, "rb") as file:
+            for offset, n, width, k in self.pieces:
+                file.seek(offset)
+                design = np.fromfile(file, np.float64, n * width).reshape(n, width)
+                columns = np.fromfile(file, np.float64, k * n).reshape(k, n)
+                rows = np.fromfile(file, np.int64, n)
+                yield _one_step_chunk(design, features, columns[0], columns[1], columns[2],
+                                      columns[3:].T if k > 3 else None, rows, cost_columns)
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+        self._remove()
+
+
+def _remove_file(path: str) -> None:
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
+
+
+def _read_chunk(table, offset: int, features, cost_column,
+                ids: np.ndarray | None, part: Part | None = None) -> Chunk | None:
+    """Validate a piece that starts at row ``offset`` of the input (every row, whatever its
+    part, so that every back end and part sees the same errors); keep the rollouts of ``part``
+    (None when it has none here); index them."""
+    column = None if part is None else part.split.column
+    try:
+        data = LoggedData.from_arrow(table, features=features, cost_column=cost_column,
+                                     holdout_column=column)
+    except LogValidationError as exc:
+        if exc.first_row is None or exc.n_bad == 0:
+            raise
+        raise LogValidationError(exc.column, exc.rule, exc.n_bad, exc.first_row + offset) from None
+    data = replace(data, source_rows=data.source_rows + offset)
+    bandit = "rollout" not in table.column_names
+    if bandit:  # rollout = row of the input
+        data = replace(data, rollout_ids=data.rollout_ids + offset)
+    if part is not None:
+        keep = part.keep(data.rollout_ids, data.marked)
+        if not keep.any():
+            return None
+        data = data.select(keep)
+    if bandit:
+        return Chunk(data, data.rollout_ids)
+    index = None if ids is None else np.searchsorted(ids, data.rollout_ids)
+    return Chunk(data, index)
+
+
+def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray | None,
+                     part: Part | None = None) -> Chunk | LogValidationError | None:
+    """:func:`_read_chunk` of an Arrow table, with a broken rule returned (see :func:`_apply`)."""
+    try:
+        return _read_chunk(table, offset, features, cost_column, ids, part)
+    except LogValidationError as exc:
+        return exc
+
+
+def _bar(items, progress: bool, total: int | None):
+    """A progress bar over one pass (on stderr, only when it is a terminal)."""
+    if not progress:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, total=total, desc="data pass", unit="piece", leave=False, disable=None)
+
+
+class _ParquetSource(DataSource):
+    """Shared by the streamed and the Dask back ends: the opening pass builds the totals.
+
+    ``progress`` shows a bar over the pieces of every pass (when stderr is a terminal).
+    """
+
+    #: False for a copy restricted to a part (:meth:`restricted`): it closes nothing it shares
+    _owner = True
+
+    def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
+                 cost_column: str | Sequence[str] | None = "cost", batch_rows: int = BATCH_ROWS,
+                 progress: bool = False, holdout_column: str | None = None,
+                 part: Part | None = None):
+        self.path = Path(path)
+        self._parts = parquet_parts(self.path)
+        names = self._parts.schema.names
+        self.cost_columns = present_costs(cost_column, names)
+        if holdout_column is not None and holdout_column not in names:
+            raise LogValidationError(holdout_column, "holdout column is missing")
+        self.columns = schema_columns(names, features, cost_column, holdout_column)
+        # the pieces are read with the cost columns the schema has
+        self.features, self.cost_column, self.batch_rows = features, self.cost_columns, batch_rows
+        self.progress = progress
+        self._start(part)
+
+    def _start(self, part: Part | None) -> None:
+        """The opening pass: every piece validated, the totals of ``part``'s rollouts built."""
+        self.part, self.passes = part, 0
+        self.__dict__.pop("totals", None)
+        self._ids_future: Any = None
+        self._n_batches: int | None = None
+        self._ids: np.ndarray | None = None
+        self._validated = False  # every piece is validated until the opening pass is done
+        self._open()
+        self._validated = True
+        self.piece_rows = self._piece_rows()
+
+    def restricted(self, part: Part) -> _ParquetSource:
+        """The same log restricted to ``part``'s rollouts (the same client, on Dask)."""
+        if part.split.column is not None and part.split.column not in self.columns:
+            raise ParameterError(f"the split follows the column {part.split.column!r}: open the log "
+                             "with holdout_column set to it")
+        other = copy.copy(self)
+        other._owner = False
+        other._start(part)
+        return other
+
+    def _piece_rows(self) -> int:
+        return min(self.batch_rows, self.n_steps)
+
+    def _open(self) -> None:
+        # without a rollout column every row is its own rollout: one pass of scalars, and the
+        # per-rollout totals only if someone asks for them (RowwiseEstimator never does)
+        self.one_step = "rollout" not in self.columns
+        self.feature_names = self._feature_names()
+        if self.one_step:
+            parts = self.run_pass(_chunk_summary)
+            if not parts:
+                raise LogValidationError("*", "the logs are empty: at least one row is needed")
+            self._n_batches = len(parts)
+            self._rows = int(sum(p[0] for p in parts))
+            self.return_range = (float(min(p[1] for p in parts)), float(max(p[2] for p in parts)))
+            return
+        self.totals = self._rollout_totals()
+        self.return_range = (float(self.totals.returns.min()), float(self.totals.returns.max()))
+
+    def _rollout_totals(self) -> RolloutTotals:
+        parts = self.run_pass(_chunk_totals)
+        if not parts:
+            raise LogValidationError("*", "the logs are empty: at least one row is needed")
+        ids = np.concatenate([p[0] for p in parts])
+        unique, inverse = np.unique(ids, return_inverse=True)
+        n = unique.size
+        self._n_batches = len(parts)
+
+        def total(values: np.ndarray) -> np.ndarray:
+            return np.bincount(inverse, weights=values, minlength=n)
+
+        def column(k: int) -> np.ndarray:
+            return np.concatenate([p[k] for p in parts])
+
+        costs = None
+        if parts[0][3] is not None:  # (n_rollouts, n_costs), summed column by column
+            costs = np.column_stack([total(c) for c in column(3).T])
+        if not self.one_step:
+            self._ids = unique
+        return RolloutTotals(ids=unique, returns=total(column(1)),
+                             logging_loglik=total(column(2)), costs=costs,
+                             counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
+
+    @cached_property
+    def totals(self) -> RolloutTotals:  # type: ignore[override]  # built on first use
+        """The per-rollout totals; a one-step log builds them on first use (one pass)."""
+        return self._rollout_totals()
+
+    @property
+    def n_rollouts(self) -> int:
+        return self._rows if self.one_step else self.totals.n_rollouts
+
+    @property
+    def n_steps(self) -> int:
+        return self._rows if self.one_step else self.totals.n_steps
+
+    def _feature_names(self) -> tuple[str, ...]:
+        if self.features is not None:
+            return tuple(self.features)
+        return tuple(c for c in self.columns if c.startswith("x_"))
+
+
+def _batches(path: str, batch_rows: int, columns: list[str]):
+    """The record batches of one file; pyarrow's failures (a corrupt or truncated file) become
+    one :class:`LogReadError` naming it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        # no pre-buffering: it would read a whole row group's byte ranges at once, and with
+        # it peak memory follows the row-group size instead of the batch size
+        file = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 22)
+        yield from file.iter_batches(batch_size=batch_rows, columns=columns)
+    except (pa.ArrowException, OSError) as exc:
+        raise unreadable(path, exc) from None
+
+
+class ParquetStream(_ParquetSource):
+    """A Parquet file or directory read batch by batch (``batch_rows`` rows) on every pass.
+
+    Peak memory is a few batches plus a few floats per rollout, whatever the size of the file.
+    With ``cache_dir`` a one-step log's decoded pieces are kept in a file there after the
+    first passes (:class:`PieceCache`, 8 bytes per value) and read back instead of decoding
+    the Parquet file again.
+    """
+
+    def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
+                 cost_column: str | Sequence[str] | None = "cost", batch_rows: int = BATCH_ROWS,
+                 progress: bool = False, holdout_column: str | None = None,
+                 cache_dir: str | os.PathLike | None = None):
+        if cache_dir is not None and not Path(cache_dir).is_dir():
+            raise ParameterError(f"cache_dir {cache_dir}: no such folder")
+        self.cache_dir = cache_dir
+        super().__init__(path, features, cost_column, batch_rows, progress, holdout_column)
+
+    def _start(self, part: Part | None) -> None:
+        self._cache: PieceCache | None = None  # a restricted copy writes its own
+        super()._start(part)
+
+    def _chunks(self) -> Iterator[Chunk | LogValidationError | None]:
+        if self._cache is not None and self._cache.complete:
+            yield from self._cache.chunks(self.feature_names, self.cost_columns)
+            return
+        writer = None
+        if self._validated and self.one_step and self.cache_dir is not None:
+            width = len(self.feature_names) + 6  # design with its 1, four columns, row ids
+            writer = self._cache = PieceCache(self.cache_dir, 8 * width * self.n_steps)
+        offset = 0
+        for path in self._parts.files:
+            for batch in _batches(path, self.batch_rows, self.columns):
+                if batch.num_rows == 0:
+                    continue
+                if self._validated and self.one_step:
+                    chunk = _trusted_chunk(batch, offset, self.features, self.cost_column,
+                                           self.part)
+                    if writer is not None and chunk is not None:
+                        writer.add(chunk)
+                    yield chunk
+                else:
+                    yield _validated_chunk(batch, offset, self.features, self.cost_column,
+                                           self._ids, self.part)
+                offset += batch.num_rows
+        if writer is not None:
+            writer.finish()
+
+    def close(self) -> None:
+        if self._cache is not None:
+            self._cache.close()
+
+    def _map(self, fn, *args):
+        return [_apply(fn, chunk, *args)
+                for chunk in _bar(self._chunks(), self.progress, self._n_batches)]
