@@ -83,7 +83,7 @@ class BanditSimulator:
     def true_value(self, policy: Policy) -> float:
         """The exact expected reward of ``policy`` over the context population."""
         X = self.contexts
-        if isinstance(policy, GaussianPolicy):
+        if isinstance(policy, GaussianPolicy):  # the closed form of this family's value
             s2 = policy.sigma**2 + self.width**2
             gap = policy.predict_mean(X) - X @ self.gamma
             return float(np.mean(self.width / np.sqrt(s2) * np.exp(-gap**2 / (2 * s2))))
