@@ -10,8 +10,8 @@ re-anchors the bound at the new policy (N. Le Roux, *Efficient iterative policy 
 from importlib import import_module
 
 from .errors import (BudgetError, ClusterError, IPowerError, LogReadError, LogValidationError,
-                     MemoryLimitError, MissingExtraError, NotFittedError, ParameterError,
-                     PolicyFileError, SolverError)
+                     MemoryLimitError, MissingExtraError, NotFittedError, OutputError,
+                     ParameterError, PolicyFileError, SolverError)
 
 #: the public names of the heavy modules, imported on first use: importing the package (and so
 #: starting the command line, which handles Ctrl-C from its first line) does not load CVXPY
@@ -24,12 +24,11 @@ _LAZY = {"Budget": "constraints", "Estimate": "estimators", "estimate": "estimat
 
 __all__ = [
     "Budget", "BudgetError", "ClusterError", "DaskSource", "DiscretePolicy", "Estimate",
-    "GaussianPolicy",
-    "GreedyPolicy", "IPower", "IPowerError", "LogReadError", "LogValidationError", "LoggedData",
-    "LogisticPolicy", "MemoryLimitError", "MissingExtraError", "NotFittedError", "ParameterError",
-    "ParquetStream", "Policy",
-    "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "estimate", "evaluate",
-    "open_source", "plot_history",
+    "GaussianPolicy", "GreedyPolicy", "IPower", "IPowerError", "LogReadError",
+    "LogValidationError", "LoggedData", "LogisticPolicy", "MemoryLimitError",
+    "MissingExtraError", "NotFittedError", "OutputError", "ParameterError", "ParquetStream",
+    "Policy", "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "estimate",
+    "evaluate", "open_source", "plot_history",
 ]
 __version__ = "0.1.0"
 

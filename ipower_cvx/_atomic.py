@@ -8,15 +8,41 @@ from contextlib import contextmanager
 from pathlib import Path
 from collections.abc import Iterator
 
+from .errors import IPowerError, OutputError
+
+
+def output_target(path: str | os.PathLike) -> Path:
+    """The file an output replaces: ``path``, or the regular file a symlink at ``path`` points
+    to (written through). Anything else that is there (a device, a FIFO, a socket, a symlink to
+    one) is refused, and so is a missing folder."""
+    target = Path(path)
+    if str(path) == "":
+        raise OutputError("an output path is empty: name a file")
+    if target.is_symlink() or target.exists():
+        resolved = target.resolve()
+        if resolved.exists() and not resolved.is_file():
+            kind = "a folder" if resolved.is_dir() else "not a regular file (a device, FIFO or socket)"
+            raise OutputError(f"{path}: {kind}; only a regular file is replaced")
+        target = resolved
+    if not target.parent.is_dir():
+        raise OutputError(f"{path}: folder {target.parent} does not exist")
+    return target
+
 
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path; on success it replaces ``path``, on any error it is removed.
+    """Yield a temporary path; on success it replaces ``path`` (see :func:`output_target`), on
+    any error it is removed.
 
-    An interrupted or failed write therefore never leaves a half-written ``path`` behind.
+    An interrupted or failed write therefore never leaves a half-written ``path`` behind, and a
+    failure to write (no space, a file-size limit) is one :class:`OutputError` naming ``path``.
     """
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    target = output_target(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write in folder {target.parent}: "
+                          f"{exc.strerror or exc}") from None
     os.close(fd)
     try:
         yield Path(tmp)
@@ -25,6 +51,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, target)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, IPowerError):  # ours, already typed
+            raise
+        raise OutputError(f"{path}: cannot be written: {exc.strerror or exc}") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

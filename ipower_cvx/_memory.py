@@ -3,6 +3,7 @@ before it is killed for lack of it."""
 
 from __future__ import annotations
 
+import math
 import os
 
 from .errors import ParameterError
@@ -21,11 +22,13 @@ def available_bytes() -> int:
         units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
         scale = units.get(limit[-1].upper(), 1)
         try:
-            cap = int(float(limit[:-1] if scale > 1 else limit) * scale)
+            number = float(limit[:-1] if scale > 1 else limit) * scale
         except ValueError:
-            raise ParameterError(f"{LIMIT_VARIABLE}={limit!r}: must be a number of bytes, "
-                             "optionally with a K, M or G suffix") from None
-        return min(cap, _system_available())
+            number = float("nan")
+        if not (math.isfinite(number) and number > 0):
+            raise ParameterError(f"{LIMIT_VARIABLE}={limit!r}: must be a positive, finite number "
+                                 "of bytes, optionally with a K, M or G suffix")
+        return min(int(number), _system_available())
     return _system_available()
 
 

@@ -11,6 +11,7 @@ object and everything else (the per-iteration table, the summary) goes to stderr
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 import math
@@ -28,8 +29,9 @@ from collections.abc import Sequence
 # Only the standard library and the error types at import time: NumPy, pandas and CVXPY are
 # imported inside main(), after the signal handlers are set, so that Ctrl-C or SIGTERM during
 # start-up is the same one line as later.
-from ._atomic import atomic_path
-from .errors import ClusterError, IPowerError, MemoryLimitError, SolverError, gib
+from ._atomic import atomic_path, output_target
+from .errors import (ClusterError, IPowerError, MemoryLimitError, OutputError, SolverError,
+                     gib)
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, exit 2 (argparse adds usage)
@@ -303,6 +305,10 @@ def _check_outputs(command: str, inputs: Sequence[str | None],
         if not os.access(folder, os.W_OK | os.X_OK):
             raise _UsageError(f"ipower-cvx {command}: {flag} {path}: folder {folder} is not "
                               "writable")
+        try:
+            output_target(path)  # a device, a FIFO, a symlink to one: refused
+        except OutputError as exc:
+            raise _UsageError(f"ipower-cvx {command}: {flag} {exc}") from None
         resolved = target.resolve()
         if resolved in sources or any(source in resolved.parents for source in sources):
             raise _UsageError(f"ipower-cvx {command}: {flag} {path}: would overwrite the input "
@@ -530,6 +536,32 @@ def _schema() -> int:
     return 0
 
 
+def _unexpected(exc: Exception) -> int:
+    """Exit 1: one line for what the machine did to the output (a full disk on stdout, an
+    encoding the terminal cannot show), else the traceback of a bug and a request to report it."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EIO):
+        _silence_stdout()
+        print(f"ipower-cvx: output: cannot write to standard output: {exc.strerror}",
+              file=sys.stderr)
+    elif isinstance(exc, UnicodeEncodeError):
+        print(f"ipower-cvx: output: the terminal's encoding ({exc.encoding}) cannot show it: "
+              "set PYTHONIOENCODING=utf-8", file=sys.stderr)
+    else:
+        traceback.print_exc()
+        print(f"ipower-cvx: internal error ({_command or 'start-up'}): this is a bug; please "
+              "report it with the traceback above", file=sys.stderr)
+    return 1
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's final flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
 class _Lines(logging.Handler):
     """The library's notices (``logging`` at WARNING and above) as ``ipower-cvx:`` lines."""
 
@@ -543,6 +575,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # signal handlers can only be set from the main thread (main() may be called from others)
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    if main_thread and hasattr(signal, "SIGXFSZ"):
+        # a file-size limit (ulimit -f) makes a write fail with EFBIG, reported in one line,
+        # instead of killing the process with a core dump
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     notices = _Lines(logging.WARNING)
     logging.getLogger("ipower_cvx").addHandler(notices)
     try:
@@ -567,6 +603,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ClusterError as exc:
         print(f"ipower-cvx: dask: {exc}", file=sys.stderr)
         code = 1
+    except OutputError as exc:  # the machine, not the input: no space, a size limit
+        print(f"ipower-cvx: output: {exc}", file=sys.stderr)
+        code = 1
+    except BrokenPipeError:  # stdout closed early (| head): stop quietly, as head expects
+        _silence_stdout()
+        code = 141
     except IPowerError as exc:  # a deliberate refusal: bad input, or an extra not installed
         print(f"ipower-cvx: {exc}", file=sys.stderr)
         code = 2
@@ -577,11 +619,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"partial output written{resumable if _command == 'cartpole' else ''}",
               file=sys.stderr)
         code = 143 if terminated else 130
-    except Exception:  # anything untyped is a bug of ours, not the user's mistake
-        traceback.print_exc()
-        print(f"ipower-cvx: internal error ({_command or 'start-up'}): this is a bug; please "
-              "report it with the traceback above", file=sys.stderr)
-        code = 1
+    except Exception as exc:  # anything untyped is a bug of ours, not the user's mistake...
+        code = _unexpected(exc)
     finally:
         logging.getLogger("ipower_cvx").removeHandler(notices)
         if main_thread:

@@ -50,6 +50,11 @@ class MissingExtraError(IPowerError, ImportError):
     """An optional part needs an extra that is not installed (the message names it)."""
 
 
+class OutputError(IPowerError, OSError):
+    """An output cannot be written: its folder is missing, it is not a regular file (a device,
+    a FIFO), or the write failed (no space left, a file-size limit, a closed pipe)."""
+
+
 class PolicyFileError(IPowerError, ValueError):
     """A saved policy is malformed, of an unknown family, or does not fit the data."""
 

@@ -25,6 +25,9 @@ def evaluate(policy: Policy, logs: LoggedData | str | os.PathLike, cap: float | 
     :mod:`ipower_cvx.reward_models`) the estimate's DR fields are set: q
     cross-fitted on the whole log, or on a held-out part fitted on the rest of it.
     Returns (the estimate, "all" or "holdout")."""
+    from .params import PARAMS
+
+    seed = PARAMS["seed"].check(seed)
     if not isinstance(logs, LoggedData):
         logs = LoggedData.from_parquet(logs, features=policy.features,
                                        holdout_column=holdout_column)

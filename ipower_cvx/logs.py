@@ -212,6 +212,11 @@ def _feature_into(frame: Mapping[str, Any], name: str, out: np.ndarray) -> None:
     np.concatenate(pieces, out=out)
 
 
+#: the columns a feature may never be: what the logging policy did and what came of it, or
+#: which rollout and step a row is (docs/errors.md)
+OUTCOME_COLUMNS = ("action", "reward", "propensity", "log_propensity", "rollout", "step")
+
+
 @dataclass(frozen=True)
 class _SchemaNames:
     """The columns a table gives the schema: the features, the cost columns present, and
@@ -253,6 +258,12 @@ def _schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
     costs = present_costs(cost_column, columns)
     if holdout_column is not None and holdout_column not in columns:
         raise LogValidationError(holdout_column, "holdout column is missing")
+    outcome = set(OUTCOME_COLUMNS) | set(costs) | ({holdout_column} if holdout_column else set())
+    for name in features:
+        if name in outcome:
+            raise LogValidationError(name, "names an outcome of the decision, not its context: "
+                                     "a policy cannot take it as a feature (it would leak "
+                                     "the outcome into the estimate)")
     return _SchemaNames(tuple(features), costs, has_p)
 
 

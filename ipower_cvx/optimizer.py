@@ -10,17 +10,20 @@ the outer loop (:mod:`ipower_cvx.loop`), then chooses the iterate and gates it
 from __future__ import annotations
 
 import inspect
+import logging
+import os
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from . import _memory, history
 from .bounds import OffPolicyEstimator, RowwiseEstimator
 from .constraints import Budget, Constraint
 from .datapass import DataSource, InMemory, compress
-from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError
+from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
 from .estimators import Estimate
 from .logs import LoggedData
 from .loop import HeldOut, LoopResult, OuterLoop, stopping_rules
@@ -30,6 +33,8 @@ from .policies import FAMILIES, GreedyPolicy, Policy
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .reward_models import QTable, QValues, reward_values
 from .trust import SAFETY, SELECTION, TRAIN, Split, choose, deploy_gate, part_of
+
+_log = logging.getLogger("ipower_cvx.optimizer")
 
 #: ``strategy="auto"`` takes the exact program up to this many logged steps and parameters,
 #: the model beyond (docs/scaling.md): the exact program's canonicalisation grows as p^2
@@ -285,15 +290,11 @@ def _sources(args: SimpleNamespace, data: LoggedData | DataSource, split: Split 
     """The data as the loop's pass back end (the training part; in memory, bandit rows
     repeated merged), the training part as logged, the whole log as logged (for checks and
     messages that count rows), and the held-out parts by code."""
-    if isinstance(data, LoggedData):
-        if split is not None and split.column is not None and data.marked is None:
-            raise ParameterError(f"holdout_column = {split.column!r}: read the log with "
-                                 f"LoggedData.from_parquet(..., holdout_column={split.column!r})")
-        whole: DataSource = InMemory(data)
-    elif isinstance(data, DataSource):
-        whole = data
-    else:
-        raise ParameterError(f"fit takes a LoggedData or a DataSource, not {type(data).__name__}")
+    whole = _as_source(args, data)
+    if (split is not None and split.column is not None and isinstance(whole, InMemory)
+            and whole.data.marked is None):
+        raise ParameterError(f"holdout_column = {split.column!r}: read the log with "
+                             f"LoggedData.from_parquet(..., holdout_column={split.column!r})")
     train, held = whole, {}
     if split is not None:
         codes = (SELECTION, SAFETY) if split.safety else (SELECTION,)
@@ -305,10 +306,46 @@ def _sources(args: SimpleNamespace, data: LoggedData | DataSource, split: Split 
     return (InMemory(*merged) if merged is not None else train), train, whole, held
 
 
+def _as_source(args: SimpleNamespace, data: Any) -> DataSource:
+    """fit's front door: a LoggedData or any DataSource as they are; a pandas DataFrame or a
+    pyarrow Table validated into a LoggedData; a path or URI read as ``LoggedData.from_parquet``
+    does, or streamed when the memory guard says it would not fit (as the CLI does). The cost
+    columns read are the budgets', the holdout column the split's."""
+    import pyarrow as pa
+
+    from .datapass import open_source
+
+    if isinstance(data, DataSource):
+        return data
+    if isinstance(data, LoggedData):
+        return InMemory(data)
+    columns = [c.column for c in args.constraints if isinstance(c, Budget)] or "cost"
+    where = dict(cost_column=columns, holdout_column=args.holdout_column)
+    if isinstance(data, pd.DataFrame):
+        return InMemory(LoggedData.from_frame(data, **where))
+    if isinstance(data, pa.Table):
+        return InMemory(LoggedData.from_arrow(data, **where))
+    if isinstance(data, (str, os.PathLike)):
+        try:
+            return open_source(data, **where)
+        except MemoryLimitError as exc:
+            if args.strategy == "exact" or any(c.conservative for c in args.constraints):
+                raise  # both need every step in memory
+            _log.warning("%s needs about %s, %s available: streaming it instead", exc.what,
+                         gib(exc.needed), gib(exc.available))
+            return open_source(data, stream=True, **where)
+    raise ParameterError(f"fit takes a LoggedData, a DataSource, a pandas DataFrame, a pyarrow "
+                         f"Table or a path to Parquet logs, not {type(data).__name__}")
+
+
 def _start(args: SimpleNamespace, source: DataSource, train: DataSource) -> Policy:
     """The starting policy: ``init``, or the family's default, checked on the whole log as
     logged (messages count its rows, before merging), with starting values from ``train``."""
     init = args.init
+    if isinstance(init, GreedyPolicy):  # its log-probabilities are 0 or -inf: no anchor
+        _log.warning("init is the greedy (argmax) form of a policy: starting from its "
+                     "stochastic base")
+        init = init.base
     if init is None:
         family = FAMILIES[args.policy]
         own = {spec["name"]: getattr(args, spec["name"]) for spec in family.hyperparameters}

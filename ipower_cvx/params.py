@@ -201,7 +201,8 @@ _CORE = (
           "rollout): the loop never sees them, and every history row gains their estimates.",
           low=0, high=1, open_low=True, open_high=True, optional=True, group="held",
           metavar="F", rule="in (0, 1)"),
-    Param("seed", 0, "The split's seed (and the reward model's folds).", kind="integer"),
+    Param("seed", 0, "The split's seed (and the reward model's folds).", kind="integer",
+          low=0, high=2 ** 64, open_high=True, rule="a whole number in [0, 2^64)"),
     Param("holdout_column", None, "Hold out the rollouts this boolean or 0/1 column marks "
           "(a split by time, say).", kind="object", group="held", metavar="COL"),
     Param("select", "last", "The iterate returned: the last accepted one, or the one whose "

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pandas as pd
 
 from .errors import MissingExtraError
@@ -47,10 +48,50 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     return ax
 
 
+#: the columns a history must have to be drawn, and those that, present, must be numbers
+REQUIRED = ("iteration", "ips", "ess")
+NUMERIC = ("iteration", "ips", "ci_low", "ci_high", "ess", "holdout_ips", "holdout_ci_low",
+           "holdout_ci_high", "holdout_ess")
+
+
+def read_history(history_csv: str | os.PathLike) -> pd.DataFrame:
+    """A history CSV that ``fit`` wrote, checked: the columns the figure needs, numbers where
+    numbers belong, at least one row, ``selected`` True or False. Anything else is one
+    :class:`~ipower_cvx.errors.LogValidationError` naming the column and the first bad row."""
+    from .errors import LogReadError, LogValidationError
+
+    try:
+        frame = pd.read_csv(history_csv)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise LogReadError(f"{history_csv}: not a history CSV ({str(exc).strip()[:80]})") from None
+    for column in REQUIRED:
+        if column not in frame:
+            raise LogValidationError(column, f"missing: {history_csv} is not a fit's history "
+                                     "(fit --history writes one)")
+    if frame.empty:
+        raise LogValidationError("*", f"{history_csv} holds no row: nothing to draw")
+    for column in (c for c in NUMERIC if c in frame):
+        values = pd.to_numeric(frame[column], errors="coerce")
+        bad = values.isna() & frame[column].notna()
+        if bad.any():
+            raise LogValidationError(column, "must be numeric", int(bad.sum()),
+                                     int(np.flatnonzero(bad.to_numpy())[0]))
+        frame[column] = values
+    if "selected" in frame:
+        words = frame["selected"].astype(str).str.strip().str.lower()
+        known = words.isin(["true", "false", "1", "0"])
+        if not known.all():
+            raise LogValidationError("selected", "must be True or False", int((~known).sum()),
+                                     int(np.flatnonzero(~known.to_numpy())[0]))
+        frame["selected"] = words.isin(["true", "1"])
+    return frame
+
+
 def save_history_plot(history_csv: str | os.PathLike, out: str | os.PathLike) -> None:
-    """Read a history CSV and write its figure to ``out`` (atomically)."""
+    """Read a history CSV (checked by :func:`read_history`) and write its figure to ``out``
+    (atomically)."""
     from ._atomic import atomic_path
 
-    ax = plot_history(pd.read_csv(history_csv))
+    ax = plot_history(read_history(history_csv))
     with atomic_path(out) as tmp:
         ax.figure.savefig(tmp, dpi=120, bbox_inches="tight", format=os.path.splitext(str(out))[1][1:] or "png")

@@ -139,7 +139,7 @@ class RewardModel:
         if self.kind == "hgb":
             model = HistGradientBoostingRegressor(
                 categorical_features="from_dtype" if k is None else [features.shape[1]],
-                random_state=self.seed)
+                random_state=self.seed % 2 ** 32)  # scikit-learn takes 32-bit seeds
             return model.fit(np.column_stack([features, actions]), rewards,
                              sample_weight=weights)
         design = (_continuous_design(features, actions) if k is None

@@ -1,0 +1,285 @@
+"""Hostile inputs, third round (first part): features that leak the outcome, seeds, the memory
+variable, outputs that are not regular files, failures to write (a file-size limit, a full
+disk, a closed pipe, an encoding), a greedy starting policy, and fit's front door."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import resource
+import stat
+import subprocess
+import sys
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from ipower_cvx import (IPower, LoggedData, LogReadError, LogValidationError, OutputError,
+                        ParameterError, Policy, cli)
+from ipower_cvx.datapass import ParquetStream
+from reference import run
+
+
+def _cli(*argv: str, env: dict | None = None) -> tuple[int, str]:
+    err = io.StringIO()
+    old = {k: os.environ.get(k) for k in (env or {})}
+    os.environ.update(env or {})
+    try:
+        with redirect_stderr(err), redirect_stdout(io.StringIO()):
+            code = cli.main(list(map(str, argv)))
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return code, err.getvalue()
+
+
+def _one_line(code: int, err: str, expected: int, *words: str) -> None:
+    lines = err.strip().splitlines()
+    assert code == expected and len(lines) == 1, err
+    assert "Traceback" not in err
+    for word in words:
+        assert word in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("column", ["action", "reward", "propensity", "cost", "rollout"])
+@pytest.mark.parametrize("stream", [False, True], ids=["memory", "streamed"])
+def test_a_feature_that_leaks_the_outcome_is_refused(column, stream, tmp_path):
+    rng = np.random.default_rng(0)
+    n = 40
+    frame = pd.DataFrame({"x_0": rng.normal(size=n), "action": rng.integers(0, 2, n),
+                          "propensity": np.full(n, 0.5), "reward": rng.random(n),
+                          "cost": rng.random(n), "rollout": np.arange(n)})
+    path = tmp_path / "logs.parquet"
+    frame.to_parquet(path, index=False)
+    code, err = _cli("fit", path, "--policy", "logistic", "--features", f"x_0,{column}",
+                     "--iterations", 1, *(["--stream"] if stream else []))
+    _one_line(code, err, 2, f"column '{column}'", "cannot take it as a feature")
+    with pytest.raises(LogValidationError, match="leak the outcome"):
+        LoggedData.from_frame(frame, features=["x_0", column])
+
+
+def test_a_leaking_feature_is_refused_on_dask(sample_path):
+    pytest.importorskip("distributed")
+    from ipower_cvx.datapass import DaskSource
+
+    with pytest.raises(LogValidationError, match="column 'reward'.*leak the outcome"):
+        DaskSource(sample_path, features=["x_0", "reward"], scheduler="local", workers=1)
+
+
+@pytest.mark.parametrize("seed", ["-1", str(2 ** 64), "1.5"])
+def test_seeds_are_whole_numbers_in_0_to_2_to_the_64(seed, sample_path, tmp_path):
+    code, err = _cli("fit", sample_path, "--policy", "softmax", "--holdout", 0.3, "--seed", seed)
+    if seed == "1.5":  # argparse's type check
+        _one_line(code, err, 2, "--seed")
+        return
+    _one_line(code, err, 2, f"seed = {seed}", "[0, 2^64)")
+    policy = tmp_path / "p.json"
+    IPower(iterations=1).fit(LoggedData.from_parquet(sample_path)).policy_.save(policy)
+    code, err = _cli("evaluate", policy, sample_path, "--holdout", 0.3, "--seed", seed)
+    _one_line(code, err, 2, f"seed = {seed}")
+    with pytest.raises(ParameterError, match="seed"):
+        IPower(seed=int(seed), holdout=0.3).fit(LoggedData.from_parquet(sample_path))
+
+
+def test_the_largest_seed_is_taken(sample_path):
+    from ipower_cvx.trust import TRAIN, Split
+
+    data = LoggedData.from_parquet(sample_path)
+    seed = 2 ** 64 - 1
+    opt = IPower(iterations=1, holdout=0.3, seed=seed).fit(data)
+    held = int((Split(holdout=0.3, seed=seed).parts(data.rollout_ids) != TRAIN).sum())
+    assert opt.holdout_estimate_.n_rollouts == held
+
+
+@pytest.mark.parametrize("value", ["inf", "-5G", "-1", "0", "nan", "12X"])
+def test_a_bad_memory_variable_is_one_line(value, sample_path):
+    code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 1,
+                     env={"IPOWER_CVX_MEMORY": value})
+    _one_line(code, err, 2, "IPOWER_CVX_MEMORY", "positive, finite number of bytes")
+
+
+def _special_files(folder: Path) -> dict[str, Path]:
+    fifo = folder / "fifo"
+    os.mkfifo(fifo)
+    files = {"fifo": fifo}
+    device = folder / "null"
+    try:
+        os.mknod(device, stat.S_IFCHR | 0o666, os.makedev(1, 3))  # a /dev/null of our own
+        files["character device"] = device
+    except PermissionError:  # not root: the FIFO and the links stand for the devices
+        pass
+    link = folder / "to-fifo"
+    link.symlink_to(fifo)
+    files["symlink to a fifo"] = link
+    return files
+
+
+def test_outputs_only_ever_replace_regular_files(sample_path, tmp_path):
+    for kind, special in _special_files(tmp_path).items():
+        for flag in ("--out", "--history"):
+            code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 1,
+                             flag, special)
+            _one_line(code, err, 2, flag, "only a regular file is replaced")
+            assert not special.resolve().is_file(), kind  # left as it was
+        with pytest.raises(OutputError, match="only a regular file"):
+            Policy.from_dict({"family": "logistic", "theta": [0.0], "features": [],
+                              "intercept": True}).save(special)
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_symlink_to_a_regular_file_is_written_through(sample_path, tmp_path):
+    target = tmp_path / "real.json"
+    target.write_text("old\n")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 1, "--out", link)
+    assert code == 0, err
+    assert link.is_symlink() and Policy.load(target).family == "softmax"
+
+
+def test_save_names_the_missing_folder(tmp_path):
+    policy = Policy.from_dict({"family": "logistic", "theta": [0.0], "features": [],
+                               "intercept": True})
+    with pytest.raises(OutputError, match=f"folder {tmp_path / 'missing' / 'dir'} does not exist"):
+        policy.save(tmp_path / "missing" / "dir" / "p.json")
+    with pytest.raises(OutputError, match="empty"):
+        policy.save("")
+
+
+def _limited(limit_bytes: int):
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+
+@pytest.mark.parametrize("limit", [0, 1])
+def test_a_file_size_limit_is_one_line_and_leaves_nothing(limit, sample_path, tmp_path):
+    out = tmp_path / "p.json"
+    proc = subprocess.run([sys.executable, "-m", "ipower_cvx", "fit", str(sample_path),
+                           "--policy", "softmax", "--iterations", "1", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300,
+                          preexec_fn=_limited(limit))
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("ipower-cvx")]
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(errors) == 1 and errors[0].startswith("ipower-cvx: output:"), proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # neither file, no temporary
+
+
+def test_a_closed_stdout_stops_quietly_and_a_full_one_is_one_line(sample_path, tmp_path):
+    policy = tmp_path / "p.json"
+    IPower(iterations=1).fit(LoggedData.from_parquet(sample_path)).policy_.save(policy)
+    argv = [sys.executable, "-m", "ipower_cvx", "evaluate", str(policy), str(sample_path),
+            "--json"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # | head: the reader is gone before the answer
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 141 and err == b"", err
+    if Path("/dev/full").exists():
+        with open("/dev/full", "w") as full:
+            proc = subprocess.run(argv, stdout=full, stderr=subprocess.PIPE, text=True,
+                                  timeout=300)
+        _one_line(proc.returncode, proc.stderr, 1, "cannot write to standard output",
+                  "No space left")
+
+
+def test_an_output_encoding_failure_is_not_bad_input(sample_path, tmp_path):
+    folder = tmp_path / "données"
+    folder.mkdir()
+    logs = folder / "logs.parquet"
+    logs.write_bytes(sample_path.read_bytes())
+    policy = tmp_path / "p.json"
+    IPower(iterations=1).fit(LoggedData.from_parquet(logs)).policy_.save(policy)
+    proc = subprocess.run([sys.executable, "-m", "ipower_cvx", "evaluate", str(policy),
+                           str(logs)], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONIOENCODING": "ascii"})
+    _one_line(proc.returncode, proc.stderr, 1, "encoding", "PYTHONIOENCODING=utf-8")
+
+
+def test_a_greedy_init_starts_from_its_stochastic_base(sample_path, tmp_path):
+    data = LoggedData.from_parquet(sample_path)
+    base = IPower(iterations=1).fit(data).policy_
+    greedy = tmp_path / "greedy.json"
+    Policy.from_dict({**base.to_dict(), "deploy": "greedy"}).save(greedy)
+    code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 1,
+                     "--init", greedy, "--out", tmp_path / "p.json")
+    assert code == 0, err
+    assert "starting from its stochastic base" in err
+    from_base = IPower(iterations=1, init=base).fit(data)
+    np.testing.assert_array_equal(Policy.load(tmp_path / "p.json").params,
+                                  from_base.policy_.params)
+
+
+def test_fit_takes_a_frame_a_table_or_a_path(sample_path):
+    expected = IPower(iterations=2).fit(LoggedData.from_parquet(sample_path)).path_
+    for data in (pd.read_parquet(sample_path), pq.read_table(sample_path), str(sample_path),
+                 sample_path):
+        np.testing.assert_array_equal(IPower(iterations=2).fit(data).path_, expected)
+    streamed = IPower(iterations=2).fit(ParquetStream(sample_path)).path_
+    np.testing.assert_allclose(streamed, expected, rtol=1e-9, atol=1e-12)
+    with pytest.raises(LogReadError, match="no such file"):
+        IPower().fit(sample_path.parent / "missing.parquet")
+    for wrong in (np.zeros((3, 3)), [1, 2], None):
+        with pytest.raises(ParameterError, match="fit takes a LoggedData, a DataSource, a "
+                                                 "pandas DataFrame"):
+            IPower().fit(wrong)
+
+
+def test_a_path_that_would_not_fit_is_streamed(sample_path, monkeypatch):
+    expected = IPower(iterations=2).fit(ParquetStream(sample_path)).path_
+    monkeypatch.setenv("IPOWER_CVX_MEMORY", "1M")
+    np.testing.assert_allclose(IPower(iterations=2).fit(sample_path).path_, expected,
+                               rtol=1e-12, atol=1e-14)
+
+
+def test_json_flags_still_print_one_object(sample_path):
+    proc = run("fit", sample_path, "--policy", "softmax", "--iterations", 1, "--json")
+    assert proc.returncode == 0
+    json.loads(proc.stdout)
+
+
+def _history(tmp_path: Path, sample_path: Path) -> Path:
+    out = tmp_path / "p.json"
+    code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 2,
+                     "--out", out)
+    assert code == 0, err
+    return tmp_path / "p.history.csv"
+
+
+def test_plot_checks_its_history_in_one_line(sample_path, tmp_path):
+    pytest.importorskip("matplotlib")
+    history = _history(tmp_path, sample_path)
+    frame = pd.read_csv(history)
+    cases = {"other.csv": (pd.DataFrame({"a": [1, 2]}), "column 'iteration': missing"),
+             "header.csv": (frame.iloc[:0], "holds no row"),
+             "text.csv": (frame.assign(ips=["x"] + list(frame["ips"][1:])),
+                          "column 'ips': must be numeric: 1 row break it, the first is row 0"),
+             "selected.csv": (frame.assign(selected=["no"] * len(frame)),
+                              "column 'selected': must be True or False")}
+    for name, (bad, words) in cases.items():
+        bad.to_csv(tmp_path / name, index=False)
+        code, err = _cli("plot", tmp_path / name, "--out", tmp_path / f"{name}.png")
+        _one_line(code, err, 2, words)
+        assert not (tmp_path / f"{name}.png").exists()
+    (tmp_path / "binary.csv").write_bytes(b"\x00\xff\xfe" * 100)
+    code, err = _cli("plot", tmp_path / "binary.csv", "--out", tmp_path / "b.png")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    from ipower_cvx.plot import read_history
+
+    assert read_history(history)["selected"].dtype == bool
+
+
+def test_plot_under_a_file_size_limit_is_one_line(sample_path, tmp_path):
+    pytest.importorskip("matplotlib")
+    history = _history(tmp_path, sample_path)
+    figure = tmp_path / "fig.png"
+    proc = subprocess.run([sys.executable, "-m", "ipower_cvx", "plot", str(history), "--out",
+                           str(figure)], capture_output=True, text=True, timeout=300,
+                          preexec_fn=_limited(1))
+    _one_line(proc.returncode, proc.stderr, 1, "ipower-cvx: output:")
+    assert not figure.exists() and not list(tmp_path.glob(".*.tmp"))
