@@ -56,7 +56,17 @@ def _on_sigterm(signum, frame):
 
 
 def _features(text: str) -> list[str]:
-    names = [n.strip() for n in text.split(",") if n.strip()]
+    """Comma-separated names (spaces around them dropped), or a JSON list of names, which can
+    name any column: ``--features '[" x", "a,b"]'``."""
+    if text.lstrip().startswith("["):
+        try:
+            names = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise argparse.ArgumentTypeError(f"{text!r}: not a JSON list ({exc.msg})") from None
+        if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+            raise argparse.ArgumentTypeError(f"{text!r}: a JSON list of column names")
+    else:
+        names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
         raise argparse.ArgumentTypeError("--features needs at least one column name")
     return names
@@ -296,6 +306,8 @@ def _check_outputs(command: str, inputs: Sequence[str | None],
     for flag, path in outputs:
         if path is None:
             continue
+        if path == "":
+            raise _UsageError(f"ipower-cvx {command}: {flag} '': an empty path: name a file")
         target = Path(path)
         folder = target.parent
         if target.is_dir():

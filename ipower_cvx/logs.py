@@ -227,7 +227,7 @@ class _SchemaNames:
     has_p: bool
 
 
-def _schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
+def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
                   cost_column: str | Sequence[str] | None, holdout_column: str | None
                   ) -> _SchemaNames:
     """The table's names checked against the schema, before any value is read."""
@@ -551,7 +551,7 @@ class LoggedData:
                       ) -> LoggedData:
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
         array of plain numbers), ``columns`` the names in order."""
-        names = _schema_names(columns, n_rows, features, cost_column, holdout_column)
+        names = schema_names(columns, n_rows, features, cost_column, holdout_column)
         tell_repeats = find_repeats and "rollout" not in columns and n_rows >= _threads.MIN_ROWS
         design, actions, rewards, logp, costs, found = _read_columns(frame, n_rows, names,
                                                                      tell_repeats)

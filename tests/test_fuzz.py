@@ -123,7 +123,10 @@ FLAGS = st.fixed_dictionaries({
         ("--features", "x_0"), ("--features", "x_0,x_1"), ("--features", "missing"),
         ("--no-intercept",), ("--cv", "0"), ("--baseline", "0.5"), ("--strategy", "model"),
         ("--budget-ratio", "0.9"), ("--cost-column", "junk"), ("--batch-rows", "3"),
-        ("--l2", "0"), ("--min-ess", "1"))), max_size=3, unique=True),
+        ("--l2", "0"), ("--min-ess", "1"), ("--features", "x_0,action"),
+        ("--features", "x_0,reward"), ("--seed", "-1"), ("--seed", "18446744073709551616"),
+        ("--holdout", "0.5"))), max_size=3, unique=True),
+    "out": st.sampled_from(("file",) * 9 + ("fifo", "link to fifo", "link to file")),
 })
 
 
@@ -177,6 +180,16 @@ def test_fit_succeeds_or_fails_with_one_typed_line(layout, flags):
         else:
             assume(_write(parts[0], logs))
         out = folder / "policy.json"
+        if flags["out"] != "file":  # an output that is not a regular file must survive
+            special = folder / "special"
+            if "fifo" in flags["out"]:
+                os.mkfifo(special)
+            else:
+                special.write_text("a regular file, written through its link\n")
+            if flags["out"] == "fifo":
+                special.rename(out)
+            else:
+                out.symlink_to(special)
         existing = folder / "keep.csv"
         existing.write_text("untouched\n")
         argv = ["fit", str(logs), "--policy", flags["policy"], "--iterations",
@@ -192,6 +205,8 @@ def test_fit_succeeds_or_fails_with_one_typed_line(layout, flags):
             streamed, streamed_err = _cli([*argv, "--stream"])
             assert (streamed, streamed_err.strip().splitlines()[-1:]) == (
                 code, err.strip().splitlines()[-1:]), (argv, err, streamed_err)
+        if "fifo" in flags["out"]:
+            assert code == 2 and "only a regular file is replaced" in err, (argv, err)
         if code != 0:
             assert sorted(p.name for p in folder.iterdir()) == before, (argv, err)
             return

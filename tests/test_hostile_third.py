@@ -283,3 +283,69 @@ def test_plot_under_a_file_size_limit_is_one_line(sample_path, tmp_path):
                           preexec_fn=_limited(1))
     _one_line(proc.returncode, proc.stderr, 1, "ipower-cvx: output:")
     assert not figure.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_parameters_must_be_json_numbers(tmp_path):
+    from ipower_cvx import PolicyFileError
+
+    for theta in (["1.0", 0.0], [True, 0.0], [[0.0], ["x"]]):
+        with pytest.raises(PolicyFileError, match="JSON numbers"):
+            Policy.from_dict({"family": "logistic", "theta": theta, "features": ["x_0"],
+                              "intercept": False})
+    assert Policy.from_dict({"family": "logistic", "theta": [1, 0.5], "features": ["x_0"],
+                             "intercept": True}).params.tolist() == [1.0, 0.5]
+
+
+def test_cartpole_runs_a_greedy_logistic_policy_and_names_what_it_refuses(tmp_path):
+    pytest.importorskip("gymnasium")
+    from ipower_cvx.adapters.cartpole import STATE_FEATURES, check_policy, roll_out
+    from ipower_cvx import PolicyFileError
+
+    base = {"family": "logistic", "theta": [0.1, 0.2, 0.9, 0.5],
+            "features": list(STATE_FEATURES), "intercept": False}
+    greedy = Policy.from_dict({**base, "deploy": "greedy"})
+    logged = roll_out(check_policy(greedy), 3, 20, seed=1)
+    assert (logged.steps["propensity"] == 1.0).all()  # every action taken surely
+    softmax = Policy.from_dict({"family": "softmax", "theta": [[0.0] * 4] * 2,
+                                "features": list(STATE_FEATURES), "intercept": False,
+                                "n_actions": 2})
+    with pytest.raises(PolicyFileError, match="logistic policy \\(or its greedy form\\), not a "
+                                              "softmax policy"):
+        check_policy(softmax)
+
+
+def test_any_column_can_be_named_in_features(tmp_path):
+    rng = np.random.default_rng(1)
+    n = 50
+    frame = pd.DataFrame({" padded": rng.normal(size=n), "a,b": rng.normal(size=n),
+                          "action": rng.integers(0, 2, n), "propensity": np.full(n, 0.5),
+                          "reward": rng.random(n)})
+    path = tmp_path / "logs.parquet"
+    frame.to_parquet(path, index=False)
+    out = tmp_path / "p.json"
+    code, err = _cli("fit", path, "--policy", "logistic", "--iterations", 1,
+                     "--features", '[" padded", "a,b"]', "--out", out)
+    assert code == 0, err
+    assert Policy.load(out).features == (" padded", "a,b")
+    code, err = _cli("fit", path, "--policy", "logistic", "--features", '[" padded"')
+    _one_line(code, err, 2, "not a JSON list")
+    code, err = _cli("fit", path, "--policy", "logistic", "--features", " padded")
+    _one_line(code, err, 2, "column 'padded'")  # without JSON, names are stripped
+
+
+def test_an_empty_out_is_named_as_empty(sample_path):
+    code, err = _cli("fit", sample_path, "--policy", "softmax", "--out", "")
+    _one_line(code, err, 2, "--out '': an empty path")
+
+
+def test_the_piece_cache_inside_the_log_folder_is_skipped_by_the_reader(sample_path, tmp_path):
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    (folder / "part-0.parquet").write_bytes(sample_path.read_bytes())
+    source = ParquetStream(folder, cache_dir=folder)
+    IPower(iterations=1).fit(source)  # the cache file is written during the fit
+    cached = [p.name for p in folder.iterdir() if p.suffix == ".f64"]
+    assert cached and all(name.startswith(".") for name in cached)
+    # a reader of the folder meanwhile (or after a SIGKILL left the file) skips it
+    assert LoggedData.from_parquet(folder).n_steps == LoggedData.from_parquet(sample_path).n_steps
+    source.close()

@@ -49,10 +49,12 @@ def linear_policy(theta) -> LogisticPolicy:
     return LogisticPolicy(theta, features=STATE_FEATURES, intercept=False)
 
 
-def check_policy(policy: Policy) -> LogisticPolicy:
-    """A policy Cartpole can run: logistic over exactly the state features."""
-    if not isinstance(policy, LogisticPolicy):
-        raise PolicyFileError(f"Cartpole has two actions: it takes a logistic policy, not {policy.family}")
+def check_policy(policy: Policy) -> Policy:
+    """A policy Cartpole can run: logistic (stochastic, or its greedy form) over exactly the
+    state features."""
+    if policy.family != "logistic":
+        raise PolicyFileError(f"Cartpole has two actions: it takes a logistic policy (or its "
+                              f"greedy form), not a {policy.family} policy")
     if tuple(policy.features) != STATE_FEATURES:
         raise PolicyFileError(f"a Cartpole policy takes the features {list(STATE_FEATURES)}, "
                               f"this one takes {list(policy.features)}")

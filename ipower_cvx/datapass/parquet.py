@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LogValidationError, ParameterError
-from ..logs import LoggedData, parquet_parts, present_costs, schema_columns, unreadable
+from ..logs import LoggedData, parquet_parts, schema_columns, schema_names, unreadable
 from ..trust import Part
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_summary,
                    _chunk_totals)
@@ -90,7 +90,7 @@ class PieceCache:
             raise ParameterError(f"cache_dir {folder}: the decoded log needs about "
                              f"{needed_bytes / 2**30:.1f} GiB, {free / 2**30:.1f} GiB free "
                              "(choose another folder, or stream without a cache)")
-        handle, self.path = tempfile.mkstemp(prefix="ipower-cvx-", suffix=".f64", dir=folder)
+        handle, self.path = tempfile.mkstemp(prefix=".ipower-cvx-", suffix=".f64", dir=folder)
         self._file: Any = os.fdopen(handle, "wb")
         self._remove = weakref.finalize(self, _remove_file, self.path)
         self.pieces: list[tuple[int, int, int, int]] = []  # (byte offset, rows, width, columns)
@@ -196,9 +196,9 @@ class _ParquetSource(DataSource):
         self.path = Path(path)
         self._parts = parquet_parts(self.path)
         names = self._parts.schema.names
-        self.cost_columns = present_costs(cost_column, names)
-        if holdout_column is not None and holdout_column not in names:
-            raise LogValidationError(holdout_column, "holdout column is missing")
+        # the rules on names, in the order the in-memory reader applies them: one set of rules
+        self.cost_columns = schema_names(names, self._parts.rows, features, cost_column,
+                                         holdout_column).costs
         self.columns = schema_columns(names, features, cost_column, holdout_column)
         # the pieces are read with the cost columns the schema has
         self.features, self.cost_column, self.batch_rows = features, self.cost_columns, batch_rows

@@ -88,6 +88,18 @@ def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return out
 
 
+def _numbers_only(value: Any) -> bool:
+    """Whether a JSON value is a number, or a list whose every leaf is one."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            stack.extend(item)
+        elif isinstance(item, bool) or not isinstance(item, (int, float)):
+            return False
+    return True
+
+
 class Policy(ABC):
     """A stochastic policy pi_theta(a | x), log-concave in its parameters.
 
@@ -330,6 +342,9 @@ class Policy(ABC):
             raise PolicyFileError("'features' must be a list of column names")
         if not isinstance(spec["intercept"], bool):
             raise PolicyFileError("'intercept' must be true or false")
+        if not _numbers_only(spec["theta"]):
+            raise PolicyFileError("'theta' must be a (nested) list of JSON numbers (no strings, "
+                                  "no true/false)")
         try:
             theta = np.asarray(spec["theta"], dtype=np.float64)
         except (TypeError, ValueError):
