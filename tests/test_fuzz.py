@@ -90,22 +90,28 @@ def frames(draw, n=None):
     return pd.DataFrame(columns)
 
 
-def _write(frame: pd.DataFrame, path: Path) -> bool:
+def _write(frame: pd.DataFrame, path: Path, partition: str | None = None) -> bool:
     import pyarrow as pa
 
     try:
-        frame.to_parquet(path, index=False)
+        frame.to_parquet(path, index=False,
+                         **({"partition_cols": [partition]} if partition else {}))
         return True
-    except (pa.ArrowException, ValueError, TypeError, OverflowError):
+    except (pa.ArrowException, ValueError, TypeError, OverflowError, KeyError):
         return False  # a table Parquet cannot store is not the loader's to judge
 
 
 @st.composite
 def layouts(draw):
     """(how to lay the log out, its frames): one file, a folder of parts (whose second part
-    may differ in columns or dtypes), or bytes that are not Parquet."""
-    kind = draw(st.sampled_from(("file", "file", "folder", "garbage")))
+    may differ in columns or dtypes), a Hive-partitioned folder (by its rollout or step
+    column: the key's values in the folder names), or bytes that are not Parquet."""
+    kind = draw(st.sampled_from(("file", "file", "folder", "hive", "garbage")))
     first = draw(frames())
+    if kind == "hive":
+        key = draw(st.sampled_from(("rollout", "step")))
+        assume(key in first.columns and first[key].notna().all())
+        return f"hive:{key}", [first]
     if kind != "folder":
         return kind, [first]
     second = first.sample(frac=1.0, random_state=0).reset_index(drop=True)
@@ -170,8 +176,10 @@ def test_fit_succeeds_or_fails_with_one_typed_line(layout, flags):
     kind, parts = layout
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        logs = folder / ("logs" if kind == "folder" else "logs.parquet")
-        if kind == "garbage":
+        logs = folder / ("logs" if kind == "folder" or kind.startswith("hive") else "logs.parquet")
+        if kind.startswith("hive"):
+            assume(_write(parts[0], logs, partition=kind.split(":")[1]))
+        elif kind == "garbage":
             logs.write_bytes(b"PAR1" + os.urandom(64) + b"PAR1")
         elif kind == "folder":
             logs.mkdir()

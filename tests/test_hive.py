@@ -79,12 +79,13 @@ def _fit_line(path, *flags):
 @pytest.mark.parametrize("stream", [[], ["--stream"]], ids=["memory", "streamed"])
 def test_partition_keys_follow_the_rules_in_one_line(tmp_path, stream):
     frame, _, folder = _rollout_logs(tmp_path)
-    # a key named as a column of the files too
-    both = tmp_path / "both"
-    frame.assign(day=1).to_parquet(both, partition_cols=["rollout"], index=False)
-    (both / "rollout=0").rename(both / "rollout=0x")  # a key value that is not a number
-    line = _fit_line(both, *stream)
-    assert "column 'rollout'" in line and "whole number" in line
+    # a key whose values are not all numbers is a string column, and the rollout column's
+    # rule says so, as for a string column in the files
+    text = tmp_path / "text"
+    frame.to_parquet(text, partition_cols=["rollout"], index=False)
+    (text / "rollout=0").rename(text / "rollout=0x")
+    line = _fit_line(text, *stream)
+    assert "column 'rollout': must be numeric, found dtype str" in line
     # parts in folders of other keys
     mixed = tmp_path / "mixed"
     frame.to_parquet(mixed, partition_cols=["rollout"], index=False)

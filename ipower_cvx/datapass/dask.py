@@ -10,14 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ClusterError, IPowerError, MissingExtraError, first_line
-from ..logs import unreadable
+from ..logs import add_keys, unreadable
 from .base import BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, _apply
 from .parquet import _bar, _ParquetSource, _trusted_chunk, _validated_chunk
 
 _log = logging.getLogger("ipower_cvx.datapass")
 
 
-def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids, trusted,
+def _dask_piece(piece: tuple[str, int, int, dict], columns, features, cost_column, ids, trusted,
                 part, fn, args):
     """On a worker: read one row group, validate it (unless a one-step log already validated),
     run ``fn`` on it."""
@@ -25,9 +25,11 @@ def _dask_piece(piece: tuple[str, int, int], columns, features, cost_column, ids
 
     import pyarrow as pa
 
-    path, row_group, offset = piece
+    path, row_group, offset, keys = piece
+    stored = [c for c in columns if c not in keys]
     try:
-        table = pq.ParquetFile(path).read_row_group(row_group, columns=columns)
+        table = add_keys(pq.ParquetFile(path).read_row_group(row_group, columns=stored),
+                         {name: key for name, key in keys.items() if name in columns})
     except (pa.ArrowException, OSError) as exc:
         raise unreadable(f"{path} (row group {row_group})", exc) from None
     chunk = (_trusted_chunk(table, offset, features, cost_column, part) if trusted
@@ -80,7 +82,7 @@ class DaskSource(_ParquetSource):
             raise
 
     def _piece_rows(self) -> int:  # a piece is a row group
-        offsets = [offset for _, _, offset in self._pieces()] + [self._parts.rows]
+        offsets = [offset for _, _, offset, _ in self._pieces()] + [self._parts.rows]
         return int(np.diff(offsets).max())
 
     def _wait_for_workers(self, seconds: float) -> None:
@@ -96,19 +98,24 @@ class DaskSource(_ParquetSource):
                                f"{seconds:g} s: start one (dask worker {self.scheduler}) or "
                                "wait longer (--wait-workers)") from None
 
-    def _pieces(self) -> list[tuple[str, int, int]]:
+    def _pieces(self) -> list[tuple[str, int, int, dict]]:
         if not hasattr(self, "_piece_list"):
             import pyarrow as pa
             import pyarrow.parquet as pq
 
             pieces, offset = [], 0
-            for path in self._parts.files:
+            parts = self._parts
+            for i, path in enumerate(parts.files):
+                # the file's partition keys, with their types, go with each of its pieces
+                keys = ({} if not parts.keys else
+                        {name: (value, parts.schema.field(name).type)
+                         for name, value in parts.keys[i].items()})
                 try:
                     meta = pq.ParquetFile(path).metadata
                 except (pa.ArrowException, OSError) as exc:
                     raise unreadable(path, exc) from None
                 for g in range(meta.num_row_groups):
-                    pieces.append((str(Path(path).resolve()), g, offset))
+                    pieces.append((str(Path(path).resolve()), g, offset, keys))
                     offset += meta.row_group(g).num_rows
             self._piece_list = pieces
         return self._piece_list

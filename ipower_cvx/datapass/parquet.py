@@ -335,10 +335,13 @@ class ParquetStream(_ParquetSource):
             width = len(self.feature_names) + 6  # design with its 1, four columns, row ids
             writer = self._cache = PieceCache(self.cache_dir, 8 * width * self.n_steps)
         offset = 0
-        for path in self._parts.files:
-            for batch in _batches(path, self.batch_rows, self.columns):
+        parts = self._parts
+        for i, path in enumerate(parts.files):
+            for batch in _batches(path, self.batch_rows, parts.file_columns(self.columns)):
                 if batch.num_rows == 0:
                     continue
+                if parts.keys:
+                    batch = parts.with_keys(i, batch, self.columns)
                 if self._validated and self.one_step:
                     chunk = _trusted_chunk(batch, offset, self.features, self.cost_column,
                                            self.part)
