@@ -67,7 +67,11 @@ def optimal_baseline(returns: np.ndarray, weights: np.ndarray,
 
     It is the mean return when every weight is 1. ``counts`` repeats rollout i ``counts[i]`` times.
     """
-    w2 = (weights / weights.max()) ** 2  # scale-free, so no overflow
+    top = float(weights.max())
+    if not top > 0:  # every weight underflowed to 0: any b gives (R - b) w = 0; take the
+        w2 = np.ones_like(returns)  # mean return, as for weights all alike
+    else:
+        w2 = (weights / top) ** 2  # scale-free, so no overflow
     if counts is not None:
         w2 = w2 * counts
     return float(returns @ w2 / w2.sum())

@@ -279,7 +279,7 @@ def check_together(p: dict[str, Any]) -> None:
     objective = p["objective"] = resolve_objective(p["objective"], SimpleNamespace(**p))
     model = p["reward_model"]
     if model is None and objective.needs_reward_model:
-        raise ParameterError("objective = 'dr' needs reward_model: one of "
+        raise ParameterError(f"objective = {objective.name!r} needs reward_model: one of "
                              f"{', '.join(REWARD_MODELS)}, or a QTable of precomputed q columns")
     if isinstance(model, QTable) and not family.discrete:
         raise ParameterError("precomputed q columns give q at each discrete action: a "

@@ -83,3 +83,13 @@ def test_the_logging_policys_moments_are_the_weighted_ones_with_weights_one(cap)
         general = WeightMoments.of(values, np.zeros(301), cap, m).estimate().to_dict()
         for key, value in general.items():
             assert fast[key] == pytest.approx(value, rel=1e-13, nan_ok=True), key
+
+
+def test_the_optimal_baseline_of_weights_that_all_underflowed_is_the_mean_return():
+    from ipower_cvx.estimators import optimal_baseline
+
+    returns = np.array([1.0, 2.0, 6.0])
+    assert optimal_baseline(returns, np.zeros(3)) == pytest.approx(3.0)
+    assert optimal_baseline(returns, np.zeros(3), np.array([1.0, 1.0, 2.0])) == pytest.approx(3.75)
+    w = np.array([1.0, 2.0, 0.0])  # and otherwise sum R w^2 / sum w^2
+    assert optimal_baseline(returns, w) == pytest.approx((1 + 8) / 5)

@@ -349,3 +349,20 @@ def test_the_piece_cache_inside_the_log_folder_is_skipped_by_the_reader(sample_p
     # a reader of the folder meanwhile (or after a SIGKILL left the file) skips it
     assert LoggedData.from_parquet(folder).n_steps == LoggedData.from_parquet(sample_path).n_steps
     source.close()
+
+
+@pytest.mark.parametrize("rows, action, reward", [(1, 32, 1.0), (2, 38, 1.0), (2, 39, 0.0)])
+def test_a_degenerate_log_fails_as_a_solver_failure_not_a_bug(rows, action, reward, tmp_path):
+    """A row or two, a learned sigma: the surrogate's curvature is not finite near a zero
+    precision (one row); the weights underflow to subnormals and CVXPY refuses the scaled
+    data; or they underflow to 0, where b* = 0 / 0 (now the mean return). Found by the fuzz
+    once every error that is not ours became a traceback: numpy's and CVXPY's ValueErrors
+    used to pass for bad input."""
+    path = tmp_path / "logs.parquet"
+    pd.DataFrame({"x_0": [0.0] * rows, "action": [action] * rows, "propensity": [1.0] * rows,
+                  "reward": [reward] * rows, "x_1": [0.0] * rows}).to_parquet(path, index=False)
+    code, err = _cli("fit", path, "--policy", "gaussian", "--iterations", 1,
+                     "--out", tmp_path / "p.json")
+    assert code in (0, 1) and "Traceback" not in err, err
+    if code == 1:
+        assert err.strip().splitlines()[-1].startswith("ipower-cvx: solver:"), err

@@ -335,6 +335,10 @@ class _TrustRegion:
                                                      else 1)
         except ValueError:  # outside the family's domain
             return -np.inf, None, None
+        with np.errstate(invalid="ignore"):
+            finite = np.isfinite(grad).all() and (hess is None or np.isfinite(hess).all())
+        if not finite:  # at the edge of the domain (a zero precision): no step from here
+            return -np.inf, None, None
         value, grad = value - l2 * float(theta @ theta), grad - 2 * l2 * theta
         if self.hessian == "dense":
             return value, grad, Curvature(np.arange(n)[None], (2 * l2 * np.eye(n) - hess)[None])
@@ -383,7 +387,8 @@ class _TrustRegion:
         value, grad, curvature = self.evaluate(params)
         scale = self.scale = surrogate.scale  # after the first pass, which a row-wise bound
         if grad is None:                      # sums it in
-            raise SolverError("the anchor is outside the family's domain", "domain",
+            raise SolverError("the surrogate is not finite at the anchor (outside the family's "
+                              "domain, or a degenerate log)", "domain",
                               "Start from a valid policy (--init)")
         first_norm = float(np.linalg.norm(grad)) or 1.0
         radius = preconditioner = None

@@ -52,7 +52,9 @@ def solve_in_turn(problem: cp.Problem, tries: list[tuple[str, dict]],
                 warnings.simplefilter("ignore")  # an inaccurate status is the caller's to judge
                 # no warm start: after a failed solve CVXPY would reuse the failed state
                 problem.solve(solver=name, warm_start=False, **settings)
-        except cp.error.SolverError as exc:
+        except (cp.error.SolverError, ValueError) as exc:
+            # CVXPY refuses data that are not finite with a ValueError (weights that underflow
+            # to subnormals make the scaled terms overflow): a solver status, not a bug
             statuses.append(f"solver_error ({first_line(exc)})")
             continue
         statuses.append(problem.status)
