@@ -51,13 +51,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, target)
-    except OSError as exc:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, IPowerError):  # ours, already typed
-            raise
-        raise OutputError(f"{path}: cannot be written: {exc.strerror or exc}") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and not isinstance(exc, IPowerError):  # the machine's
+            raise OutputError(f"{path}: cannot be written: {exc.strerror or exc}") from None
         raise
 
 

@@ -6,7 +6,7 @@
 each iterate one pass gives the training estimates, the held-out evaluator
 (:class:`HeldOut`) adds every candidate form's held-out estimates, and the stopping rules
 (:class:`Tolerance`, :class:`EssFloor`, :class:`HeldOutStall`) are asked in turn. The loop
-writes :class:`~ipower_cvx.history.HistoryRow` s; choosing among them and the deploy gate come
+writes one :class:`~ipower_cvx.history.HistoryRow` per iterate; choosing among them and the deploy gate come
 after it (:mod:`ipower_cvx.trust`).
 """
 
