@@ -323,14 +323,47 @@ def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray
     rollout = _integer_column(frame, "rollout")
     step = _integer_column(frame, "step") if "step" in columns else rows
     order = np.lexsort((step, rollout))
-    r_sorted, s_sorted = rollout[order], step[order]
-    same = (r_sorted[1:] == r_sorted[:-1]) & (s_sorted[1:] == s_sorted[:-1])
-    if same.any():
-        dup_rows = np.sort(np.concatenate([order[1:][same], order[:-1][same]]))
-        raise LogValidationError("step", "each (rollout, step) pair must appear once",
-                                 int(same.sum()), int(dup_rows[0]))
+    r_sorted = rollout[order]
+    _refuse_repeats(r_sorted, step[order], order)
     starts = np.flatnonzero(np.r_[True, r_sorted[1:] != r_sorted[:-1]])
     return order, starts, r_sorted[starts]
+
+
+def integer_storage(column: Any) -> bool:
+    """Whether a column (a numpy array from Arrow, a pandas Series, or an Arrow type) stores
+    integers."""
+    if isinstance(column, np.ndarray):
+        return column.dtype.kind in "iu"
+    if isinstance(column, pd.Series):
+        return pd.api.types.is_integer_dtype(column) and not pd.api.types.is_bool_dtype(column)
+    import pyarrow as pa
+
+    return pa.types.is_integer(column)
+
+
+def _refuse_repeats(rollouts: np.ndarray, steps: np.ndarray, rows: np.ndarray) -> None:
+    """Refuse a (rollout, step) pair given twice, in pairs sorted by (rollout, step) with the
+    input row of each: the repeats counted, the first of their rows named."""
+    same = (rollouts[1:] == rollouts[:-1]) & (steps[1:] == steps[:-1])
+    if same.any():
+        first = min(rows[1:][same].min(), rows[:-1][same].min())
+        raise LogValidationError("step", "each (rollout, step) pair must appear once",
+                                 int(same.sum()), int(first))
+
+
+def refuse_repeated_pairs(rollouts: np.ndarray, steps: np.ndarray, rows: np.ndarray) -> None:
+    """The in-memory rule on repeated (rollout, step) pairs, for pairs gathered from several
+    pieces of a log (each piece's own were checked as it was read)."""
+    order = np.lexsort((steps, rollouts))
+    _refuse_repeats(rollouts[order], steps[order], rows[order])
+
+
+def arrow_steps(table: Any, source_rows: np.ndarray) -> np.ndarray | None:
+    """The ``step`` values of a validated Arrow table's rows ``source_rows`` (None without a
+    step column: steps are then the rows' order, which never repeats)."""
+    if "step" not in table.column_names:
+        return None
+    return _integer_column(_ArrowColumns(table.select(["step"])), "step")[source_rows]
 
 
 @dataclass(frozen=True, eq=False)
@@ -361,6 +394,10 @@ class LoggedData:
         The row each step came from in the input, for messages.
     marked : ndarray of shape (n_rollouts,) or None
         Whether each rollout is marked held out, when a holdout column was read.
+    integer_actions : bool
+        Whether the input stored the actions as integers: a log of discrete actions, whose
+        propensities are probabilities (a Gaussian policy's densities cannot be weighed
+        against them).
     design_with_intercept : ndarray of shape (n_steps, n_features + 1) or None
         The features, then a column of ones: the design matrix of a policy with an intercept.
         The readers write the features straight into it (``features`` is a view of it), so
@@ -381,6 +418,7 @@ class LoggedData:
     #: the names of the cost columns (``costs``' columns), empty without costs
     cost_columns: tuple[str, ...] = ()
     design_with_intercept: np.ndarray | None = field(default=None, repr=False)
+    integer_actions: bool = False
 
     def __post_init__(self) -> None:
         for name in ("features", "actions", "log_propensities", "rewards", "costs",
@@ -428,7 +466,8 @@ class LoggedData:
                           log_propensities=take(self.log_propensities),
                           rewards=take(self.rewards), costs=take(self.costs),
                           source_rows=take(self.source_rows), design_with_intercept=design,
-                          cost_columns=self.cost_columns, **rollout_fields)
+                          cost_columns=self.cost_columns, integer_actions=self.integer_actions,
+                          **rollout_fields)
 
     # ---------------------------------------------------------------- sizes and sums
     @property
@@ -571,7 +610,8 @@ class LoggedData:
                    costs=None if costs is None else take(costs), rollout_ids=rollout_ids,
                    starts=starts.astype(np.int64, copy=False),
                    source_rows=order.astype(np.int64, copy=False), marked=marked,
-                   cost_columns=names.costs, design_with_intercept=design)
+                   cost_columns=names.costs, design_with_intercept=design,
+                   integer_actions=integer_storage(frame["action"]))
         if found is not None:  # the cached property, settled above by a column other than
             data.__dict__["distinct_steps"] = found  # the features (tried on first use)
         return data
@@ -788,8 +828,15 @@ def _part_files(path: Path) -> list[Path]:
     '_' are skipped: Spark's _SUCCESS, hidden files)."""
     if path.is_file():
         return [path]
-    return sorted(p for p in path.rglob("*") if p.is_file() and not any(
-        part.startswith((".", "_")) for part in p.relative_to(path).parts))
+
+    def unlisted(exc: OSError) -> None:  # a folder that cannot be read is not an empty one
+        raise LogReadError(f"{exc.filename}: cannot list this folder ({exc.strerror})")
+
+    found = []
+    for folder, subfolders, names in os.walk(path, onerror=unlisted, followlinks=True):
+        subfolders[:] = [name for name in subfolders if not name.startswith((".", "_"))]
+        found += [Path(folder, name) for name in names if not name.startswith((".", "_"))]
+    return sorted(file for file in found if file.is_file())
 
 
 def parquet_parts(path: str | os.PathLike) -> ParquetParts:

@@ -74,6 +74,101 @@ def test_a_leaking_feature_is_refused_on_dask(sample_path):
         DaskSource(sample_path, features=["x_0", "reward"], scheduler="local", workers=1)
 
 
+def _two_pieces(folder: Path, second_steps: list[int]) -> pd.DataFrame:
+    """A rollout log in two files: rollouts 0-49 with steps 0, 2, 4 in the first, rollouts
+    40-59 with ``second_steps`` in the second (so rollouts 40-49 span both); the whole log."""
+    rng = np.random.default_rng(3)
+    folder.mkdir()
+
+    def part(rollouts: np.ndarray, steps: list[int]) -> pd.DataFrame:
+        n = rollouts.size * len(steps)
+        return pd.DataFrame({"rollout": np.repeat(rollouts, len(steps)),
+                             "step": np.tile(steps, rollouts.size), "x_0": rng.normal(size=n),
+                             "action": rng.integers(0, 2, n), "propensity": 0.5,
+                             "reward": rng.random(n)})
+
+    pieces = [part(np.arange(50), [0, 2, 4]), part(np.arange(40, 60), second_steps)]
+    for name, piece in zip("ab", pieces):
+        piece.to_parquet(folder / f"{name}.parquet", index=False)
+    return pd.concat(pieces, ignore_index=True)
+
+
+def test_a_pair_repeated_across_pieces_is_refused_as_in_memory(tmp_path):
+    whole = _two_pieces(tmp_path / "logs", [1, 3, 4])  # step 4 of rollouts 40-49, twice
+    with pytest.raises(LogValidationError) as in_memory:
+        LoggedData.from_frame(whole)
+    assert (in_memory.value.n_bad, in_memory.value.first_row) == (10, 122)  # rollout 40's
+    with pytest.raises(LogValidationError) as streamed:
+        ParquetStream(tmp_path / "logs", batch_rows=64)  # pieces split inside files too
+    assert str(streamed.value) == str(in_memory.value)
+    code, err = _cli("fit", tmp_path / "logs", "--policy", "logistic", "--stream")
+    _one_line(code, err, 2, str(in_memory.value))
+
+
+def test_a_pair_repeated_across_pieces_is_refused_on_dask(tmp_path):
+    pytest.importorskip("distributed")
+    from ipower_cvx.datapass import DaskSource
+
+    whole = _two_pieces(tmp_path / "logs", [1, 3, 4])
+    with pytest.raises(LogValidationError) as in_memory:
+        LoggedData.from_frame(whole)
+    with pytest.raises(LogValidationError) as on_dask:
+        DaskSource(tmp_path / "logs", scheduler="local", workers=1)
+    assert str(on_dask.value) == str(in_memory.value)
+
+
+def test_interleaved_steps_across_pieces_are_no_repeat(tmp_path):
+    """Rollouts 40-49 hold steps 0, 2, 4 in one file and 1, 3, 5 in the other: their ranges
+    overlap, the exact check runs and finds no repeat, and the fit is the in-memory one."""
+    whole = _two_pieces(tmp_path / "logs", [1, 3, 5])
+    streamed = ParquetStream(tmp_path / "logs", batch_rows=64)
+    reference = LoggedData.from_frame(whole)
+    assert streamed.n_rollouts == reference.n_rollouts == 60
+    np.testing.assert_allclose(streamed.totals.returns, reference.returns, rtol=1e-12)
+    fits = [IPower(policy="logistic", iterations=2).fit(source).policy_.theta
+            for source in (streamed, reference)]
+    np.testing.assert_allclose(fits[0], fits[1], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("stream", [False, True], ids=["memory", "streamed"])
+def test_a_gaussian_policy_meets_a_discrete_log_in_one_line(stream, sample_path, tmp_path):
+    """The bundled bandit log stores its actions as int64: probabilities, not densities."""
+    rule = "is stored as integers, the actions of a discrete log"
+    flags = ["--stream"] if stream else []
+    code, err = _cli("fit", sample_path, "--policy", "gaussian", "--iterations", 1,
+                     "--out", tmp_path / "g.json", *flags)
+    _one_line(code, err, 2, "column 'action'", rule)
+    assert not (tmp_path / "g.json").exists()
+    frame = pd.read_parquet(sample_path)
+    real = tmp_path / "real.parquet"  # the same log with its actions stored as floats
+    frame.astype({"action": float}).to_parquet(real, index=False)
+    code, err = _cli("fit", real, "--policy", "gaussian", "--iterations", 1,
+                     "--out", tmp_path / "g.json", *flags)
+    assert code == 0, err
+    code, err = _cli("evaluate", tmp_path / "g.json", sample_path)
+    _one_line(code, err, 2, "column 'action'", rule)
+    with pytest.raises(LogValidationError, match=rule):
+        IPower(policy="gaussian", iterations=1).fit(
+            ParquetStream(sample_path) if stream else LoggedData.from_frame(frame))
+
+
+def test_an_unreadable_folder_is_not_an_empty_one(tmp_path, monkeypatch):
+    """As root no permission bit refuses a listing, so the refusal is the operating system's
+    error raised where it would be."""
+    _two_pieces(tmp_path / "logs", [1, 3, 5])
+    (tmp_path / "logs" / "day=3").mkdir()
+    listing = os.scandir
+
+    def refused(path="."):
+        if Path(path).name == "day=3":
+            raise PermissionError(13, "Permission denied", str(path))
+        return listing(path)
+
+    monkeypatch.setattr(os, "scandir", refused)
+    with pytest.raises(LogReadError, match=r"day=3: cannot list this folder \(Permission denied"):
+        LoggedData.from_parquet(tmp_path / "logs")
+
+
 @pytest.mark.parametrize("seed", ["-1", str(2 ** 64), "1.5"])
 def test_seeds_are_whole_numbers_in_0_to_2_to_the_64(seed, sample_path, tmp_path):
     code, err = _cli("fit", sample_path, "--policy", "softmax", "--holdout", 0.3, "--seed", seed)

@@ -20,8 +20,8 @@ multiplicities, the coefficients of the current bound), never the steps. The bac
   cluster (``"local"`` starts a LocalCluster) and reduces the sums on the driver.
 
 Each piece is validated by :meth:`LoggedData.from_frame` as it is read, with row numbers of the
-whole input in its errors. Only the schema's per-row rules can be checked piecewise: a repeated
-``(rollout, step)`` pair is caught inside a piece but not across two.
+whole input in its errors. A ``(rollout, step)`` pair repeated across two pieces is found from
+each piece's first and last step per rollout (see ``_ParquetSource._refuse_repeats_across``).
 """
 
 from __future__ import annotations

@@ -34,6 +34,9 @@ class Chunk:
     #: the same chunk serves every pass (in memory): it keeps what one pass selected for the
     #: next (see :func:`_weighted_rows`)
     persistent: bool = False
+    #: the step values, in the order of ``data``'s steps, of a validated piece of a log with a
+    #: step column (for the check of repeated pairs across pieces); None otherwise
+    steps: np.ndarray | None = None
 
     @property
     def rollouts(self) -> np.ndarray | slice:
@@ -91,9 +94,22 @@ class RolloutTotals:
 
 # ------------------------------------------------------------------ chunk functions (picklable)
 def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
+    """(rollout ids, returns, logging log-likelihoods, costs, steps, and the first and last
+    step of each rollout when the log has a step column) of a piece."""
     d = chunk.data
-    costs = d.total_costs
-    return (d.rollout_ids, d.returns, d.logging_loglik, costs, d.n_steps)
+    spans = None
+    if chunk.steps is not None:
+        last = np.append(d.starts[1:], d.n_steps) - 1
+        spans = np.column_stack([chunk.steps[d.starts], chunk.steps[last]])
+    return (d.rollout_ids, d.returns, d.logging_loglik, d.total_costs, d.n_steps, spans)
+
+
+def _chunk_pairs(chunk: Chunk, rollouts: np.ndarray) -> tuple:
+    """(rollout id, step, input row) of each of the piece's steps in ``rollouts`` (sorted)."""
+    d = chunk.data
+    ids = d.per_step(d.rollout_ids)
+    keep = np.isin(ids, rollouts, assume_unique=False)
+    return ids[keep], chunk.steps[keep], d.source_rows[keep]
 
 
 def _chunk_summary(chunk: Chunk, _policy: Policy | None = None) -> tuple:
@@ -247,6 +263,8 @@ class DataSource(ABC):
     piece_rows: int
     #: the cost columns it holds, in the order of ``totals.costs``' columns
     cost_columns: tuple[str, ...] = ()
+    #: whether the input stores the actions as integers (see LoggedData.integer_actions)
+    integer_actions: bool = False
 
     @property
     def has_costs(self) -> bool:

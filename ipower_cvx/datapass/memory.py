@@ -61,7 +61,7 @@ class InMemory(DataSource):
                   else np.asarray(counts, float))
         self.one_step = data.n_rollouts == data.n_steps
         self.return_range = (float(data.returns.min()), float(data.returns.max()))
-        self.cost_columns = data.cost_columns
+        self.cost_columns, self.integer_actions = data.cost_columns, data.integer_actions
         self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,
                                     logging_loglik=data.logging_loglik, costs=data.total_costs,
                                     counts=counts, n_steps=data.n_steps, merged=merged)

@@ -15,10 +15,11 @@ from typing import Any
 import numpy as np
 
 from ..errors import LogValidationError, ParameterError
-from ..logs import LoggedData, parquet_parts, schema_columns, schema_names, unreadable
+from ..logs import (LoggedData, arrow_steps, integer_storage, parquet_parts, refuse_repeated_pairs, schema_columns,
+                    schema_names, unreadable)
 from ..trust import Part
-from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_summary,
-                   _chunk_totals)
+from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
+                   _chunk_summary, _chunk_totals)
 
 
 def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
@@ -159,7 +160,7 @@ def _read_chunk(table, offset: int, features, cost_column,
     if bandit:
         return Chunk(data, data.rollout_ids)
     index = None if ids is None else np.searchsorted(ids, data.rollout_ids)
-    return Chunk(data, index)
+    return Chunk(data, index, steps=arrow_steps(table, data.source_rows - offset))
 
 
 def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray | None,
@@ -200,6 +201,7 @@ class _ParquetSource(DataSource):
         self.cost_columns = schema_names(names, self._parts.rows, features, cost_column,
                                          holdout_column).costs
         self.columns = schema_columns(names, features, cost_column, holdout_column)
+        self.integer_actions = integer_storage(self._parts.schema.field("action").type)
         # the pieces are read with the cost columns the schema has
         self.features, self.cost_column, self.batch_rows = features, self.cost_columns, batch_rows
         self.progress = progress
@@ -261,6 +263,8 @@ class _ParquetSource(DataSource):
         def column(k: int) -> np.ndarray:
             return np.concatenate([p[k] for p in parts])
 
+        if parts[0][5] is not None:
+            self._refuse_repeats_across(unique, inverse, column(5))
         costs = None
         if parts[0][3] is not None:  # (n_rollouts, n_costs), summed column by column
             costs = np.column_stack([total(c) for c in column(3).T])
@@ -269,6 +273,23 @@ class _ParquetSource(DataSource):
         return RolloutTotals(ids=unique, returns=total(column(1)),
                              logging_loglik=total(column(2)), costs=costs,
                              counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
+
+    def _refuse_repeats_across(self, ids: np.ndarray, inverse: np.ndarray, spans: np.ndarray
+                               ) -> None:
+        """Each piece refused its own repeated (rollout, step) pairs as it was read. A pair
+        repeated across pieces can only be in a rollout that several pieces hold with
+        overlapping step ranges (``spans``: the first and last step of each piece's rollout,
+        16 bytes each); a second pass gathers those rollouts' steps and checks them exactly,
+        with the in-memory rule."""
+        order = np.lexsort((spans[:, 0], inverse))
+        rollout, first, last = inverse[order], spans[order, 0], spans[order, 1]
+        # sorted by first step, a rollout's ranges overlap somewhere iff two neighbours do
+        overlap = (rollout[1:] == rollout[:-1]) & (first[1:] <= last[:-1])
+        if not overlap.any():
+            return
+        suspects = ids[np.unique(rollout[1:][overlap])]
+        pairs = self.run_pass(_chunk_pairs, suspects)
+        refuse_repeated_pairs(*(np.concatenate([p[k] for p in pairs]) for k in range(3)))
 
     @cached_property
     def totals(self) -> RolloutTotals:  # type: ignore[override]  # built on first use

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..errors import PolicyFileError
+from ..errors import LogValidationError, PolicyFileError
 from .base import (_LOG_SQRT_2PI, SIGMA_RANGE, Policy, _gram)
 
 
@@ -49,10 +49,21 @@ class GaussianPolicy(Policy):
         """Mean 0 and the fixed ``sigma``, or (sigma learned) the training actions' standard
         deviation: a zero precision is not a policy."""
         if sigma is not None:
-            return cls(features=features, intercept=intercept, sigma=sigma)
-        spread = train.action_moments()[1]
-        return cls(features=features, intercept=intercept, sigma=spread if spread > 0 else 1.0,
-                   learn_sigma=True)
+            policy = cls(features=features, intercept=intercept, sigma=sigma)
+        else:
+            spread = train.action_moments()[1]
+            policy = cls(features=features, intercept=intercept,
+                         sigma=spread if spread > 0 else 1.0, learn_sigma=True)
+        policy.check_actions(logged)
+        return policy
+
+    def check_actions(self, source) -> None:
+        """Integer actions are a discrete log's: their propensities are probabilities, which a
+        density cannot be weighed against."""
+        if source.integer_actions:
+            raise LogValidationError(
+                "action", "is stored as integers, the actions of a discrete log: a gaussian "
+                "policy takes real actions (store them as floats if they are real numbers)")
 
     @property
     def params(self) -> np.ndarray:
