@@ -83,31 +83,31 @@ def _reward_flags(parser: argparse.ArgumentParser) -> None:
                        "q(x, a) columns, one per action in action order (q_0,q_1,...)")
 
 
-def _parser() -> _Parser:
+def _parser(command: str | None = None) -> _Parser:
+    """The command line; with ``command``, only that command's flags are built (see
+    :data:`_COMMANDS`)."""
     parser = _Parser(prog="ipower-cvx", description="Offline policy optimisation with Iterative "
                      "PoWER: concave lower bounds solved as convex programs.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    sub.add_parser("schema", help="print the logged-data schema")
-
-    _fit_parser(sub)
-    _evaluate_parser(sub)
-    plot = sub.add_parser("plot", help="a figure of a fit's history (needs matplotlib)")
-    plot.add_argument("history", help="the history CSV that fit wrote")
-    plot.add_argument("--out", required=True, help="the figure to write (PNG, PDF, SVG)")
-
-    _cartpole_parser(sub)
+    for name, (text, flags) in _COMMANDS.items():
+        command_parser = sub.add_parser(name, help=text)
+        if flags is not None and command in (None, name):
+            flags(command_parser)
     return parser
 
 
-def _fit_parser(sub) -> None:
+def _plot_flags(plot: argparse.ArgumentParser) -> None:
+    plot.add_argument("history", help="the history CSV that fit wrote")
+    plot.add_argument("--out", required=True, help="the figure to write (PNG, PDF, SVG)")
+
+
+def _fit_flags(fit: argparse.ArgumentParser) -> None:
     """``fit``'s flags: the estimator's from its parameter table, then the data's and the
     outputs'."""
     from .constraints import FORMS
     from .datapass import BATCH_ROWS, WAIT_WORKERS
     from .params import PARAMS
 
-    fit = sub.add_parser("fit", help="learn a policy from logs")
     fit.add_argument("logs", help="Parquet file (or directory) of logged steps")
     fit.add_argument("--features", type=_features, help="feature columns (default: the x_* columns)")
     fit.add_argument("--init", help="start from this saved policy (default theta = 0)")
@@ -153,10 +153,9 @@ def _fit_parser(sub) -> None:
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
-def _evaluate_parser(sub) -> None:
+def _evaluate_flags(ev: argparse.ArgumentParser) -> None:
     from .params import parse_cap
 
-    ev = sub.add_parser("evaluate", help="estimate a saved policy's value on logs")
     ev.add_argument("policy", help="saved policy (JSON)")
     ev.add_argument("logs", help="Parquet file (or directory) of logged steps")
     ev.add_argument("--cap", type=parse_cap, default=None, help="weight cap, or 'none' (default none)")
@@ -170,9 +169,7 @@ def _evaluate_parser(sub) -> None:
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
-def _cartpole_parser(sub) -> None:
-    cart = sub.add_parser("cartpole", help="Cartpole through gymnasium: log, evaluate, reproduce "
-                          "the paper's experiment (needs the 'cartpole' extra)")
+def _cartpole_flags(cart: argparse.ArgumentParser) -> None:
     csub = cart.add_subparsers(dest="cartpole_command", required=True, parser_class=_Parser)
     log = csub.add_parser("log", help="roll a policy out and write its steps to Parquet")
     who = log.add_mutually_exclusive_group(required=True)
@@ -202,6 +199,51 @@ def _cartpole_parser(sub) -> None:
     rep.add_argument("--seed", type=int, default=2016)
     rep.add_argument("--jobs", type=int, default=1, help="processes (default 1)")
     rep.add_argument("--out", required=True, help="directory for the runs, CSVs and figures")
+
+
+def _act_flags(act: argparse.ArgumentParser) -> None:
+    from .act import BATCH_ROWS
+
+    act.add_argument("policy", help="saved policy (JSON)")
+    act.add_argument("contexts", help="Parquet file (or directory) of contexts: the policy's "
+                     "feature columns, and any other column (passed through)")
+    act.add_argument("--out", required=True, help="the decisions to write (Parquet): every "
+                     "input column, then action, propensity, log_propensity")
+    act.add_argument("--seed", type=_seed, default=0, help="seed of the draws (default 0)")
+    act.add_argument("--epsilon", type=float, default=0.0, metavar="E", help="discrete "
+                     "families: with probability E the action is uniform, so every action keeps "
+                     "a propensity of at least E/K (default 0)")
+    act.add_argument("--greedy", action="store_true", help="take the most probable action "
+                     "(mixed with the uniform one by --epsilon) instead of sampling")
+    act.add_argument("--probabilities", action="store_true", help="add probability_k, the "
+                     "deployed probability of each action k")
+    act.add_argument("--batch-rows", type=int, default=BATCH_ROWS,
+                     help=f"contexts scored at once (default {BATCH_ROWS})")
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a whole number in [0, 2^64)") from None
+    if not 0 <= value < 2 ** 64:
+        raise argparse.ArgumentTypeError(f"{text!r}: a whole number in [0, 2^64)")
+    return value
+
+
+#: each command: its help, and what adds its flags. Only the command being run gets its flags:
+#: fit's come from the estimator's parameter table, whose import loads pandas and SciPy, and
+#: act starts without them
+_COMMANDS = {
+    "schema": ("print the logged-data schema", None),
+    "fit": ("learn a policy from logs", _fit_flags),
+    "evaluate": ("estimate a saved policy's value on logs", _evaluate_flags),
+    "act": ("apply a saved policy to new contexts: the sampled actions and the propensities "
+            "the next round's log needs", _act_flags),
+    "plot": ("a figure of a fit's history (needs matplotlib)", _plot_flags),
+    "cartpole": ("Cartpole through gymnasium: log, evaluate, reproduce the paper's experiment "
+                 "(needs the 'cartpole' extra)", _cartpole_flags),
+}
 
 
 def _floats(text: str, kind=float) -> list:
@@ -513,6 +555,24 @@ def _fit_payload(opt) -> dict:
             "gate": None if opt.gate_ is None else opt.gate_.to_dict()}
 
 
+def _act(args: argparse.Namespace) -> int:
+    from .act import act
+    from .scoring import Scorer
+
+    _check_outputs("act", [args.policy, args.contexts], [("--out", args.out)])
+    if args.batch_rows < 1:
+        raise _UsageError(f"ipower-cvx act: --batch-rows {args.batch_rows}: must be at least 1")
+    scorer = Scorer.load(args.policy, args.epsilon, args.greedy)
+    if scorer.greedy and scorer.epsilon == 0:
+        print("ipower-cvx: greedy without --epsilon: every propensity is 1, and a log of these "
+              "decisions cannot teach the next round anything about the other actions",
+              file=sys.stderr)
+    rows = act(scorer, args.contexts, args.out, seed=args.seed,
+               probabilities=args.probabilities, batch_rows=args.batch_rows)
+    print(f"{rows} decisions written to {args.out}", file=sys.stderr)
+    return 0
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation import evaluate
     from .policies import Policy
@@ -594,7 +654,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     notices = _Lines(logging.WARNING)
     logging.getLogger("ipower_cvx").addHandler(notices)
     try:
-        args = _parser().parse_args(argv)
+        given = sys.argv[1:] if argv is None else list(argv)
+        args = _parser(next((a for a in given if not a.startswith("-")), None)).parse_args(argv)
         _command = args.command
         if args.command == "fit":
             code = _fit(args)
@@ -602,6 +663,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = _evaluate(args)
         elif args.command == "cartpole":
             code = _cartpole(args)
+        elif args.command == "act":
+            code = _act(args)
         elif args.command == "plot":
             code = _plot(args)
         else:

@@ -22,7 +22,8 @@ import pandas as pd
 
 from . import _memory, _threads
 from ._atomic import atomic_path
-from .errors import LogReadError, LogValidationError, MemoryLimitError, first_line
+from .errors import LogValidationError, MemoryLimitError
+from .storage import parquet_parts
 
 #: (column, type, required, meaning): the schema, as ``ipower-cvx schema`` prints it.
 SCHEMA: tuple[tuple[str, str, str, str], ...] = (
@@ -220,11 +221,12 @@ OUTCOME_COLUMNS = ("action", "reward", "propensity", "log_propensity", "rollout"
 @dataclass(frozen=True)
 class _SchemaNames:
     """The columns a table gives the schema: the features, the cost columns present, and
-    whether propensities (else log propensities) are logged."""
+    whether propensities and log propensities are logged (one of them at least)."""
 
     features: tuple[str, ...]
     costs: tuple[str, ...]
     has_p: bool
+    has_logp: bool
 
 
 def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
@@ -239,8 +241,6 @@ def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
     has_p, has_logp = "propensity" in columns, "log_propensity" in columns
     if not (has_p or has_logp):
         raise LogValidationError("propensity", "required column is missing (or give log_propensity)")
-    if has_p and has_logp:
-        raise LogValidationError("propensity", "give propensity or log_propensity, not both")
     if features is None:
         features = [c for c in columns if isinstance(c, str) and c.startswith("x_")]
         if not features:
@@ -264,7 +264,7 @@ def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
             raise LogValidationError(name, "names an outcome of the decision, not its context: "
                                      "a policy cannot take it as a feature (it would leak "
                                      "the outcome into the estimate)")
-    return _SchemaNames(tuple(features), costs, has_p)
+    return _SchemaNames(tuple(features), costs, has_p, has_logp)
 
 
 def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
@@ -273,8 +273,16 @@ def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
     log propensities, costs or None, whether no step repeats or None when not told)."""
 
     def log_propensities() -> np.ndarray:
-        if not names.has_p:
-            return _numeric_column(frame, "log_propensity")
+        if names.has_logp:
+            logp = _numeric_column(frame, "log_propensity")
+            if names.has_p:  # both, as ``act`` writes them: the logarithm is read, and checked
+                p = _numeric_column(frame, "propensity")
+                with np.errstate(over="ignore"):
+                    off = ~np.isclose(p, np.exp(logp), rtol=1e-6, atol=0.0)
+                if off.any():
+                    _require(off, None, "propensity", "must equal exp(log_propensity) where both "
+                             "are given (within 1e-6, relative)")
+            return logp
         p = _numeric_column(frame, "propensity")
         if not p.min() > 0:
             _require(p <= 0, None, "propensity", "must be > 0 (an action the logging "
@@ -313,8 +321,8 @@ def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
     return design, actions, rewards, logp, costs, found
 
 
-def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray,
+                   refuse: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(the input rows in (rollout, step) order, each rollout's first position, its id);
     without a rollout column every row is its own rollout, in order (one read-only vector
     serves all three)."""
@@ -324,7 +332,8 @@ def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray
     step = _integer_column(frame, "step") if "step" in columns else rows
     order = np.lexsort((step, rollout))
     r_sorted = rollout[order]
-    _refuse_repeats(r_sorted, step[order], order)
+    if refuse:
+        _refuse_repeats(r_sorted, step[order], order)
     starts = np.flatnonzero(np.r_[True, r_sorted[1:] != r_sorted[:-1]])
     return order, starts, r_sorted[starts]
 
@@ -574,20 +583,22 @@ class LoggedData:
     def from_arrow(cls, table: Any, features: Sequence[str] | None = None,
                    cost_column: str | Sequence[str] | None = "cost",
                    holdout_column: str | None = None, *,
-                   find_repeats: bool = False) -> LoggedData:
+                   find_repeats: bool = False, piece: bool = False) -> LoggedData:
         """Validate an Arrow table in the schema, as :meth:`from_frame` does a frame (the same
         rules and messages): columns of plain numbers without missing values go straight to
         numpy, any other column through pandas. ``find_repeats`` also tells
-        :attr:`distinct_steps` while the cores are not all busy (a log to be merged)."""
+        :attr:`distinct_steps` while the cores are not all busy (a log to be merged). A
+        ``piece`` of a larger log leaves repeated (rollout, step) pairs to its reader, which
+        counts them over every piece (``datapass.parquet``)."""
         return cls._from_columns(_ArrowColumns(table), table.column_names, table.num_rows,
-                                 features, cost_column, holdout_column, find_repeats)
+                                 features, cost_column, holdout_column, find_repeats, piece)
 
     @classmethod
     def _from_columns(cls, frame: Mapping[str, Any], columns: list, n_rows: int,
                       features: Sequence[str] | None,
                       cost_column: str | Sequence[str] | None,
-                      holdout_column: str | None, find_repeats: bool = False
-                      ) -> LoggedData:
+                      holdout_column: str | None, find_repeats: bool = False,
+                      piece: bool = False) -> LoggedData:
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
         array of plain numbers), ``columns`` the names in order."""
         names = schema_names(columns, n_rows, features, cost_column, holdout_column)
@@ -595,7 +606,7 @@ class LoggedData:
         design, actions, rewards, logp, costs, found = _read_columns(frame, n_rows, names,
                                                                      tell_repeats)
         rows = np.arange(n_rows)
-        order, starts, rollout_ids = _rollout_order(frame, columns, rows)
+        order, starts, rollout_ids = _rollout_order(frame, columns, rows, refuse=not piece)
         identity = order is rows or bool((order[1:] > order[:-1]).all())  # in order: no copies
 
         def take(v: np.ndarray) -> np.ndarray:
@@ -715,196 +726,6 @@ def schema_columns(names: Sequence[str], features: Sequence[str] | None,
     else:
         wanted |= set(features)
     return [c for c in names if c in wanted]
-
-
-@dataclass(frozen=True)
-class ParquetParts:
-    """The files of a Parquet log (one file, or a folder of parts), checked to agree."""
-
-    files: tuple[str, ...]
-    #: the schema every part shares (names and types), the partition keys' fields last
-    schema: Any
-    rows: int
-    #: per file, the Hive partition keys its folders name (``rollout=3/``): name -> value
-    keys: tuple[dict[str, Any], ...] = ()
-
-    @property
-    def key_names(self) -> tuple[str, ...]:
-        return tuple(self.keys[0]) if self.keys else ()
-
-    def file_columns(self, columns: Sequence[str]) -> list[str]:
-        """The ``columns`` the files store (the partition keys are in their folders' names)."""
-        return [c for c in columns if c not in self.key_names]
-
-    def with_keys(self, index: int, table: Any, columns: Sequence[str]) -> Any:
-        """A table (or record batch) of file ``index`` with the partition keys among
-        ``columns`` appended as constant columns, typed as the schema says."""
-        return add_keys(table, {name: (value, self.schema.field(name).type)
-                                for name, value in self.keys[index].items() if name in columns})
-
-    def read(self, columns: Sequence[str]):
-        """The whole log's ``columns`` as one Arrow table."""
-        import pyarrow as pa
-        import pyarrow.dataset as ds
-        from pyarrow import fs
-
-        if self.keys:  # file by file: each with its folders' keys
-            try:
-                return pa.concat_tables(
-                    self.with_keys(i, pq_table(file, self.file_columns(columns)), columns)
-                    for i, file in enumerate(self.files))
-            except (pa.ArrowException, OSError) as exc:
-                raise unreadable(Path(self.files[0]).parent, exc) from None
-        try:
-            # memory-mapped: the pages are decoded from the page cache, without a read into
-            # buffers first (a quarter faster); the columns are copied out while validated
-            return ds.dataset(list(self.files), schema=self.schema, format="parquet",
-                              filesystem=fs.LocalFileSystem(use_mmap=True)
-                              ).to_table(columns=list(columns))
-        except (pa.ArrowException, OSError) as exc:
-            raise unreadable(self.files[0] if len(self.files) == 1 else Path(self.files[0]).parent,
-                             exc) from None
-
-
-def pq_table(path: str, columns: Sequence[str]) -> Any:
-    """One Parquet file's ``columns``, memory-mapped."""
-    import pyarrow.parquet as pq
-
-    return pq.read_table(path, columns=list(columns), memory_map=True)
-
-
-def add_keys(table: Any, keys: dict[str, tuple[Any, Any]]) -> Any:
-    """``table`` (or a record batch) with constant columns: name -> (value, Arrow type)."""
-    import pyarrow as pa
-
-    for name, (value, kind) in keys.items():
-        column = pa.array([value] * table.num_rows, type=kind)
-        table = table.append_column(pa.field(name, kind), column)
-    return table
-
-
-def _hive_keys(path: Path, files: list[Path]) -> tuple[dict[str, str], ...]:
-    """Each file's partition keys, from its folders' ``key=value`` names under ``path`` (as
-    pyarrow's Hive partitioning reads them: values URL-decoded), checked to be the same keys
-    for every file; () when no folder names one."""
-    from urllib.parse import unquote
-
-    keys = []
-    for file in files:
-        folders = file.relative_to(path).parts[:-1] if path.is_dir() else ()
-        keys.append({part.split("=", 1)[0]: unquote(part.split("=", 1)[1])
-                     for part in folders if "=" in part and not part.startswith("=")})
-    if not any(keys):
-        return ()
-    for file, these in zip(files, keys):
-        if list(these) != list(keys[0]):
-            missing = next(iter(set(keys[0]) ^ set(these)), next(iter(keys[0]), ""))
-            raise LogValidationError(missing, f"{file} and {files[0]} are in folders of other "
-                                     "partition keys: the parts of a Hive-partitioned folder "
-                                     "must name the same keys, in the same order")
-    return tuple(keys)
-
-
-def _key_type(name: str, values: list[str]) -> Any:
-    """The Arrow type of a partition key, inferred from all its values: whole numbers int64,
-    other numbers float64, else string."""
-    import re
-
-    import pyarrow as pa
-
-    if all(re.fullmatch(r"[+-]?\d+", v) for v in values):
-        if all(-2 ** 63 <= int(v) < 2 ** 63 for v in values):
-            return pa.int64()
-        raise LogValidationError(name, "a partition key's whole numbers must fit in int64")
-    try:
-        [float(v) for v in values]
-        return pa.float64()
-    except ValueError:
-        return pa.string()
-
-
-def _part_files(path: Path) -> list[Path]:
-    """A file, or a folder's files in name order (like pyarrow, names starting with '.' or
-    '_' are skipped: Spark's _SUCCESS, hidden files)."""
-    if path.is_file():
-        return [path]
-
-    def unlisted(exc: OSError) -> None:  # a folder that cannot be read is not an empty one
-        raise LogReadError(f"{exc.filename}: cannot list this folder ({exc.strerror})")
-
-    found = []
-    for folder, subfolders, names in os.walk(path, onerror=unlisted, followlinks=True):
-        subfolders[:] = [name for name in subfolders if not name.startswith((".", "_"))]
-        found += [Path(folder, name) for name in names if not name.startswith((".", "_"))]
-    return sorted(file for file in found if file.is_file())
-
-
-def parquet_parts(path: str | os.PathLike) -> ParquetParts:
-    """Open a Parquet file or folder from its footers alone: every part must be readable, name
-    each column once, and agree with the first part in names and types (the same rules in
-    memory, streamed and on Dask); an error names the file(s) and the column."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    path = Path(path)
-    if not path.exists():
-        raise LogReadError(f"{path}: no such file")
-    files = _part_files(path)
-    if not files:
-        raise LogReadError(f"{path}: a folder with no Parquet file in it")
-    first_schema, first_file, rows = None, None, 0
-    for file in files:
-        try:
-            meta = pq.read_metadata(file)
-            schema = meta.schema.to_arrow_schema()
-        except (pa.ArrowException, OSError) as exc:
-            raise unreadable(file, exc) from None
-        names = schema.names
-        if len(set(names)) != len(names):
-            twice = next(n for i, n in enumerate(names) if n in names[:i])
-            raise LogValidationError(twice, f"appears twice in {file}: every column needs a "
-                                     "name of its own")
-        rows += meta.num_rows
-        if first_schema is None:
-            first_schema, first_file = schema, file
-            continue
-        for name in dict.fromkeys(first_schema.names + names):
-            if name not in names or name not in first_schema.names:
-                has, lacks = (first_file, file) if name not in names else (file, first_file)
-                raise LogValidationError(name, f"in {has} but not in {lacks}: the parts of a "
-                                         "folder must have the same columns")
-            a, b = first_schema.field(name).type, schema.field(name).type
-            if a != b:
-                raise LogValidationError(name, f"{file} stores it as {b}, {first_file} as {a}: "
-                                         "the parts of a folder must agree in types")
-    keys = _hive_keys(path, files)
-    assert first_schema is not None  # at least one file
-    if keys:
-        for name in keys[0]:
-            if name in first_schema.names:
-                raise LogValidationError(name, f"is both a partition key (in the folder names "
-                                         f"under {path}) and a column of {first_file}")
-            kind = _key_type(name, [k[name] for k in keys])
-            first_schema = first_schema.append(pa.field(name, kind))
-        keys = tuple({name: _typed(value, first_schema.field(name).type)
-                      for name, value in k.items()} for k in keys)
-    return ParquetParts(files=tuple(str(f) for f in files), schema=first_schema, rows=rows,
-                        keys=keys)
-
-
-def _typed(value: str, kind: Any) -> Any:
-    import pyarrow as pa
-
-    return int(value) if kind == pa.int64() else float(value) if kind == pa.float64() else value
-
-
-def unreadable(path: str | os.PathLike, exc: BaseException) -> LogReadError:
-    """The one-line error for a file pyarrow cannot read: the file, and the first line of
-    pyarrow's reason (its messages run over several lines, and may hold a whole schema)."""
-    reason = first_line(exc)
-    if len(reason) > 200:
-        reason = reason[:200] + "..."
-    return LogReadError(f"{path}: not a readable Parquet file ({reason})")
 
 
 def write_parquet(frame: pd.DataFrame, path: str | os.PathLike) -> None:

@@ -22,7 +22,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from .errors import LogValidationError, MissingExtraError, ParameterError
-from .logs import LoggedData, _bounded_column, parquet_parts
+from .logs import LoggedData, _bounded_column
+from .storage import parquet_parts
 from .policies import Policy, discrete
 
 REWARD_MODELS = ("ridge", "logistic", "hgb")

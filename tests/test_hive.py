@@ -103,7 +103,7 @@ def test_partition_keys_follow_the_rules_in_one_line(tmp_path, stream):
 
 
 def test_the_key_types_are_inferred():
-    from ipower_cvx.logs import _key_type
+    from ipower_cvx.storage import _key_type
 
     import pyarrow as pa
 

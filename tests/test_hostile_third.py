@@ -105,6 +105,23 @@ def test_a_pair_repeated_across_pieces_is_refused_as_in_memory(tmp_path):
     _one_line(code, err, 2, str(in_memory.value))
 
 
+def test_repeats_inside_and_across_pieces_are_counted_as_in_memory(tmp_path):
+    """Found by the fuzz: two files, each holding (0, 0) twice: three repeats in all, where
+    the pieces alone see one each."""
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    piece = pd.DataFrame({"x_0": [0.0, 0.0], "rollout": [0, 0], "step": [0, 0],
+                          "action": [0, 0], "propensity": [0.5, 0.5], "reward": [0.0, 0.0]})
+    for name in "ab":
+        piece.to_parquet(folder / f"{name}.parquet", index=False)
+    with pytest.raises(LogValidationError) as in_memory:
+        LoggedData.from_frame(pd.concat([piece, piece], ignore_index=True))
+    assert (in_memory.value.n_bad, in_memory.value.first_row) == (3, 0)
+    with pytest.raises(LogValidationError) as streamed:
+        ParquetStream(folder)
+    assert str(streamed.value) == str(in_memory.value)
+
+
 def test_a_pair_repeated_across_pieces_is_refused_on_dask(tmp_path):
     pytest.importorskip("distributed")
     from ipower_cvx.datapass import DaskSource
@@ -454,7 +471,7 @@ def test_a_degenerate_log_fails_as_a_solver_failure_not_a_bug(rows, action, rewa
     once every error that is not ours became a traceback: numpy's and CVXPY's ValueErrors
     used to pass for bad input."""
     path = tmp_path / "logs.parquet"
-    pd.DataFrame({"x_0": [0.0] * rows, "action": [action] * rows, "propensity": [1.0] * rows,
+    pd.DataFrame({"x_0": [0.0] * rows, "action": [float(action)] * rows, "propensity": [1.0] * rows,
                   "reward": [reward] * rows, "x_1": [0.0] * rows}).to_parquet(path, index=False)
     code, err = _cli("fit", path, "--policy", "gaussian", "--iterations", 1,
                      "--out", tmp_path / "p.json")

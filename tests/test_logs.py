@@ -19,6 +19,14 @@ def _frame(n=6, **overrides):
     return frame
 
 
+def test_propensity_and_its_logarithm_together_read_the_logarithm():
+    """``act`` writes both columns: the logarithm is read (a propensity that underflows to 0
+    beside a finite logarithm is no error), the two are checked to agree."""
+    logp = np.log(np.full(6, 0.4)) + np.array([0, 0, 0, 0, 0, -800.0])
+    data = LoggedData.from_frame(_frame(propensity=np.exp(logp), log_propensity=logp))
+    np.testing.assert_array_equal(data.log_propensities, logp)
+
+
 def _with(column, row, value, frame=None):
     frame = _frame() if frame is None else frame
     frame[column] = frame[column].astype(object if isinstance(value, str) else float)
@@ -31,7 +39,8 @@ def _with(column, row, value, frame=None):
     (_frame().drop(columns="action"), "action", "missing", 0, None),
     (_frame().drop(columns="propensity"), "propensity", "missing", 0, None),
     (_frame().drop(columns=["x_0", "x_1"]), "x_*", "no feature columns", 0, None),
-    (_frame().assign(log_propensity=-1.0), "propensity", "not both", 0, None),
+    (_with("propensity", 3, 0.9, _frame(log_propensity=np.log(0.4))), "propensity",
+     "must equal exp", 1, 3),
     (_with("reward", 3, np.nan), "reward", "finite", 1, 3),
     (_with("reward", 2, np.inf), "reward", "finite", 1, 2),
     (_with("x_1", 4, -np.inf), "x_1", "finite", 1, 4),

@@ -94,14 +94,19 @@ class RolloutTotals:
 
 # ------------------------------------------------------------------ chunk functions (picklable)
 def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
-    """(rollout ids, returns, logging log-likelihoods, costs, steps, and the first and last
-    step of each rollout when the log has a step column) of a piece."""
+    """(rollout ids, returns, logging log-likelihoods, costs, steps; when the log has a step
+    column, the first and last step of each rollout and the ids of the rollouts that hold a
+    step twice) of a piece."""
     d = chunk.data
-    spans = None
+    spans = repeated = None
     if chunk.steps is not None:
         last = np.append(d.starts[1:], d.n_steps) - 1
         spans = np.column_stack([chunk.steps[d.starts], chunk.steps[last]])
-    return (d.rollout_ids, d.returns, d.logging_loglik, d.total_costs, d.n_steps, spans)
+        ids = d.per_step(d.rollout_ids)
+        twice = (chunk.steps[1:] == chunk.steps[:-1]) & (ids[1:] == ids[:-1])
+        repeated = np.unique(ids[1:][twice])
+    return (d.rollout_ids, d.returns, d.logging_loglik, d.total_costs, d.n_steps, spans,
+            repeated)
 
 
 def _chunk_pairs(chunk: Chunk, rollouts: np.ndarray) -> tuple:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ClusterError, IPowerError, MissingExtraError, first_line
-from ..logs import add_keys, unreadable
+from ..storage import add_keys, unreadable
 from .base import BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, _apply
 from .parquet import _bar, _ParquetSource, _trusted_chunk, _validated_chunk
 

@@ -15,8 +15,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import LogValidationError, ParameterError
-from ..logs import (LoggedData, arrow_steps, integer_storage, parquet_parts, refuse_repeated_pairs, schema_columns,
-                    schema_names, unreadable)
+from ..logs import (LoggedData, arrow_steps, integer_storage, refuse_repeated_pairs,
+                    schema_columns, schema_names)
+from ..storage import parquet_parts, unreadable
 from ..trust import Part
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
                    _chunk_summary, _chunk_totals)
@@ -143,7 +144,7 @@ def _read_chunk(table, offset: int, features, cost_column,
     column = None if part is None else part.split.column
     try:
         data = LoggedData.from_arrow(table, features=features, cost_column=cost_column,
-                                     holdout_column=column)
+                                     holdout_column=column, piece=True)
     except LogValidationError as exc:
         if exc.first_row is None or exc.n_bad == 0:
             raise
@@ -159,8 +160,9 @@ def _read_chunk(table, offset: int, features, cost_column,
         data = data.select(keep)
     if bandit:
         return Chunk(data, data.rollout_ids)
-    index = None if ids is None else np.searchsorted(ids, data.rollout_ids)
-    return Chunk(data, index, steps=arrow_steps(table, data.source_rows - offset))
+    if ids is None:  # the opening pass: the steps, to find repeated pairs over every piece
+        return Chunk(data, None, steps=arrow_steps(table, data.source_rows - offset))
+    return Chunk(data, np.searchsorted(ids, data.rollout_ids))
 
 
 def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray | None,
@@ -264,7 +266,7 @@ class _ParquetSource(DataSource):
             return np.concatenate([p[k] for p in parts])
 
         if parts[0][5] is not None:
-            self._refuse_repeats_across(unique, inverse, column(5))
+            self._refuse_repeats(unique, inverse, column(5), column(6))
         costs = None
         if parts[0][3] is not None:  # (n_rollouts, n_costs), summed column by column
             costs = np.column_stack([total(c) for c in column(3).T])
@@ -274,20 +276,20 @@ class _ParquetSource(DataSource):
                              logging_loglik=total(column(2)), costs=costs,
                              counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
 
-    def _refuse_repeats_across(self, ids: np.ndarray, inverse: np.ndarray, spans: np.ndarray
-                               ) -> None:
-        """Each piece refused its own repeated (rollout, step) pairs as it was read. A pair
-        repeated across pieces can only be in a rollout that several pieces hold with
-        overlapping step ranges (``spans``: the first and last step of each piece's rollout,
-        16 bytes each); a second pass gathers those rollouts' steps and checks them exactly,
-        with the in-memory rule."""
+    def _refuse_repeats(self, ids: np.ndarray, inverse: np.ndarray, spans: np.ndarray,
+                        repeated: np.ndarray) -> None:
+        """Refuse repeated (rollout, step) pairs, counted over the whole log as in memory. A
+        pair can only repeat in a rollout that one piece holds twice (``repeated``: their ids,
+        told by each piece) or that several pieces hold with overlapping step ranges
+        (``spans``: the first and last step of each piece's rollout, 16 bytes each). Only if
+        there is such a rollout, a second pass gathers their steps and checks them exactly."""
         order = np.lexsort((spans[:, 0], inverse))
         rollout, first, last = inverse[order], spans[order, 0], spans[order, 1]
         # sorted by first step, a rollout's ranges overlap somewhere iff two neighbours do
         overlap = (rollout[1:] == rollout[:-1]) & (first[1:] <= last[:-1])
-        if not overlap.any():
+        if not (overlap.any() or repeated.size):
             return
-        suspects = ids[np.unique(rollout[1:][overlap])]
+        suspects = np.union1d(ids[rollout[1:][overlap]], repeated)
         pairs = self.run_pass(_chunk_pairs, suspects)
         refuse_repeated_pairs(*(np.concatenate([p[k] for p in pairs]) for k in range(3)))
 

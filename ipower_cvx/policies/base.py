@@ -402,6 +402,11 @@ class DiscretePolicy(Policy):
     def probabilities(self, phi: np.ndarray) -> np.ndarray:
         """pi(a | x) for every action, from design rows: shape (n, K)."""
 
+    def log_probabilities(self, phi: np.ndarray) -> np.ndarray:
+        """log pi(a | x) for every action, (n, K); a family with a stable form overrides it."""
+        with np.errstate(divide="ignore"):
+            return np.log(self.probabilities(phi))
+
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """Action probabilities, shape (n, K)."""
         return self.probabilities(self.design(X))

@@ -135,6 +135,10 @@ class LogisticPolicy(DiscretePolicy):
         p1 = _sigmoid(phi @ self.theta)
         return np.column_stack([1.0 - p1, p1])
 
+    def log_probabilities(self, phi):
+        z = phi @ self.theta
+        return np.column_stack([_log_sigmoid(-z), _log_sigmoid(z)])
+
     def sample(self, X, rng):
         phi = self.design(X)
         actions = (rng.random(phi.shape[0]) < _sigmoid(phi @ self.theta)).astype(np.float64)

@@ -1,0 +1,115 @@
+"""Acting with a saved policy, in numpy alone: the distribution it deploys (its family's
+probabilities, mixed with the uniform policy by ``epsilon``, or its argmax with ``greedy``), and
+one sampled action per context with the propensity the next round's log needs.
+
+Nothing here imports CVXPY, pandas or SciPy, so a serving process that loads a policy JSON
+loads numpy and the policy classes (numpy too) only.
+
+Sampling takes one uniform draw per context (one normal draw for a Gaussian policy), in row
+order, from one ``numpy.random.Generator``: the same seed gives the same actions however the
+contexts are split into batches.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ParameterError
+from .policies import DiscretePolicy, GaussianPolicy, GreedyPolicy, Policy
+
+
+@dataclass(frozen=True)
+class Decisions:
+    """One sampled action per context, with its propensity under the deployed distribution."""
+
+    #: int64 for a discrete policy, float64 for a Gaussian one
+    actions: np.ndarray
+    propensities: np.ndarray
+    log_propensities: np.ndarray
+    #: the deployed probability of every action, (n, K); None for a Gaussian policy
+    probabilities: np.ndarray | None
+
+
+class Scorer:
+    """A policy as deployed.
+
+    Parameters
+    ----------
+    policy : Policy
+        Any family; a policy saved in its greedy form acts greedily.
+    epsilon : float
+        With probability ``epsilon`` the action is uniform over the K actions, so that every
+        action keeps a propensity of at least ``epsilon / K`` (discrete families).
+    greedy : bool
+        Deploy the argmax (ties to the smaller action) instead of sampling the policy; with
+        ``epsilon``, the argmax mixed with the uniform policy.
+    """
+
+    def __init__(self, policy: Policy, epsilon: float = 0.0, greedy: bool = False):
+        if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) \
+                or not 0.0 <= epsilon <= 1.0:
+            raise ParameterError(f"epsilon = {epsilon!r}: must be a number in [0, 1]")
+        if isinstance(policy, GreedyPolicy):
+            policy, greedy = policy.base, True
+        if not isinstance(policy, DiscretePolicy) and (epsilon > 0 or greedy):
+            raise ParameterError(f"a {policy.family} policy has no {'greedy form' if greedy else 'epsilon'}: "
+                                 "it samples its own density (drop --greedy and --epsilon)")
+        self.policy, self.epsilon, self.greedy = policy, float(epsilon), bool(greedy)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, epsilon: float = 0.0, greedy: bool = False
+             ) -> Scorer:
+        """The policy saved at ``path`` (JSON), as deployed."""
+        return cls(Policy.load(path), epsilon, greedy)
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        return tuple(self.policy.features)
+
+    @property
+    def n_actions(self) -> int | None:
+        return self.policy.n_actions if isinstance(self.policy, DiscretePolicy) else None
+
+    def log_probabilities(self, X: np.ndarray) -> np.ndarray:
+        """log of the deployed probability of every action, (n, K) (discrete families)."""
+        policy = self.policy
+        if not isinstance(policy, DiscretePolicy):
+            raise ParameterError("a gaussian policy has a density, not action probabilities")
+        phi = policy.design(X)
+        k = policy.n_actions
+        if self.greedy:
+            with np.errstate(divide="ignore"):
+                log_p = np.log(np.eye(k)[policy.argmax(phi)])
+        else:
+            log_p = policy.log_probabilities(phi)
+        if self.epsilon == 0.0:
+            return log_p
+        if self.epsilon == 1.0:
+            return np.full_like(log_p, -math.log(k))
+        # log((1 - eps) p + eps / K), with no underflow of p on the way
+        return np.logaddexp(math.log1p(-self.epsilon) + log_p, math.log(self.epsilon / k))
+
+    def probabilities(self, X: np.ndarray) -> np.ndarray:
+        """The deployed probability of every action, (n, K) (discrete families)."""
+        return np.exp(self.log_probabilities(X))
+
+    def decide(self, X: np.ndarray, rng: np.random.Generator) -> Decisions:
+        """One action per row of ``X`` (the policy's features, in its order)."""
+        if isinstance(self.policy, GaussianPolicy):
+            phi = self.policy.design(X)
+            actions = phi @ self.policy.theta + self.policy.sigma * rng.standard_normal(len(phi))
+            log_p = self.policy.log_prob(phi, actions)
+            return Decisions(actions, np.exp(log_p), log_p, None)
+        log_p = self.log_probabilities(X)
+        p = np.exp(log_p)
+        # inverse CDF, the draw scaled by the row's total: an action of probability 0 is never
+        # drawn, even where the cumulative sum falls short of 1 by a rounding error
+        cdf = np.cumsum(p, axis=1)
+        u = rng.random(len(p)) * cdf[:, -1]
+        actions = np.minimum((cdf <= u[:, None]).sum(axis=1), p.shape[1] - 1).astype(np.int64)
+        rows = np.arange(len(p))
+        return Decisions(actions, p[rows, actions], log_p[rows, actions], p)
