@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path
-from .errors import LogValidationError
-from .scoring import Decisions, Scorer
+from .errors import LogValidationError, ParameterError
+from .scoring import BLOCK_ROWS, Decisions, Scorer
 from .storage import parquet_parts, unreadable
 
 #: rows scored at once by default
@@ -56,18 +56,21 @@ def _features(scorer: Scorer, batch: Any, offset: int) -> np.ndarray:
     """The batch's feature matrix, each value finite (the first bad row named, counted in the
     whole input)."""
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     X = np.empty((batch.num_rows, len(scorer.features)))
     for j, name in enumerate(scorer.features):
-        column = pc.cast(batch.column(name), pa.float64())
+        column = batch.column(name)
         if isinstance(column, pa.ChunkedArray):
             column = column.combine_chunks()
         if column.null_count:  # only here is pandas imported (by pyarrow's to_numpy)
             bad = np.asarray(column.is_null().to_numpy(zero_copy_only=False))
-        else:  # a view of the Arrow buffer
-            values = np.frombuffer(column.buffers()[1], np.float64, len(column),
-                                   8 * column.offset)
+        else:  # a view of the Arrow buffer (pyarrow.compute and to_numpy load slowly)
+            kind = column.type
+            code = "f" if pa.types.is_floating(kind) else "i" if pa.types.is_signed_integer(
+                kind) else "u"
+            dtype = np.dtype(f"{code}{kind.bit_width // 8}")
+            values = np.frombuffer(column.buffers()[1], dtype, len(column),
+                                   dtype.itemsize * column.offset)
             bad = ~np.isfinite(values)
         if bad.any():
             raise LogValidationError(name, "must be finite (no NaN, no inf, no missing)",
@@ -82,7 +85,7 @@ def decide_batch(scorer: Scorer, batch: Any, rng: np.random.Generator, offset: i
     appended; ``offset`` is its first row's number in the whole input (for messages)."""
     import pyarrow as pa
 
-    decisions: Decisions = scorer.decide(_features(scorer, batch, offset), rng)
+    decisions: Decisions = scorer.decide(_features(scorer, batch, offset), rng, probabilities)
     columns = [decisions.actions, decisions.propensities, decisions.log_propensities]
     if probabilities and decisions.probabilities is not None:
         columns += list(decisions.probabilities.T)
@@ -100,6 +103,30 @@ def _arrow(values: np.ndarray) -> Any:
     values = np.ascontiguousarray(values)
     kind = pa.int64() if values.dtype == np.int64 else pa.float64()
     return pa.Array.from_buffers(kind, len(values), [None, pa.py_buffer(values)])
+
+
+def act_on(scorer: Scorer, contexts: Any, seed: int = 0, probabilities: bool = False) -> Any:
+    """:func:`decide_batch` of a whole pandas DataFrame or pyarrow Table, of the same type
+    back (the frame's index is not kept)."""
+    import pyarrow as pa
+
+    if isinstance(contexts, pa.Table):
+        table = contexts
+    elif type(contexts).__name__ == "DataFrame" and hasattr(contexts, "to_parquet"):
+        table = pa.Table.from_pandas(contexts, preserve_index=False)
+    else:
+        raise ParameterError(f"act takes a pandas DataFrame or a pyarrow Table of contexts, "
+                             f"not {type(contexts).__name__}")
+    check_contexts(scorer, table.schema, probabilities)
+    decided = decide_batch(scorer, table, _rng(seed), 0, probabilities)
+    return decided if table is contexts else decided.to_pandas()
+
+
+def _rng(seed: int) -> np.random.Generator:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) \
+            or not 0 <= seed < 2 ** 64:
+        raise ParameterError(f"seed = {seed!r}: must be a whole number in [0, 2^64)")
+    return np.random.default_rng(int(seed))
 
 
 def _batches(contexts: str | os.PathLike, batch_rows: int) -> tuple[Any, Iterator[Any]]:
@@ -120,6 +147,36 @@ def _batches(contexts: str | os.PathLike, batch_rows: int) -> tuple[Any, Iterato
     return parts.schema, read()
 
 
+def _aligned(batches: Iterator[Any], schema: Any) -> Iterator[Any]:
+    """The contexts as tables that each start at a multiple of BLOCK_ROWS (see
+    :data:`ipower_cvx.scoring.BLOCK_ROWS`), whatever the batches read; at least one table,
+    perhaps empty. The schema's metadata (pandas') is dropped, so that every file's batches
+    write as one."""
+    import pyarrow as pa
+
+    pending = pa.Table.from_batches([], schema.remove_metadata())
+    given = 0
+    for batch in batches:
+        pending = pa.concat_tables([pending, pa.Table.from_batches(
+            [batch.replace_schema_metadata(None)])])
+        ready = pending.num_rows - pending.num_rows % BLOCK_ROWS
+        if ready:
+            yield pending.slice(0, ready)
+            pending, given = pending.slice(ready), given + ready
+    if pending.num_rows or not given:
+        yield pending
+
+
+def _dictionary_columns(schema: Any) -> list[str]:
+    """The columns worth a dictionary encoding: text and categories. Tried on numbers (random
+    in the features, distinct in ids), it is abandoned page by page and triples the write."""
+    import pyarrow as pa
+
+    return [field.name for field in schema
+            if pa.types.is_string(field.type) or pa.types.is_large_string(field.type)
+            or pa.types.is_binary(field.type) or pa.types.is_dictionary(field.type)]
+
+
 def act(scorer: Scorer, contexts: str | os.PathLike, out: str | os.PathLike, *, seed: int = 0,
         probabilities: bool = False, batch_rows: int = BATCH_ROWS) -> int:
     """Write the decisions for every context to ``out`` (atomically); returns the row count.
@@ -128,22 +185,18 @@ def act(scorer: Scorer, contexts: str | os.PathLike, out: str | os.PathLike, *, 
 
     schema, batches = _batches(contexts, batch_rows)
     check_contexts(scorer, schema, probabilities)
-    rng = np.random.default_rng(seed)
+    rng = _rng(seed)
     rows = 0
     with atomic_path(out) as tmp:
         writer = None
         try:
-            for batch in batches:
-                table = decide_batch(scorer, batch, rng, rows, probabilities)
+            for table in _aligned(batches, schema):
+                table = decide_batch(scorer, table, rng, rows, probabilities)
                 if writer is None:
-                    writer = pq.ParquetWriter(tmp, table.schema)
+                    writer = pq.ParquetWriter(tmp, table.schema,
+                                              use_dictionary=_dictionary_columns(table.schema))
                 writer.write_table(table)
-                rows += batch.num_rows
-            if writer is None:  # no rows: the schema alone
-                import pyarrow as pa
-
-                empty = pa.Table.from_batches([], schema)
-                writer = pq.ParquetWriter(tmp, decide_batch(scorer, empty, rng).schema)
+                rows += table.num_rows
         finally:
             if writer is not None:
                 writer.close()

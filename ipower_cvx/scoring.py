@@ -7,19 +7,27 @@ loads numpy and the policy classes (numpy too) only.
 
 Sampling takes one uniform draw per context (one normal draw for a Gaussian policy), in row
 order, from one ``numpy.random.Generator``: the same seed gives the same actions however the
-contexts are split into batches.
+contexts are split into batches (at multiples of :data:`BLOCK_ROWS`, for the same last bits of
+the propensities too).
 """
 
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import ParameterError
-from .policies import DiscretePolicy, GaussianPolicy, GreedyPolicy, Policy
+from .policies import DiscretePolicy, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
+
+
+#: rows computed at once. A matrix product's last bits depend on its shape (BLAS picks its
+#: kernels by it), so contexts split into batches at multiples of this size get the same bits
+#: as in one piece: ``act`` feeds its batches so, whatever --batch-rows
+BLOCK_ROWS = 1024
 
 
 @dataclass(frozen=True)
@@ -97,19 +105,54 @@ class Scorer:
         """The deployed probability of every action, (n, K) (discrete families)."""
         return np.exp(self.log_probabilities(X))
 
-    def decide(self, X: np.ndarray, rng: np.random.Generator) -> Decisions:
-        """One action per row of ``X`` (the policy's features, in its order)."""
+    def decide(self, X: np.ndarray, rng: np.random.Generator, probabilities: bool = False
+               ) -> Decisions:
+        """One action per row of ``X`` (the policy's features, in its order), computed in
+        blocks of :data:`BLOCK_ROWS` rows from the first; with ``probabilities``, the deployed
+        probability of every action too (n x K floats: kept only when asked for)."""
+        X = np.asarray(X, dtype=np.float64)
+        n, discrete = len(X), self.n_actions is not None
+        out = Decisions(np.empty(n, np.int64 if discrete else np.float64), np.empty(n),
+                        np.empty(n), np.empty((n, self.n_actions)) if discrete and probabilities
+                        else None)
+        for i in range(0, n, BLOCK_ROWS):
+            block = self._decide(X[i:i + BLOCK_ROWS], rng)
+            for name in ("actions", "propensities", "log_propensities", "probabilities"):
+                if getattr(out, name) is not None:
+                    getattr(out, name)[i:i + BLOCK_ROWS] = getattr(block, name)
+        return out
+
+    def _decide(self, X: np.ndarray, rng: np.random.Generator) -> Decisions:
         if isinstance(self.policy, GaussianPolicy):
             phi = self.policy.design(X)
             actions = phi @ self.policy.theta + self.policy.sigma * rng.standard_normal(len(phi))
             log_p = self.policy.log_prob(phi, actions)
             return Decisions(actions, np.exp(log_p), log_p, None)
-        log_p = self.log_probabilities(X)
-        p = np.exp(log_p)
+        p, log_of = self._distribution(X)
         # inverse CDF, the draw scaled by the row's total: an action of probability 0 is never
         # drawn, even where the cumulative sum falls short of 1 by a rounding error
         cdf = np.cumsum(p, axis=1)
         u = rng.random(len(p)) * cdf[:, -1]
         actions = np.minimum((cdf <= u[:, None]).sum(axis=1), p.shape[1] - 1).astype(np.int64)
-        rows = np.arange(len(p))
-        return Decisions(actions, p[rows, actions], log_p[rows, actions], p)
+        log_p = log_of(actions)
+        return Decisions(actions, np.exp(log_p), log_p, p)
+
+    def _distribution(self, X: np.ndarray) -> tuple[np.ndarray, Callable]:
+        """(the deployed probabilities (n, K), the log-probability of given actions). A
+        stochastic softmax takes one exponential per action (its logarithm only for the chosen
+        ones, exact where the probability underflows); the other forms go through
+        :meth:`log_probabilities`."""
+        policy, rows = self.policy, np.arange(len(X))
+        if not (isinstance(policy, SoftmaxPolicy) and not self.greedy):
+            log_p = self.log_probabilities(X)
+            return np.exp(log_p), lambda a: log_p[rows, a]
+        z = policy.design(X) @ policy.theta.T
+        z -= z.max(axis=1, keepdims=True)
+        p = np.exp(z)
+        total = p.sum(axis=1)
+        p /= total[:, None]
+        if self.epsilon == 0.0:
+            return p, lambda a: z[rows, a] - np.log(total)
+        p *= 1.0 - self.epsilon
+        p += self.epsilon / policy.n_actions  # at least eps / K: its logarithm is exact
+        return p, lambda a: np.log(p[rows, a])

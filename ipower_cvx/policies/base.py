@@ -297,6 +297,17 @@ class Policy(ABC):
     def sample(self, X: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Draw one action per row of ``X``; returns (actions, their log-probabilities)."""
 
+    def act(self, contexts: Any, *, seed: int = 0, epsilon: float = 0.0, greedy: bool = False,
+            probabilities: bool = False) -> Any:
+        """The decisions for ``contexts`` (a pandas DataFrame or a pyarrow Table, of the
+        same type back): its columns, then the sampled ``action``, its ``propensity`` and
+        ``log_propensity`` (see :mod:`ipower_cvx.act`; ``epsilon`` and ``greedy`` as in
+        :class:`~ipower_cvx.scoring.Scorer`)."""
+        from ..act import act_on
+        from ..scoring import Scorer
+
+        return act_on(Scorer(self, epsilon, greedy), contexts, seed, probabilities)
+
     # ---------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
         """The plain JSON form: ``family``, ``theta`` (nested lists), ``features``, ``intercept``..."""
