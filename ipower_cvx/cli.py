@@ -529,6 +529,13 @@ def _print_summary(opt, args: argparse.Namespace) -> None:
         print(_summary("new policy (holdout, uncapped)", opt.holdout_estimate_), file=sys.stderr)
         print(f"selected iterate {opt.selected_iteration_} ({opt.deployed_}): {opt.selection_}",
               file=sys.stderr)
+    if opt.greedy_estimate_ is not None and opt.deployed_ == "stochastic":
+        # the other form of the same iterate: see the README's "Which form to deploy"
+        print(_summary(f"its argmax form ({train}{cap_note})", opt.greedy_estimate_),
+              file=sys.stderr)
+        if opt.greedy_holdout_estimate_ is not None:
+            print(_summary("its argmax form (holdout, uncapped)", opt.greedy_holdout_estimate_),
+                  file=sys.stderr)
     for i, b in enumerate(opt.constraints_):  # the flags state budgets only
         print(f"budget {b.describe()} per rollout ({b.form})", file=sys.stderr)
         if i == 0:
@@ -549,6 +556,9 @@ def _fit_payload(opt) -> dict:
     if opt.holdout_estimate_ is not None:
         estimates.update(holdout_logging=_as_dict(opt.logging_holdout_estimate_),
                          holdout_new=_as_dict(opt.holdout_estimate_))
+    if opt.greedy_estimate_ is not None:
+        estimates.update(greedy=opt.greedy_estimate_.to_dict(),
+                         holdout_greedy=_as_dict(opt.greedy_holdout_estimate_))
     return {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
             "estimates": estimates, "stop_reason": opt.stop_reason_,
             "selected_iteration": opt.selected_iteration_, "deployed": opt.deployed_,

@@ -26,7 +26,7 @@ from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
 from .estimators import Estimate
 from .logs import LoggedData
-from .loop import HeldOut, LoopResult, OuterLoop, stopping_rules
+from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules
 from .objectives import Objective, doubly_robust, with_dr
 from .params import PARAMS, check_all, numpydoc
 from .policies import FAMILIES, GreedyPolicy, Policy
@@ -88,6 +88,11 @@ _ATTRS = '''    Attributes
     holdout_estimate_, logging_holdout_estimate_ : Estimate or None
         With a held-out part: the uncapped estimates of ``policy_`` and of the logging policy
         (its mean return) on it.
+    greedy_estimate_, greedy_holdout_estimate_ : Estimate or None
+        Discrete families: the estimates of the chosen iterate's argmax form, on the training
+        part (with ``cap``) and on the held-out part (uncapped; None without one), beside
+        ``estimate_`` and ``holdout_estimate_``: what deploying greedily would be worth, at the
+        price of a next log that says nothing of the other actions.
     selected_iteration_ : int
         The history row ``policy_`` comes from; ``deployed_`` is its form ("stochastic" or
         "greedy") and ``selection_`` says why.
@@ -180,6 +185,8 @@ class IPower:
         self.holdout_estimate_ = (None if held_out is None else
                                   held_out.estimates.get((self.selected_iteration_,
                                                           self.deployed_)))
+        self.greedy_estimate_, self.greedy_holdout_estimate_ = self._greedy_estimates(
+            fit, stochastic, held_out)
         if fit.q is not None:
             self.estimate_ = with_dr(self.estimate_, doubly_robust(fit.estimator, self.policy_,
                                                                    fit.q, args.cap))
@@ -188,6 +195,22 @@ class IPower:
             self.gate_ = deploy_gate(estimator_of(args, fit.held[SAFETY], fit.start),
                                      self.policy_, args, fit.constraints,
                                      (fit.train, *fit.held.values()))
+
+    def _greedy_estimates(self, fit: Prepared, stochastic: Policy, held_out: HeldOut | None
+                          ) -> tuple[Estimate | None, Estimate | None]:
+        """The argmax form of the chosen iterate, estimated beside the deployed form (training
+        part with ``cap``, held-out part uncapped), so that the deployment choice is visible;
+        (None, None) for a continuous family."""
+        if not FAMILIES[stochastic.family].discrete:
+            return None, None
+        greedy = GreedyPolicy(stochastic)
+        on_train = (self.estimate_ if self.deployed_ == "greedy"
+                    else fit.estimator.estimate_of(greedy, fit.args.cap))
+        if held_out is None:
+            return on_train, None
+        known = held_out.estimates.get((self.selected_iteration_, "greedy"))
+        return on_train, known if known is not None else held_out.estimator.estimate_of(
+            greedy, HOLDOUT_CAP)
 
     # ---------------------------------------------------------------- after fit
     def __getattr__(self, name: str):

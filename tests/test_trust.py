@@ -89,6 +89,33 @@ def test_held_out_estimates_are_ips_on_the_held_out_rollouts(sample_data):
     assert opt.n_rows_ + held.n_rollouts <= sample_data.n_rollouts
 
 
+@pytest.mark.parametrize("cap", [None, 5.0])
+def test_the_argmax_form_is_estimated_beside_the_stochastic_one(sample_data, cap):
+    """IPS of 1{a = argmax_k theta_k . x} r / p0, in numpy from theta, on each part."""
+    opt = IPower(policy="softmax", iterations=3, holdout=0.3, seed=5, cap=cap).fit(sample_data)
+    parts = Split(holdout=0.3, seed=5).parts(sample_data.rollout_ids)
+    phi = np.hstack([sample_data.features, np.ones((sample_data.n_steps, 1))])
+    best = np.argmax(phi @ opt.policy_.theta.T, axis=1)
+    w = (sample_data.actions == best) / np.exp(sample_data.log_propensities)
+    train = parts == TRAIN
+    capped = np.minimum(w[train], np.inf if cap is None else cap)
+    assert opt.greedy_estimate_.ips == pytest.approx(
+        (sample_data.rewards[train] * capped).mean(), rel=1e-10)
+    held = parts == SELECTION
+    assert opt.greedy_holdout_estimate_.ips == pytest.approx(
+        (sample_data.rewards[held] * w[held]).mean(), rel=1e-10)
+    assert opt.deployed_ == "stochastic"  # the default: the argmax form is reported, not used
+
+
+def test_a_continuous_family_has_no_argmax_form(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 200
+    frame = pd.DataFrame({"x_0": rng.normal(size=n), "action": rng.normal(size=n),
+                          "propensity": 0.4, "reward": rng.random(n)})
+    opt = IPower(policy="gaussian", iterations=1).fit(LoggedData.from_frame(frame))
+    assert opt.greedy_estimate_ is None and opt.greedy_holdout_estimate_ is None
+
+
 def test_select_holdout_returns_the_best_held_out_lower_bound(sample_data):
     opt = IPower(policy="softmax", iterations=8, holdout=0.3, select="holdout",
                  cv=0.0, cap=None).fit(sample_data)
