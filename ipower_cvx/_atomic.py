@@ -37,6 +37,14 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     An interrupted or failed write therefore never leaves a half-written ``path`` behind, and a
     failure to write (no space, a file-size limit) is one :class:`OutputError` naming ``path``.
     """
+    from .storage import is_uri
+
+    if is_uri(path) and str(path).lower().startswith("file://"):
+        path = str(path)[len("file://"):]
+    if is_uri(path):
+        with _store_path(str(path)) as tmp:
+            yield tmp
+        return
     target = output_target(path)
     try:
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
@@ -62,3 +70,35 @@ def write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+@contextmanager
+def _store_path(uri: str) -> Iterator[Path]:
+    """:func:`atomic_path` for a URI: a local temporary file, then uploaded to a temporary key
+    beside the target and moved onto it, so that a reader of the store never sees half a file;
+    on any error both temporaries are removed."""
+    import uuid
+
+    from .storage import open_store
+
+    store = open_store(uri)
+    key = store.path
+    fd, tmp = tempfile.mkstemp(prefix=".ipower-cvx-upload-", suffix=".tmp")
+    os.close(fd)
+    staged = f"{key}.{uuid.uuid4().hex}.tmp"
+    try:
+        yield Path(tmp)
+        with open(tmp, "rb") as local, store.filesystem.open_output_stream(staged) as remote:
+            while block := local.read(1 << 22):
+                remote.write(block)
+        store.filesystem.move(staged, key)
+    except BaseException as exc:
+        try:
+            store.filesystem.delete_file(staged)
+        except OSError:
+            pass  # never uploaded
+        if isinstance(exc, OSError) and not isinstance(exc, IPowerError):
+            raise OutputError(f"{uri}: cannot be written: {exc.strerror or exc}") from None
+        raise
+    finally:
+        Path(tmp).unlink(missing_ok=True)

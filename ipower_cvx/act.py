@@ -132,17 +132,16 @@ def _rng(seed: int) -> np.random.Generator:
 def _batches(contexts: str | os.PathLike, batch_rows: int) -> tuple[Any, Iterator[Any]]:
     """(the contexts' schema, their record batches in order)."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     parts = parquet_parts(contexts)
 
     def read() -> Iterator[Any]:
         for i, path in enumerate(parts.files):
             try:
-                for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_rows):
+                for batch in parts.open(path).iter_batches(batch_size=batch_rows):
                     yield parts.with_keys(i, batch, parts.key_names) if parts.keys else batch
             except (pa.ArrowException, OSError) as exc:
-                raise unreadable(path, exc) from None
+                raise unreadable(parts.name(path), exc) from None
 
     return parts.schema, read()
 

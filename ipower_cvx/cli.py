@@ -115,9 +115,10 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
     for param in PARAMS.values():  # every estimator parameter that has a flag, from its table
         if param.cli_flag is None:
             continue
-        where = (fit if param.group is None else
-                 groups.setdefault(param.group, fit.add_mutually_exclusive_group()))
-        param.add_flag(where)
+        if param.group is not None and param.group not in groups:
+            # created once: an empty group (setdefault would make one per call) breaks --help
+            groups[param.group] = fit.add_mutually_exclusive_group()
+        param.add_flag(fit if param.group is None else groups[param.group])
     fit._option_string_actions["--policy"].required = True
     fit.add_argument("--stream", action="store_true", help="read the log batch by batch on "
                      "every pass (memory bounded by --batch-rows, not by the file)")
@@ -151,6 +152,7 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
                      "plain --budget B or --budget-ratio at B")
     _reward_flags(fit)
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    _storage_flag(fit)
 
 
 def _evaluate_flags(ev: argparse.ArgumentParser) -> None:
@@ -167,6 +169,7 @@ def _evaluate_flags(ev: argparse.ArgumentParser) -> None:
     ev.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     _reward_flags(ev)
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    _storage_flag(ev)
 
 
 def _cartpole_flags(cart: argparse.ArgumentParser) -> None:
@@ -219,6 +222,21 @@ def _act_flags(act: argparse.ArgumentParser) -> None:
                      "deployed probability of each action k")
     act.add_argument("--batch-rows", type=int, default=BATCH_ROWS,
                      help=f"contexts scored at once (default {BATCH_ROWS})")
+    _storage_flag(act)
+
+
+def _storage_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--storage-option", type=_key_value, action="append", default=[],
+                        metavar="KEY=VALUE", help="an argument of the store's pyarrow filesystem "
+                        "for logs and outputs at a URI (s3://...: endpoint_override, region, "
+                        "access_key, ...); repeatable. Default: the environment's (AWS_...)")
+
+
+def _key_value(text: str) -> tuple[str, str]:
+    key, equals, value = text.partition("=")
+    if not equals or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: KEY=VALUE")
+    return key.strip(), value
 
 
 def _seed(text: str) -> int:
@@ -343,13 +361,26 @@ def _check_outputs(command: str, inputs: Sequence[str | None],
     """Refuse, before any work, an output that could not be written or would destroy data: a
     missing or unwritable folder, a path that is a folder, an output that is an input, two
     outputs that are one file. ``outputs`` are (flag, path) pairs."""
-    seen: dict[Path, str] = {}
-    sources = {Path(p).resolve(): p for p in inputs if p}
+    from .storage import is_uri
+
+    seen: dict[Path | str, str] = {}
+    sources = {p if is_uri(p) else Path(p).resolve(): p for p in inputs if p}
     for flag, path in outputs:
         if path is None:
             continue
         if path == "":
             raise _UsageError(f"ipower-cvx {command}: {flag} '': an empty path: name a file")
+        if is_uri(path):  # a store: written to a temporary key, then moved (see _atomic)
+            if path in sources or path in seen or any(
+                    path.startswith(s.rstrip("/") + "/") for s in sources if isinstance(s, str)):
+                raise _UsageError(f"ipower-cvx {command}: {flag} {path}: would overwrite an "
+                                  "input or another output")
+            if not path.lower().startswith("file://"):
+                from .storage import check_bucket, open_store
+
+                check_bucket(open_store(path), path)
+            seen[path] = flag
+            continue
         target = Path(path)
         folder = target.parent
         if target.is_dir():
@@ -406,8 +437,9 @@ def _history_path(args: argparse.Namespace) -> str | None:
     """--history, or NAME.history.csv beside --out."""
     if args.history is not None or not args.out:
         return args.history
-    out = Path(args.out)
-    return str(out.with_name(out.stem + ".history.csv"))
+    folder, slash, name = args.out.rpartition("/")  # a path or a URI alike
+    stem = name.rsplit(".", 1)[0] if "." in name.lstrip(".") else name
+    return f"{folder}{slash}{stem}.history.csv"
 
 
 def _reward_model(args: argparse.Namespace):
@@ -667,6 +699,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         given = sys.argv[1:] if argv is None else list(argv)
         args = _parser(next((a for a in given if not a.startswith("-")), None)).parse_args(argv)
         _command = args.command
+        if hasattr(args, "storage_option"):  # this run's, none left from an earlier one
+            from .storage import set_storage_options
+
+            set_storage_options(dict(args.storage_option))
         if args.command == "fit":
             code = _fit(args)
         elif args.command == "evaluate":

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
-from pathlib import Path
 from collections.abc import Mapping
 from typing import Any
 from collections.abc import Iterable, Sequence
@@ -631,8 +630,8 @@ class LoggedData:
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
                      cost_column: str | Sequence[str] | None = "cost",
                      holdout_column: str | None = None) -> LoggedData:
-        """Read and validate a Parquet file (or directory of Parquet files) in the schema."""
-        path = Path(path)
+        """Read and validate a Parquet file (or directory of Parquet files), on disk or at a
+        URI (see :mod:`ipower_cvx.storage`), in the schema."""
         parts = parquet_parts(path)
         rows, columns = parts.rows, schema_columns(parts.schema.names, features, cost_column,
                                                    holdout_column)

@@ -1,16 +1,110 @@
 """Where a log lives: a Parquet file or a folder of parts (Hive-partitioned folders among
-them), opened from the footers alone and checked to agree, with pyarrow only (no pandas: the
-``act`` command reads its contexts through this module, and starts fast)."""
+them), on the local disk or at a URI that pyarrow's filesystems read (``s3://``, ``gs://``,
+``abfs://``, ``hdfs://``, ``file://``), opened from the footers alone and checked to agree.
+
+pyarrow only (no pandas: the ``act`` command reads its contexts through this module, and starts
+fast). A store's endpoint and credentials come from the environment, as pyarrow and the AWS
+tools read them (``AWS_ENDPOINT_URL``, ``AWS_ACCESS_KEY_ID``, ...), or from
+:func:`set_storage_options` (``--storage-option KEY=VALUE``: the keyword arguments of the
+scheme's pyarrow filesystem, such as ``endpoint_override`` or ``region`` for S3).
+"""
 
 from __future__ import annotations
 
 import os
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from collections.abc import Sequence
+from pathlib import Path, PurePosixPath
 from typing import Any
 
-from .errors import LogReadError, LogValidationError, first_line
+from .errors import LogReadError, LogValidationError, ParameterError, first_line
+
+#: the schemes read through pyarrow's filesystems (``file://`` is the local disk)
+SCHEMES = ("s3", "gs", "gcs", "abfs", "abfss", "hdfs", "viewfs", "file")
+_URI = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
+#: --storage-option KEY=VALUE, for every store opened after (see set_storage_options)
+_OPTIONS: dict[str, Any] = {}
+
+
+def is_uri(path: Any) -> bool:
+    """Whether ``path`` names a store by URI (``s3://bucket/logs``), not a local path."""
+    return isinstance(path, str) and _URI.match(path) is not None
+
+
+def set_storage_options(options: Mapping[str, str]) -> None:
+    """Keyword arguments for the filesystems of the URIs opened from now on (strings, as the
+    command line gives them: numbers and true/false are converted)."""
+    _OPTIONS.clear()
+    for key, value in options.items():
+        if not re.fullmatch(r"[a-z_]+", key):
+            raise ParameterError(f"--storage-option {key}={value}: KEY is an argument name of "
+                                 "the store's pyarrow filesystem (endpoint_override, region, ...)")
+        _OPTIONS[key] = _option_value(value)
+
+
+def _option_value(text: str) -> Any:
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        return float(text) if re.fullmatch(r"[0-9.]+", text) and text.count(".") <= 1 else text
+    except ValueError:
+        return text
+
+
+@dataclass(frozen=True)
+class Store:
+    """A URI's filesystem and the path in it (``bucket/key`` for S3)."""
+
+    scheme: str
+    filesystem: Any
+    path: str
+
+    def name(self, path: str) -> str:
+        """``path`` in this store as a URI, for messages."""
+        return f"{self.scheme}://{path}"
+
+
+def open_store(uri: str) -> Store:
+    """The filesystem of ``uri`` (its options from the environment and
+    :func:`set_storage_options`); a store that cannot be set up is one :class:`LogReadError`."""
+    from pyarrow import fs
+
+    scheme, path = uri.split("://", 1)
+    scheme = scheme.lower()
+    if scheme not in SCHEMES:
+        raise LogReadError(f"{uri}: unknown scheme {scheme}:// (pyarrow's filesystems read "
+                           f"{', '.join(s + '://' for s in SCHEMES)})")
+    try:
+        if scheme == "s3":
+            return Store(scheme, fs.S3FileSystem(**_s3_options()), path.rstrip("/"))
+        if _OPTIONS:
+            kind = {"gs": fs.GcsFileSystem, "gcs": fs.GcsFileSystem, "abfs": fs.AzureFileSystem,
+                    "abfss": fs.AzureFileSystem, "hdfs": fs.HadoopFileSystem,
+                    "viewfs": fs.HadoopFileSystem, "file": fs.LocalFileSystem}[scheme]
+            return Store(scheme, kind(**_OPTIONS), path.rstrip("/"))
+        filesystem, inner = fs.FileSystem.from_uri(uri)
+        return Store(scheme, filesystem, inner.rstrip("/"))
+    except (TypeError, ValueError, OSError) as exc:
+        raise LogReadError(f"{uri}: cannot open the store ({first_line(exc)})") from None
+
+
+def _s3_options() -> dict[str, Any]:
+    """S3FileSystem's arguments: the endpoint of an S3-compatible server from
+    AWS_ENDPOINT_URL(_S3) unless given, bounded timeouts and retries (an unreachable endpoint
+    fails in seconds, not minutes), then the options given."""
+    from pyarrow import fs
+
+    options: dict[str, Any] = {"connect_timeout": 5.0, "request_timeout": 30.0,
+                               "retry_strategy": fs.AwsStandardS3RetryStrategy(max_attempts=3)}
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    if endpoint and "endpoint_override" not in _OPTIONS:
+        scheme, _, host = endpoint.rpartition("://")
+        options.update(endpoint_override=host, scheme=scheme or "https")
+    region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
+    if region:
+        options["region"] = region
+    return {**options, **_OPTIONS}
 
 
 @dataclass(frozen=True)
@@ -23,10 +117,26 @@ class ParquetParts:
     rows: int
     #: per file, the Hive partition keys its folders name (``rollout=3/``): name -> value
     keys: tuple[dict[str, Any], ...] = ()
+    #: the store the files are in (their paths are its own); None: the local disk
+    store: Store | None = None
 
     @property
     def key_names(self) -> tuple[str, ...]:
         return tuple(self.keys[0]) if self.keys else ()
+
+    @property
+    def filesystem(self) -> Any:
+        return None if self.store is None else self.store.filesystem
+
+    def name(self, file: str) -> str:
+        """A file as messages name it (a URI for a store's)."""
+        return file if self.store is None else self.store.name(file)
+
+    def open(self, file: str, **options: Any) -> Any:
+        """A ``pyarrow.parquet.ParquetFile`` of one of the files."""
+        import pyarrow.parquet as pq
+
+        return pq.ParquetFile(file, filesystem=self.filesystem, **options)
 
     def file_columns(self, columns: Sequence[str]) -> list[str]:
         """The ``columns`` the files store (the partition keys are in their folders' names)."""
@@ -42,31 +152,26 @@ class ParquetParts:
         """The whole log's ``columns`` as one Arrow table."""
         import pyarrow as pa
         import pyarrow.dataset as ds
+        import pyarrow.parquet as pq
         from pyarrow import fs
 
-        if self.keys:  # file by file: each with its folders' keys
-            try:
-                return pa.concat_tables(
-                    self.with_keys(i, pq_table(file, self.file_columns(columns)), columns)
-                    for i, file in enumerate(self.files))
-            except (pa.ArrowException, OSError) as exc:
-                raise unreadable(Path(self.files[0]).parent, exc) from None
+        where = (self.files[0] if len(self.files) == 1
+                 else str(PurePosixPath(self.files[0]).parent))
         try:
-            # memory-mapped: the pages are decoded from the page cache, without a read into
-            # buffers first (a quarter faster); the columns are copied out while validated
+            if self.keys:  # file by file: each with its folders' keys
+                return pa.concat_tables(
+                    self.with_keys(i, pq.read_table(file, columns=self.file_columns(columns),
+                                                    memory_map=self.store is None,
+                                                    filesystem=self.filesystem), columns)
+                    for i, file in enumerate(self.files))
+            # memory-mapped on the local disk: the pages are decoded from the page cache,
+            # without a read into buffers first (a quarter faster); the columns are copied out
+            # while validated
             return ds.dataset(list(self.files), schema=self.schema, format="parquet",
-                              filesystem=fs.LocalFileSystem(use_mmap=True)
+                              filesystem=self.filesystem or fs.LocalFileSystem(use_mmap=True)
                               ).to_table(columns=list(columns))
         except (pa.ArrowException, OSError) as exc:
-            raise unreadable(self.files[0] if len(self.files) == 1 else Path(self.files[0]).parent,
-                             exc) from None
-
-
-def pq_table(path: str, columns: Sequence[str]) -> Any:
-    """One Parquet file's ``columns``, memory-mapped."""
-    import pyarrow.parquet as pq
-
-    return pq.read_table(path, columns=list(columns), memory_map=True)
+            raise unreadable(self.name(where), exc) from None
 
 
 def add_keys(table: Any, keys: dict[str, tuple[Any, Any]]) -> Any:
@@ -79,23 +184,24 @@ def add_keys(table: Any, keys: dict[str, tuple[Any, Any]]) -> Any:
     return table
 
 
-def _hive_keys(path: Path, files: list[Path]) -> tuple[dict[str, str], ...]:
-    """Each file's partition keys, from its folders' ``key=value`` names under ``path`` (as
-    pyarrow's Hive partitioning reads them: values URL-decoded), checked to be the same keys
-    for every file; () when no folder names one."""
+def _hive_keys(base: str, files: list[str], folder: bool, names: list[str]
+               ) -> tuple[dict[str, str], ...]:
+    """Each file's partition keys, from its folders' ``key=value`` names under the ``folder``
+    ``base`` (as pyarrow's Hive partitioning reads them: values URL-decoded), checked to be the
+    same keys for every file; () when no folder names one. ``names``: the files in messages."""
     from urllib.parse import unquote
 
     keys = []
     for file in files:
-        folders = file.relative_to(path).parts[:-1] if path.is_dir() else ()
+        folders = PurePosixPath(file).relative_to(base).parts[:-1] if folder else ()
         keys.append({part.split("=", 1)[0]: unquote(part.split("=", 1)[1])
                      for part in folders if "=" in part and not part.startswith("=")})
     if not any(keys):
         return ()
-    for file, these in zip(files, keys):
+    for name, these in zip(names, keys):
         if list(these) != list(keys[0]):
             missing = next(iter(set(keys[0]) ^ set(these)), next(iter(keys[0]), ""))
-            raise LogValidationError(missing, f"{file} and {files[0]} are in folders of other "
+            raise LogValidationError(missing, f"{name} and {names[0]} are in folders of other "
                                      "partition keys: the parts of a Hive-partitioned folder "
                                      "must name the same keys, in the same order")
     return tuple(keys)
@@ -135,57 +241,110 @@ def _part_files(path: Path) -> list[Path]:
     return sorted(file for file in found if file.is_file())
 
 
+def _store_files(store: Store, uri: str) -> tuple[list[str], bool]:
+    """(a store's file, or its folder's files in name order, skipping the same names as on
+    disk; whether ``uri`` is a folder). A store that cannot be reached, a missing bucket or
+    denied credentials is one :class:`LogReadError` naming ``uri``."""
+    from pyarrow import fs
+
+    try:
+        info = store.filesystem.get_file_info(store.path)
+        if info.type == fs.FileType.File:
+            return [store.path], False
+        if info.type != fs.FileType.NotFound:
+            found = store.filesystem.get_file_info(fs.FileSelector(store.path, recursive=True))
+    except OSError as exc:
+        raise LogReadError(f"{uri}: cannot be read ({first_line(exc)})") from None
+    if info.type == fs.FileType.NotFound:
+        check_bucket(store, uri)
+        raise LogReadError(f"{uri}: no such file")
+    base = PurePosixPath(store.path)
+    return sorted(f.path for f in found if f.type == fs.FileType.File and not any(
+        part.startswith((".", "_")) for part in PurePosixPath(f.path).relative_to(base).parts)
+    ), True
+
+
+def check_bucket(store: Store, uri: str) -> None:
+    """An S3 URI's bucket exists (a missing one is named as such, not as a missing file)."""
+    from pyarrow import fs
+
+    bucket = store.path.split("/", 1)[0]
+    if store.scheme != "s3" or not bucket:
+        return
+    try:
+        missing = store.filesystem.get_file_info(bucket).type == fs.FileType.NotFound
+    except OSError as exc:
+        raise LogReadError(f"{uri}: cannot be read ({first_line(exc)})") from None
+    if missing:
+        raise LogReadError(f"{uri}: no such bucket {bucket!r}")
+
+
 def parquet_parts(path: str | os.PathLike) -> ParquetParts:
-    """Open a Parquet file or folder from its footers alone: every part must be readable, name
-    each column once, and agree with the first part in names and types (the same rules in
-    memory, streamed and on Dask); an error names the file(s) and the column."""
+    """Open a Parquet file or folder, on disk or at a URI, from its footers alone: every part
+    must be readable, name each column once, and agree with the first part in names and types
+    (the same rules in memory, streamed and on Dask); an error names the file(s) and the
+    column."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path = Path(path)
-    if not path.exists():
-        raise LogReadError(f"{path}: no such file")
-    files = _part_files(path)
+    if is_uri(path) and str(path).lower().startswith("file://"):
+        path = str(path)[len("file://"):]
+    store = open_store(str(path)) if is_uri(path) else None
+    if store is not None:
+        files, folder = _store_files(store, str(path))
+        base = store.path
+    else:
+        local = Path(path)
+        if not local.exists():
+            raise LogReadError(f"{local}: no such file")
+        files, folder, base = [str(f) for f in _part_files(local)], local.is_dir(), str(local)
     if not files:
         raise LogReadError(f"{path}: a folder with no Parquet file in it")
+    names = files if store is None else [store.name(f) for f in files]
+    filesystem = None if store is None else store.filesystem
     first_schema, first_file, rows = None, None, 0
-    for file in files:
+    for file, name in zip(files, names):
         try:
-            meta = pq.read_metadata(file)
+            meta = pq.read_metadata(file, filesystem=filesystem)
             schema = meta.schema.to_arrow_schema()
         except (pa.ArrowException, OSError) as exc:
-            raise unreadable(file, exc) from None
-        names = schema.names
-        if len(set(names)) != len(names):
-            twice = next(n for i, n in enumerate(names) if n in names[:i])
-            raise LogValidationError(twice, f"appears twice in {file}: every column needs a "
+            raise unreadable(name, exc) from None
+        columns = schema.names
+        if len(set(columns)) != len(columns):
+            twice = next(n for i, n in enumerate(columns) if n in columns[:i])
+            raise LogValidationError(twice, f"appears twice in {name}: every column needs a "
                                      "name of its own")
         rows += meta.num_rows
         if first_schema is None:
-            first_schema, first_file = schema, file
+            first_schema, first_file = schema, name
             continue
-        for name in dict.fromkeys(first_schema.names + names):
-            if name not in names or name not in first_schema.names:
-                has, lacks = (first_file, file) if name not in names else (file, first_file)
-                raise LogValidationError(name, f"in {has} but not in {lacks}: the parts of a "
-                                         "folder must have the same columns")
-            a, b = first_schema.field(name).type, schema.field(name).type
-            if a != b:
-                raise LogValidationError(name, f"{file} stores it as {b}, {first_file} as {a}: "
-                                         "the parts of a folder must agree in types")
-    keys = _hive_keys(path, files)
+        _check_agree(first_schema, first_file, schema, name)
+    keys = _hive_keys(base, files, folder, names)
     assert first_schema is not None  # at least one file
     if keys:
-        for name in keys[0]:
-            if name in first_schema.names:
-                raise LogValidationError(name, f"is both a partition key (in the folder names "
+        for key in keys[0]:
+            if key in first_schema.names:
+                raise LogValidationError(key, f"is both a partition key (in the folder names "
                                          f"under {path}) and a column of {first_file}")
-            kind = _key_type(name, [k[name] for k in keys])
-            first_schema = first_schema.append(pa.field(name, kind))
-        keys = tuple({name: _typed(value, first_schema.field(name).type)
-                      for name, value in k.items()} for k in keys)
-    return ParquetParts(files=tuple(str(f) for f in files), schema=first_schema, rows=rows,
-                        keys=keys)
+            first_schema = first_schema.append(pa.field(key, _key_type(key, [k[key] for k in keys])))
+        keys = tuple({key: _typed(value, first_schema.field(key).type)
+                      for key, value in k.items()} for k in keys)
+    return ParquetParts(files=tuple(files), schema=first_schema, rows=rows, keys=keys,
+                        store=store)
+
+
+def _check_agree(first_schema: Any, first_file: str, schema: Any, file: str) -> None:
+    """A part has the first part's columns, with the same types."""
+    names = schema.names
+    for name in dict.fromkeys(first_schema.names + names):
+        if name not in names or name not in first_schema.names:
+            has, lacks = (first_file, file) if name not in names else (file, first_file)
+            raise LogValidationError(name, f"in {has} but not in {lacks}: the parts of a "
+                                     "folder must have the same columns")
+        a, b = first_schema.field(name).type, schema.field(name).type
+        if a != b:
+            raise LogValidationError(name, f"{file} stores it as {b}, {first_file} as {a}: "
+                                     "the parts of a folder must agree in types")
 
 
 def _typed(value: str, kind: Any) -> Any:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -115,3 +117,14 @@ def test_exact_strategy_on_a_streamed_log_is_a_usage_error(sample_path):
     proc = run("fit", sample_path, "--policy", "softmax", "--strategy", "exact", "--stream")
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "strategy = 'exact'" in proc.stderr
+
+
+@pytest.mark.parametrize("command", [[], ["fit"], ["evaluate"], ["act"], ["plot"], ["schema"],
+                                     ["cartpole"], ["cartpole", "log"]])
+def test_every_help_prints_and_exits_0(command):
+    """Found late: fit --help raised on an empty argparse group (one made per setdefault)."""
+    out = subprocess.run([sys.executable, "-m", "ipower_cvx", *command, "--help"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.startswith("usage: ipower-cvx"), out.stderr
+    if command == ["fit"]:
+        assert "--policy" in out.stdout and "--storage-option" in out.stdout

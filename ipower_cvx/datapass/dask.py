@@ -10,28 +10,30 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ClusterError, IPowerError, MissingExtraError, first_line
-from ..storage import add_keys, unreadable
+from ..storage import Store, add_keys, unreadable
 from .base import BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, _apply
 from .parquet import _bar, _ParquetSource, _trusted_chunk, _validated_chunk
 
 _log = logging.getLogger("ipower_cvx.datapass")
 
 
-def _dask_piece(piece: tuple[str, int, int, dict], columns, features, cost_column, ids, trusted,
-                part, fn, args):
-    """On a worker: read one row group, validate it (unless a one-step log already validated),
-    run ``fn`` on it."""
+def _dask_piece(piece: tuple[str, int, int, dict], store: Store | None, columns, features,
+                cost_column, ids, trusted, part, fn, args):
+    """On a worker: read one row group (from the store itself, for a log at a URI), validate it
+    (unless a one-step log already validated), run ``fn`` on it."""
     import pyarrow.parquet as pq
 
     import pyarrow as pa
 
     path, row_group, offset, keys = piece
     stored = [c for c in columns if c not in keys]
+    filesystem = None if store is None else store.filesystem
     try:
-        table = add_keys(pq.ParquetFile(path).read_row_group(row_group, columns=stored),
-                         {name: key for name, key in keys.items() if name in columns})
+        table = add_keys(pq.ParquetFile(path, filesystem=filesystem).read_row_group(
+            row_group, columns=stored), {name: key for name, key in keys.items() if name in columns})
     except (pa.ArrowException, OSError) as exc:
-        raise unreadable(f"{path} (row group {row_group})", exc) from None
+        name = path if store is None else store.name(path)
+        raise unreadable(f"{name} (row group {row_group})", exc) from None
     chunk = (_trusted_chunk(table, offset, features, cost_column, part) if trusted
              else _validated_chunk(table, offset, features, cost_column, ids, part))
     return _apply(fn, chunk, *args)
@@ -101,7 +103,6 @@ class DaskSource(_ParquetSource):
     def _pieces(self) -> list[tuple[str, int, int, dict]]:
         if not hasattr(self, "_piece_list"):
             import pyarrow as pa
-            import pyarrow.parquet as pq
 
             pieces, offset = [], 0
             parts = self._parts
@@ -111,11 +112,13 @@ class DaskSource(_ParquetSource):
                         {name: (value, parts.schema.field(name).type)
                          for name, value in parts.keys[i].items()})
                 try:
-                    meta = pq.ParquetFile(path).metadata
+                    meta = parts.open(path).metadata
                 except (pa.ArrowException, OSError) as exc:
-                    raise unreadable(path, exc) from None
+                    raise unreadable(parts.name(path), exc) from None
+                # the workers read local files by absolute path, a store's by its own
+                where = path if parts.store is not None else str(Path(path).resolve())
                 for g in range(meta.num_row_groups):
-                    pieces.append((str(Path(path).resolve()), g, offset, keys))
+                    pieces.append((where, g, offset, keys))
                     offset += meta.row_group(g).num_rows
             self._piece_list = pieces
         return self._piece_list
@@ -127,7 +130,8 @@ class DaskSource(_ParquetSource):
             self._ids_future = self.client.scatter(self._ids, broadcast=True, hash=False)
         ids = self._ids_future
         trusted = self._validated and self.one_step
-        futures = [self.client.submit(_dask_piece, piece, self.columns, self.features,
+        futures = [self.client.submit(_dask_piece, piece, self._parts.store, self.columns,
+                                      self.features,
                                       self.cost_column, ids, trusted, self.part, fn,
                                       tuple(shipped),
                                       pure=False)

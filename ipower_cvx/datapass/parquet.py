@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import LogValidationError, ParameterError
 from ..logs import (LoggedData, arrow_steps, integer_storage, refuse_repeated_pairs,
                     schema_columns, schema_names)
-from ..storage import parquet_parts, unreadable
+from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
 from ..trust import Part
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
                    _chunk_summary, _chunk_totals)
@@ -196,7 +196,7 @@ class _ParquetSource(DataSource):
                  cost_column: str | Sequence[str] | None = "cost", batch_rows: int = BATCH_ROWS,
                  progress: bool = False, holdout_column: str | None = None,
                  part: Part | None = None):
-        self.path = Path(path)
+        self.path = path if is_uri(path) else Path(path)
         self._parts = parquet_parts(self.path)
         names = self._parts.schema.names
         # the rules on names, in the order the in-memory reader applies them: one set of rules
@@ -312,19 +312,18 @@ class _ParquetSource(DataSource):
         return tuple(c for c in self.columns if c.startswith("x_"))
 
 
-def _batches(path: str, batch_rows: int, columns: list[str]):
+def _batches(parts: ParquetParts, path: str, batch_rows: int, columns: list[str]):
     """The record batches of one file; pyarrow's failures (a corrupt or truncated file) become
     one :class:`LogReadError` naming it."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     try:
         # no pre-buffering: it would read a whole row group's byte ranges at once, and with
         # it peak memory follows the row-group size instead of the batch size
-        file = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 22)
+        file = parts.open(path, pre_buffer=False, buffer_size=1 << 22)
         yield from file.iter_batches(batch_size=batch_rows, columns=columns)
     except (pa.ArrowException, OSError) as exc:
-        raise unreadable(path, exc) from None
+        raise unreadable(parts.name(path), exc) from None
 
 
 class ParquetStream(_ParquetSource):
@@ -360,7 +359,7 @@ class ParquetStream(_ParquetSource):
         offset = 0
         parts = self._parts
         for i, path in enumerate(parts.files):
-            for batch in _batches(path, self.batch_rows, parts.file_columns(self.columns)):
+            for batch in _batches(parts, path, self.batch_rows, parts.file_columns(self.columns)):
                 if batch.num_rows == 0:
                     continue
                 if parts.keys:

@@ -1,0 +1,197 @@
+"""Logs and outputs at a URI, against a real S3-compatible server (moto's) started here on
+127.0.0.1 at a free port: no other address is ever contacted (the AWS SDK's instance-metadata
+lookup is turned off, and the credentials are the environment's)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from ipower_cvx import cli
+
+pytest.importorskip("moto")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _moto_server(env: dict | None = None):
+    """A moto server process on 127.0.0.1, once it answers; (process, endpoint URL)."""
+    port = _free_port()
+    process = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
+                                str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               env={**os.environ, **(env or {})})
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(300):
+        try:
+            urllib.request.urlopen(f"{url}/moto-api/", timeout=1)
+            return process, url
+        except OSError:
+            time.sleep(0.1)
+    process.kill()
+    raise RuntimeError("moto's server did not start")
+
+
+@pytest.fixture(scope="module")
+def server():
+    process, url = _moto_server()
+    yield url
+    process.terminate()
+    process.wait(timeout=30)
+
+
+@pytest.fixture
+def store(server, monkeypatch, sample_path):
+    """The environment pointed at the server; a bucket ``logs`` holding the bundled bandit log
+    as a folder of two parts under ``bandit/``; the S3 filesystem to look into it."""
+    from pyarrow import fs
+
+    for key, value in {"AWS_ENDPOINT_URL": server, "AWS_ACCESS_KEY_ID": "testing",
+                       "AWS_SECRET_ACCESS_KEY": "testing", "AWS_REGION": "us-east-1",
+                       "AWS_EC2_METADATA_DISABLED": "true"}.items():
+        monkeypatch.setenv(key, value)
+    s3 = fs.S3FileSystem(endpoint_override=server.split("://")[1], scheme="http",
+                         allow_bucket_creation=True)
+    s3.create_dir("logs")
+    table = pq.read_table(sample_path)
+    half = table.num_rows // 2
+    pq.write_table(table.slice(0, half), "logs/bandit/part-0.parquet", filesystem=s3)
+    pq.write_table(table.slice(half), "logs/bandit/part-1.parquet", filesystem=s3)
+    yield s3
+    for info in s3.get_file_info(fs.FileSelector("logs", recursive=True)):
+        if info.type == fs.FileType.File:
+            s3.delete_file(info.path)
+
+
+def _cli(*argv) -> tuple[int, str]:
+    err = io.StringIO()
+    with redirect_stderr(err), redirect_stdout(io.StringIO()):
+        code = cli.main([str(a) for a in argv])
+    return code, err.getvalue()
+
+
+def _local_copy(sample_path: Path, folder: Path) -> Path:
+    """The same two parts on the local disk."""
+    table = pq.read_table(sample_path)
+    half = table.num_rows // 2
+    folder.mkdir()
+    pq.write_table(table.slice(0, half), folder / "part-0.parquet")
+    pq.write_table(table.slice(half), folder / "part-1.parquet")
+    return folder
+
+
+@pytest.mark.parametrize("where", [[], ["--stream"], ["--scheduler", "local", "--workers", "1"]],
+                         ids=["memory", "streamed", "dask"])
+def test_a_fit_from_the_store_is_the_local_fit_to_the_last_bit(store, sample_path, tmp_path,
+                                                                where):
+    if where and where[0] == "--scheduler":
+        pytest.importorskip("distributed")
+    local = _local_copy(sample_path, tmp_path / "bandit")
+    flags = ["--policy", "softmax", "--iterations", 2, *where]
+    code, err = _cli("fit", "s3://logs/bandit/", *flags, "--out", "s3://logs/out/p.json")
+    assert code == 0, err
+    code, err = _cli("fit", local, *flags, "--out", tmp_path / "p.json")
+    assert code == 0, err
+    with store.open_input_stream("logs/out/p.json") as remote:
+        from_store = json.loads(remote.read())
+    assert from_store == json.loads((tmp_path / "p.json").read_text())  # every digit
+    with store.open_input_stream("logs/out/p.history.csv") as remote:
+        history = pd.read_csv(io.BytesIO(remote.read()))
+    assert len(history) == len(pd.read_csv(tmp_path / "p.history.csv"))
+    from pyarrow import fs
+
+    keys = [i.path for i in store.get_file_info(fs.FileSelector("logs/out", recursive=True))]
+    assert sorted(keys) == ["logs/out/p.history.csv", "logs/out/p.json"]  # no temporary key
+
+
+def test_act_reads_contexts_from_the_store_and_writes_there(store, sample_path, tmp_path):
+    policy = tmp_path / "p.json"
+    policy.write_text(json.dumps({"family": "softmax", "n_actions": 3, "intercept": True,
+                                  "features": ["x_0", "x_1", "x_2", "x_3"],
+                                  "theta": np.linspace(-1, 1, 15).reshape(3, 5).tolist()}))
+    contexts = pq.read_table(sample_path).select(["x_0", "x_1", "x_2", "x_3"])
+    pq.write_table(contexts, "logs/contexts.parquet", filesystem=store)
+    pq.write_table(contexts, tmp_path / "contexts.parquet")
+    code, err = _cli("act", policy, "s3://logs/contexts.parquet", "--out", "s3://logs/d.parquet",
+                     "--seed", 3)
+    assert code == 0, err
+    code, err = _cli("act", policy, tmp_path / "contexts.parquet", "--out", tmp_path / "d.parquet",
+                     "--seed", 3)
+    assert code == 0, err
+    assert pq.read_table("logs/d.parquet", filesystem=store).equals(
+        pq.read_table(tmp_path / "d.parquet"))
+
+
+def test_the_python_api_reads_a_uri(store, sample_path):
+    from ipower_cvx import LoggedData
+
+    remote = LoggedData.from_parquet("s3://logs/bandit/")
+    local = LoggedData.from_parquet(sample_path)
+    np.testing.assert_array_equal(remote.features, local.features)
+    np.testing.assert_array_equal(remote.log_propensities, local.log_propensities)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["fit", "s3://nobucket/logs/", "--policy", "softmax"], "s3://nobucket/logs/: no such bucket"),
+    (["fit", "s3://logs/missing/", "--policy", "softmax"], "s3://logs/missing/: no such file"),
+    (["fit", "s3://logs/bandit/", "--policy", "softmax", "--out", "s3://nobucket/p.json"],
+     "s3://nobucket/p.json: no such bucket 'nobucket'"),
+    (["fit", "nosuch://logs/", "--policy", "softmax"], "unknown scheme nosuch://"),
+    (["fit", "s3://logs/bandit/", "--policy", "softmax", "--storage-option", "nokey"],
+     "KEY=VALUE"),
+])
+def test_a_store_that_fails_is_one_line(store, argv, words):
+    code, err = _cli(*argv)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and words in err, err
+
+
+def test_an_unreachable_endpoint_is_one_line(store, monkeypatch):
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")  # nobody there
+    code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "s3://logs/bandit/: cannot be read" in err and "connect" in err.lower(), err
+
+
+def test_denied_credentials_are_one_line(store, monkeypatch):
+    """A second server that checks credentials (moto's INITIAL_NO_AUTH_ACTION_COUNT = 0):
+    the environment's keys are unknown to it."""
+    process, url = _moto_server({"INITIAL_NO_AUTH_ACTION_COUNT": "0"})
+    try:
+        monkeypatch.setenv("AWS_ENDPOINT_URL", url)
+        code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax")
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert "s3://logs/bandit/: cannot be read" in err, err
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+
+
+def test_storage_options_reach_the_filesystem(store, server, monkeypatch, tmp_path):
+    """Without the environment's endpoint, --storage-option gives it."""
+    monkeypatch.delenv("AWS_ENDPOINT_URL")
+    policy = tmp_path / "p.json"
+    policy.write_text(json.dumps({"family": "softmax", "n_actions": 5, "intercept": True,
+                                  "features": ["x_0", "x_1", "x_2", "x_3"],
+                                  "theta": np.zeros((5, 5)).tolist()}))
+    code, err = _cli("evaluate", policy, "s3://logs/bandit/", "--json", "--storage-option",
+                     f"endpoint_override={server.split('://')[1]}", "--storage-option",
+                     "scheme=http")
+    assert code == 0, err
+    code, err = _cli("evaluate", policy, "s3://logs/bandit/")  # the options last one run
+    assert code == 2 and "cannot be read" in err, err
