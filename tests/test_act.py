@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ipower_cvx import LoggedData, LogValidationError, ParameterError, Policy, cli
+from ipower_cvx import LoggedData, ParameterError, Policy, cli
 
 K, D = 4, 3
 
