@@ -151,6 +151,7 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--equality", action="store_true", help="linearised: hold the cost of a "
                      "plain --budget B or --budget-ratio at B")
     _reward_flags(fit)
+    _logger_flags(fit)
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     _storage_flag(fit)
 
@@ -168,6 +169,7 @@ def _evaluate_flags(ev: argparse.ArgumentParser) -> None:
                          "marks")
     ev.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     _reward_flags(ev)
+    _logger_flags(ev)
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     _storage_flag(ev)
 
@@ -223,6 +225,15 @@ def _act_flags(act: argparse.ArgumentParser) -> None:
     act.add_argument("--batch-rows", type=int, default=BATCH_ROWS,
                      help=f"contexts scored at once (default {BATCH_ROWS})")
     _storage_flag(act)
+
+
+def _logger_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--logger-column", metavar="COL", help="the round (0, 1, ...) that "
+                        "logged each row: the summary reports each round's rows and ESS")
+    parser.add_argument("--logger-policies", type=_features, metavar="P0.json,P1.json,...",
+                        help="with --logger-column, one-step logs in memory: the policy each "
+                        "round deployed (FILE, FILE@epsilon=E, FILE@greedy, as act ran it); "
+                        "every row is weighed against their mixture (the balance heuristic)")
 
 
 def _storage_flag(parser: argparse.ArgumentParser) -> None:
@@ -462,6 +473,7 @@ def _fit(args: argparse.Namespace) -> int:
     finally:
         source.close()
     _print_summary(opt, args)
+    rounds = _round_summary(source, opt.policy_, args)
     if opt.gate_ is not None and not opt.gate_.passed:
         print(f"ipower-cvx: safety gate failed, no policy written: {opt.gate_.describe()}",
               file=sys.stderr)
@@ -483,8 +495,45 @@ def _fit(args: argparse.Namespace) -> int:
     elif history_path:
         print(f"history written to {history_path}", file=sys.stderr)
     if args.json:
-        print(json.dumps(_finite(_fit_payload(opt))))
+        print(json.dumps(_finite({**_fit_payload(opt), "rounds": rounds})))
     return 0
+
+
+def _pooled_logs(args: argparse.Namespace, features, cost_column):
+    """--logger-column (and --logger-policies): the log in memory with its rounds (and every
+    row's propensity the loggers' mixture); None without them."""
+    if args.logger_column is None:
+        if args.logger_policies:
+            raise _UsageError(f"ipower-cvx {args.command}: --logger-policies needs "
+                              "--logger-column (the round each row was logged in)")
+        return None
+    if getattr(args, "stream", False) or getattr(args, "scheduler", None) is not None:
+        raise _UsageError(f"ipower-cvx {args.command}: --logger-column reads the log in "
+                          "memory: drop --stream and --scheduler")
+    from .logs import LoggedData
+    from .pooling import load_loggers, pooled
+
+    data = LoggedData.from_parquet(args.logs, features=features, cost_column=cost_column,
+                                   holdout_column=args.holdout_column,
+                                   logger_column=args.logger_column)
+    if args.logger_policies:
+        data = pooled(data, load_loggers(args.logger_policies), args.logger_column,
+                      args.logger_policies)
+    return data
+
+
+def _round_summary(source, policy, args: argparse.Namespace) -> list | None:
+    """Each round's rows and ESS, printed (with --logger-column)."""
+    if args.logger_column is None:
+        return None
+    from .pooling import round_table
+
+    rows = round_table(source.data, policy, args.logger_column)
+    weighed = "the loggers' mixture" if args.logger_policies else "its own propensities"
+    for row in rows:
+        print(f"round {row['round']}: {row['rows']} rows, ESS {row['ess']:.1f} (weighed "
+              f"against {weighed})", file=sys.stderr)
+    return rows
 
 
 def _estimator(args: argparse.Namespace, history_path: str | None):
@@ -514,10 +563,13 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
 
 def _open_logs(args: argparse.Namespace, budgets: list):
     """The log as a data source: in memory, streamed (asked, or when memory is short and
-    nothing needs every step in memory) or on Dask."""
-    from .datapass import open_source
+    nothing needs every step in memory) or on Dask; with --logger-column, in memory."""
+    from .datapass import InMemory, open_source
 
     columns = [b.column for b in budgets] or [args.cost_column]
+    data = _pooled_logs(args, args.features, columns)
+    if data is not None:
+        return InMemory(data, batch_rows=args.batch_rows)
     where = dict(features=args.features, cost_column=columns,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
                  progress=True, wait_workers=args.wait_workers,
@@ -619,8 +671,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation import evaluate
     from .policies import Policy
 
-    est, part = evaluate(Policy.load(args.policy), args.logs, args.cap, args.holdout, args.seed,
-                         args.holdout_column, _reward_model(args))
+    policy = Policy.load(args.policy)
+    data = _pooled_logs(args, policy.features, "cost")
+    est, part = evaluate(policy, args.logs if data is None else data, args.cap, args.holdout,
+                         args.seed, args.holdout_column, _reward_model(args))
     if args.json:
         print(json.dumps(_finite({**est.to_dict(), "data": part})))
     else:

@@ -141,6 +141,18 @@ def _marks(frame: pd.DataFrame, column: str, order: np.ndarray, starts: np.ndarr
     return in_order[starts]
 
 
+def _rounds(frame: Mapping[str, Any], column: str, order: np.ndarray, starts: np.ndarray
+            ) -> np.ndarray:
+    """The logger column per rollout: the round (0, 1, ...) that logged it, the same on every
+    step of a rollout."""
+    values = _integer_column(frame, column)
+    _require(values < 0, None, column, "must be a round number >= 0")
+    in_order = values[order]
+    first = np.repeat(in_order[starts], np.diff(np.append(starts, len(order))))
+    _require(in_order != first, order, column, "must be the same on every step of a rollout")
+    return in_order[starts]
+
+
 class _ArrowColumns(Mapping):
     """An Arrow table's columns for validation: plain integers and floats without missing
     values as numpy arrays (converted when asked for, so in the thread that checks them; a
@@ -229,8 +241,8 @@ class _SchemaNames:
 
 
 def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
-                  cost_column: str | Sequence[str] | None, holdout_column: str | None
-                  ) -> _SchemaNames:
+                  cost_column: str | Sequence[str] | None, holdout_column: str | None,
+                  logger_column: str | None = None) -> _SchemaNames:
     """The table's names checked against the schema, before any value is read."""
     if n_rows == 0:
         raise LogValidationError("*", "the logs are empty: at least one row is needed")
@@ -257,7 +269,9 @@ def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
     costs = present_costs(cost_column, columns)
     if holdout_column is not None and holdout_column not in columns:
         raise LogValidationError(holdout_column, "holdout column is missing")
-    outcome = set(OUTCOME_COLUMNS) | set(costs) | ({holdout_column} if holdout_column else set())
+    if logger_column is not None and logger_column not in columns:
+        raise LogValidationError(logger_column, "logger column is missing")
+    outcome = set(OUTCOME_COLUMNS) | set(costs) | {c for c in (holdout_column, logger_column) if c}
     for name in features:
         if name in outcome:
             raise LogValidationError(name, "names an outcome of the decision, not its context: "
@@ -427,6 +441,8 @@ class LoggedData:
     cost_columns: tuple[str, ...] = ()
     design_with_intercept: np.ndarray | None = field(default=None, repr=False)
     integer_actions: bool = False
+    #: per rollout, the round that logged it, when a logger column was read (see pooling)
+    rounds: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for name in ("features", "actions", "log_propensities", "rewards", "costs",
@@ -526,7 +542,8 @@ class LoggedData:
         return self.steps(np.repeat(rollouts, self.lengths),
                           rollout_ids=self.rollout_ids[rollouts],
                           starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
-                          marked=None if self.marked is None else self.marked[rollouts])
+                          marked=None if self.marked is None else self.marked[rollouts],
+                          rounds=None if self.rounds is None else self.rounds[rollouts])
 
     # ---------------------------------------------------------------- family checks
     def discrete_actions(self, n_actions: int | None = None) -> int:
@@ -554,7 +571,8 @@ class LoggedData:
     @classmethod
     def from_frame(cls, frame: pd.DataFrame, features: Sequence[str] | None = None,
                    cost_column: str | Sequence[str] | None = "cost",
-                   holdout_column: str | None = None) -> LoggedData:
+                   holdout_column: str | None = None, *,
+                   logger_column: str | None = None) -> LoggedData:
         """Validate a table in the schema (see :data:`SCHEMA`) into :class:`LoggedData`.
 
         Parameters
@@ -568,6 +586,9 @@ class LoggedData:
         holdout_column : str or None
             A boolean or 0/1 column marking held-out rollouts, constant within a rollout
             (kept as :attr:`marked`).
+        logger_column : str or None
+            The round (0, 1, ...) that logged each rollout, constant within it (kept as
+            :attr:`rounds`; see :mod:`ipower_cvx.pooling`).
         """
         names = list(frame.columns)
         if len(set(names)) != len(names):
@@ -576,13 +597,15 @@ class LoggedData:
                                      "its own")
         # the Series taken out here, once: the checks then read them side by side
         return cls._from_columns({name: frame[name] for name in names}, names, len(frame),
-                                 features, cost_column, holdout_column)
+                                 features, cost_column, holdout_column,
+                                 logger_column=logger_column)
 
     @classmethod
     def from_arrow(cls, table: Any, features: Sequence[str] | None = None,
                    cost_column: str | Sequence[str] | None = "cost",
                    holdout_column: str | None = None, *,
-                   find_repeats: bool = False, piece: bool = False) -> LoggedData:
+                   find_repeats: bool = False, piece: bool = False,
+                   logger_column: str | None = None) -> LoggedData:
         """Validate an Arrow table in the schema, as :meth:`from_frame` does a frame (the same
         rules and messages): columns of plain numbers without missing values go straight to
         numpy, any other column through pandas. ``find_repeats`` also tells
@@ -590,17 +613,19 @@ class LoggedData:
         ``piece`` of a larger log leaves repeated (rollout, step) pairs to its reader, which
         counts them over every piece (``datapass.parquet``)."""
         return cls._from_columns(_ArrowColumns(table), table.column_names, table.num_rows,
-                                 features, cost_column, holdout_column, find_repeats, piece)
+                                 features, cost_column, holdout_column, find_repeats, piece,
+                                 logger_column)
 
     @classmethod
     def _from_columns(cls, frame: Mapping[str, Any], columns: list, n_rows: int,
                       features: Sequence[str] | None,
                       cost_column: str | Sequence[str] | None,
                       holdout_column: str | None, find_repeats: bool = False,
-                      piece: bool = False) -> LoggedData:
+                      piece: bool = False, logger_column: str | None = None) -> LoggedData:
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
         array of plain numbers), ``columns`` the names in order."""
-        names = schema_names(columns, n_rows, features, cost_column, holdout_column)
+        names = schema_names(columns, n_rows, features, cost_column, holdout_column,
+                             logger_column)
         tell_repeats = find_repeats and "rollout" not in columns and n_rows >= _threads.MIN_ROWS
         design, actions, rewards, logp, costs, found = _read_columns(frame, n_rows, names,
                                                                      tell_repeats)
@@ -614,6 +639,7 @@ class LoggedData:
         marked = None
         if holdout_column is not None:
             marked = _marks(frame, holdout_column, order, starts)
+        rounds = None if logger_column is None else _rounds(frame, logger_column, order, starts)
         design = design if identity else design[order]  # (its layout kept in order)
         data = cls(features=design[:, :-1], feature_names=names.features,
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
@@ -621,7 +647,7 @@ class LoggedData:
                    starts=starts.astype(np.int64, copy=False),
                    source_rows=order.astype(np.int64, copy=False), marked=marked,
                    cost_columns=names.costs, design_with_intercept=design,
-                   integer_actions=integer_storage(frame["action"]))
+                   integer_actions=integer_storage(frame["action"]), rounds=rounds)
         if found is not None:  # the cached property, settled above by a column other than
             data.__dict__["distinct_steps"] = found  # the features (tried on first use)
         return data
@@ -629,12 +655,13 @@ class LoggedData:
     @classmethod
     def from_parquet(cls, path: str | os.PathLike, features: Sequence[str] | None = None,
                      cost_column: str | Sequence[str] | None = "cost",
-                     holdout_column: str | None = None) -> LoggedData:
+                     holdout_column: str | None = None, *,
+                     logger_column: str | None = None) -> LoggedData:
         """Read and validate a Parquet file (or directory of Parquet files), on disk or at a
         URI (see :mod:`ipower_cvx.storage`), in the schema."""
         parts = parquet_parts(path)
         rows, columns = parts.rows, schema_columns(parts.schema.names, features, cost_column,
-                                                   holdout_column)
+                                                   holdout_column, logger_column)
         needed = rows * len(columns) * 8 * IN_MEMORY_FACTOR
         available = _memory.available_bytes()
         if needed > available:
@@ -643,7 +670,8 @@ class LoggedData:
                 needed, available, "stream it (--stream on the command line, "
                 "ParquetStream(path) in Python): memory then follows the batch size")
         return cls.from_arrow(parts.read(columns), features=features, cost_column=cost_column,
-                              holdout_column=holdout_column, find_repeats=True)
+                              holdout_column=holdout_column, find_repeats=True,
+                              logger_column=logger_column)
 
     @classmethod
     def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> LoggedData:
@@ -715,11 +743,12 @@ def present_costs(cost_column: str | Sequence[str] | None, columns: Sequence[str
 
 def schema_columns(names: Sequence[str], features: Sequence[str] | None,
                    cost_column: str | Sequence[str] | None,
-                   holdout_column: str | None = None) -> list[str]:
+                   holdout_column: str | None = None,
+                   logger_column: str | None = None) -> list[str]:
     """The columns of a table with these ``names`` that the schema reads, in table order: the
     features (the x_* columns by default), the cost and holdout columns and the schema's own."""
     wanted = {"rollout", "step", "action", "propensity", "log_propensity", "reward"}
-    wanted |= set(cost_names(cost_column)) | ({holdout_column} if holdout_column else set())
+    wanted |= set(cost_names(cost_column)) | {c for c in (holdout_column, logger_column) if c}
     if features is None:
         wanted |= {c for c in names if c.startswith("x_")}
     else:

@@ -1,0 +1,140 @@
+"""Pooling rounds logged by different policies (ipower_cvx.pooling): the mixture against numpy,
+the balance heuristic's bias and variance over many seeds against the simulator's true value,
+and the checks that name a round."""
+
+from __future__ import annotations
+
+import io
+import json
+from contextlib import redirect_stderr, redirect_stdout
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ipower_cvx import LoggedData, LogValidationError, SoftmaxPolicy, cli, evaluate
+from ipower_cvx.pooling import load_loggers, pooled, round_table
+from ipower_cvx.simulators.bandit import BanditSimulator
+
+N0, N1 = 300, 900
+
+
+@pytest.fixture(scope="module")
+def rounds():
+    """Two rounds of a 5-action bandit: the simulator's logging policy, then a very different
+    one (its logits reversed and tripled), and a target policy unlike either."""
+    sim = BanditSimulator("softmax", 4, 5, 200, seed=1)
+    p0 = sim.logging_policy
+    p1 = SoftmaxPolicy(3 * p0.theta[::-1], features=p0.features, n_actions=5)
+    target = SoftmaxPolicy(np.roll(p0.theta, 1, axis=0) * 2, features=p0.features, n_actions=5)
+    return sim, p0, p1, target
+
+
+def _softmax(theta, X):
+    z = np.hstack([X, np.ones((len(X), 1))]) @ theta.T
+    e = np.exp(z - z.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def _log(sim, p0, p1, seed: int) -> pd.DataFrame:
+    return pd.concat([sim.sample(N0, 2 * seed, p0).assign(round=0),
+                      sim.sample(N1, 2 * seed + 1, p1).assign(round=1)], ignore_index=True)
+
+
+def _save(tmp_path, *policies) -> list[str]:
+    paths = []
+    for j, policy in enumerate(policies):
+        policy.save(tmp_path / f"p{j}.json")
+        paths.append(str(tmp_path / f"p{j}.json"))
+    return paths
+
+
+def test_the_mixture_is_the_loggers_weighted_by_their_rows(rounds, tmp_path):
+    sim, p0, p1, _ = rounds
+    frame = _log(sim, p0, p1, 0)
+    data = LoggedData.from_frame(frame, logger_column="round")
+    paths = _save(tmp_path, p0, p1)
+    X, a = frame[list(p0.features)].to_numpy(), frame["action"].to_numpy()
+    rows = np.arange(len(a))
+    q = (N0 * _softmax(p0.theta, X)[rows, a] + N1 * _softmax(p1.theta, X)[rows, a]) / (N0 + N1)
+    mixed = pooled(data, load_loggers(paths), "round", paths)
+    np.testing.assert_allclose(np.exp(mixed.log_propensities), q, rtol=1e-12)
+    # as deployed with act --epsilon 0.2, round 1's logger is another distribution, which
+    # its rows' logged propensities refute
+    with pytest.raises(LogValidationError, match="round 1 did not log the propensities"):
+        pooled(data, load_loggers([paths[0], paths[1] + "@epsilon=0.2"]), "round", paths)
+
+
+def test_a_logger_that_did_not_log_its_round_is_one_line(rounds, tmp_path):
+    sim, p0, p1, _ = rounds
+    data = LoggedData.from_frame(_log(sim, p0, p1, 0), logger_column="round")
+    paths = _save(tmp_path, p0, p1)
+    with pytest.raises(LogValidationError) as swapped:
+        pooled(data, load_loggers(paths[::-1]), "round", paths[::-1])
+    assert "round 0 did not log the propensities of" in str(swapped.value)
+    assert (swapped.value.n_bad, swapped.value.first_row) == (N0, 0)
+    with pytest.raises(LogValidationError, match="round 1 has no logger policy"):
+        pooled(data, load_loggers(paths[:1]), "round", paths[:1])
+
+
+def test_the_balance_heuristic_is_unbiased_with_less_variance(rounds):
+    """200 seeds of two rounds: the mean of each estimate within 3 standard errors of the true
+    value, and the balance heuristic's variance below the per-row propensities'."""
+    sim, p0, p1, target = rounds
+    from ipower_cvx.scoring import Scorer
+
+    loggers = (Scorer(p0), Scorer(p1))  # the policies themselves, as deployed
+    truth = sim.true_value(target)
+    own, mixed = [], []
+    for seed in range(200):
+        data = LoggedData.from_frame(_log(sim, p0, p1, seed), logger_column="round")
+        own.append(evaluate(target, data)[0].ips)
+        mixed.append(evaluate(target, pooled(data, loggers))[0].ips)
+    for values in (own, mixed):
+        se = np.std(values, ddof=1) / np.sqrt(len(values))
+        assert abs(np.mean(values) - truth) < 3 * se, (np.mean(values), truth, se)
+    assert np.var(mixed, ddof=1) < np.var(own, ddof=1)
+
+
+def test_the_round_table_counts_rows_and_ess(rounds):
+    sim, p0, p1, target = rounds
+    data = LoggedData.from_frame(_log(sim, p0, p1, 3), logger_column="round")
+    table = round_table(data, target)
+    frame = _log(sim, p0, p1, 3)
+    X, a = frame[list(p0.features)].to_numpy(), frame["action"].to_numpy()
+    w = _softmax(target.theta, X)[np.arange(len(a)), a] / frame["propensity"].to_numpy()
+    for j, row in enumerate(table):
+        wj = w[frame["round"].to_numpy() == j]
+        assert row["rows"] == wj.size
+        assert row["ess"] == pytest.approx(wj.sum() ** 2 / (wj ** 2).sum(), rel=1e-9)
+
+
+def _cli(*argv) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stderr(err), redirect_stdout(out):
+        code = cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_the_command_line_pools_or_refuses_in_one_line(rounds, tmp_path):
+    sim, p0, p1, target = rounds
+    _log(sim, p0, p1, 0).to_parquet(tmp_path / "logs.parquet", index=False)
+    paths = _save(tmp_path, p0, p1)
+    flags = ["--logger-column", "round", "--logger-policies", ",".join(paths)]
+    code, out, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax",
+                          "--iterations", 2, "--json", *flags)
+    assert code == 0, err
+    assert [(r["round"], r["rows"]) for r in json.loads(out)["rounds"]] == [(0, N0), (1, N1)]
+    target.save(tmp_path / "t.json")
+    code, out, err = _cli("evaluate", tmp_path / "t.json", tmp_path / "logs.parquet", "--json",
+                          *flags)
+    data = pooled(LoggedData.from_frame(_log(sim, p0, p1, 0), logger_column="round"),
+                  load_loggers(paths))
+    assert code == 0 and json.loads(out)["ips"] == pytest.approx(evaluate(target, data)[0].ips,
+                                                                 rel=1e-12)
+    for extra, words in [(["--stream"], "reads the log in memory"),
+                         (["--logger-policies", paths[0]], "needs --logger-column")]:
+        argv = (["--logger-policies", paths[0]] if extra[0] == "--logger-policies"
+                else [*flags, *extra])
+        code, out, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax", *argv)
+        assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
