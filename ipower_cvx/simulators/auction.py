@@ -106,17 +106,29 @@ class AuctionSimulator:
         segment = rng.choice(len(self.features), size=n_impressions, p=self.shares)
         X = np.eye(len(self.features))[segment]
         modifier, logp = policy.sample(X, rng)
-        bid = self.baseline_bid[segment] * np.exp(modifier)
-        competitor = np.exp(self.competition_mu[segment]
-                            + self.competition_tau * rng.normal(size=n_impressions))
-        won = bid > competitor
-        sale = won & (rng.random(n_impressions) < self.conversion[segment])
         frame = pd.DataFrame(X, columns=list(self.features))
         frame["action"] = modifier
         frame["propensity"] = np.exp(logp)
-        frame["reward"] = np.where(sale, self.sale_value[segment], 0.0)
-        frame["cost"] = np.where(won, competitor + KAPPA * (bid - competitor), 0.0)
+        frame["reward"], frame["cost"] = self.outcomes(X, modifier, rng)
         return frame
+
+    def contexts_sample(self, n_impressions: int, seed: int) -> pd.DataFrame:
+        """``n_impressions`` fresh impressions (their one-hot segments), to bid on."""
+        rng = np.random.default_rng(seed)
+        segment = rng.choice(len(self.features), size=n_impressions, p=self.shares)
+        return pd.DataFrame(np.eye(len(self.features))[segment], columns=list(self.features))
+
+    def outcomes(self, X: np.ndarray, modifier: np.ndarray, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(sale value, price paid) of bidding ``modifier`` on impressions ``X``."""
+        segment = np.argmax(X, axis=1)
+        bid = self.baseline_bid[segment] * np.exp(modifier)
+        competitor = np.exp(self.competition_mu[segment]
+                            + self.competition_tau * rng.normal(size=len(X)))
+        won = bid > competitor
+        sale = won & (rng.random(len(X)) < self.conversion[segment])
+        return (np.where(sale, self.sale_value[segment], 0.0),
+                np.where(won, competitor + KAPPA * (bid - competitor), 0.0))
 
 
 def main(argv=None) -> None:

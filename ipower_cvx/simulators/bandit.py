@@ -96,17 +96,25 @@ class BanditSimulator:
         rng = np.random.default_rng(seed)
         X = self.contexts[rng.integers(0, len(self.contexts), n_rounds)]
         actions, logp = policy.sample(X, rng)
-        if self.family == "gaussian":
-            mean = np.exp(-(actions - X @ self.gamma) ** 2 / (2 * self.width**2))
-            rewards = mean + self.noise * rng.standard_normal(n_rounds)
-        else:
-            mean = self.mean_rewards(X)[np.arange(n_rounds), actions.astype(np.int64)]
-            rewards = (rng.random(n_rounds) < mean).astype(np.float64)
         frame = pd.DataFrame(X, columns=list(self.features))
         frame["action"] = actions.astype(np.int64) if policy.discrete else actions
         frame["propensity"] = np.exp(logp)
-        frame["reward"] = rewards
+        frame["reward"] = self.rewards(X, actions, rng)
         return frame
+
+    def contexts_sample(self, n_rounds: int, seed: int) -> pd.DataFrame:
+        """``n_rounds`` fresh contexts (the features only), for a deployed policy to act on."""
+        rng = np.random.default_rng(seed)
+        X = self.contexts[rng.integers(0, len(self.contexts), n_rounds)]
+        return pd.DataFrame(X, columns=list(self.features))
+
+    def rewards(self, X: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The rewards of ``actions`` taken in contexts ``X``: what the world answers."""
+        if self.family == "gaussian":
+            mean = np.exp(-(actions - X @ self.gamma) ** 2 / (2 * self.width**2))
+            return mean + self.noise * rng.standard_normal(len(X))
+        mean = self.mean_rewards(X)[np.arange(len(X)), np.asarray(actions).astype(np.int64)]
+        return (rng.random(len(X)) < mean).astype(np.float64)
 
 
 def main(argv: list[str] | None = None) -> None:
