@@ -99,6 +99,11 @@ def balance_check(seeds: int = 200, n0: int = 300, n1: int = 900) -> dict[str, f
     return out
 
 
+def _mean_se(values: np.ndarray) -> str:
+    se = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else float("nan")
+    return f"{values.mean():.4f} +- {se:.4f}"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=5)
@@ -111,15 +116,14 @@ def main() -> int:
         print(f"\n{name}: true value of the policy deployed in each round "
               f"({args.rows} rows a round, mean +- se over {args.seeds} seeds, "
               f"{time.perf_counter() - started:.0f} s)")
-        print("| round | " + " | ".join(WAYS) + " |")
-        print("|---|" + "---|" * len(WAYS))
+        # each seed is another world too: the differences are paired, seed by seed
+        print("| round | " + " | ".join(WAYS) + " | balance - own | balance - last |")
+        print("|---|" + "---|" * (len(WAYS) + 2))
         for r in range(args.rounds):
-            cells = []
-            for way in WAYS:
-                v = np.array([run[way][r] for run in runs])
-                se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
-                cells.append(f"{v.mean():.4f} +- {se:.4f}")
-            print(f"| {r} | " + " | ".join(cells) + " |")
+            per_way = {way: np.array([run[way][r] for run in runs]) for way in WAYS}
+            columns = [*per_way.values(), per_way["balance"] - per_way["own"],
+                       per_way["balance"] - per_way["last"]]
+            print(f"| {r} | " + " | ".join(_mean_se(v) for v in columns) + " |")
     check = balance_check()
     print("\nbalance heuristic, 200 seeds of two rounds (300 and 900 rows):")
     print(f"  true value {check['truth']:.4f}")

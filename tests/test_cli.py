@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -121,10 +119,13 @@ def test_exact_strategy_on_a_streamed_log_is_a_usage_error(sample_path):
 
 @pytest.mark.parametrize("command", [[], ["fit"], ["evaluate"], ["act"], ["plot"], ["schema"],
                                      ["cartpole"], ["cartpole", "log"]])
-def test_every_help_prints_and_exits_0(command):
+def test_every_help_prints_and_exits_0(command, capsys):
     """Found late: fit --help raised on an empty argparse group (one made per setdefault)."""
-    out = subprocess.run([sys.executable, "-m", "ipower_cvx", *command, "--help"],
-                         capture_output=True, text=True)
-    assert out.returncode == 0 and out.stdout.startswith("usage: ipower-cvx"), out.stderr
+    from ipower_cvx import cli
+
+    with pytest.raises(SystemExit) as done:
+        cli.main([*command, "--help"])
+    out = capsys.readouterr().out
+    assert done.value.code == 0 and out.startswith("usage: ipower-cvx"), out
     if command == ["fit"]:
-        assert "--policy" in out.stdout and "--storage-option" in out.stdout
+        assert "--policy" in out and "--storage-option" in out

@@ -138,3 +138,27 @@ def test_the_command_line_pools_or_refuses_in_one_line(rounds, tmp_path):
                 else [*flags, *extra])
         code, out, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax", *argv)
         assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_logger_rules_are_typed(rounds, tmp_path):
+    from ipower_cvx import ParameterError
+
+    sim, p0, p1, _ = rounds
+    frame = _log(sim, p0, p1, 0)
+    with pytest.raises(LogValidationError, match="column 'turn': logger column is missing"):
+        LoggedData.from_frame(frame, logger_column="turn")
+    with pytest.raises(LogValidationError, match="must be a round number >= 0"):
+        LoggedData.from_frame(frame.assign(round=frame["round"] - 1), logger_column="round")
+    with pytest.raises(LogValidationError, match="leak the outcome"):
+        LoggedData.from_frame(frame, features=["x_0", "round"], logger_column="round")
+    paths = _save(tmp_path, p0, p1)
+    with pytest.raises(ParameterError, match="FILE, FILE@epsilon=E or FILE@greedy"):
+        load_loggers([paths[0] + "@x"])
+    narrow = SoftmaxPolicy(np.zeros((5, 3)), features=["x_0", "x_1"], n_actions=5)
+    narrow.save(tmp_path / "narrow.json")
+    data = LoggedData.from_frame(frame, logger_column="round")
+    with pytest.raises(ParameterError, match="takes the features"):
+        pooled(data, load_loggers([paths[0], str(tmp_path / "narrow.json")]))
+    rollouts = frame.assign(rollout=np.arange(len(frame)) // 2, step=np.arange(len(frame)) % 2)
+    with pytest.raises(ParameterError, match="one-step log"):
+        pooled(LoggedData.from_frame(rollouts, logger_column="round"), load_loggers(paths))

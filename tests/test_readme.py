@@ -26,3 +26,28 @@ def test_readme_opens_with_the_two_commands():
     first = re.search(r"```bash\n(.*?)```", text, flags=re.S).group(1).strip().splitlines()
     assert len(first) == 2
     assert "ipower-cvx fit data_samples/" in first[0] and "pytest" in first[1]
+
+
+def test_the_readme_round_runs_and_its_true_values_hold(tmp_path):
+    """The "From logs to deployment and back" commands, as written, in a fresh folder; then
+    the true values the README gives for the policies they wrote, from the simulator."""
+    import subprocess
+
+    from ipower_cvx import Policy
+    from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
+
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## From logs to deployment and back", 1)[1]
+    commands = re.search(r"```bash\n(.*?)```", section, flags=re.S).group(1)
+    (tmp_path / "data_samples").symlink_to(ROOT / "data_samples")
+    done = subprocess.run(["bash", "-e", "-c", commands], cwd=tmp_path, capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "round 1: 3000 rows" in done.stderr
+    sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
+                          SAMPLE["n_contexts"], seed=SAMPLE["seed"])
+    values = [round(sim.true_value(Policy.load(tmp_path / f"round{r}.json")), 3)
+              for r in (0, 1, 2)]
+    claim = re.search(r"the logging policy ([0-9.]+), round1.json ([0-9.]+), round2.json\s+"
+                      r"([0-9.]+)", section)
+    assert values == [float(v) for v in claim.groups()]

@@ -118,14 +118,39 @@ class BanditSimulator:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Write the bundled contextual-bandit sample.")
+    """The bundled sample's world on the command line: its log (the default), its logging
+    policy, fresh contexts, or the rewards of decisions ``act`` took (the README's loop)."""
+    parser = argparse.ArgumentParser(description="Write the bundled contextual-bandit sample, "
+                                     "its logging policy, fresh contexts, or the world's "
+                                     "answer to decisions.")
     parser.add_argument("--out", required=True)
     parser.add_argument("--rounds", type=int, default=SAMPLE["n_rounds"])
-    parser.add_argument("--seed", type=int, default=SAMPLE["seed"])
+    parser.add_argument("--seed", type=int, default=SAMPLE["seed"],
+                        help="of the draws (the world is always the sample's)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--logging-policy", action="store_true",
+                      help="write the policy that logged the sample (JSON)")
+    mode.add_argument("--contexts", type=int, metavar="N",
+                      help="write N fresh contexts (the features and an id column)")
+    mode.add_argument("--answer", metavar="DECISIONS",
+                      help="the rewards of act's decisions: write them as a log in the sample's "
+                      "columns")
     args = parser.parse_args(argv)
     sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
-                          SAMPLE["n_contexts"], seed=args.seed)
-    write_parquet(sim.sample(args.rounds, seed=args.seed + 1), args.out)
+                          SAMPLE["n_contexts"], seed=SAMPLE["seed"])
+    if args.logging_policy:
+        sim.logging_policy.save(args.out)
+    elif args.contexts is not None:
+        write_parquet(sim.contexts_sample(args.contexts, args.seed).assign(
+            id=np.arange(args.contexts)), args.out)
+    elif args.answer is not None:
+        decisions = pd.read_parquet(args.answer)
+        X = decisions[list(sim.features)].to_numpy()
+        rewards = sim.rewards(X, decisions["action"].to_numpy(), np.random.default_rng(args.seed))
+        write_parquet(decisions[[*sim.features, "action", "propensity"]].assign(reward=rewards),
+                      args.out)
+    else:
+        write_parquet(sim.sample(args.rounds, seed=args.seed + 1), args.out)
 
 
 if __name__ == "__main__":
