@@ -42,8 +42,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     if is_uri(path) and str(path).lower().startswith("file://"):
         path = str(path)[len("file://"):]
     if is_uri(path):
-        with _store_path(str(path)) as tmp:
-            yield tmp
+        with _store_path(str(path)) as local:
+            yield local
         return
     target = output_target(path)
     try:

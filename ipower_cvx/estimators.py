@@ -29,7 +29,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy import stats
 
 from .errors import LogValidationError
 
@@ -112,7 +111,9 @@ class Estimate:
 
 
 def _t_quantile(n: int) -> float:
-    return float(stats.t.ppf(0.5 + LEVEL / 2, df=n - 1)) if n > 1 else float("nan")
+    from scipy.special import stdtrit  # Student's t quantile; scipy.stats loads for a second
+
+    return float(stdtrit(n - 1, 0.5 + LEVEL / 2)) if n > 1 else float("nan")
 
 
 @dataclass(frozen=True)

@@ -111,9 +111,9 @@ class Scorer:
         blocks of :data:`BLOCK_ROWS` rows from the first; with ``probabilities``, the deployed
         probability of every action too (n x K floats: kept only when asked for)."""
         X = np.asarray(X, dtype=np.float64)
-        n, discrete = len(X), self.n_actions is not None
-        out = Decisions(np.empty(n, np.int64 if discrete else np.float64), np.empty(n),
-                        np.empty(n), np.empty((n, self.n_actions)) if discrete and probabilities
+        n, k = len(X), self.n_actions
+        out = Decisions(np.empty(n, np.float64 if k is None else np.int64), np.empty(n),
+                        np.empty(n), np.empty((n, k)) if k is not None and probabilities
                         else None)
         for i in range(0, n, BLOCK_ROWS):
             block = self._decide(X[i:i + BLOCK_ROWS], rng)

@@ -302,7 +302,7 @@ def parquet_parts(path: str | os.PathLike) -> ParquetParts:
         raise LogReadError(f"{path}: a folder with no Parquet file in it")
     names = files if store is None else [store.name(f) for f in files]
     filesystem = None if store is None else store.filesystem
-    first_schema, first_file, rows = None, None, 0
+    first_schema, first_file, rows = None, "", 0
     for file, name in zip(files, names):
         try:
             meta = pq.read_metadata(file, filesystem=filesystem)

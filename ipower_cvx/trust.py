@@ -52,7 +52,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
 from .errors import LogValidationError
 from .estimators import Estimate
@@ -187,7 +186,9 @@ def t_lower(mean: float, sd: float, n: int, delta: float) -> float:
     central limit theorem approximately so for bounded ones."""
     if n < 2:
         return -math.inf
-    return mean - float(stats.t.ppf(1 - delta, df=n - 1)) * sd / math.sqrt(n)
+    from scipy.special import stdtrit  # Student's t quantile; scipy.stats loads for a second
+
+    return mean - float(stdtrit(n - 1, 1 - delta)) * sd / math.sqrt(n)
 
 
 BOUNDS = ("t", "bernstein")

@@ -262,7 +262,7 @@ def test_an_interrupt_while_the_libraries_load_is_one_line(signal_raised, code, 
                                                           monkeypatch, capsys):
     from ipower_cvx import cli
 
-    def loading():  # the first heavy import main() makes: the parser's choices
+    def loading(command=None):  # the first heavy import main() makes: the parser's choices
         raise KeyboardInterrupt() if signal_raised == "KeyboardInterrupt" else cli._Terminated()
 
     monkeypatch.setattr(cli, "_parser", loading)

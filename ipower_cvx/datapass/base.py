@@ -111,10 +111,11 @@ def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
 
 def _chunk_pairs(chunk: Chunk, rollouts: np.ndarray) -> tuple:
     """(rollout id, step, input row) of each of the piece's steps in ``rollouts`` (sorted)."""
-    d = chunk.data
+    d, steps = chunk.data, chunk.steps
+    assert steps is not None  # a validated piece of a log with a step column
     ids = d.per_step(d.rollout_ids)
-    keep = np.isin(ids, rollouts, assume_unique=False)
-    return ids[keep], chunk.steps[keep], d.source_rows[keep]
+    keep = np.isin(ids, rollouts)
+    return ids[keep], steps[keep], d.source_rows[keep]
 
 
 def _chunk_summary(chunk: Chunk, _policy: Policy | None = None) -> tuple:
