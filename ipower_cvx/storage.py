@@ -44,12 +44,10 @@ def set_storage_options(options: Mapping[str, str]) -> None:
 
 
 def _option_value(text: str) -> Any:
+    """A command-line value as the filesystem takes it: true/false, a number, else the text."""
     if text.lower() in ("true", "false"):
         return text.lower() == "true"
-    try:
-        return float(text) if re.fullmatch(r"[0-9.]+", text) and text.count(".") <= 1 else text
-    except ValueError:
-        return text
+    return float(text) if re.fullmatch(r"[0-9]+(\.[0-9]*)?", text) else text
 
 
 @dataclass(frozen=True)
@@ -210,8 +208,6 @@ def _hive_keys(base: str, files: list[str], folder: bool, names: list[str]
 def _key_type(name: str, values: list[str]) -> Any:
     """The Arrow type of a partition key, inferred from all its values: whole numbers int64,
     other numbers float64, else string."""
-    import re
-
     import pyarrow as pa
 
     if all(re.fullmatch(r"[+-]?\d+", v) for v in values):
