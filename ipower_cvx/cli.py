@@ -229,9 +229,10 @@ def _act_flags(act: argparse.ArgumentParser) -> None:
 
 def _logger_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logger-column", metavar="COL", help="the round (0, 1, ...) that "
-                        "logged each row: the summary reports each round's rows and ESS")
+                        "logged each row: the summary reports each round's rows and ESS (in "
+                        "memory)")
     parser.add_argument("--logger-policies", type=_features, metavar="P0.json,P1.json,...",
-                        help="with --logger-column, one-step logs in memory: the policy each "
+                        help="with --logger-column, one-step logs: the policy each "
                         "round deployed (FILE, FILE@epsilon=E, FILE@greedy, as act ran it); "
                         "every row is weighed against their mixture (the balance heuristic)")
 
@@ -499,32 +500,39 @@ def _fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pooled_logs(args: argparse.Namespace, features, cost_column):
-    """--logger-column (and --logger-policies): the log in memory with its rounds (and every
-    row's propensity the loggers' mixture); None without them."""
+def _pool(args: argparse.Namespace):
+    """--logger-policies as a Pool (None without them)."""
     if args.logger_column is None:
         if args.logger_policies:
             raise _UsageError(f"ipower-cvx {args.command}: --logger-policies needs "
                               "--logger-column (the round each row was logged in)")
         return None
-    if getattr(args, "stream", False) or getattr(args, "scheduler", None) is not None:
-        raise _UsageError(f"ipower-cvx {args.command}: --logger-column reads the log in "
-                          "memory: drop --stream and --scheduler")
+    if not args.logger_policies:
+        return None
+    from .pooling import Pool, load_loggers
+
+    return Pool(args.logger_column, load_loggers(args.logger_policies),
+                tuple(args.logger_policies))
+
+
+def _pooled_logs(args: argparse.Namespace, features, cost_column):
+    """The log in memory with its rounds (--logger-column) and, with --logger-policies, every
+    row's propensity the loggers' mixture; None without --logger-column."""
+    pool = _pool(args)
+    if args.logger_column is None:
+        return None
     from .logs import LoggedData
-    from .pooling import load_loggers, pooled
+    from .pooling import pooled
 
     data = LoggedData.from_parquet(args.logs, features=features, cost_column=cost_column,
                                    holdout_column=args.holdout_column,
                                    logger_column=args.logger_column)
-    if args.logger_policies:
-        data = pooled(data, load_loggers(args.logger_policies), args.logger_column,
-                      args.logger_policies)
-    return data
+    return data if pool is None else pooled(data, pool.loggers, pool.column, pool.names)
 
 
 def _round_summary(source, policy, args: argparse.Namespace) -> list | None:
-    """Each round's rows and ESS, printed (with --logger-column)."""
-    if args.logger_column is None:
+    """Each round's rows and ESS, printed (with --logger-column, in memory)."""
+    if args.logger_column is None or not source.in_memory:
         return None
     from .pooling import round_table
 
@@ -567,13 +575,16 @@ def _open_logs(args: argparse.Namespace, budgets: list):
     from .datapass import InMemory, open_source
 
     columns = [b.column for b in budgets] or [args.cost_column]
-    data = _pooled_logs(args, args.features, columns)
-    if data is not None:
-        return InMemory(data, batch_rows=args.batch_rows)
+    pool = _pool(args)
+    if args.logger_column is not None and pool is None:  # the rounds' summary alone
+        if args.stream or args.scheduler is not None:
+            raise _UsageError("ipower-cvx fit: --logger-column alone reports each round in "
+                              "memory: drop --stream and --scheduler, or give --logger-policies")
+        return InMemory(_pooled_logs(args, args.features, columns), batch_rows=args.batch_rows)
     where = dict(features=args.features, cost_column=columns,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
                  progress=True, wait_workers=args.wait_workers,
-                 holdout_column=args.holdout_column, cache_dir=args.cache_dir)
+                 holdout_column=args.holdout_column, cache_dir=args.cache_dir, pool=pool)
     if args.scheduler is not None:
         _quiet_dask()
     try:

@@ -12,14 +12,15 @@ with every logger evaluated on every row. Since q >= (n_j / N) pi_j for each j, 
 most min_j (N / n_j) pi(a | x) / pi_j(a | x): never more than N / n_j times the weight against
 any single round. Why it stays unbiased is in docs/design.md ("Pooling rounds").
 
-One-step logs (each row a rollout), in memory: the mixture replaces each row's log propensity,
-so the estimates, the bound, the held-out part and the gate all weigh against it.
+One-step logs (each row a rollout), in every back end: the mixture replaces each row's log
+propensity (in memory once; streamed and on Dask in every piece, after a pass that counts the
+rounds), so the estimates, the bound, the held-out part and the gate all weigh against it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -51,18 +52,74 @@ def load_loggers(specs: Sequence[str]) -> tuple[Scorer, ...]:
     return tuple(loggers)
 
 
-def _log_prob(logger: Scorer, data: LoggedData) -> np.ndarray:
+@dataclass(frozen=True)
+class Pool:
+    """The policies the rounds deployed (``loggers[j]`` logged the rows whose ``column`` is j)
+    and each round's rows over the whole log (``counts``, set by :meth:`counted`): the mixture
+    q every row is weighed against. ``names`` name the loggers in messages (their files)."""
+
+    column: str
+    loggers: tuple[Scorer, ...]
+    names: tuple[str, ...]
+    counts: np.ndarray | None = None
+
+    def check_features(self, features: Sequence[str]) -> None:
+        """Every logger takes the features the fit reads (its design is theirs)."""
+        for name, logger in zip(self.names, self.loggers):
+            if logger.features != tuple(features):
+                raise ParameterError(f"{name} takes the features {list(logger.features)}, the "
+                                     f"log was read with {list(features)}: every logger's "
+                                     "policy must take the features the fit reads")
+
+    def counted(self, counts: np.ndarray) -> Pool:
+        """The same pool, with n_j (the rows of each round in the whole log)."""
+        return replace(self, counts=np.asarray(counts, dtype=np.float64))
+
+    def log_q(self, features: np.ndarray, actions: np.ndarray, rounds: np.ndarray,
+              rows: np.ndarray, logged: np.ndarray | None = None) -> np.ndarray:
+        """log q(a | x) of rows from the whole log's ``rows`` (for messages); with the
+        ``logged`` log propensities, each row's own logger is checked to give its own."""
+        assert self.counts is not None, "count the rounds first"
+        j_max = len(self.loggers)
+        if rounds.size and rounds.max() >= j_max:
+            bad = rounds >= j_max
+            raise LogValidationError(self.column, f"round {int(rounds[bad][0])} has no logger "
+                                     f"policy ({j_max} given, for rounds 0 to {j_max - 1})",
+                                     int(bad.sum()), int(rows[np.flatnonzero(bad)[0]]))
+        log_pi = np.column_stack([_log_prob(logger, features, actions, rows)
+                                  for logger in self.loggers])
+        if logged is not None:
+            self._check_own(log_pi, rounds, rows, logged)
+        with np.errstate(divide="ignore"):  # a round with no rows has no share of the mixture
+            log_share = np.log(self.counts[:j_max] / self.counts.sum())
+        return np.logaddexp.reduce(log_pi + log_share, axis=1)
+
+    def _check_own(self, log_pi: np.ndarray, rounds: np.ndarray, rows: np.ndarray,
+                   logged: np.ndarray) -> None:
+        """Each row's own round's logger gives the propensity it logged (to 1e-6, relative):
+        otherwise q would not be the logging process."""
+        off = ~np.isclose(log_pi[np.arange(len(rounds)), rounds], logged, rtol=1e-6, atol=1e-9)
+        if off.any():
+            first = int(np.flatnonzero(off)[0])
+            j = int(rounds[first])
+            raise LogValidationError(
+                "propensity", f"round {j} did not log the propensities of {self.names[j]}: give "
+                "each round's own policy, in round order", int((off & (rounds == j)).sum()),
+                int(rows[first]))
+
+
+def _log_prob(logger: Scorer, features: np.ndarray, actions: np.ndarray, rows: np.ndarray
+              ) -> np.ndarray:
     """log of the logged action's probability (or density) as ``logger`` deployed it."""
     if logger.n_actions is None:
         policy = logger.policy
-        return policy.log_prob(policy.design(data.features), data.actions)
-    a = data.actions.astype(np.int64)
-    if a.size and (a.min() < 0 or a.max() >= logger.n_actions):
+        return policy.log_prob(policy.design(features), actions)
+    a = actions.astype(np.int64)
+    bad = (a < 0) | (a >= logger.n_actions)
+    if bad.any():
         raise LogValidationError("action", f"must be < n_actions = {logger.n_actions} of every "
-                                 "logger", int(((a < 0) | (a >= logger.n_actions)).sum()),
-                                 int(data.source_rows[np.flatnonzero(
-                                     (a < 0) | (a >= logger.n_actions))[0]]))
-    return logger.log_probabilities(data.features)[np.arange(a.size), a]
+                                 "logger", int(bad.sum()), int(rows[np.flatnonzero(bad)[0]]))
+    return logger.log_probabilities(features)[np.arange(a.size), a]
 
 
 def _rounds_of(data: LoggedData, column: str) -> np.ndarray:
@@ -71,53 +128,25 @@ def _rounds_of(data: LoggedData, column: str) -> np.ndarray:
     return data.rounds
 
 
-def pooled(data: LoggedData, loggers: Sequence[Scorer], column: str = "round",
-           names: Sequence[str] | None = None) -> LoggedData:
-    """``data`` with each row's log propensity replaced by log q(a | x), the loggers' mixture.
-
-    ``loggers[j]`` is the policy that logged round j, as deployed (the rows whose ``column`` is j); it must
-    reproduce the propensities its round logged (to 1e-6, relative), or the mixture would not
-    be the logging process: a mismatch is one error naming the round and its first row.
-    ``names`` name the policies in messages (their files)."""
-    rounds = _rounds_of(data, column)
-    names = list(names) if names is not None else [f"logger {j}" for j in range(len(loggers))]
-    if data.n_rollouts != data.n_steps:
+def one_step_only(one_step: bool) -> None:
+    if not one_step:
         raise ParameterError("pooling rounds takes a one-step log (each row a rollout): a "
                              "rollout's mixture is over whole trajectories, not supported yet")
-    for name, logger in zip(names, loggers):
-        if logger.features != data.feature_names:
-            raise ParameterError(f"{name} takes the features {list(logger.features)}, the log "
-                                 f"was read with {list(data.feature_names)}: every logger's "
-                                 "policy must take the features the fit reads")
-    j_max = len(loggers)
-    if rounds.max() >= j_max:
-        bad = rounds >= j_max
-        raise LogValidationError(column, f"round {int(rounds[bad][0])} has no logger policy "
-                                 f"({j_max} given, for rounds 0 to {j_max - 1})",
-                                 int(bad.sum()), int(data.source_rows[np.flatnonzero(bad)[0]]))
-    log_pi = np.column_stack([_log_prob(logger, data) for logger in loggers])
-    _check_own_logger(data, log_pi, rounds, names)
-    counts = np.bincount(rounds, minlength=j_max)
-    with np.errstate(divide="ignore"):  # a round with no rows has no share of the mixture
-        log_share = np.log(counts / counts.sum())
-    log_q = np.logaddexp.reduce(log_pi + log_share, axis=1)
-    return replace(data, log_propensities=log_q)
 
 
-def _check_own_logger(data: LoggedData, log_pi: np.ndarray, rounds: np.ndarray,
-                      names: Sequence[str]) -> None:
-    """Each row's own round's policy gives the propensity it logged."""
-    own = log_pi[np.arange(len(rounds)), rounds]
-    off = ~np.isclose(own, data.log_propensities, rtol=1e-6, atol=1e-9)
-    if off.any():
-        first = int(np.flatnonzero(off)[0])
-        j = int(rounds[first])
-        in_round = off & (rounds == j)
-        raise LogValidationError(
-            "propensity", f"round {j} did not log the propensities of {names[j]} (log "
-            f"{own[first]:.6g} against the logged {data.log_propensities[first]:.6g}): give "
-            "each round's own policy, in round order", int(in_round.sum()),
-            int(data.source_rows[first]))
+def pooled(data: LoggedData, loggers: Sequence[Scorer], column: str = "round",
+           names: Sequence[str] | None = None) -> LoggedData:
+    """``data`` (read with ``logger_column=column``) with each row's log propensity replaced
+    by log q(a | x), the mixture of ``loggers`` (see :class:`Pool`; ``names`` name them in
+    messages)."""
+    rounds = _rounds_of(data, column)
+    one_step_only(data.n_rollouts == data.n_steps)
+    pool = Pool(column, tuple(loggers), tuple(names) if names is not None
+                else tuple(f"logger {j}" for j in range(len(loggers))))
+    pool.check_features(data.feature_names)
+    pool = pool.counted(np.bincount(rounds))
+    return replace(data, log_propensities=pool.log_q(data.features, data.actions, rounds,
+                                                     data.source_rows, data.log_propensities))
 
 
 def round_table(data: LoggedData, policy: Policy, column: str = "round") -> list[dict]:

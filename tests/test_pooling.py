@@ -132,10 +132,8 @@ def test_the_command_line_pools_or_refuses_in_one_line(rounds, tmp_path):
                   load_loggers(paths))
     assert code == 0 and json.loads(out)["ips"] == pytest.approx(evaluate(target, data)[0].ips,
                                                                  rel=1e-12)
-    for extra, words in [(["--stream"], "reads the log in memory"),
-                         (["--logger-policies", paths[0]], "needs --logger-column")]:
-        argv = (["--logger-policies", paths[0]] if extra[0] == "--logger-policies"
-                else [*flags, *extra])
+    for argv, words in [(["--logger-column", "round", "--stream"], "reports each round in memory"),
+                        (["--logger-policies", paths[0]], "needs --logger-column")]:
         code, out, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax", *argv)
         assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
 
@@ -162,3 +160,40 @@ def test_the_logger_rules_are_typed(rounds, tmp_path):
     rollouts = frame.assign(rollout=np.arange(len(frame)) // 2, step=np.arange(len(frame)) % 2)
     with pytest.raises(ParameterError, match="one-step log"):
         pooled(LoggedData.from_frame(rollouts, logger_column="round"), load_loggers(paths))
+
+
+@pytest.mark.parametrize("back_end", ["stream", "dask"])
+def test_pooling_streamed_and_on_dask_is_the_in_memory_pooling(rounds, tmp_path, back_end):
+    """The mixture's counts come from the whole log (a counting pass), each piece is weighed
+    against it: the fit and its estimates equal the in-memory ones, and a wrong logger is the
+    same line, counted over every piece."""
+    from ipower_cvx import IPower
+    from ipower_cvx.datapass import open_source
+    from ipower_cvx.pooling import Pool
+
+    if back_end == "dask":
+        pytest.importorskip("distributed")
+    sim, p0, p1, _ = rounds
+    frame = _log(sim, p0, p1, 0)
+    frame.to_parquet(tmp_path / "logs.parquet", index=False, row_group_size=250)
+    paths = _save(tmp_path, p0, p1)
+    where = ({"stream": True, "batch_rows": 250} if back_end == "stream"
+             else {"scheduler": "local", "workers": 1})
+    pool = Pool("round", load_loggers(paths), tuple(paths))
+    source = open_source(tmp_path / "logs.parquet", pool=pool, **where)
+    try:
+        in_memory = pooled(LoggedData.from_frame(frame, logger_column="round"),
+                           load_loggers(paths), "round", paths)
+        fits = [IPower(policy="softmax", iterations=2).fit(data) for data in (source, in_memory)]
+        np.testing.assert_allclose(fits[0].policy_.theta, fits[1].policy_.theta, rtol=1e-9,
+                                   atol=1e-12)
+        assert fits[0].estimate_.ips == pytest.approx(fits[1].estimate_.ips, rel=1e-12)
+    finally:
+        source.close()
+    swapped = Pool("round", load_loggers(paths[::-1]), tuple(paths[::-1]))
+    with pytest.raises(LogValidationError) as piecewise:
+        open_source(tmp_path / "logs.parquet", pool=swapped, **where).close()
+    with pytest.raises(LogValidationError) as whole:
+        pooled(LoggedData.from_frame(frame, logger_column="round"), swapped.loggers, "round",
+               swapped.names)
+    assert str(piecewise.value) == str(whole.value)

@@ -31,6 +31,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from ..logs import LoggedData
+from ..pooling import Pool, pooled
 from .base import (BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, Chunk, DataSource, RolloutTotals,
                    add_terms, design_of)
 from .dask import DaskSource
@@ -43,22 +44,27 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
                 scheduler: str | None = None, workers: int = 2,
                 batch_rows: int = BATCH_ROWS, progress: bool = False,
                 wait_workers: float = WAIT_WORKERS, holdout_column: str | None = None,
-                cache_dir: str | os.PathLike | None = None) -> DataSource:
+                cache_dir: str | os.PathLike | None = None, pool: Pool | None = None
+                ) -> DataSource:
     """A :class:`DataSource` for ``logs``: a DataSource (returned as is), a LoggedData, or a
     Parquet path (read into memory, streamed with ``stream=True``, or on Dask with
-    ``scheduler``); ``cache_dir`` is :class:`ParquetStream`'s."""
+    ``scheduler``); ``cache_dir`` is :class:`ParquetStream`'s; with a ``pool`` (its column
+    read, its counts taken from the whole log), every row is weighed against the loggers'
+    mixture (see :mod:`ipower_cvx.pooling`)."""
     if isinstance(logs, DataSource):
         return logs
     if isinstance(logs, LoggedData):
         return InMemory(logs, batch_rows=batch_rows)
     if scheduler is not None:
         return DaskSource(logs, features, cost_column, scheduler, workers, batch_rows, progress,
-                          wait_workers, holdout_column)
+                          wait_workers, holdout_column, pool)
     if stream:
         return ParquetStream(logs, features, cost_column, batch_rows, progress, holdout_column,
-                             cache_dir)
-    return InMemory(LoggedData.from_parquet(logs, features=features, cost_column=cost_column,
-                                            holdout_column=holdout_column),
+                             cache_dir, pool)
+    data = LoggedData.from_parquet(logs, features=features, cost_column=cost_column,
+                                   holdout_column=holdout_column,
+                                   logger_column=None if pool is None else pool.column)
+    return InMemory(data if pool is None else pooled(data, pool.loggers, pool.column, pool.names),
                     batch_rows=batch_rows)
 
 

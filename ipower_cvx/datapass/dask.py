@@ -18,7 +18,7 @@ _log = logging.getLogger("ipower_cvx.datapass")
 
 
 def _dask_piece(piece: tuple[str, int, int, dict], store: Store | None, columns, features,
-                cost_column, ids, trusted, part, fn, args):
+                cost_column, ids, trusted, part, pool, fn, args):
     """On a worker: read one row group (from the store itself, for a log at a URI), validate it
     (unless a one-step log already validated), run ``fn`` on it."""
     import pyarrow.parquet as pq
@@ -34,8 +34,8 @@ def _dask_piece(piece: tuple[str, int, int, dict], store: Store | None, columns,
     except (pa.ArrowException, OSError) as exc:
         name = path if store is None else store.name(path)
         raise unreadable(f"{name} (row group {row_group})", exc) from None
-    chunk = (_trusted_chunk(table, offset, features, cost_column, part) if trusted
-             else _validated_chunk(table, offset, features, cost_column, ids, part))
+    chunk = (_trusted_chunk(table, offset, features, cost_column, part, pool) if trusted
+             else _validated_chunk(table, offset, features, cost_column, ids, part, pool))
     return _apply(fn, chunk, *args)
 
 
@@ -55,7 +55,8 @@ class DaskSource(_ParquetSource):
 
     def __init__(self, path, features=None, cost_column="cost", scheduler: str = "local",
                  workers: int = 2, batch_rows: int = BATCH_ROWS, progress: bool = False,
-                 wait_workers: float = WAIT_WORKERS, holdout_column: str | None = None):
+                 wait_workers: float = WAIT_WORKERS, holdout_column: str | None = None,
+                 pool=None):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
@@ -78,7 +79,8 @@ class DaskSource(_ParquetSource):
                                    f"{first_line(exc)}") from None
         try:
             self._wait_for_workers(wait_workers)
-            super().__init__(path, features, cost_column, batch_rows, progress, holdout_column)
+            super().__init__(path, features, cost_column, batch_rows, progress, holdout_column,
+                             pool=pool)
         except BaseException:
             self.close()
             raise
@@ -131,10 +133,8 @@ class DaskSource(_ParquetSource):
         ids = self._ids_future
         trusted = self._validated and self.one_step
         futures = [self.client.submit(_dask_piece, piece, self._parts.store, self.columns,
-                                      self.features,
-                                      self.cost_column, ids, trusted, self.part, fn,
-                                      tuple(shipped),
-                                      pure=False)
+                                      self.features, self.cost_column, ids, trusted, self.part,
+                                      self.pool, fn, tuple(shipped), pure=False)
                    for piece in self._pieces()]
         from dask.distributed import as_completed
         from distributed.scheduler import KilledWorker

@@ -18,16 +18,18 @@ from ..errors import LogValidationError, ParameterError
 from ..logs import (LoggedData, arrow_steps, integer_storage, refuse_repeated_pairs,
                     schema_columns, schema_names)
 from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
+from ..pooling import Pool, one_step_only
 from ..trust import Part
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
                    _chunk_summary, _chunk_totals)
 
 
 def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
-                   part: Part | None = None) -> Chunk | None:
+                   part: Part | None = None, pool: Pool | None = None) -> Chunk | None:
     """A piece of a one-step log already validated by an earlier pass, straight from Arrow:
     validation happens once, at the boundary (the opening pass), not on every pass. With a
-    ``part``, only its rows (None when it has none here)."""
+    ``part``, only its rows (None when it has none here); with a ``pool``, each row's log
+    propensity is the loggers' mixture."""
     names = table.schema.names
     rows = np.arange(offset, offset + table.num_rows, dtype=np.int64)
     if part is not None:
@@ -55,6 +57,9 @@ def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
     design[:, -1] = 1.0
     for j, name in enumerate(features):
         design[:, j] = column(name)
+    if pool is not None:
+        rounds = np.asarray(table.column(pool.column).to_numpy()).astype(np.int64)
+        logp = pool.log_q(design[:, :-1], column("action"), rounds, rows)
     return _one_step_chunk(design, features, column("action"), logp, column("reward"),
                            np.column_stack([column(c) for c in cost_columns])
                            if cost_columns else None, rows, cost_columns)
@@ -137,19 +142,26 @@ def _remove_file(path: str) -> None:
 
 
 def _read_chunk(table, offset: int, features, cost_column,
-                ids: np.ndarray | None, part: Part | None = None) -> Chunk | None:
+                ids: np.ndarray | None, part: Part | None = None,
+                pool: Pool | None = None) -> Chunk | None:
     """Validate a piece that starts at row ``offset`` of the input (every row, whatever its
-    part, so that every back end and part sees the same errors); keep the rollouts of ``part``
-    (None when it has none here); index them."""
+    part, so that every back end and part sees the same errors); with a counted ``pool``, weigh
+    it against the loggers' mixture; keep the rollouts of ``part`` (None when it has none
+    here); index them."""
     column = None if part is None else part.split.column
     try:
         data = LoggedData.from_arrow(table, features=features, cost_column=cost_column,
-                                     holdout_column=column, piece=True)
+                                     holdout_column=column, piece=True,
+                                     logger_column=None if pool is None else pool.column)
     except LogValidationError as exc:
         if exc.first_row is None or exc.n_bad == 0:
             raise
         raise LogValidationError(exc.column, exc.rule, exc.n_bad, exc.first_row + offset) from None
     data = replace(data, source_rows=data.source_rows + offset)
+    if pool is not None and pool.counts is not None:
+        assert data.rounds is not None
+        data = replace(data, log_propensities=pool.log_q(data.features, data.actions, data.rounds,
+                                                         data.source_rows, data.log_propensities))
     bandit = "rollout" not in table.column_names
     if bandit:  # rollout = row of the input
         data = replace(data, rollout_ids=data.rollout_ids + offset)
@@ -166,10 +178,11 @@ def _read_chunk(table, offset: int, features, cost_column,
 
 
 def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray | None,
-                     part: Part | None = None) -> Chunk | LogValidationError | None:
+                     part: Part | None = None, pool: Pool | None = None
+                     ) -> Chunk | LogValidationError | None:
     """:func:`_read_chunk` of an Arrow table, with a broken rule returned (see :func:`_apply`)."""
     try:
-        return _read_chunk(table, offset, features, cost_column, ids, part)
+        return _read_chunk(table, offset, features, cost_column, ids, part, pool)
     except LogValidationError as exc:
         return exc
 
@@ -181,6 +194,19 @@ def _bar(items, progress: bool, total: int | None):
     from tqdm.auto import tqdm
 
     return tqdm(items, total=total, desc="data pass", unit="piece", leave=False, disable=None)
+
+
+def _chunk_rounds(chunk: Chunk) -> np.ndarray:
+    """The rows of each round in a piece (the counting pass of a pooled log)."""
+    assert chunk.data.rounds is not None
+    return np.bincount(chunk.data.rounds)
+
+
+def _added(counts: list[np.ndarray]) -> np.ndarray:
+    total = np.zeros(max(len(c) for c in counts))
+    for c in counts:
+        total[:len(c)] += c
+    return total
 
 
 class _ParquetSource(DataSource):
@@ -195,14 +221,19 @@ class _ParquetSource(DataSource):
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
                  cost_column: str | Sequence[str] | None = "cost", batch_rows: int = BATCH_ROWS,
                  progress: bool = False, holdout_column: str | None = None,
-                 part: Part | None = None):
+                 part: Part | None = None, pool: Pool | None = None):
         self.path = path if is_uri(path) else Path(path)
         self._parts = parquet_parts(self.path)
         names = self._parts.schema.names
+        logger = None if pool is None else pool.column
         # the rules on names, in the order the in-memory reader applies them: one set of rules
         self.cost_columns = schema_names(names, self._parts.rows, features, cost_column,
-                                         holdout_column).costs
-        self.columns = schema_columns(names, features, cost_column, holdout_column)
+                                         holdout_column, logger).costs
+        self.columns = schema_columns(names, features, cost_column, holdout_column, logger)
+        self.pool = pool
+        if pool is not None:
+            one_step_only("rollout" not in self.columns)
+            pool.check_features(self._feature_names(features))
         self.integer_actions = integer_storage(self._parts.schema.field("action").type)
         # the pieces are read with the cost columns the schema has
         self.features, self.cost_column, self.batch_rows = features, self.cost_columns, batch_rows
@@ -217,6 +248,8 @@ class _ParquetSource(DataSource):
         self._n_batches: int | None = None
         self._ids: np.ndarray | None = None
         self._validated = False  # every piece is validated until the opening pass is done
+        if self.pool is not None and self.pool.counts is None:
+            self.pool = self.pool.counted(_added(self.run_pass(_chunk_rounds)))
         self._open()
         self._validated = True
         self.piece_rows = self._piece_rows()
@@ -238,7 +271,7 @@ class _ParquetSource(DataSource):
         # without a rollout column every row is its own rollout: one pass of scalars, and the
         # per-rollout totals only if someone asks for them (RowwiseEstimator never does)
         self.one_step = "rollout" not in self.columns
-        self.feature_names = self._feature_names()
+        self.feature_names = self._feature_names(self.features)
         if self.one_step:
             parts = self.run_pass(_chunk_summary)
             if not parts:
@@ -306,9 +339,9 @@ class _ParquetSource(DataSource):
     def n_steps(self) -> int:
         return self._rows if self.one_step else self.totals.n_steps
 
-    def _feature_names(self) -> tuple[str, ...]:
-        if self.features is not None:
-            return tuple(self.features)
+    def _feature_names(self, features: Sequence[str] | None) -> tuple[str, ...]:
+        if features is not None:
+            return tuple(features)
         return tuple(c for c in self.columns if c.startswith("x_"))
 
 
@@ -338,11 +371,12 @@ class ParquetStream(_ParquetSource):
     def __init__(self, path: str | os.PathLike, features: Sequence[str] | None = None,
                  cost_column: str | Sequence[str] | None = "cost", batch_rows: int = BATCH_ROWS,
                  progress: bool = False, holdout_column: str | None = None,
-                 cache_dir: str | os.PathLike | None = None):
+                 cache_dir: str | os.PathLike | None = None, pool: Pool | None = None):
         if cache_dir is not None and not Path(cache_dir).is_dir():
             raise ParameterError(f"cache_dir {cache_dir}: no such folder")
         self.cache_dir = cache_dir
-        super().__init__(path, features, cost_column, batch_rows, progress, holdout_column)
+        super().__init__(path, features, cost_column, batch_rows, progress, holdout_column,
+                         pool=pool)
 
     def _start(self, part: Part | None) -> None:
         self._cache: PieceCache | None = None  # a restricted copy writes its own
@@ -366,13 +400,13 @@ class ParquetStream(_ParquetSource):
                     batch = parts.with_keys(i, batch, self.columns)
                 if self._validated and self.one_step:
                     chunk = _trusted_chunk(batch, offset, self.features, self.cost_column,
-                                           self.part)
+                                           self.part, self.pool)
                     if writer is not None and chunk is not None:
                         writer.add(chunk)
                     yield chunk
                 else:
                     yield _validated_chunk(batch, offset, self.features, self.cost_column,
-                                           self._ids, self.part)
+                                           self._ids, self.part, self.pool)
                 offset += batch.num_rows
         if writer is not None:
             writer.finish()
