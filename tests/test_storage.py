@@ -138,6 +138,21 @@ def test_act_reads_contexts_from_the_store_and_writes_there(store, sample_path, 
         pq.read_table(tmp_path / "d.parquet"))
 
 
+def test_a_hive_partitioned_folder_in_the_store_gives_its_keys(store, sample_path, tmp_path):
+    from ipower_cvx import LoggedData
+
+    table = pq.read_table(sample_path)
+    half = table.num_rows // 2
+    for key, part in ((0, table.slice(0, half)), (1, table.slice(half))):
+        pq.write_table(part, f"logs/hive/round={key}/part.parquet", filesystem=store)
+        (tmp_path / f"round={key}").mkdir()
+        pq.write_table(part, tmp_path / f"round={key}" / "part.parquet")
+    remote = LoggedData.from_parquet("s3://logs/hive", logger_column="round")
+    local = LoggedData.from_parquet(tmp_path, logger_column="round")
+    np.testing.assert_array_equal(remote.rounds, local.rounds)
+    assert remote.rounds.sum() == table.num_rows - half
+
+
 def test_the_python_api_reads_a_uri(store, sample_path):
     from ipower_cvx import LoggedData
 
