@@ -12,13 +12,15 @@ Prints, for a softmax with K = 80 actions over d = 23 inputs (22 features and th
   decisions, every column passed through and written), in a child process;
 * the ratios of the last two to the floor (the issue's target for the scorer: at most 1.5x);
 * the first-row time: ``act`` on a 1,000-row file against ``python -c "import numpy, pyarrow"``,
-  both in child processes (medians of ``--repeats``); the target: at most 1.5x.
+  both in child processes, interleaved, with bytecode as an installed package has it (medians
+  of ``--repeats``); the target: at most 1.5x.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -49,13 +51,20 @@ def floor(X: np.ndarray, theta: np.ndarray, rng: np.random.Generator) -> np.ndar
     return out
 
 
-def _median_seconds(argv: list[str], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        subprocess.run(argv, check=True, capture_output=True)
-        times.append(time.perf_counter() - started)
-    return statistics.median(times)
+def _median_seconds(commands: list[list[str]], repeats: int) -> list[float]:
+    """Each command's median time in a child process, the commands interleaved (so that a
+    passing load weighs on all of them), after one warm-up run each. The children may write
+    bytecode (``PYTHONDONTWRITEBYTECODE`` unset), as an installed package has its own, which
+    pip compiles."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    times: list[list[float]] = [[] for _ in commands]
+    for run in range(repeats + 1):
+        for argv, kept in zip(commands, times):
+            started = time.perf_counter()
+            subprocess.run(argv, check=True, capture_output=True, env=env)
+            if run:
+                kept.append(time.perf_counter() - started)
+    return [statistics.median(kept) for kept in times]
 
 
 def main() -> int:
@@ -88,13 +97,12 @@ def main() -> int:
                 runs.append(time.perf_counter() - started)
             timings[name] = statistics.median(runs)
         command = [sys.executable, "-m", "ipower_cvx", "act", str(folder / "p.json")]
-        timings["act"] = _median_seconds(
-            command + [str(folder / "c.parquet"), "--out", str(folder / "d.parquet")],
+        timings["act"], = _median_seconds(
+            [command + [str(folder / "c.parquet"), "--out", str(folder / "d.parquet")]],
             args.repeats)
-        first = _median_seconds(
-            command + [str(folder / "small.parquet"), "--out", str(folder / "s.parquet")],
-            args.repeats)
-        imports = _median_seconds([sys.executable, "-c", "import numpy, pyarrow"], args.repeats)
+        first, imports = _median_seconds(
+            [command + [str(folder / "small.parquet"), "--out", str(folder / "s.parquet")],
+             [sys.executable, "-c", "import numpy, pyarrow"]], args.repeats)
     rate = {k: args.rows / v for k, v in timings.items()}
     print(json.dumps({"rows": args.rows, "K": K, "d": D, "seconds": timings,
                       "rows_per_s": rate,
