@@ -28,7 +28,8 @@ def main() -> int:
 
     started = time.perf_counter()
     for test in (test_fuzz.test_fit_succeeds_or_fails_with_one_typed_line,
-                 test_fuzz.test_the_loader_accepts_or_raises_a_typed_error):
+                 test_fuzz.test_the_loader_accepts_or_raises_a_typed_error,
+                 test_fuzz.test_act_succeeds_or_fails_with_one_typed_line):
         (seed(args.seed)(test) if args.seed is not None else test)()
     seconds = time.perf_counter() - started
     runs = sum(test_fuzz.OUTCOMES.values())

@@ -668,13 +668,13 @@ def _act(args: argparse.Namespace) -> int:
     if args.batch_rows < 1:
         raise _UsageError(f"ipower-cvx act: --batch-rows {args.batch_rows}: must be at least 1")
     scorer = Scorer.load(args.policy, args.epsilon, args.greedy)
-    if scorer.greedy and scorer.epsilon == 0:
-        print("ipower-cvx: greedy without --epsilon: every propensity is 1, and a log of these "
-              "decisions cannot teach the next round anything about the other actions",
-              file=sys.stderr)
     rows = act(scorer, args.contexts, args.out, seed=args.seed,
                probabilities=args.probabilities, batch_rows=args.batch_rows)
     print(f"{rows} decisions written to {args.out}", file=sys.stderr)
+    if scorer.greedy and scorer.epsilon == 0:  # said once it is done: a failure is one line
+        print("ipower-cvx: greedy without --epsilon: every propensity is 1, and a log of these "
+              "decisions cannot teach the next round anything about the other actions",
+              file=sys.stderr)
     return 0
 
 

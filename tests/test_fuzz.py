@@ -238,3 +238,41 @@ def test_the_loader_accepts_or_raises_a_typed_error(frame):
     for values in (data.features, data.actions, data.log_propensities, data.rewards):
         assert np.isfinite(values).all()
     assert (np.diff(data.rollout_ids) > 0).all()
+
+
+ACT_FLAGS = st.lists(st.sampled_from((
+    ("--epsilon", "0.1"), ("--epsilon", "1"), ("--epsilon", "-0.5"), ("--epsilon", "nan"),
+    ("--greedy",), ("--probabilities",), ("--batch-rows", "1"), ("--batch-rows", "0"),
+    ("--seed", "7"), ("--seed", "-1"))), max_size=3, unique=True)
+
+
+@FUZZ
+@given(frames(), st.sampled_from(("softmax", "logistic", "gaussian")), ACT_FLAGS)
+def test_act_succeeds_or_fails_with_one_typed_line(frame, family, flags):
+    """Random contexts (the log's hostile columns, dtypes and values) for a policy over x_0:
+    success writes one decision per row, a propensity in (0, 1] for the discrete families that
+    is exp(log_propensity), every input column kept; anything else is one typed line and no
+    output."""
+    spec = {"family": family, "features": ["x_0"], "intercept": True,
+            **({"theta": [[0.3, -0.2], [0.1, 0.4], [0.0, 0.0]], "n_actions": 3}
+               if family == "softmax" else {"theta": [0.5, -0.1]}),
+            **({"sigma": 0.7} if family == "gaussian" else {})}
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        contexts, out = folder / "contexts.parquet", folder / "decisions.parquet"
+        assume(_write(frame, contexts))
+        Policy.from_dict(spec).save(folder / "p.json")
+        argv = ["act", str(folder / "p.json"), str(contexts), "--out", str(out),
+                *[a for flag in flags for a in flag]]
+        code, err = _cli(argv)
+        _assert_typed(code, err, argv)
+        if code != 0:
+            assert not out.exists() and not list(folder.glob(".*tmp")), (argv, err)
+            return
+        decisions = pd.read_parquet(out)
+        assert len(decisions) == len(frame) and list(decisions.columns[:frame.shape[1]]) == \
+            list(frame.columns)
+        logp = decisions["log_propensity"].to_numpy()
+        np.testing.assert_allclose(decisions["propensity"], np.exp(logp), rtol=1e-12)
+        if family != "gaussian":
+            assert (logp <= 1e-12).all() and np.isfinite(logp).all(), (argv, decisions)
