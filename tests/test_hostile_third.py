@@ -478,3 +478,16 @@ def test_a_degenerate_log_fails_as_a_solver_failure_not_a_bug(rows, action, rewa
     assert code in (0, 1) and "Traceback" not in err, err
     if code == 1:
         assert err.strip().splitlines()[-1].startswith("ipower-cvx: solver:"), err
+
+
+def test_an_action_id_column_is_refused_before_the_parameters_are_allocated(tmp_path):
+    """Found by the fuzz: one action of 1.5e9 made K = 1.5e9, and theta's allocation a
+    traceback (or, at 4.8e8, a fit that ran out of memory only sometimes)."""
+    path = tmp_path / "logs.parquet"
+    pd.DataFrame({"x_0": [0.0] * 8, "action": [0] * 7 + [1_551_506_936],
+                  "propensity": [1.0] * 8, "reward": [0.0] * 8}).to_parquet(path, index=False)
+    for flags in ([], ["--stream"]):
+        code, err = _cli("fit", path, "--policy", "softmax", *flags,
+                         env={"IPOWER_CVX_MEMORY": "8G"})
+        _one_line(code, err, 2, "a softmax policy over 1,551,506,937 actions",
+                  "number the actions 0..K-1")

@@ -6,9 +6,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..errors import ParameterError, PolicyFileError
+from .. import _memory
+from ..errors import MemoryLimitError, ParameterError, PolicyFileError
 from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, DiscretePolicy,
                    _softmax, _weighted_grams)
+
+
+#: the copies of theta a fit holds at once (iterates, gradients, the trust region's steps)
+ITERATE_COPIES = 16
 
 
 class SoftmaxPolicy(DiscretePolicy):
@@ -44,6 +49,14 @@ class SoftmaxPolicy(DiscretePolicy):
         """theta = 0 over K actions: ``n_actions``, or read off the logged actions (every
         part's: an action seen only in held-out rows is one of them)."""
         k = logged.discrete_actions(n_actions)
+        # before theta is allocated: an action column of ids (not 0..K-1) reads as billions of
+        # actions; a fit holds some ITERATE_COPIES of theta, besides its passes' temporaries
+        needed = 8 * ITERATE_COPIES * k * (len(features) + bool(intercept))
+        available = _memory.available_bytes()
+        if needed > available:
+            raise MemoryLimitError(f"a softmax policy over {k:,} actions (the largest logged "
+                                   "action + 1, or n_actions)", needed, available,
+                                   "number the actions 0..K-1 (K = --n-actions)")
         return cls(features=features, intercept=intercept, n_actions=k)
 
     def argmax(self, phi):
