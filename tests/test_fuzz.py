@@ -247,8 +247,9 @@ ACT_FLAGS = st.lists(st.sampled_from((
 
 
 @FUZZ
-@given(frames(), st.sampled_from(("softmax", "logistic", "gaussian")), ACT_FLAGS)
-def test_act_succeeds_or_fails_with_one_typed_line(frame, family, flags):
+@given(frames(), st.sampled_from(("softmax", "logistic", "gaussian")), ACT_FLAGS,
+       st.integers(0, 3))
+def test_act_succeeds_or_fails_with_one_typed_line(frame, family, flags, as_contexts):
     """Random contexts (the log's hostile columns, dtypes and values) for a policy over x_0:
     success writes one decision per row, a propensity in (0, 1] for the discrete families that
     is exp(log_propensity), every input column kept; anything else is one typed line and no
@@ -257,6 +258,8 @@ def test_act_succeeds_or_fails_with_one_typed_line(frame, family, flags):
             **({"theta": [[0.3, -0.2], [0.1, 0.4], [0.0, 0.0]], "n_actions": 3}
                if family == "softmax" else {"theta": [0.5, -0.1]}),
             **({"sigma": 0.7} if family == "gaussian" else {})}
+    if as_contexts:  # three times in four: contexts, without the columns act writes
+        frame = frame.drop(columns=["action", "propensity", "log_propensity"], errors="ignore")
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         contexts, out = folder / "contexts.parquet", folder / "decisions.parquet"
