@@ -232,7 +232,7 @@ def _logger_flags(parser: argparse.ArgumentParser) -> None:
                         "logged each row: the summary reports each round's rows and ESS (in "
                         "memory)")
     parser.add_argument("--logger-policies", type=_features, metavar="P0.json,P1.json,...",
-                        help="with --logger-column, one-step logs: the policy each "
+                        help="with --logger-column: the policy each "
                         "round deployed (FILE, FILE@epsilon=E, FILE@greedy, as act ran it); "
                         "every row is weighed against their mixture (the balance heuristic)")
 

@@ -443,6 +443,9 @@ class LoggedData:
     integer_actions: bool = False
     #: per rollout, the round that logged it, when a logger column was read (see pooling)
     rounds: np.ndarray | None = None
+    #: per rollout, log q_i of the loggers' mixture, when rounds of a rollout log are pooled
+    #: (a trajectory's mixture is not a sum of per-step terms); None: the steps' sum
+    pooled_loglik: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for name in ("features", "actions", "log_propensities", "rewards", "costs",
@@ -530,7 +533,9 @@ class LoggedData:
 
     @property
     def logging_loglik(self) -> np.ndarray:
-        """l_0i = sum_t log p0_it, shape (n_rollouts,)."""
+        """l_0i = sum_t log p0_it, shape (n_rollouts,); pooled, the mixture's log q_i."""
+        if self.pooled_loglik is not None:
+            return self.pooled_loglik
         return self.rollout_sum(self.log_propensities)
 
     def select(self, rollouts: np.ndarray) -> LoggedData:
@@ -543,7 +548,9 @@ class LoggedData:
                           rollout_ids=self.rollout_ids[rollouts],
                           starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
                           marked=None if self.marked is None else self.marked[rollouts],
-                          rounds=None if self.rounds is None else self.rounds[rollouts])
+                          rounds=None if self.rounds is None else self.rounds[rollouts],
+                          pooled_loglik=None if self.pooled_loglik is None
+                          else self.pooled_loglik[rollouts])
 
     # ---------------------------------------------------------------- family checks
     def discrete_actions(self, n_actions: int | None = None) -> int:

@@ -14,7 +14,9 @@ any single round. Why it stays unbiased is in docs/design.md ("Pooling rounds").
 
 One-step logs (each row a rollout), in every back end: the mixture replaces each row's log
 propensity (in memory once; streamed and on Dask in every piece, after a pass that counts the
-rounds), so the estimates, the bound, the held-out part and the gate all weigh against it.
+rounds), so the estimates, the bound, the held-out part and the gate all weigh against it. A
+rollout log, in memory: a rollout is logged whole by one round, and its log-likelihood becomes
+log sum_j (n_j / N) prod_t pi_j(a_t | x_t).
 """
 
 from __future__ import annotations
@@ -77,21 +79,39 @@ class Pool:
 
     def log_q(self, features: np.ndarray, actions: np.ndarray, rounds: np.ndarray,
               rows: np.ndarray, logged: np.ndarray | None = None) -> np.ndarray:
-        """log q(a | x) of rows from the whole log's ``rows`` (for messages); with the
-        ``logged`` log propensities, each row's own logger is checked to give its own."""
-        assert self.counts is not None, "count the rounds first"
+        """log q(a | x) of one-step rows from the whole log's ``rows`` (for messages); with
+        the ``logged`` log propensities, each row's own logger is checked to give its own."""
+        self._check_rounds(rounds, rows)
+        log_pi = np.column_stack([_log_prob(logger, features, actions, rows)
+                                  for logger in self.loggers])
+        return self._mixture(log_pi, rounds, rows, logged)
+
+    def log_q_rollouts(self, data: LoggedData, rounds: np.ndarray) -> np.ndarray:
+        """log q_i = log sum_j (n_j / N) prod_t pi_j(a_it | x_it) of each rollout of
+        ``data`` (n_j counts rollouts), its own logger checked against its logged l_0i."""
+        rows = data.source_rows[data.starts]
+        self._check_rounds(rounds, rows)
+        log_pi = np.column_stack([
+            data.rollout_sum(_log_prob(logger, data.features, data.actions, data.source_rows))
+            for logger in self.loggers])
+        return self._mixture(log_pi, rounds, rows, data.logging_loglik)
+
+    def _check_rounds(self, rounds: np.ndarray, rows: np.ndarray) -> None:
         j_max = len(self.loggers)
         if rounds.size and rounds.max() >= j_max:
             bad = rounds >= j_max
             raise LogValidationError(self.column, f"round {int(rounds[bad][0])} has no logger "
                                      f"policy ({j_max} given, for rounds 0 to {j_max - 1})",
                                      int(bad.sum()), int(rows[np.flatnonzero(bad)[0]]))
-        log_pi = np.column_stack([_log_prob(logger, features, actions, rows)
-                                  for logger in self.loggers])
+
+    def _mixture(self, log_pi: np.ndarray, rounds: np.ndarray, rows: np.ndarray,
+                 logged: np.ndarray | None) -> np.ndarray:
+        """logsumexp_j (log(n_j / N) + log_pi[:, j]), after the check of each own logger."""
+        assert self.counts is not None, "count the rounds first"
         if logged is not None:
             self._check_own(log_pi, rounds, rows, logged)
         with np.errstate(divide="ignore"):  # a round with no rows has no share of the mixture
-            log_share = np.log(self.counts[:j_max] / self.counts.sum())
+            log_share = np.log(self.counts[:len(self.loggers)] / self.counts.sum())
         return np.logaddexp.reduce(log_pi + log_share, axis=1)
 
     def _check_own(self, log_pi: np.ndarray, rounds: np.ndarray, rows: np.ndarray,
@@ -128,23 +148,19 @@ def _rounds_of(data: LoggedData, column: str) -> np.ndarray:
     return data.rounds
 
 
-def one_step_only(one_step: bool) -> None:
-    if not one_step:
-        raise ParameterError("pooling rounds takes a one-step log (each row a rollout): a "
-                             "rollout's mixture is over whole trajectories, not supported yet")
-
-
 def pooled(data: LoggedData, loggers: Sequence[Scorer], column: str = "round",
            names: Sequence[str] | None = None) -> LoggedData:
-    """``data`` (read with ``logger_column=column``) with each row's log propensity replaced
-    by log q(a | x), the mixture of ``loggers`` (see :class:`Pool`; ``names`` name them in
-    messages)."""
+    """``data`` (read with ``logger_column=column``) weighed against the mixture of
+    ``loggers`` (see :class:`Pool`; ``names`` name them in messages): in a one-step log each
+    row's log propensity becomes log q(a | x); in a rollout log each rollout's log-likelihood
+    becomes log q_i, the mixture of the loggers' trajectory probabilities."""
     rounds = _rounds_of(data, column)
-    one_step_only(data.n_rollouts == data.n_steps)
     pool = Pool(column, tuple(loggers), tuple(names) if names is not None
                 else tuple(f"logger {j}" for j in range(len(loggers))))
     pool.check_features(data.feature_names)
     pool = pool.counted(np.bincount(rounds))
+    if data.n_rollouts != data.n_steps:
+        return replace(data, pooled_loglik=pool.log_q_rollouts(data, rounds))
     return replace(data, log_propensities=pool.log_q(data.features, data.actions, rounds,
                                                      data.source_rows, data.log_propensities))
 

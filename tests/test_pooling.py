@@ -157,9 +157,6 @@ def test_the_logger_rules_are_typed(rounds, tmp_path):
     data = LoggedData.from_frame(frame, logger_column="round")
     with pytest.raises(ParameterError, match="takes the features"):
         pooled(data, load_loggers([paths[0], str(tmp_path / "narrow.json")]))
-    rollouts = frame.assign(rollout=np.arange(len(frame)) // 2, step=np.arange(len(frame)) % 2)
-    with pytest.raises(ParameterError, match="one-step log"):
-        pooled(LoggedData.from_frame(rollouts, logger_column="round"), load_loggers(paths))
 
 
 @pytest.mark.parametrize("back_end", ["stream", "dask"])
@@ -197,3 +194,34 @@ def test_pooling_streamed_and_on_dask_is_the_in_memory_pooling(rounds, tmp_path,
         pooled(LoggedData.from_frame(frame, logger_column="round"), swapped.loggers, "round",
                swapped.names)
     assert str(piecewise.value) == str(whole.value)
+
+
+def test_a_rollout_logs_mixture_is_over_whole_trajectories(rounds, tmp_path):
+    """Rollouts of two steps, each logged by its round's policy: q_i = sum_j (n_j / N)
+    prod_t pi_j(a_it | x_it), with n_j counting rollouts; streamed, one line."""
+    from ipower_cvx import IPower, ParameterError
+    from ipower_cvx.datapass import open_source
+    from ipower_cvx.pooling import Pool
+
+    sim, p0, p1, target = rounds
+    frame = _log(sim, p0, p1, 5)
+    frame = frame.assign(rollout=np.arange(len(frame)) // 2, step=np.arange(len(frame)) % 2)
+    paths = _save(tmp_path, p0, p1)
+    data = pooled(LoggedData.from_frame(frame, logger_column="round"), load_loggers(paths))
+    X, a = frame[list(p0.features)].to_numpy(), frame["action"].to_numpy()
+    rows = np.arange(len(a))
+    per_step = [_softmax(p.theta, X)[rows, a] for p in (p0, p1)]
+    trajectory = [v.reshape(-1, 2).prod(axis=1) for v in per_step]
+    n0, n1 = N0 // 2, N1 // 2
+    q = (n0 * trajectory[0] + n1 * trajectory[1]) / (n0 + n1)
+    np.testing.assert_allclose(np.exp(data.logging_loglik), q, rtol=1e-10)
+    held = data.select(data.rounds == 1)  # a part keeps its rollouts' mixture
+    np.testing.assert_allclose(np.exp(held.logging_loglik), q[n0:], rtol=1e-10)
+    w = target.log_prob(target.design(data.features), data.actions)
+    ips = np.mean(np.exp(data.rollout_sum(w) - np.log(q)) * data.returns)
+    assert evaluate(target, data)[0].ips == pytest.approx(ips, rel=1e-10)
+    assert np.isfinite(IPower(policy="softmax", iterations=2).fit(data).estimate_.ips)
+    frame.to_parquet(tmp_path / "rollouts.parquet", index=False)
+    with pytest.raises(ParameterError, match="reads it in memory"):
+        open_source(tmp_path / "rollouts.parquet", stream=True,
+                    pool=Pool("round", load_loggers(paths), tuple(paths)))

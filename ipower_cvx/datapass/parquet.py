@@ -18,7 +18,7 @@ from ..errors import LogValidationError, ParameterError
 from ..logs import (LoggedData, arrow_steps, integer_storage, refuse_repeated_pairs,
                     schema_columns, schema_names)
 from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
-from ..pooling import Pool, one_step_only
+from ..pooling import Pool
 from ..trust import Part
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
                    _chunk_summary, _chunk_totals)
@@ -232,7 +232,9 @@ class _ParquetSource(DataSource):
         self.columns = schema_columns(names, features, cost_column, holdout_column, logger)
         self.pool = pool
         if pool is not None:
-            one_step_only("rollout" not in self.columns)
+            if "rollout" in self.columns:  # a trajectory's mixture: per rollout, not per piece
+                raise ParameterError("pooling the rounds of a rollout log reads it in memory: "
+                                     "drop --stream and --scheduler")
             pool.check_features(self._feature_names(features))
         self.integer_actions = integer_storage(self._parts.schema.field("action").type)
         # the pieces are read with the cost columns the schema has
