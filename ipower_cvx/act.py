@@ -87,7 +87,7 @@ def decide_batch(scorer: Scorer, batch: Any, rng: np.random.Generator, offset: i
 
     decisions: Decisions = scorer.decide(_features(scorer, batch, offset), rng, probabilities)
     columns = [decisions.actions, decisions.propensities, decisions.log_propensities]
-    if probabilities and decisions.probabilities is not None:
+    if decisions.probabilities is not None:  # kept only when asked for
         columns += list(decisions.probabilities.T)
     table = pa.Table.from_batches([batch]) if isinstance(batch, pa.RecordBatch) else batch
     for name, values in zip(_output_names(scorer, probabilities), columns):

@@ -74,8 +74,10 @@ class Pool:
                                      "policy must take the features the fit reads")
 
     def counted(self, counts: np.ndarray) -> Pool:
-        """The same pool, with n_j (the rows of each round in the whole log)."""
-        return replace(self, counts=np.asarray(counts, dtype=np.float64))
+        """The same pool, with n_j (the rows of each round in the whole log; a round with a
+        logger but no rows counts 0, and has no share of the mixture)."""
+        counts = np.asarray(counts, dtype=np.float64)
+        return replace(self, counts=np.pad(counts, (0, max(0, len(self.loggers) - counts.size))))
 
     def log_q(self, features: np.ndarray, actions: np.ndarray, rounds: np.ndarray,
               rows: np.ndarray, logged: np.ndarray | None = None) -> np.ndarray:

@@ -225,3 +225,14 @@ def test_a_rollout_logs_mixture_is_over_whole_trajectories(rounds, tmp_path):
     with pytest.raises(ParameterError, match="reads it in memory"):
         open_source(tmp_path / "rollouts.parquet", stream=True,
                     pool=Pool("round", load_loggers(paths), tuple(paths)))
+
+
+def test_a_round_with_a_logger_but_no_rows_has_no_share(rounds, tmp_path):
+    """Found in review: a third logger for a round with no rows broke the mixture's shapes."""
+    sim, p0, p1, _ = rounds
+    frame = _log(sim, p0, p1, 0)
+    paths = _save(tmp_path, p0, p1)
+    data = LoggedData.from_frame(frame, logger_column="round")
+    two = pooled(data, load_loggers(paths))
+    three = pooled(data, load_loggers([*paths, paths[1]]))
+    np.testing.assert_allclose(three.log_propensities, two.log_propensities, rtol=1e-12)

@@ -57,10 +57,11 @@ def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
     design[:, -1] = 1.0
     for j, name in enumerate(features):
         design[:, j] = column(name)
+    actions = column("action")
     if pool is not None:
         rounds = np.asarray(table.column(pool.column).to_numpy()).astype(np.int64)
-        logp = pool.log_q(design[:, :-1], column("action"), rounds, rows)
-    return _one_step_chunk(design, features, column("action"), logp, column("reward"),
+        logp = pool.log_q(design[:, :-1], actions, rounds, rows)
+    return _one_step_chunk(design, features, actions, logp, column("reward"),
                            np.column_stack([column(c) for c in cost_columns])
                            if cost_columns else None, rows, cost_columns)
 
