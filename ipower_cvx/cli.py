@@ -471,10 +471,10 @@ def _fit(args: argparse.Namespace) -> int:
     source = _open_logs(args, budgets)
     try:
         _run(opt, source, args)
+        _print_summary(opt, args)
+        rounds = _round_summary(source, opt.policy_, args)
     finally:
         source.close()
-    _print_summary(opt, args)
-    rounds = _round_summary(source, opt.policy_, args)
     if opt.gate_ is not None and not opt.gate_.passed:
         print(f"ipower-cvx: safety gate failed, no policy written: {opt.gate_.describe()}",
               file=sys.stderr)
@@ -501,45 +501,43 @@ def _fit(args: argparse.Namespace) -> int:
 
 
 def _pool(args: argparse.Namespace):
-    """--logger-policies as a Pool (None without them)."""
+    """--logger-column with its --logger-policies as a Pool (no policies: the rounds alone);
+    None without --logger-column."""
     if args.logger_column is None:
         if args.logger_policies:
             raise _UsageError(f"ipower-cvx {args.command}: --logger-policies needs "
                               "--logger-column (the round each row was logged in)")
         return None
-    if not args.logger_policies:
-        return None
     from .pooling import Pool, load_loggers
 
-    return Pool(args.logger_column, load_loggers(args.logger_policies),
-                tuple(args.logger_policies))
+    specs = tuple(args.logger_policies or ())
+    return Pool(args.logger_column, load_loggers(specs), specs)
 
 
 def _pooled_logs(args: argparse.Namespace, features, cost_column):
     """The log in memory with its rounds (--logger-column) and, with --logger-policies, every
     row's propensity the loggers' mixture; None without --logger-column."""
     pool = _pool(args)
-    if args.logger_column is None:
+    if pool is None:
         return None
     from .logs import LoggedData
     from .pooling import pooled
 
     data = LoggedData.from_parquet(args.logs, features=features, cost_column=cost_column,
                                    holdout_column=args.holdout_column,
-                                   logger_column=args.logger_column)
-    return data if pool is None else pooled(data, pool.loggers, pool.column, pool.names)
+                                   logger_column=pool.column)
+    return pooled(data, pool.loggers, pool.column, pool.names)
 
 
 def _round_summary(source, policy, args: argparse.Namespace) -> list | None:
-    """Each round's rows and ESS, printed (with --logger-column, in memory)."""
-    if args.logger_column is None or not source.in_memory:
+    """Each round's rollouts and ESS, printed (with --logger-column), in one pass."""
+    if args.logger_column is None:
         return None
-    from .pooling import round_table
-
-    rows = round_table(source.data, policy, args.logger_column)
+    rows = source.round_table(policy)
     weighed = "the loggers' mixture" if args.logger_policies else "its own propensities"
+    unit = "rows" if source.one_step else "rollouts"
     for row in rows:
-        print(f"round {row['round']}: {row['rows']} rows, ESS {row['ess']:.1f} (weighed "
+        print(f"round {row['round']}: {row['rows']} {unit}, ESS {row['ess']:.1f} (weighed "
               f"against {weighed})", file=sys.stderr)
     return rows
 
@@ -571,16 +569,11 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
 
 def _open_logs(args: argparse.Namespace, budgets: list):
     """The log as a data source: in memory, streamed (asked, or when memory is short and
-    nothing needs every step in memory) or on Dask; with --logger-column, in memory."""
-    from .datapass import InMemory, open_source
+    nothing needs every step in memory) or on Dask."""
+    from .datapass import open_source
 
     columns = [b.column for b in budgets] or [args.cost_column]
     pool = _pool(args)
-    if args.logger_column is not None and pool is None:  # the rounds' summary alone
-        if args.stream or args.scheduler is not None:
-            raise _UsageError("ipower-cvx fit: --logger-column alone reports each round in "
-                              "memory: drop --stream and --scheduler, or give --logger-policies")
-        return InMemory(_pooled_logs(args, args.features, columns), batch_rows=args.batch_rows)
     where = dict(features=args.features, cost_column=columns,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
                  progress=True, wait_workers=args.wait_workers,

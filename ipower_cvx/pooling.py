@@ -15,8 +15,9 @@ any single round. Why it stays unbiased is in docs/design.md ("Pooling rounds").
 One-step logs (each row a rollout), in every back end: the mixture replaces each row's log
 propensity (in memory once; streamed and on Dask in every piece, after a pass that counts the
 rounds), so the estimates, the bound, the held-out part and the gate all weigh against it. A
-rollout log, in memory: a rollout is logged whole by one round, and its log-likelihood becomes
-log sum_j (n_j / N) prod_t pi_j(a_t | x_t).
+rollout log, in every back end: a rollout is logged whole by one round, and its log-likelihood
+becomes log sum_j (n_j / N) prod_t pi_j(a_t | x_t) (streamed and on Dask, the pieces' sums
+of log pi_j are added per rollout on the driver, then mixed).
 """
 
 from __future__ import annotations
@@ -58,12 +59,19 @@ def load_loggers(specs: Sequence[str]) -> tuple[Scorer, ...]:
 class Pool:
     """The policies the rounds deployed (``loggers[j]`` logged the rows whose ``column`` is j)
     and each round's rows over the whole log (``counts``, set by :meth:`counted`): the mixture
-    q every row is weighed against. ``names`` name the loggers in messages (their files)."""
+    q every row is weighed against. ``names`` name the loggers in messages (their files).
+    With no loggers, only the rounds are read (each row keeps its own propensity)."""
 
     column: str
     loggers: tuple[Scorer, ...]
     names: tuple[str, ...]
     counts: np.ndarray | None = None
+
+    @property
+    def mixes(self) -> bool:
+        """Whether the rows are weighed against a mixture (False: the rounds are read, for
+        :func:`round_table`, and each row keeps its own propensity)."""
+        return bool(self.loggers)
 
     def check_features(self, features: Sequence[str]) -> None:
         """Every logger takes the features the fit reads (its design is theirs)."""
@@ -91,12 +99,24 @@ class Pool:
     def log_q_rollouts(self, data: LoggedData, rounds: np.ndarray) -> np.ndarray:
         """log q_i = log sum_j (n_j / N) prod_t pi_j(a_it | x_it) of each rollout of
         ``data`` (n_j counts rollouts), its own logger checked against its logged l_0i."""
-        rows = data.source_rows[data.starts]
+        return self.log_q_trajectories(self.trajectory_logliks(data), rounds,
+                                       data.source_rows[data.starts], data.logging_loglik)
+
+    def trajectory_logliks(self, data: LoggedData) -> np.ndarray:
+        """sum_t log pi_j(a_it | x_it) of each rollout of ``data`` under each logger j, shape
+        (n_rollouts, J): the steps of a rollout split across pieces add up."""
+        log_pi = np.empty((data.n_rollouts, len(self.loggers)))
+        for j, logger in enumerate(self.loggers):
+            log_pi[:, j] = data.rollout_sum(_log_prob(logger, data.features, data.actions,
+                                                      data.source_rows))
+        return log_pi
+
+    def log_q_trajectories(self, log_pi: np.ndarray, rounds: np.ndarray, rows: np.ndarray,
+                           logged: np.ndarray) -> np.ndarray:
+        """log q_i from whole rollouts' :meth:`trajectory_logliks` ``log_pi``, their rounds,
+        the input rows of their first steps and their logged log-likelihoods."""
         self._check_rounds(rounds, rows)
-        log_pi = np.column_stack([
-            data.rollout_sum(_log_prob(logger, data.features, data.actions, data.source_rows))
-            for logger in self.loggers])
-        return self._mixture(log_pi, rounds, rows, data.logging_loglik)
+        return self._mixture(log_pi, rounds, rows, logged)
 
     def _check_rounds(self, rounds: np.ndarray, rows: np.ndarray) -> None:
         j_max = len(self.loggers)
@@ -155,8 +175,11 @@ def pooled(data: LoggedData, loggers: Sequence[Scorer], column: str = "round",
     """``data`` (read with ``logger_column=column``) weighed against the mixture of
     ``loggers`` (see :class:`Pool`; ``names`` name them in messages): in a one-step log each
     row's log propensity becomes log q(a | x); in a rollout log each rollout's log-likelihood
-    becomes log q_i, the mixture of the loggers' trajectory probabilities."""
+    becomes log q_i, the mixture of the loggers' trajectory probabilities. No loggers: ``data``
+    as it is."""
     rounds = _rounds_of(data, column)
+    if not loggers:
+        return data
     pool = Pool(column, tuple(loggers), tuple(names) if names is not None
                 else tuple(f"logger {j}" for j in range(len(loggers))))
     pool.check_features(data.feature_names)
@@ -167,15 +190,40 @@ def pooled(data: LoggedData, loggers: Sequence[Scorer], column: str = "round",
                                                      data.source_rows, data.log_propensities))
 
 
+# ------------------------------------------------------------------ each round's weights
+def round_sums(rounds: np.ndarray, log_w: np.ndarray) -> np.ndarray:
+    """Per round j (rows 0..max round): the rollouts n_j, log sum w and log sum w^2 of the
+    log weights ``log_w``, shape (J, 3): pieces' sums add up with :func:`add_round_sums`."""
+    n = int(rounds.max()) + 1 if rounds.size else 0
+    sums = np.full((n, 3), -np.inf)
+    sums[:, 0] = np.bincount(rounds, minlength=n)
+    np.logaddexp.at(sums[:, 1], rounds, log_w)
+    np.logaddexp.at(sums[:, 2], rounds, 2.0 * log_w)
+    return sums
+
+
+def add_round_sums(parts: Sequence[np.ndarray]) -> np.ndarray:
+    """The :func:`round_sums` of the union of disjoint sets of rollouts."""
+    total = np.full((max((len(p) for p in parts), default=0), 3), -np.inf)
+    total[:, 0] = 0.0
+    for p in parts:
+        total[:len(p), 0] += p[:, 0]
+        total[:len(p), 1:] = np.logaddexp(total[:len(p), 1:], p[:, 1:])
+    return total
+
+
+def ess_table(sums: np.ndarray) -> list[dict]:
+    """Per round: its rollouts (rows, in a one-step log) and the effective sample size
+    (sum w)^2 / sum w^2 of the weights on them (0 for a round with no rows or no weight)."""
+    with np.errstate(invalid="ignore"):
+        ess = np.exp(2.0 * sums[:, 1] - sums[:, 2])
+    return [{"round": j, "rows": int(n), "ess": float(e) if np.isfinite(e) else 0.0}
+            for j, (n, e) in enumerate(zip(sums[:, 0], ess))]
+
+
 def round_table(data: LoggedData, policy: Policy, column: str = "round") -> list[dict]:
-    """Per round: its rows and the effective sample size of ``policy``'s weights on them
+    """Per round: its rollouts and the effective sample size of ``policy``'s weights on them
     (against the propensities ``data`` holds: the pooled ones after :func:`pooled`)."""
     rounds = _rounds_of(data, column)
-    log_w = policy.log_prob(policy.design(data.features), data.actions) - data.log_propensities
-    w = np.exp(log_w - log_w.max())  # the ESS is scale-free
-    table = []
-    for j in range(int(rounds.max()) + 1):
-        wj = w[rounds == j]
-        ess = float(wj.sum() ** 2 / (wj ** 2).sum()) if wj.size and wj.any() else 0.0
-        table.append({"round": j, "rows": int(wj.size), "ess": ess})
-    return table
+    loglik = data.rollout_sum(policy.log_prob(policy.design(data.features), data.actions))
+    return ess_table(round_sums(rounds, loglik - data.logging_loglik))

@@ -132,10 +132,17 @@ def test_the_command_line_pools_or_refuses_in_one_line(rounds, tmp_path):
                   load_loggers(paths))
     assert code == 0 and json.loads(out)["ips"] == pytest.approx(evaluate(target, data)[0].ips,
                                                                  rel=1e-12)
-    for argv, words in [(["--logger-column", "round", "--stream"], "reports each round in memory"),
-                        (["--logger-policies", paths[0]], "needs --logger-column")]:
-        code, out, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax", *argv)
-        assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
+    alone = ["fit", tmp_path / "logs.parquet", "--policy", "softmax", "--iterations", 2,
+             "--json", "--logger-column", "round"]
+    tables = [json.loads(_cli(*alone, *more)[1])["rounds"]
+              for more in ([], ["--stream"], ["--stream", "--cache-dir", tmp_path])]
+    for table in tables[1:]:  # the cached pieces keep their rounds
+        assert [r["rows"] for r in table] == [N0, N1]
+        for streamed, in_memory in zip(table, tables[0]):
+            assert streamed["ess"] == pytest.approx(in_memory["ess"], rel=1e-9)
+    code, out, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax",
+                          "--logger-policies", paths[0])
+    assert code == 2 and "needs --logger-column" in err and len(err.strip().splitlines()) == 1
 
 
 def test_the_logger_rules_are_typed(rounds, tmp_path):
@@ -221,10 +228,63 @@ def test_a_rollout_logs_mixture_is_over_whole_trajectories(rounds, tmp_path):
     ips = np.mean(np.exp(data.rollout_sum(w) - np.log(q)) * data.returns)
     assert evaluate(target, data)[0].ips == pytest.approx(ips, rel=1e-10)
     assert np.isfinite(IPower(policy="softmax", iterations=2).fit(data).estimate_.ips)
-    frame.to_parquet(tmp_path / "rollouts.parquet", index=False)
-    with pytest.raises(ParameterError, match="reads it in memory"):
-        open_source(tmp_path / "rollouts.parquet", stream=True,
-                    pool=Pool("round", load_loggers(paths), tuple(paths)))
+
+
+@pytest.mark.parametrize("back_end", ["stream", "dask"])
+def test_a_rollout_logs_mixture_streamed_and_on_dask_is_the_in_memory_one(rounds, tmp_path,
+                                                                           back_end):
+    """Rollouts of three steps, split across pieces and shuffled: each piece sums its steps'
+    log pi_j, the driver adds them up per rollout and mixes them; the fit, its held-out part
+    and the round table equal the in-memory ones, and a rollout whose round changes between
+    pieces, or a wrong logger, is the in-memory line."""
+    from ipower_cvx import IPower
+    from ipower_cvx.datapass import open_source
+    from ipower_cvx.pooling import Pool
+
+    if back_end == "dask":
+        pytest.importorskip("distributed")
+    sim, p0, p1, target = rounds
+    frame = _log(sim, p0, p1, 6).iloc[:1197]
+    frame = frame.assign(rollout=np.arange(len(frame)) // 3, step=np.arange(len(frame)) % 3)
+    frame = frame.sample(frac=1.0, random_state=0).reset_index(drop=True)
+    frame["held"] = frame["rollout"] % 4 == 0
+    frame.to_parquet(tmp_path / "rollouts.parquet", index=False, row_group_size=128)
+    paths = _save(tmp_path, p0, p1)
+    where = ({"stream": True, "batch_rows": 128} if back_end == "stream"
+             else {"scheduler": "local", "workers": 1})
+    data = pooled(LoggedData.from_frame(frame, logger_column="round", holdout_column="held"),
+                  load_loggers(paths), "round", paths)
+    for loggers in (paths, []):
+        source = open_source(tmp_path / "rollouts.parquet", holdout_column="held",
+                             pool=Pool("round", load_loggers(loggers), tuple(loggers)), **where)
+        try:
+            if loggers:
+                np.testing.assert_allclose(source.totals.logging_loglik, data.logging_loglik,
+                                           rtol=1e-12)
+                opts = dict(policy="softmax", iterations=2, holdout_column="held")
+                fits = [IPower(**opts).fit(d) for d in (source, data)]
+                np.testing.assert_allclose(fits[0].policy_.theta, fits[1].policy_.theta,
+                                           rtol=1e-8, atol=1e-11)
+                assert fits[0].holdout_estimate_.ips == pytest.approx(
+                    fits[1].holdout_estimate_.ips, rel=1e-10)
+            own = data if loggers else LoggedData.from_frame(frame, logger_column="round")
+            table = source.round_table(target)
+            assert [r["rows"] for r in table] == [N0 // 3, (N1 - 3) // 3]
+            for got, expected in zip(table, round_table(own, target)):
+                assert got["ess"] == pytest.approx(expected["ess"], rel=1e-10)
+        finally:
+            source.close()
+    moved = frame.copy()
+    moved.loc[moved["rollout"] == 7, "round"] = [0, 1, 1]
+    moved.to_parquet(tmp_path / "moved.parquet", index=False, row_group_size=128)
+    swapped = Pool("round", load_loggers(paths[::-1]), tuple(paths[::-1]))
+    for logs, pool in ((tmp_path / "moved.parquet", Pool("round", (), ())),
+                       (tmp_path / "rollouts.parquet", swapped)):
+        with pytest.raises(LogValidationError) as piecewise:
+            open_source(logs, pool=pool, **where).close()
+        with pytest.raises(LogValidationError) as whole:
+            open_source(logs, pool=pool).close()
+        assert str(piecewise.value) == str(whole.value)
 
 
 def test_a_round_with_a_logger_but_no_rows_has_no_share(rounds, tmp_path):

@@ -13,6 +13,7 @@ import numpy as np
 from ..errors import LogValidationError, ParameterError
 from ..logs import LoggedData
 from ..policies import Policy
+from ..pooling import Pool, add_round_sums, ess_table, round_sums
 from ..trust import Part
 
 #: steps per piece for the in-memory and streamed back ends
@@ -93,10 +94,10 @@ class RolloutTotals:
 
 
 # ------------------------------------------------------------------ chunk functions (picklable)
-def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
+def _chunk_totals(chunk: Chunk, pool: Pool | None = None) -> tuple:
     """(rollout ids, returns, logging log-likelihoods, costs, steps; when the log has a step
     column, the first and last step of each rollout and the ids of the rollouts that hold a
-    step twice) of a piece."""
+    step twice; with a ``pool``, :func:`_chunk_rounds_of_rollouts`) of a piece."""
     d = chunk.data
     spans = repeated = None
     if chunk.steps is not None:
@@ -106,7 +107,26 @@ def _chunk_totals(chunk: Chunk, _policy: Policy | None = None) -> tuple:
         twice = (chunk.steps[1:] == chunk.steps[:-1]) & (ids[1:] == ids[:-1])
         repeated = np.unique(ids[1:][twice])
     return (d.rollout_ids, d.returns, d.logging_loglik, d.total_costs, d.n_steps, spans,
-            repeated)
+            repeated, None if pool is None else _chunk_rounds_of_rollouts(chunk, pool))
+
+
+def _chunk_rounds_of_rollouts(chunk: Chunk, pool: Pool) -> tuple:
+    """Per rollout of a piece of a rollout log read with a logger column: its round, its
+    steps here, the input row of its first step here and the smallest (for messages), and
+    sum_t log pi_j(a_t | x_t) of its steps here under every logger j (none without loggers)."""
+    d = chunk.data
+    assert d.rounds is not None  # read with the pool's column
+    return (d.rounds, d.lengths, d.source_rows[d.starts],
+            np.minimum.reduceat(d.source_rows, d.starts), pool.trajectory_logliks(d))
+
+
+def _chunk_round_sums(chunk: Chunk, policy: Policy) -> np.ndarray:
+    """:func:`~ipower_cvx.pooling.round_sums` of a one-step piece's weights under ``policy``."""
+    d = chunk.data
+    if d.rounds is None:
+        raise ParameterError("read the log with a logger column to tell its rounds")
+    return round_sums(d.rounds, policy.log_prob(chunk.design(policy), d.actions)
+                      - d.log_propensities)
 
 
 def _chunk_pairs(chunk: Chunk, rollouts: np.ndarray) -> tuple:
@@ -271,6 +291,9 @@ class DataSource(ABC):
     cost_columns: tuple[str, ...] = ()
     #: whether the input stores the actions as integers (see LoggedData.integer_actions)
     integer_actions: bool = False
+    #: the round of each rollout of a rollout log read with a logger column (a one-step
+    #: log's rounds stay in its pieces)
+    rounds: np.ndarray | None = None
 
     @property
     def has_costs(self) -> bool:
@@ -363,6 +386,16 @@ class DataSource(ABC):
         # one pass: a piece that infers its own K checks nothing that the largest K would not
         found = self.run_pass(_chunk_discrete, None if n_actions is None else int(n_actions))
         return int(n_actions) if n_actions is not None else max(found)
+
+    def round_table(self, policy: Policy) -> list[dict]:
+        """Per round of a log read with a logger column: its rollouts and the effective
+        sample size of ``policy``'s weights on them (see :func:`~ipower_cvx.pooling.ess_table`),
+        in one pass."""
+        if self.one_step:
+            return ess_table(add_round_sums(self.run_pass(_chunk_round_sums, policy)))
+        if self.rounds is None:
+            raise ParameterError("read the log with a logger column to tell its rounds")
+        return ess_table(round_sums(self.rounds, self.loglik(policy) - self.totals.logging_loglik))
 
     def restricted(self, part: Part) -> DataSource:
         """The same log restricted to the rollouts of ``part`` (see :mod:`ipower_cvx.trust`)."""

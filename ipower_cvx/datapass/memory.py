@@ -36,7 +36,8 @@ def _sub(data: LoggedData, r0: int, r1: int, counting: np.ndarray) -> LoggedData
     s1 = int(data.starts[r1]) if r1 < data.n_rollouts else data.n_steps
     one_step = data.n_rollouts == data.n_steps
     return data.steps(slice(s0, s1), rollout_ids=data.rollout_ids[r0:r1],
-                      starts=counting[:r1 - r0] if one_step else data.starts[r0:r1] - s0)
+                      starts=counting[:r1 - r0] if one_step else data.starts[r0:r1] - s0,
+                      rounds=None if data.rounds is None else data.rounds[r0:r1])
 
 
 class InMemory(DataSource):
@@ -60,6 +61,7 @@ class InMemory(DataSource):
         counts = (np.broadcast_to(1.0, (data.n_rollouts,)) if counts is None
                   else np.asarray(counts, float))
         self.one_step = data.n_rollouts == data.n_steps
+        self.rounds = None if self.one_step else data.rounds
         self.return_range = (float(data.returns.min()), float(data.returns.max()))
         self.cost_columns, self.integer_actions = data.cost_columns, data.integer_actions
         self.totals = RolloutTotals(ids=data.rollout_ids, returns=data.returns,

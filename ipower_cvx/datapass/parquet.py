@@ -58,25 +58,28 @@ def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
     for j, name in enumerate(features):
         design[:, j] = column(name)
     actions = column("action")
+    rounds = None
     if pool is not None:
         rounds = np.asarray(table.column(pool.column).to_numpy()).astype(np.int64)
-        logp = pool.log_q(design[:, :-1], actions, rounds, rows)
+        if pool.mixes:
+            logp = pool.log_q(design[:, :-1], actions, rounds, rows)
     return _one_step_chunk(design, features, actions, logp, column("reward"),
                            np.column_stack([column(c) for c in cost_columns])
-                           if cost_columns else None, rows, cost_columns)
+                           if cost_columns else None, rows, cost_columns, rounds)
 
 
 def _one_step_chunk(design: np.ndarray, features: tuple[str, ...], actions: np.ndarray,
                     log_propensities: np.ndarray, rewards: np.ndarray,
                     costs: np.ndarray | None, rows: np.ndarray,
-                    cost_columns: tuple[str, ...] = ()) -> Chunk:
+                    cost_columns: tuple[str, ...] = (), rounds: np.ndarray | None = None
+                    ) -> Chunk:
     """A piece of a one-step log from its columns, the design matrix (features, then the
     intercept's 1) given: both designs a policy may ask for are views of it."""
     data = LoggedData(features=design[:, :-1], feature_names=features, actions=actions,
                       log_propensities=log_propensities, rewards=rewards, costs=costs,
                       cost_columns=cost_columns,
                       rollout_ids=rows, starts=np.arange(rows.size, dtype=np.int64),
-                      source_rows=rows, design_with_intercept=design)
+                      source_rows=rows, design_with_intercept=design, rounds=rounds)
     return Chunk(data, rows)
 
 
@@ -101,7 +104,8 @@ class PieceCache:
         handle, self.path = tempfile.mkstemp(prefix=".ipower-cvx-", suffix=".f64", dir=folder)
         self._file: Any = os.fdopen(handle, "wb")
         self._remove = weakref.finalize(self, _remove_file, self.path)
-        self.pieces: list[tuple[int, int, int, int]] = []  # (byte offset, rows, width, columns)
+        # (byte offset, rows, width, columns, whether the rounds follow the row numbers)
+        self.pieces: list[tuple[int, int, int, int, bool]] = []
         self.complete = False
 
     def add(self, chunk: Chunk) -> None:
@@ -109,10 +113,13 @@ class PieceCache:
         design = d.design(True)
         columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
                                                                 else list(d.costs.T))
-        self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns)))
+        self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns),
+                            d.rounds is not None))
         design.tofile(self._file)
         np.stack(columns).tofile(self._file)
         chunk.rollout_positions.astype(np.int64, copy=False).tofile(self._file)
+        if d.rounds is not None:
+            d.rounds.astype(np.int64, copy=False).tofile(self._file)
 
     def finish(self) -> None:
         self._file.close()
@@ -121,13 +128,15 @@ class PieceCache:
     def chunks(self, features: tuple[str, ...], cost_columns: tuple[str, ...]
                ) -> Iterator[Chunk]:
         with open(self.path, "rb") as file:
-            for offset, n, width, k in self.pieces:
+            for offset, n, width, k, has_rounds in self.pieces:
                 file.seek(offset)
                 design = np.fromfile(file, np.float64, n * width).reshape(n, width)
                 columns = np.fromfile(file, np.float64, k * n).reshape(k, n)
                 rows = np.fromfile(file, np.int64, n)
+                rounds = np.fromfile(file, np.int64, n) if has_rounds else None
                 yield _one_step_chunk(design, features, columns[0], columns[1], columns[2],
-                                      columns[3:].T if k > 3 else None, rows, cost_columns)
+                                      columns[3:].T if k > 3 else None, rows, cost_columns,
+                                      rounds)
 
     def close(self) -> None:
         if not self._file.closed:
@@ -159,11 +168,11 @@ def _read_chunk(table, offset: int, features, cost_column,
             raise
         raise LogValidationError(exc.column, exc.rule, exc.n_bad, exc.first_row + offset) from None
     data = replace(data, source_rows=data.source_rows + offset)
-    if pool is not None and pool.counts is not None:
-        assert data.rounds is not None
+    bandit = "rollout" not in table.column_names
+    if bandit and pool is not None and pool.counts is not None:  # a rollout log's mixture is
+        assert data.rounds is not None                            # over whole trajectories
         data = replace(data, log_propensities=pool.log_q(data.features, data.actions, data.rounds,
                                                          data.source_rows, data.log_propensities))
-    bandit = "rollout" not in table.column_names
     if bandit:  # rollout = row of the input
         data = replace(data, rollout_ids=data.rollout_ids + offset)
     if part is not None:
@@ -233,9 +242,6 @@ class _ParquetSource(DataSource):
         self.columns = schema_columns(names, features, cost_column, holdout_column, logger)
         self.pool = pool
         if pool is not None:
-            if "rollout" in self.columns:  # a trajectory's mixture: per rollout, not per piece
-                raise ParameterError("pooling the rounds of a rollout log reads it in memory: "
-                                     "drop --stream and --scheduler")
             pool.check_features(self._feature_names(features))
         self.integer_actions = integer_storage(self._parts.schema.field("action").type)
         # the pieces are read with the cost columns the schema has
@@ -251,7 +257,8 @@ class _ParquetSource(DataSource):
         self._n_batches: int | None = None
         self._ids: np.ndarray | None = None
         self._validated = False  # every piece is validated until the opening pass is done
-        if self.pool is not None and self.pool.counts is None:
+        if (self.pool is not None and self.pool.mixes and self.pool.counts is None
+                and "rollout" not in self.columns):  # a rollout log counts in its totals
             self.pool = self.pool.counted(_added(self.run_pass(_chunk_rounds)))
         self._open()
         self._validated = True
@@ -287,7 +294,7 @@ class _ParquetSource(DataSource):
         self.return_range = (float(self.totals.returns.min()), float(self.totals.returns.max()))
 
     def _rollout_totals(self) -> RolloutTotals:
-        parts = self.run_pass(_chunk_totals)
+        parts = self.run_pass(_chunk_totals, self.pool)
         if not parts:
             raise LogValidationError("*", "the logs are empty: at least one row is needed")
         ids = np.concatenate([p[0] for p in parts])
@@ -308,9 +315,38 @@ class _ParquetSource(DataSource):
             costs = np.column_stack([total(c) for c in column(3).T])
         if not self.one_step:
             self._ids = unique
+        logging_loglik = total(column(2))
+        if self.pool is not None and not self.one_step:
+            rounds = [np.concatenate([p[7][k] for p in parts]) for k in range(5)]
+            first = column(5)[:, 0] if parts[0][5] is not None else rounds[2]
+            logging_loglik = self._pooled(inverse, n, first, rounds, logging_loglik)
         return RolloutTotals(ids=unique, returns=total(column(1)),
-                             logging_loglik=total(column(2)), costs=costs,
+                             logging_loglik=logging_loglik, costs=costs,
                              counts=np.ones(n), n_steps=int(sum(p[4] for p in parts)))
+
+    def _pooled(self, inverse: np.ndarray, n: int, first: np.ndarray,
+                pieces: list[np.ndarray], logged: np.ndarray) -> np.ndarray:
+        """A pooled rollout log's rounds per rollout (:attr:`rounds`), from the pieces'
+        :func:`_chunk_rounds_of_rollouts` (``first``: the key of each piece's first step), and
+        its log-likelihoods: the mixture of the loggers' trajectories (the pool counted over
+        the whole log by the first opening pass; none: the logged ones)."""
+        rounds, lengths, first_rows, min_rows, log_pi = pieces
+        pool = self.pool
+        assert pool is not None
+        order = np.lexsort((first, inverse))  # each rollout's pieces, its first step first
+        head = order[np.r_[True, inverse[order][1:] != inverse[order][:-1]]]
+        own = rounds[head]  # the round of each rollout's first step, as in memory
+        off = rounds != own[inverse]
+        if off.any():
+            raise LogValidationError(pool.column, "must be the same on every step of a "
+                                     "rollout", int(lengths[off].sum()), int(min_rows[off].min()))
+        self.rounds = own
+        if pool.counts is None:
+            self.pool = pool = pool.counted(np.bincount(own))
+        if not pool.mixes:
+            return logged
+        totals = np.column_stack([np.bincount(inverse, weights=c, minlength=n) for c in log_pi.T])
+        return pool.log_q_trajectories(totals, own, first_rows[head], logged)
 
     def _refuse_repeats(self, ids: np.ndarray, inverse: np.ndarray, spans: np.ndarray,
                         repeated: np.ndarray) -> None:
@@ -391,7 +427,8 @@ class ParquetStream(_ParquetSource):
             return
         writer = None
         if self._validated and self.one_step and self.cache_dir is not None:
-            width = len(self.feature_names) + 6  # design with its 1, four columns, row ids
+            # design with its 1, four columns, row ids (and rounds)
+            width = len(self.feature_names) + 6 + (self.pool is not None)
             writer = self._cache = PieceCache(self.cache_dir, 8 * width * self.n_steps)
         offset = 0
         parts = self._parts
