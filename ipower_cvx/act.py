@@ -20,6 +20,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 from .errors import LogValidationError, ParameterError
+from .features import Features, note_unseen
 from .scoring import BLOCK_ROWS, Decisions, Scorer
 from .storage import parquet_parts, unreadable
 
@@ -40,9 +41,12 @@ def check_contexts(scorer: Scorer, schema: Any, probabilities: bool = False) -> 
     column of the contexts would be overwritten by a decision column."""
     import pyarrow as pa
 
-    for name in scorer.features:
+    features = scorer.features
+    numeric = features.numeric if isinstance(features, Features) else features
+    for name in features.columns if isinstance(features, Features) else features:
         if name not in schema.names:
             raise LogValidationError(name, "the policy's feature is missing from the contexts")
+    for name in numeric:
         kind = schema.field(name).type
         if not (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
             raise LogValidationError(name, f"must be numeric, found {kind}")
@@ -52,13 +56,25 @@ def check_contexts(scorer: Scorer, schema: Any, probabilities: bool = False) -> 
                                      "it (drop or rename it)")
 
 
-def _features(scorer: Scorer, batch: Any, offset: int) -> np.ndarray:
+def _features(scorer: Scorer, batch: Any, offset: int) -> tuple[np.ndarray, int]:
     """The batch's feature matrix, each value finite (the first bad row named, counted in the
-    whole input)."""
+    whole input), and the rows with a categorical level the policy never saw."""
     import pyarrow as pa
 
-    X = np.empty((batch.num_rows, len(scorer.features)))
-    for j, name in enumerate(scorer.features):
+    features = scorer.features
+    numeric = features.numeric if isinstance(features, Features) else features
+    X = np.empty((batch.num_rows, len(features)))
+    unseen = 0
+    if isinstance(features, Features):
+        try:
+            unseen = features.encode([batch.column(c) for c in features.categorical],
+                                     X[:, len(numeric):])
+        except LogValidationError as exc:
+            if exc.first_row is None:
+                raise
+            raise LogValidationError(exc.column, exc.rule, exc.n_bad,
+                                     offset + exc.first_row) from None
+    for j, name in enumerate(numeric):
         column = batch.column(name)
         if isinstance(column, pa.ChunkedArray):
             column = column.combine_chunks()
@@ -76,23 +92,25 @@ def _features(scorer: Scorer, batch: Any, offset: int) -> np.ndarray:
             raise LogValidationError(name, "must be finite (no NaN, no inf, no missing)",
                                      int(bad.sum()), offset + int(np.flatnonzero(bad)[0]))
         X[:, j] = values
-    return X
+    return X, unseen
 
 
 def decide_batch(scorer: Scorer, batch: Any, rng: np.random.Generator, offset: int = 0,
-                 probabilities: bool = False) -> Any:
+                 probabilities: bool = False) -> tuple[Any, int]:
     """One batch of contexts (an Arrow table or record batch) with the decision columns
-    appended; ``offset`` is its first row's number in the whole input (for messages)."""
+    appended, and its rows with a categorical level the policy never saw; ``offset`` is its
+    first row's number in the whole input (for messages)."""
     import pyarrow as pa
 
-    decisions: Decisions = scorer.decide(_features(scorer, batch, offset), rng, probabilities)
+    X, unseen = _features(scorer, batch, offset)
+    decisions: Decisions = scorer.decide(X, rng, probabilities)
     columns = [decisions.actions, decisions.propensities, decisions.log_propensities]
     if decisions.probabilities is not None:  # kept only when asked for
         columns += list(decisions.probabilities.T)
     table = pa.Table.from_batches([batch]) if isinstance(batch, pa.RecordBatch) else batch
     for name, values in zip(_output_names(scorer, probabilities), columns):
         table = table.append_column(name, _arrow(values))
-    return table
+    return table, unseen
 
 
 def _arrow(values: np.ndarray) -> Any:
@@ -118,7 +136,9 @@ def act_on(scorer: Scorer, contexts: Any, seed: int = 0, probabilities: bool = F
         raise ParameterError(f"act takes a pandas DataFrame or a pyarrow Table of contexts, "
                              f"not {type(contexts).__name__}")
     check_contexts(scorer, table.schema, probabilities)
-    decided = decide_batch(scorer, table, _rng(seed), 0, probabilities)
+    decided, unseen = decide_batch(scorer, table, _rng(seed), 0, probabilities)
+    if unseen:
+        note_unseen(unseen, table.num_rows)
     return decided if table is contexts else decided.to_pandas()
 
 
@@ -185,12 +205,13 @@ def act(scorer: Scorer, contexts: str | os.PathLike, out: str | os.PathLike, *, 
     schema, batches = _batches(contexts, batch_rows)
     check_contexts(scorer, schema, probabilities)
     rng = _rng(seed)
-    rows = 0
+    rows = unseen = 0
     with atomic_path(out) as tmp:
         writer = None
         try:
             for table in _aligned(batches, schema):
-                table = decide_batch(scorer, table, rng, rows, probabilities)
+                table, more = decide_batch(scorer, table, rng, rows, probabilities)
+                unseen += more
                 if writer is None:
                     writer = pq.ParquetWriter(tmp, table.schema,
                                               use_dictionary=_dictionary_columns(table.schema))
@@ -199,4 +220,6 @@ def act(scorer: Scorer, contexts: str | os.PathLike, out: str | os.PathLike, *, 
         finally:
             if writer is not None:
                 writer.close()
+    if unseen:
+        note_unseen(unseen, rows)
     return rows

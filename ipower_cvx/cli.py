@@ -106,10 +106,18 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
     outputs'."""
     from .constraints import FORMS
     from .datapass import BATCH_ROWS, WAIT_WORKERS
+    from .features import MAX_LEVELS
     from .params import PARAMS
 
     fit.add_argument("logs", help="Parquet file (or directory) of logged steps")
     fit.add_argument("--features", type=_features, help="feature columns (default: the x_* columns)")
+    fit.add_argument("--categorical", type=_features, metavar="COLS", help="categorical "
+                     "columns (strings, booleans or integers): one-hot, every level kept; the "
+                     "encoding goes into the policy file")
+    fit.add_argument("--hash-bits", type=int, metavar="B", help="with --categorical: hash "
+                     "them into 2^B signed buckets instead (blake2b)")
+    fit.add_argument("--max-levels", type=int, default=MAX_LEVELS, metavar="N", help="the most "
+                     f"levels of a one-hot column (default {MAX_LEVELS:,}; beyond: --hash-bits)")
     fit.add_argument("--init", help="start from this saved policy (default theta = 0)")
     groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
     for param in PARAMS.values():  # every estimator parameter that has a flag, from its table
@@ -468,7 +476,7 @@ def _fit(args: argparse.Namespace) -> int:
     outputs (both files or neither)."""
     history_path = _history_path(args)
     opt, budgets = _estimator(args, history_path)
-    source = _open_logs(args, budgets)
+    source = _open_logs(args, budgets, opt.init)
     try:
         _run(opt, source, args)
         _print_summary(opt, args)
@@ -567,14 +575,32 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
     return opt, budgets
 
 
-def _open_logs(args: argparse.Namespace, budgets: list):
+def _feature_spec(args: argparse.Namespace, init):
+    """What the log's features are: --features, with --categorical an encoding to learn, and
+    with an --init that has one, its encoding."""
+    if args.categorical:
+        from .features import Encoding
+
+        return Encoding(tuple(args.categorical), None if args.features is None
+                        else tuple(args.features), args.hash_bits, args.max_levels)
+    if args.hash_bits is not None:
+        raise _UsageError("ipower-cvx fit: --hash-bits hashes the --categorical columns: "
+                          "name them")
+    from .features import Features
+
+    if init is not None and isinstance(init.features, Features):
+        return init.features  # its encoding, applied to this log
+    return args.features
+
+
+def _open_logs(args: argparse.Namespace, budgets: list, init=None):
     """The log as a data source: in memory, streamed (asked, or when memory is short and
     nothing needs every step in memory) or on Dask."""
     from .datapass import open_source
 
     columns = [b.column for b in budgets] or [args.cost_column]
     pool = _pool(args)
-    where = dict(features=args.features, cost_column=columns,
+    where = dict(features=_feature_spec(args, init), cost_column=columns,
                  scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
                  progress=True, wait_workers=args.wait_workers,
                  holdout_column=args.holdout_column, cache_dir=args.cache_dir, pool=pool)

@@ -22,6 +22,7 @@ import pandas as pd
 from . import _memory, _threads
 from ._atomic import atomic_path
 from .errors import LogValidationError, MemoryLimitError
+from .features import Encoding, Features, levels_in, note_unseen, raw_columns
 from .storage import parquet_parts
 
 #: (column, type, required, meaning): the schema, as ``ipower-cvx schema`` prints it.
@@ -160,7 +161,7 @@ class _ArrowColumns(Mapping):
     ``table.to_pandas()`` gives (its types, missing values and objects then judged by the
     same rules as a frame's)."""
 
-    def __init__(self, table: Any):
+    def __init__(self, table: Any, raw: Sequence[str] = ()):
         import pyarrow as pa
 
         def plain(column) -> bool:
@@ -169,8 +170,14 @@ class _ArrowColumns(Mapping):
                                                or pa.types.is_floating(kind))
 
         self._table = table
-        others = [name for name in table.column_names if not plain(table.column(name))]
+        # categorical columns (``raw``) stay in Arrow: their encoding reads them there
+        others = [name for name in table.column_names
+                  if name not in raw and not plain(table.column(name))]
         self._series = dict(table.select(others).to_pandas().items()) if others else {}
+
+    def raw(self, name: str) -> Any:
+        """The column as Arrow holds it."""
+        return self._table.column(name)
 
     def __getitem__(self, name: str) -> Any:
         if name in self._series:
@@ -240,10 +247,11 @@ class _SchemaNames:
     has_logp: bool
 
 
-def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
+def schema_names(columns: list, n_rows: int, features: Sequence[str] | Features | None,
                   cost_column: str | Sequence[str] | None, holdout_column: str | None,
                   logger_column: str | None = None) -> _SchemaNames:
-    """The table's names checked against the schema, before any value is read."""
+    """The table's names checked against the schema, before any value is read (``features``
+    a :class:`~ipower_cvx.features.Features`: its raw columns are checked, its names kept)."""
     if n_rows == 0:
         raise LogValidationError("*", "the logs are empty: at least one row is needed")
     for required in ("action", "reward"):
@@ -252,14 +260,15 @@ def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
     has_p, has_logp = "propensity" in columns, "log_propensity" in columns
     if not (has_p or has_logp):
         raise LogValidationError("propensity", "required column is missing (or give log_propensity)")
+    design_names = features if isinstance(features, Features) else None
     if features is None:
         features = [c for c in columns if isinstance(c, str) and c.startswith("x_")]
         if not features:
             raise LogValidationError("x_*", "no feature columns: name them x_0, x_1, ... "
                                      "or pass features=[...] (--features on the command line)")
     else:
-        features = list(features)
-        if not features:
+        features = list(raw_columns(features))
+        if not features and design_names is None:
             raise LogValidationError("features", "at least one feature column is needed")
         for name in features:
             if name not in columns:
@@ -277,13 +286,16 @@ def schema_names(columns: list, n_rows: int, features: Sequence[str] | None,
             raise LogValidationError(name, "names an outcome of the decision, not its context: "
                                      "a policy cannot take it as a feature (it would leak "
                                      "the outcome into the estimate)")
+    if design_names is not None:
+        return _SchemaNames(design_names, costs, has_p, has_logp)
     return _SchemaNames(tuple(features), costs, has_p, has_logp)
 
 
 def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
                   tell_repeats: bool) -> tuple:
     """Each column converted and checked on its own, side by side: (design, actions, rewards,
-    log propensities, costs or None, whether no step repeats or None when not told)."""
+    log propensities, costs or None, whether no step repeats or None when not told, the rows
+    with a categorical level the encoding has not seen)."""
 
     def log_propensities() -> np.ndarray:
         if names.has_logp:
@@ -321,17 +333,54 @@ def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
         distinct = tasks.submit(lambda: _no_repeated_value(
             task.result() for task in [logp_task, action_task] + later)
         ) if tell_repeats else None
+        encoded = names.features if isinstance(names.features, Features) else None
+        numeric = names.features if encoded is None else encoded.numeric
         feature_tasks = [tasks.submit(_feature_into, frame, name, design[:, j])
-                         for j, name in enumerate(names.features)]
+                         for j, name in enumerate(numeric)]
+        encode_task = None if encoded is None else tasks.submit(  # after the numeric part
+            encoded.encode, [_raw(frame, name) for name in encoded.categorical],
+            design[:, len(numeric):len(encoded)])
         design[:, -1] = 1.0
         column_tasks = [action_task, later[0], logp_task] + later[1:]
-        for task in feature_tasks + column_tasks:
+        for feature in feature_tasks:
+            feature.result()
+        unseen = 0 if encode_task is None else encode_task.result()
+        for task in column_tasks:
             task.result()
         actions, rewards, logp = (task.result() for task in column_tasks[:3])
         costs = (np.column_stack([task.result() for task in column_tasks[3:]])
                  if names.costs else None)
         found = distinct.result() if distinct is not None else None
-    return design, actions, rewards, logp, costs, found
+    return design, actions, rewards, logp, costs, found, unseen
+
+
+def _raw(frame: Mapping[str, Any], name: str) -> Any:
+    """A column as its source holds it: Arrow's, or the frame's Series."""
+    return frame.raw(name) if isinstance(frame, _ArrowColumns) else frame[name]
+
+
+def _resolved(encoding: Encoding, frame: Mapping[str, Any], columns: list) -> Features:
+    """The features an encoding asks for, its levels learned from the whole table."""
+    for name in encoding.categorical:
+        if name not in columns:
+            raise LogValidationError(name, "categorical column is missing")
+    levels = None
+    if encoding.needs_levels:
+        levels = levels_in(encoding, {name: _raw(frame, name) for name in encoding.categorical})
+    return encoding.resolved(columns, levels)
+
+
+def _check_design_memory(n_rows: int, features: Sequence[str]) -> None:
+    """A dense design of this many columns fits in memory (a one-hot encoding's may not)."""
+    if not isinstance(features, Features):
+        return
+    needed, available = 8 * n_rows * (len(features) + 1), _memory.available_bytes()
+    if needed > available:
+        raise MemoryLimitError(f"a dense design of {n_rows:,} rows x {len(features):,} "
+                               "columns", needed, available, "hash the categorical columns "
+                               "into fewer buckets (--hash-bits), or stream the log with "
+                               "fewer --batch-rows")
+
 
 
 def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray,
@@ -446,6 +495,9 @@ class LoggedData:
     #: per rollout, log q_i of the loggers' mixture, when rounds of a rollout log are pooled
     #: (a trajectory's mixture is not a sum of per-step terms); None: the steps' sum
     pooled_loglik: np.ndarray | None = None
+    #: the rows that hold a categorical level the encoding did not know (their columns of
+    #: that variable are zero; see :mod:`ipower_cvx.features`)
+    unseen_levels: int = 0
 
     def __post_init__(self) -> None:
         for name in ("features", "actions", "log_propensities", "rewards", "costs",
@@ -619,7 +671,8 @@ class LoggedData:
         :attr:`distinct_steps` while the cores are not all busy (a log to be merged). A
         ``piece`` of a larger log leaves repeated (rollout, step) pairs to its reader, which
         counts them over every piece (``datapass.parquet``)."""
-        return cls._from_columns(_ArrowColumns(table), table.column_names, table.num_rows,
+        raw = features.categorical if isinstance(features, (Features, Encoding)) else ()
+        return cls._from_columns(_ArrowColumns(table, raw), table.column_names, table.num_rows,
                                  features, cost_column, holdout_column, find_repeats, piece,
                                  logger_column)
 
@@ -630,12 +683,19 @@ class LoggedData:
                       holdout_column: str | None, find_repeats: bool = False,
                       piece: bool = False, logger_column: str | None = None) -> LoggedData:
         """The validation itself: ``frame[name]`` gives a column (a pandas Series, or a numpy
-        array of plain numbers), ``columns`` the names in order."""
+        array of plain numbers), ``columns`` the names in order. An :class:`Encoding` learns
+        its levels from the table; a whole table (not a ``piece``) says how many rows hold a
+        level its :class:`Features` did not know."""
+        if isinstance(features, Encoding):
+            features = _resolved(features, frame, columns)
         names = schema_names(columns, n_rows, features, cost_column, holdout_column,
                              logger_column)
+        _check_design_memory(n_rows, names.features)
         tell_repeats = find_repeats and "rollout" not in columns and n_rows >= _threads.MIN_ROWS
-        design, actions, rewards, logp, costs, found = _read_columns(frame, n_rows, names,
-                                                                     tell_repeats)
+        design, actions, rewards, logp, costs, found, unseen = _read_columns(
+            frame, n_rows, names, tell_repeats)
+        if unseen and not piece:
+            note_unseen(unseen, n_rows)
         rows = np.arange(n_rows)
         order, starts, rollout_ids = _rollout_order(frame, columns, rows, refuse=not piece)
         identity = order is rows or bool((order[1:] > order[:-1]).all())  # in order: no copies
@@ -654,7 +714,8 @@ class LoggedData:
                    starts=starts.astype(np.int64, copy=False),
                    source_rows=order.astype(np.int64, copy=False), marked=marked,
                    cost_columns=names.costs, design_with_intercept=design,
-                   integer_actions=integer_storage(frame["action"]), rounds=rounds)
+                   integer_actions=integer_storage(frame["action"]), rounds=rounds,
+                   unseen_levels=unseen)
         if found is not None:  # the cached property, settled above by a column other than
             data.__dict__["distinct_steps"] = found  # the features (tried on first use)
         return data
@@ -756,6 +817,9 @@ def schema_columns(names: Sequence[str], features: Sequence[str] | None,
     features (the x_* columns by default), the cost and holdout columns and the schema's own."""
     wanted = {"rollout", "step", "action", "propensity", "log_propensity", "reward"}
     wanted |= set(cost_names(cost_column)) | {c for c in (holdout_column, logger_column) if c}
+    if isinstance(features, (Features, Encoding)):
+        wanted |= set(features.categorical)
+    features = raw_columns(features)
     if features is None:
         wanted |= {c for c in names if c.startswith("x_")}
     else:

@@ -25,6 +25,7 @@ from .constraints import Budget, Constraint
 from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
 from .estimators import Estimate
+from .features import Encoding, Features
 from .logs import LoggedData
 from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules
 from .objectives import Objective, doubly_robust, with_dr
@@ -338,12 +339,22 @@ def _as_source(args: SimpleNamespace, data: Any) -> DataSource:
 
     from .datapass import open_source
 
+    if isinstance(data, (DataSource, LoggedData)) and args.categorical:
+        raise ParameterError("categorical: this log is already read; read it with "
+                             "features=Encoding([...]) (ipower_cvx.features), or pass a path, "
+                             "a DataFrame or a Table")
     if isinstance(data, DataSource):
         return data
     if isinstance(data, LoggedData):
         return InMemory(data)
     columns = [c.column for c in args.constraints if isinstance(c, Budget)] or "cost"
-    where = dict(cost_column=columns, holdout_column=args.holdout_column)
+    features: Encoding | Features | None = None
+    if args.categorical:
+        features = Encoding(tuple(args.categorical), hash_bits=args.hash_bits,
+                            max_levels=args.max_levels)
+    elif args.init is not None and isinstance(args.init.features, Features):
+        features = args.init.features  # its encoding, applied to this log
+    where = dict(features=features, cost_column=columns, holdout_column=args.holdout_column)
     if isinstance(data, pd.DataFrame):
         return InMemory(LoggedData.from_frame(data, **where))
     if isinstance(data, pa.Table):

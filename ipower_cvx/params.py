@@ -17,6 +17,7 @@ from typing import Any
 from collections.abc import Callable
 
 from .errors import ParameterError
+from .features import MAX_LEVELS
 
 #: more outer iterations than this is a mistake, not a plan (each re-reads the data ~9 times)
 MAX_ITERATIONS = 100_000
@@ -197,6 +198,14 @@ _CORE = (
           "at convergence; the conservative one is a convex upper bound met at every iterate "
           "(exact strategy, in memory). On the command line: --budget.", kind="object",
           flag=None),
+    Param("categorical", (), "Categorical columns (strings, booleans or integers), read "
+          "from a path, a DataFrame or a Table: one-hot encoded with every level kept, or "
+          "hashed (hash_bits). The encoding travels in the policy file. On the command line: "
+          "--categorical.", kind="object", flag=None),
+    Param("hash_bits", None, "Hash the categorical columns into 2^B signed buckets instead "
+          "of one-hot levels.", kind="integer", low=1, high=24, optional=True, flag=None),
+    Param("max_levels", MAX_LEVELS, "The most levels a one-hot column may have (beyond: "
+          "hash it).", kind="integer", low=1, flag=None),
     Param("holdout", None, "Hold out this fraction of the rollouts (a seeded split by "
           "rollout): the loop never sees them, and every history row gains their estimates.",
           low=0, high=1, open_low=True, open_high=True, optional=True, group="held",
@@ -261,6 +270,9 @@ def check_together(p: dict[str, Any]) -> None:
     from .reward_models import REWARD_MODELS, QTable, RewardModel
 
     p["constraints"] = check_constraints(p["constraints"])
+    if p["hash_bits"] is not None and not p["categorical"]:
+        raise ParameterError("hash_bits hashes the categorical columns: name them "
+                             "(categorical=[...])")
     if p["holdout"] is not None and p["holdout_column"] is not None:
         raise ParameterError("give holdout or holdout_column, not both")
     split = p["holdout"] is not None or p["holdout_column"] is not None or p["safety"] is not None

@@ -76,7 +76,9 @@ class Scorer:
 
     @property
     def features(self) -> tuple[str, ...]:
-        return tuple(self.policy.features)
+        """The design's column names (a :class:`~ipower_cvx.features.Features`, with its
+        encoding, when the policy reads categorical columns)."""
+        return self.policy.features
 
     @property
     def n_actions(self) -> int | None:

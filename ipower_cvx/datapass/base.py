@@ -97,7 +97,8 @@ class RolloutTotals:
 def _chunk_totals(chunk: Chunk, pool: Pool | None = None) -> tuple:
     """(rollout ids, returns, logging log-likelihoods, costs, steps; when the log has a step
     column, the first and last step of each rollout and the ids of the rollouts that hold a
-    step twice; with a ``pool``, :func:`_chunk_rounds_of_rollouts`) of a piece."""
+    step twice; with a ``pool``, :func:`_chunk_rounds_of_rollouts`; the rows with an unseen
+    categorical level) of a piece."""
     d = chunk.data
     spans = repeated = None
     if chunk.steps is not None:
@@ -107,7 +108,8 @@ def _chunk_totals(chunk: Chunk, pool: Pool | None = None) -> tuple:
         twice = (chunk.steps[1:] == chunk.steps[:-1]) & (ids[1:] == ids[:-1])
         repeated = np.unique(ids[1:][twice])
     return (d.rollout_ids, d.returns, d.logging_loglik, d.total_costs, d.n_steps, spans,
-            repeated, None if pool is None else _chunk_rounds_of_rollouts(chunk, pool))
+            repeated, None if pool is None else _chunk_rounds_of_rollouts(chunk, pool),
+            d.unseen_levels)
 
 
 def _chunk_rounds_of_rollouts(chunk: Chunk, pool: Pool) -> tuple:
@@ -139,9 +141,11 @@ def _chunk_pairs(chunk: Chunk, rollouts: np.ndarray) -> tuple:
 
 
 def _chunk_summary(chunk: Chunk, _policy: Policy | None = None) -> tuple:
-    """(rows, smallest and largest reward, whether there are costs) of a one-step piece."""
+    """(rows, smallest and largest reward, whether there are costs, rows with an unseen
+    categorical level) of a one-step piece."""
     d = chunk.data
-    return d.n_steps, float(d.rewards.min()), float(d.rewards.max()), d.costs is not None
+    return (d.n_steps, float(d.rewards.min()), float(d.rewards.max()), d.costs is not None,
+            d.unseen_levels)
 
 
 def _chunk_feature_scale(chunk: Chunk) -> np.ndarray:

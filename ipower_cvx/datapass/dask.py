@@ -6,13 +6,14 @@ from __future__ import annotations
 import logging
 from concurrent.futures import CancelledError
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..errors import ClusterError, IPowerError, MissingExtraError, first_line
 from ..storage import Store, add_keys, unreadable
 from .base import BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, _apply
-from .parquet import _bar, _ParquetSource, _trusted_chunk, _validated_chunk
+from .parquet import _bar, _ParquetSource, _piece_levels, _trusted_chunk, _validated_chunk
 
 _log = logging.getLogger("ipower_cvx.datapass")
 
@@ -21,6 +22,19 @@ def _dask_piece(piece: tuple[str, int, int, dict], store: Store | None, columns,
                 cost_column, ids, trusted, part, pool, fn, args):
     """On a worker: read one row group (from the store itself, for a log at a URI), validate it
     (unless a one-step log already validated), run ``fn`` on it."""
+    table, offset = _read_piece(piece, store, columns), piece[2]
+    chunk = (_trusted_chunk(table, offset, features, cost_column, part, pool) if trusted
+             else _validated_chunk(table, offset, features, cost_column, ids, part, pool))
+    return _apply(fn, chunk, *args)
+
+
+def _dask_levels(piece: tuple[str, int, int, dict], store: Store | None, encoding):
+    """On a worker: the levels of one row group's categorical columns."""
+    return _piece_levels(_read_piece(piece, store, encoding.categorical), piece[2], encoding)
+
+
+def _read_piece(piece: tuple[str, int, int, dict], store: Store | None, columns) -> Any:
+    """One row group's ``columns`` (its folders' keys among them), read by the worker."""
     import pyarrow.parquet as pq
 
     import pyarrow as pa
@@ -29,14 +43,11 @@ def _dask_piece(piece: tuple[str, int, int, dict], store: Store | None, columns,
     stored = [c for c in columns if c not in keys]
     filesystem = None if store is None else store.filesystem
     try:
-        table = add_keys(pq.ParquetFile(path, filesystem=filesystem).read_row_group(
+        return add_keys(pq.ParquetFile(path, filesystem=filesystem).read_row_group(
             row_group, columns=stored), {name: key for name, key in keys.items() if name in columns})
     except (pa.ArrowException, OSError) as exc:
         name = path if store is None else store.name(path)
         raise unreadable(f"{name} (row group {row_group})", exc) from None
-    chunk = (_trusted_chunk(table, offset, features, cost_column, part, pool) if trusted
-             else _validated_chunk(table, offset, features, cost_column, ids, part, pool))
-    return _apply(fn, chunk, *args)
 
 
 class DaskSource(_ParquetSource):
@@ -125,6 +136,11 @@ class DaskSource(_ParquetSource):
             self._piece_list = pieces
         return self._piece_list
 
+    def _levels(self, encoding) -> list:
+        futures = [self.client.submit(_dask_levels, piece, self._parts.store, encoding,
+                                      pure=False) for piece in self._pieces()]
+        return self._gathered(futures)
+
     def _map(self, fn, *args):
         shipped = [self.client.scatter(a, broadcast=True, hash=False) if isinstance(a, np.ndarray) else a
                    for a in args]
@@ -136,6 +152,10 @@ class DaskSource(_ParquetSource):
                                       self.features, self.cost_column, ids, trusted, self.part,
                                       self.pool, fn, tuple(shipped), pure=False)
                    for piece in self._pieces()]
+        return self._gathered(futures)
+
+    def _gathered(self, futures: list) -> list:
+        """The tasks' results, in order; a cluster's failures as one typed error."""
         from dask.distributed import as_completed
         from distributed.scheduler import KilledWorker
 

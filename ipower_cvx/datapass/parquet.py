@@ -15,13 +15,14 @@ from typing import Any
 import numpy as np
 
 from ..errors import LogValidationError, ParameterError
-from ..logs import (LoggedData, arrow_steps, integer_storage, refuse_repeated_pairs,
-                    schema_columns, schema_names)
+from ..logs import (LoggedData, arrow_steps, integer_storage,
+                    refuse_repeated_pairs, schema_columns, schema_names)
 from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
 from ..pooling import Pool
 from ..trust import Part
+from ..features import Encoding, Features, added_levels, levels_in, note_unseen
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
-                   _chunk_summary, _chunk_totals)
+                   _chunk_summary, _chunk_totals, _whole_input)
 
 
 def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
@@ -46,8 +47,10 @@ def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
     def column(name: str) -> np.ndarray:
         return np.asarray(table.column(name).to_numpy(), dtype=np.float64)
 
-    features = tuple(features) if features is not None else tuple(
-        c for c in names if c.startswith("x_"))
+    if not isinstance(features, Features):
+        features = tuple(features) if features is not None else tuple(
+            c for c in names if c.startswith("x_"))
+    numeric = features.numeric if isinstance(features, Features) else features
     n = table.num_rows
     logp = (column("log_propensity") if "log_propensity" in names
             else np.log(column("propensity")))
@@ -55,8 +58,11 @@ def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
     # that neither a stack of the columns nor the intercept's copy is made again
     design = np.empty((n, len(features) + 1))
     design[:, -1] = 1.0
-    for j, name in enumerate(features):
+    for j, name in enumerate(numeric):
         design[:, j] = column(name)
+    if isinstance(features, Features):
+        features.encode([table.column(c) for c in features.categorical],
+                        design[:, len(numeric):len(features)])
     actions = column("action")
     rounds = None
     if pool is not None:
@@ -187,6 +193,17 @@ def _read_chunk(table, offset: int, features, cost_column,
     return Chunk(data, np.searchsorted(ids, data.rollout_ids))
 
 
+def _piece_levels(table, offset: int, encoding: Encoding) -> list[set] | LogValidationError:
+    """:func:`~ipower_cvx.features.levels_in` of a piece that starts at row ``offset``; a
+    broken rule returned, with its row in the whole input."""
+    try:
+        return levels_in(encoding, table)
+    except LogValidationError as exc:
+        if exc.first_row is None:
+            return exc
+        return LogValidationError(exc.column, exc.rule, exc.n_bad, exc.first_row + offset)
+
+
 def _validated_chunk(table, offset: int, features, cost_column, ids: np.ndarray | None,
                      part: Part | None = None, pool: Pool | None = None
                      ) -> Chunk | LogValidationError | None:
@@ -235,6 +252,9 @@ class _ParquetSource(DataSource):
         self.path = path if is_uri(path) else Path(path)
         self._parts = parquet_parts(self.path)
         names = self._parts.schema.names
+        self.batch_rows = batch_rows
+        if isinstance(features, Encoding):
+            features = self._resolved(features, names)
         logger = None if pool is None else pool.column
         # the rules on names, in the order the in-memory reader applies them: one set of rules
         self.cost_columns = schema_names(names, self._parts.rows, features, cost_column,
@@ -248,6 +268,24 @@ class _ParquetSource(DataSource):
         self.features, self.cost_column, self.batch_rows = features, self.cost_columns, batch_rows
         self.progress = progress
         self._start(part)
+
+    def _resolved(self, encoding: Encoding, names: list[str]) -> Features:
+        """The features an encoding asks for, one-hot levels gathered in a pass over the
+        categorical columns alone (rules broken in some pieces counted over every piece)."""
+        for name in encoding.categorical:
+            if name not in names:
+                raise LogValidationError(name, "categorical column is missing")
+        if not encoding.needs_levels:
+            return encoding.resolved(names)
+        found = self._levels(encoding)
+        errors = [f for f in found if isinstance(f, LogValidationError)]
+        if errors:
+            raise _whole_input(errors)
+        return encoding.resolved(names, added_levels(encoding, found))
+
+    def _levels(self, encoding: Encoding) -> list:
+        """:func:`_piece_levels` of every piece (the back end's own pass)."""
+        raise NotImplementedError
 
     def _start(self, part: Part | None) -> None:
         """The opening pass: every piece validated, the totals of ``part``'s rollouts built."""
@@ -289,6 +327,7 @@ class _ParquetSource(DataSource):
             self._n_batches = len(parts)
             self._rows = int(sum(p[0] for p in parts))
             self.return_range = (float(min(p[1] for p in parts)), float(max(p[2] for p in parts)))
+            self._note_unseen(sum(p[4] for p in parts))
             return
         self.totals = self._rollout_totals()
         self.return_range = (float(self.totals.returns.min()), float(self.totals.returns.max()))
@@ -316,6 +355,7 @@ class _ParquetSource(DataSource):
         if not self.one_step:
             self._ids = unique
         logging_loglik = total(column(2))
+        self._note_unseen(sum(p[8] for p in parts))
         if self.pool is not None and not self.one_step:
             rounds = [np.concatenate([p[7][k] for p in parts]) for k in range(5)]
             first = column(5)[:, 0] if parts[0][5] is not None else rounds[2]
@@ -348,6 +388,10 @@ class _ParquetSource(DataSource):
         totals = np.column_stack([np.bincount(inverse, weights=c, minlength=n) for c in log_pi.T])
         return pool.log_q_trajectories(totals, own, first_rows[head], logged)
 
+    def _note_unseen(self, unseen: int) -> None:
+        if unseen and self.part is None:  # once, for the whole log
+            note_unseen(unseen, self._parts.rows)
+
     def _refuse_repeats(self, ids: np.ndarray, inverse: np.ndarray, spans: np.ndarray,
                         repeated: np.ndarray) -> None:
         """Refuse repeated (rollout, step) pairs, counted over the whole log as in memory. A
@@ -379,6 +423,8 @@ class _ParquetSource(DataSource):
         return self._rows if self.one_step else self.totals.n_steps
 
     def _feature_names(self, features: Sequence[str] | None) -> tuple[str, ...]:
+        if isinstance(features, Features):
+            return features
         if features is not None:
             return tuple(features)
         return tuple(c for c in self.columns if c.startswith("x_"))
@@ -420,6 +466,17 @@ class ParquetStream(_ParquetSource):
     def _start(self, part: Part | None) -> None:
         self._cache: PieceCache | None = None  # a restricted copy writes its own
         super()._start(part)
+
+    def _levels(self, encoding: Encoding) -> list:
+        parts, found, offset = self._parts, [], 0
+        for i, path in enumerate(parts.files):
+            columns = parts.file_columns(encoding.categorical)
+            for batch in _batches(parts, path, self.batch_rows, columns):
+                if parts.keys:
+                    batch = parts.with_keys(i, batch, encoding.categorical)
+                found.append(_piece_levels(batch, offset, encoding))
+                offset += batch.num_rows
+        return found
 
     def _chunks(self) -> Iterator[Chunk | LogValidationError | None]:
         if self._cache is not None and self._cache.complete:

@@ -16,6 +16,7 @@ import numpy as np
 
 from .._atomic import write_text
 from ..errors import ParameterError, PolicyFileError, first_line
+from ..features import Features
 
 FORMAT = "ipower_cvx.policy"
 VERSION = 1
@@ -119,7 +120,9 @@ class Policy(ABC):
     hyperparameters: ClassVar[tuple[dict[str, Any], ...]] = ()
 
     def __init__(self, features: Sequence[str], intercept: bool = True):
-        self.features = tuple(str(f) for f in features)
+        # a Features keeps its encoding (categorical columns), through every copy
+        self.features = (features if isinstance(features, Features)
+                         else tuple(str(f) for f in features))
         self.intercept = bool(intercept)
 
     # ---------------------------------------------------------------- shapes
@@ -311,8 +314,10 @@ class Policy(ABC):
     # ---------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
         """The plain JSON form: ``family``, ``theta`` (nested lists), ``features``, ``intercept``..."""
+        encoding = ({"encoding": self.features.to_dict()}
+                    if isinstance(self.features, Features) else {})
         return {"format": FORMAT, "version": VERSION, "family": self.family,
-                "features": list(self.features), "intercept": self.intercept,
+                "features": list(self.features), **encoding, "intercept": self.intercept,
                 **self._json_fields()}
 
     @abstractmethod
@@ -351,6 +356,8 @@ class Policy(ABC):
         features = spec["features"]
         if not isinstance(features, list) or not all(isinstance(f, str) for f in features):
             raise PolicyFileError("'features' must be a list of column names")
+        if "encoding" in spec:
+            features = Features.from_dict(spec["encoding"], features)
         if not isinstance(spec["intercept"], bool):
             raise PolicyFileError("'intercept' must be true or false")
         if not _numbers_only(spec["theta"]):

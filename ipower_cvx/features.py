@@ -1,0 +1,258 @@
+"""Categorical columns in the design: one-hot levels or signed hashing.
+
+A policy reads numeric columns as they are. A categorical column (strings, dictionary-encoded
+strings, booleans or integers) becomes design columns of its own:
+
+* **one-hot**: one column per level seen at fit time, every level kept (the ridge makes the
+  redundant parametrisation identifiable); a level unseen at fit time gets zeros;
+* **hashed** (``hash_bits`` B): every categorical column hashes ``column=value`` into one of
+  2^B shared buckets with a sign, ``+1`` or ``-1`` (the hashing trick, as Vowpal Wabbit does);
+  colliding values add up.
+
+The hash is BLAKE2b (RFC 7693, ``hashlib.blake2b`` with an 8-byte digest) of the UTF-8 bytes
+of ``column``, a NUL byte and the value's text: the same bucket on every process, machine and
+Python version, unlike Python's own ``hash``. The first 8 digest bytes, read little-endian,
+give a 64-bit integer h: the bucket is h mod 2^B, the sign is ``-1`` when bit 63 is set. A
+value's text: a string itself, a boolean ``true`` or ``false``, an integer in decimal.
+
+:class:`Features` is the design's column names, a tuple (what :attr:`Policy.features` and
+:attr:`LoggedData.feature_names` hold), carrying the encoding that makes them. It travels in
+the policy file (``"encoding"``), so that ``evaluate``, ``act`` and ``--init`` apply it to new
+data. :class:`Encoding` asks for one before the levels are known: a reader gathers them (in
+memory from the table, streamed and on Dask in a pass over the categorical columns) and
+resolves it into :class:`Features`.
+
+Only numpy and pyarrow are imported, so that ``act`` stays light.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import LogValidationError, ParameterError, PolicyFileError
+
+#: the most levels a one-hot column may have (--max-levels): beyond it, hash
+MAX_LEVELS = 100_000
+
+
+def level_text(column: Any, name: str) -> Any:
+    """A categorical column (an Arrow array, chunked array, or a pandas Series) as an Arrow
+    string array of its values' texts; refused when it holds another type or a missing value."""
+    import pyarrow as pa
+
+    if not isinstance(column, (pa.Array, pa.ChunkedArray)):
+        try:
+            column = pa.array(column)  # a pandas Series: category -> dictionary, object -> str
+        except (pa.ArrowException, TypeError, ValueError):
+            raise LogValidationError(name, "a categorical column must hold strings, booleans "
+                                     "or integers of one type") from None
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    kind = column.type
+    if pa.types.is_dictionary(kind):
+        column, kind = column.dictionary_decode(), kind.value_type
+    if not (pa.types.is_string(kind) or pa.types.is_large_string(kind)
+            or pa.types.is_boolean(kind) or pa.types.is_integer(kind)):
+        raise LogValidationError(name, f"a categorical column must hold strings, booleans or "
+                                 f"integers, found {kind}")
+    if column.null_count:
+        bad = np.flatnonzero(np.asarray(column.is_null().to_numpy(zero_copy_only=False)))
+        raise LogValidationError(name, "must not be missing (give missing values a level of "
+                                 "their own, such as 'unknown')", int(bad.size), int(bad[0]))
+    return column.cast(pa.string())
+
+
+def _codes(text: Any) -> tuple[np.ndarray, list[str]]:
+    """Each row's index into the distinct values, and those values."""
+    encoded = text.dictionary_encode()
+    return (np.asarray(encoded.indices.to_numpy(zero_copy_only=False), dtype=np.int64),
+            encoded.dictionary.to_pylist())
+
+
+def bucket(column: str, value: str, bits: int) -> tuple[int, float]:
+    """The (bucket, sign) of ``column=value`` among 2^bits (see the module's docstring)."""
+    digest = hashlib.blake2b(f"{column}\0{value}".encode(), digest_size=8).digest()
+    h = int.from_bytes(digest, "little")
+    return h & ((1 << bits) - 1), -1.0 if h >> 63 else 1.0
+
+
+class Features(tuple):
+    """The names of a design's columns, and how they are made: the ``numeric`` columns as
+    they are, then each ``categorical`` column's one-hot ``levels`` (``column=level``), or,
+    with ``hash_bits`` B, the 2^B shared buckets (``hash[k]``)."""
+
+    numeric: tuple[str, ...]
+    categorical: tuple[str, ...]
+    levels: tuple[tuple[str, ...], ...] | None
+    hash_bits: int | None
+
+    def __new__(cls, numeric: Sequence[str], categorical: Sequence[str] = (),
+                levels: Sequence[Sequence[str]] | None = None, hash_bits: int | None = None):
+        numeric, categorical = tuple(numeric), tuple(categorical)
+        if hash_bits is not None:
+            names = [f"hash[{k}]" for k in range(1 << hash_bits)]
+        else:
+            kept = tuple(tuple(str(level) for level in column) for column in (levels or ()))
+            if len(kept) != len(categorical):
+                raise ParameterError("one list of levels per categorical column is needed")
+            names = [f"{c}={level}" for c, column in zip(categorical, kept) for level in column]
+        self = super().__new__(cls, numeric + tuple(names))
+        self.numeric, self.categorical, self.hash_bits = numeric, categorical, hash_bits
+        self.levels = None if hash_bits is not None else kept
+        return self
+
+    def __reduce__(self):  # pickled for Dask's workers: rebuilt from its fields
+        return (Features, (self.numeric, self.categorical, self.levels, self.hash_bits))
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """The raw columns read: the numeric ones, then the categorical ones."""
+        return self.numeric + self.categorical
+
+    @property
+    def width(self) -> int:
+        """The categorical part's design columns."""
+        return len(self) - len(self.numeric)
+
+    def encode(self, raw: Sequence[Any], out: np.ndarray) -> int:
+        """Write the categorical part of the design for the columns ``raw`` (one per
+        categorical column, in order) into ``out`` (n, :attr:`width`); return how many rows
+        hold a level unseen at fit time (their columns of that variable stay zero)."""
+        out[:] = 0.0
+        n = out.shape[0]
+        rows = np.arange(n)
+        unseen = np.zeros(n, dtype=bool)
+        offset = 0
+        for j, (name, column) in enumerate(zip(self.categorical, raw)):
+            codes, values = _codes(level_text(column, name))
+            if self.hash_bits is not None:
+                hashed = np.array([bucket(name, v, self.hash_bits) for v in values]).reshape(-1, 2)
+                np.add.at(out, (rows, hashed[codes, 0].astype(np.int64)), hashed[codes, 1])
+                continue
+            assert self.levels is not None
+            index = {level: k for k, level in enumerate(self.levels[j])}
+            position = np.array([index.get(v, -1) for v in values], dtype=np.int64)[codes]
+            known = position >= 0
+            unseen |= ~known
+            out[rows[known], offset + position[known]] = 1.0
+            offset += len(self.levels[j])
+        return int(unseen.sum())
+
+    def to_dict(self) -> dict:
+        """The encoding's JSON form (the policy file's ``"encoding"``)."""
+        spec: dict = {"numeric": list(self.numeric), "categorical": list(self.categorical)}
+        if self.hash_bits is not None:
+            spec["hash"] = {"function": "blake2b-64", "bits": self.hash_bits}
+        else:
+            assert self.levels is not None
+            spec["levels"] = [list(column) for column in self.levels]
+        return spec
+
+    @classmethod
+    def from_dict(cls, spec: Any, names: list[str]) -> Features:
+        """The encoding of a policy file whose ``features`` are ``names``."""
+        try:
+            numeric, categorical = list(spec["numeric"]), list(spec["categorical"])
+            if "hash" in spec:
+                if spec["hash"].get("function") != "blake2b-64":
+                    raise PolicyFileError("'encoding': the hash function must be blake2b-64")
+                features = cls(numeric, categorical, hash_bits=int(spec["hash"]["bits"]))
+            else:
+                features = cls(numeric, categorical, levels=spec["levels"])
+        except (KeyError, TypeError, ValueError, ParameterError, AttributeError):
+            raise PolicyFileError("'encoding' must hold 'numeric', 'categorical' and either "
+                                  "'levels' or 'hash'") from None
+        if list(features) != names:
+            raise PolicyFileError("'encoding' does not make the policy's 'features'")
+        return features
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """Categorical columns asked for before their levels are known: a reader resolves it into
+    :class:`Features` (``numeric`` None: the x_* columns that are not categorical)."""
+
+    categorical: tuple[str, ...]
+    numeric: tuple[str, ...] | None = None
+    hash_bits: int | None = None
+    max_levels: int = MAX_LEVELS
+
+    def __post_init__(self):
+        if not self.categorical:
+            raise ParameterError("categorical: name at least one column")
+        if self.hash_bits is not None and not (isinstance(self.hash_bits, int)
+                                               and 1 <= self.hash_bits <= 24):
+            raise ParameterError(f"hash_bits = {self.hash_bits!r}: must be an integer in "
+                                 "[1, 24]")
+        if not (isinstance(self.max_levels, int) and self.max_levels >= 1):
+            raise ParameterError(f"max_levels = {self.max_levels!r}: must be an integer >= 1")
+        if self.numeric is not None and set(self.numeric) & set(self.categorical):
+            raise ParameterError("a column is both a numeric feature and categorical")
+
+    @property
+    def needs_levels(self) -> bool:
+        return self.hash_bits is None
+
+    def numeric_in(self, columns: Iterable[str]) -> tuple[str, ...]:
+        if self.numeric is not None:
+            return self.numeric
+        return tuple(c for c in columns if isinstance(c, str) and c.startswith("x_")
+                     and c not in self.categorical)
+
+    def resolved(self, columns: Iterable[str], levels: Sequence[Iterable[str]] | None = None
+                 ) -> Features:
+        """The features of a table with these ``columns`` and, one-hot, the ``levels`` each
+        categorical column holds (from :func:`levels_in`, added over pieces)."""
+        numeric = self.numeric_in(columns)
+        if self.hash_bits is not None:
+            return Features(numeric, self.categorical, hash_bits=self.hash_bits)
+        assert levels is not None, "one-hot needs the levels"
+        return Features(numeric, self.categorical, levels=[sorted(found) for found in levels])
+
+    def check_levels(self, levels: Sequence[set]) -> None:
+        for name, found in zip(self.categorical, levels):
+            if len(found) > self.max_levels:
+                raise ParameterError(f"column {name!r}: {len(found):,} levels, more than "
+                                     f"max_levels = {self.max_levels:,}: hash it instead "
+                                     "(--hash-bits B) or raise --max-levels")
+
+
+def levels_in(encoding: Encoding, table: Any) -> list[set]:
+    """The distinct values' texts of each categorical column of an Arrow table (or a mapping
+    of names to columns), checked against ``max_levels``."""
+    found = [set(_codes(level_text(table[name], name))[1]) for name in encoding.categorical]
+    encoding.check_levels(found)
+    return found
+
+
+def added_levels(encoding: Encoding, parts: Iterable[Sequence[set]]) -> list[set]:
+    """The union of pieces' :func:`levels_in`, checked against ``max_levels``."""
+    total: list[set] = [set() for _ in encoding.categorical]
+    for part in parts:
+        for found, more in zip(total, part):
+            found |= more
+        encoding.check_levels(total)
+    return total
+
+
+def note_unseen(unseen: int, rows: int) -> None:
+    """The one-line note for rows whose categorical level the policy never saw."""
+    import logging
+
+    logging.getLogger("ipower_cvx").warning(
+        "%d of %d rows hold a categorical level unseen at fit time: their one-hot columns of "
+        "that variable are 0", unseen, rows)
+
+
+def raw_columns(features: Any) -> Any:
+    """The raw columns a ``features`` argument reads (None: the x_* default)."""
+    if isinstance(features, Features):
+        return features.columns
+    if isinstance(features, Encoding):
+        return None if features.numeric is None else features.numeric + features.categorical
+    return features
