@@ -252,7 +252,7 @@ class _ParquetSource(DataSource):
         self.path = path if is_uri(path) else Path(path)
         self._parts = parquet_parts(self.path)
         names = self._parts.schema.names
-        self.batch_rows = batch_rows
+        self.batch_rows, self.progress = batch_rows, progress
         if isinstance(features, Encoding):
             features = self._resolved(features, names)
         logger = None if pool is None else pool.column
