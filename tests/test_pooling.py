@@ -206,9 +206,7 @@ def test_pooling_streamed_and_on_dask_is_the_in_memory_pooling(rounds, tmp_path,
 def test_a_rollout_logs_mixture_is_over_whole_trajectories(rounds, tmp_path):
     """Rollouts of two steps, each logged by its round's policy: q_i = sum_j (n_j / N)
     prod_t pi_j(a_it | x_it), with n_j counting rollouts; streamed, one line."""
-    from ipower_cvx import IPower, ParameterError
-    from ipower_cvx.datapass import open_source
-    from ipower_cvx.pooling import Pool
+    from ipower_cvx import IPower
 
     sim, p0, p1, target = rounds
     frame = _log(sim, p0, p1, 5)
