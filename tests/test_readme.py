@@ -51,3 +51,31 @@ def test_the_readme_round_runs_and_its_true_values_hold(tmp_path):
     claim = re.search(r"the logging policy ([0-9.]+), round1.json ([0-9.]+), round2.json\s+"
                       r"([0-9.]+)", section)
     assert values == [float(v) for v in claim.groups()]
+
+
+def test_the_readme_categorical_example_runs_and_its_true_values_hold(tmp_path):
+    """The "Categorical columns" commands, as written, in a fresh folder; the true values the
+    README gives, from the simulator; the decisions carry the segment through."""
+    import subprocess
+
+    import pandas as pd
+
+    from ipower_cvx import Policy
+    from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
+
+    section = (ROOT / "README.md").read_text().split("## Categorical columns", 1)[1]
+    commands = re.search(r"```bash\n(.*?)```", section, flags=re.S).group(1)
+    (tmp_path / "data_samples").symlink_to(ROOT / "data_samples")
+    done = subprocess.run(["bash", "-e", "-c", commands], cwd=tmp_path, capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
+                          SAMPLE["n_contexts"], seed=SAMPLE["seed"], n_segments=8)
+    values = [round(sim.true_value(p), 3) for p in (
+        sim.logging_policy, Policy.load(tmp_path / "numeric.json"),
+        Policy.load(tmp_path / "segments.json"))]
+    claim = re.search(r"the logging policy ([0-9.]+), numeric.json ([0-9.]+),\s+"
+                      r"segments.json ([0-9]\.[0-9]+)", section)
+    assert values == [float(v) for v in claim.groups()]
+    decisions = pd.read_parquet(tmp_path / "decisions.parquet")
+    assert len(decisions) == 1000 and decisions["segment"].nunique() == 8
