@@ -132,14 +132,63 @@ def run_obp(feedback: dict, frame: pd.DataFrame) -> dict:
             "ips_in_sample": ips(frame, proba)}
 
 
+USER_FEATURES = [f"user_feature_{j}" for j in range(4)]
+
+
+def raw_frame() -> pd.DataFrame:
+    """The sample's rows as the CSV ships them: the four user features as their raw strings
+    (hashes), the slate position as an integer, no preprocessing; ``held`` marks the last 30%
+    of the rounds by timestamp."""
+    import obp
+
+    csv = Path(obp.__file__).parent / "dataset" / "obd" / "random" / "all" / "all.csv"
+    data = pd.read_csv(csv, index_col=0)
+    frame = data[USER_FEATURES + ["position"]].copy()
+    frame["action"] = data["item_id"].astype(np.int64)
+    frame["propensity"] = data["propensity_score"]
+    frame["reward"] = data["click"].astype(np.float64)
+    later = pd.to_datetime(data["timestamp"]).rank(method="first")
+    frame["held"] = (later > 0.7 * len(frame)).to_numpy()
+    return frame.reset_index(drop=True)
+
+
+def time_split(preprocessed: pd.DataFrame, raw: pd.DataFrame, tmp: Path) -> pd.DataFrame:
+    """Each route's default T = 5 fit on the first 70% of the rounds by time, its value
+    estimated on the last 30% (IPS, uncapped), and the seconds of the fit from the file."""
+    from ipower_cvx import IPower
+
+    routes = [("preprocessed (OBP's one-hot, 22 features)", preprocessed, {}),
+              ("raw strings, --categorical (one-hot, every level)", raw,
+               {"categorical": USER_FEATURES + ["position"]}),
+              ("raw strings, --categorical --hash-bits 6", raw,
+               {"categorical": USER_FEATURES + ["position"], "hash_bits": 6})]
+    rows = []
+    for name, frame, how in routes:
+        path = tmp / f"route{len(rows)}.parquet"
+        frame.to_parquet(path, index=False)
+        t0 = time.perf_counter()
+        fit = IPower(policy="softmax", iterations=5, holdout_column="held", **how).fit(path)
+        rows.append({"route": name, "seconds": time.perf_counter() - t0,
+                     "design columns": len(fit.policy_.features),
+                     "held-out IPS": fit.holdout_estimate_.ips,
+                     "its 95% CI low": fit.holdout_estimate_.ci_low,
+                     "logging, held-out": fit.logging_holdout_estimate_.ips})
+    return pd.DataFrame(rows).set_index("route")
+
+
 def main() -> None:
     feedback = open_bandit_feedback()
     frame = to_frame(feedback)
+    raw = raw_frame()
+    # the same rounds in the same order: the preprocessed route takes the raw one's split
+    assert np.array_equal(raw["action"], frame["action"])
+    frame["held"] = raw["held"]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "open_bandit.parquet"
-        frame.to_parquet(path, index=False)
+        frame.drop(columns="held").to_parquet(path, index=False)
         rows = [run_ipower(path, frame), run_vw(frame, feedback["n_actions"]),
                 run_obp(feedback, frame)]
+        split = time_split(frame, raw, Path(tmp))
     table = pd.DataFrame(rows).set_index("learner")
     reference = table.loc["vw --cb_explore_adf", "seconds"]
     table["seconds / vw"] = table["seconds"] / reference
@@ -149,6 +198,9 @@ def main() -> None:
     with pd.option_context("display.width", 200, "display.max_columns", 20,
                            "display.float_format", "{:.4g}".format):
         print(table)
+        print(f"\nTime split: the last 30% of the rounds by timestamp held out "
+              f"({int(raw['held'].sum()):,} rounds); ipower_cvx's default fit per route:")
+        print(split)
 
 
 if __name__ == "__main__":
