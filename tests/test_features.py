@@ -215,3 +215,29 @@ def _cli(*argv) -> tuple[int, str, str]:
     with redirect_stderr(err), redirect_stdout(out):
         code = cli.main([str(a) for a in argv])
     return code, out.getvalue(), err.getvalue()
+
+
+def test_large_strings_and_a_folder_key_are_categorical_columns(tmp_path):
+    """A large_string column and a Hive folder key (day=mon/...) as categorical columns: the
+    same design in memory and streamed."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ipower_cvx.datapass import open_source
+
+    frame = _log(400)
+    for day, part in (("mon", frame.iloc[:250]), ("tue", frame.iloc[250:])):
+        (tmp_path / f"day={day}").mkdir()
+        table = pa.Table.from_pandas(part[["x_0", "country", "action", "propensity", "reward"]],
+                                     preserve_index=False)
+        table = table.set_column(1, "country", table.column("country").cast(pa.large_string()))
+        pq.write_table(table, tmp_path / f"day={day}" / "part.parquet")
+    encoding = Encoding(("country", "day"))
+    data = LoggedData.from_parquet(tmp_path, features=encoding)
+    assert list(data.feature_names) == ["x_0", "country=DE", "country=FR", "country=US",
+                                        "day=mon", "day=tue"]
+    np.testing.assert_array_equal(data.features[:, 4], (np.arange(400) < 250).astype(float))
+    source = open_source(tmp_path, features=encoding, stream=True, batch_rows=100)
+    fits = [IPower(policy="softmax", iterations=1).fit(d) for d in (source, data)]
+    np.testing.assert_allclose(fits[0].policy_.theta, fits[1].policy_.theta, rtol=1e-9,
+                               atol=1e-12)
