@@ -101,6 +101,19 @@ def _plot_flags(plot: argparse.ArgumentParser) -> None:
     plot.add_argument("--out", required=True, help="the figure to write (PNG, PDF, SVG)")
 
 
+def _report_flags(report: argparse.ArgumentParser) -> None:
+    from .params import parse_cap
+
+    report.add_argument("policy", help="a policy file that fit wrote")
+    report.add_argument("logs", help="Parquet file (or directory) of logged steps")
+    report.add_argument("--out", required=True, help="the HTML file to write")
+    report.add_argument("--cap", type=parse_cap, default=None, help="cap the weights of the "
+                        "estimates at this (default: uncapped)")
+    report.add_argument("--history", help="a history CSV that fit wrote, to draw")
+    report.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts "
+                        "this column marks only")
+
+
 def _fit_flags(fit: argparse.ArgumentParser) -> None:
     """``fit``'s flags: the estimator's from its parameter table, then the data's and the
     outputs'."""
@@ -144,6 +157,9 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--out", help="write the learned policy here (JSON)")
     fit.add_argument("--history", help="write the per-iteration history here (CSV; default: "
                      "next to --out as NAME.history.csv)")
+    fit.add_argument("--report", metavar="HTML", help="write a self-contained HTML review of "
+                     "the fit here (settings, estimates, history, actions, weights; needs "
+                     "matplotlib)")
     budget = fit.add_mutually_exclusive_group()
     budget.add_argument("--budget", action="append", metavar="B|COL<=B|COL==B",
                         help="keep the estimated cost per rollout at or under B (on "
@@ -279,6 +295,8 @@ _COMMANDS = {
     "act": ("apply a saved policy to new contexts: the sampled actions and the propensities "
             "the next round's log needs", _act_flags),
     "plot": ("a figure of a fit's history (needs matplotlib)", _plot_flags),
+    "report": ("one self-contained HTML review of a saved policy on logs (needs matplotlib)",
+               _report_flags),
     "cartpole": ("Cartpole through gymnasium: log, evaluate, reproduce the paper's experiment "
                  "(needs the 'cartpole' extra)", _cartpole_flags),
 }
@@ -355,10 +373,6 @@ def _summary(label: str, est) -> str:
     return (f"{label}: IPS {est.ips:.5g} [{pct}% CI {est.ci_low:.5g}, {est.ci_high:.5g}]  "
             f"SNIPS {est.snips:.5g} [{est.snips_ci_low:.5g}, {est.snips_ci_high:.5g}]{dr}  "
             f"ESS {est.ess:.1f} of {est.n_rollouts}")
-
-
-def _as_dict(est) -> dict | None:
-    return None if est is None else est.to_dict()
 
 
 def _finite(obj):
@@ -483,6 +497,8 @@ def _fit(args: argparse.Namespace) -> int:
         rounds = _round_summary(source, opt.policy_, args)
     finally:
         source.close()
+    if args.report:  # the review, also of a policy the gate refused
+        _fit_report(opt, source, args)
     if opt.gate_ is not None and not opt.gate_.passed:
         print(f"ipower-cvx: safety gate failed, no policy written: {opt.gate_.describe()}",
               file=sys.stderr)
@@ -504,7 +520,50 @@ def _fit(args: argparse.Namespace) -> int:
     elif history_path:
         print(f"history written to {history_path}", file=sys.stderr)
     if args.json:
-        print(json.dumps(_finite({**_fit_payload(opt), "rounds": rounds})))
+        from .report import fit_payload
+
+        print(json.dumps(_finite({**fit_payload(opt), "rounds": rounds})))
+    return 0
+
+
+def _fit_report(opt, source, args: argparse.Namespace) -> None:
+    """fit --report: the run's settings, its estimates (fit --json's), the history, and the
+    figures of the log it fitted (in memory, or read again when it fits)."""
+    from .report import fit_payload, review_data, write_report
+
+    data, note = ((source.data, None) if source.in_memory
+                  else review_data(args.logs, opt.policy_, args.holdout_column))
+    settings = {"logs": args.logs, **{k: v if isinstance(v, (int, float, str, bool, type(None)))
+                                      else repr(v) for k, v in opt.get_params().items()
+                                      if k != "callback"},
+                "stop reason": opt.stop_reason_, "selected iterate": opt.selected_iteration_,
+                "deployed form": opt.deployed_}
+    payload = fit_payload(opt)
+    write_report(args.report, title=f"ipower-cvx fit {args.logs}", settings=settings,
+                 estimates=payload["estimates"], policy=opt.policy_, data=data, note=note,
+                 gate=payload["gate"], history=opt.history_)
+    print(f"report written to {args.report}", file=sys.stderr)
+
+
+def _report(args: argparse.Namespace) -> int:
+    """``report``: a saved policy's review on a log."""
+    from .evaluation import evaluate
+    from .plot import read_history
+    from .policies import Policy
+    from .report import review_data, write_report
+
+    _check_outputs("report", [args.policy, args.logs, args.history], [("--out", args.out)])
+    policy = Policy.load(args.policy)
+    history = read_history(args.history) if args.history else None
+    data, note = review_data(args.logs, policy, args.holdout_column)
+    est, part = evaluate(policy, args.logs if data is None else data, args.cap,
+                         holdout_column=args.holdout_column)
+    write_report(args.out, title=f"ipower-cvx report {args.policy} on {args.logs}",
+                 settings={"policy": args.policy, "logs": args.logs, "cap": args.cap,
+                           "rollouts": part, "holdout column": args.holdout_column},
+                 estimates={f"the policy ({part} rollouts)": est.to_dict()}, policy=policy,
+                 data=data, note=note, history=history)
+    print(f"report written to {args.out}", file=sys.stderr)
     return 0
 
 
@@ -563,7 +622,7 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
         raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
                           "finite number of seconds >= 0")
     _check_outputs("fit", [args.logs, args.init],
-                   [("--out", args.out), ("--history", history_path)])
+                   [("--out", args.out), ("--history", history_path), ("--report", args.report)])
     init = Policy.load(args.init) if args.init else None
     budgets = _budgets(args)
     opt = IPower(init=init, reward_model=_reward_model(args), constraints=budgets,
@@ -655,28 +714,6 @@ def _print_summary(opt, args: argparse.Namespace) -> None:
         if i == 0:
             print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
             print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
-
-
-def _fit_payload(opt) -> dict:
-    """``fit --json``'s one object."""
-    estimates: dict = {"logging": opt.logging_estimate_.to_dict(),
-                       "new": opt.estimate_.to_dict()}
-    if opt.constraints_:
-        estimates.update(budgets=[dict(column=b.column, level=b.level, form=b.form,
-                                       equality=b.equality) for b in opt.constraints_],
-                         budget=opt.budget_level_,
-                         logging_cost=_as_dict(opt.logging_cost_estimate_),
-                         new_cost=_as_dict(opt.cost_estimate_))
-    if opt.holdout_estimate_ is not None:
-        estimates.update(holdout_logging=_as_dict(opt.logging_holdout_estimate_),
-                         holdout_new=_as_dict(opt.holdout_estimate_))
-    if opt.greedy_estimate_ is not None:
-        estimates.update(greedy=opt.greedy_estimate_.to_dict(),
-                         holdout_greedy=_as_dict(opt.greedy_holdout_estimate_))
-    return {"policy": opt.policy_.to_dict(), "history": opt.history_.to_dict("records"),
-            "estimates": estimates, "stop_reason": opt.stop_reason_,
-            "selected_iteration": opt.selected_iteration_, "deployed": opt.deployed_,
-            "gate": None if opt.gate_ is None else opt.gate_.to_dict()}
 
 
 def _act(args: argparse.Namespace) -> int:
@@ -797,6 +834,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = _act(args)
         elif args.command == "plot":
             code = _plot(args)
+        elif args.command == "report":
+            code = _report(args)
         else:
             code = _schema()
     except _UsageError as exc:

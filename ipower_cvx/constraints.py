@@ -187,10 +187,12 @@ def history_columns(constraints: tuple[Constraint, ...], estimator, state, cap: 
     """The history's columns of the constraints at an iterate: the first one's value and
     multiplier (``cost``, ``dual``), and with several, ``cost_NAME`` and ``dual_NAME`` of each."""
     values = [c.value(estimator, state, cap) for c in constraints]
-    extra: dict[str, float] = {}
+    # the level B beside the cost (what plot and report draw): resolved before the loop
+    extra: dict[str, float] = {"budget": float(constraints[0].level)}  # type: ignore[arg-type]
     if len(constraints) > 1:
         for c, value, dual in zip(constraints, values, duals):
             extra[f"cost_{c.name}"], extra[f"dual_{c.name}"] = value, float(dual)
+            extra[f"budget_{c.name}"] = float(c.level)  # type: ignore[arg-type]
     return values[0], float(duals[0]), extra
 
 

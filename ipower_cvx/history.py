@@ -68,6 +68,7 @@ class HistoryRow:
     holdout_dr_ci_high: float = _col(HELD_OUT_DR)
     holdout_greedy_ips: float = _col(GREEDY)
     holdout_greedy_ci_low: float = _col(GREEDY)
+    holdout_greedy_ci_high: float = _col(GREEDY)
     #: columns a fit names itself: with several budgets, each one's ``cost_COL`` and
     #: ``dual_COL`` (:meth:`~ipower_cvx.constraints.Budget.history`)
     extra: dict[str, float] = field(default_factory=dict, repr=False,

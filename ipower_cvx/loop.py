@@ -132,7 +132,8 @@ class HeldOut:
                 greedy = with_dr(greedy, doubly_robust(self.estimator, form, self.q,
                                                        HOLDOUT_CAP))
             self.estimates[row.iteration, "greedy"] = greedy
-            row.holdout_greedy_ips, row.holdout_greedy_ci_low = greedy.ips, greedy.ci_low
+            row.holdout_greedy_ips, row.holdout_greedy_ci_low, row.holdout_greedy_ci_high = (
+                greedy.ips, greedy.ci_low, greedy.ci_high)
 
 
 # ------------------------------------------------------------------ the loop

@@ -172,6 +172,8 @@ class IPower:
         self.selected_iteration_, self.deployed_, self.selection_ = choose(
             rows, args.select, args.deploy, held_out is not None)
         self.history_["selected"] = self.history_["iteration"] == self.selected_iteration_
+        # which form of the selected iterate: what plot and report mark
+        self.history_["selected_form"] = np.where(self.history_["selected"], self.deployed_, "")
         params = result.path[self.selected_iteration_]
         stochastic = fit.start.with_params(params)
         self.policy_ = stochastic if self.deployed_ == "stochastic" else GreedyPolicy(stochastic)

@@ -1,5 +1,6 @@
-"""A figure of a fit's history: training and held-out estimates per iteration with their 95%
-intervals, the ESS on a second axis, the selected iterate marked (needs matplotlib)."""
+"""A figure of a fit's history: every candidate form's estimates per iteration with their 95%
+intervals, the selected (iteration, form) at its own value, the ESS from 0 and, with a budget,
+the cost against B (needs matplotlib)."""
 
 from __future__ import annotations
 
@@ -11,47 +12,90 @@ import pandas as pd
 from .errors import MissingExtraError
 
 
+#: (estimate, interval's ends, label, colour) of each series the estimates panel may draw
+SERIES = (("ips", "ci_low", "ci_high", "train IPS (weights capped)", "tab:blue"),
+          ("holdout_ips", "holdout_ci_low", "holdout_ci_high", "held-out IPS (uncapped)",
+           "tab:orange"),
+          ("holdout_greedy_ips", "holdout_greedy_ci_low", "holdout_greedy_ci_high",
+           "held-out IPS of the argmax form (uncapped)", "tab:purple"))
+#: the column that holds each form's held-out value (what the selected marker sits on)
+FORM_VALUE = {"stochastic": "holdout_ips", "greedy": "holdout_greedy_ips"}
+
+
+def selected_point(history: pd.DataFrame) -> tuple[int, str, float] | None:
+    """(iteration, form, value) of the selected iterate: its form's held-out IPS where there is
+    a holdout, else its training IPS; None when nothing is marked selected."""
+    if "selected" not in history or not history["selected"].astype(bool).any():
+        return None
+    row = history.loc[history["selected"].astype(bool)].iloc[0]
+    form = row.get("selected_form") if isinstance(row.get("selected_form"), str) else ""
+    form = form or "stochastic"
+    column = FORM_VALUE[form] if FORM_VALUE[form] in history else "ips"
+    return int(row["iteration"]), form, float(row[column])
+
+
 def plot_history(history: pd.DataFrame, ax=None, truth=None):
-    """Draw ``history`` (``IPower.history_``, or its CSV read back) on ``ax`` (a new figure by
-    default) and return the axes. ``truth``: optional true values per iteration (a simulator's),
-    drawn on the same axes."""
+    """Draw ``history`` (``IPower.history_``, or its CSV read back) and return the estimates'
+    axes: every candidate form's estimate with its 95% interval (train capped, held out
+    uncapped; the argmax form's where it was a candidate), the selected (iteration, form)
+    marked at its own value, and below, the ESS on an axis from 0 and, with a budget, the
+    cost against B. ``ax``: draw the estimates alone on these axes; ``truth``: optional true
+    values per iteration (a simulator's)."""
     try:
         import matplotlib.pyplot as plt
     except ImportError:
         raise MissingExtraError("plots need matplotlib: pip install 'ipower-cvx[plot]'") from None
+    budget = "cost" in history and "budget" in history and history["budget"].notna().any()
+    below: list = []
     if ax is None:
-        _, ax = plt.subplots(figsize=(7, 4))
+        rows = 3 if budget else 2
+        _, axes = plt.subplots(rows, 1, figsize=(7, 2.6 * rows + 1), sharex=True,
+                               gridspec_kw={"height_ratios": [2] + [1] * (rows - 1)})
+        ax, below = axes[0], list(axes[1:])
     t = history["iteration"]
-    series = [("ips", "ci_low", "ci_high", "train IPS (capped)", "tab:blue")]
-    if "holdout_ips" in history:
-        series.append(("holdout_ips", "holdout_ci_low", "holdout_ci_high",
-                       "held-out IPS (uncapped)", "tab:orange"))
-    for mean, low, high, label, colour in series:
+    for mean, low, high, label, colour in SERIES:
+        if mean not in history:
+            continue
         ax.plot(t, history[mean], marker="o", color=colour, label=label)
-        if low in history:
-            ax.fill_between(t, history[low], history[high], color=colour, alpha=0.2)
+        if low in history and high in history:
+            ax.fill_between(t, history[low], history[high], color=colour, alpha=0.15)
     if truth is not None:
         ax.plot(t, truth, color="black", linestyle="--", label="true value")
-    if "selected" in history and history["selected"].any():
-        chosen = history.loc[history["selected"].astype(bool), "iteration"].iloc[0]
-        ax.axvline(chosen, color="grey", linestyle=":", label=f"selected iterate {chosen}")
-    ax.set_xlabel("iteration")
+    chosen = selected_point(history)
+    if chosen is not None:
+        iteration, form, value = chosen
+        ax.plot([iteration], [value], marker="*", markersize=16, color="crimson",
+                linestyle="none", label=f"selected: iterate {iteration}, {form} form")
     ax.set_ylabel("estimated value")
-    ess = ax.twinx()
-    ess.plot(t, history["ess"], color="tab:green", alpha=0.6, label="train ESS")
+    ax.legend(fontsize="small", loc="best")
+    if not below:  # the caller's axes: the estimates alone
+        ax.set_xlabel("iteration")
+        return ax
+    ess = below[0]
+    ess.plot(t, history["ess"], marker=".", color="tab:green", label="train ESS")
     if "holdout_ess" in history:
-        ess.plot(t, history["holdout_ess"], color="tab:red", alpha=0.6, label="held-out ESS")
+        ess.plot(t, history["holdout_ess"], marker=".", color="tab:red", label="held-out ESS")
+    ess.set_ylim(0, 1.05 * float(np.nanmax(np.r_[history["ess"], history.get(
+        "holdout_ess", pd.Series(dtype=float))])) or 1.0)
     ess.set_ylabel("effective sample size")
-    lines, labels = ax.get_legend_handles_labels()
-    more, more_labels = ess.get_legend_handles_labels()
-    ax.legend(lines + more, labels + more_labels, fontsize="small", loc="best")
+    ess.legend(fontsize="small", loc="best")
+    if budget:
+        cost = below[1]
+        cost.plot(t, history["cost"], marker=".", color="tab:brown",
+                  label="train cost estimate (weights capped)")
+        level = float(history["budget"].dropna().iloc[-1])  # the start's row has none
+        cost.axhline(level, color="black", linestyle="--", label=f"budget B = {level:.4g}")
+        cost.set_ylabel("cost per rollout")
+        cost.legend(fontsize="small", loc="best")
+    below[-1].set_xlabel("iteration")
     return ax
 
 
 #: the columns a history must have to be drawn, and those that, present, must be numbers
 REQUIRED = ("iteration", "ips", "ess")
 NUMERIC = ("iteration", "ips", "ci_low", "ci_high", "ess", "holdout_ips", "holdout_ci_low",
-           "holdout_ci_high", "holdout_ess")
+           "holdout_ci_high", "holdout_ess", "holdout_greedy_ips", "holdout_greedy_ci_low",
+           "holdout_greedy_ci_high", "cost", "budget")
 
 
 def read_history(history_csv: str | os.PathLike) -> pd.DataFrame:
@@ -84,6 +128,13 @@ def read_history(history_csv: str | os.PathLike) -> pd.DataFrame:
             raise LogValidationError("selected", "must be True or False", int((~known).sum()),
                                      int(np.flatnonzero(~known.to_numpy())[0]))
         frame["selected"] = words.isin(["true", "1"])
+    if "selected_form" in frame:
+        forms = frame["selected_form"].fillna("").astype(str)
+        known = forms.isin(["", *FORM_VALUE])
+        if not known.all():
+            raise LogValidationError("selected_form", "must be stochastic, greedy or empty",
+                                     int((~known).sum()), int(np.flatnonzero(~known.to_numpy())[0]))
+        frame["selected_form"] = forms
     return frame
 
 

@@ -265,10 +265,10 @@ def test_plot_writes_the_history_figure(sample_path, tmp_path):
 
     ax = plot_history(history)
     drawn = {line.get_label(): line.get_ydata() for line in ax.get_lines()}
-    np.testing.assert_array_equal(drawn["train IPS (capped)"], history["ips"])
+    np.testing.assert_array_equal(drawn["train IPS (weights capped)"], history["ips"])
     np.testing.assert_array_equal(drawn["held-out IPS (uncapped)"], history["holdout_ips"])
     chosen = int(history.loc[history["selected"], "iteration"].iloc[0])
-    assert f"selected iterate {chosen}" in drawn
+    assert f"selected: iterate {chosen}, stochastic form" in drawn
     ess = {line.get_label(): line.get_ydata() for line in ax.figure.axes[1].get_lines()}
     np.testing.assert_array_equal(ess["train ESS"], history["ess"])
     missing = subprocess.run([sys.executable, "-m", "ipower_cvx", "plot", str(tmp_path / "no.csv"),

@@ -1,0 +1,184 @@
+"""The review before deploying: what plot draws is what the fit chose among (ipower_cvx.plot),
+and the HTML report (ipower_cvx.report) holds the fit's own numbers, decodable figures, and
+renders in a real headless browser."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import shutil
+import subprocess
+from contextlib import redirect_stderr, redirect_stdout
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ipower_cvx import cli
+
+pytest.importorskip("matplotlib")
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.image  # noqa: E402
+
+SAMPLE = Path(__file__).resolve().parent.parent / "data_samples" / "bandit_logs.parquet"
+#: the issue's run: the greedy form of iterate 1 is chosen on held-out data
+AUTO = ["--policy", "softmax", "--iterations", 4, "--cv", 0.99, "--cap", 20, "--holdout", 0.5,
+        "--select", "holdout", "--deploy", "auto", "--seed", 3]
+
+
+def _cli(*argv) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stderr(err), redirect_stdout(out):
+        code = cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def auto_fit(tmp_path_factory):
+    """The fit with --deploy auto, its --json, its history and its report."""
+    folder = tmp_path_factory.mktemp("auto")
+    code, out, err = _cli("fit", SAMPLE, *AUTO, "--out", folder / "p.json", "--json",
+                          "--report", folder / "report.html")
+    assert code == 0, err
+    return folder, json.loads(out), pd.read_csv(folder / "p.history.csv")
+
+
+def test_the_plot_draws_every_candidate_form_and_marks_the_chosen_one(auto_fit):
+    from ipower_cvx.plot import plot_history, read_history
+
+    folder, payload, _ = auto_fit
+    history = read_history(folder / "p.history.csv")
+    assert payload["deployed"] == "greedy"  # the case where the old figure misled
+    ax = plot_history(history)
+    drawn = {line.get_label(): line for line in ax.get_lines()}
+    for column, label in [("ips", "train IPS (weights capped)"),
+                          ("holdout_ips", "held-out IPS (uncapped)"),
+                          ("holdout_greedy_ips", "held-out IPS of the argmax form (uncapped)")]:
+        np.testing.assert_array_equal(drawn[label].get_xdata(), history["iteration"])
+        np.testing.assert_array_equal(drawn[label].get_ydata(), history[column])
+    k = payload["selected_iteration"]
+    marker = drawn[f"selected: iterate {k}, greedy form"]
+    # at the chosen form's own held-out value: the fit's reported estimate of what it deploys
+    assert marker.get_xdata()[0] == k
+    assert marker.get_ydata()[0] == pytest.approx(payload["estimates"]["holdout_new"]["ips"],
+                                                  rel=1e-12)
+    ess = ax.figure.axes[1]
+    assert ess.get_ylim()[0] == 0.0
+    np.testing.assert_array_equal(ess.get_lines()[0].get_ydata(), history["ess"])
+
+
+def test_a_budget_adds_a_cost_panel_with_b(tmp_path):
+    from ipower_cvx.plot import plot_history
+
+    logs = Path(__file__).resolve().parent.parent / "data_samples" / "auction_logs.parquet"
+    code, out, err = _cli("fit", logs, "--policy", "gaussian", "--iterations", 2,
+                          "--budget-ratio", 0.9, "--json", "--report", tmp_path / "r.html")
+    assert code == 0, err
+    payload = json.loads(out)
+    history = pd.DataFrame(payload["history"])
+    ax = plot_history(history)
+    cost = ax.figure.axes[2]
+    lines = {line.get_label(): line for line in cost.get_lines()}
+    np.testing.assert_array_equal(lines["train cost estimate (weights capped)"].get_ydata(),
+                                  history["cost"])
+    level = payload["estimates"]["budget"]
+    assert lines[f"budget B = {level:.4g}"].get_ydata()[0] == pytest.approx(level)
+    assert "<h2>Budget</h2>" in (tmp_path / "r.html").read_text()
+
+
+class _Page(HTMLParser):
+    """The report's images and the cells of its tables, row by row."""
+
+    def __init__(self):
+        super().__init__()
+        self.images, self.tables, self._cell = [], [], None
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag == "img":
+            self.images.append(attrs["src"])
+        elif tag == "table":
+            self.tables.append([])
+        elif tag == "tr":
+            self.tables[-1].append([])
+        elif tag in ("td", "th"):
+            self._cell = ""
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell += data
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th"):
+            self.tables[-1][-1].append(self._cell.strip())
+            self._cell = None
+
+
+def test_the_report_holds_the_fits_numbers_and_decodable_figures(auto_fit):
+    from ipower_cvx.report import ESTIMATE_COLUMNS, ROWS, number
+
+    folder, payload, _ = auto_fit
+    page = _Page()
+    page.feed((folder / "report.html").read_text())
+    assert len(page.images) == 3  # the history, the actions, the weights
+    for src in page.images:
+        assert src.startswith("data:image/png;base64,")  # embedded: nothing fetched
+        image = matplotlib.image.imread(io.BytesIO(base64.b64decode(src.split(",", 1)[1])))
+        assert image.shape[0] > 50 and image.shape[1] > 50 and image.std() > 0
+    estimates = next(t for t in page.tables if t[0] and "ips" in t[0])
+    header, rows = estimates[0], {row[0]: row[1:] for row in estimates[1:]}
+    shown = 0
+    for key, label in ROWS.items():
+        if key not in payload["estimates"]:
+            continue
+        for column, cell in zip(header[1:], rows[label]):
+            assert column in ESTIMATE_COLUMNS
+            assert cell == number(payload["estimates"][key][column]), (label, column)
+            shown += 1
+    assert shown >= 6 * 7  # train, held out and argmax rows, each of 7 numbers at least
+
+
+def test_the_report_command_reviews_a_saved_policy(auto_fit, tmp_path):
+    from ipower_cvx import LoggedData, Policy, evaluate
+    from ipower_cvx.report import number
+
+    folder, _, _ = auto_fit
+    code, _, err = _cli("report", folder / "p.json", SAMPLE, "--out", tmp_path / "r.html",
+                        "--history", folder / "p.history.csv", "--cap", 20)
+    assert code == 0, err
+    page = _Page()
+    page.feed((tmp_path / "r.html").read_text())
+    policy = Policy.load(folder / "p.json")
+    est = evaluate(policy, LoggedData.from_parquet(SAMPLE), 20.0)[0]
+    estimates = next(t for t in page.tables if t[0] and "ips" in t[0])
+    assert estimates[1][1:3] == [number(est.ips), number(est.ci_low)]
+    assert len(page.images) == 3
+    code, _, err = _cli("report", folder / "p.json", SAMPLE, "--out", tmp_path / "no" / "r.html")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (.ci/run installs "
+                    "Debian's chromium package): the report is not rendered in a browser here")
+def test_the_report_renders_in_headless_chromium(auto_fit, tmp_path):
+    folder, _, _ = auto_fit
+    shot = tmp_path / "report.png"
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={tmp_path / 'profile'}", "--hide-scrollbars",
+             "--window-size=1100,2400", f"--screenshot={shot}"]
+    done = subprocess.run([CHROMIUM, *flags, (folder / "report.html").as_uri()],
+                          capture_output=True, text=True, timeout=180)
+    assert shot.exists(), done.stderr[-2000:]
+    image = matplotlib.image.imread(shot)
+    assert image.shape[:2] == (2400, 1100)
+    # not blank: the text and figures make many distinct pixels, and some of them dark
+    grey = image[..., :3].mean(axis=2)
+    assert grey.std() > 0.05 and (grey < 0.3).mean() > 0.002
