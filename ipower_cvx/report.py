@@ -181,11 +181,20 @@ def _pairs(values: dict) -> str:
                                index=list(values)))
 
 
+def _settings(values: dict) -> str:
+    """The settings as a grid of name = value (compact: a fit has some thirty)."""
+    items = "".join(f"<div><b>{html.escape(str(k))}</b> {html.escape(number(v))}</div>"
+                    for k, v in values.items())
+    return f"<div class='settings'>{items}</div>"
+
+
 STYLE = ("body{font-family:sans-serif;max-width:960px;margin:2em auto;color:#222}"
          "h1{font-size:1.5em}h2{font-size:1.15em;margin-top:1.8em;border-bottom:1px solid #ccc}"
          "table.numbers{border-collapse:collapse;font-size:.9em}"
          "table.numbers td,table.numbers th{padding:.25em .6em;text-align:right;"
-         "border-bottom:1px solid #eee}img{max-width:100%}.note{color:#555}")
+         "border-bottom:1px solid #eee}img{max-width:100%}.note{color:#555}"
+         ".settings{display:grid;grid-template-columns:repeat(3,1fr);gap:.2em 1.5em;"
+         "font-size:.85em}.settings b{font-weight:600;margin-right:.4em}")
 
 
 def review_data(logs: Any, policy, holdout_column: str | None = None):
@@ -214,7 +223,7 @@ def write_report(out: str | os.PathLike, *, title: str, settings: dict, estimate
     except ImportError:
         raise MissingExtraError("the report needs matplotlib: pip install "
                                 "'ipower-cvx[plot]'") from None
-    parts = [f"<h1>{html.escape(title)}</h1>", "<h2>Settings</h2>", _pairs(settings),
+    parts = [f"<h1>{html.escape(title)}</h1>", "<h2>Settings</h2>", _settings(settings),
              "<h2>Estimates</h2>", "<p class='note'>Train estimates cap the weights at the "
              "fit's cap; held-out estimates do not. 95% intervals.</p>",
              _table(estimates_table(estimates))]
