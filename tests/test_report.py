@@ -182,3 +182,24 @@ def test_the_report_renders_in_headless_chromium(auto_fit, tmp_path):
     # not blank: the text and figures make many distinct pixels, and some of them dark
     grey = image[..., :3].mean(axis=2)
     assert grey.std() > 0.05 and (grey < 0.3).mean() > 0.002
+
+
+def test_the_report_shows_dr_and_the_gates_verdict_as_the_json_does(tmp_path):
+    from ipower_cvx.report import number
+
+    code, out, err = _cli("fit", SAMPLE, "--policy", "softmax", "--iterations", 2, "--holdout",
+                          0.5, "--safety", 0.05, "--reward-model", "ridge", "--json",
+                          "--out", tmp_path / "p.json", "--report", tmp_path / "r.html")
+    assert code == 0, err  # the gate passes on the sample
+    payload = json.loads(out)
+    page = _Page()
+    page.feed((tmp_path / "r.html").read_text())
+    estimates = next(t for t in page.tables if t[0] and "ips" in t[0])
+    header, rows = estimates[0], {row[0]: row[1:] for row in estimates[1:]}
+    cells = dict(zip(header[1:], rows["new policy (train, weights capped)"]))
+    assert cells["dr"] == number(payload["estimates"]["new"]["dr"])
+    gate = next({row[0]: row[1] for row in t[1:]} for t in page.tables
+                if any(row and row[0] == "passed" for row in t))
+    assert gate["passed"] == "True" and payload["gate"]["passed"] is True
+    floats = {k: v for k, v in payload["gate"].items() if isinstance(v, float)}
+    assert floats and all(gate[k] == number(v) for k, v in floats.items())
