@@ -1,13 +1,17 @@
-"""Independent work on a large log, side by side on the machine's cores: numpy and pyarrow
-release the GIL in their loops, so the columns of a log are converted and checked by threads
-at once."""
+"""The cores this process may use, and what uses them: the BLAS pools a fit's linear algebra
+runs in (sized to the cores, divided among jobs side by side), and independent work on a large
+log (numpy and pyarrow release the GIL in their loops, so the columns of a log are converted
+and checked by threads at once)."""
 
 from __future__ import annotations
 
+import math
 import os
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, TypeVar
-from collections.abc import Callable
 
 T = TypeVar("T")
 
@@ -15,12 +19,68 @@ T = TypeVar("T")
 MIN_ROWS = 1 << 16
 
 
+#: the variables that size the BLAS and OpenMP pools of a process that has not started yet
+POOL_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def cores() -> int:
-    """The cores this process may run on."""
+    """The cores this process may use: those its affinity allows, no more than its cgroup's
+    CPU quota (a container's --cpus) rounded up."""
     try:
-        return len(os.sched_getaffinity(0))
+        allowed = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+        allowed = os.cpu_count() or 1
+    quota = _cgroup_quota()
+    return max(1, min(allowed, math.ceil(quota))) if quota else allowed
+
+
+def _cgroup_quota(root: Path = Path("/sys/fs/cgroup")) -> float | None:
+    """The CPU quota of this process's cgroup, in cores (cgroup v2's cpu.max, or v1's cfs
+    quota over its period); None without one."""
+    v1 = root / "cpu"
+    for read in (lambda: (root / "cpu.max").read_text().split(),
+                 lambda: [(v1 / "cpu.cfs_quota_us").read_text().strip(),
+                          (v1 / "cpu.cfs_period_us").read_text().strip()]):
+        try:
+            quota, period = read()
+        except (OSError, ValueError):
+            continue
+        if quota in ("max", "-1"):
+            return None
+        try:
+            return int(quota) / int(period)
+        except (ValueError, ZeroDivisionError):
+            return None
+    return None
+
+
+def share(jobs: int, threads: int | None = None) -> int:
+    """The BLAS threads each of ``jobs`` processes side by side gets: the cores (or
+    ``threads`` in all) divided among them, at least one each, so that together they never
+    ask for more than there are."""
+    return max(1, (threads or cores()) // max(1, jobs))
+
+
+@contextmanager
+def blas_threads(threads: int | None = None) -> Iterator[None]:
+    """The BLAS pools (OpenBLAS, MKL, BLIS) limited to ``threads`` inside the block
+    (threadpoolctl); by default to the cores this process may use, and never above the largest
+    pool's size (a job's share, once set): a pool larger than the cores spins against itself
+    and whatever else runs."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    if threads is None:
+        sizes = [pool["num_threads"] for pool in threadpool_info()
+                 if pool.get("user_api") == "blas"]
+        threads = min(cores(), max(sizes, default=cores()))
+    with threadpool_limits(limits=threads, user_api="blas"):
+        yield
+
+
+def pool_environment(threads: int) -> dict[str, str]:
+    """The environment that sizes a new process's pools at ``threads`` (for Dask's worker
+    processes, which start before any of our code runs in them)."""
+    return {name: str(threads) for name in POOL_VARIABLES}
 
 
 class Tasks:

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from . import _memory, history
+from ._threads import blas_threads
 from .bounds import OffPolicyEstimator, RowwiseEstimator
 from .constraints import Budget, Constraint
 from .datapass import DataSource, InMemory, compress
@@ -147,6 +148,11 @@ class IPower:
         """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         args = self.check_params()
+        with blas_threads(args.n_threads):  # never more BLAS threads than cores
+            self._fit(args, data)
+        return self
+
+    def _fit(self, args: SimpleNamespace, data: LoggedData | DataSource) -> None:
         fit = prepare(args, data)
         self.strategy_, self.n_rows_ = fit.strategy, fit.source.n_rollouts
         self.constraints_ = fit.constraints
@@ -160,7 +166,6 @@ class IPower:
         rules = stopping_rules(args.tol, args.min_ess, args.stop_on_holdout)
         result = OuterLoop(fit, rules, held_out, self.callback).run()
         self._keep(fit, result, held_out)
-        return self
 
     def _keep(self, fit: Prepared, result: LoopResult, held_out: HeldOut | None) -> None:
         """The learned attributes: the history, the chosen iterate and form, its estimates,

@@ -238,6 +238,9 @@ _CORE = (
     Param("reward_model", None, "q(x, a) for the doubly robust objective and estimates: "
           "ridge, logistic or hgb (cross-fitted on the training part), or a QTable of "
           "precomputed columns.", kind="object", flag=None),
+    Param("n_threads", None, "BLAS threads for the fit's linear algebra (default: the cores "
+          "this process may use, from its affinity and its cgroup's CPU quota).",
+          kind="integer", low=1, optional=True, flag="--threads", metavar="N"),
     Param("callback", None, "Called with each history row as soon as it exists.",
           kind="object", flag=None),
 )

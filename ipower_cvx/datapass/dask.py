@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from .._threads import pool_environment, share
 from ..errors import ClusterError, IPowerError, MissingExtraError, first_line
 from ..storage import Store, add_keys, unreadable
 from .base import BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, _apply
@@ -77,9 +78,11 @@ class DaskSource(_ParquetSource):
         if scheduler == "local":
             # the workers' own logs (a failed task's traceback among them) stay off the
             # terminal: the error reaches the caller as one typed exception
+            # each worker process sizes its BLAS pool to its share of the cores, so that the
+            # workers side by side never ask for more threads than there are
             self._cluster: LocalCluster | None = LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                silence_logs=logging.CRITICAL)
+                silence_logs=logging.CRITICAL, env=pool_environment(share(workers)))
             self.client = Client(self._cluster)
         else:
             self._cluster = None

@@ -176,7 +176,8 @@ def _run(out: Path, todo: list, protocol: Protocol, jobs: int, progress: bool) -
             bar.update()
         bar.close()
         return
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    # each job's BLAS pool gets its share of the cores: jobs side by side never oversubscribe
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_share_cores, initargs=(jobs,)) as pool:
         futures = [pool.submit(_task, out, t, cv, r, protocol) for t, cv, r in todo]
         try:
             for future in as_completed(futures):
@@ -188,6 +189,15 @@ def _run(out: Path, todo: list, protocol: Protocol, jobs: int, progress: bool) -
             raise
         finally:
             bar.close()
+
+
+def _share_cores(jobs: int) -> None:
+    """In a job's process: its BLAS pool limited to its share of the cores, for good."""
+    from threadpoolctl import threadpool_limits
+
+    from .._threads import share
+
+    threadpool_limits(limits=share(jobs), user_api="blas")
 
 
 def summarise(frame: pd.DataFrame) -> pd.DataFrame:

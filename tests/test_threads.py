@@ -1,0 +1,77 @@
+"""Threads that fit the machine (ipower_cvx._threads): the cores from the affinity and the
+cgroup's quota, the BLAS pool a fit runs in (observed from inside the fit), and the share of
+each of several jobs or Dask workers."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
+
+from ipower_cvx import IPower, LoggedData, ParameterError
+from ipower_cvx._threads import _cgroup_quota, blas_threads, cores, share
+from ipower_cvx.simulators.bandit import BanditSimulator
+
+
+def _blas() -> list[int]:
+    return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+
+
+def test_the_cgroup_quota_is_read_in_cores(tmp_path):
+    (tmp_path / "cpu.max").write_text("150000 100000\n")
+    assert _cgroup_quota(tmp_path) == 1.5
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert _cgroup_quota(tmp_path) is None
+    (tmp_path / "cpu.max").unlink()
+    (tmp_path / "cpu").mkdir()
+    (tmp_path / "cpu" / "cpu.cfs_quota_us").write_text("50000\n")
+    (tmp_path / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    assert _cgroup_quota(tmp_path) == 0.5
+    (tmp_path / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    assert _cgroup_quota(tmp_path) is None
+    assert 1 <= cores() <= len(os.sched_getaffinity(0))
+
+
+def test_jobs_share_the_cores_and_never_ask_for_more():
+    for threads in (1, 2, 8):
+        for jobs in (1, 2, 3, 16):
+            assert share(jobs, threads) >= 1
+            assert share(jobs, threads) * jobs <= max(threads, jobs)
+
+
+@pytest.mark.skipif(not _blas(), reason="numpy's BLAS is not one threadpoolctl controls")
+def test_the_fit_runs_in_the_pool_it_is_given():
+    sim = BanditSimulator("softmax", 3, 4, 100, seed=0)
+    data = LoggedData.from_frame(sim.sample(500, 1))
+    for threads, expected in ((1, 1), (None, min(cores(), max(_blas())))):
+        seen = []
+        IPower(policy="softmax", iterations=2, n_threads=threads,
+               callback=lambda row: seen.append(_blas())).fit(data)
+        # every pool within the limit, the largest at it (a library built single-threaded
+        # stays at 1)
+        assert seen and all(max(sizes) == expected for sizes in seen)
+    with threadpool_limits(limits=1, user_api="blas"):  # a job's share is never raised
+        seen = []
+        IPower(policy="softmax", iterations=1, callback=lambda row: seen.append(_blas())).fit(data)
+        assert seen and all(max(sizes) == 1 for sizes in seen)
+    with blas_threads(1):
+        assert set(_blas()) == {1}
+    with pytest.raises(ParameterError, match="n_threads = 0"):
+        IPower(policy="softmax", n_threads=0).fit(data)
+
+
+def test_a_local_clusters_workers_share_the_cores(tmp_path):
+    pytest.importorskip("distributed")
+    from ipower_cvx.datapass import open_source
+
+    sim = BanditSimulator("softmax", 3, 4, 100, seed=0)
+    sim.sample(400, 1).to_parquet(tmp_path / "logs.parquet", index=False)
+    source = open_source(tmp_path / "logs.parquet", scheduler="local", workers=2)
+    try:
+        found = source.client.run(lambda: os.environ.get("OPENBLAS_NUM_THREADS"))
+        assert sorted(found.values()) == [str(share(2))] * 2
+    finally:
+        source.close()
+    assert np.isfinite(share(2))
