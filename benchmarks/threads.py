@@ -1,6 +1,7 @@
 """The default fit beside other work, side by side in one run: quiet, with one core busy (a
 plain Python loop), and with a second fit running beside it, for --threads 1, 2 and the
-default (the cores this process may use).
+default (the cores this process may use, less those that other work keeps busy, measured at
+each outer iteration).
 
 Run:  python benchmarks/threads.py [--rows 10000] [--repeats 3]
 

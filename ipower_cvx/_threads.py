@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
@@ -62,11 +63,11 @@ def share(jobs: int, threads: int | None = None) -> int:
 
 
 @contextmanager
-def blas_threads(threads: int | None = None) -> Iterator[None]:
+def blas_threads(threads: int | None = None) -> Iterator[int]:
     """The BLAS pools (OpenBLAS, MKL, BLIS) limited to ``threads`` inside the block
     (threadpoolctl); by default to the cores this process may use, and never above the largest
     pool's size (a job's share, once set): a pool larger than the cores spins against itself
-    and whatever else runs."""
+    and whatever else runs. Yields the limit."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
     if threads is None:
@@ -74,7 +75,52 @@ def blas_threads(threads: int | None = None) -> Iterator[None]:
                  if pool.get("user_api") == "blas"]
         threads = min(cores(), max(sizes, default=cores()))
     with threadpool_limits(limits=threads, user_api="blas"):
-        yield
+        yield threads
+
+
+#: the shortest interval the load is measured over
+MEASURED_SECONDS = 0.25
+
+
+class Adaptive:
+    """The fit's BLAS pool (threadpoolctl), resized at each outer iteration to the cores that
+    other processes left free since the last one: the machine's busy time (/proc/stat) less
+    this process's own (os.times), over the wall time. Two pools on two cores spin against each
+    other (OpenBLAS waits busily), so a core that other work keeps busy is given up until it is
+    free again. Where /proc/stat cannot be read, the pool stays at the cores."""
+
+    def __init__(self, most: int):
+        from threadpoolctl import ThreadpoolController
+
+        self.most, self._controller = most, ThreadpoolController()
+        self._last = self._sample()
+        self.threads = most
+
+    @staticmethod
+    def _sample() -> tuple[float, float, float] | None:
+        """(wall seconds, the machine's busy CPU seconds, this process's CPU seconds)."""
+        try:
+            fields = [float(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+        except (OSError, ValueError):
+            return None
+        ticks = os.sysconf("SC_CLK_TCK")
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)  # idle and iowait
+        own = os.times()
+        return time.monotonic(), (sum(fields[:8]) - idle) / ticks, own.user + own.system
+
+    def adjust(self, _row: Any = None) -> None:
+        """Size the pool to the cores that other work left free since the last call."""
+        now = self._sample()
+        if now is None or self._last is None or now[0] - self._last[0] < MEASURED_SECONDS:
+            return  # too short to tell (the counters tick every 10 ms): measured later
+        wall = now[0] - self._last[0]
+        others = ((now[1] - self._last[1]) - (now[2] - self._last[2])) / wall
+        self._last = now
+        # a core is taken back only once others leave it clearly free (under 0.3 busy)
+        threads = max(1, min(self.most, math.floor(self.most - max(others, 0.0) + 0.3)))
+        if threads != self.threads:
+            self._controller.select(user_api="blas").limit(limits=threads)
+            self.threads = threads
 
 
 def pool_environment(threads: int) -> dict[str, str]:

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from . import _memory, history
-from ._threads import blas_threads
+from ._threads import Adaptive, blas_threads
 from .bounds import OffPolicyEstimator, RowwiseEstimator
 from .constraints import Budget, Constraint
 from .datapass import DataSource, InMemory, compress
@@ -148,11 +148,13 @@ class IPower:
         """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         args = self.check_params()
-        with blas_threads(args.n_threads):  # never more BLAS threads than cores
-            self._fit(args, data)
+        with blas_threads(args.n_threads) as threads:  # never more BLAS threads than cores
+            # by default, resized at each iteration to the cores other work leaves free
+            self._fit(args, data, None if args.n_threads else Adaptive(threads))
         return self
 
-    def _fit(self, args: SimpleNamespace, data: LoggedData | DataSource) -> None:
+    def _fit(self, args: SimpleNamespace, data: LoggedData | DataSource,
+             adaptive: Adaptive | None) -> None:
         fit = prepare(args, data)
         self.strategy_, self.n_rows_ = fit.strategy, fit.source.n_rollouts
         self.constraints_ = fit.constraints
@@ -164,7 +166,13 @@ class IPower:
         held_out = fit.held_out()
         self.logging_holdout_estimate_ = None if held_out is None else held_out.logging_estimate()
         rules = stopping_rules(args.tol, args.min_ess, args.stop_on_holdout)
-        result = OuterLoop(fit, rules, held_out, self.callback).run()
+        callback = self.callback
+        if adaptive is not None:
+            def callback(row: Any, user=self.callback) -> None:
+                adaptive.adjust()
+                if user is not None:
+                    user(row)
+        result = OuterLoop(fit, rules, held_out, callback).run()
         self._keep(fit, result, held_out)
 
     def _keep(self, fit: Prepared, result: LoopResult, held_out: HeldOut | None) -> None:

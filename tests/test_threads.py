@@ -75,3 +75,31 @@ def test_a_local_clusters_workers_share_the_cores(tmp_path):
     finally:
         source.close()
     assert np.isfinite(share(2))
+
+
+@pytest.mark.skipif(cores() < 2 or not _blas() or not os.path.exists("/proc/stat"),
+                    reason="needs two cores, a BLAS threadpoolctl controls and /proc/stat")
+def test_by_default_the_pool_gives_up_a_core_that_other_work_keeps_busy():
+    """A busy loop beside the fit: once the load has been measured (over 0.25 s at least),
+    the pool holds at most the cores less one; a count given is kept whatever the load (not
+    timed: the sizes the fit ran with, observed from inside it)."""
+    import subprocess
+    import sys
+    import time
+
+    sim = BanditSimulator("softmax", 6, 10, 400, seed=0)
+    data = LoggedData.from_frame(sim.sample(20_000, 1))
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    seen: list[int] = []
+    try:
+        time.sleep(0.3)  # the loop is running before the fit starts
+        IPower(policy="softmax", iterations=4,
+               callback=lambda row: seen.append(max(_blas()))).fit(data)
+    finally:
+        busy.kill()
+        busy.wait()
+    assert len(seen) == 5 and all(size <= cores() - 1 for size in seen[2:]), seen
+    seen.clear()
+    IPower(policy="softmax", iterations=4, n_threads=cores(),
+           callback=lambda row: seen.append(max(_blas()))).fit(data)
+    assert set(seen) == {cores()}  # a count given is kept, whatever the load
