@@ -239,7 +239,8 @@ _CORE = (
           "ridge, logistic or hgb (cross-fitted on the training part), or a QTable of "
           "precomputed columns.", kind="object", flag=None),
     Param("n_threads", None, "BLAS threads for the fit's linear algebra (default: the cores "
-          "this process may use, from its affinity and its cgroup's CPU quota).",
+          "this process may use, from its affinity and its cgroup's CPU quota, less those "
+          "that other work keeps busy, measured at each outer iteration).",
           kind="integer", low=1, optional=True, flag="--threads", metavar="N"),
     Param("callback", None, "Called with each history row as soon as it exists.",
           kind="object", flag=None),

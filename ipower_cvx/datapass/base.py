@@ -165,6 +165,8 @@ def _chunk_loglik_grad(chunk: Chunk, policy: Policy, selected: np.ndarray) -> tu
         return chunk.rollout_positions[:0], np.zeros((0, policy.n_params))
     steps = d.per_step(keep)
     grads = policy.grad_log_prob(chunk.design(policy)[steps], d.actions[steps])
+    if d.n_rollouts == d.n_steps:  # one step each: the rows are the rollouts' gradients
+        return chunk.rollout_positions[keep], grads
     starts = np.concatenate([[0], np.cumsum(d.lengths[keep])[:-1]]).astype(np.int64)
     return chunk.rollout_positions[keep], np.add.reduceat(grads, starts, axis=0)
 
