@@ -1,7 +1,7 @@
 """The default fit beside other work, side by side in one run: quiet, with one core busy (a
-plain Python loop), and with a second fit running beside it, for --threads 1, 2 and the
-default (the cores this process may use, less those that other work keeps busy, measured at
-each outer iteration).
+plain Python loop), and with a second fit running beside it, for the default (the cores this
+process may use), --threads auto (less those that other work keeps busy, measured at each outer
+iteration), 1 and 2.
 
 Run:  python benchmarks/threads.py [--rows 10000] [--repeats 3]
 
@@ -69,7 +69,7 @@ def main() -> None:
         path = Path(tmp) / "log.parquet"
         write_log(path, args.rows)
         rows = []
-        for threads in (None, "1", "2"):
+        for threads in (None, "auto", "1", "2"):
             quiet = None
             for beside in (None, "busy", "fit"):
                 seconds = statistics.median(fit_seconds(path, threads, beside)

@@ -148,9 +148,10 @@ class IPower:
         """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         args = self.check_params()
-        with blas_threads(args.n_threads) as threads:  # never more BLAS threads than cores
-            # by default, resized at each iteration to the cores other work leaves free
-            self._fit(args, data, None if args.n_threads else Adaptive(threads))
+        auto = args.n_threads == "auto"
+        with blas_threads(None if auto else args.n_threads) as threads:  # never above the cores
+            # "auto": resized at each iteration to the cores other work leaves free
+            self._fit(args, data, Adaptive(threads) if auto else None)
         return self
 
     def _fit(self, args: SimpleNamespace, data: LoggedData | DataSource,

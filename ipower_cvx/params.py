@@ -149,6 +149,20 @@ def _is_numpy_number(value: Any) -> bool:
     return isinstance(value, (np.integer, np.floating))
 
 
+def parse_threads(text: str) -> int | str:
+    """``--threads``: a whole number >= 1 or 'auto'."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"--threads {text}: must be a whole number >= 1 or "
+                                         "'auto'")
+    return value
+
+
 def parse_cap(text: str) -> float | None:
     """A weight cap on the command line: a positive number or 'none'."""
     if text.lower() == "none":
@@ -238,10 +252,12 @@ _CORE = (
     Param("reward_model", None, "q(x, a) for the doubly robust objective and estimates: "
           "ridge, logistic or hgb (cross-fitted on the training part), or a QTable of "
           "precomputed columns.", kind="object", flag=None),
-    Param("n_threads", None, "BLAS threads for the fit's linear algebra (default: the cores "
-          "this process may use, from its affinity and its cgroup's CPU quota, less those "
-          "that other work keeps busy, measured at each outer iteration).",
-          kind="integer", low=1, optional=True, flag="--threads", metavar="N"),
+    Param("n_threads", None, "BLAS threads for the fit's linear algebra: a whole number, or "
+          "'auto' to resize the pool at each outer iteration to the cores that other work "
+          "leaves free (faster beside other work; the last bits of the result then depend on "
+          "the load). Default: the cores this process may use (its affinity and its cgroup's "
+          "CPU quota).", kind="object", flag="--threads", metavar="N|auto",
+          parse=lambda text: parse_threads(text)),
     Param("callback", None, "Called with each history row as soon as it exists.",
           kind="object", flag=None),
 )
@@ -274,6 +290,10 @@ def check_together(p: dict[str, Any]) -> None:
     from .reward_models import REWARD_MODELS, QTable, RewardModel
 
     p["constraints"] = check_constraints(p["constraints"])
+    threads = p["n_threads"]
+    if threads not in (None, "auto") and (isinstance(threads, bool) or not isinstance(
+            threads, int) or threads < 1):
+        raise ParameterError(f"n_threads = {threads!r}: must be a whole number >= 1 or 'auto'")
     if p["hash_bits"] is not None and not p["categorical"]:
         raise ParameterError("hash_bits hashes the categorical columns: name them "
                              "(categorical=[...])")

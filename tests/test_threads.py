@@ -77,12 +77,34 @@ def test_a_local_clusters_workers_share_the_cores(tmp_path):
     assert np.isfinite(share(2))
 
 
+def test_auto_gives_up_the_cores_other_work_keeps_busy_and_takes_them_back(monkeypatch):
+    """The rule on given load samples (wall, machine busy, own CPU seconds): others' cores are
+    the machine's busy time less this process's own, over the wall time."""
+    from ipower_cvx._threads import Adaptive
+
+    samples = iter([(0.0, 0.0, 0.0),
+                    (1.0, 2.0, 1.0),    # others kept 1 core busy: 3 cores -> 2
+                    (1.1, 2.1, 1.05),   # 0.1 s: too short to tell, nothing changes
+                    (2.0, 5.0, 1.2),    # since t = 1: others 2.8 cores busy -> 1 (never 0)
+                    (3.0, 5.3, 1.4),    # others 0.1: every core back
+                    (4.0, 6.6, 2.0)])   # others 0.7: floor(3 - 0.7 + 0.3) = 2
+    monkeypatch.setattr(Adaptive, "_sample", staticmethod(lambda: next(samples)))
+    adaptive = Adaptive(3)
+    limits = []
+    monkeypatch.setattr(adaptive._controller, "select",
+                        lambda **kw: type("Pools", (), {"limit": lambda self, limits: None})())
+    for _ in range(5):
+        adaptive.adjust()
+        limits.append(adaptive.threads)
+    assert limits == [2, 2, 1, 3, 2]
+
+
 @pytest.mark.skipif(cores() < 2 or not _blas() or not os.path.exists("/proc/stat"),
                     reason="needs two cores, a BLAS threadpoolctl controls and /proc/stat")
-def test_by_default_the_pool_gives_up_a_core_that_other_work_keeps_busy():
-    """A busy loop beside the fit: once the load has been measured (over 0.25 s at least),
-    the pool holds at most the cores less one; a count given is kept whatever the load (not
-    timed: the sizes the fit ran with, observed from inside it)."""
+def test_auto_shrinks_the_pool_beside_a_busy_loop_and_a_count_is_kept():
+    """A busy loop beside the fit: with 'auto' the pool drops below the cores at some row
+    once the load is measured; a count given is kept whatever the load (not timed: the sizes
+    the fit ran with, observed from inside it)."""
     import subprocess
     import sys
     import time
@@ -91,15 +113,15 @@ def test_by_default_the_pool_gives_up_a_core_that_other_work_keeps_busy():
     data = LoggedData.from_frame(sim.sample(20_000, 1))
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     seen: list[int] = []
+    fixed: list[int] = []
     try:
         time.sleep(0.3)  # the loop is running before the fit starts
-        IPower(policy="softmax", iterations=4,
+        IPower(policy="softmax", iterations=6, n_threads="auto",
                callback=lambda row: seen.append(max(_blas()))).fit(data)
+        IPower(policy="softmax", iterations=2, n_threads=cores(),
+               callback=lambda row: fixed.append(max(_blas()))).fit(data)
     finally:
         busy.kill()
         busy.wait()
-    assert len(seen) == 5 and all(size <= cores() - 1 for size in seen[2:]), seen
-    seen.clear()
-    IPower(policy="softmax", iterations=4, n_threads=cores(),
-           callback=lambda row: seen.append(max(_blas()))).fit(data)
-    assert set(seen) == {cores()}  # a count given is kept, whatever the load
+    assert len(seen) == 7 and min(seen[1:]) <= cores() - 1, seen
+    assert set(fixed) == {cores()}
