@@ -60,3 +60,17 @@ def sample_path():
     from pathlib import Path
 
     return Path(__file__).resolve().parent.parent / "data_samples" / "bandit_logs.parquet"
+
+
+@pytest.fixture(scope="session")
+def dask_scheduler():
+    """The address of one Dask cluster (a scheduler and one worker process on 127.0.0.1),
+    shared by the tests that need a cluster but do not test its start: each connects to it
+    as to a running scheduler, which costs a client, not a cluster."""
+    distributed = pytest.importorskip("distributed")
+    import logging
+
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, host="127.0.0.1",
+                                  silence_logs=logging.CRITICAL) as cluster:
+        yield cluster.scheduler_address

@@ -155,7 +155,7 @@ def test_evaluate_and_init_apply_the_policy_files_encoding(tmp_path):
 
 @pytest.mark.parametrize("back_end", ["stream", "dask"])
 @pytest.mark.parametrize("bits", [None, 4])
-def test_in_memory_streamed_and_dask_agree(tmp_path, back_end, bits):
+def test_in_memory_streamed_and_dask_agree(tmp_path, back_end, bits, request):
     if back_end == "dask":
         pytest.importorskip("distributed")
     from ipower_cvx.datapass import open_source
@@ -166,7 +166,7 @@ def test_in_memory_streamed_and_dask_agree(tmp_path, back_end, bits):
     frame.to_parquet(tmp_path / "logs.parquet", index=False, row_group_size=300)
     encoding = Encoding(tuple(CATEGORICAL), hash_bits=bits)
     where = ({"stream": True, "batch_rows": 300} if back_end == "stream"
-             else {"scheduler": "local", "workers": 1})
+             else {"scheduler": request.getfixturevalue("dask_scheduler")})
     source = open_source(tmp_path / "logs.parquet", features=encoding, **where)
     try:
         data = LoggedData.from_frame(frame, features=encoding)

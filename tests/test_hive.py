@@ -38,14 +38,14 @@ def test_a_log_partitioned_by_rollout_fits_as_the_same_log_in_one_file(tmp_path)
     np.testing.assert_allclose(streamed, expected, rtol=1e-9, atol=1e-11)
 
 
-def test_a_partitioned_log_on_dask(tmp_path):
+def test_a_partitioned_log_on_dask(tmp_path, dask_scheduler):
     pytest.importorskip("distributed")
     from ipower_cvx.datapass import DaskSource
 
     _, whole, folder = _rollout_logs(tmp_path)
     kwargs = dict(policy="softmax", iterations=2, strategy="model")
     expected = IPower(**kwargs).fit(LoggedData.from_parquet(whole)).path_
-    source = DaskSource(folder, scheduler="local", workers=1)
+    source = DaskSource(folder, scheduler=dask_scheduler)
     try:
         np.testing.assert_allclose(IPower(**kwargs).fit(source).path_, expected, rtol=1e-9,
                                    atol=1e-11)

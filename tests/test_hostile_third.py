@@ -66,12 +66,12 @@ def test_a_feature_that_leaks_the_outcome_is_refused(column, stream, tmp_path):
         LoggedData.from_frame(frame, features=["x_0", column])
 
 
-def test_a_leaking_feature_is_refused_on_dask(sample_path):
+def test_a_leaking_feature_is_refused_on_dask(sample_path, dask_scheduler):
     pytest.importorskip("distributed")
     from ipower_cvx.datapass import DaskSource
 
     with pytest.raises(LogValidationError, match="column 'reward'.*leak the outcome"):
-        DaskSource(sample_path, features=["x_0", "reward"], scheduler="local", workers=1)
+        DaskSource(sample_path, features=["x_0", "reward"], scheduler=dask_scheduler)
 
 
 def _two_pieces(folder: Path, second_steps: list[int]) -> pd.DataFrame:
@@ -122,7 +122,7 @@ def test_repeats_inside_and_across_pieces_are_counted_as_in_memory(tmp_path):
     assert str(streamed.value) == str(in_memory.value)
 
 
-def test_a_pair_repeated_across_pieces_is_refused_on_dask(tmp_path):
+def test_a_pair_repeated_across_pieces_is_refused_on_dask(tmp_path, dask_scheduler):
     pytest.importorskip("distributed")
     from ipower_cvx.datapass import DaskSource
 
@@ -130,7 +130,7 @@ def test_a_pair_repeated_across_pieces_is_refused_on_dask(tmp_path):
     with pytest.raises(LogValidationError) as in_memory:
         LoggedData.from_frame(whole)
     with pytest.raises(LogValidationError) as on_dask:
-        DaskSource(tmp_path / "logs", scheduler="local", workers=1)
+        DaskSource(tmp_path / "logs", scheduler=dask_scheduler)
     assert str(on_dask.value) == str(in_memory.value)
 
 

@@ -167,7 +167,8 @@ def test_the_logger_rules_are_typed(rounds, tmp_path):
 
 
 @pytest.mark.parametrize("back_end", ["stream", "dask"])
-def test_pooling_streamed_and_on_dask_is_the_in_memory_pooling(rounds, tmp_path, back_end):
+def test_pooling_streamed_and_on_dask_is_the_in_memory_pooling(rounds, tmp_path, back_end,
+                                                              request):
     """The mixture's counts come from the whole log (a counting pass), each piece is weighed
     against it: the fit and its estimates equal the in-memory ones, and a wrong logger is the
     same line, counted over every piece."""
@@ -182,7 +183,7 @@ def test_pooling_streamed_and_on_dask_is_the_in_memory_pooling(rounds, tmp_path,
     frame.to_parquet(tmp_path / "logs.parquet", index=False, row_group_size=250)
     paths = _save(tmp_path, p0, p1)
     where = ({"stream": True, "batch_rows": 250} if back_end == "stream"
-             else {"scheduler": "local", "workers": 1})
+             else {"scheduler": request.getfixturevalue("dask_scheduler")})
     pool = Pool("round", load_loggers(paths), tuple(paths))
     source = open_source(tmp_path / "logs.parquet", pool=pool, **where)
     try:
@@ -230,7 +231,7 @@ def test_a_rollout_logs_mixture_is_over_whole_trajectories(rounds, tmp_path):
 
 @pytest.mark.parametrize("back_end", ["stream", "dask"])
 def test_a_rollout_logs_mixture_streamed_and_on_dask_is_the_in_memory_one(rounds, tmp_path,
-                                                                           back_end):
+                                                                           back_end, request):
     """Rollouts of three steps, split across pieces and shuffled: each piece sums its steps'
     log pi_j, the driver adds them up per rollout and mixes them; the fit, its held-out part
     and the round table equal the in-memory ones, and a rollout whose round changes between
@@ -249,7 +250,7 @@ def test_a_rollout_logs_mixture_streamed_and_on_dask_is_the_in_memory_one(rounds
     frame.to_parquet(tmp_path / "rollouts.parquet", index=False, row_group_size=128)
     paths = _save(tmp_path, p0, p1)
     where = ({"stream": True, "batch_rows": 128} if back_end == "stream"
-             else {"scheduler": "local", "workers": 1})
+             else {"scheduler": request.getfixturevalue("dask_scheduler")})
     data = pooled(LoggedData.from_frame(frame, logger_column="round", holdout_column="held"),
                   load_loggers(paths), "round", paths)
     for loggers in (paths, []):

@@ -226,14 +226,14 @@ def test_a_failed_gate_exits_3_and_writes_nothing(sample_path, tmp_path):
     assert out.exists()
 
 
-def test_the_split_and_held_out_estimates_agree_in_every_back_end(sample_path):
+def test_the_split_and_held_out_estimates_agree_in_every_back_end(sample_path, dask_scheduler):
     run = lambda *a: json.loads(subprocess.run(
         [sys.executable, "-m", "ipower_cvx", "fit", str(sample_path), "--policy", "softmax",
          "--iterations", "3", "--holdout", "0.25", "--seed", "3", "--json", *a],
         capture_output=True, text=True, timeout=300, check=True).stdout)
     memory = run()
     for other in (run("--stream", "--batch-rows", "700"),
-                  run("--scheduler", "local", "--workers", "1", "--batch-rows", "700")):
+                  run("--scheduler", dask_scheduler, "--batch-rows", "700")):
         for a, b in zip(memory["history"], other["history"]):
             assert b["holdout_ips"] == pytest.approx(a["holdout_ips"], rel=1e-7)
             assert b["holdout_ess"] == pytest.approx(a["holdout_ess"], rel=1e-7)
