@@ -75,8 +75,8 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     ess.plot(t, history["ess"], marker=".", color="tab:green", label="train ESS")
     if "holdout_ess" in history:
         ess.plot(t, history["holdout_ess"], marker=".", color="tab:red", label="held-out ESS")
-    ess.set_ylim(0, 1.05 * float(np.nanmax(np.r_[history["ess"], history.get(
-        "holdout_ess", pd.Series(dtype=float))])) or 1.0)
+    counts = [history[c] for c in ("ess", "holdout_ess") if c in history]
+    ess.set_ylim(0, 1.05 * float(np.nanmax(np.concatenate(counts))) or 1.0)  # a count: from 0
     ess.set_ylabel("effective sample size")
     ess.legend(fontsize="small", loc="best")
     if budget:

@@ -176,8 +176,7 @@ def _table(frame: pd.DataFrame) -> str:
 
 
 def _pairs(values: dict) -> str:
-    return _table(pd.DataFrame({"value": [number(v) if not isinstance(v, (list, tuple, dict))
-                                           else str(v) for v in values.values()]},
+    return _table(pd.DataFrame({"value": [number(v) for v in values.values()]},
                                index=list(values)))
 
 

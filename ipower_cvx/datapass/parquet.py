@@ -469,8 +469,8 @@ class ParquetStream(_ParquetSource):
 
     def _levels(self, encoding: Encoding) -> list:
         parts, found, offset = self._parts, [], 0
+        columns = parts.file_columns(encoding.categorical)
         for i, path in enumerate(parts.files):
-            columns = parts.file_columns(encoding.categorical)
             for batch in _batches(parts, path, self.batch_rows, columns):
                 if parts.keys:
                     batch = parts.with_keys(i, batch, encoding.categorical)

@@ -118,11 +118,10 @@ class BanditSimulator:
         features = policy.features
         if not isinstance(features, Features):
             return self.contexts
-        X = np.empty((len(self.contexts), len(features)))
-        X[:, :len(features.numeric)] = self._frame(np.arange(len(self.contexts)))[
-            list(features.numeric)].to_numpy()
-        features.encode([self._frame(np.arange(len(self.contexts)))[c]
-                         for c in features.categorical], X[:, len(features.numeric):])
+        frame = self._frame(np.arange(len(self.contexts)))
+        X = np.empty((len(frame), len(features)))
+        X[:, :len(features.numeric)] = frame[list(features.numeric)].to_numpy()
+        features.encode([frame[c] for c in features.categorical], X[:, len(features.numeric):])
         return X
 
     def true_value(self, policy: Policy) -> float:
