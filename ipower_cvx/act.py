@@ -63,17 +63,13 @@ def _features(scorer: Scorer, batch: Any, offset: int) -> tuple[np.ndarray, int]
 
     features = scorer.features
     numeric = features.numeric if isinstance(features, Features) else features
-    X = np.empty((batch.num_rows, len(features)))
+    sparse = isinstance(features, Features) and features.sparse
+    X = np.empty((batch.num_rows, len(numeric) if sparse else len(features)))
     unseen = 0
-    if isinstance(features, Features):
-        try:
-            unseen = features.encode([batch.column(c) for c in features.categorical],
-                                     X[:, len(numeric):])
-        except LogValidationError as exc:
-            if exc.first_row is None:
-                raise
-            raise LogValidationError(exc.column, exc.rule, exc.n_bad,
-                                     offset + exc.first_row) from None
+    raw = ([batch.column(c) for c in features.categorical] if isinstance(features, Features)
+           else None)
+    if raw is not None and not sparse:
+        unseen = _in_input(offset, features.encode, raw, X[:, len(numeric):])
     for j, name in enumerate(numeric):
         column = batch.column(name)
         if isinstance(column, pa.ChunkedArray):
@@ -92,7 +88,21 @@ def _features(scorer: Scorer, batch: Any, offset: int) -> tuple[np.ndarray, int]
             raise LogValidationError(name, "must be finite (no NaN, no inf, no missing)",
                                      int(bad.sum()), offset + int(np.flatnonzero(bad)[0]))
         X[:, j] = values
+    if sparse:
+        X, unseen = _in_input(offset, features.design, X, raw, False)
     return X, unseen
+
+
+def _in_input(offset: int, encode: Any, *args: Any) -> Any:
+    """``encode(*args)`` on a batch that starts at row ``offset``: a broken rule names its row
+    in the whole input."""
+    try:
+        return encode(*args)
+    except LogValidationError as exc:
+        if exc.first_row is None:
+            raise
+        raise LogValidationError(exc.column, exc.rule, exc.n_bad,
+                                 offset + exc.first_row) from None
 
 
 def decide_batch(scorer: Scorer, batch: Any, rng: np.random.Generator, offset: int = 0,

@@ -38,6 +38,14 @@ from .errors import LogValidationError, ParameterError, PolicyFileError
 
 #: the most levels a one-hot column may have (--max-levels): beyond it, hash
 MAX_LEVELS = 100_000
+#: a categorical part wider than this many design columns is held sparse (CSR): its memory
+#: then follows the rows' non-zeros, one per categorical column, not the columns
+SPARSE_WIDTH = 64
+
+
+def is_sparse(design: Any) -> bool:
+    """Whether a design (or feature) matrix is a sparse one (CSR, :meth:`Features.design`)."""
+    return not isinstance(design, np.ndarray)
 
 
 def level_text(column: Any, name: str) -> Any:
@@ -91,8 +99,14 @@ class Features(tuple):
     levels: tuple[tuple[str, ...], ...] | None
     hash_bits: int | None
 
+    #: whether the design is a CSR matrix (``scipy.sparse.csr_array``): numeric columns, the
+    #: categorical part, the intercept's 1; by default when the categorical part is wider
+    #: than :data:`SPARSE_WIDTH` (not in the policy file: decided again when it is read)
+    sparse: bool
+
     def __new__(cls, numeric: Sequence[str], categorical: Sequence[str] = (),
-                levels: Sequence[Sequence[str]] | None = None, hash_bits: int | None = None):
+                levels: Sequence[Sequence[str]] | None = None, hash_bits: int | None = None,
+                sparse: bool | None = None):
         numeric, categorical = tuple(numeric), tuple(categorical)
         if hash_bits is not None:
             names = [f"hash[{k}]" for k in range(1 << hash_bits)]
@@ -104,10 +118,12 @@ class Features(tuple):
         self = super().__new__(cls, numeric + tuple(names))
         self.numeric, self.categorical, self.hash_bits = numeric, categorical, hash_bits
         self.levels = None if hash_bits is not None else kept
+        self.sparse = self.width > SPARSE_WIDTH if sparse is None else bool(sparse)
         return self
 
     def __reduce__(self):  # pickled for Dask's workers: rebuilt from its fields
-        return (Features, (self.numeric, self.categorical, self.levels, self.hash_bits))
+        return (Features, (self.numeric, self.categorical, self.levels, self.hash_bits,
+                           self.sparse))
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -119,29 +135,72 @@ class Features(tuple):
         """The categorical part's design columns."""
         return len(self) - len(self.numeric)
 
-    def encode(self, raw: Sequence[Any], out: np.ndarray) -> int:
-        """Write the categorical part of the design for the columns ``raw`` (one per
-        categorical column, in order) into ``out`` (n, :attr:`width`); return how many rows
-        hold a level unseen at fit time (their columns of that variable stay zero)."""
-        out[:] = 0.0
-        n = out.shape[0]
+    def _entries(self, raw: Sequence[Any]) -> tuple[list, np.ndarray]:
+        """The categorical part's non-zeros, one per row and categorical column at most:
+        [(rows, columns, values)] per column, and which rows hold a level unseen at fit time
+        (none where hashed)."""
+        n = len(raw[0]) if raw else 0
         rows = np.arange(n)
         unseen = np.zeros(n, dtype=bool)
+        entries = []
         offset = 0
         for j, (name, column) in enumerate(zip(self.categorical, raw)):
             codes, values = _codes(level_text(column, name))
             if self.hash_bits is not None:
                 hashed = np.array([bucket(name, v, self.hash_bits) for v in values]).reshape(-1, 2)
-                np.add.at(out, (rows, hashed[codes, 0].astype(np.int64)), hashed[codes, 1])
+                entries.append((rows, hashed[codes, 0].astype(np.int64), hashed[codes, 1]))
                 continue
             assert self.levels is not None
             index = {level: k for k, level in enumerate(self.levels[j])}
             position = np.array([index.get(v, -1) for v in values], dtype=np.int64)[codes]
             known = position >= 0
             unseen |= ~known
-            out[rows[known], offset + position[known]] = 1.0
+            entries.append((rows[known], offset + position[known], np.ones(int(known.sum()))))
             offset += len(self.levels[j])
+        return entries, unseen
+
+    def encode(self, raw: Sequence[Any], out: np.ndarray) -> int:
+        """Write the categorical part of the design for the columns ``raw`` (one per
+        categorical column, in order) into ``out`` (n, :attr:`width`); return how many rows
+        hold a level unseen at fit time (their columns of that variable stay zero)."""
+        out[:] = 0.0
+        entries, unseen = self._entries(raw)
+        for rows, columns, values in entries:
+            np.add.at(out, (rows, columns), values)  # hashed values may collide: they add up
         return int(unseen.sum())
+
+    def design(self, numeric: np.ndarray, raw: Sequence[Any], intercept: bool = True
+               ) -> tuple[Any, int]:
+        """The sparse design (CSR, ``scipy.sparse.csr_array``) of these rows: the ``numeric``
+        columns (n, len(:attr:`numeric`)), the categorical part of ``raw``, then (``intercept``)
+        a column of ones; and the rows with a level unseen at fit time. Colliding hashed
+        values add up, as in :meth:`encode`."""
+        from scipy import sparse
+
+        n, q = numeric.shape
+        entries, unseen = self._entries(raw)
+        # written in place, row by row: the numeric values, each categorical column's entry
+        # (none for an unseen level), the 1; no (row, column, value) triples of the whole
+        counts = np.full(n, q + int(intercept), dtype=np.int64)
+        for rows, _, _ in entries:
+            counts[rows] += 1
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(counts, out=indptr[1:])
+        nnz = int(indptr[-1])
+        index_type = np.int32 if max(nnz, len(self) + 1) < 2**31 else np.int64
+        data, indices = np.empty(nnz), np.empty(nnz, dtype=index_type)
+        slots = indptr[:-1, None] + np.arange(q)
+        data[slots], indices[slots] = numeric, np.arange(q)
+        free = indptr[:-1] + q
+        for rows, columns, values in entries:
+            data[free[rows]], indices[free[rows]] = values, q + columns
+            free[rows] += 1
+        if intercept:
+            data[free], indices[free] = 1.0, len(self)
+        matrix = sparse.csr_array((data, indices, indptr), shape=(n, len(self) + int(intercept)))
+        if self.hash_bits is not None and len(self.categorical) > 1:
+            matrix.sum_duplicates()  # two columns' values may share a bucket: they add up
+        return matrix, int(unseen.sum())
 
     def to_dict(self) -> dict:
         """The encoding's JSON form (the policy file's ``"encoding"``)."""

@@ -22,7 +22,7 @@ import pandas as pd
 from . import _memory, _threads
 from ._atomic import atomic_path
 from .errors import LogValidationError, MemoryLimitError
-from .features import Encoding, Features, levels_in, note_unseen, raw_columns
+from .features import Encoding, Features, is_sparse, levels_in, note_unseen, raw_columns
 from .storage import parquet_parts
 
 #: (column, type, required, meaning): the schema, as ``ipower-cvx schema`` prints it.
@@ -321,7 +321,12 @@ def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
     # (features, then ones), column-major so that each is one contiguous copy, and every pass
     # then reads it without a copy. Results are read in the schema's order below, so the
     # first broken rule in it is the one reported.
-    design = np.empty((n_rows, len(names.features) + 1), order="F")
+    encoded = names.features if isinstance(names.features, Features) else None
+    numeric = names.features if encoded is None else encoded.numeric
+    sparse = encoded is not None and encoded.sparse
+    # sparse: the numeric columns first, then the CSR matrix of them, the categorical part
+    # and the 1 (Features.design)
+    design = np.empty((n_rows, len(numeric) if sparse else len(names.features) + 1), order="F")
     with _threads.Tasks(n_rows) as tasks:
         # the longest path first: the log propensities and the actions feed the sort that
         # tells whether steps repeat (for compress), which runs while the features are
@@ -333,18 +338,20 @@ def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
         distinct = tasks.submit(lambda: _no_repeated_value(
             task.result() for task in [logp_task, action_task] + later)
         ) if tell_repeats else None
-        encoded = names.features if isinstance(names.features, Features) else None
-        numeric = names.features if encoded is None else encoded.numeric
         feature_tasks = [tasks.submit(_feature_into, frame, name, design[:, j])
                          for j, name in enumerate(numeric)]
-        encode_task = None if encoded is None else tasks.submit(  # after the numeric part
-            encoded.encode, [_raw(frame, name) for name in encoded.categorical],
-            design[:, len(numeric):len(encoded)])
-        design[:, -1] = 1.0
+        raw = [] if encoded is None else [_raw(frame, name) for name in encoded.categorical]
+        encode_task = None if encoded is None or sparse else tasks.submit(  # after the numeric
+            encoded.encode, raw, design[:, len(numeric):len(encoded)])      # part
+        if not sparse:
+            design[:, -1] = 1.0
         column_tasks = [action_task, later[0], logp_task] + later[1:]
         for feature in feature_tasks:
             feature.result()
         unseen = 0 if encode_task is None else encode_task.result()
+        if sparse:
+            assert encoded is not None
+            design, unseen = encoded.design(design, raw)
         for task in column_tasks:
             task.result()
         actions, rewards, logp = (task.result() for task in column_tasks[:3])
@@ -374,13 +381,31 @@ def _check_design_memory(n_rows: int, features: Sequence[str]) -> None:
     """A dense design of this many columns fits in memory (a one-hot encoding's may not)."""
     if not isinstance(features, Features):
         return
-    needed, available = 8 * n_rows * (len(features) + 1), _memory.available_bytes()
+    available = _memory.available_bytes()
+    if features.sparse:  # 12 bytes a non-zero, twice while it is assembled
+        needed = 24 * n_rows * (len(features.numeric) + len(features.categorical) + 1)
+        what = f"a sparse design of {n_rows:,} rows"
+    else:
+        needed = 8 * n_rows * (len(features) + 1)
+        what = f"a dense design of {n_rows:,} rows x {len(features):,} columns"
     if needed > available:
-        raise MemoryLimitError(f"a dense design of {n_rows:,} rows x {len(features):,} "
-                               "columns", needed, available, "hash the categorical columns "
-                               "into fewer buckets (--hash-bits), or stream the log with "
-                               "fewer --batch-rows")
+        raise MemoryLimitError(what, needed, available, "hash the categorical columns into "
+                               "fewer buckets (--hash-bits), or stream the log with fewer "
+                               "--batch-rows")
 
+
+
+def _row_view(matrix: Any, rows: slice) -> Any:
+    """Rows ``rows`` (a slice of step 1) of a CSR matrix, sharing its values and column
+    indices (scipy's own row slice copies them)."""
+    from scipy import sparse
+
+    start, stop, _ = rows.indices(matrix.shape[0])
+    stop = max(stop, start)
+    begin, end = matrix.indptr[start], matrix.indptr[stop]
+    return sparse.csr_array((matrix.data[begin:end], matrix.indices[begin:end],
+                             matrix.indptr[start:stop + 1] - begin),
+                            shape=(stop - start, matrix.shape[1]), copy=False)
 
 
 def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray,
@@ -446,8 +471,10 @@ class LoggedData:
 
     Attributes
     ----------
-    features : ndarray of shape (n_steps, n_features)
-        State or context features, one row per step.
+    features : ndarray of shape (n_steps, n_features), or None
+        State or context features, one row per step; None for a sparse design (categorical
+        columns held as CSR, see :mod:`ipower_cvx.features`), whose features are
+        ``design(False)``.
     feature_names : tuple of str
         The names of the feature columns, in order.
     actions : ndarray of shape (n_steps,)
@@ -469,13 +496,13 @@ class LoggedData:
         Whether the input stored the actions as integers: a log of discrete actions, whose
         propensities are probabilities (a Gaussian policy's densities cannot be weighed
         against them).
-    design_with_intercept : ndarray of shape (n_steps, n_features + 1) or None
+    design_with_intercept : ndarray or CSR matrix of shape (n_steps, n_features + 1), or None
         The features, then a column of ones: the design matrix of a policy with an intercept.
         The readers write the features straight into it (``features`` is a view of it), so
         that no pass copies them again; None: :meth:`design` makes it on first use.
     """
 
-    features: np.ndarray
+    features: np.ndarray | None
     feature_names: tuple[str, ...]
     actions: np.ndarray
     log_propensities: np.ndarray
@@ -503,7 +530,7 @@ class LoggedData:
         for name in ("features", "actions", "log_propensities", "rewards", "costs",
                      "rollout_ids", "starts", "source_rows", "design_with_intercept"):
             value = getattr(self, name)
-            if value is not None:
+            if isinstance(value, np.ndarray):  # (a sparse design is the readers' own)
                 value.setflags(write=False)
 
     @cached_property
@@ -517,12 +544,24 @@ class LoggedData:
         or a feature hold no value twice (one sort of one column; a large one-step log is
         told while it is read). False: steps may repeat (see ``datapass.compress``)."""
         extra = [] if self.costs is None else list(self.costs.T)
+        features = [] if self.sparse else list(self.features.T)
         return bool(_no_repeated_value([self.log_propensities, self.actions, self.rewards]
-                                       + extra + list(self.features.T)))
+                                       + extra + features))
 
-    def design(self, intercept: bool) -> np.ndarray:
+    @property
+    def sparse(self) -> bool:
+        """Whether the design is a sparse (CSR) matrix."""
+        return self.features is None
+
+    def design(self, intercept: bool) -> Any:
         """phi, the design matrix of these steps: the features, then (``intercept``) a column
-        of ones."""
+        of ones; a CSR matrix when the design is sparse (:attr:`sparse`)."""
+        if self.sparse:
+            if intercept:
+                return self.design_with_intercept
+            if "_features" not in self.__dict__:  # a copy: CSR columns are not a view
+                self.__dict__["_features"] = self.design_with_intercept[:, :-1]
+            return self.__dict__["_features"]
         if not intercept:
             return self.features
         design = self.design_with_intercept
@@ -540,7 +579,13 @@ class LoggedData:
             return None if v is None else v[index]
 
         design = take(self.design_with_intercept)
-        return LoggedData(features=take(self.features) if design is None else design[:, :-1],
+        features = None
+        if self.sparse:
+            if isinstance(index, slice):  # a view of the rows, as a dense design's slice
+                design = _row_view(self.design_with_intercept, index)
+        else:
+            features = take(self.features) if design is None else design[:, :-1]
+        return LoggedData(features=features,
                           feature_names=self.feature_names, actions=take(self.actions),
                           log_propensities=take(self.log_propensities),
                           rewards=take(self.rewards), costs=take(self.costs),
@@ -559,7 +604,7 @@ class LoggedData:
 
     @property
     def n_features(self) -> int:
-        return int(self.features.shape[1])
+        return len(self.feature_names)
 
     def rollout_sum(self, values: np.ndarray) -> np.ndarray:
         """Sum per-step values (shape (n_steps, ...)) over each rollout: shape (n_rollouts, ...)."""
@@ -708,7 +753,8 @@ class LoggedData:
             marked = _marks(frame, holdout_column, order, starts)
         rounds = None if logger_column is None else _rounds(frame, logger_column, order, starts)
         design = design if identity else design[order]  # (its layout kept in order)
-        data = cls(features=design[:, :-1], feature_names=names.features,
+        data = cls(features=None if is_sparse(design) else design[:, :-1],
+                   feature_names=names.features,
                    actions=take(actions), log_propensities=take(logp), rewards=take(rewards),
                    costs=None if costs is None else take(costs), rollout_ids=rollout_ids,
                    starts=starts.astype(np.int64, copy=False),
@@ -766,7 +812,9 @@ class LoggedData:
     # ---------------------------------------------------------------- output
     def to_frame(self) -> pd.DataFrame:
         """The data as a table in the schema (propensities as ``log_propensity``)."""
-        frame = pd.DataFrame(self.features, columns=list(self.feature_names))
+        frame = (pd.DataFrame.sparse.from_spmatrix(self.design(False),
+                                                   columns=list(self.feature_names))
+                 if self.sparse else pd.DataFrame(self.features, columns=list(self.feature_names)))
         frame.insert(0, "rollout", self.per_step(self.rollout_ids))
         frame.insert(1, "step", np.arange(self.n_steps) - self.per_step(self.starts))
         frame["action"] = self.actions

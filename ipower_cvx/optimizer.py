@@ -309,10 +309,16 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
 def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy):
     """The importance-sampled estimator of ``source``: a streamed or distributed one-step log
     is kept row by row, nothing of its length on the driver (a budget needs the per-rollout
-    costs, crm the rollouts' gradients, and so the per-rollout estimator)."""
-    rowwise = (source.one_step and not source.in_memory and not args.constraints
-               and args.objective.streams)
+    costs, crm the rollouts' gradients, and so the per-rollout estimator); so is a sparse
+    design's in memory, whose exp-affine rows' gradients would be dense (n_exp x n_params)."""
+    rowwise = (source.one_step and not args.constraints and args.objective.streams
+               and (not source.in_memory or _sparse(start) and args.strategy != "exact"))
     return (RowwiseEstimator if rowwise else OffPolicyEstimator)(source, start)
+
+
+def _sparse(policy: Policy) -> bool:
+    """Whether the policy's design is sparse (categorical columns held as CSR)."""
+    return isinstance(policy.features, Features) and policy.features.sparse
 
 
 def _split(args: SimpleNamespace) -> Split | None:
@@ -439,6 +445,8 @@ def _resolve_strategy(args: SimpleNamespace, source: DataSource, start: Policy) 
         return args.strategy
     if conservative:
         return "exact"
+    if _sparse(start):  # (its row-wise estimator, see estimator_of, is the model's)
+        return "model"
     rows = source.n_steps * args.objective.rows_per_step(start)
     small = rows <= AUTO_EXACT_MAX_STEPS and start.n_params <= AUTO_EXACT_MAX_PARAMS
     return "exact" if source.in_memory and small else "model"

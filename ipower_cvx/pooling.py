@@ -107,7 +107,7 @@ class Pool:
         (n_rollouts, J): the steps of a rollout split across pieces add up."""
         log_pi = np.empty((data.n_rollouts, len(self.loggers)))
         for j, logger in enumerate(self.loggers):
-            log_pi[:, j] = data.rollout_sum(_log_prob(logger, data.features, data.actions,
+            log_pi[:, j] = data.rollout_sum(_log_prob(logger, data.design(False), data.actions,
                                                       data.source_rows))
         return log_pi
 
@@ -186,7 +186,7 @@ def pooled(data: LoggedData, loggers: Sequence[Scorer], column: str = "round",
     pool = pool.counted(np.bincount(rounds))
     if data.n_rollouts != data.n_steps:
         return replace(data, pooled_loglik=pool.log_q_rollouts(data, rounds))
-    return replace(data, log_propensities=pool.log_q(data.features, data.actions, rounds,
+    return replace(data, log_propensities=pool.log_q(data.design(False), data.actions, rounds,
                                                      data.source_rows, data.log_propensities))
 
 

@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from .errors import LogValidationError, MissingExtraError, ParameterError
+from .features import SPARSE_WIDTH
 from .logs import LoggedData, _bounded_column
 from .storage import parquet_parts
 from .policies import Policy, discrete
@@ -257,6 +258,11 @@ def reward_values(model: str | QTable, policy: Policy, data: LoggedData,
             raise ParameterError(f"the q columns give {model.values.shape[1]} actions, the policy "
                              f"has {k}")
         return (model.q(data) if own else None), [model.q(other) for other in others]
+    if data.sparse:
+        raise ParameterError(f"reward_model = {model!r} fits on a dense design, and this log's "
+                             "categorical columns make a sparse one: give the q columns "
+                             "(--q-columns), or fewer levels (a categorical part of at most "
+                             f"{SPARSE_WIDTH} columns stays dense)")
     fitted = RewardModel(model, seed=seed)
     if not policy.discrete:
         q, held = fitted.continuous(data, counts, others)

@@ -114,8 +114,8 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     one integer per row); rows that share a hash are compared in full, so a collision never
     merges different rows.
     """
-    if data.n_rollouts != data.n_steps or data.distinct_steps:
-        return None
+    if data.n_rollouts != data.n_steps or data.sparse or data.distinct_steps:
+        return None  # (rows of a sparse design are not compared: one-hot rows rarely repeat)
     columns = [data.features, data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
         columns.extend(data.costs.T)

@@ -20,7 +20,7 @@ from ..logs import (LoggedData, arrow_steps, integer_storage,
 from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
 from ..pooling import Pool
 from ..trust import Part
-from ..features import Encoding, Features, added_levels, levels_in, note_unseen
+from ..features import Encoding, Features, added_levels, is_sparse, levels_in, note_unseen
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
                    _chunk_summary, _chunk_totals, _whole_input)
 
@@ -56,13 +56,18 @@ def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
             else np.log(column("propensity")))
     # the features are written straight into the design matrix with its intercept column, so
     # that neither a stack of the columns nor the intercept's copy is made again
-    design = np.empty((n, len(features) + 1))
-    design[:, -1] = 1.0
+    sparse = isinstance(features, Features) and features.sparse
+    design = np.empty((n, len(numeric) if sparse else len(features) + 1))
     for j, name in enumerate(numeric):
         design[:, j] = column(name)
     if isinstance(features, Features):
-        features.encode([table.column(c) for c in features.categorical],
-                        design[:, len(numeric):len(features)])
+        raw = [table.column(c) for c in features.categorical]
+        if sparse:
+            design = features.design(design, raw)[0]
+        else:
+            features.encode(raw, design[:, len(numeric):len(features)])
+    if not sparse:
+        design[:, -1] = 1.0
     actions = column("action")
     rounds = None
     if pool is not None:
@@ -81,7 +86,8 @@ def _one_step_chunk(design: np.ndarray, features: tuple[str, ...], actions: np.n
                     ) -> Chunk:
     """A piece of a one-step log from its columns, the design matrix (features, then the
     intercept's 1) given: both designs a policy may ask for are views of it."""
-    data = LoggedData(features=design[:, :-1], feature_names=features, actions=actions,
+    data = LoggedData(features=None if is_sparse(design) else design[:, :-1],
+                      feature_names=features, actions=actions,
                       log_propensities=log_propensities, rewards=rewards, costs=costs,
                       cost_columns=cost_columns,
                       rollout_ids=rows, starts=np.arange(rows.size, dtype=np.int64),
@@ -110,8 +116,9 @@ class PieceCache:
         handle, self.path = tempfile.mkstemp(prefix=".ipower-cvx-", suffix=".f64", dir=folder)
         self._file: Any = os.fdopen(handle, "wb")
         self._remove = weakref.finalize(self, _remove_file, self.path)
-        # (byte offset, rows, width, columns, whether the rounds follow the row numbers)
-        self.pieces: list[tuple[int, int, int, int, bool]] = []
+        # (byte offset, rows, width, columns, whether the rounds follow the row numbers, the
+        # non-zeros of a sparse design or None)
+        self.pieces: list[tuple[int, int, int, int, bool, int | None]] = []
         self.complete = False
 
     def add(self, chunk: Chunk) -> None:
@@ -120,8 +127,13 @@ class PieceCache:
         columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
                                                                 else list(d.costs.T))
         self.pieces.append((self._file.tell(), d.n_steps, design.shape[1], len(columns),
-                            d.rounds is not None))
-        design.tofile(self._file)
+                            d.rounds is not None, design.nnz if d.sparse else None))
+        if d.sparse:  # CSR: values, column indices, row offsets
+            design.data.tofile(self._file)
+            design.indices.astype(np.int64, copy=False).tofile(self._file)
+            design.indptr.astype(np.int64, copy=False).tofile(self._file)
+        else:
+            design.tofile(self._file)
         np.stack(columns).tofile(self._file)
         chunk.rollout_positions.astype(np.int64, copy=False).tofile(self._file)
         if d.rounds is not None:
@@ -134,9 +146,17 @@ class PieceCache:
     def chunks(self, features: tuple[str, ...], cost_columns: tuple[str, ...]
                ) -> Iterator[Chunk]:
         with open(self.path, "rb") as file:
-            for offset, n, width, k, has_rounds in self.pieces:
+            for offset, n, width, k, has_rounds, nnz in self.pieces:
                 file.seek(offset)
-                design = np.fromfile(file, np.float64, n * width).reshape(n, width)
+                if nnz is None:
+                    design = np.fromfile(file, np.float64, n * width).reshape(n, width)
+                else:
+                    from scipy import sparse
+
+                    design = sparse.csr_array((np.fromfile(file, np.float64, nnz),
+                                               np.fromfile(file, np.int64, nnz),
+                                               np.fromfile(file, np.int64, n + 1)),
+                                              shape=(n, width))
                 columns = np.fromfile(file, np.float64, k * n).reshape(k, n)
                 rows = np.fromfile(file, np.int64, n)
                 rounds = np.fromfile(file, np.int64, n) if has_rounds else None
@@ -177,7 +197,7 @@ def _read_chunk(table, offset: int, features, cost_column,
     bandit = "rollout" not in table.column_names
     if bandit and pool is not None and pool.counts is not None:  # a rollout log's mixture is
         assert data.rounds is not None                            # over whole trajectories
-        data = replace(data, log_propensities=pool.log_q(data.features, data.actions, data.rounds,
+        data = replace(data, log_propensities=pool.log_q(data.design(False), data.actions, data.rounds,
                                                          data.source_rows, data.log_propensities))
     if bandit:  # rollout = row of the input
         data = replace(data, rollout_ids=data.rollout_ids + offset)
@@ -484,8 +504,12 @@ class ParquetStream(_ParquetSource):
             return
         writer = None
         if self._validated and self.one_step and self.cache_dir is not None:
-            # design with its 1, four columns, row ids (and rounds)
-            width = len(self.feature_names) + 6 + (self.pool is not None)
+            # design with its 1, four columns, row ids (and rounds); a sparse design 16 bytes
+            # a non-zero (one per numeric and categorical column, and the 1) and its row offset
+            names = self.feature_names
+            design = (2 * (len(names.numeric) + len(names.categorical) + 1) + 1
+                      if isinstance(names, Features) and names.sparse else len(names) + 1)
+            width = design + 5 + (self.pool is not None)
             writer = self._cache = PieceCache(self.cache_dir, 8 * width * self.n_steps)
         offset = 0
         parts = self._parts

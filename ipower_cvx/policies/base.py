@@ -16,7 +16,9 @@ import numpy as np
 
 from .._atomic import write_text
 from ..errors import ParameterError, PolicyFileError, first_line
-from ..features import Features
+# every pass accepts a sparse design; only the dense Hessian's passes read it a slice of rows
+# at a time as dense rows (at most BLOCK_MAX columns)
+from ..features import Features, is_sparse
 
 FORMAT = "ipower_cvx.policy"
 VERSION = 1
@@ -26,6 +28,9 @@ MAX_POLICY_BYTES = 256 << 20
 _SLICE_ENTRIES = 1 << 22
 #: the same for the passes repeated many times at one point: temporaries that stay in cache
 _CACHE_ENTRIES = 1 << 16
+#: the widest Hessian block a family forms (8 MiB): beyond, its blocks are single parameters,
+#: the Hessian's diagonal (a sparse design's thousands of columns; docs/scaling.md)
+BLOCK_MAX = 1024
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -58,14 +63,33 @@ def _softmax(z: np.ndarray) -> np.ndarray:
     return z
 
 
-def _gram(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def _dense(rows: Any) -> np.ndarray:
+    return rows.toarray() if is_sparse(rows) else rows
+
+
+def _scaled_rows(phi: Any, scale: np.ndarray) -> np.ndarray:
+    """scale_t phi_t for each row, dense (n, d)."""
+    return _dense(phi.multiply(scale[:, None])) if is_sparse(phi) else scale[:, None] * phi
+
+
+def _squares(phi: Any, weights: np.ndarray) -> np.ndarray:
+    """sum_t weights_t phi_t^2 elementwise (the diagonal of :func:`_gram`), shape (d,), or
+    (d, K) for weights (n, K)."""
+    if is_sparse(phi):
+        return phi.multiply(phi).T @ weights
+    if weights.ndim == 1:
+        return np.einsum("td,td,t->d", phi, phi, weights)
+    return np.einsum("td,td,tk->dk", phi, phi, weights)
+
+
+def _gram(phi: Any, weights: np.ndarray) -> np.ndarray:
     """sum_t weights_t phi_t phi_t^T, shape (d, d), over slices of rows that stay in cache
     (one d x n by n x d product runs at a third of the speed for a small d)."""
     d = phi.shape[1]
     out = np.zeros((d, d))
     step = max(256, (_CACHE_ENTRIES >> 1) // d)
     for s in range(0, phi.shape[0], step):
-        rows = phi[s:s + step]
+        rows = _dense(phi[s:s + step])
         out += (rows.T * weights[s:s + step]) @ rows
     return out
 
@@ -81,7 +105,7 @@ def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
     sums = np.zeros((weights.shape[1], upper.size))
     step = max(1, _CACHE_ENTRIES // upper.size)
     for s in range(0, n, step):
-        rows = phi[s:s + step]
+        rows = _dense(phi[s:s + step])
         sums += weights[s:s + step].T @ (rows[:, upper] * rows[:, lower])
     out = np.empty((weights.shape[1], d, d))
     out[:, upper, lower] = sums
@@ -145,7 +169,16 @@ class Policy(ABC):
         """A policy of the same family and shape at ``params``."""
 
     def design(self, X: np.ndarray) -> np.ndarray:
-        """Features (n, len(features)) -> design matrix (n, n_inputs)."""
+        """Features (n, len(features)) -> design matrix (n, n_inputs); a sparse X gives a
+        sparse (CSR) design."""
+        if is_sparse(X):
+            from scipy import sparse
+
+            if X.shape[1] != len(self.features):
+                raise ParameterError(f"X has {X.shape[1]} columns, the policy takes "
+                                     f"{len(self.features)}")
+            ones = sparse.csr_array(np.ones((X.shape[0], 1)))
+            return sparse.hstack([X, ones], format="csr") if self.intercept else X.tocsr()
         X = np.asarray(X, dtype=np.float64)
         if X.ndim == 1:
             X = X[None, :]
@@ -177,13 +210,27 @@ class Policy(ABC):
     def param_blocks(self) -> np.ndarray:
         """A partition of ``params`` into equal blocks, shape (n_blocks, block_size), whose
         diagonal Hessian blocks are cheap to form: the model strategy's preconditioner (softmax:
-        one block per action; every other family: one block, the whole Hessian)."""
-        return np.arange(self.n_params)[None, :]
+        one block per action; every other family: one block, the whole Hessian). Blocks wider
+        than :data:`BLOCK_MAX` become single parameters: the Hessian's diagonal."""
+        index = np.arange(self.n_params)
+        return index[:, None] if self.n_params > BLOCK_MAX else index[None, :]
+
+    @property
+    def diagonal_blocks(self) -> bool:
+        """Whether :attr:`param_blocks` are single parameters (the diagonal)."""
+        return self.param_blocks.shape[1] == 1 and self.n_params > 1
+
+    def weighted_hessian_diagonal(self, phi: np.ndarray, actions: np.ndarray,
+                                  weights: np.ndarray) -> np.ndarray:
+        """The diagonal of :meth:`weighted_hessian`, shape (n_params,), without the matrix."""
+        raise NotImplementedError(f"the {self.family} family forms no Hessian diagonal")
 
     def weighted_hessian_blocks(self, phi: np.ndarray, actions: np.ndarray,
                                 weights: np.ndarray) -> np.ndarray:
         """The diagonal blocks of :meth:`weighted_hessian` along :attr:`param_blocks`, shape
         (n_blocks, block_size, block_size)."""
+        if self.diagonal_blocks:
+            return self.weighted_hessian_diagonal(phi, actions, weights)[:, None, None]
         return self.weighted_hessian(phi, actions, weights)[None, :, :]
 
     def hvp_state(self, phi: np.ndarray, actions: np.ndarray, weights: np.ndarray) -> Any:

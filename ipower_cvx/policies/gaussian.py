@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..errors import LogValidationError, PolicyFileError
-from .base import (_LOG_SQRT_2PI, SIGMA_RANGE, Policy, _gram)
+from .base import (_LOG_SQRT_2PI, SIGMA_RANGE, Policy, _gram, _scaled_rows, _squares)
 
 
 class GaussianPolicy(Policy):
@@ -87,26 +87,72 @@ class GaussianPolicy(Policy):
         resid = np.asarray(actions, dtype=np.float64) - phi @ self.theta
         return -0.5 * (resid / self.sigma) ** 2 - math.log(self.sigma) - _LOG_SQRT_2PI
 
-    def grad_log_prob(self, phi, actions):
+    def _slopes(self, phi, actions):
+        """d log pi / d (theta . x) per step, and (sigma learned) d log pi / d tau: the
+        gradient is slope_t phi_t, then (learned) the tau entry."""
         a = np.asarray(actions, dtype=np.float64)
         if not self.learn_sigma:
-            return ((a - phi @ self.theta) / self.sigma**2)[:, None] * phi
+            return (a - phi @ self.theta) / self.sigma**2, None
+        mean = phi @ self.theta  # m / tau
+        return a - mean, -0.5 * a**2 + 0.5 * mean**2 + 0.5 * self.sigma**2
+
+    def grad_log_prob(self, phi, actions):
+        slope, tau_slope = self._slopes(phi, actions)
+        grad = _scaled_rows(phi, slope)
+        return grad if tau_slope is None else np.column_stack([grad, tau_slope])
+
+    def grad_dot(self, phi, actions, vectors):
+        slope, tau_slope = self._slopes(phi, actions)
+        d = phi.shape[1]
+        out = slope[:, None] * (phi @ vectors[:d])
+        return out if tau_slope is None else out + tau_slope[:, None] * vectors[d]
+
+    def weighted_outer(self, phi, actions, weights, blocks=False):
+        if not (blocks and self.diagonal_blocks):
+            return super().weighted_outer(phi, actions, weights, blocks)
+        slope, tau_slope = self._slopes(phi, actions)
+        diagonal = _squares(phi, weights * slope**2)
+        if tau_slope is not None:
+            diagonal = np.append(diagonal, weights @ tau_slope**2)
+        return diagonal[:, None, None]
+
+    def _tau_terms(self, phi, weights):
+        """(sigma learned) m = v . x, the Hessian's v-tau column phi^T (w m) / tau^2 and its
+        tau-tau entry."""
         v, tau = self.params[:-1], 1.0 / self.sigma**2
         m = phi @ v
-        return np.column_stack([(a - m / tau)[:, None] * phi,
-                                -0.5 * a**2 + 0.5 * (m / tau) ** 2 + 0.5 / tau])
+        column = phi.T @ (weights * m) / tau**2
+        corner = -np.sum(weights * m**2) / tau**3 - 0.5 * np.sum(weights) / tau**2
+        return column, corner
 
     def weighted_hessian(self, phi, actions, weights):
         if not self.learn_sigma:
             return -_gram(phi, weights) / self.sigma**2
-        v, tau = self.params[:-1], 1.0 / self.sigma**2
-        m = phi @ v
         d = phi.shape[1]
         hess = np.empty((d + 1, d + 1))
-        hess[:d, :d] = -_gram(phi, weights) / tau
-        hess[:d, d] = hess[d, :d] = phi.T @ (weights * m) / tau**2
-        hess[d, d] = -np.sum(weights * m**2) / tau**3 - 0.5 * np.sum(weights) / tau**2
+        hess[:d, :d] = -_gram(phi, weights) * self.sigma**2
+        hess[:d, d], hess[d, d] = self._tau_terms(phi, weights)
+        hess[d, :d] = hess[:d, d]
         return hess
+
+    def weighted_hessian_diagonal(self, phi, actions, weights):
+        if not self.learn_sigma:
+            return -_squares(phi, weights) / self.sigma**2
+        return np.append(-_squares(phi, weights) * self.sigma**2, self._tau_terms(phi, weights)[1])
+
+    def hvp_state(self, phi, actions, weights):
+        return None if not self.learn_sigma else self._tau_terms(phi, weights)
+
+    def weighted_hvp(self, phi, actions, weights, vectors, state=None):
+        # the v-v block is -phi^T W phi / tau (sigma^2 fixed: / sigma^2): two products with
+        # the design; learned, the tau row and column are one vector and one number
+        if not self.learn_sigma:
+            return -(phi.T @ (weights[:, None] * (phi @ vectors))) / self.sigma**2
+        column, corner = self.hvp_state(phi, actions, weights) if state is None else state
+        d = phi.shape[1]
+        top = -(phi.T @ (weights[:, None] * (phi @ vectors[:d]))) * self.sigma**2
+        top += column[:, None] * vectors[d]
+        return np.vstack([top, column @ vectors[:d] + corner * vectors[d]])
 
     def log_prob_expr(self, params, phi, actions):
         import cvxpy as cp

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import PolicyFileError
 from .base import (DiscretePolicy,
-                   _gram, _log_sigmoid, _sigmoid)
+                   _gram, _log_sigmoid, _scaled_rows, _sigmoid, _squares)
 
 
 class LogisticPolicy(DiscretePolicy):
@@ -50,12 +50,26 @@ class LogisticPolicy(DiscretePolicy):
 
     def grad_log_prob(self, phi, actions):
         sign, z = self._signed_logits(phi, actions)
-        return (sign * _sigmoid(-z))[:, None] * phi
+        return _scaled_rows(phi, sign * _sigmoid(-z))
+
+    def _curvature(self, phi, weights):
+        """w_t pi(1|x_t) pi(0|x_t): minus the Hessian's weight of phi_t phi_t^T."""
+        z = phi @ self.theta
+        return weights * _sigmoid(z) * _sigmoid(-z)
 
     def weighted_hessian(self, phi, actions, weights):
-        z = phi @ self.theta
-        curvature = weights * _sigmoid(z) * _sigmoid(-z)
-        return -_gram(phi, curvature)
+        return -_gram(phi, self._curvature(phi, weights))
+
+    def weighted_hessian_diagonal(self, phi, actions, weights):
+        return -_squares(phi, self._curvature(phi, weights))
+
+    def hvp_state(self, phi, actions, weights):
+        return self._curvature(phi, weights)
+
+    def weighted_hvp(self, phi, actions, weights, vectors, state=None):
+        # H v = -phi^T (c * (phi v)): two products with the design, no d x d matrix
+        curvature = self.hvp_state(phi, actions, weights) if state is None else state
+        return -(phi.T @ (curvature[:, None] * (phi @ vectors)))
 
     def grad_dot(self, phi, actions, vectors):
         # g_t = sign_t (1 - pi(a_t | x_t)) phi_t
@@ -64,8 +78,14 @@ class LogisticPolicy(DiscretePolicy):
 
     def weighted_outer(self, phi, actions, weights, blocks=False):
         _, z = self._signed_logits(phi, actions)
-        outer = _gram(phi, weights * _sigmoid(-z) ** 2)
-        return outer[None] if blocks else outer
+        return self._in_blocks(phi, weights * _sigmoid(-z) ** 2, blocks)
+
+    def _in_blocks(self, phi, weights, blocks):
+        """sum_t w_t phi_t phi_t^T, or its blocks along :attr:`param_blocks`."""
+        if blocks and self.diagonal_blocks:
+            return _squares(phi, weights)[:, None, None]
+        gram = _gram(phi, weights)
+        return gram[None] if blocks else gram
 
     @staticmethod
     def _log_terms(z: np.ndarray, weights: np.ndarray, order: int):
@@ -87,8 +107,7 @@ class LogisticPolicy(DiscretePolicy):
         grad = (sign * slope) @ phi
         if order == 1:
             return grad, None
-        hess = _gram(phi, curvature)
-        return grad, hess[None] if blocks else hess
+        return grad, self._in_blocks(phi, curvature, blocks)
 
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
         sign, z = self._signed_logits(phi, actions)

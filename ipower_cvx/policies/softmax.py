@@ -8,8 +8,8 @@ import numpy as np
 
 from .. import _memory
 from ..errors import MemoryLimitError, ParameterError, PolicyFileError
-from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, DiscretePolicy,
-                   _softmax, _weighted_grams)
+from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, BLOCK_MAX, DiscretePolicy, _dense,
+                   _softmax, _squares, _weighted_grams)
 
 
 #: the copies of theta a fit holds at once (iterates, gradients, the trust region's steps)
@@ -99,11 +99,13 @@ class SoftmaxPolicy(DiscretePolicy):
 
     def grad_log_prob(self, phi, actions):
         resid = self._onehot(actions) - _softmax(phi @ self.theta.T)
-        return (resid[:, :, None] * phi[:, None, :]).reshape(phi.shape[0], -1)
+        return (resid[:, :, None] * _dense(phi)[:, None, :]).reshape(phi.shape[0], -1)
 
     @property
     def param_blocks(self) -> np.ndarray:
-        return np.arange(self.n_params).reshape(self.theta.shape)
+        index = np.arange(self.n_params)
+        return index[:, None] if self.theta.shape[1] > BLOCK_MAX else index.reshape(
+            self.theta.shape)
 
     def weighted_hessian(self, phi, actions, weights):
         return self._hessian(phi, _softmax(phi @ self.theta.T), weights)
@@ -111,10 +113,21 @@ class SoftmaxPolicy(DiscretePolicy):
     def weighted_hessian_blocks(self, phi, actions, weights):
         return self._hessian_blocks(phi, _softmax(phi @ self.theta.T), weights)
 
-    @staticmethod
-    def _hessian_blocks(phi, p, weights):
-        """-sum_t w_t p_tk (1 - p_tk) phi_t phi_t^T for each action k: shape (K, d, d)."""
-        return -_weighted_grams(phi, weights[:, None] * p * (1.0 - p))
+    def weighted_hessian_diagonal(self, phi, actions, weights):
+        p = _softmax(phi @ self.theta.T)
+        return self._hessian_blocks(phi, p, weights, diagonal=True)[:, 0, 0]
+
+    def _hessian_blocks(self, phi, p, weights, diagonal=None):
+        """-sum_t w_t p_tk (1 - p_tk) phi_t phi_t^T for each action k: shape (K, d, d); or
+        (``diagonal``, by default beyond BLOCK_MAX columns) its diagonals, (K d, 1, 1)."""
+        return -self._grams(phi, weights[:, None] * p * (1.0 - p), diagonal)
+
+    def _grams(self, phi, weights, diagonal=None):
+        """sum_t weights_tk phi_t phi_t^T per action k (K, d, d), or their diagonals in
+        :attr:`params` order as (K d, 1, 1) blocks."""
+        if diagonal if diagonal is not None else self.diagonal_blocks:
+            return _squares(phi, weights).T.reshape(-1, 1, 1)
+        return _weighted_grams(phi, weights)
 
     def _hessian(self, phi, p, weights):
         """-sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T, shape (K d, K d): K blocks of
@@ -131,7 +144,8 @@ class SoftmaxPolicy(DiscretePolicy):
         step = max(1, _SLICE_ENTRIES // (k * d))
         for s in range(0, phi.shape[0], step):
             rows = slice(s, s + step)
-            kron = lambda v: (v[:, :, None] * phi[rows, None, :]).reshape(-1, k * d)  # noqa: E731
+            dense = _dense(phi[rows])
+            kron = lambda v: (v[:, :, None] * dense[:, None, :]).reshape(-1, k * d)  # noqa: E731
             left = kron(root[rows, None] * p[rows])
             hess -= left.T @ (left if nonnegative else kron(p[rows]))
         return -hess
@@ -152,10 +166,11 @@ class SoftmaxPolicy(DiscretePolicy):
         step = max(1, _CACHE_ENTRIES // (m * k))
         for s in range(0, phi.shape[0], step):
             rows = slice(s, s + step)
-            u = (phi[rows] @ flat).reshape(-1, m, k)
+            part = phi[rows]
+            u = (part @ flat).reshape(-1, m, k)
             u -= np.einsum("tk,tmk->tm", p[rows], u)[:, :, None]  # u_tk - p_t . u_t
             u *= weighted[rows, None, :]
-            out += u.reshape(-1, m * k).T @ phi[rows]
+            out += u.reshape(-1, m * k).T @ part
         return -out.reshape(m, k * d).T
 
     def grad_dot(self, phi, actions, vectors):
@@ -173,7 +188,7 @@ class SoftmaxPolicy(DiscretePolicy):
         # block k: sum_t w_t (1[a_t = k] - p_tk)^2 phi_t phi_t^T
         resid = -_softmax(phi @ self.theta.T)
         resid[np.arange(phi.shape[0]), np.asarray(actions).astype(np.int64)] += 1.0
-        return _weighted_grams(phi, weights[:, None] * resid ** 2)
+        return self._grams(phi, weights[:, None] * resid ** 2)
 
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
         # in place: the logits become exp(z - max), then the probabilities
