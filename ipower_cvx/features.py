@@ -184,10 +184,11 @@ class Features(tuple):
         counts = np.full(n, q + int(intercept), dtype=np.int64)
         for rows, _, _ in entries:
             counts[rows] += 1
-        indptr = np.zeros(n + 1, dtype=np.int64)
-        np.cumsum(counts, out=indptr[1:])
-        nnz = int(indptr[-1])
+        nnz = int(counts.sum())
+        # 32-bit indices where they fit (scipy keeps one type for both index arrays)
         index_type = np.int32 if max(nnz, len(self) + 1) < 2**31 else np.int64
+        indptr = np.zeros(n + 1, dtype=index_type)
+        np.cumsum(counts, out=indptr[1:])
         data, indices = np.empty(nnz), np.empty(nnz, dtype=index_type)
         slots = indptr[:-1, None] + np.arange(q)
         data[slots], indices[slots] = numeric, np.arange(q)
@@ -240,6 +241,8 @@ class Encoding:
     numeric: tuple[str, ...] | None = None
     hash_bits: int | None = None
     max_levels: int = MAX_LEVELS
+    #: whether the design is sparse (see :attr:`Features.sparse`); None: by its width
+    sparse: bool | None = None
 
     def __post_init__(self):
         if not self.categorical:
@@ -269,9 +272,11 @@ class Encoding:
         categorical column holds (from :func:`levels_in`, added over pieces)."""
         numeric = self.numeric_in(columns)
         if self.hash_bits is not None:
-            return Features(numeric, self.categorical, hash_bits=self.hash_bits)
+            return Features(numeric, self.categorical, hash_bits=self.hash_bits,
+                            sparse=self.sparse)
         assert levels is not None, "one-hot needs the levels"
-        return Features(numeric, self.categorical, levels=[sorted(found) for found in levels])
+        return Features(numeric, self.categorical, levels=[sorted(found) for found in levels],
+                        sparse=self.sparse)
 
     def check_levels(self, levels: Sequence[set]) -> None:
         for name, found in zip(self.categorical, levels):

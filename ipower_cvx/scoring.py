@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ParameterError
+from .features import is_sparse
 from .policies import DiscretePolicy, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
 
 
@@ -112,8 +113,9 @@ class Scorer:
         """One action per row of ``X`` (the policy's features, in its order), computed in
         blocks of :data:`BLOCK_ROWS` rows from the first; with ``probabilities``, the deployed
         probability of every action too (n x K floats: kept only when asked for)."""
-        X = np.asarray(X, dtype=np.float64)
-        n, k = len(X), self.n_actions
+        if not is_sparse(X):  # (a sparse design's rows, from categorical columns, stay so)
+            X = np.asarray(X, dtype=np.float64)
+        n, k = X.shape[0], self.n_actions
         out = Decisions(np.empty(n, np.float64 if k is None else np.int64), np.empty(n),
                         np.empty(n), np.empty((n, k)) if k is not None and probabilities
                         else None)
@@ -127,7 +129,8 @@ class Scorer:
     def _decide(self, X: np.ndarray, rng: np.random.Generator) -> Decisions:
         if isinstance(self.policy, GaussianPolicy):
             phi = self.policy.design(X)
-            actions = phi @ self.policy.theta + self.policy.sigma * rng.standard_normal(len(phi))
+            actions = phi @ self.policy.theta + self.policy.sigma * rng.standard_normal(
+                phi.shape[0])
             log_p = self.policy.log_prob(phi, actions)
             return Decisions(actions, np.exp(log_p), log_p, None)
         p, log_of = self._distribution(X)
@@ -144,7 +147,7 @@ class Scorer:
         stochastic softmax takes one exponential per action (its logarithm only for the chosen
         ones, exact where the probability underflows); the other forms go through
         :meth:`log_probabilities`."""
-        policy, rows = self.policy, np.arange(len(X))
+        policy, rows = self.policy, np.arange(X.shape[0])
         if not (isinstance(policy, SoftmaxPolicy) and not self.greedy):
             log_p = self.log_probabilities(X)
             return np.exp(log_p), lambda a: log_p[rows, a]

@@ -132,3 +132,167 @@ def test_csr_design_equals_the_one_hot_and_hashed_encodings():
         np.testing.assert_array_equal(matrix.toarray(), np.column_stack([numeric, part,
                                                                          np.ones(50)]))
     assert unseen == 0 and (matrix.toarray()[:, 2:-1] != 0).sum(axis=1).max() <= 2
+
+
+# ---------------------------------------------------------------- fits on sparse designs
+from ipower_cvx import IPower, LoggedData, ParameterError, Policy  # noqa: E402
+from ipower_cvx.features import Encoding, Features  # noqa: E402
+
+from test_features import CATEGORICAL, _hashed_by_hand, _log, _one_hot_by_hand, _outcomes  # noqa: E402,I001
+
+
+def _hand(frame, bits=None):
+    """The dense matrix built by hand beside the outcomes, and its feature names."""
+    if bits is None:
+        hand = _one_hot_by_hand(frame, CATEGORICAL)
+    else:
+        hashed = _hashed_by_hand(frame, CATEGORICAL, bits)
+        hand = pd.concat([frame[["x_0"]], pd.DataFrame(
+            hashed, columns=[f"h{k}" for k in range(1 << bits)], index=frame.index)], axis=1)
+    return pd.concat([hand, _outcomes(frame)], axis=1), list(hand.columns)
+
+
+@pytest.mark.parametrize("family", ["softmax", "logistic"])
+@pytest.mark.parametrize("bits", [None, 3])
+def test_a_sparse_fit_is_the_fit_on_the_dense_matrix_built_by_hand(family, bits):
+    frame = _log()
+    if family == "logistic":
+        frame = frame.assign(action=frame["action"] % 2, propensity=0.5)
+    data = LoggedData.from_frame(frame, features=Encoding(tuple(CATEGORICAL), hash_bits=bits,
+                                                          sparse=True))
+    hand, names = _hand(frame, bits)
+    by_hand = LoggedData.from_frame(hand, features=names)
+    assert data.sparse and sparse.issparse(data.design(True))
+    np.testing.assert_array_equal(data.design(True).toarray(), by_hand.design(True))
+    fits = [IPower(policy=family, iterations=3).fit(d) for d in (data, by_hand)]
+    np.testing.assert_allclose(fits[0].policy_.theta, fits[1].policy_.theta, atol=1e-8)
+    # the estimates on the train and held-out parts follow the parameters
+    assert fits[0].history_["ips"].to_numpy() == pytest.approx(
+        fits[1].history_["ips"].to_numpy(), rel=1e-9)
+
+
+def test_memory_follows_the_non_zeros():
+    """One value and one 32-bit column index per numeric and categorical column and row, and
+    the 1: the CSR matrix's bytes, whatever the number of levels."""
+    frame = _wide_log(2000, levels=1500)
+    data = LoggedData.from_frame(frame, features=Encoding(("city",)))
+    design = data.design(True)
+    per_row = 3  # x_0, the city's level, the 1
+    assert data.sparse and design.nnz == per_row * len(frame)
+    held = design.data.nbytes + design.indices.nbytes + design.indptr.nbytes
+    assert held == 12 * per_row * len(frame) + 4 * (len(frame) + 1)
+    assert design.shape[1] == 2 + frame["city"].nunique()
+
+
+@pytest.mark.parametrize("back_end", ["stream", "cache", "dask"])
+@pytest.mark.parametrize("bits", [None, 4])
+def test_sparse_in_memory_streamed_cached_and_dask_agree(tmp_path, back_end, bits, request):
+    if back_end == "dask":
+        pytest.importorskip("distributed")
+    from ipower_cvx.datapass import open_source
+
+    frame = _log(1200)
+    frame.loc[1190:, "country"] = "JP"  # a level only the last piece holds
+    frame.to_parquet(tmp_path / "logs.parquet", index=False, row_group_size=300)
+    encoding = Encoding(tuple(CATEGORICAL), hash_bits=bits, sparse=True)
+    where = {"stream": {"stream": True, "batch_rows": 300},
+             "cache": {"stream": True, "batch_rows": 300, "cache_dir": tmp_path},
+             "dask": {}}[back_end]
+    if back_end == "dask":
+        where = {"scheduler": request.getfixturevalue("dask_scheduler")}
+    source = open_source(tmp_path / "logs.parquet", features=encoding, **where)
+    try:
+        data = LoggedData.from_frame(frame, features=encoding)
+        assert source.feature_names == data.feature_names and source.feature_names.sparse
+        fits = [IPower(policy="softmax", iterations=3, holdout=0.3).fit(d)
+                for d in (source, data)]
+        np.testing.assert_allclose(fits[0].policy_.theta, fits[1].policy_.theta, rtol=1e-9,
+                                   atol=1e-12)
+        assert fits[0].holdout_estimate_.ips == pytest.approx(fits[1].holdout_estimate_.ips,
+                                                             rel=1e-9)
+    finally:
+        source.close()
+    if back_end == "cache":
+        assert not list(tmp_path.glob(".ipower-cvx-*"))  # the cache file is gone
+
+
+def _wide_log(n: int = 3000, levels: int = 1500, seed: int = 0) -> pd.DataFrame:
+    """A logistic log whose reward follows a city of ``levels`` levels (wider than
+    BLOCK_MAX, so the model strategy works Hessian-free), 8% of rewards positive."""
+    rng = np.random.default_rng(seed)
+    city = rng.integers(0, levels, n)
+    effect = rng.normal(size=levels)
+    action = (rng.random(n) < 0.3).astype(int)
+    x = rng.normal(size=n)
+    logit = effect[city] * (2 * action - 1) + 0.5 * x - 2.8
+    return pd.DataFrame({"x_0": x, "city": [f"c{v}" for v in city], "action": action,
+                         "propensity": np.where(action == 1, 0.3, 0.7),
+                         "reward": (rng.random(n) < 1 / (1 + np.exp(-logit))).astype(float)})
+
+
+def test_hessian_free_reaches_clarabels_exact_optimum():
+    """Above BLOCK_MAX parameters the logistic family's model steps are Hessian-free (the
+    diagonal preconditioner, Hessian-vector products); its T = 1 optimum equals the exact
+    strategy's (CVXPY and Clarabel on the dense matrix built by hand) to 1e-6."""
+    frame = _wide_log()
+    data = LoggedData.from_frame(frame, features=Encoding(("city",)))
+    assert data.sparse and data.n_features > policy_base.BLOCK_MAX
+    fit = IPower(policy="logistic", iterations=1, l2=1e-3).fit(data)
+    assert fit.policy_.diagonal_blocks
+    dense = LoggedData(features=data.design(False).toarray(), feature_names=tuple(
+        f"f{j}" for j in range(data.n_features)), actions=data.actions,
+        log_propensities=data.log_propensities, rewards=data.rewards, costs=None,
+        rollout_ids=data.rollout_ids, starts=data.starts, source_rows=data.source_rows)
+    exact = IPower(policy="logistic", iterations=1, l2=1e-3, strategy="exact").fit(dense)
+    scale = max(1.0, float(np.abs(exact.policy_.theta).max()))
+    np.testing.assert_allclose(fit.policy_.theta, exact.policy_.theta, atol=1e-6 * scale)
+
+
+@pytest.mark.parametrize("sigma", [0.8, None])
+def test_a_hessian_free_gaussian_fit_equals_the_dense_hessians(sigma, monkeypatch):
+    """The Gaussian family Hessian-free (BLOCK_MAX under its parameter count) and with its
+    exact Hessian reach the same optimum, sigma fixed or learned, on a sparse design."""
+    rng = np.random.default_rng(3)
+    n = 800
+    city = rng.choice([f"c{j}" for j in range(12)], n)
+    shift = {f"c{j}": 0.3 * j - 1.5 for j in range(12)}
+    action = rng.normal(size=n)
+    frame = pd.DataFrame({"x_0": rng.normal(size=n), "city": city, "action": action,
+                          "propensity": np.exp(-action**2 / 2) / np.sqrt(2 * np.pi)})
+    frame["reward"] = np.exp(-(action - frame["city"].map(shift))**2)
+    data = LoggedData.from_frame(frame, features=Encoding(("city",), sparse=True))
+    settings = dict(policy="gaussian", sigma=sigma, iterations=2, strategy="model")
+    dense_hessian = IPower(**settings).fit(data)
+    assert not dense_hessian.policy_.diagonal_blocks
+    monkeypatch.setattr(policy_base, "BLOCK_MAX", 3)
+    free = IPower(**settings).fit(data)
+    assert free.policy_.diagonal_blocks
+    np.testing.assert_allclose(free.policy_.params, dense_hessian.policy_.params, rtol=1e-7,
+                               atol=1e-9)
+
+
+def test_the_policy_file_acts_on_new_contexts_through_the_sparse_design(tmp_path):
+    frame = _wide_log(1500, levels=200)
+    fit = IPower(policy="logistic", iterations=2, categorical=["city"]).fit(frame)
+    assert isinstance(fit.policy_.features, Features) and fit.policy_.features.sparse
+    fit.policy_.save(tmp_path / "p.json")
+    loaded = Policy.load(tmp_path / "p.json")
+    assert loaded.features.sparse and loaded.features == fit.policy_.features
+    new = _wide_log(60, levels=250, seed=4)[["x_0", "city"]]
+    decided = loaded.act(new, probabilities=True)
+    known = {name.split("=", 1)[1]: j for j, name in enumerate(loaded.features) if "=" in name}
+    X = np.zeros((len(new), len(loaded.features)))
+    X[:, 0] = new["x_0"]
+    for i, city in enumerate(new["city"]):
+        if city in known:
+            X[i, known[city]] = 1.0
+    p1 = 1 / (1 + np.exp(-(X @ loaded.theta[:-1] + loaded.theta[-1])))
+    np.testing.assert_allclose(decided["probability_1"].to_numpy(), p1, rtol=1e-12)
+    assert sum(c not in known for c in new["city"]) > 0  # unseen levels were among them
+
+
+def test_a_fitted_reward_model_on_a_sparse_design_is_refused():
+    frame = _log(300)
+    with pytest.raises(ParameterError, match="reward_model = 'ridge' fits on a dense design"):
+        IPower(policy="softmax", iterations=1, objective="dr", reward_model="ridge").fit(
+            LoggedData.from_frame(frame, features=Encoding(tuple(CATEGORICAL), sparse=True)))
