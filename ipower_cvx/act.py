@@ -62,14 +62,14 @@ def _features(scorer: Scorer, batch: Any, offset: int) -> tuple[np.ndarray, int]
     import pyarrow as pa
 
     features = scorer.features
-    numeric = features.numeric if isinstance(features, Features) else features
-    sparse = isinstance(features, Features) and features.sparse
+    encoded = features if isinstance(features, Features) else None
+    numeric = features if encoded is None else encoded.numeric
+    sparse = encoded is not None and encoded.sparse
     X = np.empty((batch.num_rows, len(numeric) if sparse else len(features)))
     unseen = 0
-    raw = ([batch.column(c) for c in features.categorical] if isinstance(features, Features)
-           else None)
-    if raw is not None and not sparse:
-        unseen = _in_input(offset, features.encode, raw, X[:, len(numeric):])
+    raw = [] if encoded is None else [batch.column(c) for c in encoded.categorical]
+    if encoded is not None and not sparse:
+        unseen = _in_input(offset, encoded.encode, raw, X[:, len(numeric):])
     for j, name in enumerate(numeric):
         column = batch.column(name)
         if isinstance(column, pa.ChunkedArray):
@@ -88,8 +88,8 @@ def _features(scorer: Scorer, batch: Any, offset: int) -> tuple[np.ndarray, int]
             raise LogValidationError(name, "must be finite (no NaN, no inf, no missing)",
                                      int(bad.sum()), offset + int(np.flatnonzero(bad)[0]))
         X[:, j] = values
-    if sparse:
-        X, unseen = _in_input(offset, features.design, X, raw, False)
+    if encoded is not None and sparse:
+        X, unseen = _in_input(offset, encoded.design, X, raw, False)
     return X, unseen
 
 

@@ -543,7 +543,18 @@ class RowBound:
 
 
 def _row_coefficients(chunk, bound: RowBound):
-    """(design rows, actions, c_i, l_i(nu)) of a one-step piece."""
+    """(design rows, actions, c_i, l_i(nu)) of a one-step piece; in memory, kept for the
+    latest bound (an inner solve's every pass shares them)."""
+    cached = chunk.__dict__.get("_coefficients") if chunk.persistent else None
+    if cached is not None and cached[0] is bound:
+        return cached[1]
+    found = _coefficients_of(chunk, bound)
+    if chunk.persistent:
+        chunk.__dict__["_coefficients"] = (bound, found)
+    return found
+
+
+def _coefficients_of(chunk, bound: RowBound):
     d = chunk.data
     phi = chunk.design(bound.anchor)
     anchor_loglik = bound.anchor.log_prob(phi, d.actions)
@@ -593,9 +604,20 @@ def _chunk_row_terms(chunk, bound: RowBound, policy: Policy, order: int, blocks:
 
 def _chunk_row_hvp(chunk, bound: RowBound, policy: Policy, vectors: np.ndarray) -> np.ndarray:
     phi, actions, c, _ = _row_coefficients(chunk, bound)
-    out = policy.weighted_hvp(phi, actions, np.maximum(c, 0.0), vectors)
-    if (c < 0).any():
-        e = bound.anchor.exp_affine_values(phi, actions, c, policy.params - bound.anchor.params)
+    # a Krylov subspace takes many products at one point: in memory, what they share (the
+    # family's hvp_state, the exp-affine values) is kept for the latest point
+    point = policy.params.tobytes()
+    cached = chunk.__dict__.get("_row_hvp") if chunk.persistent else None
+    if cached is None or cached[0] is not bound or cached[1] != point:
+        positive = np.maximum(c, 0.0)
+        e = (bound.anchor.exp_affine_values(phi, actions, c, policy.params - bound.anchor.params)
+             if (c < 0).any() else None)
+        cached = (bound, point, positive, policy.hvp_state(phi, actions, positive), e)
+        if chunk.persistent:
+            chunk.__dict__["_row_hvp"] = cached
+    positive, state, e = cached[2:]
+    out = policy.weighted_hvp(phi, actions, positive, vectors, state)
+    if e is not None:
         along = bound.anchor.grad_dot(phi, actions, vectors)  # g_i . v_j
         for j in range(vectors.shape[1]):  # sum_i e_i g_i (g_i . v_j)
             out[:, j] += bound.anchor.weighted_terms(phi, actions, e * along[:, j], order=1)[1]

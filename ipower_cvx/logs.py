@@ -515,7 +515,7 @@ class LoggedData:
     marked: np.ndarray | None = None
     #: the names of the cost columns (``costs``' columns), empty without costs
     cost_columns: tuple[str, ...] = ()
-    design_with_intercept: np.ndarray | None = field(default=None, repr=False)
+    design_with_intercept: Any = field(default=None, repr=False)  # ndarray, CSR or None
     integer_actions: bool = False
     #: per rollout, the round that logged it, when a logger column was read (see pooling)
     rounds: np.ndarray | None = None
@@ -544,7 +544,7 @@ class LoggedData:
         or a feature hold no value twice (one sort of one column; a large one-step log is
         told while it is read). False: steps may repeat (see ``datapass.compress``)."""
         extra = [] if self.costs is None else list(self.costs.T)
-        features = [] if self.sparse else list(self.features.T)
+        features = [] if self.features is None else list(self.features.T)
         return bool(_no_repeated_value([self.log_propensities, self.actions, self.rewards]
                                        + extra + features))
 
@@ -562,11 +562,13 @@ class LoggedData:
             if "_features" not in self.__dict__:  # a copy: CSR columns are not a view
                 self.__dict__["_features"] = self.design_with_intercept[:, :-1]
             return self.__dict__["_features"]
+        features = self.features
+        assert features is not None  # (dense)
         if not intercept:
-            return self.features
+            return features
         design = self.design_with_intercept
         if design is None:
-            design = np.hstack([self.features, np.ones((self.n_steps, 1))])
+            design = np.hstack([features, np.ones((self.n_steps, 1))])
             design.setflags(write=False)
             object.__setattr__(self, "design_with_intercept", design)
         return design

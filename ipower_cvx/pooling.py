@@ -225,5 +225,5 @@ def round_table(data: LoggedData, policy: Policy, column: str = "round") -> list
     """Per round: its rollouts and the effective sample size of ``policy``'s weights on them
     (against the propensities ``data`` holds: the pooled ones after :func:`pooled`)."""
     rounds = _rounds_of(data, column)
-    loglik = data.rollout_sum(policy.log_prob(policy.design(data.features), data.actions))
+    loglik = data.rollout_sum(policy.log_prob(policy.design(data.design(False)), data.actions))
     return ess_table(round_sums(rounds, loglik - data.logging_loglik))

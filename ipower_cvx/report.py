@@ -101,7 +101,7 @@ def _figure_uri(fig) -> str:
 
 def _weights(policy, data) -> np.ndarray:
     """Each rollout's importance weight pi / pi_0 on the log (uncapped)."""
-    loglik = data.rollout_sum(policy.log_prob(policy.design(data.features), data.actions))
+    loglik = data.rollout_sum(policy.log_prob(policy.design(data.design(False)), data.actions))
     return np.exp(loglik - data.logging_loglik)
 
 
@@ -129,7 +129,7 @@ def actions_figure(policy, data):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 3))
-    phi = policy.design(data.features)
+    phi = policy.design(data.design(False))
     if policy.discrete:
         k = policy.n_actions
         new = policy.probabilities(phi).mean(axis=0)

@@ -192,7 +192,7 @@ class RewardModel:
         self._check(data)
         folds = self._folds(data.n_steps)
         weight = (lambda rows: None) if counts is None else (lambda rows: counts[rows])
-        models = {fold: self._fit(data.features[folds != fold], data.actions[folds != fold],
+        models = {fold: self._fit(data.design(False)[folds != fold], data.actions[folds != fold],
                                   data.rewards[folds != fold], weight(folds != fold), None)
                   for fold in np.unique(folds)}
 
@@ -200,7 +200,7 @@ class RewardModel:
             out = np.empty(actions.shape)
             for fold, model in models.items():
                 rows = folds == fold
-                out[rows] = self._predict_continuous(model, data.features[rows], actions[rows])
+                out[rows] = self._predict_continuous(model, data.design(False)[rows], actions[rows])
             return out
 
         rng = np.random.default_rng(self.seed)
@@ -208,10 +208,10 @@ class RewardModel:
                           rng.standard_normal((data.n_steps, VIRTUAL_ACTIONS)))
         if not others:
             return own, []
-        whole = self._fit(data.features, data.actions, data.rewards, counts, None)
+        whole = self._fit(data.design(False), data.actions, data.rewards, counts, None)
         held = []
         for other in others:
-            at = partial(self._predict_continuous, whole, other.features)
+            at = partial(self._predict_continuous, whole, other.design(False))
             held.append(ContinuousQ(at, at(other.actions[:, None])[:, 0],
                                     rng.standard_normal((other.n_steps, VIRTUAL_ACTIONS))))
         return own, held
@@ -227,18 +227,18 @@ class RewardModel:
         q = np.empty((n, k))
         for fold in np.unique(folds):
             fit_rows, score_rows = folds != fold, folds == fold
-            model = self._fit(data.features[fit_rows], actions[fit_rows], data.rewards[fit_rows],
+            model = self._fit(data.design(False)[fit_rows], actions[fit_rows], data.rewards[fit_rows],
                               None if counts is None else counts[fit_rows], k)
-            q[score_rows] = self._predict(model, data.features[score_rows], k)
+            q[score_rows] = self._predict(model, data.design(False)[score_rows], k)
         return q
 
     def fitted(self, data: LoggedData, k: int, counts: np.ndarray | None = None):
         """The model fitted on all of ``data``: a function from a log to its q (n, K), for
         parts the model never saw (held out)."""
         self._check(data)
-        model = self._fit(data.features, data.actions.astype(np.int64), data.rewards,
+        model = self._fit(data.design(False), data.actions.astype(np.int64), data.rewards,
                           counts, k)
-        return lambda other: self._predict(model, other.features, k)
+        return lambda other: self._predict(model, other.design(False), k)
 
 
 def reward_values(model: str | QTable, policy: Policy, data: LoggedData,

@@ -174,3 +174,31 @@ def test_two_binding_rows_have_a_multiplier_each(case):
         down = solve_surrogate(s, constraint=AffineConstraint(coef, rhs - step, True)).value
         assert exact.duals[j] == pytest.approx((up - down) / (2 * h[j]), rel=1e-3)
     assert exact.dual == exact.duals[0] and np.abs(exact.duals).min() > 1e-6  # both matter
+
+
+def test_the_closed_form_step_is_the_model_programs_optimum():
+    """Without constraint rows the model step has a closed form (trust_region_step): the KKT
+    point eta = c / (tau + lambda), lambda >= 0, on the ball when lambda > 0; its value at
+    least Clarabel's on the same program, to Clarabel's tolerance (its interior point may sit
+    1e-7 outside the ball, or 1e-6 short of the optimum)."""
+    from ipower_cvx.program.model import model_program, trust_region_step
+
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        k = int(rng.integers(1, 9))
+        c = rng.normal(size=k) * 10 ** rng.uniform(-3, 3)
+        tau = 10 ** rng.uniform(-4, 4, k)
+        s = float(np.linalg.norm(c / tau))
+        radius = s * 10 ** rng.uniform(-3, 0.5)
+        eta = trust_region_step(c, tau, radius)
+        lam = np.median(c / eta - tau)  # one multiplier for every coordinate
+        np.testing.assert_allclose(c / eta - tau, lam, atol=1e-8 * (1 + abs(lam)))
+        assert lam >= -1e-8 * float(tau.max())
+        assert np.linalg.norm(eta) <= radius * (1 + 1e-12)
+        if lam > 1e-8 * float(tau.max()):
+            assert np.linalg.norm(eta) == pytest.approx(radius, rel=1e-12)
+        u = model_program(1 << max(k - 1, 0).bit_length()).solve(
+            c / s, np.sqrt(tau), radius / s, np.zeros(0), np.zeros(0), np.zeros(0, bool),
+            "CLARABEL")[0]
+        value = lambda e: c @ e - 0.5 * tau @ e**2  # noqa: E731
+        assert value(eta) >= value(s * u) - 1e-6 * abs(value(s * u))

@@ -63,7 +63,7 @@ class Chunk:
 def design_of(policy: Policy, data: LoggedData) -> np.ndarray:
     """``policy.design(data.features)``, taken from the log's own design matrix."""
     if len(policy.features) != data.n_features:
-        return policy.design(data.features)  # raises: it names both feature lists
+        return policy.design(data.design(False))  # raises: it names both feature lists
     return data.design(policy.intercept)
 
 

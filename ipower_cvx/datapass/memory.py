@@ -116,7 +116,7 @@ def compress(data: LoggedData) -> tuple[LoggedData, np.ndarray] | None:
     """
     if data.n_rollouts != data.n_steps or data.sparse or data.distinct_steps:
         return None  # (rows of a sparse design are not compared: one-hot rows rarely repeat)
-    columns = [data.features, data.actions, data.log_propensities, data.rewards]
+    columns = [data.design(False), data.actions, data.log_propensities, data.rewards]
     if data.costs is not None:
         columns.extend(data.costs.T)
     hashes = _row_hashes(columns)

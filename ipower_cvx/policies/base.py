@@ -178,7 +178,7 @@ class Policy(ABC):
                 raise ParameterError(f"X has {X.shape[1]} columns, the policy takes "
                                      f"{len(self.features)}")
             ones = sparse.csr_array(np.ones((X.shape[0], 1)))
-            return sparse.hstack([X, ones], format="csr") if self.intercept else X.tocsr()
+            return sparse.hstack([X, ones], format="csr") if self.intercept else sparse.csr_array(X)
         X = np.asarray(X, dtype=np.float64)
         if X.ndim == 1:
             X = X[None, :]

@@ -53,9 +53,10 @@ class LogisticPolicy(DiscretePolicy):
         return _scaled_rows(phi, sign * _sigmoid(-z))
 
     def _curvature(self, phi, weights):
-        """w_t pi(1|x_t) pi(0|x_t): minus the Hessian's weight of phi_t phi_t^T."""
-        z = phi @ self.theta
-        return weights * _sigmoid(z) * _sigmoid(-z)
+        """w_t pi(1|x_t) pi(0|x_t): minus the Hessian's weight of phi_t phi_t^T; with
+        e = exp(-|z|), sigmoid(z) sigmoid(-z) = e / (1 + e)^2 (one exp)."""
+        e = np.exp(-np.abs(phi @ self.theta))
+        return weights * e / (1.0 + e) ** 2
 
     def weighted_hessian(self, phi, actions, weights):
         return -_gram(phi, self._curvature(phi, weights))

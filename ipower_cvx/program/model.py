@@ -104,48 +104,76 @@ class Curvature:
         return v if self.matvec is None else self.whiten(self.matvec(self.unwhiten(v)))
 
 
-def _orthonormal_extension(basis: list[np.ndarray], vectors) -> list[np.ndarray]:
-    """The parts of ``vectors`` orthogonal to ``basis`` (and to each other), normalised;
-    parts under 1e-10 of their vector's length are dropped (already in the span)."""
+def _orthonormal_extension(basis: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """The parts of the columns of ``vectors`` orthogonal to the orthonormal columns of
+    ``basis`` (and to each other), normalised, as columns; parts under 1e-10 of their vector's
+    length are dropped (already in the span). Classical Gram-Schmidt twice (Giraud et al.
+    2005: as accurate as modified Gram-Schmidt twice), in matrix products."""
     added: list[np.ndarray] = []
-    for v in vectors:
+    for v in vectors.T:
         w = v.copy()
-        for _ in range(2):  # twice is enough (Kahan)
-            for q in basis + added:
+        for _ in range(2):
+            w -= basis @ (basis.T @ w)
+            for q in added:
                 w -= (q @ w) * q
-        if np.linalg.norm(w) > 1e-10 * np.linalg.norm(v):
-            added.append(w / np.linalg.norm(w))
-    return added
+        norm = float(np.linalg.norm(w))
+        if norm > 1e-10 * float(np.linalg.norm(v)):
+            added.append(w / norm)
+    return np.column_stack(added) if added else np.zeros((vectors.shape[0], 0))
 
 
 def _subspace(curvature: Curvature, gradient: np.ndarray, normals: np.ndarray | None,
               rtol: float) -> tuple[np.ndarray, np.ndarray]:
     r"""An orthonormal basis Q (p, k) of the directions a step may take, in e-coordinates, and
-    C^{-1}(-H)C^{-T} Q.
+    T = Q^T M Q for M = C^{-1}(-H)C^{-T}.
 
     The exact step (KKT) lies in the span of M^{-1} g and M^{-1} a_i for the constraint normals
-    a_i (M the curvature): the block Krylov space of M from g and the a_i, grown until each of
-    those systems restricted to it is solved to ``rtol`` (full reorthogonalisation). Dense, M is
-    the identity and the space is the starting block itself."""
-    starts = [gradient] + ([] if normals is None else list(normals))
-    basis = _orthonormal_extension([], starts)
-    images = [curvature.tilde(q) for q in basis]
-    newest = len(basis)
-    while curvature.matvec is not None and len(basis) < min(KRYLOV_MAX, gradient.size):
-        q, mq = np.column_stack(basis), np.column_stack(images)
-        t = q.T @ mq
-        rhs = q.T @ np.column_stack(starts)
+    a_i: the block Krylov space of M from g and the a_i, grown until each of those systems
+    restricted to it is solved to ``rtol`` (full reorthogonalisation). Dense, M is the identity
+    and the space is the starting block itself.
+
+    Block Arnoldi: only the newest block's images reach outside the span, by the next block's
+    directions Q' (M Q_new = Q (Q^T M Q_new) + Q' R), so the residual of y is
+    ||T y - Q^T S||^2 + ||R y_new||^2 with no product of the size of Q; T grows by its new
+    rows and columns. Q and M Q fill preallocated columns."""
+    starts = np.column_stack([gradient] + ([] if normals is None else list(normals)))
+    p = gradient.size
+    limit = min(KRYLOV_MAX, p)
+    q = np.empty((p, limit + starts.shape[1]))
+    mq = np.empty_like(q)
+    first = _orthonormal_extension(q[:, :0], starts)
+    k = first.shape[1]
+    q[:, :k] = first
+    for j in range(k):
+        mq[:, j] = curvature.tilde(q[:, j])
+    t = q[:, :k].T @ mq[:, :k]
+    if curvature.matvec is None:
+        return q[:, :k], t
+    rhs = q[:, :k].T @ starts
+    norms = np.linalg.norm(starts, axis=0)
+    newest = slice(0, k)
+    while True:
         y = np.linalg.lstsq((t + t.T) / 2, rhs, rcond=None)[0]
-        residual = np.linalg.norm(mq @ y - np.column_stack(starts), axis=0)
-        if (residual <= rtol * np.linalg.norm(np.column_stack(starts), axis=0)).all():
-            break
-        added = _orthonormal_extension(basis, images[-newest:])
-        if not added:
-            break  # an invariant subspace: the Newton steps lie in it
-        basis += added
-        images += [curvature.tilde(v) for v in added]
-        newest = len(added)
-    return np.column_stack(basis), np.column_stack(images)
+        beyond = _orthonormal_extension(q[:, :k], mq[:, newest])  # Q'
+        outside = beyond.T @ mq[:, newest]  # R
+        residual = np.sqrt(np.linalg.norm(t @ y - rhs, axis=0) ** 2
+                           + np.linalg.norm(outside @ y[newest], axis=0) ** 2)
+        added = beyond[:, :max(limit - k, 0)]
+        if (residual <= rtol * norms).all() or not added.shape[1]:
+            break  # solved, or an invariant subspace (or the cap): the Newton steps lie in it
+        b = added.shape[1]
+        q[:, k:k + b] = added
+        for j in range(k, k + b):
+            mq[:, j] = curvature.tilde(q[:, j])
+        grown = np.empty((k + b, k + b))
+        grown[:k, :k] = t
+        grown[:, k:] = q[:, :k + b].T @ mq[:, k:k + b]
+        grown[k:, :k] = q[:, k:k + b].T @ mq[:, :k]
+        t = grown
+        rhs = np.vstack([rhs, added.T @ starts])
+        newest = slice(k, k + b)
+        k += b
+    return q[:, :k], t
 
 
 class ModelProgram:
@@ -252,8 +280,7 @@ def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, po
     normals = None
     if constraint is not None:
         normals = np.array([curvature.whiten(row) for row in constraint.coef])
-    q, mq = _subspace(curvature, gt, normals, rtol)
-    t = q.T @ mq
+    q, t = _subspace(curvature, gt, normals, rtol)
     tau, w = np.linalg.eigh((t + t.T) / 2)
     tau = np.maximum(tau, 1e-14 * max(float(tau.max()), 1e-300))
     c = w.T @ (q.T @ gt)
@@ -272,15 +299,37 @@ def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, po
         coef = rows / norms[:, None]
         equality = np.asarray(constraint.equality, dtype=bool)
         rhs = np.where(equality, rhs, np.minimum(rhs, 2 * _FAR))
-    program = model_program(_program_size(c.size), int((~equality).sum()), int(equality.sum()))
-    u, status, solves = program.solve(c / s, np.sqrt(tau), min(radius / s, _FAR), coef, rhs,
-                                      equality, solver)
-    if u is None:
-        return _Step(None, 0.0, status, solves, radius, 0.0, s, c.size)
-    eta = s * u
+    if constraint is None:  # the ball alone: its program has a closed form
+        eta, status, solves = trust_region_step(c, tau, min(radius, _FAR * s)), cp.OPTIMAL, 0
+    else:
+        program = model_program(_program_size(c.size), int((~equality).sum()),
+                                int(equality.sum()))
+        u, status, solves = program.solve(c / s, np.sqrt(tau), min(radius / s, _FAR), coef,
+                                          rhs, equality, solver)
+        if u is None:
+            return _Step(None, 0.0, status, solves, radius, 0.0, s, c.size)
+        eta = s * u
     predicted = float(c @ eta - 0.5 * tau @ eta ** 2)
     return _Step(to_theta(eta), predicted, status, solves, radius, float(np.linalg.norm(eta)), s,
                  c.size)
+
+
+def trust_region_step(c: np.ndarray, tau: np.ndarray, radius: float) -> np.ndarray:
+    r"""argmax_eta c . eta - sum_j tau_j eta_j^2 / 2 subject to ||eta|| <= radius, for
+    tau > 0: the :class:`ModelProgram` without constraint rows, in closed form. Inside the
+    ball it is the Newton step c / tau; otherwise eta = c / (tau + lambda) with lambda > 0 the
+    root of 1 / radius - 1 / ||eta(lambda)||, which Newton's method reaches monotonically
+    from 0 (Moré and Sorensen 1983; the model is diagonal, so each iterate is exact)."""
+    eta = c / tau
+    length = float(np.linalg.norm(eta))
+    lam = 0.0
+    for _ in range(200):
+        if length <= radius * (1.0 + 1e-13) and (lam > 0.0 or length <= radius):
+            break
+        lam += (length / radius - 1.0) * length**2 / float(eta**2 @ (1.0 / (tau + lam)))
+        eta = c / (tau + lam)
+        length = float(np.linalg.norm(eta))
+    return eta * min(1.0, radius / length) if length > 0 else eta
 
 
 def ridge_bound(grad: np.ndarray, l2: float) -> float:
