@@ -136,11 +136,10 @@ class Features(tuple):
         return len(self) - len(self.numeric)
 
     def _entries(self, raw: Sequence[Any]) -> tuple[list, np.ndarray]:
-        """The categorical part's non-zeros, one per row and categorical column at most:
-        [(rows, columns, values)] per column, and which rows hold a level unseen at fit time
-        (none where hashed)."""
+        """The categorical part, one entry per row and categorical column: [(columns,
+        values)] per column, each of n rows (an unseen level: value 0, at its variable's first
+        column), and which rows hold a level unseen at fit time (none where hashed)."""
         n = len(raw[0]) if raw else 0
-        rows = np.arange(n)
         unseen = np.zeros(n, dtype=bool)
         entries = []
         offset = 0
@@ -148,14 +147,14 @@ class Features(tuple):
             codes, values = _codes(level_text(column, name))
             if self.hash_bits is not None:
                 hashed = np.array([bucket(name, v, self.hash_bits) for v in values]).reshape(-1, 2)
-                entries.append((rows, hashed[codes, 0].astype(np.int64), hashed[codes, 1]))
+                entries.append((hashed[codes, 0].astype(np.int64), hashed[codes, 1]))
                 continue
             assert self.levels is not None
             index = {level: k for k, level in enumerate(self.levels[j])}
             position = np.array([index.get(v, -1) for v in values], dtype=np.int64)[codes]
             known = position >= 0
             unseen |= ~known
-            entries.append((rows[known], offset + position[known], np.ones(int(known.sum()))))
+            entries.append((offset + np.maximum(position, 0), known.astype(np.float64)))
             offset += len(self.levels[j])
         return entries, unseen
 
@@ -165,43 +164,52 @@ class Features(tuple):
         hold a level unseen at fit time (their columns of that variable stay zero)."""
         out[:] = 0.0
         entries, unseen = self._entries(raw)
-        for rows, columns, values in entries:
+        rows = np.arange(out.shape[0])
+        for columns, values in entries:
             np.add.at(out, (rows, columns), values)  # hashed values may collide: they add up
         return int(unseen.sum())
 
-    def design(self, numeric: np.ndarray, raw: Sequence[Any], intercept: bool = True
-               ) -> tuple[Any, int]:
-        """The sparse design (CSR, ``scipy.sparse.csr_array``) of these rows: the ``numeric``
-        columns (n, len(:attr:`numeric`)), the categorical part of ``raw``, then (``intercept``)
-        a column of ones; and the rows with a level unseen at fit time. Colliding hashed
-        values add up, as in :meth:`encode`."""
+    def sparse_design(self, raw: Sequence[Any], intercept: bool = True
+                      ) -> tuple[Any, np.ndarray, int]:
+        """The sparse design (CSR, ``scipy.sparse.csr_array``) of these rows, its numeric
+        columns left for the caller to write into the returned view (n, len(:attr:`numeric`),
+        no copy), and the rows with a level unseen at fit time.
+
+        Every row holds the same entries, in order: the numeric values, one entry per
+        categorical column (0 for an unseen level; where hashed values of two columns share a
+        bucket, their sum in the first and 0 in the second), the intercept's 1. So the CSR
+        arrays are (n, entries) matrices and a column of them is a strided view; explicit
+        zeros add nothing to any product."""
         from scipy import sparse
 
-        n, q = numeric.shape
         entries, unseen = self._entries(raw)
-        # written in place, row by row: the numeric values, each categorical column's entry
-        # (none for an unseen level), the 1; no (row, column, value) triples of the whole
-        counts = np.full(n, q + int(intercept), dtype=np.int64)
-        for rows, _, _ in entries:
-            counts[rows] += 1
-        nnz = int(counts.sum())
+        n, q = unseen.size, len(self.numeric)
+        width = q + len(entries) + int(intercept)
         # 32-bit indices where they fit (scipy keeps one type for both index arrays)
-        index_type = np.int32 if max(nnz, len(self) + 1) < 2**31 else np.int64
-        indptr = np.zeros(n + 1, dtype=index_type)
-        np.cumsum(counts, out=indptr[1:])
-        data, indices = np.empty(nnz), np.empty(nnz, dtype=index_type)
-        slots = indptr[:-1, None] + np.arange(q)
-        data[slots], indices[slots] = numeric, np.arange(q)
-        free = indptr[:-1] + q
-        for rows, columns, values in entries:
-            data[free[rows]], indices[free[rows]] = values, q + columns
-            free[rows] += 1
+        index_type = np.int32 if max(n * width, len(self) + 1) < 2**31 else np.int64
+        data = np.empty((n, width))
+        indices = np.empty((n, width), dtype=index_type)
+        indices[:, :q] = np.arange(q)
+        for j, (columns, values) in enumerate(entries):
+            indices[:, q + j], data[:, q + j] = q + columns, values
+            for earlier in range(q, q + j):  # a shared bucket: one entry holds the sum
+                shared = indices[:, earlier] == indices[:, q + j]
+                data[shared, earlier] += data[shared, q + j]
+                data[shared, q + j] = 0.0
         if intercept:
-            data[free], indices[free] = 1.0, len(self)
-        matrix = sparse.csr_array((data, indices, indptr), shape=(n, len(self) + int(intercept)))
-        if self.hash_bits is not None and len(self.categorical) > 1:
-            matrix.sum_duplicates()  # two columns' values may share a bucket: they add up
-        return matrix, int(unseen.sum())
+            indices[:, -1], data[:, -1] = len(self), 1.0
+        indptr = np.arange(0, n * width + 1, width, dtype=index_type)
+        matrix = sparse.csr_array((data.reshape(-1), indices.reshape(-1), indptr),
+                                  shape=(n, len(self) + int(intercept)))
+        return matrix, data[:, :q], int(unseen.sum())
+
+    def design(self, numeric: np.ndarray, raw: Sequence[Any], intercept: bool = True
+               ) -> tuple[Any, int]:
+        """:meth:`sparse_design` with the ``numeric`` columns (n, len(:attr:`numeric`))
+        written in; and the rows with a level unseen at fit time."""
+        matrix, view, unseen = self.sparse_design(raw, intercept)
+        view[:] = numeric
+        return matrix, unseen
 
     def to_dict(self) -> dict:
         """The encoding's JSON form (the policy file's ``"encoding"``)."""

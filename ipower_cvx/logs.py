@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from collections.abc import Mapping
 from typing import Any
 from collections.abc import Iterable, Sequence
@@ -323,10 +323,17 @@ def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
     # first broken rule in it is the one reported.
     encoded = names.features if isinstance(names.features, Features) else None
     numeric = names.features if encoded is None else encoded.numeric
-    sparse = encoded is not None and encoded.sparse
-    # sparse: the numeric columns first, then the CSR matrix of them, the categorical part
-    # and the 1 (Features.design)
-    design = np.empty((n_rows, len(numeric) if sparse else len(names.features) + 1), order="F")
+    raw = [] if encoded is None else [_raw(frame, name) for name in encoded.categorical]
+    sparse: Any = None  # (CSR matrix, its numeric columns' view, unseen) or the broken rule
+    if encoded is not None and encoded.sparse:
+        # the CSR matrix first: the numeric columns are written straight into its values
+        try:
+            sparse = encoded.sparse_design(raw)
+        except LogValidationError as exc:  # raised after the numeric columns' own rules
+            sparse = exc
+    design = (np.empty((n_rows, len(names.features) + 1), order="F") if sparse is None
+              else np.empty((n_rows, len(numeric))) if isinstance(sparse, Exception)
+              else sparse[1])
     with _threads.Tasks(n_rows) as tasks:
         # the longest path first: the log propensities and the actions feed the sort that
         # tells whether steps repeat (for compress), which runs while the features are
@@ -340,18 +347,18 @@ def _read_columns(frame: Mapping[str, Any], n_rows: int, names: _SchemaNames,
         ) if tell_repeats else None
         feature_tasks = [tasks.submit(_feature_into, frame, name, design[:, j])
                          for j, name in enumerate(numeric)]
-        raw = [] if encoded is None else [_raw(frame, name) for name in encoded.categorical]
-        encode_task = None if encoded is None or sparse else tasks.submit(  # after the numeric
-            encoded.encode, raw, design[:, len(numeric):len(encoded)])      # part
-        if not sparse:
+        encode_task = None if encoded is None or sparse is not None else tasks.submit(
+            encoded.encode, raw, design[:, len(numeric):len(encoded)])  # after the numeric part
+        if sparse is None:
             design[:, -1] = 1.0
         column_tasks = [action_task, later[0], logp_task] + later[1:]
         for feature in feature_tasks:
             feature.result()
         unseen = 0 if encode_task is None else encode_task.result()
-        if sparse:
-            assert encoded is not None
-            design, unseen = encoded.design(design, raw)
+        if isinstance(sparse, Exception):
+            raise sparse
+        if sparse is not None:
+            design, unseen = sparse[0], sparse[2]
         for task in column_tasks:
             task.result()
         actions, rewards, logp = (task.result() for task in column_tasks[:3])
@@ -395,17 +402,40 @@ def _check_design_memory(n_rows: int, features: Sequence[str]) -> None:
 
 
 
+def _sharing(kind: Any, shape: tuple[int, int], data: np.ndarray, indices: np.ndarray,
+             indptr: np.ndarray) -> Any:
+    """A compressed sparse matrix over these arrays, no copy: scipy's constructor copies an
+    array that is a view of a much larger one, so they are set on an empty matrix."""
+    matrix = kind(shape, dtype=data.dtype)
+    matrix.indptr, matrix.indices, matrix.data = indptr, indices, data
+    return matrix
+
+
 def _row_view(matrix: Any, rows: slice) -> Any:
     """Rows ``rows`` (a slice of step 1) of a CSR matrix, sharing its values and column
-    indices (scipy's own row slice copies them)."""
-    from scipy import sparse
-
+    indices (scipy's own row slice copies them), and so does its transpose."""
     start, stop, _ = rows.indices(matrix.shape[0])
     stop = max(stop, start)
     begin, end = matrix.indptr[start], matrix.indptr[stop]
-    return sparse.csr_array((matrix.data[begin:end], matrix.indices[begin:end],
-                             matrix.indptr[start:stop + 1] - begin),
-                            shape=(stop - start, matrix.shape[1]), copy=False)
+    return _sharing(_row_view_class(), (stop - start, matrix.shape[1]), matrix.data[begin:end],
+                    matrix.indices[begin:end], matrix.indptr[start:stop + 1] - begin)
+
+
+@lru_cache(maxsize=1)
+def _row_view_class() -> Any:
+    from scipy import sparse  # (on first use: act never needs it)
+
+    class RowView(sparse.csr_array):
+        """CSR rows over a larger matrix's arrays, whose transpose (each ``phi.T @ v`` of a
+        pass) shares them too."""
+
+        def transpose(self, axes=None, copy=False):
+            if axes is not None or copy:
+                return super().transpose(axes=axes, copy=copy)
+            return _sharing(sparse.csc_array, self.shape[::-1], self.data, self.indices,
+                            self.indptr)
+
+    return RowView
 
 
 def _rollout_order(frame: Mapping[str, Any], columns: list, rows: np.ndarray,
@@ -785,9 +815,13 @@ class LoggedData:
                 f"{path}: {rows:,} rows x {len(columns)} columns held in memory for a fit",
                 needed, available, "stream it (--stream on the command line, "
                 "ParquetStream(path) in Python): memory then follows the batch size")
-        return cls.from_arrow(parts.read(columns), features=features, cost_column=cost_column,
+        data = cls.from_arrow(parts.read(columns), features=features, cost_column=cost_column,
                               holdout_column=holdout_column, find_repeats=True,
                               logger_column=logger_column)
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()  # the table's memory, back to the system
+        return data
 
     @classmethod
     def from_obp(cls, bandit_feedback: Mapping[str, Any]) -> LoggedData:

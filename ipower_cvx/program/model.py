@@ -139,10 +139,11 @@ def _subspace(curvature: Curvature, gradient: np.ndarray, normals: np.ndarray | 
     starts = np.column_stack([gradient] + ([] if normals is None else list(normals)))
     p = gradient.size
     limit = min(KRYLOV_MAX, p)
-    q = np.empty((p, limit + starts.shape[1]))
-    mq = np.empty_like(q)
-    first = _orthonormal_extension(q[:, :0], starts)
+    first = _orthonormal_extension(np.zeros((p, 0)), starts)
     k = first.shape[1]
+    # columns for the directions, doubled as they fill (most steps take a few)
+    q = np.empty((p, min(max(8, 2 * k), limit + starts.shape[1])))
+    mq = np.empty_like(q)
     q[:, :k] = first
     for j in range(k):
         mq[:, j] = curvature.tilde(q[:, j])
@@ -162,6 +163,10 @@ def _subspace(curvature: Curvature, gradient: np.ndarray, normals: np.ndarray | 
         if (residual <= rtol * norms).all() or not added.shape[1]:
             break  # solved, or an invariant subspace (or the cap): the Newton steps lie in it
         b = added.shape[1]
+        if k + b > q.shape[1]:
+            columns = min(max(2 * q.shape[1], k + b), limit + starts.shape[1])
+            q, mq = (np.concatenate([m[:, :k], np.empty((p, columns - k))], axis=1)
+                     for m in (q, mq))
         q[:, k:k + b] = added
         for j in range(k, k + b):
             mq[:, j] = curvature.tilde(q[:, j])
