@@ -293,8 +293,7 @@ def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, po
     s = float(np.linalg.norm(newton))
     to_theta = lambda u: curvature.unwhiten(q @ (w @ u))  # noqa: E731
     if radius is None:
-        radius = s * min(1.0, (1.0 + float(np.linalg.norm(point)))
-                         / max(float(np.linalg.norm(to_theta(newton))), 1e-300))
+        radius = s
     coef = rhs = np.zeros(0)
     equality = np.zeros(0, dtype=bool)
     if constraint is not None:
