@@ -297,22 +297,29 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
     source, train, whole, held = _sources(args, data, split)
     start = _start(args, whole, train)
     _check_pass_memory(start, source)
-    estimator = estimator_of(args, source, start)
-    goal, q, held_q = _goal(args, source, start, held)
     strategy = _resolve_strategy(args, source, start)
+    estimator = estimator_of(args, source, start, strategy)
+    goal, q, held_q = _goal(args, source, start, held)
     _check_memory(args, strategy, start, estimator)
     return Prepared(args=args, source=source, train=train, held=held, start=start,
                     estimator=estimator, goal=goal, q=q, held_q=held_q, strategy=strategy,
                     constraints=tuple(b.resolved(estimator) for b in args.constraints))
 
 
-def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy):
-    """The importance-sampled estimator of ``source``: a streamed or distributed one-step log
-    is kept row by row, nothing of its length on the driver (a budget needs the per-rollout
-    costs, crm the rollouts' gradients, and so the per-rollout estimator); so is a sparse
-    design's in memory, whose exp-affine rows' gradients would be dense (n_exp x n_params)."""
+def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy,
+                 strategy: str | None = None):
+    """The importance-sampled estimator of ``source``: a one-step log is kept row by row,
+    nothing of its length on the driver (a budget needs the per-rollout costs, crm the
+    rollouts' gradients, and so the per-rollout estimator). In memory too under the model
+    strategy: the per-rollout bound would hold each exp-affine row's gradient (n_exp x
+    n_params, dense even for a sparse design), which every pass reads again, where the row-wise
+    one recomputes them from the design (measured: a logistic log of 10^6 rows and 30
+    features, a skewed logging policy, 2.4% of rewards positive, cv 0.99: the T = 1 fit from
+    1.5 s to 1.3 s, the same step). The exact strategy's program needs the former, and
+    so do a held-out part's estimates (``strategy`` None), as they always have, and a log
+    whose identical rows were merged (each row's count is in the per-rollout totals only)."""
     rowwise = (source.one_step and not args.constraints and args.objective.streams
-               and (not source.in_memory or _sparse(start) and args.strategy != "exact"))
+               and (not source.in_memory or strategy == "model" and not source.totals.merged))
     return (RowwiseEstimator if rowwise else OffPolicyEstimator)(source, start)
 
 

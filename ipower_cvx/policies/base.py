@@ -28,6 +28,9 @@ MAX_POLICY_BYTES = 256 << 20
 _SLICE_ENTRIES = 1 << 22
 #: the same for the passes repeated many times at one point: temporaries that stay in cache
 _CACHE_ENTRIES = 1 << 16
+#: beyond this many design columns, the K weighted Grams are K products (measured: at d = 50
+#: the one product of d^2 / 2 columns already takes twice as long, at d = 200 eighteen times)
+_WIDE_GRAMS = 40
 #: the widest Hessian block a family forms (8 MiB): beyond, its blocks are single parameters,
 #: the Hessian's diagonal (a sparse design's thousands of columns; docs/scaling.md)
 BLOCK_MAX = 1024
@@ -101,6 +104,8 @@ def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
     above the diagonal only (the blocks are symmetric: half the work): K skinny products of
     d x n by n x d would each run far under the machine's speed."""
     n, d = phi.shape
+    if d > _WIDE_GRAMS:  # the products of d^2 / 2 columns outgrow the cache: one Gram each
+        return np.stack([_gram(phi, weights[:, k]) for k in range(weights.shape[1])])
     upper, lower = np.triu_indices(d)
     sums = np.zeros((weights.shape[1], upper.size))
     step = max(1, _CACHE_ENTRIES // upper.size)
