@@ -1,8 +1,13 @@
 """Wide softmax policies (recommenders with many actions): the T = 1, cv = 0 step against
 scikit-learn's multinomial logistic regression, side by side in one process.
 
-Run:  python benchmarks/softmax_wide.py                    # the three shapes below
-      python benchmarks/softmax_wide.py --shapes 80x23x1e4  # K x d x rows
+Run:  python benchmarks/softmax_wide.py                 # the grid below
+      python benchmarks/softmax_wide.py --shapes 80x23x1e4:uniform:0.5  # K x d x rows:logging:rate
+
+The grid: K = 80 actions over d = 23 inputs (the Open Bandit Dataset's shape, 1,840
+parameters) at 10^4 rows, under a uniform, a softmax and a skewed logging policy (logits of
+scale 0, 0.3 and 1.5), with rare (0.3%) and common (50%) rewards; and 10^5 rows of the softmax
+logging policy, common rewards. The table ends with the worst and the best ratio.
 
 With cv = 0, no cap and nonnegative rewards, the first inner step of iPoWER from theta = 0 is a
 weighted multinomial logistic regression: maximise sum_i c_i log pi_theta(a_i | x_i) -
@@ -15,8 +20,13 @@ process; per shape it prints:
 * ``fit_s``: ``IPower(policy="softmax", iterations=1, cv=0, cap=None).fit(data)`` end to end,
   from a LoggedData (default strategy, so "model" with Hessian-free steps at this size);
 * ``step_s``: the inner step alone (``solve_model`` on the same surrogate);
-* ``sklearn_s`` at its default ``tol`` (1e-4) and ``sklearn_tight_s`` at ``tol=1e-8``, each with
-  the largest difference of predicted probabilities from ours on the logged contexts;
+* ``sklearn_s`` at the loosest ``tol`` of 1e-4, 1e-6, 1e-8, 1e-10 whose predicted probabilities
+  agree with ours to 1e-6 on the logged contexts (``sklearn_tol``, ``sklearn_prob_gap``), and
+  ``fit_over_sklearn``, ``step_over_sklearn``: the ratios the acceptance reads;
+* ``passes``: the fit's data passes (its history's);
+* ``absent_actions``: actions no weighted row took. scikit-learn leaves them out of its model
+  where ours keeps every action, so with rare rewards the two solve different problems and no
+  ratio is given (the worst and best are over the shapes where the problems are the same);
 * ``dense_step_s``: the same step forming the exact Hessian (shapes up to p = 2,000);
 * ``exact_gap``: at 10^4 rows and p <= 2,000, the largest relative difference between the model
   strategy's theta and the exact strategy's (one CVXPY program over every row), when
@@ -37,41 +47,48 @@ import numpy as np
 import pandas as pd
 
 L2 = 1e-4
-SHAPES = "80x23x1e4,80x23x1e5,100x50x1e5"
+SHAPES = ",".join([f"80x23x1e4:{logging}:{rate}" for logging in ("uniform", "softmax", "skewed")
+                   for rate in (0.003, 0.5)] + ["80x23x1e5:softmax:0.5"])
+#: the scale of the logging policy's logits
+LOGGING = {"uniform": 0.0, "softmax": 0.3, "skewed": 1.5}
 
 
-def make_data(k: int, d: int, n: int, seed: int = 0):
-    """n logged rounds of a softmax logging policy over d - 1 Gaussian features plus intercept;
-    Bernoulli rewards whose rate depends on the action and the context."""
+def make_data(k: int, d: int, n: int, logging: str = "softmax", rate: float = 0.27,
+              seed: int = 0):
+    """n logged rounds of a softmax logging policy (logits of scale LOGGING[logging]) over
+    d - 1 Gaussian features plus intercept; Bernoulli rewards whose log-odds depend on the
+    action and the context, shifted so that about ``rate`` of them are positive."""
     from ipower_cvx import LoggedData, SoftmaxPolicy
 
     rng = np.random.default_rng(seed)
     names = [f"x_{j}" for j in range(d - 1)]
     X = rng.normal(size=(n, d - 1))
-    logging = SoftmaxPolicy(0.3 * rng.normal(size=(k, d)), features=names, n_actions=k)
-    actions, logp = logging.sample(X, rng)
+    policy = SoftmaxPolicy(LOGGING[logging] * rng.normal(size=(k, d)), features=names,
+                           n_actions=k)
+    actions, logp = policy.sample(X, rng)
     beta = rng.normal(size=(k, d)) / np.sqrt(d)
-    rate = 1 / (1 + np.exp(-(logging.design(X) * beta[actions.astype(int)]).sum(axis=1) + 1))
+    odds = (policy.design(X) * beta[actions.astype(int)]).sum(axis=1) + np.log(rate / (1 - rate))
     frame = pd.DataFrame(X, columns=names)
     frame["action"] = actions.astype(np.int64)
     frame["log_propensity"] = logp
-    frame["reward"] = (rng.random(n) < rate).astype(np.float64)
+    frame["reward"] = (rng.random(n) < 1 / (1 + np.exp(-odds))).astype(np.float64)
     return LoggedData.from_frame(frame)
 
 
-def run(k: int, d: int, n: int, exact: bool) -> dict:
+def run(k: int, d: int, n: int, logging: str, rate: float, exact: bool) -> dict:
     from sklearn.linear_model import LogisticRegression
 
     from ipower_cvx import IPower, SoftmaxPolicy
     from ipower_cvx.bounds import OffPolicyEstimator
     from ipower_cvx.program import solve_model, solve_surrogate
 
-    data = make_data(k, d, n)
-    out = {"shape": f"K={k} d={d} n={n:.0e}", "params": k * d}
+    data = make_data(k, d, n, logging, rate)
+    out = {"shape": f"K={k} d={d} n={n:.0e} {logging} {rate:g}", "params": k * d,
+           "positive": float((data.rewards > 0).mean())}
     t0 = time.perf_counter()
     fit = IPower(policy="softmax", iterations=1, cv=0.0, cap=None, l2=L2, n_actions=k).fit(data)
     out["fit_s"] = time.perf_counter() - t0
-    out["strategy"] = fit.strategy_
+    out["strategy"], out["passes"] = fit.strategy_, int(fit.history_["passes"].sum())
 
     start = SoftmaxPolicy(features=data.feature_names, n_actions=k)
     surrogate = OffPolicyEstimator(data, start).surrogate(start.params, cap=None, cv=0.0, l2=L2)
@@ -83,16 +100,25 @@ def run(k: int, d: int, n: int, exact: bool) -> dict:
 
     keep = surrogate.coef > 0
     X1 = np.column_stack([data.features, np.ones(n)])[keep]
-    for label, tol in (("sklearn", 1e-4), ("sklearn_tight", 1e-8)):
+    labels = data.actions[keep].astype(int)
+    for tol in (1e-4, 1e-6, 1e-8, 1e-10):
         t0 = time.perf_counter()
         sk = LogisticRegression(solver="lbfgs", C=1 / (2 * L2), fit_intercept=False, tol=tol,
-                                max_iter=100_000).fit(X1, data.actions[keep].astype(int),
+                                max_iter=100_000).fit(X1, labels,
                                                       sample_weight=surrogate.coef[keep])
-        out[f"{label}_s"] = time.perf_counter() - t0
-        theirs = sk.predict_proba(np.column_stack([data.features, np.ones(n)]))
-        out[f"{label}_prob_gap"] = float(np.abs(theirs - ours).max())
-        out[f"step_over_{label}"] = out["step_s"] / out[f"{label}_s"]
-        out[f"fit_over_{label}"] = out["fit_s"] / out[f"{label}_s"]
+        out["sklearn_s"], out["sklearn_tol"] = time.perf_counter() - t0, tol
+        # (a class absent from the weighted rows has no column: its probability is 0)
+        theirs = np.zeros_like(ours)
+        theirs[:, sk.classes_] = sk.predict_proba(np.column_stack([data.features, np.ones(n)]))
+        out["sklearn_prob_gap"] = float(np.abs(theirs - ours).max())
+        if out["sklearn_prob_gap"] <= 1e-6:
+            break
+    # scikit-learn drops the actions no weighted row took, where ours keeps all K: with rare
+    # rewards that is another problem, and its probabilities stay apart (no ratio then)
+    out["absent_actions"] = k - len(sk.classes_)
+    same = out["sklearn_prob_gap"] <= 1e-6
+    out["step_over_sklearn"] = out["step_s"] / out["sklearn_s"] if same else float("nan")
+    out["fit_over_sklearn"] = out["fit_s"] / out["sklearn_s"] if same else float("nan")
     if k * d <= 2000:
         t0 = time.perf_counter()
         dense = solve_model(surrogate, hessian="dense")
@@ -117,8 +143,9 @@ def main() -> None:
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        k, d, n = args.one.split("x")
-        print(json.dumps(run(int(k), int(d), int(float(n)), args.exact)))
+        size, logging, rate = (args.one.split(":") + ["softmax", "0.27"])[:3]
+        k, d, n = size.split("x")
+        print(json.dumps(run(int(k), int(d), int(float(n)), logging, float(rate), args.exact)))
         return
     rows = []
     for shape in args.shapes.split(","):
@@ -128,9 +155,14 @@ def main() -> None:
             raise SystemExit(proc.stderr)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), file=sys.stderr)
+    table = pd.DataFrame(rows).set_index("shape")
     with pd.option_context("display.width", 200, "display.max_columns", 30,
                            "display.float_format", "{:.4g}".format):
-        print(pd.DataFrame(rows).set_index("shape").T)
+        print(table.T)
+    for column in ("fit_over_sklearn", "step_over_sklearn"):  # where the problems are the same
+        ratios = table[column].dropna()
+        print(f"{column}: worst {ratios.max():.3g} ({ratios.idxmax()}), best {ratios.min():.3g} "
+              f"({ratios.idxmin()})")
 
 
 if __name__ == "__main__":

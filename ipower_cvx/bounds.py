@@ -550,6 +550,9 @@ def _row_coefficients(chunk, bound: RowBound):
         return cached[1]
     found = _coefficients_of(chunk, bound)
     if chunk.persistent:
+        nonzero = found[2] != 0  # rows of c = 0 add nothing to any term: left out
+        if not nonzero.all():
+            found = tuple(part[nonzero] for part in found)
         chunk.__dict__["_coefficients"] = (bound, found)
     return found
 

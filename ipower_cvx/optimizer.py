@@ -308,18 +308,14 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
 
 def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy,
                  strategy: str | None = None):
-    """The importance-sampled estimator of ``source``: a one-step log is kept row by row,
-    nothing of its length on the driver (a budget needs the per-rollout costs, crm the
-    rollouts' gradients, and so the per-rollout estimator). In memory too under the model
-    strategy: the per-rollout bound would hold each exp-affine row's gradient (n_exp x
-    n_params, dense even for a sparse design), which every pass reads again, where the row-wise
-    one recomputes them from the design (measured: a logistic log of 10^6 rows and 30
-    features, a skewed logging policy, 2.4% of rewards positive, cv 0.99: the T = 1 fit from
-    1.5 s to 1.3 s, the same step). The exact strategy's program needs the former, and
-    so do a held-out part's estimates (``strategy`` None), as they always have, and a log
-    whose identical rows were merged (each row's count is in the per-rollout totals only)."""
+    """The importance-sampled estimator of ``source``: a streamed or distributed one-step log
+    is kept row by row, nothing of its length on the driver (a budget needs the per-rollout
+    costs, crm the rollouts' gradients, and so the per-rollout estimator). So is a sparse
+    design's in memory under the model strategy: the per-rollout bound would hold each
+    exp-affine row's gradient densely (n_exp x n_params); the exact strategy's program needs
+    the per-rollout one (``strategy`` None: estimates only, as for a held-out part)."""
     rowwise = (source.one_step and not args.constraints and args.objective.streams
-               and (not source.in_memory or strategy == "model" and not source.totals.merged))
+               and (not source.in_memory or _sparse(start) and strategy == "model"))
     return (RowwiseEstimator if rowwise else OffPolicyEstimator)(source, start)
 
 

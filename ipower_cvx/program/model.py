@@ -472,7 +472,7 @@ class _TrustRegion:
                               "domain, or a degenerate log)", "domain",
                               "Start from a valid policy (--init)")
         first_norm = float(np.linalg.norm(grad)) or 1.0
-        if constraint is None and self.hessian == "free":
+        if constraint is None and self.hessian == "free" and self.blocks_index.shape[1] == 1:
             params, value, grad = self.quasi_newton(params, value, grad)
         radius = preconditioner = None
         solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
