@@ -29,8 +29,6 @@ DENSE_MAX_PARAMS = 256
 KRYLOV_MAX = 80
 #: a Hessian-free step that needed more directions than this refreshes the preconditioner
 KRYLOV_REFRESH = 8
-#: the most passes of the quasi-Newton phase before the Hessian-free trust region
-QN_MAX_PASSES = 300
 
 
 def uses_dense_hessian(n_params: int, n_blocks: int) -> bool:
@@ -411,32 +409,6 @@ class _TrustRegion:
             return Curvature(self.blocks_index, self.ridge - blocks, matvec)
         return previous.at(matvec)
 
-    def quasi_newton(self, params: np.ndarray, value: float, grad: np.ndarray
-                     ) -> tuple[np.ndarray, float, np.ndarray]:
-        """Hessian-free and unconstrained: L-BFGS (scipy's L-BFGS-B, no bounds) on the
-        surrogate's value and gradient, one pass an evaluation and no Hessian-vector product,
-        from ``params`` until its progress stalls; the trust region's Newton steps then start
-        there, and verify the optimum. A point outside the family's domain is a value of
-        -inf, which the line search backs away from; the best point seen is kept."""
-        from scipy.optimize import minimize
-
-        scale = self.scale
-        best = [value, params, grad]
-
-        def negated(theta: np.ndarray) -> tuple[float, np.ndarray]:
-            v, g, _ = self.evaluate(theta)
-            if g is None or not np.isfinite(v):
-                return np.inf, np.zeros_like(theta)
-            if v > best[0]:
-                best[:] = [v, theta.copy(), g]
-            return -v / scale, -g / scale
-
-        tolerance = 1e-12 * float(np.abs(grad).max()) / scale
-        minimize(negated, params, jac=True, method="L-BFGS-B",
-                 options={"maxcor": 20, "ftol": 1e-15, "gtol": tolerance, "maxfun": QN_MAX_PASSES,
-                          "maxiter": QN_MAX_PASSES})
-        return best[1], best[0], best[2]
-
     def finish(self, params, value, grad, predicted, status, solves, steps) -> InnerSolution:
         """The solution; at a binding constraint, polished as the exact strategy does, with
         the multipliers from the KKT conditions."""
@@ -472,8 +444,6 @@ class _TrustRegion:
                               "domain, or a degenerate log)", "domain",
                               "Start from a valid policy (--init)")
         first_norm = float(np.linalg.norm(grad)) or 1.0
-        if constraint is None and self.hessian == "free" and self.blocks_index.shape[1] == 1:
-            params, value, grad = self.quasi_newton(params, value, grad)
         radius = preconditioner = None
         solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
         for k in range(1, _MAX_MODEL_STEPS + 1):
