@@ -14,6 +14,8 @@ from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, BLOCK_MAX, DiscretePolicy, _d
 
 #: the copies of theta a fit holds at once (iterates, gradients, the trust region's steps)
 ITERATE_COPIES = 16
+#: the most rows of a piece the block preconditioner is summed over (see SoftmaxPolicy._grams)
+PRECONDITIONER_ROWS = 1 << 15
 
 
 class SoftmaxPolicy(DiscretePolicy):
@@ -111,6 +113,8 @@ class SoftmaxPolicy(DiscretePolicy):
         return self._hessian(phi, _softmax(phi @ self.theta.T), weights)
 
     def weighted_hessian_blocks(self, phi, actions, weights):
+        """The K diagonal blocks; beyond PRECONDITIONER_ROWS rows, a strided sample's (see
+        :meth:`_grams`: they serve as a preconditioner only)."""
         return self._hessian_blocks(phi, _softmax(phi @ self.theta.T), weights)
 
     def weighted_hessian_diagonal(self, phi, actions, weights):
@@ -124,9 +128,16 @@ class SoftmaxPolicy(DiscretePolicy):
 
     def _grams(self, phi, weights, diagonal=None):
         """sum_t weights_tk phi_t phi_t^T per action k (K, d, d), or their diagonals in
-        :attr:`params` order as (K d, 1, 1) blocks."""
+        :attr:`params` order as (K d, 1, 1) blocks. The blocks serve only as the model
+        strategy's preconditioner (the trust region's norm and the Krylov speed, never the
+        answer): beyond :data:`PRECONDITIONER_ROWS` rows of a piece they are summed over a
+        strided sample of them, reweighted (at 10^5 rows, K = 100, d = 50 the full sum took
+        40% of the step)."""
         if diagonal if diagonal is not None else self.diagonal_blocks:
             return _squares(phi, weights).T.reshape(-1, 1, 1)
+        stride = -(-phi.shape[0] // PRECONDITIONER_ROWS)
+        if stride > 1:
+            phi, weights = phi[::stride], weights[::stride] * stride
         return _weighted_grams(phi, weights)
 
     def _hessian(self, phi, p, weights):

@@ -27,8 +27,10 @@ _FAR = 1e6
 DENSE_MAX_PARAMS = 256
 #: the most Krylov directions of one Hessian-free step
 KRYLOV_MAX = 80
-#: a Hessian-free step that needed more directions than this refreshes the preconditioner
+#: a Hessian-free step that needed more directions than this refreshes the preconditioner,
+#: once the iterate has moved this far (in the preconditioner's norm) since it was formed
 KRYLOV_REFRESH = 8
+REFRESH_DISTANCE = 0.1
 
 
 def uses_dense_hessian(n_params: int, n_blocks: int) -> bool:
@@ -377,6 +379,7 @@ class _TrustRegion:
         self.hessian, self.l2 = hessian, surrogate.l2
         self.ridge = 2 * self.l2 * np.eye(self.blocks_index.shape[1])
         self.basis_sizes: list[int] = []
+        self.moved = 0.0  # the accepted steps' lengths since the preconditioner was formed
         self.scale = 1.0
 
     def evaluate(self, theta: np.ndarray):
@@ -404,7 +407,11 @@ class _TrustRegion:
         surrogate, l2 = self.surrogate, self.l2
         matvec = lambda v: 2 * l2 * v - surrogate.hvp(theta, v[:, None])[:, 0]  # noqa: E731
         sizes = self.basis_sizes
-        if previous is None or len(sizes) and sizes[-1] > KRYLOV_REFRESH:
+        # near the optimum the steps are short and the curvature barely changes: the Krylov
+        # spaces grow there, and a new preconditioner would cost a pass of K d^2 per row
+        if previous is None or (len(sizes) and sizes[-1] > KRYLOV_REFRESH
+                                and self.moved > REFRESH_DISTANCE):
+            self.moved = 0.0
             blocks = surrogate.model(theta, order=2, blocks=True)[2]
             return Curvature(self.blocks_index, self.ridge - blocks, matvec)
         return previous.at(matvec)
@@ -494,6 +501,7 @@ class _TrustRegion:
                 radius *= 2.0
             if ratio >= 1e-4:
                 params, value, grad, curvature = trial, trial_value, trial_grad, trial_curvature
+                self.moved += step.length
                 previous = predicted / scale
             # theta-length of a step of the current radius: once under float resolution, stop
             theta_length = float(np.linalg.norm(d)) * radius / max(step.length, 1e-300)
