@@ -389,7 +389,7 @@ def _check_design_memory(n_rows: int, features: Sequence[str]) -> None:
     if not isinstance(features, Features):
         return
     available = _memory.available_bytes()
-    if features.sparse:  # 12 bytes a non-zero, twice while it is assembled
+    if features.sparse:  # 12 bytes a non-zero, and the columns' codes while it is built
         needed = 24 * n_rows * (len(features.numeric) + len(features.categorical) + 1)
         what = f"a sparse design of {n_rows:,} rows"
     else:
@@ -399,7 +399,6 @@ def _check_design_memory(n_rows: int, features: Sequence[str]) -> None:
         raise MemoryLimitError(what, needed, available, "hash the categorical columns into "
                                "fewer buckets (--hash-bits), or stream the log with fewer "
                                "--batch-rows")
-
 
 
 def _sharing(kind: Any, shape: tuple[int, int], data: np.ndarray, indices: np.ndarray,

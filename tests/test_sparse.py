@@ -296,3 +296,15 @@ def test_a_fitted_reward_model_on_a_sparse_design_is_refused():
     with pytest.raises(ParameterError, match="reward_model = 'ridge' fits on a dense design"):
         IPower(policy="softmax", iterations=1, objective="dr", reward_model="ridge").fit(
             LoggedData.from_frame(frame, features=Encoding(tuple(CATEGORICAL), sparse=True)))
+
+
+def test_the_feature_scale_of_a_sparse_design_is_the_dense_ones():
+    """What a failed solve's message reads (loop.scale_cause): each feature's largest
+    magnitude, without the intercept, from the CSR design as held."""
+    from ipower_cvx.datapass import open_source
+
+    frame = _wide_log(600, levels=300)
+    frame["x_0"] *= -40.0
+    data = LoggedData.from_frame(frame, features=Encoding(("city",)))
+    dense = np.abs(data.design(False).toarray()).max(axis=0)
+    np.testing.assert_array_equal(open_source(data, batch_rows=250).feature_scale(), dense)

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import LogValidationError, ParameterError
-from ..features import is_sparse
 from ..logs import LoggedData
 from ..policies import Policy
 from ..pooling import Pool, add_round_sums, ess_table, round_sums
@@ -150,10 +149,10 @@ def _chunk_summary(chunk: Chunk, _policy: Policy | None = None) -> tuple:
 
 
 def _chunk_feature_scale(chunk: Chunk) -> np.ndarray:
-    features = chunk.data.design(False)
-    if is_sparse(features):
-        return abs(features).max(axis=0).toarray()
-    return np.abs(features).max(axis=0)
+    d = chunk.data
+    if d.sparse:  # the design as held, less its intercept column (no copy of the rest)
+        return abs(d.design(True)).max(axis=0).toarray()[:-1]
+    return np.abs(d.features).max(axis=0)
 
 
 def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray | slice, np.ndarray]:

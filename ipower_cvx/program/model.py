@@ -279,8 +279,8 @@ class _Step:
 
 def _model_step(grad: np.ndarray, curvature: Curvature, radius: float | None, point: np.ndarray,
                 constraint: AffineConstraint | None, solver: str, rtol: float) -> _Step:
-    """The model's argmax d within ``radius`` (e-coordinates; None: as far as a theta-step of
-    1 + ||point||) of ``point``."""
+    """The model's argmax d within ``radius`` (e-coordinates; None: the Newton step's length,
+    the ratio test then judges it) of ``point``."""
     gt = curvature.whiten(grad)
     if not np.any(gt):
         return _Step(np.zeros_like(point), 0.0, cp.OPTIMAL, 0, radius or 0.0, 0.0)
