@@ -152,7 +152,7 @@ def _chunk_feature_scale(chunk: Chunk) -> np.ndarray:
     d = chunk.data
     if d.sparse:  # the design as held, less its intercept column (no copy of the rest)
         return abs(d.design(True)).max(axis=0).toarray()[:-1]
-    return np.abs(d.features).max(axis=0)
+    return np.abs(d.design(False)).max(axis=0)
 
 
 def _chunk_loglik(chunk: Chunk, policy: Policy) -> tuple[np.ndarray | slice, np.ndarray]:
