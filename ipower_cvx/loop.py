@@ -30,6 +30,10 @@ from .trust import UNCAPPED as HOLDOUT_CAP
 #: a feature or return magnitude past which a failed solve is most likely one of scale: the
 #: program's data then span more orders of magnitude than the solver's tolerances (~1e-8)
 BADLY_SCALED = 1e6
+#: the most re-anchorings of an objective's weight-free terms within one step, and the
+#: relative gain (of the bound's scale) under which they stop
+REANCHOR_MAX = 20
+REANCHOR_TOL = 1e-10
 
 
 # ------------------------------------------------------------------ stopping rules
@@ -169,6 +173,8 @@ class OuterLoop:
             surrogate = fit.goal.surrogate(fit.estimator, state, cap=args.cap, cv=args.cv,
                                            baseline=args.baseline, l2=args.l2)
             solution = self._solve(surrogate, state, t)
+            if not fit.constraints:
+                solution = self._reanchored(surrogate, solution, state, t)
             new_state = fit.estimator.at(solution.params, args.cap)
             row = self._row(t, solution.status, new_state, surrogate.baseline, solution)
             row.passes, counted = fit.source.passes - counted, fit.source.passes
@@ -204,6 +210,26 @@ class OuterLoop:
             if cause is None:
                 raise
             raise SolverError(exc.message, exc.status, f"Likely cause: {cause}") from None
+
+    def _reanchored(self, surrogate, solution, state: AnchorState, t: int):
+        """The objective's own re-anchorings within the step (DR's direct term, see
+        :meth:`~ipower_cvx.objectives.Objective.reanchored`), until one gains less than the
+        solver resolves (REANCHOR_TOL of the bound's scale) or after REANCHOR_MAX."""
+        fit, args = self.fit, self.fit.args
+        for _ in range(REANCHOR_MAX):
+            again = fit.goal.reanchored(fit.estimator, state, surrogate, solution.params,
+                                        cap=args.cap, cv=args.cv, baseline=args.baseline,
+                                        l2=args.l2)
+            if again is None:
+                return solution
+            start = again.value(solution.params)
+            better = self._solve(again, state, t)
+            gain = again.value(better.params) - start
+            if gain > 0:
+                solution = better
+            if not gain > REANCHOR_TOL * again.scale:
+                break
+        return solution
 
     def _row(self, t: int, status: str, state: AnchorState, baseline: float,
              solution=None) -> HistoryRow:

@@ -119,6 +119,14 @@ class Objective(ABC):
                   cv: float, baseline: float | None, l2: float) -> Surrogate:
         """Its concave lower bound at the iterate of ``state``, tight there."""
 
+    def reanchored(self, estimator: OffPolicyEstimator, state: AnchorState,
+                   surrogate: Surrogate, params: np.ndarray, *, cap: float | None, cv: float,
+                   baseline: float | None, l2: float) -> Surrogate | None:
+        """The bound at the same anchor ``state`` with the parts that need no importance
+        weight re-anchored at ``params`` (None: nothing to re-anchor). See
+        :meth:`DoublyRobust.reanchored`."""
+        return None
+
 
 class IPS(Objective):
     """b + (1/N) sum m_i (R_i - b) w_i: the paper's objective (b = cv b*, or ``baseline``)."""
@@ -181,7 +189,20 @@ class DoublyRobust(Objective):
         policy = estimator.policy.with_params(state.params)
         return doubly_robust(estimator, policy, self._q(), cap, estimator.log_weights_of(state))[0]
 
-    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
+    def reanchored(self, estimator, state, surrogate, params, *, cap, cv, baseline, l2):
+        """The direct term sum_a pi_theta(a | x) q(x, a) needs no importance weight: its
+        minorant is re-anchored at ``params`` (mu) while the logged rows' terms stay anchored at
+        nu (``state``). Each such bound lies below f = (the logged terms' bound at nu) + (the
+        exact direct term) and touches it at mu, so maximising them in turn never lowers f,
+        itself below the objective and tight at nu: MM within the step, the steps no longer
+        cut short by a direct term bounded at nu alone (docs/design.md)."""
+        if isinstance(self._q(), ContinuousQ):
+            return None  # (its virtual actions are draws from pi_nu)
+        return self.surrogate(estimator, state, cap=cap, cv=cv, baseline=baseline, l2=l2,
+                              direct_at=params, exp_grad=surrogate.exp_grad)
+
+    def surrogate(self, estimator, state, *, cap, cv, baseline, l2, direct_at=None,
+                  exp_grad=None):
         anchor, n, m = state.params, estimator.n_logged, estimator.counts
         policy = estimator.policy.with_params(anchor)
         w = importance_weights(estimator.log_weights_of(state), cap)
@@ -197,10 +218,12 @@ class DoublyRobust(Objective):
         # sum_a pi(a|x) q(x, a) = min_a q + sum_a pi(a|x) (q(x, a) - min_a q): every virtual
         # coefficient >= 0, so the virtual rows are log terms only
         low = q.min(axis=1)
-        probabilities = discrete(policy).probabilities(phi)
+        direct = discrete(policy if direct_at is None else policy.with_params(direct_at))
+        probabilities = direct.probabilities(phi)
         virtual = (m / n)[:, None] * probabilities * (q - low[:, None])
-        extra = (discrete(policy).virtual_terms(phi, virtual, probabilities),)
-        return estimator.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n)
+        extra = (direct.virtual_terms(phi, virtual, probabilities),)
+        return estimator.bound(anchor, loglik, coef, 0.0, l2, extra, float(m @ low) / n,
+                               exp_grad=exp_grad)
 
     @staticmethod
     def _sampled_rows(estimator: OffPolicyEstimator, anchor: Policy, q: ContinuousQ

@@ -426,3 +426,37 @@ def test_soft_label_terms_equal_one_row_per_action():
     var.value = theta
     assert soft.expr(var, 2.0).value == pytest.approx(rows.expr(var, 2.0).value, rel=1e-10)
     assert soft.expr(var).is_concave()
+
+
+@pytest.mark.parametrize("case", ["softmax", "logistic"])
+@FAST
+@given(seed=st.integers(0, 10_000), spread=st.floats(0.05, 1.5), cv=st.sampled_from([0.0, 0.7]))
+def test_the_reanchored_direct_term_bound(case, seed, spread, cv):
+    """DR with its direct term re-anchored at mu and the logged rows' terms at nu: below the
+    DR objective everywhere, and at theta = mu the logged terms' bound at nu plus the exact
+    direct term, each computed by hand (so maximising it in turn never lowers f)."""
+    data, logging, goal, q = _setup("dr", case, seed)
+    rng = np.random.default_rng(seed + 2)
+    objective = OffPolicyEstimator(data, logging)
+    nu = random_params(logging, rng, scale=0.2)
+    mu = random_params(logging.with_params(nu), rng, scale=spread)
+    state = objective.at(nu, None)
+    at_nu = goal.surrogate(objective, state, cap=None, cv=cv, baseline=None, l2=0.0)
+    at_mu = goal.reanchored(objective, state, at_nu, mu, cap=None, cv=cv, baseline=None, l2=0.0)
+    phi = logging.design(data.features)
+    low = q.min(axis=1)
+
+    def direct_bound(anchor, theta):  # sum_a p_anchor (q - low) (1 + log p_theta - log p_anchor)
+        p, p_theta = _probabilities(logging, anchor, phi), _probabilities(logging, theta, phi)
+        return float(np.mean((p * (q - low[:, None]) * (1 + np.log(p_theta) - np.log(p))).sum(1)
+                             + low))
+
+    direct = float(np.mean((_probabilities(logging, mu, phi) * q).sum(axis=1)))
+    expected = at_nu.value(mu) - direct_bound(nu, mu) + direct
+    assert at_mu.value(mu) == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    for _ in range(5):
+        theta = random_params(logging.with_params(mu), rng, scale=spread)
+        truth = _dr(data, logging, theta, q)
+        assert at_mu.value(theta) <= truth + 1e-9 * max(1.0, abs(truth))
+        assert at_mu.value(theta) - at_nu.value(theta) == pytest.approx(
+            direct_bound(mu, theta) - direct_bound(nu, theta), rel=1e-8, abs=1e-11)
