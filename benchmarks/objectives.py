@@ -1,6 +1,7 @@
 """The true value of the policies each objective learns, as the outer iterations T grow.
 
 Run:  python benchmarks/objectives.py [--seeds 20] [--sizes 500,2000,10000] [--jobs 2]
+      [--objectives ips,dr] [--reward-model logistic]
 
 Two settings, each knowing every policy's true value:
 
@@ -13,7 +14,8 @@ Two settings, each knowing every policy's true value:
   see benchmarks/open_bandit.py for the install line).
 
 Per setting, size and seed, one fit per objective with the defaults (cap 20, cv 0.99, l2 1e-4;
-crm's lambda 1; dr's reward model "ridge", cross-fitted) and ``iterations=20, tol=0``: the
+crm's lambda 1; dr's reward model ``--reward-model``, by default "logistic", the
+well-specified one for both settings' 0/1 rewards, cross-fitted) and ``iterations=20, tol=0``: the
 iterate after T outer iterations is exactly what ``iterations=T`` returns, so T = 1, 5, 20 are
 read off one fit's ``path_``. Printed: the mean true value and its standard deviation over the
 seeds, the logging policy's beside them, and each cell's ratio to ips at the same T.
@@ -67,15 +69,16 @@ def _obp(n: int, seed: int):
 SETTINGS = {"bandit": _bandit, "obp": _obp}
 
 
-def run_cell(setting: str, n: int, seed: int) -> list[dict]:
-    """Every objective's true values at T = 1, 5, 20 on one logged sample."""
+def run_cell(setting: str, n: int, seed: int, objectives: tuple[str, ...] = OBJECTIVES,
+             reward_model: str = "logistic") -> list[dict]:
+    """The objectives' true values at T = 1, 5, 20 on one logged sample."""
     from ipower_cvx import IPower, LoggedData
 
     frame, truth, logging = SETTINGS[setting](n, seed)
     data = LoggedData.from_frame(frame)
     rows = []
-    for objective in OBJECTIVES:
-        extra = {"reward_model": "ridge"} if objective == "dr" else {}
+    for objective in objectives:
+        extra = {"reward_model": reward_model} if objective == "dr" else {}
         started = time.perf_counter()
         fit = IPower(policy="softmax", iterations=max(T_VALUES), tol=0.0, objective=objective,
                      seed=seed, **extra).fit(data)
@@ -89,17 +92,33 @@ def run_cell(setting: str, n: int, seed: int) -> list[dict]:
     return rows
 
 
+def _paired_against_ips(frame: pd.DataFrame, objectives: tuple[str, ...]) -> pd.DataFrame:
+    """Per setting, size and T, each objective's mean gap to ips over the seeds and the
+    standard error of that mean (the same logged sample per seed, so the gap is paired)."""
+    values = frame.pivot_table(index=["setting", "n", "T", "seed"], columns="objective",
+                               values="true_value")
+    gaps = values[[o for o in objectives if o != "ips"]].sub(values["ips"], axis=0)
+    grouped = gaps.groupby(level=["setting", "n", "T"])
+    mean, se = grouped.mean(), grouped.sem()
+    return mean.round(4).astype(str) + " (" + se.round(4).astype(str) + ")"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--sizes", default="500,2000,10000")
     parser.add_argument("--settings", default="bandit,obp")
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--reward-model", default="logistic",
+                        help="dr's reward model (both settings' rewards are 0/1)")
+    parser.add_argument("--objectives", default=",".join(OBJECTIVES),
+                        help="a comma-separated subset of " + ",".join(OBJECTIVES))
     parser.add_argument("--csv", help="also write every fit's row here")
     args = parser.parse_args()
     sizes = [int(float(s)) for s in args.sizes.split(",")]
-    cells = [(setting, n, seed) for setting in args.settings.split(",") for n in sizes
-             for seed in range(args.seeds)]
+    objectives = tuple(args.objectives.split(","))
+    cells = [(setting, n, seed, objectives, args.reward_model)
+             for setting in args.settings.split(",") for n in sizes for seed in range(args.seeds)]
     started = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         rows = [row for part in pool.map(run_cell, *zip(*cells)) for row in part]
@@ -111,7 +130,7 @@ def main() -> None:
         seconds=("seconds", "mean")).reset_index()
     wide = table.pivot_table(index=["setting", "n", "T"], columns="objective",
                              values=["mean", "sd"])
-    means = wide["mean"][list(OBJECTIVES)]
+    means = wide["mean"][list(objectives)]
     print(f"{args.seeds} seeds per cell; {len(cells)} samples, {len(frame) // len(T_VALUES)} "
           f"fits in {time.perf_counter() - started:.0f} s with {args.jobs} processes")
     print("logging policy's true value (mean over seeds):")
@@ -121,6 +140,9 @@ def main() -> None:
         print(wide.round(4).to_string())
         print("mean true value relative to ips's at the same T:")
         print(means.div(means["ips"], axis=0).round(4).to_string())
+        if "ips" in objectives:
+            print("paired by seed, each objective's true value less ips's: mean (standard error)")
+            print(_paired_against_ips(frame, objectives).to_string())
         print("mean seconds per fit (T = 20):")
         print(table[table["T"] == max(T_VALUES)].pivot_table(
             index=["setting", "n"], columns="objective", values="seconds").round(2).to_string())

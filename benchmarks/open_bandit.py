@@ -2,7 +2,7 @@
 as Open Bandit Pipeline ships it: ipower_cvx's default fit beside Vowpal Wabbit's contextual
 bandit learner and Open Bandit Pipeline's IPWLearner on the same rows, in one process.
 
-Run:  python benchmarks/open_bandit.py
+Run:  python benchmarks/open_bandit.py [--skip-load]
 
 Needs the peers, which are benchmark-only dependencies, never the package's::
 
@@ -29,11 +29,16 @@ What is timed, each from the same logged rows:
   example), fit on the rounds with a click, its own reduction of the policy learning problem.
 
 Beside the times: each learned policy's in-sample IPS estimate (the same rows it was learned on:
-optimistic for all three alike; a held-out comparison belongs to the trust issue).
+optimistic for all three alike). Then the time split (the first 70% of the rounds by timestamp
+to learn on, the last 30% to estimate on, IPS uncapped): ipower_cvx's default fit per feature
+route, and the preprocessed route's fit beside VW's on the same training rounds, quiet, with one
+core busy (a plain Python loop in another process) and with a second default fit running in
+another process, each against its own quiet time and against VW in the same load.
 """
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 import tempfile
@@ -95,25 +100,28 @@ def run_ipower(path: Path, frame: pd.DataFrame) -> dict:
             "passes": int(fit.history_["passes"].sum())}
 
 
-def run_vw(frame: pd.DataFrame, n_actions: int) -> dict:
+def run_vw(frame: pd.DataFrame, n_actions: int, scored: pd.DataFrame | None = None) -> dict:
+    """VW learns on ``frame``; its IPS on ``scored`` (by default the same rows)."""
     from vowpalwabbit import Workspace
+
+    def shared(x: np.ndarray) -> str:
+        return "shared |s " + " ".join(f"f{j}:{v:g}" for j, v in enumerate(x) if v)
 
     X = frame.filter(like="x_").to_numpy()
     t0 = time.perf_counter()
     vw = Workspace("--cb_explore_adf --quiet")
     actions, cost, prob = frame["action"].to_numpy(), -frame["reward"].to_numpy(), frame["propensity"].to_numpy()
     for i in range(len(frame)):
-        shared = "shared |s " + " ".join(f"f{j}:{v:g}" for j, v in enumerate(X[i]) if v)
-        lines = [shared] + [(f"0:{cost[i]:g}:{prob[i]:g} " if k == actions[i] else "") + f"|a item{k}"
-                            for k in range(n_actions)]
+        lines = [shared(X[i])] + [(f"0:{cost[i]:g}:{prob[i]:g} " if k == actions[i] else "")
+                                  + f"|a item{k}" for k in range(n_actions)]
         vw.learn(lines)
     seconds = time.perf_counter() - t0
-    proba = np.empty((len(frame), n_actions))
-    for i in range(len(frame)):
-        shared = "shared |s " + " ".join(f"f{j}:{v:g}" for j, v in enumerate(X[i]) if v)
-        proba[i] = vw.predict([shared] + [f"|a item{k}" for k in range(n_actions)])
+    scored = frame if scored is None else scored
+    Z = scored.filter(like="x_").to_numpy()
+    proba = np.array([vw.predict([shared(z)] + [f"|a item{k}" for k in range(n_actions)])
+                      for z in Z])
     vw.finish()
-    return {"learner": "vw --cb_explore_adf", "seconds": seconds, "ips_in_sample": ips(frame, proba)}
+    return {"learner": "vw --cb_explore_adf", "seconds": seconds, "ips_in_sample": ips(scored, proba)}
 
 
 def run_obp(feedback: dict, frame: pd.DataFrame) -> dict:
@@ -176,7 +184,67 @@ def time_split(preprocessed: pd.DataFrame, raw: pd.DataFrame, tmp: Path) -> pd.D
     return pd.DataFrame(rows).set_index("route")
 
 
+def vw_time_split(frame: pd.DataFrame, n_actions: int) -> dict:
+    """Vowpal Wabbit's --cb_explore_adf on the training rounds (``held`` False), as
+    :func:`run_vw`; its held-out IPS on the others."""
+    train, held = frame[~frame["held"]], frame[frame["held"]]
+    fitted = run_vw(train, n_actions, held)
+    return {"seconds": fitted["seconds"], "held-out IPS": fitted["ips_in_sample"]}
+
+
+def ipower_time_split(path: Path) -> dict:
+    from ipower_cvx import IPower
+
+    t0 = time.perf_counter()
+    fit = IPower(policy="softmax", iterations=5, holdout_column="held").fit(path)
+    return {"seconds": time.perf_counter() - t0, "held-out IPS": fit.holdout_estimate_.ips,
+            "passes": int(fit.history_["passes"].sum())}
+
+
+#: what runs beside the timed fits: nothing, a plain Python loop (one core busy), or the same
+#: default fit over and over in another process (two fits on a shared server)
+LOADS = {"quiet": None, "one core busy": "while True: pass",
+         "a second fit beside": ("from ipower_cvx import IPower\nwhile True:\n"
+                                 "    IPower(policy='softmax', iterations=5, "
+                                 "holdout_column='held').fit({path!r})")}
+
+
+def under_load(frame: pd.DataFrame, path: Path, n_actions: int, repeats: int = 3
+               ) -> pd.DataFrame:
+    """The time-split fits, ipower_cvx's default T = 5 and VW's, under each of :data:`LOADS`
+    (the median of ``repeats`` runs each); each one's seconds against its quiet time and
+    ipower_cvx's against VW's in the same load."""
+    rows = []
+    for load, code in LOADS.items():
+        beside = None if code is None else subprocess.Popen(
+            [sys.executable, "-c", code.format(path=str(path))])
+        try:
+            time.sleep(0 if beside is None else 3)  # its imports done, its work under way
+            ours = [ipower_time_split(path) for _ in range(repeats)]
+            theirs = [vw_time_split(frame, n_actions) for _ in range(repeats)]
+        finally:
+            if beside is not None:
+                beside.kill()
+                beside.wait()
+        rows.append({"load": load,
+                     "ipower_cvx seconds": float(np.median([r["seconds"] for r in ours])),
+                     "vw seconds": float(np.median([r["seconds"] for r in theirs])),
+                     "ipower_cvx held-out IPS": ours[0]["held-out IPS"],
+                     "vw held-out IPS": theirs[0]["held-out IPS"],
+                     "passes": ours[0]["passes"]})
+    table = pd.DataFrame(rows).set_index("load")
+    table["ipower_cvx / vw"] = table["ipower_cvx seconds"] / table["vw seconds"]
+    for who in ("ipower_cvx", "vw"):
+        table[f"{who} / its quiet"] = table[f"{who} seconds"] / table.loc["quiet",
+                                                                         f"{who} seconds"]
+    return table
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skip-load", action="store_true",
+                        help="leave out the time-split fits under load")
+    args = parser.parse_args()
     feedback = open_bandit_feedback()
     frame = to_frame(feedback)
     raw = raw_frame()
@@ -189,6 +257,11 @@ def main() -> None:
         rows = [run_ipower(path, frame), run_vw(frame, feedback["n_actions"]),
                 run_obp(feedback, frame)]
         split = time_split(frame, raw, Path(tmp))
+        loads = None
+        if not args.skip_load:
+            held_path = Path(tmp) / "open_bandit_held.parquet"
+            frame.to_parquet(held_path, index=False)
+            loads = under_load(frame, held_path, feedback["n_actions"])
     table = pd.DataFrame(rows).set_index("learner")
     reference = table.loc["vw --cb_explore_adf", "seconds"]
     table["seconds / vw"] = table["seconds"] / reference
@@ -201,6 +274,10 @@ def main() -> None:
         print(f"\nTime split: the last 30% of the rounds by timestamp held out "
               f"({int(raw['held'].sum()):,} rounds); ipower_cvx's default fit per route:")
         print(split)
+        if loads is not None:
+            print("\nThe preprocessed route's time split, ipower_cvx's default T = 5 fit from the "
+                  "file beside VW's on the same training rounds (medians of 3), under load:")
+            print(loads)
 
 
 if __name__ == "__main__":

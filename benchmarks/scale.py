@@ -1,6 +1,7 @@
 """The model strategy at scale: data-pass speed, time per outer iteration, peak memory.
 
 Run:  python benchmarks/scale.py                 # 10^5, 10^6, 10^7 steps in memory
+      python benchmarks/scale.py --sizes "" --grid 1e6  # the grid of shapes alone
       python benchmarks/scale.py --streamed 5e7  # plus a streamed Parquet log of 5x10^7 steps
 
 Each size runs in a fresh subprocess, so its peak RSS is its own. The log is a logistic
@@ -27,6 +28,11 @@ first. Per size it prints, every comparison measured side by side in the same pr
   file's first 1,000 rows: Python start-up, imports, argument checks), ``cli_read_s``
   (pyarrow's read), each the median of 5 runs, and ``cli_first_row_over_arrow`` = (first row
   - fixed) / read; ``cli_import_s``, the imports alone.
+
+``--grid N``: at N rows, each logging policy (uniform, logistic, skewed: logits scaled by 0, 1,
+4) with clicks for rewards, rare (0.3%) and common (50%): the T = 1, cv = 0 fit and its inner
+step beside scikit-learn's newton-cholesky on the same weighted rows (``prob_gap``, the largest
+difference in probability), and the default T = 5 fit; the worst and the best ratio.
 
 ``--streamed N`` writes an N-row bandit log (one step per rollout; ``--rollout-length L`` for
 rollouts of L steps) to Parquet in row groups of 2^20 rows (a temporary directory, or
@@ -59,16 +65,27 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def make_frame(n: int, seed: int, rollout_length: int | None = None, offset: int = 0) -> pd.DataFrame:
-    """n logged steps of a logistic logging policy; rollouts of ``rollout_length`` steps."""
+#: the grid's logging policies: the scale of the logging policy's logits
+LOGGING = {"uniform": 0.0, "logistic": 1.0, "skewed": 4.0}
+
+
+def make_frame(n: int, seed: int, rollout_length: int | None = None, offset: int = 0,
+               logging: str = "logistic", rate: float | None = None) -> pd.DataFrame:
+    """n logged steps of a logistic logging policy (logits scaled by LOGGING[logging]);
+    rollouts of ``rollout_length`` steps. Rewards: the right action plus noise, clipped at 0;
+    or, with ``rate``, clicks (0/1) with about that share positive, likelier for the right
+    action."""
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(n, N_FEATURES))
-    z = x @ np.array([0.5, -0.3, 0.2, 0.0]) + 0.1
+    z = LOGGING[logging] * (x @ np.array([0.5, -0.3, 0.2, 0.0]) + 0.1)
     p_right = 1 / (1 + np.exp(-z))
     action = (rng.random(n) < p_right).astype(np.int64)
     propensity = np.where(action == 1, p_right, 1 - p_right)
     best = (x[:, 0] - x[:, 2] > 0).astype(np.int64)
-    reward = np.clip((action == best) + 0.3 * rng.normal(size=n), 0.0, None)
+    if rate is None:
+        reward = np.clip((action == best) + 0.3 * rng.normal(size=n), 0.0, None)
+    else:
+        reward = (rng.random(n) < rate * np.where(action == best, 1.5, 0.5)).astype(np.float64)
     frame = pd.DataFrame(x, columns=[f"x_{j}" for j in range(N_FEATURES)])
     if rollout_length:
         rows = offset + np.arange(n)
@@ -172,6 +189,48 @@ def run_in_memory(n: int) -> dict:
         out["rel_gap_exact"] = float(np.linalg.norm(fast.params - exact.params)
                                      / np.linalg.norm(exact.params))
     tmp.cleanup()
+    return out
+
+
+def run_grid_shape(n: int, logging: str, rate: float) -> dict:
+    """One shape of the grid: the T = 1, cv = 0 fit from a LoggedData and its inner step,
+    beside scikit-learn's newton-cholesky on the same weighted rows (those of c_i > 0), and the
+    default T = 5 fit (cv 0.99, cap 20)."""
+    from sklearn.linear_model import LogisticRegression
+
+    from ipower_cvx import IPower, LoggedData, LogisticPolicy
+    from ipower_cvx.bounds import OffPolicyEstimator
+    from ipower_cvx.datapass import InMemory
+    from ipower_cvx.program import solve_model
+
+    frame = make_frame(n, seed=1, logging=logging, rate=rate)
+    data = LoggedData.from_frame(frame)
+    out = {"shape": f"{n:.0e}:{logging}:{rate}", "positive": float((frame["reward"] > 0).mean())}
+    t0 = time.perf_counter()
+    fit = IPower("logistic", iterations=1, cv=0.0, cap=None, l2=L2).fit(data)
+    out["fit_s"] = time.perf_counter() - t0
+    out["passes"] = int(fit.history_["passes"].sum())
+    start = LogisticPolicy(features=data.feature_names)
+    bound = OffPolicyEstimator(InMemory(data), start).surrogate(start.params, cap=None, cv=0.0,
+                                                                l2=L2)
+    t0 = time.perf_counter()
+    solve_model(bound)
+    out["step_s"] = time.perf_counter() - t0
+    keep = bound.coef > 0
+    X1 = np.column_stack([frame.filter(like="x_").to_numpy(), np.ones(n)])
+    t0 = time.perf_counter()
+    sk = LogisticRegression(solver="newton-cholesky", C=1 / (2 * L2), fit_intercept=False,
+                            tol=1e-10, max_iter=100).fit(X1[keep], frame["action"][keep],
+                                                         sample_weight=bound.coef[keep])
+    out["sklearn_s"] = time.perf_counter() - t0
+    out["fit_over_sklearn"] = out["fit_s"] / out["sklearn_s"]
+    out["step_over_sklearn"] = out["step_s"] / out["sklearn_s"]
+    out["prob_gap"] = float(np.abs(fit.policy_.predict_proba(X1[:, :-1])[:, 1]
+                                   - sk.predict_proba(X1)[:, 1]).max())
+    t0 = time.perf_counter()
+    default = IPower("logistic", iterations=5).fit(data)
+    out["default_T5_s"] = time.perf_counter() - t0
+    out["default_T5_passes"] = int(default.history_["passes"].sum())
     return out
 
 
@@ -283,6 +342,10 @@ def main() -> None:
     parser.add_argument("--path", help="where to write the streamed log (default: a temp dir)")
     parser.add_argument("--cache-dir", help="also run the streamed log with its decoded pieces "
                         "cached in this folder (ParquetStream(cache_dir=...))")
+    parser.add_argument("--grid", type=float, metavar="N", help="also run the grid of logging "
+                        "policies (uniform, logistic, skewed) and reward rates (0.3%%, 50%%) "
+                        "at N rows, T = 1 beside scikit-learn")
+    parser.add_argument("--grid-shape", help=argparse.SUPPRESS)
     parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--stream-file", help=argparse.SUPPRESS)
     parser.add_argument("--cli-file", help=argparse.SUPPRESS)
@@ -290,6 +353,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.one:
         print(json.dumps(run_in_memory(int(args.one))))
+        return
+    if args.grid_shape:
+        n, logging, rate = args.grid_shape.split(":")
+        print(json.dumps(run_grid_shape(int(float(n)), logging, float(rate))))
         return
     if args.cli_file:
         print(json.dumps(cli_first_row(Path(args.cli_file))))
@@ -309,6 +376,15 @@ def main() -> None:
         growth = (last["iter_s"] / first["iter_s"]) / (last["steps"] / first["steps"])
         print(f"time per iteration grows {growth:.2f}x as fast as the rows "
               f"({first['steps']:.0e} -> {last['steps']:.0e}; 1.00 is linear)")
+    if args.grid:
+        grid = pd.DataFrame([_child(["--grid-shape", f"{args.grid}:{logging}:{rate}"])
+                             for logging in LOGGING for rate in (0.003, 0.5)]).set_index("shape")
+        with pd.option_context("display.width", 200, "display.max_columns", 30,
+                               "display.float_format", "{:.4g}".format):
+            print(grid)
+        for column in ("fit_over_sklearn", "step_over_sklearn"):
+            print(f"{column}: worst {grid[column].max():.2f} ({grid[column].idxmax()}), "
+                  f"best {grid[column].min():.2f} ({grid[column].idxmin()})")
     if args.streamed:
         n = int(args.streamed)
         with tempfile.TemporaryDirectory() as tmp:

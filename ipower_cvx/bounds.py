@@ -41,6 +41,7 @@ from .estimators import (Estimate, WeightMoments, estimate, importance_weights, 
                          optimal_baseline)
 from .logs import LoggedData
 from .policies import Policy
+from .policies.softmax import Contexts
 from .terms import ExpAffineTerms, LoggedLogTerms, Term
 
 class _Bound:
@@ -553,6 +554,10 @@ def _row_coefficients(chunk, bound: RowBound):
         nonzero = found[2] != 0  # rows of c = 0 add nothing to any term: left out
         if not nonzero.all():
             found = tuple(part[nonzero] for part in found)
+        # every pass of the bound then works per distinct context, where they repeat
+        contexts = Contexts.of(found[0]) if bound.anchor.groups_contexts else None
+        if contexts is not None:
+            found = (contexts, *found[1:])
         chunk.__dict__["_coefficients"] = (bound, found)
     return found
 
@@ -562,6 +567,8 @@ def _coefficients_of(chunk, bound: RowBound):
     phi = chunk.design(bound.anchor)
     anchor_loglik = bound.anchor.log_prob(phi, d.actions)
     w = importance_weights(anchor_loglik - d.log_propensities, bound.cap)
+    if chunk.counts is not None:  # merged rows (in memory): each counts its multiplicity
+        w = w * chunk.counts
     return phi, d.actions, (d.rewards - bound.baseline) * w / bound.n_logged, anchor_loglik
 
 
@@ -571,7 +578,8 @@ def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, cost: in
     d = chunk.data
     log_w = (None if policy is None
              else policy.log_prob(chunk.design(policy), d.actions) - d.log_propensities)
-    return WeightMoments.of(d.rewards if cost is None else d.costs[:, cost], log_w, cap)
+    return WeightMoments.of(d.rewards if cost is None else d.costs[:, cost], log_w, cap,
+                            chunk.counts)
 
 
 def _anchor_sums(c: np.ndarray, loglik: np.ndarray) -> np.ndarray:
@@ -612,19 +620,13 @@ def _chunk_row_hvp(chunk, bound: RowBound, policy: Policy, vectors: np.ndarray) 
     point = policy.params.tobytes()
     cached = chunk.__dict__.get("_row_hvp") if chunk.persistent else None
     if cached is None or cached[0] is not bound or cached[1] != point:
-        positive = np.maximum(c, 0.0)
         e = (bound.anchor.exp_affine_values(phi, actions, c, policy.params - bound.anchor.params)
              if (c < 0).any() else None)
-        cached = (bound, point, positive, policy.hvp_state(phi, actions, positive), e)
+        cached = (bound, point, policy.row_hvp_state(phi, actions, np.maximum(c, 0.0), e,
+                                                     bound.anchor))
         if chunk.persistent:
             chunk.__dict__["_row_hvp"] = cached
-    positive, state, e = cached[2:]
-    out = policy.weighted_hvp(phi, actions, positive, vectors, state)
-    if e is not None:
-        along = bound.anchor.grad_dot(phi, actions, vectors)  # g_i . v_j
-        for j in range(vectors.shape[1]):  # sum_i e_i g_i (g_i . v_j)
-            out[:, j] += bound.anchor.weighted_terms(phi, actions, e * along[:, j], order=1)[1]
-    return out
+    return policy.row_hvp(phi, actions, cached[2], vectors)
 
 
 @dataclass(frozen=True, eq=False)
@@ -692,7 +694,8 @@ class RowwiseSurrogate(_Bound):
 
 class RowwiseEstimator:
     """The importance-sampled estimator of a one-step log (every rollout a single row) read
-    streamed or on Dask, with nothing of the log's length on the driver: estimates come from
+    streamed or on Dask, with nothing of the log's length on the driver (or in memory, where
+    the per-rollout bound's exp-affine gradients would outgrow the rows): estimates come from
     :class:`~ipower_cvx.estimators.WeightMoments` summed over the pieces, the bound from
     :class:`RowwiseSurrogate`. The same interface as :class:`OffPolicyEstimator` (``at``,
     ``surrogate``, ``logging_estimate``, ``cost_estimate``), budgets excepted."""
@@ -701,7 +704,8 @@ class RowwiseEstimator:
         if not source.one_step:
             raise TypeError("RowwiseEstimator takes a log whose rollouts are single rows")
         self.source, self.policy = source, policy
-        self.n_logged = source.n_rollouts
+        # (in memory, merged rows count their multiplicities; streamed, each row once)
+        self.n_logged = source.totals.n_logged if source.in_memory else source.n_rollouts
         self.return_range = source.return_range
         self.costs = None  # no per-rollout vectors: budgets need OffPolicyEstimator
 

@@ -29,6 +29,7 @@ from .estimators import Estimate
 from .features import Encoding, Features
 from .logs import LoggedData
 from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules
+from .narrowing import Narrowing
 from .objectives import Objective, doubly_robust, with_dr
 from .params import PARAMS, check_all, numpydoc
 from .policies import FAMILIES, GreedyPolicy, Policy
@@ -212,6 +213,9 @@ class IPower:
             self.gate_ = deploy_gate(estimator_of(args, fit.held[SAFETY], fit.start),
                                      self.policy_, args, fit.constraints,
                                      (fit.train, *fit.held.values()))
+        if fit.narrowing is not None:  # the estimates above are the narrow policy's: the same
+            self.policy_ = fit.narrowing.widened(self.policy_)
+            self.path_ = fit.narrowing.widened_params(self.path_)
 
     def _greedy_estimates(self, fit: Prepared, stochastic: Policy, held_out: HeldOut | None
                           ) -> tuple[Estimate | None, Estimate | None]:
@@ -262,6 +266,7 @@ class Prepared:
     held_q: dict[int, QValues]
     strategy: str
     constraints: tuple[Constraint, ...]  # resolved: their levels set
+    narrowing: Narrowing | None = None  # a sparse design's untouched columns, set aside
 
     @property
     def cost(self) -> int:
@@ -294,8 +299,13 @@ class Prepared:
 def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
     """Everything the loop needs, checked before its first pass."""
     split = _split(args)
-    source, train, whole, held = _sources(args, data, split)
+    train, whole, held = _parts(args, data, split)
     start = _start(args, whole, train)
+    narrowing = Narrowing.of(train, start)
+    if narrowing is not None:  # the same fit, on the columns the training rows touch
+        train, start = narrowing.part(train), narrowing.narrow
+        held = {code: narrowing.part(part) for code, part in held.items()}
+    source = _merged(args, train)
     _check_pass_memory(start, source)
     strategy = _resolve_strategy(args, source, start)
     estimator = estimator_of(args, source, start, strategy)
@@ -303,7 +313,13 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
     _check_memory(args, strategy, start, estimator)
     return Prepared(args=args, source=source, train=train, held=held, start=start,
                     estimator=estimator, goal=goal, q=q, held_q=held_q, strategy=strategy,
-                    constraints=tuple(b.resolved(estimator) for b in args.constraints))
+                    constraints=tuple(b.resolved(estimator) for b in args.constraints),
+                    narrowing=narrowing)
+
+
+#: in memory, the per-rollout bound holds each exp-affine row's log-likelihood gradient; past
+#: this many floats of them the row-wise bound, which recomputes them from the rows, is faster
+ROWWISE_FLOATS = 1 << 22
 
 
 def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy,
@@ -314,8 +330,9 @@ def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy,
     design's in memory under the model strategy: the per-rollout bound would hold each
     exp-affine row's gradient densely (n_exp x n_params); the exact strategy's program needs
     the per-rollout one (``strategy`` None: estimates only, as for a held-out part)."""
+    wide = source.n_rollouts * start.n_params > ROWWISE_FLOATS
     rowwise = (source.one_step and not args.constraints and args.objective.streams
-               and (not source.in_memory or _sparse(start) and strategy == "model"))
+               and (not source.in_memory or strategy == "model" and (_sparse(start) or wide)))
     return (RowwiseEstimator if rowwise else OffPolicyEstimator)(source, start)
 
 
@@ -334,11 +351,10 @@ def _split(args: SimpleNamespace) -> Split | None:
                  safety=args.safety is not None)
 
 
-def _sources(args: SimpleNamespace, data: LoggedData | DataSource, split: Split | None
-             ) -> tuple[DataSource, DataSource, DataSource, dict[int, DataSource]]:
-    """The data as the loop's pass back end (the training part; in memory, bandit rows
-    repeated merged), the training part as logged, the whole log as logged (for checks and
-    messages that count rows), and the held-out parts by code."""
+def _parts(args: SimpleNamespace, data: LoggedData | DataSource, split: Split | None
+           ) -> tuple[DataSource, DataSource, dict[int, DataSource]]:
+    """The training part as logged, the whole log as logged (for checks and messages that
+    count rows), and the held-out parts by code."""
     whole = _as_source(args, data)
     if (split is not None and split.column is not None and isinstance(whole, InMemory)
             and whole.data.marked is None):
@@ -349,10 +365,16 @@ def _sources(args: SimpleNamespace, data: LoggedData | DataSource, split: Split 
         codes = (SELECTION, SAFETY) if split.safety else (SELECTION,)
         train = part_of(whole, split, TRAIN)
         held = {code: part_of(whole, split, code) for code in codes}
+    return train, whole, held
+
+
+def _merged(args: SimpleNamespace, train: DataSource) -> DataSource:
+    """The loop's pass back end: the training part, in memory its bandit rows repeated
+    merged."""
     # precomputed q columns belong to input rows: identical rows may carry different q
     merge = args.compress and not isinstance(args.reward_model, QTable)
     merged = compress(train.data) if train.in_memory and merge else None
-    return (InMemory(*merged) if merged is not None else train), train, whole, held
+    return InMemory(*merged) if merged is not None else train
 
 
 def _as_source(args: SimpleNamespace, data: Any) -> DataSource:

@@ -164,3 +164,63 @@ def test_a_budget_on_a_streamed_one_step_log_builds_the_per_rollout_totals(tmp_p
     streamed = IPower(**kwargs).fit(source)
     assert "totals" in source.__dict__
     _close(streamed.path_, memory.path_, rtol=1e-8)
+
+
+@pytest.mark.parametrize("case", ["softmax", "logistic"])
+def test_merged_rows_in_memory_count_their_multiplicities_row_by_row(case, tmp_path):
+    """In memory the row-wise bound also serves merged logs (wide ones, see
+    optimizer.ROWWISE_FLOATS): a merged row counts its multiplicity, as in the per-rollout
+    bound of the same rows, and both equal the bound of the log as logged."""
+    from ipower_cvx.datapass import InMemory, compress
+
+    data, _, logging = _bandit(case, tmp_path, n=60)
+    repeated = data.steps(np.tile(np.arange(60), 3), rollout_ids=np.arange(180),
+                          starts=np.arange(180))
+    merged = InMemory(*compress(repeated))
+    assert merged.n_rollouts == 60 and merged.totals.n_logged == 180
+    zero = logging.with_params(np.zeros(logging.n_params))
+    anchor = random_params(zero, np.random.default_rng(2), scale=0.3)
+    theta = random_params(zero, np.random.default_rng(3), scale=0.3)
+    vectors = np.random.default_rng(4).normal(size=(zero.n_params, 2))
+    rowwise = RowwiseEstimator(merged, zero)
+    for reference in (OffPolicyEstimator(merged, zero), OffPolicyEstimator(repeated, zero)):
+        for key, value in reference.at(anchor, 2.0).estimate.to_dict().items():
+            assert rowwise.at(anchor, 2.0).estimate.to_dict()[key] == pytest.approx(
+                value, rel=1e-10, nan_ok=True), key
+        a = reference.surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
+        b = rowwise.surrogate(anchor, cap=2.0, cv=0.9, l2=1e-2)
+        for x, y in zip(b.model(theta, 2), a.model(theta, 2)):
+            _close(x, y)
+        _close(b.hvp(theta, vectors), a.model(theta)[2] @ vectors)
+
+
+@pytest.mark.parametrize("cv", [0.0, 0.9])
+def test_softmax_row_terms_by_distinct_context_equal_the_per_rollout_bound(cv):
+    """Contexts that repeat (12 distinct over 300 rows): in memory the row-wise softmax bound
+    works per context (policies.softmax.Contexts); its value, gradient, Hessian blocks and
+    Hessian-vector products equal the per-rollout bound's, built from every row's gradient."""
+    from ipower_cvx.datapass import InMemory
+    from ipower_cvx.policies import SoftmaxPolicy
+    from ipower_cvx.policies.softmax import Contexts
+
+    rng = np.random.default_rng(6)
+    pool = rng.normal(size=(12, 2))
+    X = pool[rng.integers(0, 12, 300)]
+    logging = SoftmaxPolicy(rng.normal(size=(4, 3)) * 0.5, features=["x_0", "x_1"])
+    actions, logp = logging.sample(X, rng)
+    frame = pd.DataFrame(X, columns=["x_0", "x_1"]).assign(
+        action=actions.astype(int), log_propensity=logp,
+        reward=(rng.random(300) < 0.3) + np.abs(rng.normal(size=300)) * 0.1)
+    source = InMemory(LoggedData.from_frame(frame))
+    zero = logging.with_params(np.zeros(logging.n_params))
+    anchor, theta = (random_params(zero, np.random.default_rng(s), scale=0.3) for s in (7, 8))
+    vectors = rng.normal(size=(zero.n_params, 3))
+    a = OffPolicyEstimator(source, zero).surrogate(anchor, cap=3.0, cv=cv, l2=1e-2)
+    b = RowwiseEstimator(source, zero).surrogate(anchor, cap=3.0, cv=cv, l2=1e-2)
+    assert (a.coef < 0).any() == (cv > 0)
+    for point in (anchor, theta):
+        for blocks in (False, True):
+            for x, y in zip(b.model(point, 2, blocks), a.model(point, 2, blocks)):
+                _close(x, y)
+        _close(b.hvp(point, vectors), a.model(point)[2] @ vectors)
+    assert isinstance(source.chunks[0].__dict__["_coefficients"][1][0], Contexts)

@@ -171,6 +171,61 @@ def test_a_sparse_fit_is_the_fit_on_the_dense_matrix_built_by_hand(family, bits)
         fits[1].history_["ips"].to_numpy(), rel=1e-9)
 
 
+@pytest.mark.parametrize("family, levels, bits, dense", [("softmax", 30, 8, True),
+                                                        ("logistic", 150, 10, False)])
+def test_a_fit_on_the_columns_the_training_rows_touch_is_the_whole_fit(family, levels, bits,
+                                                                       dense):
+    """Hashed buckets no training row touches are set aside (ipower_cvx.narrowing), the
+    narrow design held dense up to SPARSE_WIDTH columns, CSR beyond: the fit equals the fit
+    on the whole matrix built by hand, held-out rows that touch those buckets included."""
+    from ipower_cvx.optimizer import prepare
+
+    frame = _log(1200)
+    if family == "logistic":
+        frame = frame.assign(action=frame["action"] % 2, propensity=0.5)
+    rng = np.random.default_rng(5)
+    held = np.arange(len(frame)) >= 840
+    new = held & (rng.random(len(frame)) < 0.3)  # levels only held-out rows have
+    frame["city"] = np.where(new, [f"new{i}" for i in range(len(frame))],
+                             [f"c{v}" for v in rng.integers(0, levels, len(frame))])
+    frame["held"] = held
+    columns = (*CATEGORICAL, "city")
+    data = LoggedData.from_frame(frame, features=Encoding(columns, hash_bits=bits, sparse=True),
+                                 holdout_column="held")
+    hashed = _hashed_by_hand(frame, list(columns), bits)
+    untouched = ~(hashed[~held] != 0).any(axis=0)
+    assert untouched.sum() > (1 << bits) // 2 and (hashed[held][:, untouched] != 0).any()
+    names = [f"h{k}" for k in range(1 << bits)]
+    hand = pd.concat([frame[["x_0"]], pd.DataFrame(hashed, columns=names, index=frame.index),
+                      _outcomes(frame), frame[["held"]]], axis=1)
+    by_hand = LoggedData.from_frame(hand, features=["x_0", *names], holdout_column="held")
+    settings = dict(policy=family, iterations=3, holdout_column="held")
+    narrowing = prepare(IPower(**settings).check_params(), data).narrowing
+    assert narrowing is not None and narrowing.dense == dense
+    fits = [IPower(**settings).fit(d) for d in (data, by_hand)]
+    wide = np.append(False, untouched)  # the design's columns: x_0, the buckets (then the 1)
+    assert np.all(fits[0].policy_.theta[..., :-1][..., wide] == 0)
+    np.testing.assert_allclose(fits[0].policy_.theta, fits[1].policy_.theta, atol=1e-8)
+    np.testing.assert_allclose(fits[0].path_, fits[1].path_, atol=1e-8)
+    for column in ("ips", "holdout_ips", "holdout_ess"):
+        assert fits[0].history_[column].to_numpy() == pytest.approx(
+            fits[1].history_[column].to_numpy(), rel=1e-8), column
+
+
+def test_a_start_with_a_weight_on_an_untouched_column_is_not_narrowed():
+    from ipower_cvx.datapass import InMemory
+    from ipower_cvx.narrowing import Narrowing
+
+    frame = _log(300)
+    data = LoggedData.from_frame(frame, features=Encoding(tuple(CATEGORICAL), hash_bits=8))
+    start = SoftmaxPolicy(features=data.feature_names, n_actions=3)
+    assert Narrowing.of(InMemory(data), start) is not None
+    untouched = np.flatnonzero(~(data.design(False).toarray() != 0).any(axis=0))
+    theta = start.theta.copy()
+    theta[1, untouched[0]] = 0.5
+    assert Narrowing.of(InMemory(data), start.with_params(theta.ravel())) is None
+
+
 def test_memory_follows_the_non_zeros():
     """One value and one 32-bit column index per numeric and categorical column and row, and
     the 1: the CSR matrix's bytes, whatever the number of levels."""

@@ -38,6 +38,9 @@ class Chunk:
     #: the step values, in the order of ``data``'s steps, of a validated piece of a log with a
     #: step column (for the check of repeated pairs across pieces); None otherwise
     steps: np.ndarray | None = None
+    #: the multiplicity of each of its rollouts, when identical rows were merged (in memory,
+    #: see :func:`~ipower_cvx.datapass.compress`); None: each counts once
+    counts: np.ndarray | None = None
 
     @property
     def rollouts(self) -> np.ndarray | slice:

@@ -52,14 +52,15 @@ class InMemory(DataSource):
                  batch_rows: int = BATCH_ROWS):
         self._data, self.batch_rows = data, batch_rows
         self.feature_names = data.feature_names
-        counting = np.arange(min(batch_rows, data.n_rollouts))
-        self.chunks = [Chunk(_sub(data, r0, r1, counting), slice(r0, r1), persistent=True)
-                       for r0, r1 in _slices(data, batch_rows)]
-        self.piece_rows = max(chunk.data.n_steps for chunk in self.chunks)
         merged = counts is not None
         # all 1 unless merged: a read-only view of one number, not a vector
         counts = (np.broadcast_to(1.0, (data.n_rollouts,)) if counts is None
                   else np.asarray(counts, float))
+        counting = np.arange(min(batch_rows, data.n_rollouts))
+        self.chunks = [Chunk(_sub(data, r0, r1, counting), slice(r0, r1), persistent=True,
+                             counts=counts[r0:r1] if merged else None)
+                       for r0, r1 in _slices(data, batch_rows)]
+        self.piece_rows = max(chunk.data.n_steps for chunk in self.chunks)
         self.one_step = data.n_rollouts == data.n_steps
         self.rounds = None if self.one_step else data.rounds
         self.return_range = (float(data.returns.min()), float(data.returns.max()))

@@ -173,6 +173,20 @@ class Policy(ABC):
     def with_params(self, params: np.ndarray) -> Policy:
         """A policy of the same family and shape at ``params``."""
 
+    @property
+    def param_inputs(self) -> np.ndarray:
+        """The design column each parameter multiplies, shape (n_params,); -1 for none (a
+        learned precision). Every family's weights are ``theta`` (..., n_inputs), row-major."""
+        return np.resize(np.arange(self.n_inputs), self.n_params)
+
+    def restricted(self, inputs: np.ndarray, features: Sequence[str]) -> Policy:
+        """This policy on the design columns ``inputs`` alone (ascending, the intercept's last
+        when it has one), the inputs named ``features``: its weights on the others dropped."""
+        theta: np.ndarray = self.theta  # type: ignore[attr-defined]  # (every family's)
+        # (features as given: a Features keeps the design sparse)
+        return self._from_spec(theta[..., inputs], features,  # type: ignore[arg-type]
+                               self.intercept, self._json_fields())
+
     def design(self, X: np.ndarray) -> np.ndarray:
         """Features (n, len(features)) -> design matrix (n, n_inputs); a sparse X gives a
         sparse (CSR) design."""
@@ -251,6 +265,32 @@ class Policy(ABC):
         if state is None:
             state = self.hvp_state(phi, actions, weights)
         return state @ vectors
+
+    #: whether the one-step bound's row terms (:meth:`row_bound_terms`, :meth:`row_hvp`,
+    #: :meth:`exp_affine_values`) also take the design's rows by distinct context
+    #: (:class:`~ipower_cvx.policies.softmax.Contexts`)
+    groups_contexts: ClassVar[bool] = False
+
+    def row_hvp_state(self, phi: np.ndarray, actions: np.ndarray, positive: np.ndarray,
+                      exp_values: np.ndarray | None, anchor: Policy) -> Any:
+        """What :meth:`row_hvp` needs at these parameters theta: the log terms' weights
+        ``positive`` (c_t >= 0, else 0) and the exp-affine terms' values e_t at theta
+        (:meth:`exp_affine_values`; None without such terms) of the one-step bound anchored at
+        ``anchor``."""
+        return positive, self.hvp_state(phi, actions, positive), exp_values, anchor
+
+    def row_hvp(self, phi: np.ndarray, actions: np.ndarray, state: Any,
+                vectors: np.ndarray) -> np.ndarray:
+        """The Hessian of :meth:`row_bound_terms` at theta times vectors (n_params, m):
+        sum_{c_t >= 0} c_t Hessian_t + sum_{c_t < 0} e_t g_t g_t^T, g_t = grad log pi_nu(a_t |
+        x_t); ``state`` is :meth:`row_hvp_state`'s."""
+        positive, own, e, anchor = state
+        out = self.weighted_hvp(phi, actions, positive, vectors, own)
+        if e is not None:
+            along = anchor.grad_dot(phi, actions, vectors)  # g_t . v_j
+            for j in range(vectors.shape[1]):  # sum_t e_t g_t (g_t . v_j)
+                out[:, j] += anchor.weighted_terms(phi, actions, e * along[:, j], order=1)[1]
+        return out
 
     def grad_dot(self, phi: np.ndarray, actions: np.ndarray, vectors: np.ndarray) -> np.ndarray:
         """g_t . v_j for g_t = grad log pi(a_t | x_t) and vectors (n_params, m): (n, m), without

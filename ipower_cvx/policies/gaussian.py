@@ -72,6 +72,11 @@ class GaussianPolicy(Policy):
         tau = 1.0 / self.sigma**2
         return np.append(self.theta * tau, tau)
 
+    @property
+    def param_inputs(self) -> np.ndarray:
+        inputs = np.arange(self.n_inputs)
+        return np.append(inputs, -1) if self.learn_sigma else inputs
+
     def with_params(self, params: np.ndarray) -> GaussianPolicy:
         params = np.asarray(params, dtype=np.float64)
         if not self.learn_sigma:

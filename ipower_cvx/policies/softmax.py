@@ -8,6 +8,7 @@ import numpy as np
 
 from .. import _memory
 from ..errors import MemoryLimitError, ParameterError, PolicyFileError
+from ..features import is_sparse
 from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, BLOCK_MAX, DiscretePolicy, _dense,
                    _softmax, _squares, _weighted_grams)
 
@@ -16,6 +17,43 @@ from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, BLOCK_MAX, DiscretePolicy, _d
 ITERATE_COPIES = 16
 #: the most rows of a piece the block preconditioner is summed over (see SoftmaxPolicy._grams)
 PRECONDITIONER_ROWS = 1 << 15
+
+
+class Contexts:
+    """A design's rows by distinct context: ``unique`` (u, d) and each row's index in it,
+    ``inverse`` (n,)."""
+
+    def __init__(self, unique: np.ndarray, inverse: np.ndarray):
+        self.unique, self.inverse = unique, inverse
+
+    @classmethod
+    def of(cls, phi) -> Contexts | None:
+        """The distinct rows of a dense design, or None when fewer than half its rows repeat
+        one (the grouping would cost more than it saves)."""
+        if is_sparse(phi) or phi.shape[0] < 2:
+            return None
+        unique, inverse = np.unique(phi, axis=0, return_inverse=True)
+        return cls(unique, inverse.ravel()) if 2 * unique.shape[0] <= phi.shape[0] else None
+
+    def total(self, weights: np.ndarray) -> np.ndarray:
+        """sum of ``weights`` over each context's rows, (u,)."""
+        return np.bincount(self.inverse, weights, minlength=self.unique.shape[0])
+
+    def sums(self, actions: np.ndarray, weights: np.ndarray, k: int
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Y (u, K): ``weights`` summed over each context's rows by their action, and its
+        row sums (u,)."""
+        u = self.unique.shape[0]
+        labels = np.bincount(self.inverse * k + actions, weights, minlength=u * k).reshape(u, k)
+        return labels, labels.sum(axis=1)
+
+    def rows(self) -> np.ndarray:
+        """The design itself, row by row."""
+        return self.unique[self.inverse]
+
+
+def _rows(phi):
+    return phi.rows() if isinstance(phi, Contexts) else phi
 
 
 class SoftmaxPolicy(DiscretePolicy):
@@ -183,6 +221,102 @@ class SoftmaxPolicy(DiscretePolicy):
             u *= weighted[rows, None, :]
             out += u.reshape(-1, m * k).T @ part
         return -out.reshape(m, k * d).T
+
+    # ------------------------------------------------ the one-step bound's rows, by context
+    # A log's contexts often repeat (categorical features: the Open Bandit sample's 5,050
+    # merged training rows hold 532 distinct ones). Given a design as :class:`Contexts`, the
+    # row terms below work per distinct context: each row adds its coefficient to its
+    # context's entry for its action (Y, u x K), and the Hessian of log pi does not depend on
+    # the action, so every sum over rows becomes one over contexts.
+    groups_contexts = True
+
+    def row_bound_terms(self, phi, actions, coef, anchor, anchor_log_prob, order=2,
+                        blocks=False):
+        if not isinstance(phi, Contexts) or order == 2 and not blocks:
+            return super().row_bound_terms(_rows(phi), actions, coef, anchor, anchor_log_prob,
+                                           order, blocks)
+        k = self.n_actions
+        x, a = phi.unique, np.asarray(actions).astype(np.int64)
+        log_p = self.log_probabilities(x)
+        p = np.exp(log_p)
+        labels, total = phi.sums(a, np.maximum(coef, 0.0), k)
+        value = float((labels * log_p).sum())
+        resid = labels - total[:, None] * p
+        weights = total[:, None] * p * (1.0 - p)  # -(the log terms' Hessian blocks)
+        if (coef < 0).any():
+            e = anchor.exp_affine_values(phi, a, coef, self.params - anchor.params)
+            q = anchor.probabilities(x)
+            value += float(e.sum())
+            exp_labels, exp_total = phi.sums(a, e, k)
+            resid += exp_labels - exp_total[:, None] * q
+            # sum_t e_t (1[a_t = k] - q_k)^2 per context: E_k (1 - 2 q_k) + S q_k^2
+            weights -= exp_labels * (1.0 - 2.0 * q) + exp_total[:, None] * q * q
+        grad = (resid.T @ x).ravel() if order >= 1 else None
+        hess = -self._grams(x, weights) if order >= 2 else None
+        return value, grad, hess
+
+    def exp_affine_values(self, phi, actions, coef, delta):
+        if not isinstance(phi, Contexts):
+            return super().exp_affine_values(phi, actions, coef, delta)
+        # g_t . delta = z_{t a_t} - q_t . z_t, z = x delta^T per context
+        z = phi.unique @ np.reshape(delta, self.theta.shape).T
+        mean = (self.probabilities(phi.unique) * z).sum(axis=1)
+        along = z[phi.inverse, np.asarray(actions).astype(np.int64)] - mean[phi.inverse]
+        with np.errstate(over="ignore"):
+            return np.where(coef < 0, coef * np.exp(along), 0.0)
+
+    def row_hvp_state(self, phi, actions, positive, exp_values, anchor):
+        x = _rows(phi) if not isinstance(phi, Contexts) else phi.unique
+        total = positive if not isinstance(phi, Contexts) else phi.total(positive)
+        p = _softmax(x @ self.theta.T)
+        q = None if exp_values is None else _softmax(x @ anchor.theta.T)
+        return p, p * total[:, None], q, exp_values, np.asarray(actions).astype(np.int64)
+
+    def row_hvp(self, phi, actions, state, vectors):
+        # one product phi_t . v_k for both kinds of term (u_tk): a log term adds
+        # -c_t p_tk (u_tk - p_t . u_t) phi_t to block k (as in weighted_hvp), an exp-affine
+        # one e_t s_t (1[a_t = k] - q_tk) phi_t, with q_t = pi_nu(. | x_t) and s_t = g_t . v
+        # = u_{t a_t} - q_t . u_t
+        if isinstance(phi, Contexts):
+            return self._context_hvp(phi, state, vectors)
+        k, d = self.theta.shape
+        p, weighted, q, e, a = state
+        m = vectors.shape[1]
+        flat = vectors.T.reshape(m * k, d).T  # (d, m K)
+        out = np.zeros((m * k, d))
+        step = max(1, _CACHE_ENTRIES // (m * k))
+        for s in range(0, phi.shape[0], step):
+            rows = slice(s, s + step)
+            part = phi[rows]
+            u = (part @ flat).reshape(-1, m, k)
+            r = u - np.einsum("tk,tmk->tm", p[rows], u)[:, :, None]
+            r *= -weighted[rows, None, :]
+            if e is not None:
+                taken = (np.arange(u.shape[0]), slice(None), a[rows])
+                along = u[taken] - np.einsum("tk,tmk->tm", q[rows], u)
+                along *= e[rows, None]
+                r -= along[:, :, None] * q[rows, None, :]
+                r[taken] += along
+            out += r.reshape(-1, m * k).T @ part
+        return out.reshape(m, k * d).T
+
+    def _context_hvp(self, contexts, state, vectors):
+        """:meth:`row_hvp` over the distinct contexts: the rows' exp-affine products s_t
+        summed into their context's entries."""
+        k, d = self.theta.shape
+        p, weighted, q, e, a = state
+        m = vectors.shape[1]
+        x, at = contexts.unique, contexts.inverse
+        u = (x @ vectors.T.reshape(m * k, d).T).reshape(-1, m, k)
+        r = u - np.einsum("ck,cmk->cm", p, u)[:, :, None]
+        r *= -weighted[:, None, :]
+        if e is not None:
+            along = u[at, :, a] - np.einsum("ck,cmk->cm", q, u)[at]  # (n, m)
+            along *= e[:, None]
+            for j in range(m):
+                labels, total = contexts.sums(a, along[:, j], k)
+                r[:, j, :] += labels - total[:, None] * q
+        return (r.reshape(-1, m * k).T @ x).reshape(m, k * d).T
 
     def grad_dot(self, phi, actions, vectors):
         # g_t . v = u_{t a_t} - p_t . u_t with u_tk = phi_t . v_k (v as K rows of d)
