@@ -62,6 +62,20 @@ def share(jobs: int, threads: int | None = None) -> int:
     return max(1, (threads or cores()) // max(1, jobs))
 
 
+#: a fit whose passes read fewer rows x parameters than this runs its BLAS on one thread: the
+#: products are too small for a second one to gain (measured on 2 cores, 2026-12-17, T = 5
+#: fits: the Open Bandit sample 0.63 s on one, 0.69 s on two; K = 80, d = 23, 10^5 rows 99 s
+#: and 105 s; logistic at 10^6 rows 3.6 s and 3.7 s), and beside other work two pools spin
+#: against each other (the Open Bandit sample with one core busy: 0.63 s on one, 2.4 s on two)
+SMALL_PASSES = 1 << 28
+
+
+def fit_threads(rows: int, params: int) -> int | None:
+    """The default BLAS pool of a fit over ``rows`` x ``params``: one thread for small passes
+    (:data:`SMALL_PASSES`), else None (:func:`blas_threads`' default, the cores)."""
+    return 1 if rows * params < SMALL_PASSES else None
+
+
 @contextmanager
 def blas_threads(threads: int | None = None) -> Iterator[int]:
     """The BLAS pools (OpenBLAS, MKL, BLIS) limited to ``threads`` inside the block

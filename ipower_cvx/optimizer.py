@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from . import _memory, history
-from ._threads import Adaptive, blas_threads
+from ._threads import Adaptive, blas_threads, fit_threads
 from .bounds import OffPolicyEstimator, RowwiseEstimator
 from .constraints import Budget, Constraint
 from .datapass import DataSource, InMemory, compress
@@ -149,15 +149,17 @@ class IPower:
         """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         args = self.check_params()
+        fit = prepare(args, data)
         auto = args.n_threads == "auto"
-        with blas_threads(None if auto else args.n_threads) as threads:  # never above the cores
+        threads = args.n_threads
+        if threads is None:  # the cores, or one for small passes
+            threads = fit_threads(fit.source.n_steps, fit.start.n_params)
+        with blas_threads(None if auto else threads) as limit:  # never above the cores
             # "auto": resized at each iteration to the cores other work leaves free
-            self._fit(args, data, Adaptive(threads) if auto else None)
+            self._fit(args, fit, Adaptive(limit) if auto else None)
         return self
 
-    def _fit(self, args: SimpleNamespace, data: LoggedData | DataSource,
-             adaptive: Adaptive | None) -> None:
-        fit = prepare(args, data)
+    def _fit(self, args: SimpleNamespace, fit: Prepared, adaptive: Adaptive | None) -> None:
         self.strategy_, self.n_rows_ = fit.strategy, fit.source.n_rollouts
         self.constraints_ = fit.constraints
         self.budget_level_ = fit.constraints[0].level if fit.constraints else None

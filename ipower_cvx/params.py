@@ -256,7 +256,8 @@ _CORE = (
           "'auto' to resize the pool at each outer iteration to the cores that other work "
           "leaves free (faster beside other work; the last bits of the result then depend on "
           "the load). Default: the cores this process may use (its affinity and its cgroup's "
-          "CPU quota).", kind="object", flag="--threads", metavar="N|auto",
+          "CPU quota), or one for a fit whose passes are small (rows x parameters under "
+          "2^28, where a second thread gains nothing).", kind="object", flag="--threads", metavar="N|auto",
           parse=lambda text: parse_threads(text)),
     Param("callback", None, "Called with each history row as soon as it exists.",
           kind="object", flag=None),

@@ -11,7 +11,7 @@ import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from ipower_cvx import IPower, LoggedData, ParameterError
-from ipower_cvx._threads import _cgroup_quota, blas_threads, cores, share
+from ipower_cvx._threads import _cgroup_quota, blas_threads, cores, fit_threads, share
 from ipower_cvx.simulators.bandit import BanditSimulator
 
 
@@ -45,13 +45,16 @@ def test_jobs_share_the_cores_and_never_ask_for_more():
 def test_the_fit_runs_in_the_pool_it_is_given():
     sim = BanditSimulator("softmax", 3, 4, 100, seed=0)
     data = LoggedData.from_frame(sim.sample(500, 1))
-    for threads, expected in ((1, 1), (None, min(cores(), max(_blas())))):
+    for threads, expected in ((1, 1), (2, min(cores(), 2, max(_blas()))),
+                              (None, 1)):  # (500 rows x 16 parameters: small passes)
         seen = []
         IPower(policy="softmax", iterations=2, n_threads=threads,
                callback=lambda row: seen.append(_blas())).fit(data)
         # every pool within the limit, the largest at it (a library built single-threaded
         # stays at 1)
         assert seen and all(max(sizes) == expected for sizes in seen)
+    # past SMALL_PASSES rows x parameters, by default the cores
+    assert fit_threads(1 << 14, 1 << 14) is None and fit_threads(500, 16) == 1
     with threadpool_limits(limits=1, user_api="blas"):  # a job's share is never raised
         seen = []
         IPower(policy="softmax", iterations=1, callback=lambda row: seen.append(_blas())).fit(data)
