@@ -1,6 +1,6 @@
 """The default fit beside other work, side by side in one run: quiet, with one core busy (a
 plain Python loop), and with a second fit running beside it, for the default (the cores this
-process may use), --threads auto (less those that other work keeps busy, measured at each outer
+process may use, or one for small passes: this log's), --threads auto (less those that other work keeps busy, measured at each outer
 iteration), 1 and 2.
 
 Run:  python benchmarks/threads.py [--rows 10000] [--repeats 3]

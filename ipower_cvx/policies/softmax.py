@@ -245,7 +245,7 @@ class SoftmaxPolicy(DiscretePolicy):
         weights = total[:, None] * p * (1.0 - p)  # -(the log terms' Hessian blocks)
         if (coef < 0).any():
             e = anchor.exp_affine_values(phi, a, coef, self.params - anchor.params)
-            q = anchor.probabilities(x)
+            q = anchor._held_probabilities(x)
             value += float(e.sum())
             exp_labels, exp_total = phi.sums(a, e, k)
             resid += exp_labels - exp_total[:, None] * q
@@ -260,7 +260,7 @@ class SoftmaxPolicy(DiscretePolicy):
             return super().exp_affine_values(phi, actions, coef, delta)
         # g_t . delta = z_{t a_t} - q_t . z_t, z = x delta^T per context
         z = phi.unique @ np.reshape(delta, self.theta.shape).T
-        mean = (self.probabilities(phi.unique) * z).sum(axis=1)
+        mean = (self._held_probabilities(phi.unique) * z).sum(axis=1)
         along = z[phi.inverse, np.asarray(actions).astype(np.int64)] - mean[phi.inverse]
         with np.errstate(over="ignore"):
             return np.where(coef < 0, coef * np.exp(along), 0.0)
@@ -269,7 +269,7 @@ class SoftmaxPolicy(DiscretePolicy):
         x = _rows(phi) if not isinstance(phi, Contexts) else phi.unique
         total = positive if not isinstance(phi, Contexts) else phi.total(positive)
         p = _softmax(x @ self.theta.T)
-        q = None if exp_values is None else _softmax(x @ anchor.theta.T)
+        q = None if exp_values is None else anchor._held_probabilities(x)
         return p, p * total[:, None], q, exp_values, np.asarray(actions).astype(np.int64)
 
     def row_hvp(self, phi, actions, state, vectors):
@@ -323,15 +323,25 @@ class SoftmaxPolicy(DiscretePolicy):
         k, d = self.theta.shape
         m = vectors.shape[1]
         a = np.asarray(actions).astype(np.int64)
-        p = _softmax(phi @ self.theta.T)
+        p = self._held_probabilities(phi)
         u = (phi @ vectors.T.reshape(m * k, d).T).reshape(-1, m, k)
         return u[np.arange(len(a)), :, a] - np.einsum("nk,njk->nj", p, u)
+
+    def _held_probabilities(self, phi):
+        """pi(. | x_t) on these rows (read-only), kept for the last design they were asked
+        for: the anchor's are read by each pass of its bound (its gradients g_t)."""
+        held = self.__dict__.get("_held")
+        if held is None or held[0] is not phi:
+            p = _softmax(phi @ self.theta.T)
+            p.setflags(write=False)
+            held = self.__dict__["_held"] = (phi, p)
+        return held[1]
 
     def weighted_outer(self, phi, actions, weights, blocks=False):
         if not blocks:
             return super().weighted_outer(phi, actions, weights)
         # block k: sum_t w_t (1[a_t = k] - p_tk)^2 phi_t phi_t^T
-        resid = -_softmax(phi @ self.theta.T)
+        resid = -self._held_probabilities(phi)
         resid[np.arange(phi.shape[0]), np.asarray(actions).astype(np.int64)] += 1.0
         return self._grams(phi, weights[:, None] * resid ** 2)
 
