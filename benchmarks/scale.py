@@ -97,9 +97,17 @@ def make_frame(n: int, seed: int, rollout_length: int | None = None, offset: int
     return frame
 
 
+def newton_cholesky(X, y, weights):
+    """scikit-learn's answer to the same weighted problem (C = 1 / (2 l2), the intercept a
+    penalised column of X)."""
+    from sklearn.linear_model import LogisticRegression
+
+    return LogisticRegression(solver="newton-cholesky", C=1 / (2 * L2), fit_intercept=False,
+                              tol=1e-10, max_iter=100).fit(X, y, sample_weight=weights)
+
+
 def run_in_memory(n: int) -> dict:
     import pyarrow.parquet as pq
-    from sklearn.linear_model import LogisticRegression
 
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
     from ipower_cvx.bounds import OffPolicyEstimator
@@ -138,9 +146,7 @@ def run_in_memory(n: int) -> dict:
     X1 = np.column_stack([np.column_stack([columns[f"x_{j}"] for j in range(N_FEATURES)]),
                           np.ones(n)])
     t0 = time.perf_counter()
-    sk = LogisticRegression(solver="newton-cholesky", C=1 / (2 * L2), fit_intercept=False,
-                            tol=1e-10, max_iter=100).fit(X1[keep], columns["action"][keep],
-                                                         sample_weight=surrogate.coef[keep])
+    sk = newton_cholesky(X1[keep], columns["action"][keep], surrogate.coef[keep])
     out["sklearn_s"] = time.perf_counter() - t0
     out["fit_over_sklearn"] = out["fit_s"] / out["sklearn_s"]
     out["file_fit_over_arrow_sklearn"] = ((out["load_s"] + out["fit_s"])
@@ -196,8 +202,6 @@ def run_grid_shape(n: int, logging: str, rate: float) -> dict:
     """One shape of the grid: the T = 1, cv = 0 fit from a LoggedData and its inner step,
     beside scikit-learn's newton-cholesky on the same weighted rows (those of c_i > 0), and the
     default T = 5 fit (cv 0.99, cap 20)."""
-    from sklearn.linear_model import LogisticRegression
-
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
     from ipower_cvx.bounds import OffPolicyEstimator
     from ipower_cvx.datapass import InMemory
@@ -219,9 +223,7 @@ def run_grid_shape(n: int, logging: str, rate: float) -> dict:
     keep = bound.coef > 0
     X1 = np.column_stack([frame.filter(like="x_").to_numpy(), np.ones(n)])
     t0 = time.perf_counter()
-    sk = LogisticRegression(solver="newton-cholesky", C=1 / (2 * L2), fit_intercept=False,
-                            tol=1e-10, max_iter=100).fit(X1[keep], frame["action"][keep],
-                                                         sample_weight=bound.coef[keep])
+    sk = newton_cholesky(X1[keep], frame["action"][keep], bound.coef[keep])
     out["sklearn_s"] = time.perf_counter() - t0
     out["fit_over_sklearn"] = out["fit_s"] / out["sklearn_s"]
     out["step_over_sklearn"] = out["step_s"] / out["sklearn_s"]

@@ -205,22 +205,9 @@ class SoftmaxPolicy(DiscretePolicy):
         return p, p * weights[:, None]
 
     def weighted_hvp(self, phi, actions, weights, vectors, state=None):
-        # -H v = sum_t w_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v: with u_tk = phi_t . v_k,
-        # row t contributes w_t p_tk (u_tk - p_t . u_t) phi_t to block k
-        k, d = self.theta.shape
+        # the row bound's product with log terms alone
         p, weighted = self.hvp_state(phi, actions, weights) if state is None else state
-        m = vectors.shape[1]
-        flat = vectors.T.reshape(m * k, d).T  # (d, m K)
-        out = np.zeros((m * k, d))
-        step = max(1, _CACHE_ENTRIES // (m * k))
-        for s in range(0, phi.shape[0], step):
-            rows = slice(s, s + step)
-            part = phi[rows]
-            u = (part @ flat).reshape(-1, m, k)
-            u -= np.einsum("tk,tmk->tm", p[rows], u)[:, :, None]  # u_tk - p_t . u_t
-            u *= weighted[rows, None, :]
-            out += u.reshape(-1, m * k).T @ part
-        return -out.reshape(m, k * d).T
+        return self.row_hvp(phi, actions, (p, weighted, None, None, None), vectors)
 
     # ------------------------------------------------ the one-step bound's rows, by context
     # A log's contexts often repeat (categorical features: the Open Bandit sample's 5,050
@@ -273,9 +260,10 @@ class SoftmaxPolicy(DiscretePolicy):
         return p, p * total[:, None], q, exp_values, np.asarray(actions).astype(np.int64)
 
     def row_hvp(self, phi, actions, state, vectors):
-        # one product phi_t . v_k for both kinds of term (u_tk): a log term adds
-        # -c_t p_tk (u_tk - p_t . u_t) phi_t to block k (as in weighted_hvp), an exp-affine
-        # one e_t s_t (1[a_t = k] - q_tk) phi_t, with q_t = pi_nu(. | x_t) and s_t = g_t . v
+        # -H v = sum_t c_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v for the log terms: with
+        # u_tk = phi_t . v_k (one product for both kinds of term), row t adds
+        # -c_t p_tk (u_tk - p_t . u_t) phi_t to block k; an exp-affine one adds
+        # e_t s_t (1[a_t = k] - q_tk) phi_t, with q_t = pi_nu(. | x_t) and s_t = g_t . v
         # = u_{t a_t} - q_t . u_t
         if isinstance(phi, Contexts):
             return self._context_hvp(phi, state, vectors)
