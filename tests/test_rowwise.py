@@ -224,3 +224,29 @@ def test_softmax_row_terms_by_distinct_context_equal_the_per_rollout_bound(cv):
                 _close(x, y)
         _close(b.hvp(point, vectors), a.model(point)[2] @ vectors)
     assert isinstance(source.chunks[0].__dict__["_coefficients"][1][0], Contexts)
+
+
+@pytest.mark.parametrize("cv, cap", [(0.0, None), (0.99, 20.0), (0.99, 2.0)])
+def test_an_in_memory_row_by_row_fit_reaches_clarabels_optimum(cv, cap, monkeypatch):
+    """The row-wise bound in memory (for wide logs: forced here by ROWWISE_FLOATS = 0), its
+    rows merged and its contexts repeating (so per distinct context): each iterate of the
+    model strategy's fit equals the exact strategy's (one Clarabel program per step)."""
+    from ipower_cvx import optimizer
+    from ipower_cvx.policies import SoftmaxPolicy
+
+    rng = np.random.default_rng(9)
+    X = rng.integers(0, 3, size=(400, 2)).astype(float)  # 9 contexts
+    logging = SoftmaxPolicy(rng.normal(size=(3, 3)) * 0.5, features=["x_0", "x_1"])
+    actions, logp = logging.sample(X, rng)
+    frame = pd.DataFrame(X, columns=["x_0", "x_1"]).assign(
+        action=actions.astype(int), log_propensity=logp,
+        reward=(rng.random(400) < 0.2 + 0.2 * (actions == X[:, 0])).astype(float))
+    data = LoggedData.from_frame(frame)
+    settings = dict(policy="softmax", iterations=3, cv=cv, cap=cap, l2=1e-3)
+    exact = IPower(strategy="exact", **settings).fit(data)
+    monkeypatch.setattr(optimizer, "ROWWISE_FLOATS", 0)
+    model = IPower(strategy="model", **settings).fit(data)
+    args = IPower(strategy="model", **settings).check_params()
+    prepared = optimizer.prepare(args, data)
+    assert isinstance(prepared.estimator, RowwiseEstimator) and prepared.source.totals.merged
+    np.testing.assert_allclose(model.path_, exact.path_, atol=1e-6 * np.abs(exact.path_).max())
