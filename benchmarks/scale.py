@@ -108,6 +108,7 @@ def newton_cholesky(X, y, weights):
 
 def run_in_memory(n: int) -> dict:
     import pyarrow.parquet as pq
+    import sklearn.linear_model  # noqa: F401  (imported before anything is timed)
 
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
     from ipower_cvx.bounds import OffPolicyEstimator
@@ -202,6 +203,8 @@ def run_grid_shape(n: int, logging: str, rate: float) -> dict:
     """One shape of the grid: the T = 1, cv = 0 fit from a LoggedData and its inner step,
     beside scikit-learn's newton-cholesky on the same weighted rows (those of c_i > 0), and the
     default T = 5 fit (cv 0.99, cap 20)."""
+    import sklearn.linear_model  # noqa: F401  (imported before anything is timed)
+
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
     from ipower_cvx.bounds import OffPolicyEstimator
     from ipower_cvx.datapass import InMemory
