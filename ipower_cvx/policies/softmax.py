@@ -15,9 +15,8 @@ from .base import (_CACHE_ENTRIES, _SLICE_ENTRIES, BLOCK_MAX, DiscretePolicy, _d
 
 #: the copies of theta a fit holds at once (iterates, gradients, the trust region's steps)
 ITERATE_COPIES = 16
-#: the most rows of a piece the block preconditioner is summed over (see SoftmaxPolicy._grams;
-#: 2^13 against 2^15: the same passes at K = 80, d = 23, a quarter off the step at K = 100, d = 50)
-PRECONDITIONER_ROWS = 1 << 13
+#: the most rows of a piece the block preconditioner is summed over (see SoftmaxPolicy._grams)
+PRECONDITIONER_ROWS = 1 << 15
 
 
 class Contexts:
