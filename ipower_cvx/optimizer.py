@@ -329,9 +329,10 @@ def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy,
     """The importance-sampled estimator of ``source``: a streamed or distributed one-step log
     is kept row by row, nothing of its length on the driver (a budget needs the per-rollout
     costs, crm the rollouts' gradients, and so the per-rollout estimator). So is a sparse
-    design's in memory under the model strategy: the per-rollout bound would hold each
-    exp-affine row's gradient densely (n_exp x n_params); the exact strategy's program needs
-    the per-rollout one (``strategy`` None: estimates only, as for a held-out part)."""
+    design's in memory under the model strategy, and a dense one's past ROWWISE_FLOATS: the
+    per-rollout bound would hold each exp-affine row's gradient densely (n_exp x n_params);
+    the exact strategy's program needs the per-rollout one (``strategy`` None: estimates only,
+    as for a held-out part)."""
     wide = source.n_rollouts * start.n_params > ROWWISE_FLOATS
     rowwise = (source.one_step and not args.constraints and args.objective.streams
                and (not source.in_memory or strategy == "model" and (_sparse(start) or wide)))
