@@ -51,6 +51,8 @@ class Narrowing:
         if touched.size == width or not dense and 2 * touched.size > width:
             return None
         inputs = np.append(touched, width) if start.intercept else touched
+        if inputs.size == 0:  # no column at all: nothing to fit either way
+            return None
         owner = start.param_inputs
         keep = np.isin(owner, inputs) | (owner < 0)
         if np.any(start.params[~keep] != 0):
