@@ -70,7 +70,8 @@ class Narrowing:
         """A part of the log (the training one, a held-out one) on the touched columns."""
         assert isinstance(part, InMemory)  # (as the training part, see of)
         data = part.data
-        design = data.design(True)[:, np.append(self.touched, data.design(True).shape[1] - 1)]
+        whole = data.design(True)  # its last column the intercept's 1, as in of
+        design = whole[:, np.append(self.touched, whole.shape[1] - 1)]
         features = None
         if self.dense:
             design = design.toarray()

@@ -149,12 +149,13 @@ class IPower:
         """Run Algorithm 1 on ``data`` (a LoggedData, or any back end of
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         args = self.check_params()
-        fit = prepare(args, data)
         auto = args.n_threads == "auto"
-        threads = args.n_threads
-        if threads is None:  # the cores, or one for small passes
-            threads = fit_threads(fit.source.n_steps, fit.start.n_params)
-        with blas_threads(None if auto else threads) as limit:  # never above the cores
+        asked = None if auto else args.n_threads
+        with blas_threads(asked):  # the read and a reward model's fit within what was asked
+            fit = prepare(args, data)
+        if asked is None and not auto:  # the cores, or one for small passes
+            asked = fit_threads(fit.source.n_steps, fit.start.n_params)
+        with blas_threads(asked) as limit:  # never above the cores
             # "auto": resized at each iteration to the cores other work leaves free
             self._fit(args, fit, Adaptive(limit) if auto else None)
         return self

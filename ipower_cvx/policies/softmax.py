@@ -253,8 +253,8 @@ class SoftmaxPolicy(DiscretePolicy):
             return np.where(coef < 0, coef * np.exp(along), 0.0)
 
     def row_hvp_state(self, phi, actions, positive, exp_values, anchor):
-        x = _rows(phi) if not isinstance(phi, Contexts) else phi.unique
-        total = positive if not isinstance(phi, Contexts) else phi.total(positive)
+        grouped = isinstance(phi, Contexts)
+        x, total = (phi.unique, phi.total(positive)) if grouped else (phi, positive)
         p = _softmax(x @ self.theta.T)
         q = None if exp_values is None else anchor._held_probabilities(x)
         return p, p * total[:, None], q, exp_values, np.asarray(actions).astype(np.int64)
