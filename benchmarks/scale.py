@@ -106,6 +106,25 @@ def newton_cholesky(X, y, weights):
                               tol=1e-10, max_iter=100).fit(X, y, sample_weight=weights)
 
 
+def sklearn_power(X1, actions, rewards, log_propensities, iterations: int) -> list[np.ndarray]:
+    """Iterative PoWER at cv = 0 with scikit-learn as the inner solver, as a user who knows it
+    would write it: each iteration the weights c_i = R_i pi_theta(a_i | x_i) / p_i / N at the
+    current theta, then newton-cholesky on the rows of c_i > 0, warm-started from theta. The
+    thetas of iterations 1 ... T."""
+    from sklearn.linear_model import LogisticRegression
+
+    model = LogisticRegression(solver="newton-cholesky", C=1 / (2 * L2), fit_intercept=False,
+                               tol=1e-10, max_iter=100, warm_start=True)
+    sign, theta, path = 2.0 * actions - 1.0, np.zeros(X1.shape[1]), []
+    for _ in range(iterations):
+        log_pi = -np.logaddexp(0.0, -sign * (X1 @ theta))
+        c = rewards * np.exp(log_pi - log_propensities) / rewards.size
+        keep = c > 0
+        theta = model.fit(X1[keep], actions[keep], sample_weight=c[keep]).coef_.ravel().copy()
+        path.append(theta)
+    return path
+
+
 def run_in_memory(n: int) -> dict:
     import pyarrow.parquet as pq
     import sklearn.linear_model  # noqa: F401  (imported before anything is timed)
@@ -201,8 +220,9 @@ def run_in_memory(n: int) -> dict:
 
 def run_grid_shape(n: int, logging: str, rate: float) -> dict:
     """One shape of the grid: the T = 1, cv = 0 fit from a LoggedData and its inner step,
-    beside scikit-learn's newton-cholesky on the same weighted rows (those of c_i > 0), and the
-    default T = 5 fit (cv 0.99, cap 20)."""
+    beside scikit-learn's newton-cholesky on the same weighted rows (those of c_i > 0); the
+    T = 5 fit at cv = 0 beside the same loop with newton-cholesky inside (:func:`sklearn_power`);
+    and the default T = 5 fit (cv 0.99, cap 20), which no peer solves."""
     import sklearn.linear_model  # noqa: F401  (imported before anything is timed)
 
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
@@ -232,6 +252,21 @@ def run_grid_shape(n: int, logging: str, rate: float) -> dict:
     out["step_over_sklearn"] = out["step_s"] / out["sklearn_s"]
     out["prob_gap"] = float(np.abs(fit.policy_.predict_proba(X1[:, :-1])[:, 1]
                                    - sk.predict_proba(X1)[:, 1]).max())
+    # T = 5 at cv = 0: every iteration a weighted logistic regression, so scikit-learn can
+    # run the same loop (sklearn_power); tol = 0, so that both take five steps
+    t0 = time.perf_counter()
+    five = IPower("logistic", iterations=5, cv=0.0, cap=None, l2=L2, tol=0.0).fit(data)
+    out["T5_cv0_s"] = time.perf_counter() - t0
+    out["T5_cv0_passes"] = int(five.history_["passes"].sum())
+    t0 = time.perf_counter()
+    path = sklearn_power(X1, frame["action"].to_numpy(), frame["reward"].to_numpy(),
+                         np.log(frame["propensity"].to_numpy()), 5)
+    out["sklearn_T5_s"] = time.perf_counter() - t0
+    out["T5_over_sklearn"] = out["T5_cv0_s"] / out["sklearn_T5_s"]
+    sk_theta = path[-1]
+    out["T5_prob_gap"] = float(np.abs(five.policy_.predict_proba(X1[:, :-1])[:, 1]
+                                      - 1 / (1 + np.exp(-X1 @ sk_theta))).max())
+    out["T5_iterations"] = five.n_iter_
     t0 = time.perf_counter()
     default = IPower("logistic", iterations=5).fit(data)
     out["default_T5_s"] = time.perf_counter() - t0
@@ -387,7 +422,7 @@ def main() -> None:
         with pd.option_context("display.width", 200, "display.max_columns", 30,
                                "display.float_format", "{:.4g}".format):
             print(grid)
-        for column in ("fit_over_sklearn", "step_over_sklearn"):
+        for column in ("fit_over_sklearn", "step_over_sklearn", "T5_over_sklearn"):
             print(f"{column}: worst {grid[column].max():.2f} ({grid[column].idxmax()}), "
                   f"best {grid[column].min():.2f} ({grid[column].idxmin()})")
     if args.streamed:

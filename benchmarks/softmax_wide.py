@@ -24,6 +24,11 @@ process; per shape it prints:
   agree with ours to 1e-6 on the logged contexts (``sklearn_tol``, ``sklearn_prob_gap``), and
   ``fit_over_sklearn``, ``step_over_sklearn``: the ratios the acceptance reads;
 * ``passes``: the fit's data passes (its history's);
+* ``T5_cv0_s``: the T = 5 fit at cv = 0 (``tol=0``: five steps), beside ``sklearn_T5_s``, the
+  same loop with lbfgs inside (:func:`sklearn_power`: the weights recomputed from its own
+  iterate each time, warm-started, at the tolerance found above), their ratio
+  ``T5_over_sklearn`` and ``T5_prob_gap``, the largest difference of the two last iterates'
+  probabilities;
 * ``absent_actions``: actions no weighted row took. scikit-learn leaves them out of its model
   where ours keeps every action, so with rare rewards the two solve different problems and no
   ratio is given (the worst and best are over the shapes where the problems are the same);
@@ -75,6 +80,29 @@ def make_data(k: int, d: int, n: int, logging: str = "softmax", rate: float = 0.
     return LoggedData.from_frame(frame)
 
 
+def sklearn_power(data, k: int, keep: np.ndarray, tol: float, iterations: int) -> np.ndarray:
+    """Iterative PoWER at cv = 0 with scikit-learn's lbfgs as the inner solver, as a user who
+    knows it would write it: each iteration the weights c_i = R_i pi_theta(a_i | x_i) / p_i / N
+    at the current theta (theta = 0 first: pi = 1 / K), then lbfgs on the rows of c_i > 0,
+    warm-started. The last iterate's probabilities on the logged contexts (an action no
+    weighted row took has probability 0: scikit-learn has no column for it)."""
+    from sklearn.linear_model import LogisticRegression
+
+    n = data.n_rollouts
+    X1 = np.column_stack([data.features, np.ones(n)])
+    labels = data.actions.astype(int)
+    model = LogisticRegression(solver="lbfgs", C=1 / (2 * L2), fit_intercept=False, tol=tol,
+                               max_iter=100_000, warm_start=True)
+    probabilities = np.full((n, k), 1.0 / k)
+    for _ in range(iterations):
+        pi = probabilities[np.arange(n), labels]
+        c = data.rewards * pi * np.exp(-data.log_propensities) / n
+        model.fit(X1[keep], labels[keep], sample_weight=c[keep])
+        probabilities = np.zeros_like(probabilities)
+        probabilities[:, model.classes_] = model.predict_proba(X1)
+    return probabilities
+
+
 def run(k: int, d: int, n: int, logging: str, rate: float, exact: bool) -> dict:
     from sklearn.linear_model import LogisticRegression
 
@@ -119,6 +147,18 @@ def run(k: int, d: int, n: int, logging: str, rate: float, exact: bool) -> dict:
     same = out["sklearn_prob_gap"] <= 1e-6
     out["step_over_sklearn"] = out["step_s"] / out["sklearn_s"] if same else float("nan")
     out["fit_over_sklearn"] = out["fit_s"] / out["sklearn_s"] if same else float("nan")
+    if same:  # T = 5 at cv = 0, beside the same loop with scikit-learn's fit inside
+        t0 = time.perf_counter()
+        five = IPower(policy="softmax", iterations=5, cv=0.0, cap=None, l2=L2, n_actions=k,
+                      tol=0.0).fit(data)
+        out["T5_cv0_s"] = time.perf_counter() - t0
+        out["T5_cv0_passes"] = int(five.history_["passes"].sum())
+        t0 = time.perf_counter()
+        theirs = sklearn_power(data, k, surrogate.coef > 0, out["sklearn_tol"], 5)
+        out["sklearn_T5_s"] = time.perf_counter() - t0
+        out["T5_over_sklearn"] = out["T5_cv0_s"] / out["sklearn_T5_s"]
+        out["T5_prob_gap"] = float(np.abs(five.policy_.predict_proba(data.features)
+                                          - theirs).max())
     if k * d <= 2000:
         t0 = time.perf_counter()
         dense = solve_model(surrogate, hessian="dense")
@@ -159,7 +199,7 @@ def main() -> None:
     with pd.option_context("display.width", 200, "display.max_columns", 30,
                            "display.float_format", "{:.4g}".format):
         print(table.T)
-    for column in ("fit_over_sklearn", "step_over_sklearn"):  # where the problems are the same
+    for column in ("fit_over_sklearn", "step_over_sklearn", "T5_over_sklearn"):  # same problems
         ratios = table[column].dropna()
         print(f"{column}: worst {ratios.max():.3g} ({ratios.idxmax()}), best {ratios.min():.3g} "
               f"({ratios.idxmin()})")

@@ -95,6 +95,33 @@ def test_hessian_blocks_and_products_match_finite_differences(case):
         np.testing.assert_allclose(hess, expected, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("d", [3, 1100])
+def test_softmax_blocks_at_the_uniform_policy_match_finite_differences(d):
+    """At theta = 0 the K blocks are one Gram formed once (and, beyond BLOCK_MAX columns,
+    their diagonals): against central differences of the weighted gradient."""
+    rng = np.random.default_rng(5)
+    k, n = 3, 40
+    policy = SoftmaxPolicy(np.zeros((k, d)), features=[f"x_{j}" for j in range(d - 1)],
+                           n_actions=k)
+    phi = policy.design(rng.normal(size=(n, d - 1)))
+    a = rng.integers(0, k, size=n)
+    w = rng.uniform(-0.5, 2.0, size=n)
+    eps = 1e-6
+    grad_sum = lambda p: w @ policy.with_params(p).grad_log_prob(phi, a)  # noqa: E731
+    columns = range(d) if d < 10 else rng.choice(k * d, size=6, replace=False)
+    for j in columns:  # column j of the Hessian: its entries in j's own block
+        e = np.zeros(k * d)
+        e[j] = eps
+        column = (grad_sum(e) - grad_sum(-e)) / (2 * eps)
+        block = policy.weighted_hessian_blocks(phi, a, w)
+        if d < 10:
+            idx = policy.param_blocks[j // d]
+            np.testing.assert_allclose(block[j // d][:, j % d], column[idx], rtol=1e-6, atol=1e-8)
+        else:  # diagonal blocks: one parameter each
+            assert block.shape == (k * d, 1, 1)
+            assert block[j, 0, 0] == pytest.approx(column[j], rel=1e-6, abs=1e-8)
+
+
 def test_softmax_hessian_in_slices_equals_one_piece(monkeypatch):
     """The softmax Hessian is accumulated over slices of rows: slicing changes nothing."""
     from ipower_cvx.policies import base, softmax

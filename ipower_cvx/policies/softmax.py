@@ -161,7 +161,13 @@ class SoftmaxPolicy(DiscretePolicy):
 
     def _hessian_blocks(self, phi, p, weights, diagonal=None):
         """-sum_t w_t p_tk (1 - p_tk) phi_t phi_t^T for each action k: shape (K, d, d); or
-        (``diagonal``, by default beyond BLOCK_MAX columns) its diagonals, (K d, 1, 1)."""
+        (``diagonal``, by default beyond BLOCK_MAX columns) its diagonals, (K d, 1, 1). At
+        the uniform policy (theta = 0, every p_tk = 1 / K, where a fit starts) the K blocks are
+        one Gram: formed once (at K = 100, d = 50 it took a quarter of the first step)."""
+        if not self.theta.any():
+            k = self.n_actions
+            return -np.tile(self._grams(phi, weights[:, None] * ((k - 1) / k**2), diagonal),
+                            (k, 1, 1))
         return -self._grams(phi, weights[:, None] * p * (1.0 - p), diagonal)
 
     def _grams(self, phi, weights, diagonal=None):

@@ -31,6 +31,14 @@ KRYLOV_MAX = 80
 #: once the iterate has moved this far (in the preconditioner's norm) since it was formed
 KRYLOV_REFRESH = 8
 REFRESH_DISTANCE = 0.1
+#: an unconstrained Hessian-free step whose preconditioner's blocks have this many columns, at
+#: an anchor where they are K Grams (not the uniform policy's one), starts with L-BFGS
+#: (measured, docs/performance.md "Which inner solver")
+QN_BLOCK_MIN = 41
+#: L-BFGS stops once its gradient is this far under the anchor's (largest entry), or after
+#: QN_MAX_PASSES; the trust region then takes the last steps and verifies the optimum
+QN_GTOL = 1e-4
+QN_MAX_PASSES = 300
 
 
 def uses_dense_hessian(n_params: int, n_blocks: int) -> bool:
@@ -416,6 +424,39 @@ class _TrustRegion:
             return Curvature(self.blocks_index, self.ridge - blocks, matvec)
         return previous.at(matvec)
 
+    def starts_quasi_newton(self) -> bool:
+        """Whether L-BFGS goes first: unconstrained and Hessian-free, where the block
+        preconditioner would be K Grams of QN_BLOCK_MIN columns or more (at theta = 0 a
+        softmax's blocks are one Gram, see SoftmaxPolicy._hessian_blocks)."""
+        return (self.constraint is None and self.hessian == "free"
+                and self.blocks_index.shape[1] >= QN_BLOCK_MIN
+                and bool(self.surrogate.anchor.any()))
+
+    def quasi_newton(self, params: np.ndarray, value: float, grad: np.ndarray
+                     ) -> tuple[np.ndarray, float, np.ndarray]:
+        """L-BFGS (scipy's L-BFGS-B without bounds) on the surrogate's value and gradient, one
+        pass an evaluation and no Hessian-vector product, from ``params`` until its gradient
+        is QN_GTOL of the anchor's. A point outside the family's domain is a value of -inf,
+        which the line search backs away from; the best point seen is kept."""
+        from scipy.optimize import minimize
+
+        scale = self.scale
+        best = [value, params, grad]
+
+        def negated(theta: np.ndarray) -> tuple[float, np.ndarray]:
+            v, g, _ = self.evaluate(theta)
+            if g is None or not np.isfinite(v):
+                return np.inf, np.zeros_like(theta)
+            if v > best[0]:
+                best[:] = [v, theta.copy(), g]
+            return -v / scale, -g / scale
+
+        minimize(negated, params, jac=True, method="L-BFGS-B",
+                 options={"maxcor": 10, "ftol": 1e-15, "maxfun": QN_MAX_PASSES,
+                          "gtol": QN_GTOL * float(np.abs(grad).max()) / scale,
+                          "maxiter": QN_MAX_PASSES})
+        return best[1], best[0], best[2]
+
     def finish(self, params, value, grad, predicted, status, solves, steps) -> InnerSolution:
         """The solution; at a binding constraint, polished as the exact strategy does, with
         the multipliers from the KKT conditions."""
@@ -451,6 +492,8 @@ class _TrustRegion:
                               "domain, or a degenerate log)", "domain",
                               "Start from a valid policy (--init)")
         first_norm = float(np.linalg.norm(grad)) or 1.0
+        if self.starts_quasi_newton():
+            params, value, grad = self.quasi_newton(params, value, grad)
         radius = preconditioner = None
         solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
         for k in range(1, _MAX_MODEL_STEPS + 1):
