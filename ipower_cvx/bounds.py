@@ -562,10 +562,24 @@ def _row_coefficients(chunk, bound: RowBound):
     return found
 
 
+def _log_prob(chunk, policy: Policy) -> np.ndarray:
+    """log pi(a_i | x_i) over a one-step piece; in memory, kept for the latest policy object
+    (an iterate's estimates and then the bound anchored there read the same, see
+    :meth:`RowwiseEstimator.policy_at`). Read-only: it is shared."""
+    cached = chunk.__dict__.get("_log_prob") if chunk.persistent else None
+    if cached is not None and cached[0] is policy:  # the cache holds policy: its id stays its own
+        return cached[1]
+    found = policy.log_prob(chunk.design(policy), chunk.data.actions)
+    if chunk.persistent:
+        found.flags.writeable = False
+        chunk.__dict__["_log_prob"] = (policy, found)
+    return found
+
+
 def _coefficients_of(chunk, bound: RowBound):
     d = chunk.data
     phi = chunk.design(bound.anchor)
-    anchor_loglik = bound.anchor.log_prob(phi, d.actions)
+    anchor_loglik = _log_prob(chunk, bound.anchor)
     w = importance_weights(anchor_loglik - d.log_propensities, bound.cap)
     if chunk.counts is not None:  # merged rows (in memory): each counts its multiplicity
         w = w * chunk.counts
@@ -576,8 +590,7 @@ def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, cost: in
     """The :class:`WeightMoments` of a one-step piece (policy None: the logging policy), of
     the rewards or of the cost column ``cost``."""
     d = chunk.data
-    log_w = (None if policy is None
-             else policy.log_prob(chunk.design(policy), d.actions) - d.log_propensities)
+    log_w = None if policy is None else _log_prob(chunk, policy) - d.log_propensities
     return WeightMoments.of(d.rewards if cost is None else d.costs[:, cost], log_w, cap,
                             chunk.counts)
 
@@ -708,9 +721,18 @@ class RowwiseEstimator:
         self.n_logged = source.totals.n_logged if source.in_memory else source.n_rollouts
         self.return_range = source.return_range
         self.costs = None  # no per-rollout vectors: budgets need OffPolicyEstimator
+        self._latest = policy
+
+    def policy_at(self, params: np.ndarray) -> Policy:
+        """The family's policy at ``params``: the same object as last time for the same
+        params, so that in memory each piece's log-probabilities under it are computed once
+        for an iterate's estimates and the bound anchored there."""
+        if not np.array_equal(self._latest.params, params):
+            self._latest = self.policy.with_params(params)
+        return self._latest
 
     def _moments(self, params, cap: float | None, cost: int | None = None) -> Estimate:
-        policy = None if params is None else self.policy.with_params(params)
+        policy = None if params is None else self.policy_at(params)
         return self.estimate_of(policy, cap, cost)
 
     def estimate_of(self, policy: Policy | None, cap: float | None, cost: int | None = None
@@ -740,5 +762,5 @@ class RowwiseEstimator:
             b = cv * state.estimate.baseline
         else:
             b = float(baseline)
-        bound = RowBound(self.policy.with_params(anchor), b, cap, float(self.n_logged))
+        bound = RowBound(self.policy_at(anchor), b, cap, float(self.n_logged))
         return RowwiseSurrogate(objective=self, bound=bound, l2=float(l2))
