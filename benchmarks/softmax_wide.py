@@ -26,9 +26,9 @@ process; per shape it prints:
 * ``passes``: the fit's data passes (its history's);
 * ``T5_cv0_s``: the T = 5 fit at cv = 0 (``tol=0``: five steps), beside ``sklearn_T5_s``, the
   same loop with lbfgs inside (:func:`sklearn_power`: the weights recomputed from its own
-  iterate each time, warm-started, at the tolerance found above), their ratio
-  ``T5_over_sklearn`` and ``T5_prob_gap``, the largest difference of the two last iterates'
-  probabilities;
+  iterate each time, warm-started, at the loosest tolerance from the one found above down
+  whose last iterate's probabilities agree with ours to 1e-6: ``sklearn_T5_tol``,
+  ``T5_prob_gap``), and their ratio ``T5_over_sklearn``;
 * ``absent_actions``: actions no weighted row took. scikit-learn leaves them out of its model
   where ours keeps every action, so with rare rewards the two solve different problems and no
   ratio is given (the worst and best are over the shapes where the problems are the same);
@@ -153,12 +153,15 @@ def run(k: int, d: int, n: int, logging: str, rate: float, exact: bool) -> dict:
                       tol=0.0).fit(data)
         out["T5_cv0_s"] = time.perf_counter() - t0
         out["T5_cv0_passes"] = int(five.history_["passes"].sum())
-        t0 = time.perf_counter()
-        theirs = sklearn_power(data, k, surrogate.coef > 0, out["sklearn_tol"], 5)
-        out["sklearn_T5_s"] = time.perf_counter() - t0
+        five_probs = five.policy_.predict_proba(data.features)
+        for tol in (t for t in (1e-6, 1e-8, 1e-10, 1e-12) if t <= out["sklearn_tol"]):
+            t0 = time.perf_counter()  # (five steps each a little off can add up: tighter)
+            theirs = sklearn_power(data, k, surrogate.coef > 0, tol, 5)
+            out["sklearn_T5_s"], out["sklearn_T5_tol"] = time.perf_counter() - t0, tol
+            out["T5_prob_gap"] = float(np.abs(five_probs - theirs).max())
+            if out["T5_prob_gap"] <= 1e-6:
+                break
         out["T5_over_sklearn"] = out["T5_cv0_s"] / out["sklearn_T5_s"]
-        out["T5_prob_gap"] = float(np.abs(five.policy_.predict_proba(data.features)
-                                          - theirs).max())
     if k * d <= 2000:
         t0 = time.perf_counter()
         dense = solve_model(surrogate, hessian="dense")

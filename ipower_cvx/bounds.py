@@ -549,16 +549,20 @@ def _row_coefficients(chunk, bound: RowBound):
     cached = chunk.__dict__.get("_coefficients") if chunk.persistent else None
     if cached is not None and cached[0] is bound:
         return cached[1]
-    found = _coefficients_of(chunk, bound)
-    if chunk.persistent:
-        nonzero = found[2] != 0  # rows of c = 0 add nothing to any term: left out
-        if not nonzero.all():
-            found = tuple(part[nonzero] for part in found)
-        # every pass of the bound then works per distinct context, where they repeat
-        contexts = Contexts.of(found[0]) if bound.anchor.groups_contexts else None
-        if contexts is not None:
-            found = (contexts, *found[1:])
-        chunk.__dict__["_coefficients"] = (bound, found)
+    if not chunk.persistent:
+        return _coefficients_of(chunk, bound)
+    # a row whose return is the baseline has c = 0 at every anchor: left out before its weight
+    # is computed (at cv = 0, every row without a reward)
+    rows = np.flatnonzero(chunk.data.rewards != bound.baseline)
+    found = _coefficients_of(chunk, bound, rows if rows.size < chunk.data.n_steps else None)
+    nonzero = found[2] != 0  # (a weight of 0 too): rows of c = 0 add nothing to any term
+    if not nonzero.all():
+        found = tuple(part[nonzero] for part in found)
+    # every pass of the bound then works per distinct context, where they repeat
+    contexts = Contexts.of(found[0]) if bound.anchor.groups_contexts else None
+    if contexts is not None:
+        found = (contexts, *found[1:])
+    chunk.__dict__["_coefficients"] = (bound, found)
     return found
 
 
@@ -576,14 +580,18 @@ def _log_prob(chunk, policy: Policy) -> np.ndarray:
     return found
 
 
-def _coefficients_of(chunk, bound: RowBound):
+def _coefficients_of(chunk, bound: RowBound, rows: np.ndarray | None = None):
+    """(design rows, actions, c_i, l_i(nu)) of a one-step piece, or of its ``rows``."""
     d = chunk.data
-    phi = chunk.design(bound.anchor)
-    anchor_loglik = _log_prob(chunk, bound.anchor)
-    w = importance_weights(anchor_loglik - d.log_propensities, bound.cap)
-    if chunk.counts is not None:  # merged rows (in memory): each counts its multiplicity
-        w = w * chunk.counts
-    return phi, d.actions, (d.rewards - bound.baseline) * w / bound.n_logged, anchor_loglik
+    parts = [chunk.design(bound.anchor), d.actions, _log_prob(chunk, bound.anchor),
+             d.log_propensities, d.rewards, chunk.counts]
+    if rows is not None:
+        parts = [None if part is None else part[rows] for part in parts]
+    phi, actions, anchor_loglik, log_propensities, rewards, counts = parts
+    w = importance_weights(anchor_loglik - log_propensities, bound.cap)
+    if counts is not None:  # merged rows (in memory): each counts its multiplicity
+        w = w * counts
+    return phi, actions, (rewards - bound.baseline) * w / bound.n_logged, anchor_loglik
 
 
 def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, cost: int | None):

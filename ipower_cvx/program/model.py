@@ -46,6 +46,15 @@ def uses_dense_hessian(n_params: int, n_blocks: int) -> bool:
     return n_params <= DENSE_MAX_PARAMS or n_blocks == 1
 
 
+def starts_quasi_newton(hessian: str, block_size: int, anchor: np.ndarray,
+                        constrained: bool) -> bool:
+    """Whether an inner step starts with L-BFGS: unconstrained and Hessian-free, where the
+    block preconditioner would be K Grams of ``QN_BLOCK_MIN`` columns or more (at theta = 0 a
+    softmax's blocks are one Gram, see SoftmaxPolicy._hessian_blocks)."""
+    return (not constrained and hessian == "free" and block_size >= QN_BLOCK_MIN
+            and bool(anchor.any()))
+
+
 def model_memory_bytes(param_blocks: np.ndarray, n_exp_rollouts: int) -> int:
     """Peak bytes of the model strategy's own arrays for a family with these parameter blocks
     (shape (n_blocks, size)) and at most ``n_exp_rollouts`` exp-affine rollouts, whose
@@ -424,14 +433,6 @@ class _TrustRegion:
             return Curvature(self.blocks_index, self.ridge - blocks, matvec)
         return previous.at(matvec)
 
-    def starts_quasi_newton(self) -> bool:
-        """Whether L-BFGS goes first: unconstrained and Hessian-free, where the block
-        preconditioner would be K Grams of QN_BLOCK_MIN columns or more (at theta = 0 a
-        softmax's blocks are one Gram, see SoftmaxPolicy._hessian_blocks)."""
-        return (self.constraint is None and self.hessian == "free"
-                and self.blocks_index.shape[1] >= QN_BLOCK_MIN
-                and bool(self.surrogate.anchor.any()))
-
     def quasi_newton(self, params: np.ndarray, value: float, grad: np.ndarray
                      ) -> tuple[np.ndarray, float, np.ndarray]:
         """L-BFGS (scipy's L-BFGS-B without bounds) on the surrogate's value and gradient, one
@@ -492,7 +493,8 @@ class _TrustRegion:
                               "domain, or a degenerate log)", "domain",
                               "Start from a valid policy (--init)")
         first_norm = float(np.linalg.norm(grad)) or 1.0
-        if self.starts_quasi_newton():
+        if starts_quasi_newton(self.hessian, self.blocks_index.shape[1], surrogate.anchor,
+                               constraint is not None):
             params, value, grad = self.quasi_newton(params, value, grad)
         radius = preconditioner = None
         solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
