@@ -28,7 +28,8 @@ process; per shape it prints:
   same loop with lbfgs inside (:func:`sklearn_power`: the weights recomputed from its own
   iterate each time, warm-started, at the loosest tolerance from the one found above down
   whose last iterate's probabilities agree with ours to 1e-6: ``sklearn_T5_tol``,
-  ``T5_prob_gap``), and their ratio ``T5_over_sklearn``;
+  ``T5_prob_gap``; ``sklearn_T5_first_s`` at the first tolerance tried), and their ratio
+  ``T5_over_sklearn``;
 * ``absent_actions``: actions no weighted row took. scikit-learn leaves them out of its model
   where ours keeps every action, so with rare rewards the two solve different problems and no
   ratio is given (the worst and best are over the shapes where the problems are the same);
@@ -158,6 +159,7 @@ def run(k: int, d: int, n: int, logging: str, rate: float, exact: bool) -> dict:
             t0 = time.perf_counter()  # (five steps each a little off can add up: tighter)
             theirs = sklearn_power(data, k, surrogate.coef > 0, tol, 5)
             out["sklearn_T5_s"], out["sklearn_T5_tol"] = time.perf_counter() - t0, tol
+            out.setdefault("sklearn_T5_first_s", out["sklearn_T5_s"])  # at the T = 1 tol
             out["T5_prob_gap"] = float(np.abs(five_probs - theirs).max())
             if out["T5_prob_gap"] <= 1e-6:
                 break

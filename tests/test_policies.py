@@ -139,6 +139,22 @@ def test_softmax_hessian_in_slices_equals_one_piece(monkeypatch):
                                rtol=1e-10, atol=1e-12)
 
 
+def test_softmax_value_and_gradient_in_slices(monkeypatch):
+    """Value and gradient (the L-BFGS passes) are summed over slices of rows beyond a few
+    thousand: against the reference log-probabilities and the per-row gradients."""
+    from ipower_cvx.policies import softmax
+
+    monkeypatch.setattr(softmax, "_CACHE_ENTRIES", 7)  # slices of 256 rows
+    policy, phi, a, rng = _data("softmax", 14, n=600)
+    params = random_params(policy, rng)
+    moved = policy.with_params(params)
+    w = rng.uniform(0.0, 2.0, size=len(a))
+    value, grad, _ = moved.weighted_terms(phi, a, w, order=1)
+    assert value == pytest.approx(w @ reference_log_prob(policy, params, phi, a), rel=1e-12)
+    np.testing.assert_allclose(grad, w @ moved.grad_log_prob(phi, a), rtol=1e-10, atol=1e-12)
+    assert moved.weighted_terms(phi, a, w, order=0)[0] == pytest.approx(value, rel=1e-13)
+
+
 def test_sampling_matches_probabilities():
     rng = np.random.default_rng(0)
     policy = SoftmaxPolicy(rng.normal(size=(4, 3)), features=["x_0", "x_1"], n_actions=4)
