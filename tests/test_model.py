@@ -87,31 +87,17 @@ def test_wide_softmax_model_reaches_exact_optimum(signed):
         assert model.value == pytest.approx(exact.value, rel=1e-10)
 
 
-@pytest.mark.parametrize("cv", [0.0, 0.9])
-@pytest.mark.parametrize("cap", [None, 20.0])
-def test_quasi_newton_start_reaches_exact_optimum(cv, cap, monkeypatch):
-    """Blocks of 41 columns at an anchor away from theta = 0: L-BFGS goes first, the trust
-    region finishes, and the optimum is the exact program's."""
-    from ipower_cvx.program import model as model_module
-
-    rng = np.random.default_rng(8)
-    names = [f"x_{j}" for j in range(model_module.QN_BLOCK_MIN - 1)]
-    logging = SoftmaxPolicy(0.2 * rng.normal(size=(3, len(names) + 1)), features=names,
-                            n_actions=3)
-    X = rng.normal(size=(90, len(names)))
-    actions, logp = logging.sample(X, rng)
-    frame = pd.DataFrame(X, columns=names)
-    frame["action"], frame["log_propensity"] = actions, logp
-    frame["reward"] = rng.normal(size=90) + (0.3 if cv else 3.0)
-    s = OffPolicyEstimator(LoggedData.from_frame(frame), logging).surrogate(
-        logging.params, cap=cap, cv=cv, l2=1e-2)
-    calls = []
-    original = model_module._TrustRegion.quasi_newton
-    monkeypatch.setattr(model_module._TrustRegion, "quasi_newton",
-                        lambda self, *a: calls.append(1) or original(self, *a))
-    model = solve_model(s, hessian="free")
-    assert calls == [1]
-    exact = solve_surrogate(s)
+@pytest.mark.parametrize("case", FAMILY_CASES)
+@pytest.mark.parametrize("signed", [False, True], ids=["positive", "signed"])
+@pytest.mark.parametrize("hessian", ["dense", "free"])
+def test_model_from_another_start_reaches_exact_optimum(case, signed, hessian):
+    """Started away from the anchor (where another method stopped), the trust region reaches
+    the exact program's optimum all the same."""
+    s = _surrogate(case, signed)
+    start = s.anchor + 0.2 * np.random.default_rng(4).normal(size=s.anchor.size)
+    if case == "gaussian_learned":
+        start[-1] = abs(start[-1]) + 0.1  # a positive precision
+    model, exact = solve_model(s, hessian=hessian, start=start), solve_surrogate(s)
     _close(model.params, exact.params)
     assert model.value == pytest.approx(exact.value, rel=1e-10)
 

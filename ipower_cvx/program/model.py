@@ -31,28 +31,11 @@ KRYLOV_MAX = 80
 #: once the iterate has moved this far (in the preconditioner's norm) since it was formed
 KRYLOV_REFRESH = 8
 REFRESH_DISTANCE = 0.1
-#: an unconstrained Hessian-free step whose preconditioner's blocks have this many columns, at
-#: an anchor where they are K Grams (not the uniform policy's one), starts with L-BFGS
-#: (measured, docs/performance.md "Which inner solver")
-QN_BLOCK_MIN = 41
-#: L-BFGS stops once its gradient is this far under the anchor's (largest entry), or after
-#: QN_MAX_PASSES; the trust region then takes the last steps and verifies the optimum
-QN_GTOL = 1e-4
-QN_MAX_PASSES = 300
 
 
 def uses_dense_hessian(n_params: int, n_blocks: int) -> bool:
     """Whether ``hessian="auto"`` forms the exact Hessian (else Hessian-vector products)."""
     return n_params <= DENSE_MAX_PARAMS or n_blocks == 1
-
-
-def starts_quasi_newton(hessian: str, block_size: int, anchor: np.ndarray,
-                        constrained: bool) -> bool:
-    """Whether an inner step starts with L-BFGS: unconstrained and Hessian-free, where the
-    block preconditioner would be K Grams of ``QN_BLOCK_MIN`` columns or more (at theta = 0 a
-    softmax's blocks are one Gram, see SoftmaxPolicy._hessian_blocks)."""
-    return (not constrained and hessian == "free" and block_size >= QN_BLOCK_MIN
-            and bool(anchor.any()))
 
 
 def model_memory_bytes(param_blocks: np.ndarray, n_exp_rollouts: int) -> int:
@@ -364,7 +347,7 @@ def ridge_bound(grad: np.ndarray, l2: float) -> float:
 
 def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
                 constraint: AffineConstraint | None = None,
-                hessian: str = "auto") -> InnerSolution:
+                hessian: str = "auto", start: np.ndarray | None = None) -> InnerSolution:
     """Maximise the surrogate by a trust-region iteration of :class:`ModelProgram` steps.
 
     Each step is accepted when the exact surrogate rises by at least 1e-4 of what the model
@@ -375,11 +358,13 @@ def solve_model(surrogate: Surrogate, solver: str = "CLARABEL",
     iterate (one pass), "free" only its diagonal blocks and Hessian-vector products (a pass
     each, in a Krylov subspace solved to a relative residual that shrinks with the gradient);
     "auto" is dense up to ``DENSE_MAX_PARAMS`` parameters or for a one-block family.
+    ``start``: where the iteration starts (default the anchor), e.g. where another method
+    stopped; the optimum and its verification are the same.
     """
     if constraint is not None and not constraint.affine:
         raise ParameterError("the model strategy keeps only affine constraints exact: take the "
                              "conservative budget with strategy = 'exact'")
-    return _TrustRegion(surrogate, solver.upper(), constraint, hessian).run()
+    return _TrustRegion(surrogate, solver.upper(), constraint, hessian).run(start)
 
 
 class _TrustRegion:
@@ -433,31 +418,6 @@ class _TrustRegion:
             return Curvature(self.blocks_index, self.ridge - blocks, matvec)
         return previous.at(matvec)
 
-    def quasi_newton(self, params: np.ndarray, value: float, grad: np.ndarray
-                     ) -> tuple[np.ndarray, float, np.ndarray]:
-        """L-BFGS (scipy's L-BFGS-B without bounds) on the surrogate's value and gradient, one
-        pass an evaluation and no Hessian-vector product, from ``params`` until its gradient
-        is QN_GTOL of the anchor's. A point outside the family's domain is a value of -inf,
-        which the line search backs away from; the best point seen is kept."""
-        from scipy.optimize import minimize
-
-        scale = self.scale
-        best = [value, params, grad]
-
-        def negated(theta: np.ndarray) -> tuple[float, np.ndarray]:
-            v, g, _ = self.evaluate(theta)
-            if g is None or not np.isfinite(v):
-                return np.inf, np.zeros_like(theta)
-            if v > best[0]:
-                best[:] = [v, theta.copy(), g]
-            return -v / scale, -g / scale
-
-        minimize(negated, params, jac=True, method="L-BFGS-B",
-                 options={"maxcor": 10, "ftol": 1e-15, "maxfun": QN_MAX_PASSES,
-                          "gtol": QN_GTOL * float(np.abs(grad).max()) / scale,
-                          "maxiter": QN_MAX_PASSES})
-        return best[1], best[0], best[2]
-
     def finish(self, params, value, grad, predicted, status, solves, steps) -> InnerSolution:
         """The solution; at a binding constraint, polished as the exact strategy does, with
         the multipliers from the KKT conditions."""
@@ -483,9 +443,9 @@ class _TrustRegion:
                              dual=float("nan") if duals is None else float(duals[0]),
                              duals=duals)
 
-    def run(self) -> InnerSolution:
+    def run(self, start: np.ndarray | None = None) -> InnerSolution:
         surrogate, constraint, l2 = self.surrogate, self.constraint, self.l2
-        params = surrogate.anchor.copy()
+        params = (surrogate.anchor if start is None else np.asarray(start, dtype=float)).copy()
         value, grad, curvature = self.evaluate(params)
         scale = self.scale = surrogate.scale  # after the first pass, which a row-wise bound
         if grad is None:                      # sums it in
@@ -493,9 +453,6 @@ class _TrustRegion:
                               "domain, or a degenerate log)", "domain",
                               "Start from a valid policy (--init)")
         first_norm = float(np.linalg.norm(grad)) or 1.0
-        if starts_quasi_newton(self.hessian, self.blocks_index.shape[1], surrogate.anchor,
-                               constraint is not None):
-            params, value, grad = self.quasi_newton(params, value, grad)
         radius = preconditioner = None
         solves, status, predicted, previous = 0, cp.OPTIMAL, np.inf, None
         for k in range(1, _MAX_MODEL_STEPS + 1):
