@@ -343,8 +343,9 @@ class SoftmaxPolicy(DiscretePolicy):
         k = self.theta.shape[0]
         step = max(256, 4 * _CACHE_ENTRIES // k)
         if order < 2 and phi.shape[0] > step:
-            # value and gradient over slices whose n x K temporaries stay in cache (the L-BFGS
-            # passes: at K = 100, d = 50, 10^5 rows, 1.4x faster than over all rows at once)
+            # value and gradient (a Hessian-free step's trial points) over slices whose n x K
+            # temporaries stay in cache: at K = 100, d = 50, 10^5 rows 1.1-1.3x faster than
+            # over all rows at once
             parts = [self.weighted_terms(phi[s:s + step], actions[s:s + step],
                                          weights[s:s + step], order)
                      for s in range(0, phi.shape[0], step)]
