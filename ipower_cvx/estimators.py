@@ -33,7 +33,7 @@ import numpy as np
 from .errors import LogValidationError
 
 #: rows per block of :meth:`WeightMoments.of`: a block's temporaries stay in cache
-_BLOCK = 1 << 15
+_BLOCK = 1 << 16
 # exp() overflows float64 above this; weights that large mean the estimator is meaningless anyway
 _MAX_LOG_WEIGHT = 700.0
 

@@ -17,9 +17,9 @@ from ipower_cvx.program.model import ridge_bound
 from reference import reference_surrogate, scipy_argmax
 
 
-def _surrogate(case, signed, seed=11, n_rollouts=40):
+def _surrogate(case, signed, seed=11, n_rollouts=40, cap=20.0):
     data, logging = make_logs(case, seed=seed, n_rollouts=n_rollouts, signed=signed)
-    s = OffPolicyEstimator(data, logging).surrogate(logging.params, cap=20.0,
+    s = OffPolicyEstimator(data, logging).surrogate(logging.params, cap=cap,
                                                     cv=0.9 if signed else 0.0, l2=1e-2)
     assert (s.coef < 0).any() == signed
     return s
@@ -32,8 +32,9 @@ def _close(a, b, rtol=1e-6):
 @pytest.mark.parametrize("case", FAMILY_CASES)
 @pytest.mark.parametrize("signed", [False, True], ids=["positive", "signed"])
 @pytest.mark.parametrize("hessian", ["dense", "free"])
-def test_model_reaches_exact_optimum(case, signed, hessian):
-    s = _surrogate(case, signed)
+@pytest.mark.parametrize("cap", [20.0, None], ids=["cap", "uncapped"])
+def test_model_reaches_exact_optimum(case, signed, hessian, cap):
+    s = _surrogate(case, signed, cap=cap)
     exact, model = solve_surrogate(s), solve_model(s, hessian=hessian)
     _close(model.params, exact.params)
     _close(model.params, scipy_argmax(s))

@@ -250,3 +250,23 @@ def test_an_in_memory_row_by_row_fit_reaches_clarabels_optimum(cv, cap, monkeypa
     prepared = optimizer.prepare(args, data)
     assert isinstance(prepared.estimator, RowwiseEstimator) and prepared.source.totals.merged
     np.testing.assert_allclose(model.path_, exact.path_, atol=1e-6 * np.abs(exact.path_).max())
+
+
+def test_contexts_group_only_rows_that_repeat():
+    """Contexts.of: the distinct rows and each row's index among them when at most half are
+    distinct (against a dictionary of the rows), None otherwise; a column with more distinct
+    values than half the rows decides without sorting the rows."""
+    from ipower_cvx.policies.softmax import Contexts
+
+    rng = np.random.default_rng(3)
+    phi = np.column_stack([rng.integers(0, 3, size=200), rng.integers(0, 2, size=200),
+                           np.ones(200)]).astype(float)
+    contexts = Contexts.of(phi)
+    index = {row: i for i, row in enumerate(map(tuple, contexts.unique))}
+    assert len(index) == 6 and contexts.unique.shape == (6, 3)
+    assert [index[tuple(row)] for row in phi] == list(contexts.inverse)
+    np.testing.assert_array_equal(contexts.rows(), phi)
+    assert Contexts.of(rng.normal(size=(200, 3))) is None  # every row distinct
+    # half the rows distinct in the second column only: still too many to group
+    wide = np.column_stack([np.repeat(np.arange(100.0), 2), np.arange(200.0) % 150])
+    assert Contexts.of(wide) is None

@@ -32,6 +32,8 @@ class Contexts:
         one (the grouping would cost more than it saves)."""
         if is_sparse(phi) or phi.shape[0] < 2:
             return None
+        if 2 * np.unique(phi[:, 0]).size > phi.shape[0]:  # one column settles it, cheaply:
+            return None  # there are at least as many distinct rows as values in a column
         unique, inverse = np.unique(phi, axis=0, return_inverse=True)
         return cls(unique, inverse.ravel()) if 2 * unique.shape[0] <= phi.shape[0] else None
 
