@@ -575,7 +575,8 @@ def _log_prob(chunk, policy: Policy) -> np.ndarray:
         return cached[1]
     found = policy.log_prob(chunk.design(policy), chunk.data.actions)
     if chunk.persistent:
-        found.flags.writeable = False
+        if found.flags.owndata:  # (an array a family keeps of its own stays as it is)
+            found.flags.writeable = False
         chunk.__dict__["_log_prob"] = (policy, found)
     return found
 
