@@ -263,9 +263,9 @@ class SoftmaxPolicy(DiscretePolicy):
     def row_hvp_state(self, phi, actions, positive, exp_values, anchor):
         grouped = isinstance(phi, Contexts)
         x, total = (phi.unique, phi.total(positive)) if grouped else (phi, positive)
-        p = _softmax(x @ self.theta.T)
+        p, weighted = self.hvp_state(x, actions, total)  # (per context: the totals' weights)
         q = None if exp_values is None else anchor._held_probabilities(x)
-        return p, p * total[:, None], q, exp_values, np.asarray(actions).astype(np.int64)
+        return p, weighted, q, exp_values, np.asarray(actions).astype(np.int64)
 
     def row_hvp(self, phi, actions, state, vectors):
         # -H v = sum_t c_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v for the log terms: with
