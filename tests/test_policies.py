@@ -122,6 +122,18 @@ def test_softmax_blocks_at_the_uniform_policy_match_finite_differences(d):
             assert block[j, 0, 0] == pytest.approx(column[j], rel=1e-6, abs=1e-8)
 
 
+@pytest.mark.parametrize("k, d", [(3, 5), (60, 45), (10, 45), (60, 160)])
+def test_weighted_grams_match_the_per_action_sums(k, d):
+    """The K weighted Grams, by one product over slices of rows (few columns, or many
+    actions) or one Gram per action: against a sum over rows of w_tk x_t x_t^T."""
+    from ipower_cvx.policies.base import _weighted_grams
+
+    rng = np.random.default_rng(k + d)
+    phi, w = rng.normal(size=(300, d)), rng.uniform(-1.0, 2.0, size=(300, k))
+    np.testing.assert_allclose(_weighted_grams(phi, w), np.einsum("tk,ti,tj->kij", w, phi, phi),
+                               rtol=1e-10, atol=1e-10)
+
+
 def test_softmax_hessian_in_slices_equals_one_piece(monkeypatch):
     """The softmax Hessian is accumulated over slices of rows: slicing changes nothing."""
     from ipower_cvx.policies import base, softmax

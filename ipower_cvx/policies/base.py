@@ -28,9 +28,11 @@ MAX_POLICY_BYTES = 256 << 20
 _SLICE_ENTRIES = 1 << 22
 #: the same for the passes repeated many times at one point: temporaries that stay in cache
 _CACHE_ENTRIES = 1 << 16
-#: beyond this many design columns, the K weighted Grams are K products (measured: at d = 50
-#: the one product of d^2 / 2 columns already takes twice as long, at d = 200 eighteen times)
-_WIDE_GRAMS = 40
+#: the K weighted Grams are one product of the d (d + 1) / 2 pairwise column products of each
+#: row when the actions are many for the columns (K >= max(20, d / 2), d <= 200), else K
+#: products of d x n by n x d (benchmarks/grams.py: the one product takes 0.4x the K products'
+#: time at K = 100, d = 50, 2-4x at K <= 20, d = 10, and 4x at K = 20, d = 150)
+_GRAMS_MIN_ACTIONS, _GRAMS_MAX_COLUMNS = 20, 200
 #: the widest Hessian block a family forms (8 MiB): beyond, its blocks are single parameters,
 #: the Hessian's diagonal (a sparse design's thousands of columns; docs/scaling.md)
 BLOCK_MAX = 1024
@@ -102,19 +104,22 @@ def _gram(phi: Any, weights: np.ndarray) -> np.ndarray:
 def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """sum_t weights_tk phi_t phi_t^T for each column k of ``weights`` (n, K): shape (K, d, d).
 
-    As one matrix product weights^T (phi (x) phi) over slices of rows, of the products on and
-    above the diagonal only (the blocks are symmetric: half the work): K skinny products of
-    d x n by n x d would each run far under the machine's speed."""
+    For many actions, one matrix product weights^T (phi (x) phi) over slices of rows, of the
+    products on and above the diagonal only (the blocks are symmetric: half the work): K
+    skinny products of d x n by n x d would each run far under the machine's speed."""
     n, d = phi.shape
-    if d > _WIDE_GRAMS:  # the products of d^2 / 2 columns outgrow the cache: one Gram each
-        return np.stack([_gram(phi, weights[:, k]) for k in range(weights.shape[1])])
+    k = weights.shape[1]
+    if d > _GRAMS_MAX_COLUMNS or k < max(_GRAMS_MIN_ACTIONS, d / 2):
+        # too few actions to pay for the d^2 / 2 products of each row: one Gram each
+        return np.stack([_gram(phi, weights[:, j]) for j in range(k)])
     upper, lower = np.triu_indices(d)
-    sums = np.zeros((weights.shape[1], upper.size))
-    step = max(1, _CACHE_ENTRIES // upper.size)
+    sums = np.zeros((k, upper.size))
+    # slices that stay in cache, of at least 128 rows (thinner products run far slower)
+    step = max(128, _CACHE_ENTRIES // upper.size)
     for s in range(0, n, step):
         rows = _dense(phi[s:s + step])
         sums += weights[s:s + step].T @ (rows[:, upper] * rows[:, lower])
-    out = np.empty((weights.shape[1], d, d))
+    out = np.empty((k, d, d))
     out[:, upper, lower] = sums
     out[:, lower, upper] = sums
     return out
