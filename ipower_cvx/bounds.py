@@ -377,7 +377,25 @@ class AnchorState:
     log_weights: np.ndarray | None = None
 
 
-class OffPolicyEstimator:
+class _Iterates:
+    """:meth:`policy_at`, for an estimator of the family ``policy``."""
+
+    policy: Policy
+
+    def policy_at(self, params: np.ndarray) -> Policy:
+        """The family's policy at ``params``: the same object as last time for the same
+        params, so that in memory what a family keeps of a pass at one point serves the next
+        pass there (each piece's log-probabilities, for an iterate's estimates and then the
+        bound anchored there; a softmax's probabilities, for a trial point's value and
+        gradient and then, once accepted, its Hessian-vector products)."""
+        latest = self.__dict__.get("_latest")
+        if latest is None or not np.array_equal(latest.params, params):
+            latest = self.policy.with_params(np.array(params, dtype=np.float64))
+            self.__dict__["_latest"] = latest
+        return latest
+
+
+class OffPolicyEstimator(_Iterates):
     """The importance-sampled estimator of one logged data set, as a function of ``params``.
 
     Parameters
@@ -698,7 +716,7 @@ class RowwiseSurrogate(_Bound):
         return int(self._sums[4])
 
     def model(self, params: np.ndarray, order: int = 2, blocks: bool = False):
-        policy = self.objective.policy.with_params(params)
+        policy = self.objective.policy_at(params)
         source = self.objective.source
         if "_sums" not in self.__dict__ and np.array_equal(params, self.anchor):
             # the first pass of a step is at the anchor: its sums come with it
@@ -709,12 +727,12 @@ class RowwiseSurrogate(_Bound):
         return add_terms(parts, policy, order, blocks)
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-        policy = self.objective.policy.with_params(params)
+        policy = self.objective.policy_at(params)
         vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
         return sum(self.objective.source.run_pass(_chunk_row_hvp, self.bound, policy, vectors))
 
 
-class RowwiseEstimator:
+class RowwiseEstimator(_Iterates):
     """The importance-sampled estimator of a one-step log (every rollout a single row) read
     streamed or on Dask, with nothing of the log's length on the driver (or in memory, where
     the per-rollout bound's exp-affine gradients would outgrow the rows): estimates come from
@@ -730,15 +748,6 @@ class RowwiseEstimator:
         self.n_logged = source.totals.n_logged if source.in_memory else source.n_rollouts
         self.return_range = source.return_range
         self.costs = None  # no per-rollout vectors: budgets need OffPolicyEstimator
-        self._latest = policy
-
-    def policy_at(self, params: np.ndarray) -> Policy:
-        """The family's policy at ``params``: the same object as last time for the same
-        params, so that in memory each piece's log-probabilities under it are computed once
-        for an iterate's estimates and the bound anchored there."""
-        if not np.array_equal(self._latest.params, params):
-            self._latest = self.policy.with_params(params)
-        return self._latest
 
     def _moments(self, params, cap: float | None, cost: int | None = None) -> Estimate:
         policy = None if params is None else self.policy_at(params)

@@ -35,12 +35,12 @@ class LoggedLogTerms:
     anchor_loglik: np.ndarray  # (n_rollouts,) l_i(nu)
 
     def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
-        policy = self.objective.policy.with_params(params)
+        policy = self.objective.policy_at(params)
         return self.objective.source.weighted_loglik(policy, self.weights, order,
                                                      param_blocks is not None)
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-        policy = self.objective.policy.with_params(params)
+        policy = self.objective.policy_at(params)
         return self.objective.source.weighted_hvp(policy, self.weights, vectors)
 
     def expr(self, theta, scale: float = 1.0):

@@ -134,6 +134,18 @@ def test_weighted_grams_match_the_per_action_sums(k, d):
                                rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("z", [np.float64(3.0), np.array(-800.0), np.array([]),
+                               np.linspace(-50, 50, 3 * 70_001).reshape(-1, 3)[:, ::2],
+                               np.array([1e300, -1e300, 0.0])])
+def test_log_sigmoid_matches_logaddexp(z):
+    """log sigmoid(z), over cache-sized blocks: against -logaddexp(0, -z), any shape."""
+    from ipower_cvx.policies.base import _log_sigmoid
+
+    out = _log_sigmoid(z)
+    assert out.shape == np.shape(z)
+    np.testing.assert_allclose(out, -np.logaddexp(0.0, -np.asarray(z)), rtol=1e-15, atol=2e-16)
+
+
 def test_softmax_hessian_in_slices_equals_one_piece(monkeypatch):
     """The softmax Hessian is accumulated over slices of rows: slicing changes nothing."""
     from ipower_cvx.policies import base, softmax
@@ -165,6 +177,13 @@ def test_softmax_value_and_gradient_in_slices(monkeypatch):
     assert value == pytest.approx(w @ reference_log_prob(policy, params, phi, a), rel=1e-12)
     np.testing.assert_allclose(grad, w @ moved.grad_log_prob(phi, a), rtol=1e-10, atol=1e-12)
     assert moved.weighted_terms(phi, a, w, order=0)[0] == pytest.approx(value, rel=1e-13)
+    # the probabilities that pass kept serve this point's Hessian-vector products on the same
+    # design, and only there: against the Hessian formed from probabilities of its own
+    vectors = rng.normal(size=(policy.n_params, 2))
+    for design in (phi, 0.5 * phi):
+        expected = moved.weighted_hessian(design, a, w) @ vectors
+        np.testing.assert_allclose(moved.weighted_hvp(design, a, w, vectors), expected,
+                                   rtol=1e-10, atol=1e-12)
 
 
 def test_sampling_matches_probabilities():

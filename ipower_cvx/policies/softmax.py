@@ -208,14 +208,14 @@ class SoftmaxPolicy(DiscretePolicy):
         return -hess
 
     def hvp_state(self, phi, actions, weights):
-        # the products need nothing else of the point: p_t, and w_t p_t
-        p = _softmax(phi @ self.theta.T)
-        return p, p * weights[:, None]
+        # the products need nothing else of the point than p_t (kept by this point's pass of
+        # value and gradient, when it read the same design) and the weights
+        return self._held_probabilities(phi), weights
 
     def weighted_hvp(self, phi, actions, weights, vectors, state=None):
         # the row bound's product with log terms alone
-        p, weighted = self.hvp_state(phi, actions, weights) if state is None else state
-        return self.row_hvp(phi, actions, (p, weighted, None, None, None), vectors)
+        p, _ = self.hvp_state(phi, actions, weights) if state is None else state
+        return self.row_hvp(phi, actions, (p, weights, None, None, None), vectors)
 
     # ------------------------------------------------ the one-step bound's rows, by context
     # A log's contexts often repeat (categorical features: the Open Bandit sample's 5,050
@@ -263,9 +263,10 @@ class SoftmaxPolicy(DiscretePolicy):
     def row_hvp_state(self, phi, actions, positive, exp_values, anchor):
         grouped = isinstance(phi, Contexts)
         x, total = (phi.unique, phi.total(positive)) if grouped else (phi, positive)
-        p, weighted = self.hvp_state(x, actions, total)  # (per context: the totals' weights)
+        p, _ = self.hvp_state(x, actions, total)
         q = None if exp_values is None else anchor._held_probabilities(x)
-        return p, weighted, q, exp_values, np.asarray(actions).astype(np.int64)
+        # (per context: the totals are the weights)
+        return p, total, q, exp_values, np.asarray(actions).astype(np.int64)
 
     def row_hvp(self, phi, actions, state, vectors):
         # -H v = sum_t c_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v for the log terms: with
@@ -276,7 +277,7 @@ class SoftmaxPolicy(DiscretePolicy):
         if isinstance(phi, Contexts):
             return self._context_hvp(phi, state, vectors)
         k, d = self.theta.shape
-        p, weighted, q, e, a = state
+        p, w, q, e, a = state
         m = vectors.shape[1]
         flat = vectors.T.reshape(m * k, d).T  # (d, m K)
         out = np.zeros((m * k, d))
@@ -286,7 +287,8 @@ class SoftmaxPolicy(DiscretePolicy):
             part = phi[rows]
             u = (part @ flat).reshape(-1, m, k)
             r = u - np.einsum("tk,tmk->tm", p[rows], u)[:, :, None]
-            r *= -weighted[rows, None, :]
+            r *= p[rows, None, :]  # (w_t p_t formed here, in cache, not kept: as fast)
+            r *= -w[rows, None, None]
             if e is not None:
                 taken = (np.arange(u.shape[0]), slice(None), a[rows])
                 along = u[taken] - np.einsum("tk,tmk->tm", q[rows], u)
@@ -300,12 +302,12 @@ class SoftmaxPolicy(DiscretePolicy):
         """:meth:`row_hvp` over the distinct contexts: the rows' exp-affine products s_t
         summed into their context's entries."""
         k, d = self.theta.shape
-        p, weighted, q, e, a = state
+        p, w, q, e, a = state
         m = vectors.shape[1]
         x, at = contexts.unique, contexts.inverse
         u = (x @ vectors.T.reshape(m * k, d).T).reshape(-1, m, k)
         r = u - np.einsum("ck,cmk->cm", p, u)[:, :, None]
-        r *= -weighted[:, None, :]
+        r *= -(w[:, None] * p)[:, None, :]
         if e is not None:
             along = u[at, :, a] - np.einsum("ck,cmk->cm", q, u)[at]  # (n, m)
             along *= e[:, None]
@@ -325,7 +327,9 @@ class SoftmaxPolicy(DiscretePolicy):
 
     def _held_probabilities(self, phi):
         """pi(. | x_t) on these rows (read-only), kept for the last design they were asked
-        for: the anchor's are read by each pass of its bound (its gradients g_t)."""
+        for (or a pass of value and gradient read, see :meth:`weighted_terms`): the anchor's
+        are read by each pass of its bound (its gradients g_t), an inner iterate's by each
+        Hessian-vector product there."""
         held = self.__dict__.get("_held")
         if held is None or held[0] is not phi:
             p = _softmax(phi @ self.theta.T)
@@ -344,15 +348,28 @@ class SoftmaxPolicy(DiscretePolicy):
     def weighted_terms(self, phi, actions, weights, order=2, blocks=False):
         k = self.theta.shape[0]
         step = max(256, 4 * _CACHE_ENTRIES // k)
-        if order < 2 and phi.shape[0] > step:
-            # value and gradient (a Hessian-free step's trial points) over slices whose n x K
-            # temporaries stay in cache: at K = 100, d = 50, 10^5 rows 1.1-1.3x faster than
-            # over all rows at once
-            parts = [self.weighted_terms(phi[s:s + step], actions[s:s + step],
-                                         weights[s:s + step], order)
-                     for s in range(0, phi.shape[0], step)]
-            return (sum(part[0] for part in parts),
-                    None if order == 0 else sum(part[1] for part in parts), None)
+        if order == 2 or phi.shape[0] <= step:
+            return self._terms(phi, actions, weights, order, blocks)
+        # value and gradient (a Hessian-free step's trial points) over slices whose n x K
+        # temporaries stay in cache: at K = 100, d = 50, 10^5 rows 1.1-1.3x faster than over
+        # all rows at once. With the gradient, the probabilities are kept: once the trial
+        # point is accepted, its Hessian-vector products read them (a fifth of a step's time)
+        held = np.empty((phi.shape[0], k)) if order == 1 else None
+        value, grad = 0.0, None
+        for s in range(0, phi.shape[0], step):
+            rows = slice(s, s + step)
+            part = self._terms(phi[rows], actions[rows], weights[rows], order,
+                               probabilities=None if held is None else held[rows])
+            value += part[0]
+            grad = part[1] if grad is None else grad + part[1]
+        if held is not None:
+            held.flags.writeable = False
+            self.__dict__["_held"] = (phi, held)
+        return value, grad, None
+
+    def _terms(self, phi, actions, weights, order, blocks=False, probabilities=None):
+        """:meth:`weighted_terms` over all these rows at once; at order 1 the probabilities
+        are also written to ``probabilities`` (n, K) when given."""
         # in place: the logits become exp(z - max), then the probabilities
         z = phi @ self.theta.T
         a = np.asarray(actions).astype(np.int64)
@@ -366,6 +383,8 @@ class SoftmaxPolicy(DiscretePolicy):
             return value, None, None
         p = z  # from here on, the probabilities
         p /= total[:, None]
+        if probabilities is not None:
+            probabilities[...] = p
         resid = p * -weights[:, None]
         resid[rows, a] += weights
         grad = (resid.T @ phi).ravel()
