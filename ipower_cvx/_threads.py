@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -76,19 +77,33 @@ def fit_threads(rows: int, params: int) -> int | None:
     return 1 if rows * params < SMALL_PASSES else None
 
 
+_pools: tuple[int, Any] | None = None
+
+
+def _blas_pools() -> Any:
+    """threadpoolctl's controller of the loaded BLAS libraries, scanned again only once a
+    module has been imported since the last scan (a BLAS library arrives with the extension
+    module that links it). A scan of the loaded libraries took 3-5 ms: three a fit, 5% of a
+    T = 5 fit on 10^6 logistic rows with rare rewards."""
+    global _pools
+    if _pools is None or _pools[0] != len(sys.modules):
+        from threadpoolctl import ThreadpoolController
+
+        _pools = (len(sys.modules), ThreadpoolController().select(user_api="blas"))
+    return _pools[1]
+
+
 @contextmanager
 def blas_threads(threads: int | None = None) -> Iterator[int]:
     """The BLAS pools (OpenBLAS, MKL, BLIS) limited to ``threads`` inside the block
     (threadpoolctl); by default to the cores this process may use, and never above the largest
     pool's size (a job's share, once set): a pool larger than the cores spins against itself
     and whatever else runs. Yields the limit."""
-    from threadpoolctl import threadpool_info, threadpool_limits
-
+    pools = _blas_pools()
     if threads is None:
-        sizes = [pool["num_threads"] for pool in threadpool_info()
-                 if pool.get("user_api") == "blas"]
+        sizes = [pool.num_threads for pool in pools.lib_controllers]
         threads = min(cores(), max(sizes, default=cores()))
-    with threadpool_limits(limits=threads, user_api="blas"):
+    with pools.limit(limits=threads):
         yield threads
 
 
@@ -104,9 +119,7 @@ class Adaptive:
     free again. Where /proc/stat cannot be read, the pool stays at the cores."""
 
     def __init__(self, most: int):
-        from threadpoolctl import ThreadpoolController
-
-        self.most, self._controller = most, ThreadpoolController()
+        self.most = most
         self._last = self._sample()
         self.threads = most
 
@@ -133,7 +146,7 @@ class Adaptive:
         # a core is taken back only once others leave it clearly free (under 0.3 busy)
         threads = max(1, min(self.most, math.floor(self.most - max(others, 0.0) + 0.3)))
         if threads != self.threads:
-            self._controller.select(user_api="blas").limit(limits=threads)
+            _blas_pools().limit(limits=threads)
             self.threads = threads
 
 

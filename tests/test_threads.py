@@ -65,6 +65,25 @@ def test_the_fit_runs_in_the_pool_it_is_given():
         IPower(policy="softmax", n_threads=0).fit(data)
 
 
+def test_the_pools_are_scanned_again_once_a_module_is_imported(monkeypatch):
+    """The scan of the loaded BLAS libraries is kept until a module is imported (one may
+    link a new library): against threadpoolctl's own scan, inside and after a limit."""
+    import sys
+    import types
+
+    from ipower_cvx import _threads
+
+    before = _blas()
+    pools = _threads._blas_pools()
+    assert _threads._blas_pools() is pools
+    assert sorted(p.num_threads for p in pools.lib_controllers) == sorted(before)
+    monkeypatch.setitem(sys.modules, "ipower_cvx_test_new_module", types.ModuleType("new"))
+    assert _threads._blas_pools() is not pools
+    with blas_threads(1):
+        assert set(_blas()) <= {1}
+    assert _blas() == before
+
+
 def test_a_local_clusters_workers_share_the_cores(tmp_path):
     pytest.importorskip("distributed")
     from ipower_cvx.datapass import open_source
@@ -83,6 +102,7 @@ def test_a_local_clusters_workers_share_the_cores(tmp_path):
 def test_auto_gives_up_the_cores_other_work_keeps_busy_and_takes_them_back(monkeypatch):
     """The rule on given load samples (wall, machine busy, own CPU seconds): others' cores are
     the machine's busy time less this process's own, over the wall time."""
+    from ipower_cvx import _threads
     from ipower_cvx._threads import Adaptive
 
     samples = iter([(0.0, 0.0, 0.0),
@@ -93,13 +113,14 @@ def test_auto_gives_up_the_cores_other_work_keeps_busy_and_takes_them_back(monke
                     (4.0, 6.6, 2.0)])   # others 0.7: floor(3 - 0.7 + 0.3) = 2
     monkeypatch.setattr(Adaptive, "_sample", staticmethod(lambda: next(samples)))
     adaptive = Adaptive(3)
-    limits = []
-    monkeypatch.setattr(adaptive._controller, "select",
-                        lambda **kw: type("Pools", (), {"limit": lambda self, limits: None})())
+    limits, applied = [], []
+    monkeypatch.setattr(_threads, "_blas_pools", lambda: type(
+        "Pools", (), {"limit": lambda self, limits: applied.append(limits)})())
     for _ in range(5):
         adaptive.adjust()
         limits.append(adaptive.threads)
     assert limits == [2, 2, 1, 3, 2]
+    assert applied == [2, 1, 3, 2]  # the pools are resized at each change, and only then
 
 
 @pytest.mark.skipif(cores() < 2 or not _blas() or not os.path.exists("/proc/stat"),
