@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from types import SimpleNamespace
 from typing import Any
 from collections.abc import Callable
@@ -327,10 +328,21 @@ def check_together(p: dict[str, Any]) -> None:
     _check_solver(p["solver"])
 
 
-def _check_solver(solver: Any) -> None:
+@lru_cache(maxsize=1)
+def _installed_solvers() -> tuple[str, ...]:
     import cvxpy as cp
 
-    installed = cp.installed_solvers()
+    return tuple(cp.installed_solvers())
+
+
+def _check_solver(solver: Any) -> None:
+    # CVXPY lists its solvers by trying to import each it knows (9 ms, 4% of a T = 5 fit on
+    # 10^6 logistic rows with rare rewards): the list is kept, and made again only for a
+    # solver that is not on it (one installed since)
+    installed = _installed_solvers()
+    if isinstance(solver, str) and solver.upper() not in installed:
+        _installed_solvers.cache_clear()
+        installed = _installed_solvers()
     if not isinstance(solver, str) or solver.upper() not in installed:
         raise ParameterError(f"solver = {solver!r}: not an installed CVXPY solver; installed: "
                              f"{', '.join(installed)}")

@@ -149,3 +149,20 @@ def test_the_scikit_learn_estimator_protocol():
     as_ints = IPower(policy="logistic", iterations=2, seed=3).fit(data)
     np.testing.assert_array_equal(as_floats.path_, as_ints.path_)
     assert as_floats.get_params()["iterations"] == 2.0 and len(as_floats.path_) == 3
+
+
+def test_a_solver_installed_after_the_first_fit_is_found(monkeypatch, request):
+    """The list of installed solvers is kept between fits and made again for a solver not
+    on it: against CVXPY's own list, as it changes."""
+    import cvxpy as cp
+
+    from ipower_cvx import ParameterError
+    from ipower_cvx.params import _check_solver, _installed_solvers
+
+    request.addfinalizer(_installed_solvers.cache_clear)  # (the monkeypatched list goes too)
+    _check_solver("CLARABEL")
+    listed = cp.installed_solvers()
+    monkeypatch.setattr(cp, "installed_solvers", lambda: listed + ["NEWLY_INSTALLED"])
+    _check_solver("newly_installed")
+    with pytest.raises(ParameterError, match="not an installed CVXPY solver"):
+        _check_solver("NOT_INSTALLED")
