@@ -42,7 +42,7 @@ from .estimators import (Estimate, WeightMoments, estimate, importance_weights, 
 from .logs import LoggedData
 from .policies import Policy
 from .policies.softmax import Contexts
-from .terms import ExpAffineTerms, LoggedLogTerms, Term
+from .terms import ExpAffineTerms, LoggedLogTerms, PolicyAt, Term
 
 class _Bound:
     """What every form of the bound L_nu derives from its data terms (:meth:`model`), its
@@ -377,25 +377,7 @@ class AnchorState:
     log_weights: np.ndarray | None = None
 
 
-class _Iterates:
-    """:meth:`policy_at`, for an estimator of the family ``policy``."""
-
-    policy: Policy
-
-    def policy_at(self, params: np.ndarray) -> Policy:
-        """The family's policy at ``params``: the same object as last time for the same
-        params, so that in memory what a family keeps of a pass at one point serves the next
-        pass there (each piece's log-probabilities, for an iterate's estimates and then the
-        bound anchored there; a softmax's probabilities, for a trial point's value and
-        gradient and then, once accepted, its Hessian-vector products)."""
-        latest = self.__dict__.get("_latest")
-        if latest is None or not np.array_equal(latest.params, params):
-            latest = self.policy.with_params(np.array(params, dtype=np.float64))
-            self.__dict__["_latest"] = latest
-        return latest
-
-
-class OffPolicyEstimator(_Iterates):
+class OffPolicyEstimator(PolicyAt):
     """The importance-sampled estimator of one logged data set, as a function of ``params``.
 
     Parameters
@@ -732,7 +714,7 @@ class RowwiseSurrogate(_Bound):
         return sum(self.objective.source.run_pass(_chunk_row_hvp, self.bound, policy, vectors))
 
 
-class RowwiseEstimator(_Iterates):
+class RowwiseEstimator(PolicyAt):
     """The importance-sampled estimator of a one-step log (every rollout a single row) read
     streamed or on Dask, with nothing of the log's length on the driver (or in memory, where
     the per-rollout bound's exp-affine gradients would outgrow the rows): estimates come from

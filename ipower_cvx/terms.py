@@ -23,6 +23,26 @@ import numpy as np
 from .policies import Policy
 
 
+class PolicyAt:
+    """:meth:`policy_at`, for what holds a family ``policy`` (an estimator, terms held in
+    memory)."""
+
+    policy: Policy
+
+    def policy_at(self, params: np.ndarray) -> Policy:
+        """The family's policy at ``params``: the same object as last time for the same
+        params, so that in memory what a family keeps of a pass at one point serves the next
+        pass there (each piece's log-probabilities, for an iterate's estimates and then the
+        bound anchored there; a softmax's probabilities, for a trial point's value and
+        gradient and then, once accepted, its Hessian-vector products, or for each product of
+        a Krylov space over held rows)."""
+        latest = self.__dict__.get("_latest")
+        if latest is None or not np.array_equal(latest.params, params):
+            latest = self.policy.with_params(np.array(params, dtype=np.float64))
+            self.__dict__["_latest"] = latest
+        return latest
+
+
 @dataclass(frozen=True, eq=False)
 class LoggedLogTerms:
     r"""sum_i v_i (1 + l_i(theta) - l_i(nu)) over the logged rollouts with v_i >= 0 (``mask``),
@@ -126,7 +146,7 @@ class ExpAffineTerms:
     term_size = size
 
 
-class _HeldLogTerms:
+class _HeldLogTerms(PolicyAt):
     """The constant, anchor value and sizes of log terms v (1 + l(theta) - l(nu)) held in
     memory: from their coefficients v >= 0 and l(nu), arrays of one shape (``_coefficients``)."""
 
@@ -166,12 +186,12 @@ class RowLogTerms(_HeldLogTerms):
     def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
         """sum_j v_j log pi_theta(a_j | x_j) with its gradient and Hessian (the part that
         varies; the rest is :attr:`constant`)."""
-        return self.policy.with_params(params).weighted_terms(
+        return self.policy_at(params).weighted_terms(
             self.phi, self.actions, self.weights, order, param_blocks is not None)
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-        return self.policy.with_params(params).weighted_hvp(self.phi, self.actions,
-                                                            self.weights, vectors)
+        return self.policy_at(params).weighted_hvp(self.phi, self.actions, self.weights,
+                                                   vectors)
 
     def expr(self, theta, scale: float = 1.0):
         return self.policy.weighted_log_prob_expr(theta, self.phi, self.actions,
@@ -201,7 +221,7 @@ class SoftLabelTerms(_HeldLogTerms):
         return self.labels.sum(axis=1)
 
     def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
-        policy = self.policy.with_params(params)
+        policy: Any = self.policy_at(params)  # a SoftmaxPolicy
         log_p = policy.log_probabilities(self.phi)
         totals = self._totals
         value = float(np.sum(self.labels * log_p))
@@ -217,7 +237,7 @@ class SoftLabelTerms(_HeldLogTerms):
         return value, grad, hess
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-        policy = self.policy.with_params(params)
+        policy = self.policy_at(params)
         return policy.weighted_hvp(self.phi, np.zeros(self.phi.shape[0]), self._totals, vectors)
 
     def expr(self, theta, scale: float = 1.0):

@@ -418,8 +418,12 @@ def test_soft_label_terms_equal_one_row_per_action():
         np.testing.assert_allclose(a[1], b[1], rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(a[2], b[2], rtol=1e-10, atol=1e-12)
     vectors = rng.normal(size=(logging.n_params, 2))
-    np.testing.assert_allclose(soft.hvp(theta, vectors), rows.hvp(theta, vectors), rtol=1e-10,
-                               atol=1e-12)
+    # the products at a point, then at another: what the first kept must not serve the second
+    for point in (theta, random_params(logging, rng)):
+        expected = rows.model(point, 2)[2] @ vectors
+        for terms in (soft, rows):
+            np.testing.assert_allclose(terms.hvp(point, vectors), expected, rtol=1e-10,
+                                       atol=1e-12)
     for attr in ("constant", "anchor_value", "size", "term_size"):
         assert getattr(soft, attr) == pytest.approx(getattr(rows, attr), rel=1e-12)
     var = cp.Variable(logging.n_params)
