@@ -569,7 +569,7 @@ def _row_coefficients(chunk, bound: RowBound):
 def _log_prob(chunk, policy: Policy) -> np.ndarray:
     """log pi(a_i | x_i) over a one-step piece; in memory, kept for the latest policy object
     (an iterate's estimates and then the bound anchored there read the same, see
-    :meth:`RowwiseEstimator.policy_at`). Read-only: it is shared."""
+    :meth:`~ipower_cvx.terms.PolicyAt.policy_at`). Read-only: it is shared."""
     cached = chunk.__dict__.get("_log_prob") if chunk.persistent else None
     if cached is not None and cached[0] is policy:  # the cache holds policy: its id stays its own
         return cached[1]

@@ -214,7 +214,7 @@ class SoftmaxPolicy(DiscretePolicy):
 
     def weighted_hvp(self, phi, actions, weights, vectors, state=None):
         # the row bound's product with log terms alone
-        p, _ = self.hvp_state(phi, actions, weights) if state is None else state
+        p = self._held_probabilities(phi) if state is None else state[0]
         return self.row_hvp(phi, actions, (p, weights, None, None, None), vectors)
 
     # ------------------------------------------------ the one-step bound's rows, by context
@@ -263,10 +263,10 @@ class SoftmaxPolicy(DiscretePolicy):
     def row_hvp_state(self, phi, actions, positive, exp_values, anchor):
         grouped = isinstance(phi, Contexts)
         x, total = (phi.unique, phi.total(positive)) if grouped else (phi, positive)
-        p, _ = self.hvp_state(x, actions, total)
         q = None if exp_values is None else anchor._held_probabilities(x)
         # (per context: the totals are the weights)
-        return p, total, q, exp_values, np.asarray(actions).astype(np.int64)
+        return (self._held_probabilities(x), total, q, exp_values,
+                np.asarray(actions).astype(np.int64))
 
     def row_hvp(self, phi, actions, state, vectors):
         # -H v = sum_t c_t (diag(p_t) - p_t p_t^T) (x) phi_t phi_t^T v for the log terms: with
