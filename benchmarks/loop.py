@@ -38,13 +38,13 @@ WAYS = ("balance", "own", "last")
 
 
 def _world(name: str, seed: int):
-    """(simulator, family, a function (X, actions, rng) -> the columns the world answers)."""
+    """(simulator, family, a function (decisions, seed) -> the columns the world answers)."""
     if name == "bandit":
         sim = BanditSimulator("softmax", 4, 5, 200, seed=seed)
-        return sim, "softmax", lambda X, a, rng: {"reward": sim.rewards(X, a, rng)}
+        return sim, "softmax", lambda decided, s: {"reward": sim.answer(decided, s)}
     sim = AuctionSimulator(seed=seed)
-    return sim, "gaussian", lambda X, a, rng: dict(zip(("reward", "cost"),
-                                                       sim.outcomes(X, a, rng)))
+    return sim, "gaussian", lambda decided, s: dict(zip(("reward", "cost"),
+                                                        sim.answer(decided, s)))
 
 
 def _fit(family: str, frames: list[pd.DataFrame], way: str, deployed: list) -> object:
@@ -71,8 +71,7 @@ def run_loop(name: str, rounds: int, rows: int, seed: int) -> dict[str, list[flo
             values[way].append(sim.true_value(policy))
             contexts = sim.contexts_sample(rows, seed=1_000 * seed + r)
             decisions = policy.act(contexts, seed=1_000 * seed + r)
-            answers = world(contexts.to_numpy(), decisions["action"].to_numpy(),
-                            np.random.default_rng(7_000 * seed + r))
+            answers = world(decisions, 1_000 * seed + r)  # its own stream: independent
             frames.append(decisions.assign(**answers, round=r))
     return values
 

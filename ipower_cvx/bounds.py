@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .datapass import DataSource, add_terms, design_of, open_source
+from .datapass import DataSource, add_terms, design_of, open_source, total
 from .errors import LogValidationError
 # importance_weights and optimal_baseline are named here too: this is where the bound's reader
 # looks for them
@@ -674,7 +674,7 @@ class RowwiseSurrogate(_Bound):
     def _sums(self) -> np.ndarray:
         """The anchor's sums (:func:`_anchor_sums`): a pass of their own, unless the first
         pass at the anchor (:meth:`model`) brought them."""
-        return sum(self.objective.source.run_pass(_chunk_row_anchor, self.bound))
+        return total(self.objective.source.run_pass(_chunk_row_anchor, self.bound))
 
     @property
     def scale(self) -> float:
@@ -711,7 +711,8 @@ class RowwiseSurrogate(_Bound):
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
         policy = self.objective.policy_at(params)
         vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
-        return sum(self.objective.source.run_pass(_chunk_row_hvp, self.bound, policy, vectors))
+        return total(self.objective.source.run_pass(_chunk_row_hvp, self.bound, policy,
+                                                    vectors))
 
 
 class RowwiseEstimator(PolicyAt):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
 import shutil
 import subprocess
 from contextlib import redirect_stderr, redirect_stdout
@@ -165,9 +166,12 @@ def test_the_report_command_reviews_a_saved_policy(auto_fit, tmp_path):
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (.ci/run installs "
-                    "Debian's chromium package): the report is not rendered in a browser here")
 def test_the_report_renders_in_headless_chromium(auto_fit, tmp_path):
+    if CHROMIUM is None:  # CI installs it (.ci/run): there a missing browser is a failure
+        message = "Chromium is not installed (.ci/run installs Debian's chromium package)"
+        if os.environ.get("CI") == "true":
+            pytest.fail(message)
+        pytest.skip(message)
     folder, _, _ = auto_fit
     shot = tmp_path / "report.png"
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

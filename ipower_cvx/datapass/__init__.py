@@ -33,7 +33,7 @@ from typing import Any
 from ..logs import LoggedData
 from ..pooling import Pool, pooled
 from .base import (BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, Chunk, DataSource, RolloutTotals,
-                   add_terms, design_of)
+                   add_terms, design_of, total)
 from .dask import DaskSource
 from .memory import InMemory, compress
 from .parquet import ParquetStream, PieceCache
@@ -70,4 +70,4 @@ def open_source(logs: Any, *, features: Sequence[str] | None = None,
 
 __all__ = ["BATCH_ROWS", "CONNECT_SECONDS", "WAIT_WORKERS", "Chunk", "DaskSource", "DataSource",
            "InMemory", "ParquetStream", "PieceCache", "RolloutTotals", "add_terms", "compress",
-           "design_of", "open_source"]
+           "design_of", "open_source", "total"]

@@ -201,6 +201,11 @@ def _weighted_rows(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray):
     return selected
 
 
+def total(parts: Sequence[np.ndarray]) -> np.ndarray:
+    """The sum of a pass's per-piece arrays (``sum`` typed as an array: a pass has a piece)."""
+    return sum(parts, start=np.zeros(()))
+
+
 def add_terms(parts: list, policy: Policy, order: int, blocks: bool) -> tuple:
     """Add the pieces' (value, gradient, Hessian); a piece without terms gives scalar zeros,
     so that no p x p array is made for it (nor at all, below order 2)."""
@@ -375,8 +380,8 @@ class DataSource(ABC):
         """The Hessian of sum_i u_i l_i(theta) times ``vectors`` (n_params, m), in one pass,
         without forming the Hessian (for families that override :meth:`Policy.weighted_hvp`)."""
         vectors = np.asarray(vectors, dtype=np.float64).reshape(policy.n_params, -1)
-        return sum(self.run_pass(_chunk_hvp, policy, np.asarray(rollout_weights, dtype=np.float64),
-                             vectors))
+        return total(self.run_pass(_chunk_hvp, policy,
+                                   np.asarray(rollout_weights, dtype=np.float64), vectors))
 
     def action_moments(self) -> tuple[float, float, float]:
         """(mean, standard deviation, max) of the logged actions, in one pass."""

@@ -32,6 +32,7 @@ from scipy.special import ndtr
 from ..errors import ParameterError
 from ..logs import write_parquet
 from ..policies import GaussianPolicy
+from . import ANSWER, CONTEXTS, stream
 
 #: the seed and size of the bundled sample
 SAMPLE = {"n_impressions": 20000, "n_segments": 6, "seed": 1612}
@@ -113,10 +114,18 @@ class AuctionSimulator:
         return frame
 
     def contexts_sample(self, n_impressions: int, seed: int) -> pd.DataFrame:
-        """``n_impressions`` fresh impressions (their one-hot segments), to bid on."""
-        rng = np.random.default_rng(seed)
-        segment = rng.choice(len(self.features), size=n_impressions, p=self.shares)
+        """``n_impressions`` fresh impressions (their one-hot segments), to bid on; drawn from
+        the seed's own stream (:func:`~ipower_cvx.simulators.stream`)."""
+        segment = stream(seed, CONTEXTS).choice(len(self.features), size=n_impressions,
+                                                p=self.shares)
         return pd.DataFrame(np.eye(len(self.features))[segment], columns=list(self.features))
+
+    def answer(self, decisions: pd.DataFrame, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sale value, price paid) of ``decisions`` (the segments' columns and ``action``,
+        as ``act`` writes them), drawn from the seed's own stream: independent of ``act``'s."""
+        X = decisions[list(self.features)].to_numpy(dtype=np.float64)
+        return self.outcomes(X, decisions["action"].to_numpy(dtype=np.float64),
+                             stream(seed, ANSWER))
 
     def outcomes(self, X: np.ndarray, modifier: np.ndarray, rng: np.random.Generator
                  ) -> tuple[np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ from ..errors import ParameterError
 from ..features import Features
 from ..logs import write_parquet
 from ..policies import GaussianPolicy, LogisticPolicy, Policy, SoftmaxPolicy, discrete
+from . import ANSWER, CONTEXTS, stream
 
 #: the seed and sizes of the bundled sample
 SAMPLE: dict[str, Any] = {"family": "softmax", "n_rounds": 3000, "n_features": 4,
@@ -149,9 +150,18 @@ class BanditSimulator:
         return frame
 
     def contexts_sample(self, n_rounds: int, seed: int) -> pd.DataFrame:
-        """``n_rounds`` fresh contexts (the features only), for a deployed policy to act on."""
-        rng = np.random.default_rng(seed)
-        return self._frame(rng.integers(0, len(self.contexts), n_rounds))
+        """``n_rounds`` fresh contexts (the features, and the segment in a world with
+        segments), for a deployed policy to act on; drawn from the seed's own stream
+        (:func:`~ipower_cvx.simulators.stream`), independent of ``act``'s for any seed."""
+        return self._frame(stream(seed, CONTEXTS).integers(0, len(self.contexts), n_rounds))
+
+    def answer(self, decisions: pd.DataFrame, seed: int) -> np.ndarray:
+        """The world's rewards for ``decisions`` (the contexts' columns and ``action``, as
+        ``act`` writes them), drawn from the seed's own stream: independent of the draws that
+        chose the actions, whatever seed ``act`` was given."""
+        X = decisions[list(self.features)].to_numpy(dtype=np.float64)
+        return self.rewards(X, decisions["action"].to_numpy(), stream(seed, ANSWER),
+                            decisions.get("segment"))
 
     def rewards(self, X: np.ndarray, actions: np.ndarray, rng: np.random.Generator,
                 segments: Any = None) -> np.ndarray:
@@ -197,9 +207,7 @@ def main(argv: list[str] | None = None) -> None:
             id=np.arange(args.contexts)), args.out)
     elif args.answer is not None:
         decisions = pd.read_parquet(args.answer)
-        X = decisions[list(sim.features)].to_numpy()
-        rewards = sim.rewards(X, decisions["action"].to_numpy(), np.random.default_rng(args.seed),
-                              decisions.get("segment"))
+        rewards = sim.answer(decisions, args.seed)
         kept = [*sim.features, *(["segment"] if sim.segments is not None else []), "action",
                 "propensity"]
         write_parquet(decisions[kept].assign(reward=rewards), args.out)
