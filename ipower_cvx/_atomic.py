@@ -37,10 +37,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     An interrupted or failed write therefore never leaves a half-written ``path`` behind, and a
     failure to write (no space, a file-size limit) is one :class:`OutputError` naming ``path``.
     """
-    from .storage import is_uri
+    from .storage import is_uri, local_path
 
-    if is_uri(path) and str(path).lower().startswith("file://"):
-        path = str(path)[len("file://"):]
+    path = local_path(path)
     if is_uri(path):
         with _store_path(str(path)) as local:
             yield local
@@ -79,7 +78,7 @@ def _store_path(uri: str) -> Iterator[Path]:
     on any error both temporaries are removed."""
     import uuid
 
-    from .storage import open_store
+    from .storage import open_store, store_call
 
     store = open_store(uri)
     key = store.path
@@ -88,10 +87,14 @@ def _store_path(uri: str) -> Iterator[Path]:
     staged = f"{key}.{uuid.uuid4().hex}.tmp"
     try:
         yield Path(tmp)
-        with open(tmp, "rb") as local, store.filesystem.open_output_stream(staged) as remote:
-            while block := local.read(1 << 22):
-                remote.write(block)
-        store.filesystem.move(staged, key)
+
+        def upload() -> None:
+            with open(tmp, "rb") as local, store.filesystem.open_output_stream(staged) as remote:
+                while block := local.read(1 << 22):
+                    remote.write(block)
+            store.filesystem.move(staged, key)
+
+        store_call(uri, upload)
     except BaseException as exc:
         try:
             store.filesystem.delete_file(staged)

@@ -168,7 +168,7 @@ def _batches(contexts: str | os.PathLike, batch_rows: int) -> tuple[Any, Iterato
     def read() -> Iterator[Any]:
         for i, path in enumerate(parts.files):
             try:
-                for batch in parts.open(path).iter_batches(batch_size=batch_rows):
+                for batch in parts.iter_batches(path, batch_rows):
                     yield parts.with_keys(i, batch, parts.key_names) if parts.keys else batch
             except (pa.ArrowException, OSError) as exc:
                 raise unreadable(parts.name(path), exc) from None

@@ -1,8 +1,8 @@
 """The ``ipower-cvx`` command.
 
 Exit codes: 0 on success, 2 on bad input or usage (every deliberate refusal is an
-:class:`~ipower_cvx.errors.IPowerError`), 1 when the inner program cannot be solved or the Dask
-cluster fails, 3 when the deploy gate (--safety) refuses the policy, 130 on SIGINT and 143 on
+:class:`~ipower_cvx.errors.IPowerError`), 1 when the inner program cannot be solved, the Dask
+cluster fails or a store fails (denied, unreachable, lost mid-read), 3 when the deploy gate (--safety) refuses the policy, 130 on SIGINT and 143 on
 SIGTERM. Any other exception is a bug: its traceback, a line asking for a report, and exit 1.
 Every error is one readable line on stderr; with ``--json`` stdout carries exactly one JSON
 object and everything else (the per-iteration table, the summary) goes to stderr.
@@ -31,7 +31,7 @@ from collections.abc import Sequence
 # start-up is the same one line as later.
 from ._atomic import atomic_path, output_target
 from .errors import (ClusterError, IPowerError, MemoryLimitError, OutputError, SolverError,
-                     gib)
+                     StoreError, gib)
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, exit 2 (argparse adds usage)
@@ -393,49 +393,67 @@ def _finite(obj):
 def _check_outputs(command: str, inputs: Sequence[str | None],
                    outputs: Sequence[tuple[str, str | None]]) -> None:
     """Refuse, before any work, an output that could not be written or would destroy data: a
-    missing or unwritable folder, a path that is a folder, an output that is an input, two
-    outputs that are one file. ``outputs`` are (flag, path) pairs."""
-    from .storage import is_uri
+    missing or unwritable folder, a path that is a folder, an output that is an input or lies
+    inside one, two outputs that are one file. ``outputs`` are (flag, path) pairs. Paths and
+    URIs are compared as :func:`~ipower_cvx.storage.canonical` puts them (``file://``, the
+    scheme's case and a trailing slash do not hide an input)."""
+    from .storage import canonical, is_uri, local_path
 
+    def refuse(flag: str, path: str, why: str) -> NoReturn:
+        raise _UsageError(f"ipower-cvx {command}: {flag} {path}: {why}")
+
+    sources = {canonical(p): p for p in inputs if p}
     seen: dict[Path | str, str] = {}
-    sources = {p if is_uri(p) else Path(p).resolve(): p for p in inputs if p}
     for flag, path in outputs:
         if path is None:
             continue
         if path == "":
             raise _UsageError(f"ipower-cvx {command}: {flag} '': an empty path: name a file")
-        if is_uri(path):  # a store: written to a temporary key, then moved (see _atomic)
-            if path in sources or path in seen or any(
-                    path.startswith(s.rstrip("/") + "/") for s in sources if isinstance(s, str)):
-                raise _UsageError(f"ipower-cvx {command}: {flag} {path}: would overwrite an "
-                                  "input or another output")
-            if not path.lower().startswith("file://"):
-                from .storage import check_bucket, open_store
+        place = canonical(path)
+        for source, given in sources.items():
+            inside = (source in place.parents if isinstance(place, Path) else
+                      isinstance(source, str) and place.startswith(source + "/"))
+            if place == source or inside:
+                refuse(flag, path, f"would overwrite the input {given}")
+        if place in seen:
+            refuse(flag, path, f"the same file as {seen[place]}")
+        seen[place] = flag
+        target = local_path(path)
+        if is_uri(target):
+            _check_store_output(str(target), lambda why: refuse(flag, path, why))
+        else:
+            _check_local_output(Path(target), lambda why: refuse(flag, path, why))
 
-                check_bucket(open_store(path), path)
-            seen[path] = flag
-            continue
-        target = Path(path)
-        folder = target.parent
-        if target.is_dir():
-            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: is a folder, not a file")
-        if not folder.is_dir():
-            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: folder {folder} does not exist")
-        if not os.access(folder, os.W_OK | os.X_OK):
-            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: folder {folder} is not "
-                              "writable")
-        try:
-            output_target(path)  # a device, a FIFO, a symlink to one: refused
-        except OutputError as exc:
-            raise _UsageError(f"ipower-cvx {command}: {flag} {exc}") from None
-        resolved = target.resolve()
-        if resolved in sources or any(source in resolved.parents for source in sources):
-            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: would overwrite the input "
-                              f"{sources.get(resolved, path)}")
-        if resolved in seen:
-            raise _UsageError(f"ipower-cvx {command}: {flag} {path}: the same file as "
-                              f"{seen[resolved]}")
-        seen[resolved] = flag
+
+def _check_local_output(target: Path, refuse) -> None:
+    """A local output: a file (or a link to a regular file) in a writable folder."""
+    folder = target.parent
+    if target.is_dir():
+        refuse("is a folder, not a file")
+    if not folder.is_dir():
+        refuse(f"folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        refuse(f"folder {folder} is not writable")
+    try:
+        output_target(target)  # a device, a FIFO, a symlink to one: refused
+    except OutputError as exc:
+        refuse(str(exc).removeprefix(f"{target}: "))
+
+
+def _check_store_output(uri: str, refuse) -> None:
+    """An output at a URI names an object, in a bucket that exists, where no folder is: the
+    object would shadow the folder (a later read of the folder reads the object)."""
+    from pyarrow import fs
+
+    from .storage import check_bucket, open_store, store_call
+
+    if uri.endswith("/"):
+        refuse("ends with '/', a folder: name the object to write")
+    store = open_store(uri)
+    check_bucket(store, uri)
+    info = store_call(uri, lambda: store.filesystem.get_file_info(store.path))
+    if info.type == fs.FileType.Directory:
+        refuse("is a folder in the store: name an object inside it or beside it")
 
 
 def _quiet_dask() -> None:
@@ -847,6 +865,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ClusterError as exc:
         print(f"ipower-cvx: dask: {exc}", file=sys.stderr)
         code = 1
+    except StoreError as exc:  # the store failed (denied, unreachable, lost), not the input
+        print(f"ipower-cvx: store: {exc}", file=sys.stderr)
+        code = 1
     except OutputError as exc:  # the machine, not the input: no space, a size limit
         print(f"ipower-cvx: output: {exc}", file=sys.stderr)
         code = 1
@@ -870,5 +891,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
     if argv is None:
+        from .storage import calls_in_flight
+
+        if calls_in_flight():  # an abandoned store request would hold the exit in pyarrow
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
         sys.exit(code)
     return code

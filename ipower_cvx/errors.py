@@ -15,6 +15,11 @@ class LogReadError(IPowerError, OSError):
     """A log file is missing, unreadable, or not Parquet."""
 
 
+class StoreError(LogReadError):
+    """A store failed, not the data: access denied, unreachable, no answer in time, or lost
+    mid-read (the command exits 1, as for a failing cluster)."""
+
+
 class LogValidationError(IPowerError, ValueError):
     """Logged data break a rule of the schema.
 

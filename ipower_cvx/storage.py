@@ -13,23 +13,51 @@ from __future__ import annotations
 
 import os
 import re
+from datetime import timedelta
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from .errors import LogReadError, LogValidationError, ParameterError, first_line
+from .errors import LogReadError, LogValidationError, ParameterError, StoreError, first_line
 
 #: the schemes read through pyarrow's filesystems (``file://`` is the local disk)
 SCHEMES = ("s3", "gs", "gcs", "abfs", "abfss", "hdfs", "viewfs", "file")
 _URI = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
 #: --storage-option KEY=VALUE, for every store opened after (see set_storage_options)
 _OPTIONS: dict[str, Any] = {}
+#: how long one call to a store may take, in seconds (IPOWER_CVX_STORE_TIMEOUT overrides)
+STORE_SECONDS = 120.0
+#: words of a store's error that say what failed (pyarrow passes the SDKs' messages on)
+_DENIED = ("access_denied", "accessdenied", "access denied", "forbidden", "http status 403",
+           "invalidaccesskeyid", "signaturedoesnotmatch", "permission denied", "unauthorized",
+           "http status 401", "credentials")
+_UNREACHABLE = ("network_connection", "couldn't connect", "could not connect", "curlcode",
+                "connection refused", "connection reset", "timed out", "timeout",
+                "resolve host", "unreachable", "broken pipe")
 
 
 def is_uri(path: Any) -> bool:
     """Whether ``path`` names a store by URI (``s3://bucket/logs``), not a local path."""
     return isinstance(path, str) and _URI.match(path) is not None
+
+
+def local_path(path: str | os.PathLike) -> str | os.PathLike:
+    """``path`` with a ``file://`` scheme (any case) taken off: the local path it names."""
+    if is_uri(path) and str(path)[:7].lower() == "file://":
+        return str(path)[7:]
+    return path
+
+
+def canonical(path: str | os.PathLike) -> Path | str:
+    """Where ``path`` points, to compare outputs with inputs: a local path (``file://`` ones
+    too) resolved; a store's URI with its scheme in lower case and no trailing slash (an object
+    and the folder of the same name are one place: writing the one shadows the other)."""
+    path = local_path(path)
+    if not is_uri(path):
+        return Path(path).resolve()
+    scheme, rest = str(path).split("://", 1)
+    return f"{scheme.lower()}://{rest.rstrip('/')}"
 
 
 def set_storage_options(options: Mapping[str, str]) -> None:
@@ -44,10 +72,121 @@ def set_storage_options(options: Mapping[str, str]) -> None:
 
 
 def _option_value(text: str) -> Any:
-    """A command-line value as the filesystem takes it: true/false, a number, else the text."""
+    """A command-line value as the filesystem takes it: true/false for a flag, else the text
+    itself (a key made of digits stays a string); :func:`_typed_options` converts the few
+    numeric arguments."""
     if text.lower() in ("true", "false"):
         return text.lower() == "true"
-    return float(text) if re.fullmatch(r"[0-9]+(\.[0-9]*)?", text) else text
+    return text
+
+
+#: the filesystems' arguments that are not strings, and how a command-line value becomes one
+_NOT_STRINGS: dict[str, Any] = {
+    "connect_timeout": float, "request_timeout": float, "port": int, "replication": int,
+    "buffer_size": int, "default_block_size": int,
+    "retry_time_limit": lambda text: timedelta(seconds=float(text)),
+}
+
+
+def _typed_options() -> dict[str, Any]:
+    """The options given, each as its filesystem argument takes it: the few arguments that are
+    numbers (:data:`_NOT_STRINGS`) converted, every other value the string it is (a key made
+    of digits included)."""
+    options = {}
+    for key, value in _OPTIONS.items():
+        if isinstance(value, str) and key in _NOT_STRINGS:
+            try:
+                value = _NOT_STRINGS[key](value)
+            except ValueError:
+                raise ParameterError(f"--storage-option {key}={value}: must be a number") \
+                    from None
+        options[key] = value
+    return options
+
+
+def _store_seconds() -> float:
+    text = os.environ.get("IPOWER_CVX_STORE_TIMEOUT")
+    if text is None:
+        return STORE_SECONDS
+    try:
+        seconds = float(text)
+    except ValueError:
+        seconds = float("nan")
+    if not seconds > 0 or seconds == float("inf"):
+        raise ParameterError(f"IPOWER_CVX_STORE_TIMEOUT={text}: must be a number of seconds > 0")
+    return seconds
+
+
+def store_error(uri: str, exc: BaseException) -> StoreError:
+    """The one line for a store's failure, named for what failed: access denied, the store
+    unreachable, or another failure of the store (its first line)."""
+    reason = first_line(exc)
+    if len(reason) > 200:
+        reason = reason[:200] + "..."
+    text = reason.lower()
+    if any(word in text for word in _DENIED):
+        return StoreError(f"{uri}: access denied by the store ({reason}): check the "
+                          "credentials (AWS_ACCESS_KEY_ID, --storage-option access_key=...)")
+    if any(word in text for word in _UNREACHABLE):
+        return StoreError(f"{uri}: the store is unreachable ({reason}): check the endpoint "
+                          "(AWS_ENDPOINT_URL, --storage-option endpoint_override=...) and the "
+                          "network")
+    return StoreError(f"{uri}: the store failed ({reason})")
+
+
+#: the store calls still running (each one's thread adds and removes its own token)
+_IN_FLIGHT: set[object] = set()
+
+
+def calls_in_flight() -> bool:
+    """Whether a store call given up on (timed out, or left by an interrupt) still runs. The
+    interpreter's exit then waits on it inside pyarrow's S3 shutdown, so the command ends with
+    ``os._exit`` instead (see :func:`ipower_cvx.cli.main`)."""
+    return bool(_IN_FLIGHT)
+
+
+def store_call(uri: str, call: Any) -> Any:
+    """``call()``, a request to the store of ``uri``, bounded in time and interruptible.
+
+    The request runs in a thread of its own while this one waits in short steps, so that
+    Ctrl-C and SIGTERM stop the command at once (a call blocked inside pyarrow would delay the
+    signal until it returns: minutes, for a store that never answers) and a call that takes
+    longer than ``IPOWER_CVX_STORE_TIMEOUT`` seconds (default :data:`STORE_SECONDS`) is one
+    :class:`StoreError`. A store's own failure is one :class:`StoreError` too
+    (:func:`store_error`); an error of ours passes through."""
+    import threading
+
+    import pyarrow as pa
+
+    seconds = _store_seconds()
+    outcome: dict[str, Any] = {}
+    done, token = threading.Event(), object()
+
+    def run() -> None:
+        try:
+            outcome["value"] = call()
+        except BaseException as exc:  # handed to the waiting thread
+            outcome["error"] = exc
+        finally:
+            _IN_FLIGHT.discard(token)
+            done.set()
+
+    _IN_FLIGHT.add(token)
+    threading.Thread(target=run, name="ipower-cvx-store", daemon=True).start()
+    # an Event, not Thread.join: a join that a signal interrupts marks the thread as stopped
+    # (CPython's bpo-45274 handling) though it still runs
+    if not done.wait(seconds):
+        raise StoreError(f"{uri}: no answer from the store in {seconds:g} s: check the endpoint "
+                         "and the network (IPOWER_CVX_STORE_TIMEOUT sets the limit)")
+    error = outcome.get("error")
+    if error is None:
+        return outcome["value"]
+    if isinstance(error, (LogReadError, LogValidationError, ParameterError)) or not isinstance(
+            error, (OSError, pa.ArrowException)):
+        raise error
+    if isinstance(error, pa.ArrowInvalid):  # the data, not the store
+        raise unreadable(uri, error) from None
+    raise store_error(uri, error) from None
 
 
 @dataclass(frozen=True)
@@ -73,17 +212,25 @@ def open_store(uri: str) -> Store:
     if scheme not in SCHEMES:
         raise LogReadError(f"{uri}: unknown scheme {scheme}:// (pyarrow's filesystems read "
                            f"{', '.join(s + '://' for s in SCHEMES)})")
+    import pyarrow as pa
+
     try:
         if scheme == "s3":
             return Store(scheme, fs.S3FileSystem(**_s3_options()), path.rstrip("/"))
+        if scheme in ("gs", "gcs") and "retry_time_limit" not in _OPTIONS:
+            # bounded: without credentials its default retries for 15 minutes
+            options = {"retry_time_limit": timedelta(seconds=min(_store_seconds(), 30.0))}
+            bucket, _, key = path.partition("/")
+            return Store(scheme, fs.GcsFileSystem(**options, **_typed_options()),
+                         f"{bucket}/{key}".rstrip("/"))
         if _OPTIONS:
             kind = {"gs": fs.GcsFileSystem, "gcs": fs.GcsFileSystem, "abfs": fs.AzureFileSystem,
                     "abfss": fs.AzureFileSystem, "hdfs": fs.HadoopFileSystem,
                     "viewfs": fs.HadoopFileSystem, "file": fs.LocalFileSystem}[scheme]
-            return Store(scheme, kind(**_OPTIONS), path.rstrip("/"))
+            return Store(scheme, kind(**_typed_options()), path.rstrip("/"))
         filesystem, inner = fs.FileSystem.from_uri(uri)
         return Store(scheme, filesystem, inner.rstrip("/"))
-    except (TypeError, ValueError, OSError) as exc:
+    except (TypeError, ValueError, OSError, pa.ArrowException) as exc:
         raise LogReadError(f"{uri}: cannot open the store ({first_line(exc)})") from None
 
 
@@ -102,7 +249,7 @@ def _s3_options() -> dict[str, Any]:
     region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
     if region:
         options["region"] = region
-    return {**options, **_OPTIONS}
+    return {**options, **_typed_options()}
 
 
 @dataclass(frozen=True)
@@ -134,7 +281,23 @@ class ParquetParts:
         """A ``pyarrow.parquet.ParquetFile`` of one of the files."""
         import pyarrow.parquet as pq
 
-        return pq.ParquetFile(file, filesystem=self.filesystem, **options)
+        if self.store is None:
+            return pq.ParquetFile(file, **options)
+        return store_call(self.name(file), lambda: pq.ParquetFile(
+            file, filesystem=self.filesystem, **options))
+
+    def iter_batches(self, file: str, batch_size: int, columns: Sequence[str] | None = None,
+                     **options: Any) -> Any:
+        """The record batches of one of the files; in a store each read is a
+        :func:`store_call` (bounded in time, interruptible, its failure named as the store's)."""
+        batches = self.open(file, **options).iter_batches(batch_size=batch_size,
+                                                           columns=columns)
+        if self.store is None:
+            yield from batches
+            return
+        end = object()
+        while (batch := store_call(self.name(file), lambda: next(batches, end))) is not end:
+            yield batch
 
     def file_columns(self, columns: Sequence[str]) -> list[str]:
         """The ``columns`` the files store (the partition keys are in their folders' names)."""
@@ -148,13 +311,18 @@ class ParquetParts:
 
     def read(self, columns: Sequence[str]):
         """The whole log's ``columns`` as one Arrow table."""
+        where = (self.files[0] if len(self.files) == 1
+                 else str(PurePosixPath(self.files[0]).parent))
+        if self.store is not None:
+            return store_call(self.name(where), lambda: self._read(where, columns))
+        return self._read(where, columns)
+
+    def _read(self, where: str, columns: Sequence[str]):
         import pyarrow as pa
         import pyarrow.dataset as ds
         import pyarrow.parquet as pq
         from pyarrow import fs
 
-        where = (self.files[0] if len(self.files) == 1
-                 else str(PurePosixPath(self.files[0]).parent))
         try:
             if self.keys:  # file by file: each with its folders' keys
                 return pa.concat_tables(
@@ -243,14 +411,12 @@ def _store_files(store: Store, uri: str) -> tuple[list[str], bool]:
     denied credentials is one :class:`LogReadError` naming ``uri``."""
     from pyarrow import fs
 
-    try:
-        info = store.filesystem.get_file_info(store.path)
-        if info.type == fs.FileType.File:
-            return [store.path], False
-        if info.type != fs.FileType.NotFound:
-            found = store.filesystem.get_file_info(fs.FileSelector(store.path, recursive=True))
-    except OSError as exc:
-        raise LogReadError(f"{uri}: cannot be read ({first_line(exc)})") from None
+    info = store_call(uri, lambda: store.filesystem.get_file_info(store.path))
+    if info.type == fs.FileType.File:
+        return [store.path], False
+    if info.type != fs.FileType.NotFound:
+        found = store_call(uri, lambda: store.filesystem.get_file_info(
+            fs.FileSelector(store.path, recursive=True)))
     if info.type == fs.FileType.NotFound:
         check_bucket(store, uri)
         raise LogReadError(f"{uri}: no such file")
@@ -267,10 +433,8 @@ def check_bucket(store: Store, uri: str) -> None:
     bucket = store.path.split("/", 1)[0]
     if store.scheme != "s3" or not bucket:
         return
-    try:
-        missing = store.filesystem.get_file_info(bucket).type == fs.FileType.NotFound
-    except OSError as exc:
-        raise LogReadError(f"{uri}: cannot be read ({first_line(exc)})") from None
+    missing = store_call(uri, lambda: store.filesystem.get_file_info(bucket).type
+                         == fs.FileType.NotFound)
     if missing:
         raise LogReadError(f"{uri}: no such bucket {bucket!r}")
 
@@ -283,8 +447,7 @@ def parquet_parts(path: str | os.PathLike) -> ParquetParts:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    if is_uri(path) and str(path).lower().startswith("file://"):
-        path = str(path)[len("file://"):]
+    path = local_path(path)
     store = open_store(str(path)) if is_uri(path) else None
     if store is not None:
         files, folder = _store_files(store, str(path))
@@ -301,7 +464,8 @@ def parquet_parts(path: str | os.PathLike) -> ParquetParts:
     first_schema, first_file, rows = None, "", 0
     for file, name in zip(files, names):
         try:
-            meta = pq.read_metadata(file, filesystem=filesystem)
+            meta = (pq.read_metadata(file) if filesystem is None else store_call(
+                name, lambda: pq.read_metadata(file, filesystem=filesystem)))
             schema = meta.schema.to_arrow_schema()
         except (pa.ArrowException, OSError) as exc:
             raise unreadable(name, exc) from None
@@ -351,7 +515,16 @@ def _typed(value: str, kind: Any) -> Any:
 
 def unreadable(path: str | os.PathLike, exc: BaseException) -> LogReadError:
     """The one-line error for a file pyarrow cannot read: the file, and the first line of
-    pyarrow's reason (its messages run over several lines, and may hold a whole schema)."""
+    pyarrow's reason (its messages run over several lines, and may hold a whole schema); at a
+    URI, a failure of the store itself (denied, unreachable, lost mid-read) is named as the
+    store's (:func:`store_error`)."""
+    import pyarrow as pa
+
+    if isinstance(exc, LogReadError):  # already said (a store's failure, by store_call)
+        return exc
+    if is_uri(path) and isinstance(exc, (OSError, pa.ArrowException)) \
+            and not isinstance(exc, pa.ArrowInvalid):
+        return store_error(str(path), exc)  # the store failed, not the file's format
     reason = first_line(exc)
     if len(reason) > 200:
         reason = reason[:200] + "..."

@@ -179,8 +179,8 @@ def test_a_store_that_fails_is_one_line(store, argv, words):
 def test_an_unreachable_endpoint_is_one_line(store, monkeypatch):
     monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")  # nobody there
     code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax")
-    assert code == 2 and len(err.strip().splitlines()) == 1, err
-    assert "s3://logs/bandit/: cannot be read" in err and "connect" in err.lower(), err
+    assert code == 1 and len(err.strip().splitlines()) == 1, err  # the store failed, not us
+    assert "store: s3://logs/bandit/: the store is unreachable" in err, err
 
 
 def test_denied_credentials_are_one_line(store, monkeypatch):
@@ -190,16 +190,20 @@ def test_denied_credentials_are_one_line(store, monkeypatch):
     try:
         monkeypatch.setenv("AWS_ENDPOINT_URL", url)
         code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax")
-        assert code == 2 and len(err.strip().splitlines()) == 1, err
-        assert "s3://logs/bandit/: cannot be read" in err, err
+        assert code == 1 and len(err.strip().splitlines()) == 1, err
+        assert "s3://logs/bandit/: access denied by the store" in err, err
+        # moto's own word for it, passed on: a denial, not a missing file or a network fault
+        assert "InvalidAccessKeyId" in err or "ACCESS_DENIED" in err or "403" in err, err
     finally:
         process.terminate()
         process.wait(timeout=30)
 
 
 def test_storage_options_reach_the_filesystem(store, server, monkeypatch, tmp_path):
-    """Without the environment's endpoint, --storage-option gives it."""
-    monkeypatch.delenv("AWS_ENDPOINT_URL")
+    """With the environment's endpoint a dead port on loopback, --storage-option gives the
+    server's; the next run, without the option, goes to the dead port again (so the options of
+    one run are not kept, and nothing is ever sent beyond loopback)."""
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")
     policy = tmp_path / "p.json"
     policy.write_text(json.dumps({"family": "softmax", "n_actions": 5, "intercept": True,
                                   "features": ["x_0", "x_1", "x_2", "x_3"],
@@ -209,4 +213,130 @@ def test_storage_options_reach_the_filesystem(store, server, monkeypatch, tmp_pa
                      "scheme=http")
     assert code == 0, err
     code, err = _cli("evaluate", policy, "s3://logs/bandit/")  # the options last one run
-    assert code == 2 and "cannot be read" in err, err
+    assert code == 1 and "the store is unreachable" in err, err
+
+
+@pytest.mark.parametrize("out", ["S3://logs/bandit/p.json", "s3://logs/bandit", "s3://logs/bandit/",
+                                 "s3://logs/out/", "s3://LOGS/bandit/p.json"])
+def test_an_output_uri_never_replaces_or_shadows_an_input(store, out):
+    """The scheme's case, a trailing slash, and an object named as the input's folder all point
+    into the input; an output that ends with '/' names a folder."""
+    from pyarrow import fs
+
+    before = sorted(i.path for i in store.get_file_info(fs.FileSelector("logs", recursive=True)))
+    code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax", "--iterations", 1,
+                     "--out", out)
+    after = sorted(i.path for i in store.get_file_info(fs.FileSelector("logs", recursive=True)))
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert after == before  # nothing written, nothing replaced
+    if out != "s3://LOGS/bandit/p.json":  # bucket names are lower case: that one is no bucket
+        assert ("would overwrite the input" in err or "a folder" in err), err
+
+
+def test_an_output_object_beside_a_folder_of_its_name_is_refused(store, sample_path):
+    code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 1,
+                     "--out", "s3://logs/bandit")
+    assert code == 2 and "is a folder in the store" in err, err
+
+
+@pytest.fixture
+def silent_endpoint(monkeypatch):
+    """A server on 127.0.0.1 that accepts connections and never answers: a store that hangs."""
+    import threading
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(64)
+    held, stop = [], threading.Event()
+
+    def accept() -> None:
+        listener.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                held.append(listener.accept()[0])
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{listener.getsockname()[1]}"
+    monkeypatch.setenv("AWS_ENDPOINT_URL", url)
+    yield url
+    stop.set()
+    thread.join(5)
+    for connection in held:
+        connection.close()
+    listener.close()
+
+
+def test_a_store_that_never_answers_is_one_line_within_the_limit(store, silent_endpoint,
+                                                                 monkeypatch):
+    monkeypatch.setenv("IPOWER_CVX_STORE_TIMEOUT", "2")
+    start = time.monotonic()
+    code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax")
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert "no answer from the store in 2 s" in err, err
+    assert time.monotonic() - start < 30  # the limit, not the SDK's retries (minutes)
+
+
+def test_sigterm_stops_a_command_that_waits_on_a_store(store, silent_endpoint, tmp_path):
+    process = subprocess.Popen([sys.executable, "-m", "ipower_cvx", "fit", "s3://logs/bandit/",
+                                "--policy", "softmax", "--out", str(tmp_path / "p.json")],
+                               stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    time.sleep(4)  # started, and waiting on the store
+    assert process.poll() is None
+    process.terminate()
+    try:
+        _, err = process.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise AssertionError("SIGTERM did not stop the command waiting on the store") from None
+    assert process.returncode == 143, err
+    assert err.strip().splitlines()[-1].startswith("ipower-cvx: terminated (SIGTERM)"), err
+    assert not list(tmp_path.iterdir())
+
+
+def test_storage_option_values_stay_strings(store, server, monkeypatch):
+    """Keys made of digits are strings (moto takes any key here); the numeric arguments are
+    numbers, and a number that is not is one line."""
+    code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax", "--iterations", 1,
+                     "--storage-option", "access_key=12345", "--storage-option",
+                     "secret_key=67890", "--storage-option", "connect_timeout=3")
+    assert code == 0, err
+    code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax", "--storage-option",
+                     "connect_timeout=soon")
+    assert code == 2 and "connect_timeout=soon: must be a number" in err, err
+
+
+def test_a_store_lost_mid_fit_is_named_as_the_stores(sample_path, monkeypatch):
+    """A private server, stopped while a streamed fit reads from it: the failure is the store's
+    (exit 1), not "not a readable Parquet file"."""
+    from pyarrow import fs
+
+    process, url = _moto_server()
+    env = {**os.environ, "AWS_ENDPOINT_URL": url, "AWS_ACCESS_KEY_ID": "testing",
+           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_REGION": "us-east-1",
+           "AWS_EC2_METADATA_DISABLED": "true", "IPOWER_CVX_STORE_TIMEOUT": "20"}
+    try:
+        s3 = fs.S3FileSystem(endpoint_override=url.split("://")[1], scheme="http",
+                             allow_bucket_creation=True, access_key="testing",
+                             secret_key="testing", region="us-east-1")
+        s3.create_dir("lost")
+        pq.write_table(pq.read_table(sample_path), "lost/log.parquet", filesystem=s3,
+                       row_group_size=100)
+        fit = subprocess.Popen([sys.executable, "-m", "ipower_cvx", "fit",
+                                "s3://lost/log.parquet", "--policy", "softmax", "--stream",
+                                "--batch-rows", "100", "--iterations", "200", "--tol", "0"],
+                               stderr=subprocess.PIPE, text=True, env=env)
+        assert fit.stderr is not None
+        for line in fit.stderr:  # the table's first iterate: the fit is under way
+            if line.strip().startswith("1 "):
+                break
+        process.kill()
+        process.wait(timeout=30)
+        _, err = fit.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert fit.returncode == 1, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("ipower-cvx: store: s3://lost/log.parquet") and "unreachable" in last, err

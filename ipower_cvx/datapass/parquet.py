@@ -458,8 +458,8 @@ def _batches(parts: ParquetParts, path: str, batch_rows: int, columns: list[str]
     try:
         # no pre-buffering: it would read a whole row group's byte ranges at once, and with
         # it peak memory follows the row-group size instead of the batch size
-        file = parts.open(path, pre_buffer=False, buffer_size=1 << 22)
-        yield from file.iter_batches(batch_size=batch_rows, columns=columns)
+        yield from parts.iter_batches(path, batch_rows, columns, pre_buffer=False,
+                                      buffer_size=1 << 22)
     except (pa.ArrowException, OSError) as exc:
         raise unreadable(parts.name(path), exc) from None
 
