@@ -20,6 +20,10 @@ def output_target(path: str | os.PathLike) -> Path:
         raise OutputError("an output path is empty: name a file")
     if target.is_symlink() or target.exists():
         resolved = target.resolve()
+        # a link to /dev/stdout resolves to /proc/PID/fd/pipe:[N], which does not exist
+        if resolved.parts[:2] in (("/", "dev"), ("/", "proc")) and not resolved.is_file():
+            raise OutputError(f"{path}: a link to {resolved}, a device or a process's stream; "
+                              "only a regular file is replaced")
         if resolved.exists() and not resolved.is_file():
             kind = "a folder" if resolved.is_dir() else "not a regular file (a device, FIFO or socket)"
             raise OutputError(f"{path}: {kind}; only a regular file is replaced")

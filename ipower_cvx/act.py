@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path
-from .errors import LogValidationError, ParameterError
+from .errors import LogValidationError, ParameterError, PolicyFileError
 from .features import Features, note_unseen
 from .scoring import BLOCK_ROWS, Decisions, Scorer
 from .storage import parquet_parts, unreadable
@@ -41,6 +41,10 @@ def check_contexts(scorer: Scorer, schema: Any, probabilities: bool = False) -> 
     column of the contexts would be overwritten by a decision column."""
     import pyarrow as pa
 
+    if probabilities and scorer.n_actions is None:
+        raise ParameterError("probabilities: a gaussian policy has a density over real "
+                             "actions, not a probability per action (the propensity column "
+                             "is its density)")
     features = scorer.features
     numeric = features.numeric if isinstance(features, Features) else features
     for name in features.columns if isinstance(features, Features) else features:
@@ -113,7 +117,9 @@ def decide_batch(scorer: Scorer, batch: Any, rng: np.random.Generator, offset: i
     import pyarrow as pa
 
     X, unseen = _features(scorer, batch, offset)
-    decisions: Decisions = scorer.decide(X, rng, probabilities)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused just below
+        decisions: Decisions = scorer.decide(X, rng, probabilities)
+    _check_finite(decisions, offset)
     columns = [decisions.actions, decisions.propensities, decisions.log_propensities]
     if decisions.probabilities is not None:  # kept only when asked for
         columns += list(decisions.probabilities.T)
@@ -121,6 +127,19 @@ def decide_batch(scorer: Scorer, batch: Any, rng: np.random.Generator, offset: i
     for name, values in zip(_output_names(scorer, probabilities), columns):
         table = table.append_column(name, _arrow(values))
     return table, unseen
+
+
+def _check_finite(decisions: Decisions, offset: int) -> None:
+    """Every action, propensity and probability a number: a policy whose parameters are so
+    large that its scores overflow on these contexts is refused (never written as NaN)."""
+    bad = ~(np.isfinite(decisions.actions) & np.isfinite(decisions.log_propensities))
+    if decisions.probabilities is not None:
+        bad |= ~np.isfinite(decisions.probabilities).all(axis=1)
+    if bad.any():
+        first = int(np.argmax(bad))
+        raise PolicyFileError(f"the policy's scores overflow at context row {offset + first}: "
+                              "its parameters are too large for these contexts (refit, or "
+                              "rescale the features)")
 
 
 def _arrow(values: np.ndarray) -> Any:

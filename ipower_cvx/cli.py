@@ -88,6 +88,9 @@ def _parser(command: str | None = None) -> _Parser:
     :data:`_COMMANDS`)."""
     parser = _Parser(prog="ipower-cvx", description="Offline policy optimisation with Iterative "
                      "PoWER: concave lower bounds solved as convex programs.")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"ipower-cvx {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, (text, flags) in _COMMANDS.items():
         command_parser = sub.add_parser(name, help=text)
@@ -140,13 +143,12 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
             # created once: an empty group (setdefault would make one per call) breaks --help
             groups[param.group] = fit.add_mutually_exclusive_group()
         param.add_flag(fit if param.group is None else groups[param.group])
-    fit._option_string_actions["--policy"].required = True
     fit.add_argument("--stream", action="store_true", help="read the log batch by batch on "
                      "every pass (memory bounded by --batch-rows, not by the file)")
     fit.add_argument("--cache-dir", metavar="DIR", help="--stream, one-step logs: keep the "
                      "decoded pieces in a file in DIR between passes (8 bytes per value; "
                      "removed at the end) instead of decoding the Parquet file every pass")
-    fit.add_argument("--batch-rows", type=int, default=BATCH_ROWS,
+    fit.add_argument("--batch-rows", type=_rows, default=BATCH_ROWS,
                      help=f"rows per batch of a streamed or Dask pass (default {BATCH_ROWS})")
     fit.add_argument("--scheduler", help="run the passes on Dask: 'local' starts a LocalCluster, "
                      "or the address of a running scheduler (tcp://HOST:PORT)")
@@ -191,7 +193,7 @@ def _evaluate_flags(ev: argparse.ArgumentParser) -> None:
                          "part of the split fit --holdout F --seed S made (rollouts it never saw)")
     ev_held.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts COL "
                          "marks")
-    ev.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
+    ev.add_argument("--seed", type=_seed, default=0, help="seed of the split (default 0)")
     _reward_flags(ev)
     _logger_flags(ev)
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -206,12 +208,12 @@ def _cartpole_flags(cart: argparse.ArgumentParser) -> None:
     who.add_argument("--policy", help="a saved logistic policy over x_0..x_3 (JSON)")
     log.add_argument("--rollouts", type=int, required=True)
     log.add_argument("--horizon", type=int, required=True)
-    log.add_argument("--seed", type=int, required=True)
+    log.add_argument("--seed", type=_seed, required=True)
     log.add_argument("--out", required=True, help="Parquet file to write")
     cev = csub.add_parser("evaluate", help="mean return of a saved policy over fresh rollouts")
     cev.add_argument("policy", help="a saved logistic policy over x_0..x_3 (JSON)")
     cev.add_argument("--rollouts", type=int, required=True)
-    cev.add_argument("--seed", type=int, required=True)
+    cev.add_argument("--seed", type=_seed, required=True)
     cev.add_argument("--horizon", type=int, default=400, help="steps per rollout (default 400)")
     cev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     rep = csub.add_parser("reproduce", help="the paper's Cartpole grid (resumable)")
@@ -225,7 +227,7 @@ def _cartpole_flags(cart: argparse.ArgumentParser) -> None:
     rep.add_argument("--horizon", type=int, default=400, help="default 400")
     rep.add_argument("--data", choices=("all", "last"), default="all",
                      help="retrain on every batch so far (default) or on the last one")
-    rep.add_argument("--seed", type=int, default=2016)
+    rep.add_argument("--seed", type=_seed, default=2016)
     rep.add_argument("--jobs", type=int, default=1, help="processes (default 1)")
     rep.add_argument("--out", required=True, help="directory for the runs, CSVs and figures")
 
@@ -246,7 +248,7 @@ def _act_flags(act: argparse.ArgumentParser) -> None:
                      "(mixed with the uniform one by --epsilon) instead of sampling")
     act.add_argument("--probabilities", action="store_true", help="add probability_k, the "
                      "deployed probability of each action k")
-    act.add_argument("--batch-rows", type=int, default=BATCH_ROWS,
+    act.add_argument("--batch-rows", type=_rows, default=BATCH_ROWS,
                      help=f"contexts scored at once (default {BATCH_ROWS})")
     _storage_flag(act)
 
@@ -273,6 +275,20 @@ def _key_value(text: str) -> tuple[str, str]:
     if not equals or not key.strip():
         raise argparse.ArgumentTypeError(f"{text!r}: KEY=VALUE")
     return key.strip(), value
+
+
+#: the most rows of one batch (pyarrow's batch size is a 32-bit count in places)
+MAX_BATCH_ROWS = 2 ** 31 - 1
+
+
+def _rows(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a whole number of rows") from None
+    if not 1 <= value <= MAX_BATCH_ROWS:
+        raise argparse.ArgumentTypeError(f"{text}: from 1 to {MAX_BATCH_ROWS:,} rows")
+    return value
 
 
 def _seed(text: str) -> int:
@@ -342,7 +358,7 @@ def _cartpole(args: argparse.Namespace) -> int:
                       jobs=args.jobs, progress=True)
     figures = [name for name in FIGURES if (Path(args.out) / name).exists()]
     skipped = ("" if figures else "; figures skipped: they need matplotlib "
-               "(pip install 'ipower-cvx[plot]')")
+               "(pip install matplotlib; from a checkout: pip install '.[plot]')")
     print(f"{frame['repetition'].nunique()} repetitions x {len(args.iterations) * len(args.cv)} "
           f"cells: {args.out}/cartpole.csv, summary.csv{''.join(', ' + f for f in figures)}"
           f"{skipped}", file=sys.stderr)
@@ -507,6 +523,7 @@ def _fit(args: argparse.Namespace) -> int:
     """``fit``: the estimator from the flags, the log, the loop, then the summary and the
     outputs (both files or neither)."""
     history_path = _history_path(args)
+    args.notices = []  # lines to print once the fit is under way (see _open_logs)
     opt, budgets = _estimator(args, history_path)
     source = _open_logs(args, budgets, opt.init)
     try:
@@ -529,8 +546,12 @@ def _fit(args: argparse.Namespace) -> int:
     # both files or neither: write to temporaries first, rename together at the end
     with (atomic_path(args.out) if args.out else nullcontext()) as policy_tmp, \
             (atomic_path(history_path) if history_path else nullcontext()) as history_tmp:
-        if policy_tmp:
-            opt.policy_.save(policy_tmp)
+        if policy_tmp:  # already a temporary: its errors name --out, not a second one
+            try:
+                policy_tmp.write_text(opt.policy_.to_json())
+            except OSError as exc:
+                raise OutputError(f"{args.out}: cannot be written: {exc.strerror or exc}"
+                                  ) from None
         if history_tmp:
             opt.history_.to_csv(history_tmp, index=False)
     if args.out:
@@ -566,11 +587,12 @@ def _fit_report(opt, source, args: argparse.Namespace) -> None:
 def _report(args: argparse.Namespace) -> int:
     """``report``: a saved policy's review on a log."""
     from .evaluation import evaluate
-    from .plot import read_history
+    from .plot import read_history, require_matplotlib
     from .policies import Policy
     from .report import review_data, write_report
 
     _check_outputs("report", [args.policy, args.logs, args.history], [("--out", args.out)])
+    require_matplotlib("the report")
     policy = Policy.load(args.policy)
     history = read_history(args.history) if args.history else None
     data, note = review_data(args.logs, policy, args.holdout_column)
@@ -634,13 +656,17 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
     from .params import PARAMS
     from .policies import Policy
 
-    if args.batch_rows < 1 or args.workers < 1:
-        raise _UsageError("ipower-cvx fit: --batch-rows and --workers must be >= 1")
+    if args.workers < 1:
+        raise _UsageError("ipower-cvx fit: --workers must be >= 1")
     if not (math.isfinite(args.wait_workers) and args.wait_workers >= 0):
         raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
                           "finite number of seconds >= 0")
     _check_outputs("fit", [args.logs, args.init],
                    [("--out", args.out), ("--history", history_path), ("--report", args.report)])
+    if args.report:  # before the fit, not after it
+        from .plot import require_matplotlib
+
+        require_matplotlib("--report")
     init = Policy.load(args.init) if args.init else None
     budgets = _budgets(args)
     opt = IPower(init=init, reward_model=_reward_model(args), constraints=budgets,
@@ -658,8 +684,10 @@ def _feature_spec(args: argparse.Namespace, init):
     if args.categorical:
         from .features import Encoding
 
-        return Encoding(tuple(args.categorical), None if args.features is None
-                        else tuple(args.features), args.hash_bits, args.max_levels)
+        # --features names every feature; --categorical the ones among them read as levels
+        numeric = (None if args.features is None else
+                   tuple(f for f in args.features if f not in args.categorical))
+        return Encoding(tuple(args.categorical), numeric, args.hash_bits, args.max_levels)
     if args.hash_bits is not None:
         raise _UsageError("ipower-cvx fit: --hash-bits hashes the --categorical columns: "
                           "name them")
@@ -688,8 +716,10 @@ def _open_logs(args: argparse.Namespace, budgets: list, init=None):
     except MemoryLimitError as exc:
         if args.strategy == "exact" or any(b.conservative for b in budgets):
             raise  # both need every step in memory
-        _err(f"ipower-cvx: {exc.what} needs about {gib(exc.needed)}, {gib(exc.available)} "
-             "available: streaming it instead (--stream)")
+        # said once the fit runs: if it fails before (too little memory for anything), its
+        # error is the one line
+        args.notices.append(f"ipower-cvx: {exc.what} needs about {gib(exc.needed)}, "
+                            f"{gib(exc.available)} available: streaming it instead (--stream)")
         return open_source(args.logs, stream=True, **where)
 
 
@@ -699,6 +729,8 @@ def _run(opt, source, args: argparse.Namespace) -> None:
 
     with _iteration_bar(args.iterations) as bar:
         def progress(row: HistoryRow) -> None:
+            while args.notices:
+                _err(args.notices.pop(0))
             for line in table_lines(row, args.objective):
                 _err(line)
             bar.update(row.iteration > 0)
@@ -739,8 +771,6 @@ def _act(args: argparse.Namespace) -> int:
     from .scoring import Scorer
 
     _check_outputs("act", [args.policy, args.contexts], [("--out", args.out)])
-    if args.batch_rows < 1:
-        raise _UsageError(f"ipower-cvx act: --batch-rows {args.batch_rows}: must be at least 1")
     scorer = Scorer.load(args.policy, args.epsilon, args.greedy)
     rows = act(scorer, args.contexts, args.out, seed=args.seed,
                probabilities=args.probabilities, batch_rows=args.batch_rows)
@@ -768,9 +798,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from .plot import save_history_plot
+    from .plot import check_figure_path, save_history_plot
 
     _check_outputs("plot", [args.history], [("--out", args.out)])
+    check_figure_path(args.out)
     if not Path(args.history).is_file():
         raise _UsageError(f"ipower-cvx plot: {args.history}: no such history file")
     save_history_plot(args.history, args.out)

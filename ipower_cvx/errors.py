@@ -55,6 +55,12 @@ class MissingExtraError(IPowerError, ImportError):
     """An optional part needs an extra that is not installed (the message names it)."""
 
 
+def install_hint(extra: str, packages: str) -> str:
+    """How to install an optional extra: its packages by name, or the extra from a checkout
+    (the package is installed from its repository, not from a registry)."""
+    return f"pip install {packages} (from a checkout of ipower_cvx: pip install '.[{extra}]')"
+
+
 class OutputError(IPowerError, OSError):
     """An output cannot be written: its folder is missing, it is not a regular file (a device,
     a FIFO), or the write failed (no space left, a file-size limit, a closed pipe)."""

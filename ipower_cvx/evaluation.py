@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from typing import Any
 
 from .bounds import OffPolicyEstimator
 from .errors import ParameterError
@@ -14,12 +15,12 @@ from .reward_models import QTable, reward_values
 from .trust import TRAIN, Split
 
 
-def evaluate(policy: Policy, logs: LoggedData | str | os.PathLike, cap: float | None = None,
+def evaluate(policy: Policy, logs: LoggedData | Any | str | os.PathLike, cap: float | None = None,
              holdout: float | None = None, seed: int = 0,
              holdout_column: str | None = None, reward_model: str | QTable | None = None
              ) -> tuple[Estimate, str]:
-    """IPS, SNIPS, ESS and their intervals for ``policy`` on ``logs`` (a LoggedData or a
-    Parquet path), with weights capped at ``cap`` (None: unbiased). With ``holdout`` (and the
+    """IPS, SNIPS, ESS and their intervals for ``policy`` on ``logs`` (a LoggedData, a pandas
+    DataFrame or pyarrow Table in the schema, or a Parquet path), with weights capped at ``cap`` (None: unbiased). With ``holdout`` (and the
     fit's ``seed``) or ``holdout_column``, on the held-out rollouts of that split only: the ones
     a fit with the same arguments never saw. With a ``reward_model`` (one-step logs; see
     :mod:`ipower_cvx.reward_models`) the estimate's DR fields are set: q
@@ -27,10 +28,22 @@ def evaluate(policy: Policy, logs: LoggedData | str | os.PathLike, cap: float | 
     Returns (the estimate, "all" or "holdout")."""
     from .params import PARAMS
 
+    import pandas as pd
+    import pyarrow as pa
+
     seed = PARAMS["seed"].check(seed)
-    if not isinstance(logs, LoggedData):
+    if isinstance(logs, pd.DataFrame):
+        logs = LoggedData.from_frame(logs, features=policy.features,
+                                     holdout_column=holdout_column)
+    elif isinstance(logs, pa.Table):
+        logs = LoggedData.from_arrow(logs, features=policy.features,
+                                     holdout_column=holdout_column)
+    elif isinstance(logs, (str, os.PathLike)):
         logs = LoggedData.from_parquet(logs, features=policy.features,
                                        holdout_column=holdout_column)
+    elif not isinstance(logs, LoggedData):
+        raise ParameterError(f"logs: a LoggedData, a pandas DataFrame, a pyarrow Table or a "
+                             f"Parquet path, not {type(logs).__name__}")
     policy.check_actions(logs)
     part, rest = "all", None
     if holdout is not None or holdout_column is not None:

@@ -286,29 +286,36 @@ class Encoding:
         return Features(numeric, self.categorical, levels=[sorted(found) for found in levels],
                         sparse=self.sparse)
 
-    def check_levels(self, levels: Sequence[set]) -> None:
+    def check_levels(self, levels: Sequence[set], at_least: bool = False) -> None:
         for name, found in zip(self.categorical, levels):
             if len(found) > self.max_levels:
-                raise ParameterError(f"column {name!r}: {len(found):,} levels, more than "
+                count = f"at least {len(found):,}" if at_least else f"{len(found):,}"
+                raise ParameterError(f"column {name!r}: {count} levels, more than "
                                      f"max_levels = {self.max_levels:,}: hash it instead "
                                      "(--hash-bits B) or raise --max-levels")
 
 
-def levels_in(encoding: Encoding, table: Any) -> list[set]:
+def levels_in(encoding: Encoding, table: Any, check: bool = True) -> list[set]:
     """The distinct values' texts of each categorical column of an Arrow table (or a mapping
-    of names to columns), checked against ``max_levels``."""
+    of names to columns), checked against ``max_levels`` (unless a piece's, counted whole by
+    :func:`added_levels`)."""
     found = [set(_codes(level_text(table[name], name))[1]) for name in encoding.categorical]
-    encoding.check_levels(found)
+    if check:
+        encoding.check_levels(found)
     return found
 
 
 def added_levels(encoding: Encoding, parts: Iterable[Sequence[set]]) -> list[set]:
-    """The union of pieces' :func:`levels_in`, checked against ``max_levels``."""
+    """The union of pieces' :func:`levels_in`, checked against ``max_levels`` over the whole
+    log, as in memory. Only a column far beyond the limit (16 times it, so that its levels
+    never fill memory) is refused before the last piece, as having at least that many."""
     total: list[set] = [set() for _ in encoding.categorical]
     for part in parts:
         for found, more in zip(total, part):
             found |= more
-        encoding.check_levels(total)
+        if any(len(found) > 16 * encoding.max_levels for found in total):
+            encoding.check_levels(total, at_least=True)
+    encoding.check_levels(total)
     return total
 
 

@@ -259,6 +259,17 @@ class VariancePenalised(Objective):
     name: ClassVar[str] = "crm"
     every_rollout: ClassVar[bool] = True
 
+    def __post_init__(self) -> None:
+        # the bound needs lambda >= 0 (a negative one rewards variance: no lower bound)
+        value = self.variance_penalty
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer,
+                                                             np.floating)):
+            raise ParameterError(f"variance_penalty = {value!r}: must be a number >= 0, not "
+                                 f"{type(value).__name__}")
+        if not (np.isfinite(value) and value >= 0):
+            raise ParameterError(f"variance_penalty = {value!r}: must be a finite number >= 0")
+        object.__setattr__(self, "variance_penalty", float(value))
+
     @classmethod
     def from_params(cls, params):
         return cls(float(params.variance_penalty))

@@ -32,7 +32,7 @@ from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules
 from .narrowing import Narrowing
 from .objectives import Objective, doubly_robust, with_dr
 from .params import PARAMS, check_all, numpydoc
-from .policies import FAMILIES, GreedyPolicy, Policy
+from .policies import FAMILIES, MAX_POLICY_BYTES, GreedyPolicy, Policy
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .reward_models import QTable, QValues, reward_values
 from .trust import SAFETY, SELECTION, TRAIN, Split, choose, deploy_gate, part_of
@@ -434,7 +434,15 @@ def _start(args: SimpleNamespace, source: DataSource, train: DataSource) -> Poli
     if init is None:
         family = FAMILIES[args.policy]
         own = {spec["name"]: getattr(args, spec["name"]) for spec in family.hyperparameters}
-        return family.starting(source.feature_names, args.intercept, source, train, **own)
+        start = family.starting(source.feature_names, args.intercept, source, train, **own)
+        if start.file_bytes_bound() > MAX_POLICY_BYTES:  # a fit must write what evaluate reads
+            raise ParameterError(
+                f"the policy would have {start.n_params:,} parameters over "
+                f"{len(start.features):,} design columns, a file of up to "
+                f"{gib(start.file_bytes_bound())}: more than a policy file may hold "
+                f"({gib(MAX_POLICY_BYTES)}), so evaluate and act could not read it; use fewer "
+                "hash bits (--hash-bits) or fewer levels")
+        return start
     if init.family != args.policy:
         raise ParameterError(f"init is a {init.family} policy, policy = {args.policy!r}")
     if init.features != source.feature_names:

@@ -52,7 +52,8 @@ class Param:
     ``kind`` is "number", "integer", "choice", "bool" or "object" (checked where it is used).
     A number lies in [low, high], with ``open_low``/``open_high`` excluding an end; ``optional``
     admits None. ``flag`` is the ``fit`` flag (None: not on the command line, or a flag the CLI
-    builds itself); ``group`` names a set of mutually exclusive flags.
+    builds itself), ``required_flag`` whether the command line needs it; ``group`` names a set
+    of mutually exclusive flags.
     """
 
     name: str
@@ -71,6 +72,8 @@ class Param:
     #: the whole range in words, where one end alone would mislead ("in [0, 1]")
     rule: str | None = None
     parse: Callable[[str], Any] | None = field(default=None, compare=False)
+    #: the flag must be given on the command line (the estimator keeps its default)
+    required_flag: bool = False
 
     @property
     def options(self) -> tuple[str, ...]:
@@ -134,9 +137,11 @@ class Param:
                                 else "store_true", help=text)
             return
         shown = "none" if self.default is None else self.default
-        default_note = f" (default {shown})" if self.default is not None or self.parse else ""
+        default_note = (" (required)" if self.required_flag else f" (default {shown})"
+                        if self.default is not None or self.parse else "")
         kwargs: dict[str, Any] = dict(dest=self.name, default=self.default,
-                                      help=text + default_note, metavar=self.metavar)
+                                      help=text + default_note, metavar=self.metavar,
+                                      required=self.required_flag)
         if self.options:
             kwargs["choices"] = self.options
         if self.kind != "choice":
@@ -180,7 +185,7 @@ def parse_cap(text: str) -> float | None:
 #: the estimator's own parameters; each family's (``Policy.hyperparameters``) follow ``init``
 _CORE = (
     Param("policy", "softmax", "The family to learn: logistic, softmax or gaussian.",
-          kind="choice", choices=_families),
+          kind="choice", choices=_families, required_flag=True),
     Param("iterations", 10, "T, the number of outer iterations (bound re-anchorings).",
           kind="integer", low=1, high=MAX_ITERATIONS),
     Param("cap", 20.0, "Cap on the importance weights in the coefficients, or None (the "
@@ -292,6 +297,12 @@ def check_together(p: dict[str, Any]) -> None:
     from .reward_models import REWARD_MODELS, QTable, RewardModel
 
     p["constraints"] = check_constraints(p["constraints"])
+    if isinstance(p["categorical"], str):  # one column, named alone (as scikit-learn takes it)
+        p["categorical"] = (p["categorical"],)
+    if not (isinstance(p["categorical"], (list, tuple)) and all(
+            isinstance(c, str) for c in p["categorical"])):
+        raise ParameterError(f"categorical = {p['categorical']!r}: a column name or a list of "
+                             "column names")
     threads = p["n_threads"]
     if threads not in (None, "auto") and (isinstance(threads, bool) or not isinstance(
             threads, int) or threads < 1):

@@ -9,7 +9,7 @@ import os
 import numpy as np
 import pandas as pd
 
-from .errors import MissingExtraError
+from .errors import MissingExtraError, ParameterError, install_hint
 
 
 #: (estimate, interval's ends, label, colour) of each series the estimates panel may draw
@@ -20,6 +20,27 @@ SERIES = (("ips", "ci_low", "ci_high", "train IPS (weights capped)", "tab:blue")
            "held-out IPS of the argmax form (uncapped)", "tab:purple"))
 #: the column that holds each form's held-out value (what the selected marker sits on)
 FORM_VALUE = {"stochastic": "holdout_ips", "greedy": "holdout_greedy_ips"}
+
+
+def require_matplotlib(what: str) -> None:
+    """Before any work: matplotlib is installed (``what`` names what needs it)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise MissingExtraError(f"{what} needs matplotlib: {install_hint('plot', 'matplotlib')}"
+                                ) from None
+
+
+def check_figure_path(path: str | os.PathLike) -> None:
+    """Before any work: ``path``'s suffix is a format matplotlib writes (png, pdf, svg...)."""
+    require_matplotlib("a figure")
+    from matplotlib.figure import Figure
+
+    formats = Figure().canvas.get_supported_filetypes()
+    suffix = os.path.splitext(str(path))[1].lstrip(".").lower()
+    if suffix not in formats:
+        raise ParameterError(f"--out {path}: a figure's format is its suffix, one of "
+                             f"{', '.join(sorted(formats))}; not {'.' + suffix if suffix else 'none'}")
 
 
 def selected_point(history: pd.DataFrame) -> tuple[int, str, float] | None:
@@ -44,7 +65,8 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     try:
         import matplotlib.pyplot as plt
     except ImportError:
-        raise MissingExtraError("plots need matplotlib: pip install 'ipower-cvx[plot]'") from None
+        raise MissingExtraError(f"plots need matplotlib: {install_hint('plot', 'matplotlib')}"
+                                ) from None
     budget = "cost" in history and "budget" in history and history["budget"].notna().any()
     below: list = []
     if ax is None:

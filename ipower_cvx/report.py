@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import MemoryLimitError, MissingExtraError
+from .errors import MemoryLimitError, MissingExtraError, install_hint
 
 #: how the tables print a number (the test reads them back at this precision)
 DIGITS = 6
@@ -220,8 +220,8 @@ def write_report(out: str | os.PathLike, *, title: str, settings: dict, estimate
 
         matplotlib.use("Agg")
     except ImportError:
-        raise MissingExtraError("the report needs matplotlib: pip install "
-                                "'ipower-cvx[plot]'") from None
+        raise MissingExtraError("the report needs matplotlib: "
+                                f"{install_hint('plot', 'matplotlib')}") from None
     parts = [f"<h1>{html.escape(title)}</h1>", "<h2>Settings</h2>", _settings(settings),
              "<h2>Estimates</h2>", "<p class='note'>Train estimates cap the weights at the "
              "fit's cap; held-out estimates do not. 95% intervals.</p>",

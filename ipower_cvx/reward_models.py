@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from .errors import LogValidationError, MissingExtraError, ParameterError
+from .errors import LogValidationError, MissingExtraError, ParameterError, install_hint
 from .features import SPARSE_WIDTH
 from .logs import LoggedData, _bounded_column
 from .storage import parquet_parts
@@ -38,8 +38,8 @@ def _sklearn():
     try:
         import sklearn  # noqa: F401
     except ImportError:
-        raise MissingExtraError("a fitted reward model needs scikit-learn: pip install "
-                          "'ipower-cvx[reward]' (or give precomputed q columns)") from None
+        raise MissingExtraError("a fitted reward model needs scikit-learn (or give precomputed "
+                                f"q columns): {install_hint('reward', 'scikit-learn')}") from None
 
 
 @dataclass(frozen=True)

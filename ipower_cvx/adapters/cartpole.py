@@ -13,7 +13,7 @@ terminal state and no post-termination step appear. A rollout also ends after H 
 Seeding: ``seed`` seeds both the environments' starting states and the policy's action draws
 (``numpy.random.default_rng(seed)``), so a seed reproduces the rows exactly.
 
-gymnasium is an optional extra (``pip install 'ipower-cvx[cartpole]'``), imported only here.
+gymnasium is an optional extra (``pip install '.[cartpole]'`` from a checkout), imported only here.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from ..errors import MissingExtraError, ParameterError, PolicyFileError
+from ..errors import MissingExtraError, ParameterError, PolicyFileError, install_hint
 from ..policies import LogisticPolicy, Policy
 
 #: the state features, in gymnasium's order: cart position, cart velocity, pole angle, pole
@@ -35,8 +35,8 @@ def _vector_env(n: int):
     try:
         from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
     except ImportError:
-        raise MissingExtraError("Cartpole needs the 'cartpole' extra: "
-                          "pip install 'ipower-cvx[cartpole]'") from None
+        raise MissingExtraError("Cartpole needs gymnasium: "
+                                f"{install_hint('cartpole', 'gymnasium')}") from None
     # gymnasium's own time limit is set beyond the horizon: the horizon is enforced here
     return CartPoleVectorEnv(num_envs=n, max_episode_steps=10**9)
 
@@ -74,6 +74,8 @@ def roll_out(policy: Policy, n_rollouts: int, horizon: int, seed: int) -> Rollou
     policy = check_policy(policy)
     if n_rollouts < 1 or horizon < 1:
         raise ParameterError(f"rollouts = {n_rollouts}, horizon = {horizon}: both must be >= 1")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**64:
+        raise ParameterError(f"seed = {seed!r}: must be a whole number in [0, 2^64)")
     env = _vector_env(n_rollouts)
     rng = np.random.default_rng(seed)
     state, _ = env.reset(seed=seed)

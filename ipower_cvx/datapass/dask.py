@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .._threads import pool_environment, share
-from ..errors import ClusterError, IPowerError, MissingExtraError, first_line
+from ..errors import ClusterError, IPowerError, MissingExtraError, first_line, install_hint
 from ..storage import Store, add_keys, unreadable
 from .base import BATCH_ROWS, CONNECT_SECONDS, WAIT_WORKERS, _apply
 from .parquet import _bar, _ParquetSource, _piece_levels, _trusted_chunk, _validated_chunk
@@ -72,8 +72,8 @@ class DaskSource(_ParquetSource):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
-            raise MissingExtraError("the Dask back end needs the 'dask' extra: "
-                              "pip install 'ipower-cvx[dask]'") from None
+            raise MissingExtraError("the Dask back end needs dask: "
+                                    f"{install_hint('dask', 'dask[distributed]')}") from None
         self.scheduler = scheduler
         if scheduler == "local":
             # the workers' own logs (a failed task's traceback among them) stay off the

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import LogValidationError, ParameterError
+from ..errors import LogValidationError, OutputError, ParameterError
 from ..logs import (LoggedData, arrow_steps, integer_storage,
                     refuse_repeated_pairs, schema_columns, schema_names)
 from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
@@ -107,7 +107,7 @@ class PieceCache:
         import tempfile
         import weakref
 
-        folder = Path(folder)
+        self.folder = folder = Path(folder)
         free = shutil.disk_usage(folder).free
         if needed_bytes > free:
             raise ParameterError(f"cache_dir {folder}: the decoded log needs about "
@@ -122,6 +122,14 @@ class PieceCache:
         self.complete = False
 
     def add(self, chunk: Chunk) -> None:
+        try:
+            self._write(chunk)
+        except OSError as exc:  # the machine's: no space left, a file-size limit
+            raise OutputError(f"cache_dir {self.folder}: cannot write the cache file: "
+                              f"{exc.strerror or exc} (choose another folder, or stream "
+                              "without --cache-dir)") from None
+
+    def _write(self, chunk: Chunk) -> None:
         d = chunk.data
         design = d.design(True)
         columns = [d.actions, d.log_propensities, d.rewards] + ([] if d.costs is None
@@ -140,7 +148,12 @@ class PieceCache:
             d.rounds.astype(np.int64, copy=False).tofile(self._file)
 
     def finish(self) -> None:
-        self._file.close()
+        try:
+            self._file.close()  # flushes the last block
+        except OSError as exc:
+            raise OutputError(f"cache_dir {self.folder}: cannot write the cache file: "
+                              f"{exc.strerror or exc} (choose another folder, or stream "
+                              "without --cache-dir)") from None
         self.complete = True
 
     def chunks(self, features: tuple[str, ...], cost_columns: tuple[str, ...]
@@ -217,7 +230,7 @@ def _piece_levels(table, offset: int, encoding: Encoding) -> list[set] | LogVali
     """:func:`~ipower_cvx.features.levels_in` of a piece that starts at row ``offset``; a
     broken rule returned, with its row in the whole input."""
     try:
-        return levels_in(encoding, table)
+        return levels_in(encoding, table, check=False)  # counted whole by added_levels
     except LogValidationError as exc:
         if exc.first_row is None:
             return exc

@@ -37,7 +37,7 @@ import pandas as pd
 from .._atomic import atomic_path, write_text
 from ..adapters.cartpole import STATE_FEATURES, linear_policy, roll_out
 from ..policies import Policy
-from ..errors import MissingExtraError, ParameterError, SolverError
+from ..errors import MissingExtraError, ParameterError, SolverError, install_hint
 from ..logs import LoggedData
 from ..optimizer import IPower
 
@@ -217,7 +217,8 @@ def plot(table: pd.DataFrame, out: Path) -> list[Path]:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise MissingExtraError("the figures need the 'plot' extra: pip install 'ipower-cvx[plot]'") from None
+        raise MissingExtraError("the figures need matplotlib: "
+                                f"{install_hint('plot', 'matplotlib')}") from None
     paths = []
     for (panel, line), name in zip((("cv", "iterations"), ("iterations", "cv")), FIGURES):
         panels = sorted(table[panel].unique())

@@ -431,6 +431,13 @@ class Policy(ABC):
     @abstractmethod
     def _json_fields(self) -> dict: ...
 
+    def file_bytes_bound(self) -> int:
+        """At most how many bytes :meth:`save` writes for a policy of this shape: 32 a
+        parameter (the longest repr of a float64, its indentation, comma and newline), each
+        design column's name as JSON quotes it, and 4 KiB for the rest."""
+        names = sum(len(json.dumps(name)) + 8 for name in self.features)
+        return 32 * self.n_params + names + 4096
+
     @classmethod
     def _from_spec(cls, theta: np.ndarray, features: list[str], intercept: bool,
                    spec: dict) -> Policy:
@@ -438,9 +445,13 @@ class Policy(ABC):
         own: ``n_actions``, ``sigma``)."""
         raise PolicyFileError(f"a {cls.__name__} is not read from a spec")
 
+    def to_json(self) -> str:
+        """The text :meth:`save` writes: :meth:`to_dict` as indented JSON."""
+        return json.dumps(self.to_dict(), indent=2) + "\n"
+
     def save(self, path: str | os.PathLike) -> None:
         """Write the policy as JSON, atomically."""
-        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        write_text(path, self.to_json())
 
     @staticmethod
     def from_dict(spec: Any) -> Policy:
