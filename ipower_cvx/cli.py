@@ -115,6 +115,7 @@ def _report_flags(report: argparse.ArgumentParser) -> None:
     report.add_argument("--history", help="a history CSV that fit wrote, to draw")
     report.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts "
                         "this column marks only")
+    _storage_flag(report)
 
 
 def _fit_flags(fit: argparse.ArgumentParser) -> None:
@@ -193,7 +194,7 @@ def _evaluate_flags(ev: argparse.ArgumentParser) -> None:
                          "part of the split fit --holdout F --seed S made (rollouts it never saw)")
     ev_held.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts COL "
                          "marks")
-    ev.add_argument("--seed", type=_seed, default=0, help="seed of the split (default 0)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     _reward_flags(ev)
     _logger_flags(ev)
     ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")

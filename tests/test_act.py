@@ -186,7 +186,7 @@ def test_contexts_that_do_not_fit_the_policy_are_one_line(files, tmp_path, chang
 def test_bad_flags_are_one_line(files, tmp_path):
     out = tmp_path / "out.parquet"
     for flags, words in [(["--epsilon", "1.5"], "epsilon = 1.5"), (["--seed", "-3"], "'-3'"),
-                         (["--batch-rows", "0"], "--batch-rows 0")]:
+                         (["--batch-rows", "0"], "--batch-rows: 0: from 1")]:
         code, err = _cli("act", files["softmax"], files["contexts"], "--out", out, *flags)
         assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
         assert not out.exists()

@@ -181,7 +181,7 @@ def test_a_link_to_standard_output_is_refused_before_the_fit(sample_path, tmp_pa
     link.symlink_to("/dev/stdout")
     done = subprocess.run([sys.executable, "-m", "ipower_cvx", "fit", str(sample_path),
                            "--policy", "softmax", "--out", str(link)],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 2
     assert "a device or a process's stream" in _one_line(done.stderr)  # no table: no fit ran
     assert done.stdout == ""
