@@ -2,8 +2,8 @@
 
 Exit codes: 0 on success, 2 on bad input or usage (every deliberate refusal is an
 :class:`~ipower_cvx.errors.IPowerError`), 1 when the inner program cannot be solved, the Dask
-cluster fails or a store fails (denied, unreachable, lost mid-read), 3 when the deploy gate (--safety) refuses the policy, 130 on SIGINT and 143 on
-SIGTERM. Any other exception is a bug: its traceback, a line asking for a report, and exit 1.
+cluster fails or a store fails (denied, unreachable, lost mid-read), 3 when the deploy gate
+(--safety) refuses the policy, 130 on SIGINT and 143 on SIGTERM. Any other exception is a bug: its traceback, a line asking for a report, and exit 1.
 Every error is one readable line on stderr; with ``--json`` stdout carries exactly one JSON
 object and everything else (the per-iteration table, the summary) goes to stderr.
 """

@@ -120,9 +120,7 @@ def _store_seconds() -> float:
 def store_error(uri: str, exc: BaseException) -> StoreError:
     """The one line for a store's failure, named for what failed: access denied, the store
     unreachable, or another failure of the store (its first line)."""
-    reason = first_line(exc)
-    if len(reason) > 200:
-        reason = reason[:200] + "..."
+    reason = _reason(exc)
     text = reason.lower()
     if any(word in text for word in _DENIED):
         return StoreError(f"{uri}: access denied by the store ({reason}): check the "
@@ -148,7 +146,7 @@ def calls_in_flight() -> bool:
 def store_call(uri: str, call: Any) -> Any:
     """``call()``, a request to the store of ``uri``, bounded in time and interruptible.
 
-    The request runs in a thread of its own while this one waits in short steps, so that
+    The request runs in a thread of its own while this one waits on an event, so that
     Ctrl-C and SIGTERM stop the command at once (a call blocked inside pyarrow would delay the
     signal until it returns: minutes, for a store that never answers) and a call that takes
     longer than ``IPOWER_CVX_STORE_TIMEOUT`` seconds (default :data:`STORE_SECONDS`) is one
@@ -184,9 +182,7 @@ def store_call(uri: str, call: Any) -> Any:
     if isinstance(error, (LogReadError, LogValidationError, ParameterError)) or not isinstance(
             error, (OSError, pa.ArrowException)):
         raise error
-    if isinstance(error, pa.ArrowInvalid):  # the data, not the store
-        raise unreadable(uri, error) from None
-    raise store_error(uri, error) from None
+    raise unreadable(uri, error) from None  # the store's failure, or the data's (ArrowInvalid)
 
 
 @dataclass(frozen=True)
@@ -525,7 +521,11 @@ def unreadable(path: str | os.PathLike, exc: BaseException) -> LogReadError:
     if is_uri(path) and isinstance(exc, (OSError, pa.ArrowException)) \
             and not isinstance(exc, pa.ArrowInvalid):
         return store_error(str(path), exc)  # the store failed, not the file's format
+    return LogReadError(f"{path}: not a readable Parquet file ({_reason(exc)})")
+
+
+def _reason(exc: BaseException) -> str:
+    """pyarrow's reason in one line: its first, cut at 200 characters (its messages run over
+    several lines, and may hold a whole schema)."""
     reason = first_line(exc)
-    if len(reason) > 200:
-        reason = reason[:200] + "..."
-    return LogReadError(f"{path}: not a readable Parquet file ({reason})")
+    return reason[:200] + "..." if len(reason) > 200 else reason

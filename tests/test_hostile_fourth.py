@@ -215,11 +215,12 @@ def test_a_cache_that_cannot_be_written_is_one_line(sample_path, tmp_path):
 
 def test_a_policy_file_a_fit_may_write_is_one_evaluate_reads(tmp_path):
     """hash_bits = 24 over a softmax of 5 actions: 84 million parameters, a file beyond what
-    Policy.load reads; refused before the loop, with nothing written."""
-    code, _, err = _cli("fit", SEGMENTS, "--policy", "softmax", "--categorical", "segment",
-                        "--hash-bits", 24, "--out", tmp_path / "p.json")
-    assert code == 2 and "more than a policy file may hold" in _one_line(err)
-    assert "83,886,105 parameters" in err  # (2^24 + 4 + 1) x 5
+    Policy.load reads; refused before the loop, with nothing written. (In a process of its
+    own: the refused start takes 2.6 GiB, which a forked child's peak RSS would inherit.)"""
+    done = _run("fit", SEGMENTS, "--policy", "softmax", "--categorical", "segment",
+                "--hash-bits", 24, "--out", tmp_path / "p.json")
+    assert done.returncode == 2 and "more than a policy file may hold" in _one_line(done.stderr)
+    assert "83,886,105 parameters" in done.stderr  # (2^24 + 4 + 1) x 5
     assert not (tmp_path / "p.json").exists()
 
 
