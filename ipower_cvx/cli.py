@@ -16,6 +16,7 @@ import json
 import logging
 import math
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -113,8 +114,13 @@ def _report_flags(report: argparse.ArgumentParser) -> None:
     report.add_argument("--cap", type=parse_cap, default=None, help="cap the weights of the "
                         "estimates at this (default: uncapped)")
     report.add_argument("--history", help="a history CSV that fit wrote, to draw")
-    report.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts "
-                        "this column marks only")
+    held = report.add_mutually_exclusive_group()
+    held.add_argument("--holdout", type=float, metavar="F", help="estimate on the held-out "
+                      "part of the split fit --holdout F --seed S made (rollouts it never saw)")
+    held.add_argument("--holdout-column", metavar="COL", help="estimate on the rollouts this "
+                      "column marks only")
+    report.add_argument("--seed", type=_seed, default=0, help="seed of --holdout's split "
+                        "(default 0)")
     _storage_flag(report)
 
 
@@ -567,43 +573,47 @@ def _fit(args: argparse.Namespace) -> int:
 
 
 def _fit_report(opt, source, args: argparse.Namespace) -> None:
-    """fit --report: the run's settings, its estimates (fit --json's), the history, and the
-    figures of the log it fitted (in memory, or read again when it fits)."""
-    from .report import fit_payload, review_data, write_report
+    """fit --report: the decision, the estimates (fit --json's), the settings, the history,
+    and the figures of the log it fitted (in memory, or read again when it fits)."""
+    from .params import PARAMS
+    from .report import fit_review, review_data, write_report
 
     data, note = ((source.data, None) if source.in_memory
                   else review_data(args.logs, opt.policy_, args.holdout_column))
-    settings = {"logs": args.logs, **{k: v if isinstance(v, (int, float, str, bool, type(None)))
-                                      else repr(v) for k, v in opt.get_params().items()
-                                      if k != "callback"},
-                "stop reason": opt.stop_reason_, "selected iterate": opt.selected_iteration_,
-                "deployed form": opt.deployed_}
-    payload = fit_payload(opt)
-    write_report(args.report, title=f"ipower-cvx fit {args.logs}", settings=settings,
-                 estimates=payload["estimates"], policy=opt.policy_, data=data, note=note,
-                 gate=payload["gate"], history=opt.history_)
+    command = shlex.join(["ipower-cvx", *args.argv])
+    # how the command line read the log, which the estimator's parameters do not hold
+    read = dict(features=args.features, categorical=tuple(args.categorical or ()),
+                hash_bits=args.hash_bits, max_levels=args.max_levels, stream=args.stream)
+    flags = {name: p.cli_flag for name, p in PARAMS.items() if p.cli_flag}
+    flags.update((name, "--" + name.replace("_", "-")) for name in read)
+    typed = {name for name, flag in flags.items()
+             if any(a == flag or a.startswith(flag + "=") for a in args.argv)}
+    if args.budget or args.budget_ratio is not None:
+        typed.add("constraints")
+    write_report(args.report, fit_review(opt, args.logs, data, note, command, read, typed))
     print(f"report written to {args.report}", file=sys.stderr)
 
 
 def _report(args: argparse.Namespace) -> int:
-    """``report``: a saved policy's review on a log."""
-    from .evaluation import evaluate
+    """``report``: a saved policy's review on a log (in memory), beside the logging policy
+    on the same rollouts."""
+    from .logs import LoggedData
     from .plot import read_history, require_matplotlib
     from .policies import Policy
-    from .report import review_data, write_report
+    from .report import policy_review, write_report
 
     _check_outputs("report", [args.policy, args.logs, args.history], [("--out", args.out)])
     require_matplotlib("the report")
     policy = Policy.load(args.policy)
     history = read_history(args.history) if args.history else None
-    data, note = review_data(args.logs, policy, args.holdout_column)
-    est, part = evaluate(policy, args.logs if data is None else data, args.cap,
-                         holdout_column=args.holdout_column)
-    write_report(args.out, title=f"ipower-cvx report {args.policy} on {args.logs}",
-                 settings={"policy": args.policy, "logs": args.logs, "cap": args.cap,
-                           "rollouts": part, "holdout column": args.holdout_column},
-                 estimates={f"the policy ({part} rollouts)": est.to_dict()}, policy=policy,
-                 data=data, note=note, history=history)
+    if args.holdout is not None and not 0 < args.holdout < 1:
+        raise _UsageError(f"ipower-cvx report: --holdout {args.holdout:g}: must be in (0, 1)")
+    data = LoggedData.from_parquet(args.logs, features=policy.features,
+                                   holdout_column=args.holdout_column)
+    policy.check_actions(data)
+    review = policy_review(policy, args.logs, data, args.cap, args.holdout, args.seed,
+                           args.holdout_column, history, policy_name=args.policy)
+    write_report(args.out, review)
     print(f"report written to {args.out}", file=sys.stderr)
     return 0
 
@@ -869,6 +879,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         given = sys.argv[1:] if argv is None else list(argv)
         args = _parser(next((a for a in given if not a.startswith("-")), None)).parse_args(argv)
+        args.argv = given  # as typed, for the report's settings
         _command = args.command
         if hasattr(args, "storage_option"):  # this run's, none left from an earlier one
             from .storage import set_storage_options

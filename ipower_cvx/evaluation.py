@@ -1,18 +1,22 @@
-"""Estimating a saved policy on logs: the whole log, or the held-out part of a fit's split."""
+"""Estimating a saved policy on logs: the whole log, or the held-out part of a fit's split; and
+its gain over the logging policy on the same rollouts, with a paired interval."""
 
 from __future__ import annotations
 
 import os
+from dataclasses import asdict, dataclass
 from typing import Any
+
+import numpy as np
 
 from .bounds import OffPolicyEstimator
 from .errors import ParameterError
-from .estimators import Estimate
+from .estimators import Estimate, _t_quantile, importance_weights
 from .logs import LoggedData
 from .objectives import doubly_robust, with_dr
 from .policies import Policy
 from .reward_models import QTable, reward_values
-from .trust import TRAIN, Split
+from .trust import SELECTION, TRAIN, Split
 
 
 def evaluate(policy: Policy, logs: LoggedData | Any | str | os.PathLike, cap: float | None = None,
@@ -65,3 +69,49 @@ def evaluate(policy: Policy, logs: LoggedData | Any | str | os.PathLike, cap: fl
         assert q is not None
         est = with_dr(est, doubly_robust(objective, policy, q, cap))
     return est, part
+
+
+def log_weights(policy: Policy, data: LoggedData) -> np.ndarray:
+    """Each rollout's log importance weight log pi(a | x) - log pi_0(a | x), summed over its
+    steps (uncapped)."""
+    loglik = policy.log_prob(policy.design(data.design(False)), data.actions)
+    return data.rollout_sum(loglik) - data.logging_loglik
+
+
+@dataclass(frozen=True)
+class Gain:
+    r"""A policy's gain over the logging policy, estimated on the same rollouts: the mean of
+    :math:`d_i = R_i (w_i - 1)` (the policy's IPS term minus the logging policy's), with a
+    paired Student-t interval at :data:`~ipower_cvx.estimators.LEVEL`. Uncapped, it is unbiased
+    on rollouts the fit never saw."""
+
+    gain: float
+    ci_low: float
+    ci_high: float
+    n_rollouts: int
+    #: which rollouts: "holdout" (the fit's held-out part) or "all"
+    data: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def gain(policy: Policy, data: LoggedData, part: np.ndarray | None = None,
+         data_name: str = "all", cap: float | None = None) -> Gain:
+    """The :class:`Gain` of ``policy`` on ``data``'s rollouts (those ``part`` marks), with
+    the weights capped at ``cap`` (None: unbiased; the logging policy's own weights are then
+    min(1, cap), as in its capped estimate)."""
+    if part is not None:
+        data = data.select(part)
+    own = 1.0 if cap is None else min(1.0, cap)
+    terms = data.returns * (importance_weights(log_weights(policy, data), cap) - own)
+    n = terms.size
+    mean = float(terms.mean())
+    half = _t_quantile(n) * float(terms.std(ddof=1)) / np.sqrt(n) if n > 1 else float("nan")
+    return Gain(mean, mean - half, mean + half, n, data_name)
+
+
+def held_out_part(data: LoggedData, split: Split, part: int = SELECTION) -> np.ndarray:
+    """Which of ``data``'s rollouts are in ``split``'s ``part`` (the selection part: what the
+    fit's held-out estimates are on)."""
+    return split.parts(data.rollout_ids, data.marked) == part

@@ -67,7 +67,9 @@ _ATTRS = '''    Attributes
         The learned policy.
     history_ : DataFrame
         One row per iterate, row 0 being the starting policy; ``passes`` counts the passes
-        over the data each iterate took (row 0: those before the loop).
+        over the data each iterate took (row 0: those before the loop). ``logging_ips`` (and
+        with a held-out part ``holdout_logging_ips``) repeat the logging policy's estimate on
+        every row: the line each iterate is compared with.
     path_ : ndarray (n_rows, n_params)
         The parameters of each history row.
     stop_reason_ : str
@@ -101,6 +103,9 @@ _ATTRS = '''    Attributes
         "greedy") and ``selection_`` says why.
     gate_ : GateResult or None
         With ``safety``: the deploy gate's verdict and bounds (on the safety part).
+    split_ : Split or None
+        The split of the log into parts (None when nothing is held out): ``split_.parts``
+        tells which part each rollout of the log is in.
 '''
 
 
@@ -162,6 +167,7 @@ class IPower:
 
     def _fit(self, args: SimpleNamespace, fit: Prepared, adaptive: Adaptive | None) -> None:
         self.strategy_, self.n_rows_ = fit.strategy, fit.source.n_rollouts
+        self.split_ = _split(args)
         self.constraints_ = fit.constraints
         self.budget_level_ = fit.constraints[0].level if fit.constraints else None
         self.logging_estimate_: Estimate = fit.estimator.logging_estimate(args.cap)
@@ -192,6 +198,9 @@ class IPower:
         self.history_["selected"] = self.history_["iteration"] == self.selected_iteration_
         # which form of the selected iterate: what plot and report mark
         self.history_["selected_form"] = np.where(self.history_["selected"], self.deployed_, "")
+        self.history_["logging_ips"] = self.logging_estimate_.ips
+        if self.logging_holdout_estimate_ is not None:
+            self.history_["holdout_logging_ips"] = self.logging_holdout_estimate_.ips
         params = result.path[self.selected_iteration_]
         stochastic = fit.start.with_params(params)
         self.policy_ = stochastic if self.deployed_ == "stochastic" else GreedyPolicy(stochastic)

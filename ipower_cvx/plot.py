@@ -1,6 +1,6 @@
 """A figure of a fit's history: every candidate form's estimates per iteration with their 95%
-intervals, the selected (iteration, form) at its own value, the ESS from 0 and, with a budget,
-the cost against B (needs matplotlib)."""
+intervals, the logging policy's value they are compared with, the selected (iteration, form) at
+its own value, the ESS from 0 and, with a budget, the cost against B (needs matplotlib)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,9 @@ SERIES = (("ips", "ci_low", "ci_high", "train IPS (weights capped)", "tab:blue")
            "tab:orange"),
           ("holdout_greedy_ips", "holdout_greedy_ci_low", "holdout_greedy_ci_high",
            "held-out IPS of the argmax form (uncapped)", "tab:purple"))
+#: (column, label, colour) of the logging policy's values, drawn level across the iterations
+LOGGING = (("logging_ips", "logging policy (train)", "tab:blue"),
+           ("holdout_logging_ips", "logging policy (held out)", "tab:orange"))
 #: the column that holds each form's held-out value (what the selected marker sits on)
 FORM_VALUE = {"stochastic": "holdout_ips", "greedy": "holdout_greedy_ips"}
 
@@ -58,7 +61,8 @@ def selected_point(history: pd.DataFrame) -> tuple[int, str, float] | None:
 def plot_history(history: pd.DataFrame, ax=None, truth=None):
     """Draw ``history`` (``IPower.history_``, or its CSV read back) and return the estimates'
     axes: every candidate form's estimate with its 95% interval (train capped, held out
-    uncapped; the argmax form's where it was a candidate), the selected (iteration, form)
+    uncapped; the argmax form's where it was a candidate), the logging policy's value on each
+    part (dotted; histories from before it was recorded have none), the selected (iteration, form)
     marked at its own value, and below, the ESS on an axis from 0 and, with a budget, the
     cost against B. ``ax``: draw the estimates alone on these axes; ``truth``: optional true
     values per iteration (a simulator's)."""
@@ -81,6 +85,10 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
         ax.plot(t, history[mean], marker="o", color=colour, label=label)
         if low in history and high in history:
             ax.fill_between(t, history[low], history[high], color=colour, alpha=0.15)
+    for column, label, colour in LOGGING:
+        if column in history and history[column].notna().any():
+            ax.axhline(float(history[column].dropna().iloc[0]), color=colour, linestyle=":",
+                       label=label)
     if truth is not None:
         ax.plot(t, truth, color="black", linestyle="--", label="true value")
     chosen = selected_point(history)
@@ -89,7 +97,10 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
         ax.plot([iteration], [value], marker="*", markersize=16, color="crimson",
                 linestyle="none", label=f"selected: iterate {iteration}, {form} form")
     ax.set_ylabel("estimated value")
-    ax.legend(fontsize="small", loc="best")
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1))  # off the lines
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations
     if not below:  # the caller's axes: the estimates alone
         ax.set_xlabel("iteration")
         return ax
@@ -100,7 +111,7 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     counts = [history[c] for c in ("ess", "holdout_ess") if c in history]
     ess.set_ylim(0, 1.05 * float(np.nanmax(np.concatenate(counts))) or 1.0)  # a count: from 0
     ess.set_ylabel("effective sample size")
-    ess.legend(fontsize="small", loc="best")
+    ess.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1))
     if budget:
         cost = below[1]
         cost.plot(t, history["cost"], marker=".", color="tab:brown",
@@ -108,7 +119,7 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
         level = float(history["budget"].dropna().iloc[-1])  # the start's row has none
         cost.axhline(level, color="black", linestyle="--", label=f"budget B = {level:.4g}")
         cost.set_ylabel("cost per rollout")
-        cost.legend(fontsize="small", loc="best")
+        cost.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1))
     below[-1].set_xlabel("iteration")
     return ax
 
@@ -117,7 +128,7 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
 REQUIRED = ("iteration", "ips", "ess")
 NUMERIC = ("iteration", "ips", "ci_low", "ci_high", "ess", "holdout_ips", "holdout_ci_low",
            "holdout_ci_high", "holdout_ess", "holdout_greedy_ips", "holdout_greedy_ci_low",
-           "holdout_greedy_ci_high", "cost", "budget")
+           "holdout_greedy_ci_high", "cost", "budget", "logging_ips", "holdout_logging_ips")
 
 
 def read_history(history_csv: str | os.PathLike) -> pd.DataFrame:

@@ -62,6 +62,10 @@ def test_the_plot_draws_every_candidate_form_and_marks_the_chosen_one(auto_fit):
                           ("holdout_greedy_ips", "held-out IPS of the argmax form (uncapped)")]:
         np.testing.assert_array_equal(drawn[label].get_xdata(), history["iteration"])
         np.testing.assert_array_equal(drawn[label].get_ydata(), history[column])
+    # the logging policy's value on each part: the line the iterates are compared with
+    for label, key in (("logging policy (train)", "logging"),
+                       ("logging policy (held out)", "holdout_logging")):
+        assert set(drawn[label].get_ydata()) == {payload["estimates"][key]["ips"]}
     k = payload["selected_iteration"]
     marker = drawn[f"selected: iterate {k}, greedy form"]
     # at the chosen form's own held-out value: the fit's reported estimate of what it deploys
@@ -71,6 +75,21 @@ def test_the_plot_draws_every_candidate_form_and_marks_the_chosen_one(auto_fit):
     ess = ax.figure.axes[1]
     assert ess.get_ylim()[0] == 0.0
     np.testing.assert_array_equal(ess.get_lines()[0].get_ydata(), history["ess"])
+
+
+def test_from_python_the_settings_chosen_are_those_away_from_their_defaults():
+    from ipower_cvx import IPower, LoggedData
+    from ipower_cvx.report import fit_review
+
+    data = LoggedData.from_parquet(SAMPLE)
+    opt = IPower("softmax", iterations=2, l2=0.01, cap=None).fit(data)
+    review = fit_review(opt, "bandit_logs.parquet", data)
+    # the policy "softmax" is the default, so it is among the others
+    assert review.chosen == {"logs": "bandit_logs.parquet", "iterations": 2, "cap": None,
+                             "l2": 0.01}
+    assert "compress" in review.others and "iterations" not in review.others
+    line = dict(review.decision)["gain over the logging policy"]
+    assert "training rollouts, uncapped" in line and "optimistic" in line
 
 
 def test_a_budget_adds_a_cost_panel_with_b(tmp_path):
@@ -120,8 +139,44 @@ class _Page(HTMLParser):
             self._cell = None
 
 
-def test_the_report_holds_the_fits_numbers_and_decodable_figures(auto_fit):
-    from ipower_cvx.report import ESTIMATE_COLUMNS, ROWS, number
+def _estimates(page) -> tuple[list, dict]:
+    from ipower_cvx.report import ESTIMATE_COLUMNS
+
+    table = next(t for t in page.tables if t[0] and "IPS" in t[0])
+    keys = {header: key for key, header in ESTIMATE_COLUMNS.items()}
+    return [keys[h] for h in table[0][1:]], {row[0]: row[1:] for row in table[1:]}
+
+
+def _decision(page) -> dict:
+    return next({row[0]: row[1] for row in t} for t in page.tables
+                if any(row and row[0] == "gain over the logging policy" for row in t))
+
+
+def _paired_gain(policy_file, held) -> tuple[float, float, float, int]:
+    """The argmax policy's gain over the logger on the rollouts ``held`` marks, from the
+    policy file's theta and the log's columns alone, with scipy's t quantile."""
+    from scipy import stats
+
+    spec = json.loads(Path(policy_file).read_text())
+    log = pd.read_parquet(SAMPLE)
+    design = np.column_stack([log[spec["features"]].to_numpy(), np.ones(len(log))])
+    chosen = np.argmax(design @ np.array(spec["theta"]).T, axis=1)  # theta: (K, d + 1)
+    assert spec["deploy"] == "greedy"
+    w = (log["action"].to_numpy() == chosen) / log["propensity"].to_numpy()
+    d = (log["reward"].to_numpy() * (w - 1))[held]
+    half = stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)
+    return d.mean(), d.mean() - half, d.mean() + half, d.size
+
+
+def _held_out_rows(fraction: float, seed: int) -> np.ndarray:
+    from ipower_cvx.trust import SELECTION, Split
+
+    rows = len(pd.read_parquet(SAMPLE, columns=["action"]))
+    return Split(holdout=fraction, seed=seed).parts(np.arange(rows)) == SELECTION
+
+
+def test_the_report_opens_with_the_decision_and_holds_the_fits_numbers(auto_fit):
+    from ipower_cvx.report import GREEDY_ROWS, number
 
     folder, payload, _ = auto_fit
     page = _Page()
@@ -131,24 +186,40 @@ def test_the_report_holds_the_fits_numbers_and_decodable_figures(auto_fit):
         assert src.startswith("data:image/png;base64,")  # embedded: nothing fetched
         image = matplotlib.image.imread(io.BytesIO(base64.b64decode(src.split(",", 1)[1])))
         assert image.shape[0] > 50 and image.shape[1] > 50 and image.std() > 0
-    estimates = next(t for t in page.tables if t[0] and "ips" in t[0])
-    header, rows = estimates[0], {row[0]: row[1:] for row in estimates[1:]}
+    # the decision comes first: the gain on the held-out rollouts with its paired interval
+    assert page.tables[0][0][0] == "learned"
+    decision = _decision(page)
+    gain, low, high, n = _paired_gain(folder / "p.json", _held_out_rows(0.5, 3))
+    assert n == payload["estimates"]["holdout_new"]["n_rollouts"]
+    assert decision["gain over the logging policy"].startswith(
+        f"+{number(gain)} [+{number(low)}, +{number(high)}] on {n} held-out rollouts")
+    assert "optimistic" in decision["gain over the logging policy"]  # chosen on them
+    assert decision["deployed form"].startswith("greedy")
+    # the estimates at 4 significant digits, the argmax form deployed shown once
+    header, rows = _estimates(page)
+    assert len(rows) == 4 and not any("its argmax form" in name for name in rows)
     shown = 0
-    for key, label in ROWS.items():
-        if key not in payload["estimates"]:
-            continue
-        for column, cell in zip(header[1:], rows[label]):
-            assert column in ESTIMATE_COLUMNS
-            assert cell == number(payload["estimates"][key][column]), (label, column)
+    for key in ("logging", "new", "holdout_logging", "holdout_new"):
+        for column, cell in zip(header, rows[GREEDY_ROWS[key]]):
+            assert cell == number(payload["estimates"][key][column]), (key, column)
+            assert len(cell.replace(".", "").lstrip("0")) <= 4
             shown += 1
-    assert shown >= 6 * 7  # train, held out and argmax rows, each of 7 numbers at least
+    assert shown == 4 * 7
+    # the settings typed come first; the path of the log is not the page's opening
+    html_text = (folder / "report.html").read_text()
+    assert html_text.index("Decision") < html_text.index("<h2>Settings")
+    assert "<details>" in html_text and "compress" in html_text.split("<details>")[1]
+    # the weights figure's summary is the held-out row's
+    weights = next({row[0]: row[1] for row in t[1:]} for t in page.tables
+                   if any(row and row[0] == "largest weight" for row in t))
+    assert weights["ESS"] == number(payload["estimates"]["holdout_new"]["ess"])
 
 
-def test_the_report_command_reviews_a_saved_policy(auto_fit, tmp_path):
+def test_the_report_command_reviews_a_saved_policy_beside_the_logger(auto_fit, tmp_path):
     from ipower_cvx import LoggedData, Policy, evaluate
     from ipower_cvx.report import number
 
-    folder, _, _ = auto_fit
+    folder, payload, _ = auto_fit
     code, _, err = _cli("report", folder / "p.json", SAMPLE, "--out", tmp_path / "r.html",
                         "--history", folder / "p.history.csv", "--cap", 20)
     assert code == 0, err
@@ -156,11 +227,30 @@ def test_the_report_command_reviews_a_saved_policy(auto_fit, tmp_path):
     page.feed((tmp_path / "r.html").read_text())
     policy = Policy.load(folder / "p.json")
     est = evaluate(policy, LoggedData.from_parquet(SAMPLE), 20.0)[0]
-    estimates = next(t for t in page.tables if t[0] and "ips" in t[0])
-    assert estimates[1][1:3] == [number(est.ips), number(est.ci_low)]
+    header, rows = _estimates(page)
+    logger, new = rows.values()
+    assert new[:2] == [number(est.ips), number(est.ci_low)]
+    assert logger[0] == number(pd.read_parquet(SAMPLE)["reward"].mean())  # weights 1
     assert len(page.images) == 3
+    # --holdout F --seed S: the fit's held-out part, the fit's held-out numbers
+    code, _, err = _cli("report", folder / "p.json", SAMPLE, "--out", tmp_path / "h.html",
+                        "--holdout", 0.5, "--seed", 3)
+    assert code == 0, err
+    page = _Page()
+    page.feed((tmp_path / "h.html").read_text())
+    header, rows = _estimates(page)
+    logger, new = rows.values()
+    for cells, key in ((logger, "holdout_logging"), (new, "holdout_new")):
+        assert cells == [number(payload["estimates"][key][c]) for c in header]
+    gain, low, high, n = _paired_gain(folder / "p.json", _held_out_rows(0.5, 3))
+    assert _decision(page)["gain over the logging policy"].startswith(
+        f"+{number(gain)} [+{number(low)}, +{number(high)}] on {n} held-out rollouts")
+    assert "train" not in (tmp_path / "h.html").read_text().split("<h2>History")[0]
     code, _, err = _cli("report", folder / "p.json", SAMPLE, "--out", tmp_path / "no" / "r.html")
     assert code == 2 and len(err.strip().splitlines()) == 1
+    code, _, err = _cli("report", folder / "p.json", SAMPLE, "--out", tmp_path / "x.html",
+                        "--holdout", 1.5)
+    assert code == 2 and "--holdout" in err and len(err.strip().splitlines()) == 1
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -189,7 +279,7 @@ def test_the_report_renders_in_headless_chromium(auto_fit, tmp_path):
 
 
 def test_the_report_shows_dr_and_the_gates_verdict_as_the_json_does(tmp_path):
-    from ipower_cvx.report import number
+    from ipower_cvx.report import GATE_FIELDS, ROWS, number
 
     code, out, err = _cli("fit", SAMPLE, "--policy", "softmax", "--iterations", 2, "--holdout",
                           0.5, "--safety", 0.05, "--reward-model", "ridge", "--json",
@@ -198,12 +288,13 @@ def test_the_report_shows_dr_and_the_gates_verdict_as_the_json_does(tmp_path):
     payload = json.loads(out)
     page = _Page()
     page.feed((tmp_path / "r.html").read_text())
-    estimates = next(t for t in page.tables if t[0] and "ips" in t[0])
-    header, rows = estimates[0], {row[0]: row[1:] for row in estimates[1:]}
-    cells = dict(zip(header[1:], rows["new policy (train, weights capped)"]))
+    header, rows = _estimates(page)
+    cells = dict(zip(header, rows[ROWS["new"]]))
     assert cells["dr"] == number(payload["estimates"]["new"]["dr"])
     gate = next({row[0]: row[1] for row in t[1:]} for t in page.tables
                 if any(row and row[0] == "passed" for row in t))
     assert gate["passed"] == "True" and payload["gate"]["passed"] is True
-    floats = {k: v for k, v in payload["gate"].items() if isinstance(v, float)}
-    assert floats and all(gate[k] == number(v) for k, v in floats.items())
+    for key, name in GATE_FIELDS.items():
+        assert gate[name] == number(payload["gate"][key]), key
+    assert _decision(page)["safety gate"].startswith("passed: ")
+    assert "optimistic" not in _decision(page)["gain over the logging policy"]  # select last
