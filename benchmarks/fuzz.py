@@ -1,10 +1,13 @@
-"""A longer fuzz of the loader and the command line than CI runs (tests/test_fuzz.py).
+"""A longer fuzz of the loader and the command line than CI runs (tests/test_fuzz.py and
+tests/test_fuzz_rounds.py: the third and fourth hostile rounds' categories).
 
-Run:  python benchmarks/fuzz.py [--examples 2000] [--seed S]
+Run:  python benchmarks/fuzz.py [--examples 2000] [--seed S] [--only CATEGORY ...]
 
 Runs the same hypothesis tests with a larger budget (and, with --seed, other draws than CI's
-fixed ones), then prints how the runs ended: exit status and the rule each message was about.
-Any outcome other than success or one typed line fails, as in CI, with the falsifying example.
+fixed ones), then prints how the runs ended: per category the share that got through to a fit
+(or a written report), and over all, each exit status with the rule its message was about.
+Any outcome other than success or one typed line fails, as in CI, with the falsifying example;
+so does a category whose share of fits falls under the test's.
 """
 
 from __future__ import annotations
@@ -12,32 +15,78 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "data_samples" / "bandit_logs.parquet"
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--examples", type=int, default=2000)
     parser.add_argument("--seed", type=int, help="draw other examples than CI's (random by default)")
+    parser.add_argument("--only", nargs="+", metavar="CATEGORY", help="run these categories")
     args = parser.parse_args()
     os.environ["IPOWER_FUZZ_EXAMPLES"] = str(args.examples)
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+    sys.path.insert(0, str(ROOT / "tests"))
     import test_fuzz
+    import test_fuzz_rounds as rounds
     from hypothesis import seed
+    from stores import moto_server
 
-    started = time.perf_counter()
-    for test in (test_fuzz.test_fit_succeeds_or_fails_with_one_typed_line,
-                 test_fuzz.test_the_loader_accepts_or_raises_a_typed_error,
-                 test_fuzz.test_act_succeeds_or_fails_with_one_typed_line):
-        (seed(args.seed)(test) if args.seed is not None else test)()
-    seconds = time.perf_counter() - started
-    runs = sum(test_fuzz.OUTCOMES.values())
-    print(f"{runs} command-line runs ({args.examples} examples per test) in {seconds:.0f} s; "
-          "none broke the promise")
+    def seeded(test):
+        return seed(args.seed)(test) if args.seed is not None else test
+
+    folder = Path(tempfile.mkdtemp())
+    rounds._clean_log(300, 0).to_parquet(folder / "train.parquet")
+    code, err = test_fuzz._cli(["fit", str(folder / "train.parquet"), "--policy", "softmax",
+                                "--iterations", "2", "--out", str(folder / "p.json")])
+    assert code == 0, err
+    process, url = moto_server()
+    #: category: (its runs, the share of them that must get through, what getting through is)
+    categories = {
+        "fit": (lambda: seeded(test_fuzz.fit_case)(), 0.2, "fit"),
+        "loader": (lambda: seeded(test_fuzz.test_the_loader_accepts_or_raises_a_typed_error)(),
+                   None, None),
+        "act": (lambda: seeded(test_fuzz.test_act_succeeds_or_fails_with_one_typed_line)(),
+                None, None),
+        "categorical": (rounds.categorical_case, 0.15, "fit"),
+        "pooling": (rounds.pooling_case, 0.2, "fit"),
+        "report": (lambda: rounds.report_case(folder), 0.2, "written"),
+        "policy files": (rounds.policy_file_case, 0.2, "fit"),
+        "memory": (lambda: rounds.memory_case(SAMPLE), 0.1, "fit"),
+        "python": (lambda: rounds.python_api_case(*rounds.api_inputs()), 0.2, "fit"),
+        "store": (lambda: rounds.store_case(url, SAMPLE), 0.1, "fit"),
+    }
+    started, failed = time.perf_counter(), []
+    try:
+        for name, (run, at_least, what) in categories.items():
+            if args.only and name not in args.only:
+                continue
+            began = time.perf_counter()
+            run()
+            seconds = time.perf_counter() - began
+            if at_least is None:
+                print(f"{name:>13}: {args.examples} examples in {seconds:.0f} s")
+                continue
+            counts = test_fuzz.REACHED.get(name)
+            share = test_fuzz._share(name, what)
+            runs = sum(counts.values()) if counts else 0
+            print(f"{name:>13}: {runs} runs in {seconds:.0f} s, {100 * share:.1f}% {what} "
+                  f"(the test asks {100 * at_least:.0f}%)")
+            if share < at_least:
+                failed.append(name)
+    finally:
+        process.terminate()
+    print(f"{sum(test_fuzz.OUTCOMES.values())} command-line runs in "
+          f"{time.perf_counter() - started:.0f} s; none broke the promise")
     for (code, kind), count in sorted(test_fuzz.OUTCOMES.items(), key=lambda kv: -kv[1]):
         print(f"{count:6d}  exit {code}  {kind}")
-    return 0
+    if failed:
+        print(f"too few runs got through in: {', '.join(failed)}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

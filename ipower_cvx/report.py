@@ -269,7 +269,8 @@ def _settings_of(opt, read: dict, typed: set[str] | None) -> tuple[dict, dict]:
 
     values = {k: v for k, v in opt.get_params().items() if k != "callback"}
     values.update(read)
-    chosen, others = {}, {}
+    chosen: dict[str, Any] = {}
+    others: dict[str, Any] = {}
     for name, value in values.items():
         if typed is not None:
             same = name not in typed

@@ -227,6 +227,11 @@ def open_store(uri: str) -> Store:
         filesystem, inner = fs.FileSystem.from_uri(uri)
         return Store(scheme, filesystem, inner.rstrip("/"))
     except (TypeError, ValueError, OSError, pa.ArrowException) as exc:
+        unknown = re.search(r"unexpected keyword argument '([^']+)'", str(exc))
+        if isinstance(exc, TypeError) and unknown:
+            raise LogReadError(f"{uri}: --storage-option {unknown.group(1)}=...: not an "
+                               f"argument of the {scheme}:// store's pyarrow filesystem"
+                               ) from None
         raise LogReadError(f"{uri}: cannot open the store ({first_line(exc)})") from None
 
 

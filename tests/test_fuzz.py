@@ -90,6 +90,23 @@ def frames(draw, n=None):
     return pd.DataFrame(columns)
 
 
+@st.composite
+def clean_frames(draw):
+    """A table that could pass whole: the schema's columns with clean values, actions 0 and 1
+    (as integers or as whole floats), the propensity given once; the flags and the layout are
+    then what is hostile."""
+    n = draw(st.integers(2, 12))
+    floats = st.lists(st.floats(-3.0, 3.0), min_size=n, max_size=n).map(np.array)
+    frame = pd.DataFrame({"x_0": draw(floats), "x_1": draw(floats), "reward": draw(floats),
+                          "cost": draw(floats).__abs__(),
+                          "action": np.array(draw(st.lists(st.integers(0, 1), min_size=n,
+                                                           max_size=n)))})
+    if draw(st.booleans()):
+        frame["action"] = frame["action"].astype(float)
+    frame["propensity"] = draw(st.lists(st.floats(0.05, 1.0), min_size=n, max_size=n))
+    return frame
+
+
 def _write(frame: pd.DataFrame, path: Path, partition: str | None = None) -> bool:
     import pyarrow as pa
 
@@ -107,7 +124,7 @@ def layouts(draw):
     may differ in columns or dtypes), a Hive-partitioned folder (by its rollout or step
     column: the key's values in the folder names), or bytes that are not Parquet."""
     kind = draw(st.sampled_from(("file", "file", "folder", "hive", "garbage")))
-    first = draw(frames())
+    first = draw(st.one_of(clean_frames(), clean_frames(), frames()))
     if kind == "hive":
         key = draw(st.sampled_from(("rollout", "step")))
         assume(key in first.columns and first[key].notna().all())
@@ -132,7 +149,8 @@ FLAGS = st.fixed_dictionaries({
         ("--l2", "0"), ("--min-ess", "1"), ("--features", "x_0,action"),
         ("--features", "x_0,reward"), ("--seed", "-1"), ("--seed", "18446744073709551616"),
         ("--holdout", "0.5"))), max_size=3, unique=True),
-    "out": st.sampled_from(("file",) * 9 + ("fifo", "link to fifo", "link to file")),
+    "out": st.one_of(st.just("file"), st.just("file"),
+                     st.sampled_from(("fifo", "link to fifo", "link to file"))),
 })
 
 
@@ -162,6 +180,25 @@ def _assert_typed(code: int, err: str, argv: list[str]) -> None:
         assert len(errors) == 1, (argv, err)
 
 
+#: per category, how its runs ended: "fit" (or "written") when they got through
+REACHED: dict[str, Counter] = {}
+
+
+def _reached(category: str, what: str) -> None:
+    REACHED.setdefault(category, Counter())[what] += 1
+
+
+def _share(category: str, what: str = "fit") -> float:
+    counts = REACHED.get(category, Counter())
+    return counts[what] / max(1, sum(counts.values()))
+
+
+def _run_and_check_share(case, category: str, at_least: float, what: str = "fit") -> None:
+    REACHED.pop(category, None)
+    case()
+    assert _share(category, what) >= at_least, (category, dict(REACHED[category]))
+
+
 def _kind(line: str) -> str:
     """The rule a message is about, without its numbers and paths: "column 'x': must be ..."."""
     text = re.sub(r"\S*/\S*", "<file>", line.removeprefix("ipower-cvx: "))
@@ -172,7 +209,7 @@ def _kind(line: str) -> str:
 
 @FUZZ
 @given(layouts(), FLAGS)
-def test_fit_succeeds_or_fails_with_one_typed_line(layout, flags):
+def fit_case(layout, flags):
     kind, parts = layout
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
@@ -208,6 +245,7 @@ def test_fit_succeeds_or_fails_with_one_typed_line(layout, flags):
         before = sorted(p.name for p in folder.iterdir())
         code, err = _cli(argv)
         _assert_typed(code, err, argv)
+        _reached("fit", "fit" if code == 0 else "refused")
         assert existing.read_text() == "untouched\n"
         if code == 2 and not flags["stream"]:  # one set of rules: streamed, the same line
             streamed, streamed_err = _cli([*argv, "--stream"])
@@ -222,6 +260,11 @@ def test_fit_succeeds_or_fails_with_one_typed_line(layout, flags):
         assert np.isfinite(policy.params).all()
         code, err = _cli(["evaluate", str(out), str(logs)])
         _assert_typed(code, err, ["evaluate"])
+
+
+def test_fit_succeeds_or_fails_with_one_typed_line():
+    # random tables are mostly refused; enough of them must reach the loop to test it
+    _run_and_check_share(fit_case, "fit", 0.2)
 
 
 @FUZZ

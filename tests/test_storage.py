@@ -11,7 +11,6 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
@@ -21,36 +20,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from ipower_cvx import cli
+from stores import free_port, moto_server, store_environment
 
 pytest.importorskip("moto")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _moto_server(env: dict | None = None):
-    """A moto server process on 127.0.0.1, once it answers; (process, endpoint URL)."""
-    port = _free_port()
-    process = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
-                                str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                               env={**os.environ, **(env or {})})
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(300):
-        try:
-            urllib.request.urlopen(f"{url}/moto-api/", timeout=1)
-            return process, url
-        except OSError:
-            time.sleep(0.1)
-    process.kill()
-    raise RuntimeError("moto's server did not start")
-
-
 @pytest.fixture(scope="module")
 def server():
-    process, url = _moto_server()
+    process, url = moto_server()
     yield url
     process.terminate()
     process.wait(timeout=30)
@@ -62,9 +39,7 @@ def store(server, monkeypatch, sample_path):
     as a folder of two parts under ``bandit/``; the S3 filesystem to look into it."""
     from pyarrow import fs
 
-    for key, value in {"AWS_ENDPOINT_URL": server, "AWS_ACCESS_KEY_ID": "testing",
-                       "AWS_SECRET_ACCESS_KEY": "testing", "AWS_REGION": "us-east-1",
-                       "AWS_EC2_METADATA_DISABLED": "true"}.items():
+    for key, value in store_environment(server).items():
         monkeypatch.setenv(key, value)
     s3 = fs.S3FileSystem(endpoint_override=server.split("://")[1], scheme="http",
                          allow_bucket_creation=True)
@@ -170,6 +145,8 @@ def test_the_python_api_reads_a_uri(store, sample_path):
     (["fit", "nosuch://logs/", "--policy", "softmax"], "unknown scheme nosuch://"),
     (["fit", "s3://logs/bandit/", "--policy", "softmax", "--storage-option", "nokey"],
      "KEY=VALUE"),
+    (["fit", "s3://logs/bandit/", "--policy", "softmax", "--storage-option", "no_such=1"],
+     "--storage-option no_such=...: not an argument of the s3:// store's pyarrow filesystem"),
 ])
 def test_a_store_that_fails_is_one_line(store, argv, words):
     code, err = _cli(*argv)
@@ -177,7 +154,7 @@ def test_a_store_that_fails_is_one_line(store, argv, words):
 
 
 def test_an_unreachable_endpoint_is_one_line(store, monkeypatch):
-    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")  # nobody there
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{free_port()}")  # nobody there
     code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax")
     assert code == 1 and len(err.strip().splitlines()) == 1, err  # the store failed, not us
     assert "store: s3://logs/bandit/: the store is unreachable" in err, err
@@ -186,7 +163,7 @@ def test_an_unreachable_endpoint_is_one_line(store, monkeypatch):
 def test_denied_credentials_are_one_line(store, monkeypatch):
     """A second server that checks credentials (moto's INITIAL_NO_AUTH_ACTION_COUNT = 0):
     the environment's keys are unknown to it."""
-    process, url = _moto_server({"INITIAL_NO_AUTH_ACTION_COUNT": "0"})
+    process, url = moto_server({"INITIAL_NO_AUTH_ACTION_COUNT": "0"})
     try:
         monkeypatch.setenv("AWS_ENDPOINT_URL", url)
         code, err = _cli("fit", "s3://logs/bandit/", "--policy", "softmax")
@@ -203,7 +180,7 @@ def test_storage_options_reach_the_filesystem(store, server, monkeypatch, tmp_pa
     """With the environment's endpoint a dead port on loopback, --storage-option gives the
     server's; the next run, without the option, goes to the dead port again (so the options of
     one run are not kept, and nothing is ever sent beyond loopback)."""
-    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{free_port()}")
     policy = tmp_path / "p.json"
     policy.write_text(json.dumps({"family": "softmax", "n_actions": 5, "intercept": True,
                                   "features": ["x_0", "x_1", "x_2", "x_3"],
@@ -313,10 +290,8 @@ def test_a_store_lost_mid_fit_is_named_as_the_stores(sample_path, monkeypatch):
     (exit 1), not "not a readable Parquet file"."""
     from pyarrow import fs
 
-    process, url = _moto_server()
-    env = {**os.environ, "AWS_ENDPOINT_URL": url, "AWS_ACCESS_KEY_ID": "testing",
-           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_REGION": "us-east-1",
-           "AWS_EC2_METADATA_DISABLED": "true", "IPOWER_CVX_STORE_TIMEOUT": "20"}
+    process, url = moto_server()
+    env = {**os.environ, **store_environment(url), "IPOWER_CVX_STORE_TIMEOUT": "20"}
     try:
         s3 = fs.S3FileSystem(endpoint_override=url.split("://")[1], scheme="http",
                              allow_bucket_creation=True, access_key="testing",
