@@ -39,7 +39,8 @@ class LogValidationError(IPowerError, ValueError):
         self.column, self.rule, self.n_bad, self.first_row = column, rule, n_bad, first_row
         where = ""
         if n_bad:
-            where = f": {n_bad} row{'s' if n_bad != 1 else ''} break it, the first is row {first_row}"
+            where = (f": {n_bad} row{' breaks' if n_bad == 1 else 's break'} it, the first is "
+                     f"row {first_row}")
         super().__init__(f"column '{column}': {rule}{where}")
 
     def __reduce__(self):  # picklable across processes (Dask, process pools)

@@ -65,8 +65,9 @@ def _numeric_column(frame: Mapping[str, Any], column: str,
     if isinstance(series, np.ndarray) and series.dtype.kind in "iuf":
         values = series.astype(np.float64, copy=False)
     elif pd.api.types.is_bool_dtype(series) or not pd.api.types.is_numeric_dtype(series):
-        bad = pd.to_numeric(series, errors="coerce").isna().to_numpy() | series.map(
-            lambda v: isinstance(v, bool)).to_numpy(dtype=bool)
+        # by type, not by what a string would parse as: '0' is no number in any back end
+        bad = ~series.map(lambda v: isinstance(v, (int, float, np.integer, np.floating))
+                          and not isinstance(v, (bool, np.bool_))).to_numpy(dtype=bool)
         n_bad, first = _first_bad(bad, rows)
         raise LogValidationError(column, f"must be numeric, found dtype {series.dtype}",
                                  n_bad or len(series), first if n_bad else 0)

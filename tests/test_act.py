@@ -171,7 +171,7 @@ def test_the_decisions_with_rewards_are_the_next_rounds_log(files, tmp_path):
     (lambda c: c.assign(x_2=c["x_2"].astype(str)), "x_2", "must be numeric"),
     (lambda c: c.assign(action=0), "action", "is a column act writes"),
     (lambda c: c.assign(x_0=np.where(np.arange(len(c)) == 4321, np.nan, c["x_0"])), "x_0",
-     "must be finite (no NaN, no inf, no missing): 1 row break it, the first is row 4321"),
+     "must be finite (no NaN, no inf, no missing): 1 row breaks it, the first is row 4321"),
 ])
 def test_contexts_that_do_not_fit_the_policy_are_one_line(files, tmp_path, change, column, words):
     bad = tmp_path / "bad.parquet"

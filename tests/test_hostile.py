@@ -382,11 +382,14 @@ def test_a_busy_dashboard_port_adds_no_lines(sample_path):
     import socket
 
     busy = socket.socket()
-    try:
-        busy.bind(("127.0.0.1", 8787))
+    try:  # every interface: the address distributed's dashboard would take (0.0.0.0:8787),
+        busy.bind(("0.0.0.0", 8787))  # which a bind to loopback alone leaves free to it
         busy.listen()
     except OSError:
         pass  # already taken: the condition under test holds anyway
+    with socket.socket() as probe:  # the port is busy for anyone who would take it
+        with pytest.raises(OSError):
+            probe.bind(("0.0.0.0", 8787))
     try:
         proc = run(*FIT, "--scheduler", "local", "--features", "x_9", sample_path)
     finally:

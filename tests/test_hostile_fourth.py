@@ -265,3 +265,19 @@ def _cli_version() -> tuple[int, str, str]:
         except SystemExit as exc:  # argparse's version action exits
             return int(exc.code or 0), out.getvalue(), err.getvalue()
     return 0, out.getvalue(), err.getvalue()
+
+
+@pytest.mark.parametrize("stream", [False, True])
+def test_numbers_stored_as_strings_break_the_rule_in_every_row(stream, tmp_path):
+    """Found by benchmarks/fuzz.py: a string column whose values '0' would parse was counted
+    by what parsed in memory and by its type streamed. By type everywhere: every row, row 0."""
+    frame = pd.DataFrame({"x_0": np.zeros(8), "action": np.zeros(8, dtype=int),
+                          "propensity": pd.array(["", "0", "", "", "", "", "", ""],
+                                                 dtype="string"),
+                          "reward": np.zeros(8), "rollout": [0.0, -0.0, 0, 0, 0, 0, 0, 0]})
+    frame.to_parquet(tmp_path / "logs", partition_cols=["rollout"])
+    code, _, err = _cli("fit", tmp_path / "logs", "--policy", "logistic", "--iterations", 1,
+                        *(["--stream"] if stream else []))
+    assert code == 2 and err.strip() == ("ipower-cvx: column 'propensity': must be numeric, "
+                                         "found dtype string: 8 rows break it, the first is "
+                                         "row 0")

@@ -352,7 +352,19 @@ def test_a_path_that_would_not_fit_is_streamed(sample_path, monkeypatch):
 def test_json_flags_still_print_one_object(sample_path):
     proc = run("fit", sample_path, "--policy", "softmax", "--iterations", 1, "--json")
     assert proc.returncode == 0
-    json.loads(proc.stdout)
+    assert len(proc.stdout.strip().splitlines()) == 1  # one object, one line, nothing else
+    payload = json.loads(proc.stdout)
+    # its numbers are the printed policy's: the IPS of its theta, capped at 20, from numpy
+    frame = pd.read_parquet(sample_path)
+    spec = payload["policy"]
+    X = np.column_stack([frame[spec["features"]].to_numpy(), np.ones(len(frame))])
+    z = X @ np.array(spec["theta"]).T
+    p = np.exp(z - z.max(1, keepdims=True))
+    p /= p.sum(1, keepdims=True)
+    w = np.minimum(p[np.arange(len(frame)), frame["action"]] / frame["propensity"], 20.0)
+    assert payload["estimates"]["new"]["ips"] == pytest.approx(
+        float(np.mean(frame["reward"] * w)), rel=1e-9)
+    assert payload["estimates"]["logging"]["ips"] == pytest.approx(frame["reward"].mean())
 
 
 def _history(tmp_path: Path, sample_path: Path) -> Path:
@@ -370,7 +382,7 @@ def test_plot_checks_its_history_in_one_line(sample_path, tmp_path):
     cases = {"other.csv": (pd.DataFrame({"a": [1, 2]}), "column 'iteration': missing"),
              "header.csv": (frame.iloc[:0], "holds no row"),
              "text.csv": (frame.assign(ips=["x"] + list(frame["ips"][1:])),
-                          "column 'ips': must be numeric: 1 row break it, the first is row 0"),
+                          "column 'ips': must be numeric: 1 row breaks it, the first is row 0"),
              "selected.csv": (frame.assign(selected=["no"] * len(frame)),
                               "column 'selected': must be True or False")}
     for name, (bad, words) in cases.items():
@@ -478,6 +490,10 @@ def test_a_degenerate_log_fails_as_a_solver_failure_not_a_bug(rows, action, rewa
     assert code in (0, 1) and "Traceback" not in err, err
     if code == 1:
         assert err.strip().splitlines()[-1].startswith("ipower-cvx: solver:"), err
+        assert not (tmp_path / "p.json").exists()
+    else:  # what was written is a usable policy: finite, with a positive sigma
+        policy = Policy.load(tmp_path / "p.json")
+        assert np.isfinite(policy.params).all() and 0 < policy.sigma < np.inf
 
 
 def test_an_action_id_column_is_refused_before_the_parameters_are_allocated(tmp_path):
