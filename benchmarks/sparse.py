@@ -86,9 +86,9 @@ def run_fit(path: Path, settings: dict, out: Path) -> dict:
 def sklearn_problem(path: Path, policy_path: Path):
     """The same CSR matrix (intercept included), labels, weights c_i = r_i w_i / N at the
     uniform start, and ipower_cvx's fitted probabilities of action 1."""
-    from ipower_cvx import LoggedData, Policy
+    from ipower_cvx import LoggedData, load_policy
 
-    policy = Policy.load(policy_path)
+    policy = load_policy(policy_path)
     data = LoggedData.from_parquet(path, features=policy.features)
     design = data.design(True)
     w = np.minimum(np.exp(np.log(0.5) - data.log_propensities), 20.0)  # cap 20 (default)

@@ -20,15 +20,17 @@ _LAZY = {"Budget": "constraints", "Estimate": "estimators", "estimate": "estimat
          "LogisticPolicy": "policies", "Policy": "policies", "SoftmaxPolicy": "policies",
          "evaluate": "evaluation", "ParquetStream": "datapass", "DaskSource": "datapass",
          "open_source": "datapass", "plot_history": "plot", "QTable": "reward_models",
-         "DiscretePolicy": "policies"}
+         "DiscretePolicy": "policies", "decide": "act", "register_family": "extend", "register_objective": "extend",
+         "load_policy": "policies", "policy_from_dict": "policies"}
 
 __all__ = [
     "Budget", "BudgetError", "ClusterError", "DaskSource", "DiscretePolicy", "Estimate",
     "GaussianPolicy", "GreedyPolicy", "IPower", "IPowerError", "LogReadError",
     "LogValidationError", "LoggedData", "LogisticPolicy", "MemoryLimitError",
     "MissingExtraError", "NotFittedError", "OutputError", "ParameterError", "ParquetStream",
-    "Policy", "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "estimate",
-    "evaluate", "open_source", "plot_history",
+    "Policy", "PolicyFileError", "QTable", "SoftmaxPolicy", "SolverError", "decide", "estimate",
+    "evaluate", "load_policy", "open_source", "plot_history", "policy_from_dict",
+    "register_family", "register_objective",
 ]
 __version__ = "0.1.0"
 

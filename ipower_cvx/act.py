@@ -152,6 +152,16 @@ def _arrow(values: np.ndarray) -> Any:
     return pa.Array.from_buffers(kind, len(values), [None, pa.py_buffer(values)])
 
 
+def decide(policy: Any, contexts: Any, *, seed: int = 0, epsilon: float = 0.0,
+           greedy: bool = False, probabilities: bool = False) -> Any:
+    """The decisions of ``policy`` for ``contexts`` (a pandas DataFrame or a pyarrow Table,
+    of the same type back): its columns, then the sampled ``action``, its ``propensity`` and
+    ``log_propensity`` (with ``probabilities``, every action's too); ``epsilon`` and
+    ``greedy`` as in :class:`~ipower_cvx.scoring.Scorer`. What ``ipower-cvx act`` writes,
+    draw for draw, for the same ``seed``."""
+    return act_on(Scorer(policy, epsilon, greedy), contexts, seed, probabilities)
+
+
 def act_on(scorer: Scorer, contexts: Any, seed: int = 0, probabilities: bool = False) -> Any:
     """:func:`decide_batch` of a whole pandas DataFrame or pyarrow Table, of the same type
     back (the frame's index is not kept)."""

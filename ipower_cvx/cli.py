@@ -338,19 +338,19 @@ def _floats(text: str, kind=float) -> list:
 def _cartpole(args: argparse.Namespace) -> int:
     from .adapters import cartpole
     from .logs import write_parquet
-    from .policies import Policy
+    from .policies import load_policy
 
     if args.cartpole_command == "log":
         _check_outputs("cartpole log", [args.policy], [("--out", args.out)])
         policy = (cartpole.linear_policy(args.theta) if args.theta is not None
-                  else Policy.load(args.policy))
+                  else load_policy(args.policy))
         logged = cartpole.roll_out(policy, args.rollouts, args.horizon, args.seed)
         write_parquet(logged.steps, args.out)
         print(f"{len(logged.steps)} steps of {args.rollouts} rollouts (mean return "
               f"{logged.returns.mean():.4g}) written to {args.out}", file=sys.stderr)
         return 0
     if args.cartpole_command == "evaluate":
-        result = cartpole.evaluate(Policy.load(args.policy), args.rollouts, args.seed, args.horizon)
+        result = cartpole.evaluate(load_policy(args.policy), args.rollouts, args.seed, args.horizon)
         if args.json:
             print(json.dumps(_finite(result)))
         else:
@@ -599,12 +599,12 @@ def _report(args: argparse.Namespace) -> int:
     on the same rollouts."""
     from .logs import LoggedData
     from .plot import read_history, require_matplotlib
-    from .policies import Policy
+    from .policies import load_policy
     from .report import policy_review, write_report
 
     _check_outputs("report", [args.policy, args.logs, args.history], [("--out", args.out)])
     require_matplotlib("the report")
-    policy = Policy.load(args.policy)
+    policy = load_policy(args.policy)
     history = read_history(args.history) if args.history else None
     if args.holdout is not None and not 0 < args.holdout < 1:
         raise _UsageError(f"ipower-cvx report: --holdout {args.holdout:g}: must be in (0, 1)")
@@ -665,7 +665,7 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
     budgets it holds."""
     from .optimizer import IPower
     from .params import PARAMS
-    from .policies import Policy
+    from .policies import load_policy
 
     if args.workers < 1:
         raise _UsageError("ipower-cvx fit: --workers must be >= 1")
@@ -678,7 +678,7 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
         from .plot import require_matplotlib
 
         require_matplotlib("--report")
-    init = Policy.load(args.init) if args.init else None
+    init = load_policy(args.init) if args.init else None
     budgets = _budgets(args)
     opt = IPower(init=init, reward_model=_reward_model(args), constraints=budgets,
                  **{name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag})
@@ -795,9 +795,9 @@ def _act(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluation import evaluate
-    from .policies import Policy
+    from .policies import load_policy
 
-    policy = Policy.load(args.policy)
+    policy = load_policy(args.policy)
     data = _pooled_logs(args, policy.features, "cost")
     est, part = evaluate(policy, args.logs if data is None else data, args.cap, args.holdout,
                          args.seed, args.holdout_column, _reward_model(args))

@@ -36,6 +36,7 @@ def evaluate(policy: Policy, logs: LoggedData | Any | str | os.PathLike, cap: fl
     import pyarrow as pa
 
     seed = PARAMS["seed"].check(seed)
+    cap, holdout = PARAMS["cap"].check(cap), PARAMS["holdout"].check(holdout)
     if isinstance(logs, pd.DataFrame):
         logs = LoggedData.from_frame(logs, features=policy.features,
                                      holdout_column=holdout_column)
@@ -51,8 +52,6 @@ def evaluate(policy: Policy, logs: LoggedData | Any | str | os.PathLike, cap: fl
     policy.check_actions(logs)
     part, rest = "all", None
     if holdout is not None or holdout_column is not None:
-        if holdout is not None and not 0 < holdout < 1:
-            raise ParameterError(f"holdout = {holdout!r}: must be in (0, 1)")
         if holdout_column is not None and logs.marked is None:
             raise ParameterError(f"holdout_column = {holdout_column!r}: read the log with "
                              f"LoggedData.from_parquet(..., holdout_column={holdout_column!r})")

@@ -65,12 +65,14 @@ def _numeric_column(frame: Mapping[str, Any], column: str,
     if isinstance(series, np.ndarray) and series.dtype.kind in "iuf":
         values = series.astype(np.float64, copy=False)
     elif pd.api.types.is_bool_dtype(series) or not pd.api.types.is_numeric_dtype(series):
-        # by type, not by what a string would parse as: '0' is no number in any back end
-        bad = ~series.map(lambda v: isinstance(v, (int, float, np.integer, np.floating))
-                          and not isinstance(v, (bool, np.bool_))).to_numpy(dtype=bool)
-        n_bad, first = _first_bad(bad, rows)
+        # the rows named are those that hold no number (a column of numbers written as text
+        # because of one word: that word's row); where every value would parse, the type
+        # alone breaks the rule and no row is named, so that pieces add up as the whole does
+        bad = pd.to_numeric(series, errors="coerce").isna().to_numpy() | series.map(
+            lambda v: isinstance(v, bool)).to_numpy(dtype=bool)
+        n_bad, first = _first_bad(bad, rows) if bad.any() else (0, None)
         raise LogValidationError(column, f"must be numeric, found dtype {series.dtype}",
-                                 n_bad or len(series), first if n_bad else 0)
+                                 n_bad, first)
     elif isinstance(series.dtype, np.dtype):  # plain numpy storage: NaN is NaN, no copy needed
         values = series.to_numpy(dtype=np.float64, copy=False)
     else:  # pandas' nullable types hold missing values apart

@@ -90,6 +90,6 @@ class Narrowing:
 
     def widened(self, policy: Policy) -> Policy:
         """A fitted narrow policy (or its greedy form) on every column of the design."""
-        if isinstance(policy, GreedyPolicy):
-            return GreedyPolicy(self.widened(policy.base))
+        if policy.greedy:
+            return GreedyPolicy(self.widened(policy.stochastic))
         return self.wide.with_params(self.widened_params(policy.params))

@@ -87,12 +87,18 @@ class Objective(ABC):
     needs_reward_model: ClassVar[bool] = False
     streams: ClassVar[bool] = False
     every_rollout: ClassVar[bool] = False
+    #: the objective's own settings, declared as :class:`~ipower_cvx.params.Param` fields
+    #: (name, default None meaning "not given", help, rule): ``IPower`` arguments and ``fit``
+    #: flags once the objective is in :data:`OBJECTIVES`, and :meth:`from_params`' fields
+    parameters: ClassVar[tuple[dict[str, Any], ...]] = ()
 
     @classmethod
     def from_params(cls, params: Any) -> Objective:
         """The objective of this class named by ``--objective``, with the fit's arguments
-        (``params``: the checked IPower parameters)."""
-        return cls()
+        (``params``: the checked IPower parameters): its own :attr:`parameters` where they
+        were given, the dataclass's defaults elsewhere."""
+        given = {spec["name"]: getattr(params, spec["name"], None) for spec in cls.parameters}
+        return cls(**{k: v for k, v in given.items() if v is not None})
 
     def with_reward_model(self, q: QValues) -> Objective:
         """This objective with a reward model's values on the loop's rows (unused by most)."""
@@ -258,6 +264,9 @@ class VariancePenalised(Objective):
 
     name: ClassVar[str] = "crm"
     every_rollout: ClassVar[bool] = True
+    parameters = (dict(name="variance_penalty", default=None, help="crm's lambda: maximise "
+                       "mean - lambda sqrt(variance / N) (1 unless given).", low=0,
+                       optional=True, metavar="LAMBDA"),)
 
     def __post_init__(self) -> None:
         # the bound needs lambda >= 0 (a negative one rewards variance: no lower bound)
@@ -269,10 +278,6 @@ class VariancePenalised(Objective):
         if not (np.isfinite(value) and value >= 0):
             raise ParameterError(f"variance_penalty = {value!r}: must be a finite number >= 0")
         object.__setattr__(self, "variance_penalty", float(value))
-
-    @classmethod
-    def from_params(cls, params):
-        return cls(float(params.variance_penalty))
 
     def value(self, estimator, state, cap, baseline):
         mean, second = _moments(_centred(estimator, state, cap, baseline), estimator)
@@ -311,7 +316,21 @@ OBJECTIVES: dict[str, type[Objective]] = {cls.name: cls for cls in (IPS, SNIPS, 
 
 def resolve_objective(spec: Any, params: Any) -> Objective:
     """The objective ``spec`` names (with the fit's arguments ``params``), or ``spec`` itself
-    when it is an :class:`Objective`."""
+    when it is an :class:`Objective`. An objective's own parameter given beside an objective
+    that does not take it, or beside an instance that holds its own, is refused."""
+    own = {s["name"] for s in type(spec).parameters} if isinstance(spec, Objective) else (
+        {s["name"] for s in OBJECTIVES[spec].parameters} if spec in OBJECTIVES else set())
+    for cls in OBJECTIVES.values():
+        for name in (s["name"] for s in cls.parameters):
+            value = getattr(params, name, None)
+            if value is None:
+                continue
+            if isinstance(spec, Objective) and name in own:
+                raise ParameterError(f"{name} = {value!r} and objective = {spec!r}: the "
+                                     f"instance holds its own {name}; give one of them")
+            if name not in own:
+                raise ParameterError(f"{name} = {value!r}: not a setting of the objective "
+                                     f"{getattr(spec, 'name', spec)!r} ({cls.name}'s)")
     if isinstance(spec, Objective):
         return spec
     if isinstance(spec, str) and spec in OBJECTIVES:

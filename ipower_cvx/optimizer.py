@@ -127,8 +127,9 @@ class IPower:
 
     # ---------------------------------------------------------------- scikit-learn protocol
     def get_params(self, deep: bool = True) -> dict:
-        """The constructor's arguments, as scikit-learn's estimators give them (``clone`` works)."""
-        return {name: getattr(self, name) for name in PARAMS}
+        """The constructor's arguments, as scikit-learn's estimators give them (``clone`` works);
+        a family's registered after this estimator was made, at its default."""
+        return {name: vars(self).get(name, p.default) for name, p in PARAMS.items()}
 
     def set_params(self, **params) -> IPower:
         """Set constructor arguments by name; returns ``self``."""
@@ -436,10 +437,10 @@ def _start(args: SimpleNamespace, source: DataSource, train: DataSource) -> Poli
     """The starting policy: ``init``, or the family's default, checked on the whole log as
     logged (messages count its rows, before merging), with starting values from ``train``."""
     init = args.init
-    if isinstance(init, GreedyPolicy):  # its log-probabilities are 0 or -inf: no anchor
+    if init is not None and init.greedy:  # its log-probabilities are 0 or -inf: no anchor
         _log.warning("init is the greedy (argmax) form of a policy: starting from its "
                      "stochastic base")
-        init = init.base
+        init = init.stochastic
     if init is None:
         family = FAMILIES[args.policy]
         own = {spec["name"]: getattr(args, spec["name"]) for spec in family.hyperparameters}

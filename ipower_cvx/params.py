@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from types import SimpleNamespace
 from typing import Any
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 
 from .errors import ParameterError
 from .features import MAX_LEVELS
@@ -80,6 +80,11 @@ class Param:
         return self.choices() if callable(self.choices) else self.choices
 
     @property
+    def text(self) -> str:
+        """The help, its ``{choices}`` the options of now (a family registered since)."""
+        return self.help.replace("{choices}", ", ".join(self.options))
+
+    @property
     def cli_flag(self) -> str | None:
         """``--name-with-dashes`` unless the entry names another flag (or none)."""
         if self.flag is None:
@@ -130,7 +135,7 @@ class Param:
         """The parameter's ``fit`` flag on ``parser`` (or on one of its groups)."""
         flag = self.cli_flag
         assert flag is not None
-        text = self.help.split(". ")[0].rstrip(".")
+        text = self.text.split(". ")[0].rstrip(".")
         if self.kind == "bool":
             negated = self.default is True  # --no-intercept sets intercept = False
             parser.add_argument(flag, dest=self.name, action="store_false" if negated
@@ -184,7 +189,7 @@ def parse_cap(text: str) -> float | None:
 
 #: the estimator's own parameters; each family's (``Policy.hyperparameters``) follow ``init``
 _CORE = (
-    Param("policy", "softmax", "The family to learn: logistic, softmax or gaussian.",
+    Param("policy", "softmax", "The family to learn: {choices}.",
           kind="choice", choices=_families, required_flag=True),
     Param("iterations", 10, "T, the number of outer iterations (bound re-anchorings).",
           kind="integer", low=1, high=MAX_ITERATIONS),
@@ -253,8 +258,6 @@ _CORE = (
           "control variate (ips), self-normalised (snips), doubly robust (dr: needs a reward "
           "model) or variance-penalised (crm); in Python also an Objective instance "
           "(VariancePenalised(2.0), or one of your own).", kind="object", choices=_objectives),
-    Param("variance_penalty", 1.0, "crm's lambda: maximise mean - lambda sqrt(variance / N).",
-          low=0, metavar="LAMBDA"),
     Param("reward_model", None, "q(x, a) for the doubly robust objective and estimates: "
           "ridge, logistic or hgb (cross-fitted on the training part), or a QTable of "
           "precomputed columns.", kind="object", flag=None),
@@ -269,6 +272,9 @@ _CORE = (
           kind="object", flag=None),
 )
 
+#: the names a family's or an objective's own setting may not take (ipower_cvx.extend)
+CORE_NAMES = frozenset(p.name for p in _CORE)
+
 
 def _family_params() -> list[Param]:
     from .policies import FAMILIES
@@ -276,9 +282,48 @@ def _family_params() -> list[Param]:
     return [Param(**spec) for cls in FAMILIES.values() for spec in cls.hyperparameters]
 
 
+def _objective_params() -> list[Param]:
+    from .objectives import OBJECTIVES
+
+    return [Param(**spec) for cls in OBJECTIVES.values() for spec in cls.parameters]
+
+
+class _Table(Mapping[str, Param]):
+    """The parameters in the constructor's order: the core ones, with every registered
+    family's own (:func:`~ipower_cvx.extend.register_family`) after ``init`` and every
+    named objective's (:func:`~ipower_cvx.extend.register_objective`) after
+    ``objective``. Made again when a registry changes, so that a family or an objective
+    registered at any time brings its parameters to ``IPower`` and to the ``fit`` flags."""
+
+    def __init__(self) -> None:
+        self._key: tuple = ()
+        self._table: dict[str, Param] = {}
+
+    def _current(self) -> dict[str, Param]:
+        from .policies import FAMILIES
+
+        from .objectives import OBJECTIVES
+
+        key = (tuple(FAMILIES.items()), tuple(OBJECTIVES.items()))
+        if key != self._key:
+            at = next(i for i, p in enumerate(_CORE) if p.name == "objective") + 1
+            self._table = {p.name: p for p in (*_CORE[:9], *_family_params(), *_CORE[9:at],
+                                               *_objective_params(), *_CORE[at:])}
+            self._key = key
+        return self._table
+
+    def __getitem__(self, name: str) -> Param:
+        return self._current()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._current())
+
+    def __len__(self) -> int:
+        return len(self._current())
+
+
 #: the parameters, in the constructor's order
-PARAMS: dict[str, Param] = {p.name: p for p in (
-    *_CORE[:9], *_family_params(), *_CORE[9:])}
+PARAMS: Mapping[str, Param] = _Table()
 
 
 def check_all(values: dict[str, Any]) -> dict[str, Any]:
@@ -321,10 +366,11 @@ def check_together(p: dict[str, Any]) -> None:
     for other in _family_params():
         if other.name not in own and p.get(other.name) is not None:
             raise ParameterError(f"{other.name} = {p[other.name]!r}: not a setting of the "
-                                 f"{p['policy']} family ({other.help.split(':')[0]})")
+                                 f"{p['policy']} family ({other.text.split(':')[0]})")
     if p["deploy"] != "stochastic" and not family.discrete:
-        raise ParameterError(f"deploy = {p['deploy']!r}: only a discrete policy (logistic, "
-                             "softmax) has a greedy form")
+        discrete = ", ".join(name for name, cls in FAMILIES.items() if cls.discrete)
+        raise ParameterError(f"deploy = {p['deploy']!r}: only a discrete policy ({discrete}) "
+                             "has a greedy form")
     objective = p["objective"] = resolve_objective(p["objective"], SimpleNamespace(**p))
     model = p["reward_model"]
     if model is None and objective.needs_reward_model:
@@ -369,5 +415,5 @@ def numpydoc() -> str:
                 "integer": "int", "number": "float", "bool": "bool"}.get(p.kind, "object")
         lines.append(f"{p.name} : {kind}{', optional' if p.optional else ''}"
                      f" (default {p.default!r})")
-        lines += textwrap.wrap(p.help, 88, initial_indent="    ", subsequent_indent="    ")
+        lines += textwrap.wrap(p.text, 88, initial_indent="    ", subsequent_indent="    ")
     return "\n".join(lines)

@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import LogValidationError, ParameterError
 from .logs import LoggedData
-from .policies import Policy
+from .policies import Policy, load_policy
 from .scoring import Scorer
 
 
@@ -51,7 +51,7 @@ def load_loggers(specs: Sequence[str]) -> tuple[Scorer, ...]:
                     raise ParameterError(f"logger {spec}: epsilon= takes a number") from None
             else:
                 raise ParameterError(f"logger {spec}: FILE, FILE@epsilon=E or FILE@greedy")
-        loggers.append(Scorer(Policy.load(path), epsilon, greedy))
+        loggers.append(Scorer(load_policy(path), epsilon, greedy))
     return tuple(loggers)
 
 

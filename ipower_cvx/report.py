@@ -233,9 +233,7 @@ def _family(policy) -> str:
 
 
 def _form(policy) -> str:
-    from .policies import GreedyPolicy
-
-    if isinstance(policy, GreedyPolicy):
+    if policy.greedy:
         return ("greedy: each context gets its most probable action (the next log will say "
                 "nothing of the others)")
     return "stochastic: actions are sampled (the next log keeps exploring)"

@@ -13,16 +13,17 @@ the propensities too).
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
 from .errors import ParameterError
 from .features import is_sparse
-from .policies import DiscretePolicy, GaussianPolicy, GreedyPolicy, Policy, SoftmaxPolicy
+from .policies import DiscretePolicy, Policy, load_policy
+from .policies.base import mix_uniform
 
 
 #: rows computed at once. A matrix product's last bits depend on its shape (BLAS picks its
@@ -62,9 +63,9 @@ class Scorer:
         if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) \
                 or not 0.0 <= epsilon <= 1.0:
             raise ParameterError(f"epsilon = {epsilon!r}: must be a number in [0, 1]")
-        if isinstance(policy, GreedyPolicy):
-            policy, greedy = policy.base, True
-        if not isinstance(policy, DiscretePolicy) and (epsilon > 0 or greedy):
+        if policy.greedy:
+            policy, greedy = policy.stochastic, True
+        if not policy.discrete and (epsilon > 0 or greedy):
             raise ParameterError(f"a {policy.family} policy has no {'greedy form' if greedy else 'epsilon'}: "
                                  "it samples its own density (drop --greedy and --epsilon)")
         self.policy, self.epsilon, self.greedy = policy, float(epsilon), bool(greedy)
@@ -73,7 +74,7 @@ class Scorer:
     def load(cls, path: str | os.PathLike, epsilon: float = 0.0, greedy: bool = False
              ) -> Scorer:
         """The policy saved at ``path`` (JSON), as deployed."""
-        return cls(Policy.load(path), epsilon, greedy)
+        return cls(load_policy(path), epsilon, greedy)
 
     @property
     def features(self) -> tuple[str, ...]:
@@ -83,26 +84,25 @@ class Scorer:
 
     @property
     def n_actions(self) -> int | None:
-        return self.policy.n_actions if isinstance(self.policy, DiscretePolicy) else None
+        return self._discrete.n_actions if self.policy.discrete else None
+
+    @property
+    def _discrete(self) -> DiscretePolicy:
+        return cast(DiscretePolicy, self.policy)  # where policy.discrete says it is one
 
     def log_probabilities(self, X: np.ndarray) -> np.ndarray:
         """log of the deployed probability of every action, (n, K) (discrete families)."""
         policy = self.policy
-        if not isinstance(policy, DiscretePolicy):
-            raise ParameterError("a gaussian policy has a density, not action probabilities")
-        phi = policy.design(X)
-        k = policy.n_actions
+        if not policy.discrete:
+            raise ParameterError(f"a {policy.family} policy has a density, not action "
+                                 "probabilities")
+        phi, discrete = policy.design(X), self._discrete
         if self.greedy:
             with np.errstate(divide="ignore"):
-                log_p = np.log(np.eye(k)[policy.argmax(phi)])
+                log_p = np.log(np.eye(discrete.n_actions)[discrete.argmax(phi)])
         else:
-            log_p = policy.log_probabilities(phi)
-        if self.epsilon == 0.0:
-            return log_p
-        if self.epsilon == 1.0:
-            return np.full_like(log_p, -math.log(k))
-        # log((1 - eps) p + eps / K), with no underflow of p on the way
-        return np.logaddexp(math.log1p(-self.epsilon) + log_p, math.log(self.epsilon / k))
+            log_p = discrete.log_probabilities(phi)
+        return mix_uniform(log_p, self.epsilon)
 
     def probabilities(self, X: np.ndarray) -> np.ndarray:
         """The deployed probability of every action, (n, K) (discrete families)."""
@@ -127,11 +127,8 @@ class Scorer:
         return out
 
     def _decide(self, X: np.ndarray, rng: np.random.Generator) -> Decisions:
-        if isinstance(self.policy, GaussianPolicy):
-            phi = self.policy.design(X)
-            actions = phi @ self.policy.theta + self.policy.sigma * rng.standard_normal(
-                phi.shape[0])
-            log_p = self.policy.log_prob(phi, actions)
+        if not self.policy.discrete:  # a density: the family draws its own
+            actions, log_p = self.policy.draw(self.policy.design(X), rng)
             return Decisions(actions, np.exp(log_p), log_p, None)
         p, log_of = self._distribution(X)
         # inverse CDF, the draw scaled by the row's total: an action of probability 0 is never
@@ -143,21 +140,9 @@ class Scorer:
         return Decisions(actions, np.exp(log_p), log_p, p)
 
     def _distribution(self, X: np.ndarray) -> tuple[np.ndarray, Callable]:
-        """(the deployed probabilities (n, K), the log-probability of given actions). A
-        stochastic softmax takes one exponential per action (its logarithm only for the chosen
-        ones, exact where the probability underflows); the other forms go through
-        :meth:`log_probabilities`."""
-        policy, rows = self.policy, np.arange(X.shape[0])
-        if not (isinstance(policy, SoftmaxPolicy) and not self.greedy):
-            log_p = self.log_probabilities(X)
-            return np.exp(log_p), lambda a: log_p[rows, a]
-        z = policy.design(X) @ policy.theta.T
-        z -= z.max(axis=1, keepdims=True)
-        p = np.exp(z)
-        total = p.sum(axis=1)
-        p /= total[:, None]
-        if self.epsilon == 0.0:
-            return p, lambda a: z[rows, a] - np.log(total)
-        p *= 1.0 - self.epsilon
-        p += self.epsilon / policy.n_actions  # at least eps / K: its logarithm is exact
-        return p, lambda a: np.log(p[rows, a])
+        """(the deployed probabilities (n, K), the log-probability of given actions): the
+        family's own (:meth:`~ipower_cvx.policies.DiscretePolicy.deployed`), or the argmax's."""
+        if not self.greedy:
+            return self._discrete.deployed(self.policy.design(X), self.epsilon)
+        log_p, rows = self.log_probabilities(X), np.arange(X.shape[0])
+        return np.exp(log_p), lambda a: log_p[rows, a]

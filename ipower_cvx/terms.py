@@ -16,11 +16,12 @@ r(theta) = pi_theta / pi_nu of a row (or a rollout) and l = log pi:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .policies import Policy
+if TYPE_CHECKING:  # annotations only: the families import these terms
+    from .policies import Policy
 
 
 class PolicyAt:

@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ipower_cvx import LoggedData, ParameterError, Policy, cli
+from ipower_cvx import LoggedData, ParameterError, cli, decide, load_policy
 
 K, D = 4, 3
 
@@ -146,16 +146,16 @@ def test_the_same_seed_gives_the_same_file_whatever_the_batches(files, tmp_path)
 
 def test_the_python_api_gives_the_commands_decisions(files, tmp_path):
     contexts = pd.read_parquet(files["contexts"])
-    policy = Policy.load(files["softmax"])
-    frame = policy.act(contexts, seed=4, epsilon=0.1)
+    policy = load_policy(files["softmax"])
+    frame = decide(policy, contexts, seed=4, epsilon=0.1)
     from_file = _act(files, tmp_path, "--seed", 4, "--epsilon", 0.1)
     pd.testing.assert_frame_equal(frame, from_file)
-    table = policy.act(pa.Table.from_pandas(contexts, preserve_index=False), seed=4, epsilon=0.1)
+    table = decide(policy, pa.Table.from_pandas(contexts, preserve_index=False), seed=4, epsilon=0.1)
     assert isinstance(table, pa.Table) and table.to_pandas().equals(from_file)
     with pytest.raises(ParameterError, match="DataFrame or a pyarrow Table"):
-        policy.act(contexts.to_numpy())
+        decide(policy, contexts.to_numpy())
     with pytest.raises(ParameterError, match="seed"):
-        policy.act(contexts, seed=-1)
+        decide(policy, contexts, seed=-1)
 
 
 def test_the_decisions_with_rewards_are_the_next_rounds_log(files, tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ipower_cvx import Policy, SoftmaxPolicy
+from ipower_cvx import SoftmaxPolicy, load_policy
 from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
 from reference import run
 
@@ -36,7 +36,7 @@ def test_fit_json_and_files(sample_path, tmp_path):
         assert key in history[-1]
     assert history[-1]["status"] in ("optimal", "optimal_inaccurate")
     # the saved policy is the one printed, and its IPS on the sample is the history's last IPS
-    policy = Policy.load(out)
+    policy = load_policy(out)
     assert policy.to_dict() == payload["policy"]
     frame = pd.read_parquet(sample_path)
     w = np.minimum(softmax_weights(frame, policy.theta, list(policy.features)), 20.0)

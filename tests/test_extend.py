@@ -5,18 +5,25 @@ or the constrained argmax solved again in plain CVXPY."""
 
 from __future__ import annotations
 
+import io
+import json
+from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
+import pandas as pd
 import pytest
 
 from conftest import make_logs
-from ipower_cvx import IPower, Policy, SolverError
+from ipower_cvx import IPower, ParameterError, SolverError, cli, load_policy, register_family
 from ipower_cvx.bounds import AffineConstraint
 from ipower_cvx.estimators import importance_weights
-from ipower_cvx.objectives import Objective, VariancePenalised
+from ipower_cvx.extend import register_objective
+from ipower_cvx.objectives import OBJECTIVES, Objective, VariancePenalised
+from ipower_cvx.params import PARAMS
 from ipower_cvx.policies import FAMILIES, DiscretePolicy
+from ipower_cvx.trust import SELECTION, Split
 
 
 # ------------------------------------------------------------------ a toy family
@@ -88,7 +95,7 @@ def test_a_family_defined_here_fits_end_to_end(strategy, monkeypatch, tmp_path):
     np.testing.assert_allclose(toy.history_["ips"], logistic.history_["ips"], rtol=1e-8)
     # the family's JSON round-trips through the registry
     toy.policy_.save(tmp_path / "toy.json")
-    back = Policy.load(tmp_path / "toy.json")
+    back = load_policy(tmp_path / "toy.json")
     assert isinstance(back, SteepLogistic)
     np.testing.assert_array_equal(back.params, toy.policy_.params)
 
@@ -196,3 +203,194 @@ def test_a_constraint_defined_here_fits_end_to_end(strategy):
     assert opt.policy_.params[j] == pytest.approx(level, rel=1e-7)
     assert opt.history_["cost"].iloc[-1] == pytest.approx(level, rel=1e-7)
     assert opt.history_["dual"].iloc[-1] > 0  # binding
+
+
+# ------------------------------------------------------------------ a family registered late
+class ScaledLogistic(DiscretePolicy):
+    """pi(1 | x) = sigmoid(s theta . x), its logit scale s a hyperparameter of its own
+    (``logit_scale``, ``--logit-scale``). Its fit with ridge l2 is the logistic fit with ridge
+    l2 / s^2, at theta / s, iterate by iterate."""
+
+    family = "scaled_logistic"
+    n_actions = 2
+    hyperparameters = (dict(name="logit_scale", default=None, help="scaled_logistic only: "
+                            "the logits' scale s (1 unless given).", low=0, open_low=True,
+                            optional=True),)
+
+    def __init__(self, theta=None, *, features, intercept=True, scale=1.0):
+        super().__init__(features, intercept)
+        self.theta = np.zeros(self.n_inputs) if theta is None else np.asarray(theta, float)
+        self.scale = float(scale)
+
+    @classmethod
+    def starting(cls, features, intercept, logged, train, logit_scale=None, **others):
+        policy = cls(features=features, intercept=intercept, scale=logit_scale or 1.0)
+        policy.check_actions(logged)
+        return policy
+
+    @property
+    def params(self):
+        return self.theta.copy()
+
+    def with_params(self, params):
+        return ScaledLogistic(params, features=self.features, intercept=self.intercept,
+                              scale=self.scale)
+
+    def _z(self, phi, actions):
+        return (2.0 * np.asarray(actions, float) - 1.0) * self.scale * (phi @ self.theta)
+
+    def log_prob(self, phi, actions):
+        return -np.logaddexp(0.0, -self._z(phi, actions))
+
+    def grad_log_prob(self, phi, actions):
+        sign = 2.0 * np.asarray(actions, float) - 1.0
+        return (self.scale * sign / (1.0 + np.exp(self._z(phi, actions))))[:, None] * phi
+
+    def weighted_hessian(self, phi, actions, weights):
+        p = 1.0 / (1.0 + np.exp(-self._z(phi, actions)))
+        return -(phi.T * (self.scale ** 2 * weights * p * (1.0 - p))) @ phi
+
+    def log_prob_expr(self, params, phi, actions):
+        sign = 2.0 * np.asarray(actions, float) - 1.0
+        return -cp.logistic(-self.scale * cp.multiply(sign, phi @ params))
+
+    def probabilities(self, phi):
+        p1 = 1.0 / (1.0 + np.exp(-self.scale * (phi @ self.theta)))
+        return np.column_stack([1.0 - p1, p1])
+
+    def argmax(self, phi):
+        return (phi @ self.theta > 0).astype(np.int64)
+
+    def sample(self, X, rng):
+        phi = self.design(X)
+        actions = (rng.random(phi.shape[0]) < self.probabilities(phi)[:, 1]).astype(float)
+        return actions, self.log_prob(phi, actions)
+
+    def _json_fields(self):
+        return {"theta": self.theta.tolist(), "logit_scale": self.scale}
+
+    @classmethod
+    def _from_spec(cls, theta, features, intercept, spec):
+        return cls(theta, features=features, intercept=intercept, scale=spec["logit_scale"])
+
+
+def _bandit_log(path, rows=2000, seed=0):
+    """x_0, x_1, two actions logged uniformly; the reward is 1 mostly when the action is
+    x_0 > 0: much to gain over the logger."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(rows, 2))
+    action = rng.integers(0, 2, rows)
+    good = action == (x[:, 0] > 0)
+    frame = pd.DataFrame({"x_0": x[:, 0], "x_1": x[:, 1], "action": action,
+                          "propensity": np.full(rows, 0.5),
+                          "reward": (rng.random(rows) < np.where(good, 0.8, 0.2)).astype(float)})
+    frame.to_parquet(path, index=False)
+    return frame
+
+
+def _cli_run(*argv):
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stderr(err), redirect_stdout(out):
+        code = cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_a_family_registered_after_import_brings_its_hyperparameter(tmp_path, monkeypatch):
+    assert "logit_scale" not in PARAMS
+    register_family(ScaledLogistic)
+    monkeypatch.setitem(FAMILIES, ScaledLogistic.family, ScaledLogistic)  # removed after
+    assert "logit_scale" in PARAMS  # an IPower argument and a fit flag from now on
+    # fitted from Python: the logistic fit at l2 / s^2, at theta / s
+    data, _ = make_logs("logistic", seed=4)
+    kwargs = dict(iterations=3, cap=20.0, cv=0.9)
+    scaled = IPower("scaled_logistic", logit_scale=2.0, l2=4e-3, **kwargs).fit(data)
+    logistic = IPower("logistic", l2=1e-3, **kwargs).fit(data)
+    np.testing.assert_allclose(2.0 * scaled.path_, logistic.path_, rtol=1e-6, atol=1e-8)
+    with pytest.raises(ParameterError, match="logit_scale = 2.0: not a setting of the "
+                                             "logistic family"):
+        IPower("logistic", logit_scale=2.0).fit(data)
+    # from the command line: held out and gated, saved, loaded, acted on
+    frame = _bandit_log(tmp_path / "logs.parquet")
+    code, out, err = _cli_run("fit", tmp_path / "logs.parquet", "--policy", "scaled_logistic",
+                              "--logit-scale", 2, "--iterations", 3, "--holdout", 0.5,
+                              "--safety", 0.2, "--out", tmp_path / "p.json", "--json")
+    assert code == 0, err
+    payload = json.loads(out)
+    assert payload["gate"]["passed"] and payload["policy"]["logit_scale"] == 2.0
+    policy = load_policy(tmp_path / "p.json")
+    assert isinstance(policy, ScaledLogistic) and policy.scale == 2.0
+    # the held-out estimate is the IPS of sigmoid(2 theta . x) on the selection part
+    theta = np.array(payload["policy"]["theta"])
+    p1 = 1.0 / (1.0 + np.exp(-2.0 * (frame[["x_0", "x_1"]].to_numpy() @ theta[:2] + theta[2])))
+    pi = np.where(frame["action"] == 1, p1, 1.0 - p1)
+    parts = Split(holdout=0.5, seed=0, safety=True).parts(np.arange(len(frame)))
+    held = parts == SELECTION
+    w = pi[held] / 0.5
+    assert payload["estimates"]["holdout_new"]["ips"] == pytest.approx(
+        float(np.mean(frame["reward"].to_numpy()[held] * w)), rel=1e-10)
+    contexts = frame[["x_0", "x_1"]]
+    contexts.to_parquet(tmp_path / "contexts.parquet", index=False)
+    code, _, err = _cli_run("act", tmp_path / "p.json", tmp_path / "contexts.parquet",
+                            "--out", tmp_path / "d.parquet", "--seed", 1)
+    assert code == 0, err
+    decided = pd.read_parquet(tmp_path / "d.parquet")
+    expected = np.where(decided["action"] == 1, p1, 1.0 - p1)
+    np.testing.assert_allclose(decided["propensity"], expected, rtol=1e-12)
+    # its share of action 1 follows sigmoid(2 theta . x): within 4 binomial sd
+    assert abs(decided["action"].sum() - p1.sum()) < 4 * np.sqrt((p1 * (1 - p1)).sum())
+
+
+# ------------------------------------------------------------------ an objective's own parameter
+@dataclass(frozen=True)
+class ScaledIPS(Objective):
+    """c times the importance-sampled estimate at baseline 0, its factor c a parameter of its
+    own (``ips_factor``, ``--ips-factor``). Its argmax with ridge l2 is the ips argmax (cv = 0)
+    with ridge l2 / c, iterate by iterate."""
+
+    ips_factor: float = 1.0
+    name = "scaled_ips"
+    parameters = (dict(name="ips_factor", default=None, help="scaled_ips only: the factor c "
+                       "(1 unless given).", low=0, open_low=True, optional=True),)
+
+    def value(self, estimator, state, cap, baseline):
+        return self.ips_factor * state.estimate.ips
+
+    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
+        w = importance_weights(estimator.log_weights_of(state), cap)
+        coef = self.ips_factor * estimator.counts * estimator.returns * w / estimator.n_logged
+        loglik = estimator.log_weights_of(state) + estimator.logging_loglik
+        return estimator.bound(state.params, loglik, coef, 0.0, l2)
+
+
+def test_an_objective_with_its_own_parameter_by_name_and_as_an_instance(tmp_path,
+                                                                         monkeypatch):
+    register_objective(ScaledIPS)
+    monkeypatch.setitem(OBJECTIVES, ScaledIPS.name, ScaledIPS)  # removed after
+    data, _ = make_logs("softmax", seed=5)
+    common = dict(iterations=3, cap=None, l2=1e-3)
+    by_name = IPower(objective="scaled_ips", ips_factor=0.5, **common).fit(data)
+    instance = IPower(objective=ScaledIPS(0.5), **common).fit(data)
+    ips = IPower(objective="ips", iterations=3, cap=None, cv=0.0, l2=2e-3).fit(data)
+    np.testing.assert_allclose(by_name.path_, ips.path_, rtol=1e-6, atol=1e-8)
+    np.testing.assert_array_equal(instance.path_, by_name.path_)
+    # the instance holds its own factor: another beside it is refused, not ignored
+    with pytest.raises(ParameterError, match="the instance holds its own ips_factor"):
+        IPower(objective=ScaledIPS(0.5), ips_factor=0.25, **common).fit(data)
+    with pytest.raises(ParameterError, match="ips_factor = 0.5: not a setting of the objective"):
+        IPower(objective="ips", ips_factor=0.5).fit(data)
+    # and on the command line, its flag from the table
+    data.to_parquet(tmp_path / "logs.parquet")
+    code, out, err = _cli_run("fit", tmp_path / "logs.parquet", "--policy", "softmax",
+                              "--objective", "scaled_ips", "--ips-factor", 0.5,
+                              "--iterations", 3, "--cap", "none", "--l2", 1e-3, "--json")
+    assert code == 0, err
+    np.testing.assert_allclose(np.ravel(json.loads(out)["policy"]["theta"]),
+                               by_name.policy_.params, rtol=1e-9, atol=1e-12)
+
+
+def test_the_built_in_objective_owns_its_parameter():
+    data, _ = make_logs("softmax", seed=6)
+    with pytest.raises(ParameterError, match="the instance holds its own variance_penalty"):
+        IPower(objective=VariancePenalised(2.0), variance_penalty=5.0).fit(data)
+    with pytest.raises(ParameterError, match="not a setting of the objective 'ips'"):
+        IPower(variance_penalty=5.0).fit(data)

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ipower_cvx import IPower, LoggedData, LogValidationError, ParameterError, Policy, cli
+from ipower_cvx import IPower, LoggedData, LogValidationError, ParameterError, cli, decide, load_policy
 from ipower_cvx.features import Encoding, Features, bucket
 
 COUNTRIES = ["DE", "FR", "US", "JP"]
@@ -111,13 +111,13 @@ def test_the_encoding_round_trips_and_unseen_levels_get_zeros(tmp_path):
     frame = _log()
     opt = IPower(policy="softmax", iterations=2, categorical=CATEGORICAL).fit(frame)
     opt.policy_.save(tmp_path / "p.json")
-    loaded = Policy.load(tmp_path / "p.json")
+    loaded = load_policy(tmp_path / "p.json")
     assert isinstance(loaded.features, Features) and loaded.features == opt.policy_.features
     assert loaded.features.levels == opt.policy_.features.levels
     np.testing.assert_array_equal(loaded.theta, opt.policy_.theta)
     new = _log(40, seed=5).drop(columns=["action", "propensity", "reward"])
     new.loc[:6, "country"] = "JP"  # unseen at fit time
-    decided = loaded.act(new, seed=3, probabilities=True)
+    decided = decide(loaded, new, seed=3, probabilities=True)
     X = _one_hot_by_hand(new, CATEGORICAL).reindex(columns=list(loaded.features), fill_value=0.0)
     assert X.loc[:6, [c for c in X.columns if c.startswith("country=")]].to_numpy().sum() == 0
     z = np.hstack([X.to_numpy(), np.ones((len(X), 1))]) @ loaded.theta.T
@@ -137,7 +137,7 @@ def test_evaluate_and_init_apply_the_policy_files_encoding(tmp_path):
     code, _, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax", "--iterations",
                         2, "--categorical", ",".join(CATEGORICAL), "--out", tmp_path / "p.json")
     assert code == 0, err
-    policy = Policy.load(tmp_path / "p.json")
+    policy = load_policy(tmp_path / "p.json")
     code, out, _ = _cli("evaluate", tmp_path / "p.json", tmp_path / "logs.parquet", "--json")
     data = LoggedData.from_frame(frame, features=policy.features)
     from ipower_cvx import evaluate
@@ -150,7 +150,7 @@ def test_evaluate_and_init_apply_the_policy_files_encoding(tmp_path):
     code, _, err = _cli("fit", tmp_path / "later.parquet", "--policy", "softmax", "--iterations",
                         1, "--init", tmp_path / "p.json", "--out", tmp_path / "q.json")
     assert code == 0, err
-    assert Policy.load(tmp_path / "q.json").features == policy.features
+    assert load_policy(tmp_path / "q.json").features == policy.features
 
 
 @pytest.mark.parametrize("back_end", ["stream", "dask"])

@@ -25,7 +25,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, assume, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from ipower_cvx import IPowerError, LoggedData, Policy, cli  # noqa: E402
+from ipower_cvx import IPowerError, LoggedData, cli, load_policy, policy_from_dict  # noqa: E402
 
 EXAMPLES = int(os.environ.get("IPOWER_FUZZ_EXAMPLES", "40"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize="IPOWER_FUZZ_EXAMPLES" not in
@@ -256,7 +256,7 @@ def fit_case(layout, flags):
         if code != 0:
             assert sorted(p.name for p in folder.iterdir()) == before, (argv, err)
             return
-        policy = Policy.load(out)  # what was written is a whole, valid policy
+        policy = load_policy(out)  # what was written is a whole, valid policy
         assert np.isfinite(policy.params).all()
         code, err = _cli(["evaluate", str(out), str(logs)])
         _assert_typed(code, err, ["evaluate"])
@@ -307,7 +307,7 @@ def test_act_succeeds_or_fails_with_one_typed_line(frame, family, flags, as_cont
         folder = Path(folder)
         contexts, out = folder / "contexts.parquet", folder / "decisions.parquet"
         assume(_write(frame, contexts))
-        Policy.from_dict(spec).save(folder / "p.json")
+        policy_from_dict(spec).save(folder / "p.json")
         argv = ["act", str(folder / "p.json"), str(contexts), "--out", str(out),
                 *[a for flag in flags for a in flag]]
         code, err = _cli(argv)

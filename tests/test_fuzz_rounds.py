@@ -24,7 +24,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import assume, given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from ipower_cvx import IPower, IPowerError, LoggedData, Policy, evaluate  # noqa: E402
+from ipower_cvx import IPower, IPowerError, LoggedData, Policy, evaluate, policy_from_dict  # noqa: E402
 from test_fuzz import (FUZZ, _assert_typed, _cli, _reached, _run_and_check_share,  # noqa: E402
                        _write, frames)
 
@@ -117,9 +117,9 @@ def pooling_case():
             assume(_write(log, logs))
             softmax = {"family": "softmax", "features": ["x_0"], "intercept": True,
                        "n_actions": 3, "theta": [[0.3, 0.1], [0.0, -0.2], [0.1, 0.0]]}
-            Policy.from_dict(softmax).save(folder / "p0.json")
-            Policy.from_dict({**softmax, "theta": [[0.0, 0.0]] * 3}).save(folder / "p1.json")
-            Policy.from_dict({"family": "logistic", "features": ["x_9"], "intercept": True,
+            policy_from_dict(softmax).save(folder / "p0.json")
+            policy_from_dict({**softmax, "theta": [[0.0, 0.0]] * 3}).save(folder / "p1.json")
+            policy_from_dict({"family": "logistic", "features": ["x_9"], "intercept": True,
                               "theta": [0.1, 0.2]}).save(folder / "other.json")
             (folder / "garbage.json").write_text("{not json")
             argv = ["fit", str(logs), "--policy", "softmax", "--iterations", "1", "--out",
@@ -289,8 +289,9 @@ def test_hostile_policy_files_are_read_or_refused_in_one_line():
 # ------------------------------------------------------------------ the memory variable
 def memory_case(sample: Path):
     @FUZZ
-    @given(st.one_of(st.sampled_from(["1K", "0", "-5M", "2G", "1.5G", "nan", "inf", "10 M",
-                                      "1e3", "", "64M", "1T", "3Q"]), st.text(max_size=6)),
+    @given(st.one_of(st.sampled_from(["2G", "1.5G", "64M", "4000000000", "900M", " 2G"]),
+                     st.sampled_from(["1K", "0", "-5M", "nan", "inf", "10 M", "1e3", "", "1T",
+                                      "3Q"]), st.text(max_size=6)),
            st.booleans())
     def case(value, stream):
         assume("\x00" not in value)
@@ -427,7 +428,7 @@ def store_case(url: str, sample: Path):
                 argv = ["fit", f"s3://{key}", "--policy", "softmax", "--iterations", "1",
                         "--out", target, *flags]
             else:
-                Policy.from_dict({"family": "softmax", "features": ["x_0", "x_1", "x_2", "x_3"],
+                policy_from_dict({"family": "softmax", "features": ["x_0", "x_1", "x_2", "x_3"],
                                   "intercept": True, "n_actions": 5,
                                   "theta": [[0.0] * 5] * 5}).save(local)
                 argv = ([command, str(local), f"s3://{key}"] +

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from ipower_cvx import Policy, PolicyFileError
+from ipower_cvx import PolicyFileError, load_policy, policy_from_dict
 
 
 def run(*args, timeout=300):
@@ -87,25 +87,25 @@ def test_sigterm_is_an_interrupt_with_its_own_status(sample_path, tmp_path):
 ])
 def test_policy_format_and_version_are_checked(spec, match):
     good = {"family": "logistic", "theta": [0.0, 0.0], "features": ["a"], "intercept": True}
-    assert Policy.from_dict(good).family == "logistic"  # both may be left out
+    assert policy_from_dict(good).family == "logistic"  # both may be left out
     with pytest.raises(PolicyFileError, match=match):
-        Policy.from_dict({**good, **spec})
+        policy_from_dict({**good, **spec})
 
 
 def test_deeply_nested_and_oversized_policy_files(tmp_path, monkeypatch):
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(PolicyFileError, match="nested too deeply"):
-        Policy.load(deep)
-    from ipower_cvx.policies import base
+        load_policy(deep)
+    from ipower_cvx.policies import files
 
-    monkeypatch.setattr(base, "MAX_POLICY_BYTES", 10)
+    monkeypatch.setattr(files, "MAX_POLICY_BYTES", 10)
     small = tmp_path / "p.json"
     small.write_text(json.dumps({"family": "logistic"}))
     with pytest.raises(PolicyFileError, match="more than a policy file holds"):
-        Policy.load(small)
+        load_policy(small)
     with pytest.raises(PolicyFileError, match="is a folder"):
-        Policy.load(tmp_path)
+        load_policy(tmp_path)
 
 
 def test_rows_breaking_a_rule_are_counted_as_logged_before_merging(sample_path):

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ipower_cvx import IPower, Policy, cli, evaluate
+from ipower_cvx import IPower, cli, evaluate, load_policy
 from ipower_cvx.errors import ParameterError
 from ipower_cvx.objectives import VariancePenalised
 
@@ -144,7 +144,7 @@ def test_arguments_that_gave_tracebacks_are_one_line(argv, words, fitted, sample
 
 
 def test_evaluate_takes_a_dataframe_as_it_takes_the_file(fitted, sample_path):
-    policy = Policy.load(fitted)
+    policy = load_policy(fitted)
     from_file, part = evaluate(policy, sample_path)
     from_frame, _ = evaluate(policy, pd.read_parquet(sample_path))
     assert part == "all" and from_frame == from_file
@@ -267,17 +267,37 @@ def _cli_version() -> tuple[int, str, str]:
     return 0, out.getvalue(), err.getvalue()
 
 
-@pytest.mark.parametrize("stream", [False, True])
-def test_numbers_stored_as_strings_break_the_rule_in_every_row(stream, tmp_path):
-    """Found by benchmarks/fuzz.py: a string column whose values '0' would parse was counted
-    by what parsed in memory and by its type streamed. By type everywhere: every row, row 0."""
+def test_numbers_stored_as_strings_are_counted_alike_in_every_back_end(tmp_path):
+    """Found by benchmarks/fuzz.py: a string column read in Hive pieces, one of which holds only
+    '0' (it parses), was counted by what parsed in memory and as every row of that piece
+    streamed. The rows named are those that hold no number, in every back end; a column all
+    of whose strings parse is refused by its type, no row named."""
     frame = pd.DataFrame({"x_0": np.zeros(8), "action": np.zeros(8, dtype=int),
                           "propensity": pd.array(["", "0", "", "", "", "", "", ""],
                                                  dtype="string"),
                           "reward": np.zeros(8), "rollout": [0.0, -0.0, 0, 0, 0, 0, 0, 0]})
     frame.to_parquet(tmp_path / "logs", partition_cols=["rollout"])
-    code, _, err = _cli("fit", tmp_path / "logs", "--policy", "logistic", "--iterations", 1,
-                        *(["--stream"] if stream else []))
+    lines = set()
+    for extra in ([], ["--stream"]):
+        code, _, err = _cli("fit", tmp_path / "logs", "--policy", "logistic", "--iterations", 1,
+                            *extra)
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        lines.add(err.strip())
+    assert len(lines) == 1 and "7 rows break it" in lines.pop()  # the 7 empty strings
+    numbers = frame.assign(propensity=pd.array(["0.5"] * 8, dtype="string"))
+    numbers.to_parquet(tmp_path / "numbers.parquet")
+    code, _, err = _cli("fit", tmp_path / "numbers.parquet", "--policy", "logistic")
     assert code == 2 and err.strip() == ("ipower-cvx: column 'propensity': must be numeric, "
-                                         "found dtype string: 8 rows break it, the first is "
-                                         "row 0")
+                                         "found dtype string")
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(cap=""), "cap = '': must be a number"), (dict(cap=0), "cap = 0: must be > 0"),
+    (dict(holdout=""), "holdout = '': must be a number"),
+    (dict(holdout=1.5), "holdout = 1.5: must be in (0, 1)")])
+def test_evaluate_checks_its_arguments_as_fit_does(kwargs, words, fitted, sample_path):
+    """Found by benchmarks/fuzz.py (the Python API): a cap or a holdout of the wrong type
+    reached numpy as a TypeError."""
+    with pytest.raises(ParameterError) as caught:
+        evaluate(load_policy(fitted), str(sample_path), **kwargs)
+    assert str(caught.value) == words

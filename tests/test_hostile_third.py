@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ipower_cvx import (IPower, LoggedData, LogReadError, LogValidationError, OutputError,
-                        ParameterError, Policy, cli)
+                        ParameterError, cli, load_policy, policy_from_dict)
 from ipower_cvx.datapass import ParquetStream
 from reference import run
 
@@ -242,7 +242,7 @@ def test_outputs_only_ever_replace_regular_files(sample_path, tmp_path):
             _one_line(code, err, 2, flag, "only a regular file is replaced")
             assert not special.resolve().is_file(), kind  # left as it was
         with pytest.raises(OutputError, match="only a regular file"):
-            Policy.from_dict({"family": "logistic", "theta": [0.0], "features": [],
+            policy_from_dict({"family": "logistic", "theta": [0.0], "features": [],
                               "intercept": True}).save(special)
     assert not list(tmp_path.glob(".*.tmp"))
 
@@ -254,11 +254,11 @@ def test_a_symlink_to_a_regular_file_is_written_through(sample_path, tmp_path):
     link.symlink_to(target)
     code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 1, "--out", link)
     assert code == 0, err
-    assert link.is_symlink() and Policy.load(target).family == "softmax"
+    assert link.is_symlink() and load_policy(target).family == "softmax"
 
 
 def test_save_names_the_missing_folder(tmp_path):
-    policy = Policy.from_dict({"family": "logistic", "theta": [0.0], "features": [],
+    policy = policy_from_dict({"family": "logistic", "theta": [0.0], "features": [],
                                "intercept": True})
     with pytest.raises(OutputError, match=f"folder {tmp_path / 'missing' / 'dir'} does not exist"):
         policy.save(tmp_path / "missing" / "dir" / "p.json")
@@ -317,13 +317,13 @@ def test_a_greedy_init_starts_from_its_stochastic_base(sample_path, tmp_path):
     data = LoggedData.from_parquet(sample_path)
     base = IPower(iterations=1).fit(data).policy_
     greedy = tmp_path / "greedy.json"
-    Policy.from_dict({**base.to_dict(), "deploy": "greedy"}).save(greedy)
+    policy_from_dict({**base.to_dict(), "deploy": "greedy"}).save(greedy)
     code, err = _cli("fit", sample_path, "--policy", "softmax", "--iterations", 1,
                      "--init", greedy, "--out", tmp_path / "p.json")
     assert code == 0, err
     assert "starting from its stochastic base" in err
     from_base = IPower(iterations=1, init=base).fit(data)
-    np.testing.assert_array_equal(Policy.load(tmp_path / "p.json").params,
+    np.testing.assert_array_equal(load_policy(tmp_path / "p.json").params,
                                   from_base.policy_.params)
 
 
@@ -414,9 +414,9 @@ def test_parameters_must_be_json_numbers(tmp_path):
 
     for theta in (["1.0", 0.0], [True, 0.0], [[0.0], ["x"]]):
         with pytest.raises(PolicyFileError, match="JSON numbers"):
-            Policy.from_dict({"family": "logistic", "theta": theta, "features": ["x_0"],
+            policy_from_dict({"family": "logistic", "theta": theta, "features": ["x_0"],
                               "intercept": False})
-    assert Policy.from_dict({"family": "logistic", "theta": [1, 0.5], "features": ["x_0"],
+    assert policy_from_dict({"family": "logistic", "theta": [1, 0.5], "features": ["x_0"],
                              "intercept": True}).params.tolist() == [1.0, 0.5]
 
 
@@ -427,10 +427,10 @@ def test_cartpole_runs_a_greedy_logistic_policy_and_names_what_it_refuses(tmp_pa
 
     base = {"family": "logistic", "theta": [0.1, 0.2, 0.9, 0.5],
             "features": list(STATE_FEATURES), "intercept": False}
-    greedy = Policy.from_dict({**base, "deploy": "greedy"})
+    greedy = policy_from_dict({**base, "deploy": "greedy"})
     logged = roll_out(check_policy(greedy), 3, 20, seed=1)
     assert (logged.steps["propensity"] == 1.0).all()  # every action taken surely
-    softmax = Policy.from_dict({"family": "softmax", "theta": [[0.0] * 4] * 2,
+    softmax = policy_from_dict({"family": "softmax", "theta": [[0.0] * 4] * 2,
                                 "features": list(STATE_FEATURES), "intercept": False,
                                 "n_actions": 2})
     with pytest.raises(PolicyFileError, match="logistic policy \\(or its greedy form\\), not a "
@@ -450,7 +450,7 @@ def test_any_column_can_be_named_in_features(tmp_path):
     code, err = _cli("fit", path, "--policy", "logistic", "--iterations", 1,
                      "--features", '[" padded", "a,b"]', "--out", out)
     assert code == 0, err
-    assert Policy.load(out).features == (" padded", "a,b")
+    assert load_policy(out).features == (" padded", "a,b")
     code, err = _cli("fit", path, "--policy", "logistic", "--features", '[" padded"')
     _one_line(code, err, 2, "not a JSON list")
     code, err = _cli("fit", path, "--policy", "logistic", "--features", " padded")
@@ -492,7 +492,7 @@ def test_a_degenerate_log_fails_as_a_solver_failure_not_a_bug(rows, action, rewa
         assert err.strip().splitlines()[-1].startswith("ipower-cvx: solver:"), err
         assert not (tmp_path / "p.json").exists()
     else:  # what was written is a usable policy: finite, with a positive sigma
-        policy = Policy.load(tmp_path / "p.json")
+        policy = load_policy(tmp_path / "p.json")
         assert np.isfinite(policy.params).all() and 0 < policy.sigma < np.inf
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ipower_cvx import IPower, LoggedData
+from ipower_cvx import IPower, LoggedData, decide
 from ipower_cvx.pooling import pooled
 from ipower_cvx.scoring import Scorer
 from ipower_cvx.simulators import ANSWER, CONTEXTS, stream
@@ -31,7 +31,7 @@ def _second_round(world, seed: int) -> tuple[float, float, float]:
     round0["log_propensity"] = np.log(round0["propensity"])
     policy = IPower(policy="softmax").fit(round0).policy_
     contexts = world.contexts_sample(1500, seed=seed)
-    decisions = policy.act(contexts, seed=seed)
+    decisions = decide(policy, contexts, seed=seed)
     round1 = decisions.assign(reward=world.answer(decisions, seed=seed), round=1)
     logs = LoggedData.from_frame(pd.concat([round0, round1], ignore_index=True),
                                  logger_column="round")

@@ -325,9 +325,9 @@ def test_dr_fit_from_the_cli_with_q_columns_and_a_reward_model(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert " DR " in proc.stderr and "objective" in proc.stderr
     # the written policy's DR, recomputed from the same q columns
-    from ipower_cvx import Policy
+    from ipower_cvx import load_policy
 
-    policy = Policy.load(out)
+    policy = load_policy(out)
     data = LoggedData.from_frame(frame)
     q = frame[["q_0", "q_1", "q_2"]].to_numpy()
     expected = _dr(data, policy, policy.params, q[data.source_rows])

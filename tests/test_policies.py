@@ -11,7 +11,7 @@ import pytest
 from scipy.optimize import approx_fprime
 
 from conftest import FAMILY_CASES, make_policy, random_params
-from ipower_cvx import GaussianPolicy, LogisticPolicy, Policy, PolicyFileError, SoftmaxPolicy
+from ipower_cvx import GaussianPolicy, LogisticPolicy, PolicyFileError, SoftmaxPolicy, load_policy
 from reference import reference_log_prob
 
 
@@ -221,7 +221,7 @@ def test_json_round_trip(case, tmp_path):
     spec = json.loads(path.read_text())
     assert spec["family"] == policy.family and spec["features"] == ["x_0", "x_1"]
     assert isinstance(spec["theta"], list) and spec["intercept"] is True
-    loaded = Policy.load(path)
+    loaded = load_policy(path)
     assert type(loaded) is type(policy)
     np.testing.assert_array_equal(loaded.params, policy.params)
     np.testing.assert_array_equal(loaded.log_prob(phi, a), policy.log_prob(phi, a))
@@ -242,9 +242,9 @@ def test_malformed_policy_files(tmp_path, content, match):
     path = tmp_path / "bad.json"
     path.write_text(content)
     with pytest.raises(PolicyFileError, match=match):
-        Policy.load(path)
+        load_policy(path)
 
 
 def test_missing_policy_file(tmp_path):
     with pytest.raises(PolicyFileError, match="no such policy file"):
-        Policy.load(tmp_path / "nope.json")
+        load_policy(tmp_path / "nope.json")

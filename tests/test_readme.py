@@ -33,7 +33,7 @@ def test_the_readme_round_runs_and_its_true_values_hold(tmp_path):
     the true values the README gives for the policies they wrote, from the simulator."""
     import subprocess
 
-    from ipower_cvx import Policy
+    from ipower_cvx import load_policy
     from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
 
     text = (ROOT / "README.md").read_text()
@@ -46,7 +46,7 @@ def test_the_readme_round_runs_and_its_true_values_hold(tmp_path):
     assert "round 1: 3000 rows" in done.stderr
     sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
                           SAMPLE["n_contexts"], seed=SAMPLE["seed"])
-    values = [round(sim.true_value(Policy.load(tmp_path / f"round{r}.json")), 3)
+    values = [round(sim.true_value(load_policy(tmp_path / f"round{r}.json")), 3)
               for r in (0, 1, 2)]
     claim = re.search(r"the logging policy ([0-9.]+), round1.json ([0-9.]+), round2.json\s+"
                       r"([0-9.]+)", section)
@@ -60,7 +60,7 @@ def test_the_readme_categorical_example_runs_and_its_true_values_hold(tmp_path):
 
     import pandas as pd
 
-    from ipower_cvx import Policy
+    from ipower_cvx import load_policy
     from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
 
     section = (ROOT / "README.md").read_text().split("## Categorical columns", 1)[1]
@@ -72,8 +72,8 @@ def test_the_readme_categorical_example_runs_and_its_true_values_hold(tmp_path):
     sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
                           SAMPLE["n_contexts"], seed=SAMPLE["seed"], n_segments=8)
     values = [round(sim.true_value(p), 3) for p in (
-        sim.logging_policy, Policy.load(tmp_path / "numeric.json"),
-        Policy.load(tmp_path / "segments.json"))]
+        sim.logging_policy, load_policy(tmp_path / "numeric.json"),
+        load_policy(tmp_path / "segments.json"))]
     claim = re.search(r"the logging policy ([0-9.]+), numeric.json ([0-9.]+),\s+"
                       r"segments.json ([0-9]\.[0-9]+)", section)
     assert values == [float(v) for v in claim.groups()]

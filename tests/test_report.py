@@ -216,7 +216,7 @@ def test_the_report_opens_with_the_decision_and_holds_the_fits_numbers(auto_fit)
 
 
 def test_the_report_command_reviews_a_saved_policy_beside_the_logger(auto_fit, tmp_path):
-    from ipower_cvx import LoggedData, Policy, evaluate
+    from ipower_cvx import LoggedData, evaluate, load_policy
     from ipower_cvx.report import number
 
     folder, payload, _ = auto_fit
@@ -225,7 +225,7 @@ def test_the_report_command_reviews_a_saved_policy_beside_the_logger(auto_fit, t
     assert code == 0, err
     page = _Page()
     page.feed((tmp_path / "r.html").read_text())
-    policy = Policy.load(folder / "p.json")
+    policy = load_policy(folder / "p.json")
     est = evaluate(policy, LoggedData.from_parquet(SAMPLE), 20.0)[0]
     header, rows = _estimates(page)
     logger, new = rows.values()

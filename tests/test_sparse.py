@@ -135,7 +135,7 @@ def test_csr_design_equals_the_one_hot_and_hashed_encodings():
 
 
 # ---------------------------------------------------------------- fits on sparse designs
-from ipower_cvx import IPower, LoggedData, ParameterError, Policy  # noqa: E402
+from ipower_cvx import IPower, LoggedData, ParameterError, decide, load_policy  # noqa: E402
 from ipower_cvx.features import Encoding, Features  # noqa: E402
 
 from test_features import CATEGORICAL, _hashed_by_hand, _log, _one_hot_by_hand, _outcomes  # noqa: E402,I001
@@ -331,10 +331,10 @@ def test_the_policy_file_acts_on_new_contexts_through_the_sparse_design(tmp_path
     fit = IPower(policy="logistic", iterations=2, categorical=["city"]).fit(frame)
     assert isinstance(fit.policy_.features, Features) and fit.policy_.features.sparse
     fit.policy_.save(tmp_path / "p.json")
-    loaded = Policy.load(tmp_path / "p.json")
+    loaded = load_policy(tmp_path / "p.json")
     assert loaded.features.sparse and loaded.features == fit.policy_.features
     new = _wide_log(60, levels=250, seed=4)[["x_0", "city"]]
-    decided = loaded.act(new, probabilities=True)
+    decided = decide(loaded, new, probabilities=True)
     known = {name.split("=", 1)[1]: j for j, name in enumerate(loaded.features) if "=" in name}
     X = np.zeros((len(new), len(loaded.features)))
     X[:, 0] = new["x_0"]

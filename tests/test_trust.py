@@ -277,7 +277,7 @@ def test_plot_writes_the_history_figure(sample_path, tmp_path):
 
 
 def test_the_greedy_form_is_the_argmax_and_round_trips(tmp_path):
-    from ipower_cvx import Policy, SoftmaxPolicy
+    from ipower_cvx import SoftmaxPolicy, load_policy, policy_from_dict
     from ipower_cvx.policies import GreedyPolicy, LogisticPolicy
 
     rng = np.random.default_rng(0)
@@ -290,14 +290,14 @@ def test_the_greedy_form_is_the_argmax_and_round_trips(tmp_path):
     np.testing.assert_array_equal(greedy.log_prob(phi, choice), np.zeros(50))
     assert np.isneginf(greedy.log_prob(phi, (choice + 1) % 4)).all()
     greedy.save(tmp_path / "g.json")
-    loaded = Policy.load(tmp_path / "g.json")
+    loaded = load_policy(tmp_path / "g.json")
     assert isinstance(loaded, GreedyPolicy)
     np.testing.assert_array_equal(loaded.predict_proba(X), greedy.predict_proba(X))
     logistic = LogisticPolicy(rng.normal(size=3), features=["a", "b"])
     np.testing.assert_array_equal(GreedyPolicy(logistic).predict_proba(X)[:, 1],
                                   logistic.predict_proba(X)[:, 1] > 0.5)
     with pytest.raises(Exception, match="'deploy'"):
-        Policy.from_dict({**greedy.to_dict(), "deploy": "sometimes"})
+        policy_from_dict({**greedy.to_dict(), "deploy": "sometimes"})
 
 
 def test_deploy_auto_returns_the_better_held_out_form(sample_data):

@@ -21,16 +21,15 @@ concave.
 
 from __future__ import annotations
 
-from .base import (FORMAT, MAX_POLICY_BYTES, SIGMA_RANGE, VERSION, DiscretePolicy, Policy,
+from .base import (FORMAT, SIGMA_RANGE, VERSION, DiscretePolicy, Policy,
                    discrete)
 from .gaussian import GaussianPolicy
 from .greedy import GreedyPolicy
 from .logistic import LogisticPolicy
+from .files import MAX_POLICY_BYTES, load_policy, policy_from_dict
+from .registry import FAMILIES
 from .softmax import SoftmaxPolicy
-
-FAMILIES: dict[str, type[Policy]] = {
-    "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy}
 
 __all__ = ["FAMILIES", "FORMAT", "MAX_POLICY_BYTES", "SIGMA_RANGE", "VERSION", "DiscretePolicy",
            "GaussianPolicy", "GreedyPolicy", "LogisticPolicy", "Policy", "SoftmaxPolicy",
-           "discrete"]
+           "discrete", "load_policy", "policy_from_dict"]

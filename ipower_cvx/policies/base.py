@@ -15,15 +15,14 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .._atomic import write_text
-from ..errors import ParameterError, PolicyFileError, first_line
+from ..errors import ParameterError, PolicyFileError
 # every pass accepts a sparse design; only the dense Hessian's passes read it a slice of rows
 # at a time as dense rows (at most BLOCK_MAX columns)
 from ..features import Features, is_sparse
 
+#: a policy file's format and version (:mod:`ipower_cvx.policies.files` reads them)
 FORMAT = "ipower_cvx.policy"
 VERSION = 1
-#: a policy file larger than this is refused unread (a 10^6-parameter policy takes ~25 MB)
-MAX_POLICY_BYTES = 256 << 20
 #: the largest temporary (in floats) a Hessian accumulation forms at once
 _SLICE_ENTRIES = 1 << 22
 #: the same for the passes repeated many times at one point: temporaries that stay in cache
@@ -134,18 +133,6 @@ def _weighted_grams(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return out
 
 
-def _numbers_only(value: Any) -> bool:
-    """Whether a JSON value is a number, or a list whose every leaf is one."""
-    stack = [value]
-    while stack:
-        item = stack.pop()
-        if isinstance(item, list):
-            stack.extend(item)
-        elif isinstance(item, bool) or not isinstance(item, (int, float)):
-            return False
-    return True
-
-
 class Policy(ABC):
     """A stochastic policy pi_theta(a | x), log-concave in its parameters.
 
@@ -159,6 +146,8 @@ class Policy(ABC):
 
     family: ClassVar[str]
     discrete: ClassVar[bool]
+    #: whether this is the argmax form of a discrete policy (:class:`GreedyPolicy`)
+    greedy: ClassVar[bool] = False
     #: the family's own settings, declared as :class:`~ipower_cvx.params.Param` fields (name,
     #: default, help, rule): ``IPower``'s arguments, the fit's flags and :meth:`starting`'s
     #: keywords (``sigma`` of the Gaussian, ``n_actions`` of the softmax)
@@ -404,20 +393,20 @@ class Policy(ABC):
         """Raise a :class:`LogValidationError` when the logged actions are not this policy's."""
 
     # ---------------------------------------------------------------- use
+    @property
+    def stochastic(self) -> Policy:
+        """The policy whose parameters this one deploys: itself, or a greedy form's base."""
+        return self
+
     @abstractmethod
     def sample(self, X: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Draw one action per row of ``X``; returns (actions, their log-probabilities)."""
 
-    def act(self, contexts: Any, *, seed: int = 0, epsilon: float = 0.0, greedy: bool = False,
-            probabilities: bool = False) -> Any:
-        """The decisions for ``contexts`` (a pandas DataFrame or a pyarrow Table, of the
-        same type back): its columns, then the sampled ``action``, its ``propensity`` and
-        ``log_propensity`` (see :mod:`ipower_cvx.act`; ``epsilon`` and ``greedy`` as in
-        :class:`~ipower_cvx.scoring.Scorer`)."""
-        from ..act import act_on
-        from ..scoring import Scorer
-
-        return act_on(Scorer(self, epsilon, greedy), contexts, seed, probabilities)
+    def draw(self, phi: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """How a continuous family is deployed: one action per design row and its
+        log-density, from ``rng`` in row order (a discrete family is drawn by inverse CDF
+        from :meth:`DiscretePolicy.deployed`)."""
+        raise NotImplementedError(f"a {self.family} policy is drawn from its probabilities")
 
     # ---------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
@@ -450,70 +439,9 @@ class Policy(ABC):
         return json.dumps(self.to_dict(), indent=2) + "\n"
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the policy as JSON, atomically."""
+        """Write the policy as JSON, atomically (:func:`~ipower_cvx.policies.load_policy`
+        reads it back)."""
         write_text(path, self.to_json())
-
-    @staticmethod
-    def from_dict(spec: Any) -> Policy:
-        """Rebuild any family from :meth:`to_dict`'s form; a malformed spec is a PolicyFileError."""
-        from . import FAMILIES, GreedyPolicy  # the registry, which imports the families
-
-        if not isinstance(spec, dict):
-            raise PolicyFileError("a policy must be a JSON object")
-        # written by hand, a policy may leave out format and version; present, they must match
-        if spec.get("format", FORMAT) != FORMAT:
-            raise PolicyFileError(f"'format' is {spec['format']!r}: not {FORMAT!r}")
-        if spec.get("version", VERSION) != VERSION or isinstance(spec.get("version"), bool):
-            raise PolicyFileError(f"'version' is {spec['version']!r}: this ipower_cvx reads "
-                                  f"version {VERSION}")
-        family = spec.get("family")
-        if family not in FAMILIES:
-            raise PolicyFileError(f"unknown policy family {family!r}; known: {', '.join(FAMILIES)}")
-        for key in ("theta", "features", "intercept"):
-            if key not in spec:
-                raise PolicyFileError(f"policy of family {family!r} has no {key!r}")
-        features = spec["features"]
-        if not isinstance(features, list) or not all(isinstance(f, str) for f in features):
-            raise PolicyFileError("'features' must be a list of column names")
-        if "encoding" in spec:
-            features = Features.from_dict(spec["encoding"], features)
-        if not isinstance(spec["intercept"], bool):
-            raise PolicyFileError("'intercept' must be true or false")
-        if not _numbers_only(spec["theta"]):
-            raise PolicyFileError("'theta' must be a (nested) list of JSON numbers (no strings, "
-                                  "no true/false)")
-        try:
-            theta = np.asarray(spec["theta"], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise PolicyFileError("'theta' must be a (nested) list of numbers") from None
-        if not np.all(np.isfinite(theta)):
-            raise PolicyFileError("'theta' holds a NaN or infinite value")
-        policy = FAMILIES[family]._from_spec(theta, features, spec["intercept"], spec)
-        deploy = spec.get("deploy", "stochastic")
-        if deploy not in ("stochastic", "greedy"):
-            raise PolicyFileError(f"'deploy' is {deploy!r}: 'stochastic' or 'greedy'")
-        return GreedyPolicy(policy) if deploy == "greedy" else policy
-
-    @staticmethod
-    def load(path: str | os.PathLike) -> Policy:
-        """Read a policy saved by :meth:`save` (any family)."""
-        if os.path.isdir(path):
-            raise PolicyFileError(f"{path}: is a folder, not a policy file")
-        try:
-            size = os.path.getsize(path)
-            if size > MAX_POLICY_BYTES:
-                raise PolicyFileError(f"{path}: {size:,} bytes, more than a policy file holds "
-                                      f"(at most {MAX_POLICY_BYTES:,})")
-            with open(path) as handle:
-                spec = json.load(handle)
-        except FileNotFoundError:
-            raise PolicyFileError(f"{path}: no such policy file") from None
-        except RecursionError:
-            raise PolicyFileError(f"{path}: not a policy file (JSON nested too deeply)") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise PolicyFileError(f"{path}: not a JSON policy file "
-                                  f"({first_line(exc)})") from None
-        return Policy.from_dict(spec)
 
     def _check_theta_shape(self, theta: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         theta = np.array(theta, dtype=np.float64)
@@ -543,6 +471,14 @@ class DiscretePolicy(Policy):
         """log pi(a | x) for every action, (n, K); a family with a stable form overrides it."""
         with np.errstate(divide="ignore"):
             return np.log(self.probabilities(phi))
+
+    def deployed(self, phi: np.ndarray, epsilon: float = 0.0) -> tuple[np.ndarray, Any]:
+        """What acting draws from: (the probabilities (n, K) mixed with the uniform policy by
+        ``epsilon``, the log-probability of given actions, one per row). A family with a
+        cheaper exact form overrides it (softmax)."""
+        log_p = mix_uniform(self.log_probabilities(phi), epsilon)
+        rows = np.arange(log_p.shape[0])
+        return np.exp(log_p), lambda actions: log_p[rows, actions]
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """Action probabilities, shape (n, K)."""
@@ -589,9 +525,20 @@ class DiscretePolicy(Policy):
                            weights[context, action], np.log(probabilities[context, action]))
 
 
+def mix_uniform(log_p: np.ndarray, epsilon: float) -> np.ndarray:
+    """log((1 - epsilon) p + epsilon / K) for log-probabilities (n, K), with no underflow of
+    p on the way."""
+    if epsilon == 0.0:
+        return log_p
+    k = log_p.shape[1]
+    if epsilon == 1.0:
+        return np.full_like(log_p, -math.log(k))
+    return np.logaddexp(math.log1p(-epsilon) + log_p, math.log(epsilon / k))
+
+
 def discrete(policy: Policy) -> DiscretePolicy:
     """``policy`` itself, checked to be discrete (a reward model's q is over its actions)."""
     if not isinstance(policy, DiscretePolicy):
-        raise ParameterError(f"a reward model needs a discrete policy (logistic, softmax), not "
-                         f"{policy.family}")
+        raise ParameterError(f"a reward model needs a discrete policy (over actions 0..K-1), "
+                             f"not {policy.family}")
     return policy

@@ -194,7 +194,9 @@ class GaussianPolicy(Policy):
         return (phi @ self.theta)[:, None] + self.sigma * noise
 
     def sample(self, X, rng):
-        phi = self.design(X)
+        return self.draw(self.design(X), rng)
+
+    def draw(self, phi, rng):
         actions = phi @ self.theta + self.sigma * rng.standard_normal(phi.shape[0])
         return actions, self.log_prob(phi, actions)
 

@@ -19,6 +19,8 @@ class GreedyPolicy(DiscretePolicy):
     Saved as its base policy's JSON with ``"deploy": "greedy"``.
     """
 
+    greedy = True
+
     def __init__(self, base: Policy):
         if not isinstance(base, DiscretePolicy) or isinstance(base, GreedyPolicy):
             raise PolicyFileError(f"only a stochastic discrete policy has a greedy form, not "
@@ -30,6 +32,10 @@ class GreedyPolicy(DiscretePolicy):
     @property
     def family(self) -> str:  # type: ignore[override]  # its base's
         return self.base.family
+
+    @property
+    def stochastic(self) -> DiscretePolicy:
+        return self.base
 
     @property
     def params(self) -> np.ndarray:

@@ -423,6 +423,21 @@ class SoftmaxPolicy(DiscretePolicy):
         z -= np.log(np.exp(z).sum(axis=1, keepdims=True))
         return z
 
+    def deployed(self, phi, epsilon=0.0):
+        """One exponential per action (its logarithm only for the chosen ones, exact where
+        the probability underflows)."""
+        rows = np.arange(phi.shape[0])
+        z = phi @ self.theta.T
+        z -= z.max(axis=1, keepdims=True)
+        p = np.exp(z)
+        total = p.sum(axis=1)
+        p /= total[:, None]
+        if epsilon == 0.0:
+            return p, lambda a: z[rows, a] - np.log(total)
+        p *= 1.0 - epsilon
+        p += epsilon / self.n_actions  # at least eps / K: its logarithm is exact
+        return p, lambda a: np.log(p[rows, a])
+
     def sample(self, X, rng):
         phi = self.design(X)
         p = _softmax(phi @ self.theta.T)

@@ -72,7 +72,8 @@ class AuctionSimulator:
 
     # ------------------------------------------------------------------ the truth
     def _segment_means(self, policy: GaussianPolicy) -> tuple[np.ndarray, float]:
-        if not isinstance(policy, GaussianPolicy) or tuple(policy.features) != self.features:
+        # the closed form is the Gaussian family's
+        if policy.family != "gaussian" or tuple(policy.features) != self.features:
             raise ParameterError(f"the auction takes a gaussian policy over {list(self.features)}")
         return policy.predict_mean(np.eye(len(self.features))), float(policy.sigma)
 

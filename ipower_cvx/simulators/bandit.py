@@ -25,7 +25,7 @@ categorical column) with::
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -128,7 +128,8 @@ class BanditSimulator:
     def true_value(self, policy: Policy) -> float:
         """The exact expected reward of ``policy`` over the context population."""
         X = self.contexts
-        if isinstance(policy, GaussianPolicy):  # the closed form of this family's value
+        if policy.family == "gaussian":  # the closed form of this family's value
+            policy = cast(GaussianPolicy, policy)
             s2 = policy.sigma**2 + self.width**2
             gap = policy.predict_mean(X) - X @ self.gamma
             return float(np.mean(self.width / np.sqrt(s2) * np.exp(-gap**2 / (2 * s2))))
