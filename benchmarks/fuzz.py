@@ -45,33 +45,33 @@ def main() -> int:
                                 "--iterations", "2", "--out", str(folder / "p.json")])
     assert code == 0, err
     process, url = moto_server()
-    #: category: (its runs, the share of them that must get through, what getting through is)
+    #: category: (its runs, what getting through is; the share asked is the test's AT_LEAST)
     categories = {
-        "fit": (lambda: seeded(test_fuzz.fit_case)(), 0.2, "fit"),
+        "fit": (lambda: seeded(test_fuzz.fit_case)(), "fit"),
         "loader": (lambda: seeded(test_fuzz.test_the_loader_accepts_or_raises_a_typed_error)(),
-                   None, None),
+                   None),
         "act": (lambda: seeded(test_fuzz.test_act_succeeds_or_fails_with_one_typed_line)(),
-                None, None),
-        "categorical": (rounds.categorical_case, 0.15, "fit"),
-        "pooling": (rounds.pooling_case, 0.2, "fit"),
-        "report": (lambda: rounds.report_case(folder), 0.2, "written"),
-        "policy files": (rounds.policy_file_case, 0.2, "fit"),
-        "memory": (lambda: rounds.memory_case(SAMPLE), 0.1, "fit"),
-        "python": (lambda: rounds.python_api_case(*rounds.api_inputs()), 0.2, "fit"),
-        "store": (lambda: rounds.store_case(url, SAMPLE), 0.1, "fit"),
+                None),
+        "categorical": (rounds.categorical_case, "fit"),
+        "pooling": (rounds.pooling_case, "fit"),
+        "report": (lambda: rounds.report_case(folder), "written"),
+        "policy files": (rounds.policy_file_case, "fit"),
+        "memory": (lambda: rounds.memory_case(SAMPLE), "fit"),
+        "python": (lambda: rounds.python_api_case(*rounds.api_inputs()), "fit"),
+        "store": (lambda: rounds.store_case(url, SAMPLE), "fit"),
     }
     started, failed = time.perf_counter(), []
     try:
-        for name, (run, at_least, what) in categories.items():
+        for name, (run, what) in categories.items():
             if args.only and name not in args.only:
                 continue
             began = time.perf_counter()
             run()
             seconds = time.perf_counter() - began
-            if at_least is None:
+            if what is None:
                 print(f"{name:>13}: {args.examples} examples in {seconds:.0f} s")
                 continue
-            counts = test_fuzz.REACHED.get(name)
+            counts, at_least = test_fuzz.REACHED.get(name), test_fuzz.AT_LEAST[name]
             share = test_fuzz._share(name, what)
             runs = sum(counts.values()) if counts else 0
             print(f"{name:>13}: {runs} runs in {seconds:.0f} s, {100 * share:.1f}% {what} "

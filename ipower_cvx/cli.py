@@ -31,8 +31,8 @@ from collections.abc import Sequence
 # imported inside main(), after the signal handlers are set, so that Ctrl-C or SIGTERM during
 # start-up is the same one line as later.
 from ._atomic import atomic_path, output_target
-from .errors import (ClusterError, IPowerError, MemoryLimitError, OutputError, SolverError,
-                     StoreError, gib)
+from .errors import (ClusterError, IPowerError, OutputError, SolverError,
+                     StoreError)
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, exit 2 (argparse adds usage)
@@ -57,20 +57,10 @@ def _on_sigterm(signum, frame):
 
 
 def _features(text: str) -> list[str]:
-    """Comma-separated names (spaces around them dropped), or a JSON list of names, which can
-    name any column: ``--features '[" x", "a,b"]'``."""
-    if text.lstrip().startswith("["):
-        try:
-            names = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise argparse.ArgumentTypeError(f"{text!r}: not a JSON list ({exc.msg})") from None
-        if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
-            raise argparse.ArgumentTypeError(f"{text!r}: a JSON list of column names")
-    else:
-        names = [n.strip() for n in text.split(",") if n.strip()]
-    if not names:
-        raise argparse.ArgumentTypeError("--features needs at least one column name")
-    return names
+    """Column names: comma-separated, or a JSON list (see :func:`~ipower_cvx.params.parse_names`)."""
+    from .params import parse_names
+
+    return parse_names(text)
 
 
 def _reward_flags(parser: argparse.ArgumentParser) -> None:
@@ -129,18 +119,11 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
     outputs'."""
     from .constraints import FORMS
     from .datapass import BATCH_ROWS, WAIT_WORKERS
-    from .features import MAX_LEVELS
     from .params import PARAMS
 
     fit.add_argument("logs", help="Parquet file (or directory) of logged steps")
-    fit.add_argument("--features", type=_features, help="feature columns (default: the x_* columns)")
-    fit.add_argument("--categorical", type=_features, metavar="COLS", help="categorical "
-                     "columns (strings, booleans or integers): one-hot, every level kept; the "
-                     "encoding goes into the policy file")
-    fit.add_argument("--hash-bits", type=int, metavar="B", help="with --categorical: hash "
-                     "them into 2^B signed buckets instead (blake2b)")
-    fit.add_argument("--max-levels", type=int, default=MAX_LEVELS, metavar="N", help="the most "
-                     f"levels of a one-hot column (default {MAX_LEVELS:,}; beyond: --hash-bits)")
+    fit.add_argument("--features", type=_features, help="feature columns (default: the x_* "
+                     "columns); --categorical names those among them read as levels")
     fit.add_argument("--init", help="start from this saved policy (default theta = 0)")
     groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
     for param in PARAMS.values():  # every estimator parameter that has a flag, from its table
@@ -532,7 +515,7 @@ def _fit(args: argparse.Namespace) -> int:
     history_path = _history_path(args)
     args.notices = []  # lines to print once the fit is under way (see _open_logs)
     opt, budgets = _estimator(args, history_path)
-    source = _open_logs(args, budgets, opt.init)
+    source = _open_logs(opt, args)
     try:
         _run(opt, source, args)
         _print_summary(opt, args)
@@ -582,8 +565,7 @@ def _fit_report(opt, source, args: argparse.Namespace) -> None:
                   else review_data(args.logs, opt.policy_, args.holdout_column))
     command = shlex.join(["ipower-cvx", *args.argv])
     # how the command line read the log, which the estimator's parameters do not hold
-    read = dict(features=args.features, categorical=tuple(args.categorical or ()),
-                hash_bits=args.hash_bits, max_levels=args.max_levels, stream=args.stream)
+    read = dict(features=args.features, stream=args.stream)
     flags = {name: p.cli_flag for name, p in PARAMS.items() if p.cli_flag}
     flags.update((name, "--" + name.replace("_", "-")) for name in read)
     typed = {name for name, flag in flags.items()
@@ -689,49 +671,21 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
     return opt, budgets
 
 
-def _feature_spec(args: argparse.Namespace, init):
-    """What the log's features are: --features, with --categorical an encoding to learn, and
-    with an --init that has one, its encoding."""
-    if args.categorical:
-        from .features import Encoding
+def _open_logs(opt, args: argparse.Namespace):
+    """The log as a data source, through fit's own front door
+    (:func:`~ipower_cvx.optimizer.open_logs`): in memory, streamed (asked, or when memory is
+    short and nothing needs every step in memory) or on Dask."""
+    from .optimizer import open_logs
 
-        # --features names every feature; --categorical the ones among them read as levels
-        numeric = (None if args.features is None else
-                   tuple(f for f in args.features if f not in args.categorical))
-        return Encoding(tuple(args.categorical), numeric, args.hash_bits, args.max_levels)
-    if args.hash_bits is not None:
-        raise _UsageError("ipower-cvx fit: --hash-bits hashes the --categorical columns: "
-                          "name them")
-    from .features import Features
-
-    if init is not None and isinstance(init.features, Features):
-        return init.features  # its encoding, applied to this log
-    return args.features
-
-
-def _open_logs(args: argparse.Namespace, budgets: list, init=None):
-    """The log as a data source: in memory, streamed (asked, or when memory is short and
-    nothing needs every step in memory) or on Dask."""
-    from .datapass import open_source
-
-    columns = [b.column for b in budgets] or [args.cost_column]
-    pool = _pool(args)
-    where = dict(features=_feature_spec(args, init), cost_column=columns,
-                 scheduler=args.scheduler, workers=args.workers, batch_rows=args.batch_rows,
-                 progress=True, wait_workers=args.wait_workers,
-                 holdout_column=args.holdout_column, cache_dir=args.cache_dir, pool=pool)
     if args.scheduler is not None:
         _quiet_dask()
-    try:
-        return open_source(args.logs, stream=args.stream, **where)
-    except MemoryLimitError as exc:
-        if args.strategy == "exact" or any(b.conservative for b in budgets):
-            raise  # both need every step in memory
-        # said once the fit runs: if it fails before (too little memory for anything), its
-        # error is the one line
-        args.notices.append(f"ipower-cvx: {exc.what} needs about {gib(exc.needed)}, "
-                            f"{gib(exc.available)} available: streaming it instead (--stream)")
-        return open_source(args.logs, stream=True, **where)
+    # said once the fit runs: if it fails before (too little memory for anything), its error
+    # is the one line
+    notice = lambda text: args.notices.append(f"ipower-cvx: {text} (--stream)")  # noqa: E731
+    return open_logs(args.logs, opt.check_params(), features=args.features, stream=args.stream,
+                     notify=notice, cost_column=args.cost_column, scheduler=args.scheduler,
+                     workers=args.workers, batch_rows=args.batch_rows, progress=True,
+                     wait_workers=args.wait_workers, cache_dir=args.cache_dir, pool=_pool(args))
 
 
 def _run(opt, source, args: argparse.Namespace) -> None:

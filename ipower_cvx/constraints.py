@@ -11,9 +11,9 @@ members serves, with no change to the package):
 * ``resolved(estimator)``: itself with what depends on the training log settled (a budget's
   ratio turned into B), checked against the data;
 * ``at(estimator, state, cap)``: at each anchor, the inner program's constraint: an
-  :class:`~ipower_cvx.bounds.AffineConstraint` (both strategies keep it exact; a budget's
+  :class:`AffineConstraint` (both strategies keep it exact; a budget's
   linearised form, exact at the anchor, so met at convergence) or a curved
-  :class:`~ipower_cvx.bounds.CostBound` (the exact strategy; a budget's conservative form, met
+  :class:`CostBound` (the exact strategy; a budget's conservative form, met
   at every iterate). The program reads its expression and verification from that object, and
   gives back one multiplier per constraint;
 * ``value(estimator, state, cap)``: the constrained quantity's estimate at an iterate, for the
@@ -28,10 +28,16 @@ members serves, with no change to the package):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-from .errors import BudgetError, IPowerError, LogValidationError, ParameterError
+import numpy as np
+
+from .errors import BudgetError, IPowerError, LogValidationError, ParameterError, SolverError
+
+if TYPE_CHECKING:  # annotations only: the estimator builds these rows
+    from .bounds import OffPolicyEstimator, Surrogate
 
 FORMS = ("linearised", "conservative")
 
@@ -179,7 +185,9 @@ def infeasible(constraints: tuple[Constraint, ...], estimator, t: int | None) ->
                f"{'; '.join(c.support(estimator) for c in constraints)}")
     if isinstance(first, BudgetError):
         return BudgetError(message, first.budget, first.cost_low, first.cost_high)
-    return type(first)(message)
+    # a user's constraint's error may take other arguments than a message: the typed error
+    # every constraint's message fits, naming them all
+    return SolverError(message, "infeasible", "loosen one of the constraints")
 
 
 def history_columns(constraints: tuple[Constraint, ...], estimator, state, cap: float | None,
@@ -242,3 +250,163 @@ def check_constraints(constraints: Any) -> tuple[Constraint, ...]:
         raise ParameterError("constraints: every budget must have the same form (all "
                              "linearised or all conservative)")
     return out
+
+
+# ------------------------------------------------------------------ what the programs take
+@dataclass(frozen=True, eq=False)
+class AffineConstraint:
+    """``coef @ theta <= rhs`` row by row (``==`` where ``equality``), kept exact by both
+    strategies: the linearised budgets, stacked."""
+
+    coef: np.ndarray  # (m, n_params)
+    rhs: np.ndarray  # (m,)
+    #: per row (a bool for every row alike)
+    equality: np.ndarray | bool = False
+    #: both strategies take it (the model strategy keeps only affine constraints exact)
+    affine = True
+
+    def __post_init__(self) -> None:
+        rows = np.broadcast_to(np.asarray(self.equality, dtype=bool), np.shape(self.rhs))
+        object.__setattr__(self, "equality", rows.copy())
+
+    @staticmethod
+    def stack(parts: Sequence[AffineConstraint]) -> AffineConstraint:
+        """Several constraints as one, their rows in order."""
+        return AffineConstraint(np.vstack([p.coef for p in parts]),
+                                np.concatenate([p.rhs for p in parts]),
+                                np.concatenate([p.equality for p in parts]))
+
+    def expr(self, theta) -> list:
+        """The constraints on the CVXPY variable theta: the "==" rows, then the "<=" rows."""
+        eq = np.asarray(self.equality)
+        out = []
+        if eq.any():
+            out.append(self.coef[eq] @ theta == self.rhs[eq])
+        if not eq.all():
+            out.append(self.coef[~eq] @ theta <= self.rhs[~eq])
+        return out
+
+    def verify(self, surrogate: Surrogate, theta: np.ndarray):
+        """The solver's point polished by Newton steps in the null space of the binding rows,
+        with every row's multiplier from the KKT conditions: (params, value, decrement,
+        steps, duals), or None when it cannot be verified."""
+        from .program.verify import active, affine_duals, polish
+
+        checked = polish(surrogate, theta, active(self, theta))
+        if checked is None:
+            return None
+        return (*checked, affine_duals(surrogate.gradient(checked[0]), self, checked[0]))
+
+
+@dataclass(frozen=True, eq=False)
+class CostBound:
+    r"""The cost estimator C_hat(theta) = (1/N) sum_i S_i w_i(theta) around the anchor nu, and the
+    budget B it must meet (paper, Extensions). With k_i = S_i w_i(nu) / N:
+
+    * linearised: C_hat(nu) + a . (theta - nu) (= or <=) B, a = sum_i k_i g_i. Affine and exact
+      at nu, so at convergence (theta = nu) the estimated cost meets B.
+    * conservative: sum_{k_i >= 0} k_i exp(g_i . (theta - nu))
+      + sum_{k_i < 0} k_i (1 + l_i(theta) - l_i(nu)) <= B, a convex upper bound of C_hat (the
+      mirror of Lemmas 3-4; exact without a cap), so every iterate is feasible for the estimator.
+
+    Attributes
+    ----------
+    coef : ndarray (n_rollouts,)
+        k_i.
+    gradient : ndarray (n_params,)
+        a = grad C_hat(nu).
+    exp_grad : ndarray (n_pos, n_params)
+        g_i of the rollouts with k_i > 0 (the exp-affine terms of the conservative form).
+    """
+
+    objective: OffPolicyEstimator
+    anchor: np.ndarray
+    budget: float
+    coef: np.ndarray
+    gradient: np.ndarray
+    anchor_loglik: np.ndarray
+    exp_grad: np.ndarray
+
+    @property
+    def anchor_cost(self) -> float:
+        """C_hat(nu)."""
+        return float(self.coef.sum())
+
+    def linearised(self, equality: bool = False) -> AffineConstraint:
+        """a . theta (= or <=) B - C_hat(nu) + a . nu."""
+        rhs = self.budget - self.anchor_cost + float(self.gradient @ self.anchor)
+        return AffineConstraint(coef=self.gradient[None, :], rhs=np.array([rhs]), equality=equality)
+
+    @property
+    def exp_mask(self) -> np.ndarray:
+        return self.coef > 0
+
+    @property
+    def log_term_weights(self) -> np.ndarray:
+        """|k_i| of the rollouts with k_i < 0 (0 elsewhere): weights of the log terms."""
+        return np.maximum(-self.coef, 0.0)
+
+    @property
+    def constant(self) -> float:
+        """The part of the conservative bound free of theta: sum_{k<0} k_i (1 - l_i(nu))."""
+        m = self.coef < 0
+        return float(self.coef[m] @ (1.0 - self.anchor_loglik[m]))
+
+    #: the conservative form is curved: the exact strategy only
+    affine = False
+    #: every bound's row is an inequality
+    equality = np.zeros(1, dtype=bool)
+
+    def expr(self, theta):
+        """The conservative bound <= B on the CVXPY variable theta (in-memory logs)."""
+        import cvxpy as cp
+
+        obj = self.objective
+        terms = [cp.Constant(self.constant)]
+        if self.exp_grad.shape[0]:
+            g = self.exp_grad
+            terms.append(self.coef[self.exp_mask] @ cp.exp(g @ theta - g @ self.anchor))
+        weights = obj.data.per_step(self.log_term_weights)
+        rows = weights > 0
+        if rows.any():
+            terms.append(-obj.policy.weighted_log_prob_expr(theta, obj.phi[rows],
+                                                            obj.actions[rows], weights[rows]))
+        return cp.sum(cp.hstack(terms)) <= self.budget
+
+    def conservative(self, params: np.ndarray) -> tuple[float, np.ndarray]:
+        """The conservative bound at theta and its gradient, in one pass."""
+        policy = self.objective.policy.with_params(params)
+        value, grad, _ = self.objective.source.weighted_loglik(policy, self.log_term_weights, 1)
+        value, grad = self.constant - value, -grad
+        e = self.coef[self.exp_mask] * np.exp(self.exp_grad @ (params - self.anchor))
+        return float(value + e.sum()), grad + e @ self.exp_grad
+
+
+@dataclass(frozen=True, eq=False)
+class ConservativeBounds:
+    """Several conservative budgets (:class:`CostBound`), each <= its B: checked at the
+    solver's point, not moved (their curvature would have to enter the Newton system)."""
+
+    bounds: tuple[CostBound, ...]
+    affine = False
+
+    def expr(self, theta) -> list:
+        return [bound.expr(theta) for bound in self.bounds]
+
+    def verify(self, surrogate: Surrogate, theta: np.ndarray):
+        """(params, value, decrement, 0, duals) at a feasible stationary point of the
+        Lagrangian, or None (see :func:`~ipower_cvx.program.verify.verify_conservative`)."""
+        from .program.verify import verify_conservative
+
+        return verify_conservative(surrogate, self.bounds, theta)
+
+
+def combine(parts: Sequence[AffineConstraint | CostBound]
+            ) -> AffineConstraint | ConservativeBounds | None:
+    """The budgets' constraints at one anchor as the one object the programs take: affine
+    rows stacked, or the conservative bounds together (a fit's budgets share one form)."""
+    if not parts:
+        return None
+    if all(part.affine for part in parts):
+        return AffineConstraint.stack(parts)  # type: ignore[arg-type]
+    return ConservativeBounds(tuple(parts))  # type: ignore[arg-type]

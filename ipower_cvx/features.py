@@ -295,6 +295,22 @@ class Encoding:
                                      "(--hash-bits B) or raise --max-levels")
 
 
+def feature_spec(features: Sequence[str] | None, categorical: Sequence[str],
+                 hash_bits: int | None, max_levels: int, init: Any = None
+                 ) -> Sequence[str] | Features | Encoding | None:
+    """What a log's features are, as fit and the command line read them: ``features`` (None:
+    the x_* columns); with ``categorical`` columns an :class:`Encoding` to learn, the
+    categorical ones among ``features`` read as levels and the others as numbers; else, with
+    an ``init`` policy that has an encoding, that encoding."""
+    if categorical:
+        numeric = (None if features is None else
+                   tuple(f for f in features if f not in categorical))
+        return Encoding(tuple(categorical), numeric, hash_bits, max_levels)
+    if init is not None and isinstance(init.features, Features):
+        return init.features  # its encoding, applied to this log
+    return features
+
+
 def levels_in(encoding: Encoding, table: Any, check: bool = True) -> list[set]:
     """The distinct values' texts of each categorical column of an Arrow table (or a mapping
     of names to columns), checked against ``max_levels`` (unless a piece's, counted whole by

@@ -18,7 +18,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .bounds import AnchorState, combine
+from .bounds import AnchorState
+from .constraints import combine
 from .constraints import history_columns, infeasible
 from .errors import SolverError
 from .estimators import Estimate

@@ -318,8 +318,9 @@ def resolve_objective(spec: Any, params: Any) -> Objective:
     """The objective ``spec`` names (with the fit's arguments ``params``), or ``spec`` itself
     when it is an :class:`Objective`. An objective's own parameter given beside an objective
     that does not take it, or beside an instance that holds its own, is refused."""
-    own = {s["name"] for s in type(spec).parameters} if isinstance(spec, Objective) else (
-        {s["name"] for s in OBJECTIVES[spec].parameters} if spec in OBJECTIVES else set())
+    named = OBJECTIVES.get(spec) if isinstance(spec, str) else None
+    own = {s["name"] for s in (type(spec) if isinstance(spec, Objective) else named or
+                                Objective).parameters}
     for cls in OBJECTIVES.values():
         for name in (s["name"] for s in cls.parameters):
             value = getattr(params, name, None)

@@ -14,6 +14,7 @@ import logging
 import os
 from dataclasses import dataclass
 from types import SimpleNamespace
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,7 @@ from .constraints import Budget, Constraint
 from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
 from .estimators import Estimate
-from .features import Encoding, Features
+from .features import Features, feature_spec
 from .logs import LoggedData
 from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules
 from .narrowing import Narrowing
@@ -369,7 +370,7 @@ def _parts(args: SimpleNamespace, data: LoggedData | DataSource, split: Split | 
            ) -> tuple[DataSource, DataSource, dict[int, DataSource]]:
     """The training part as logged, the whole log as logged (for checks and messages that
     count rows), and the held-out parts by code."""
-    whole = _as_source(args, data)
+    whole = open_logs(data, args)
     if (split is not None and split.column is not None and isinstance(whole, InMemory)
             and whole.data.marked is None):
         raise ParameterError(f"holdout_column = {split.column!r}: read the log with "
@@ -391,16 +392,25 @@ def _merged(args: SimpleNamespace, train: DataSource) -> DataSource:
     return InMemory(*merged) if merged is not None else train
 
 
-def _as_source(args: SimpleNamespace, data: Any) -> DataSource:
-    """fit's front door: a LoggedData or any DataSource as they are; a pandas DataFrame or a
-    pyarrow Table validated into a LoggedData; a path or URI read as ``LoggedData.from_parquet``
-    does, or streamed when the memory guard says it would not fit (as the CLI does). The cost
-    columns read are the budgets', the holdout column the split's."""
+def open_logs(data: Any, args: SimpleNamespace, *, features: Sequence[str] | None = None,
+              stream: bool = False, notify: Callable[[str], None] | None = None,
+              cost_column: str = "cost", **where: Any) -> DataSource:
+    """fit's front door, and the command line's: a LoggedData or any DataSource as they are; a
+    pandas DataFrame or a pyarrow Table validated into a LoggedData; a path or URI read as
+    ``LoggedData.from_parquet`` does, streamed with ``stream``, or streamed when the memory
+    guard says it would not fit (``notify`` is told, else a logged warning). ``args`` are the
+    checked parameters (:meth:`IPower.check_params`): the features their categorical columns
+    and an ``init``'s encoding make of ``features`` (:func:`~ipower_cvx.features.feature_spec`),
+    the budgets' cost columns (``cost_column`` without one), the split's holdout column.
+    ``where``: :func:`~ipower_cvx.datapass.open_source`'s other arguments (Dask, batches,
+    a cache, a pool)."""
     import pyarrow as pa
 
     from .datapass import open_source
 
-    if isinstance(data, (DataSource, LoggedData)) and args.categorical:
+    read_already = isinstance(data, (DataSource, LoggedData))
+    if read_already and (features or args.categorical and not isinstance(
+            data.feature_names, Features)):  # an encoding read with it is this one's
         raise ParameterError("categorical: this log is already read; read it with "
                              "features=Encoding([...]) (ipower_cvx.features), or pass a path, "
                              "a DataFrame or a Table")
@@ -408,27 +418,24 @@ def _as_source(args: SimpleNamespace, data: Any) -> DataSource:
         return data
     if isinstance(data, LoggedData):
         return InMemory(data)
-    columns = [c.column for c in args.constraints if isinstance(c, Budget)] or "cost"
-    features: Encoding | Features | None = None
-    if args.categorical:
-        features = Encoding(tuple(args.categorical), hash_bits=args.hash_bits,
-                            max_levels=args.max_levels)
-    elif args.init is not None and isinstance(args.init.features, Features):
-        features = args.init.features  # its encoding, applied to this log
-    where = dict(features=features, cost_column=columns, holdout_column=args.holdout_column)
+    columns = [c.column for c in args.constraints if isinstance(c, Budget)] or [cost_column]
+    read = dict(features=feature_spec(features, args.categorical, args.hash_bits,
+                                      args.max_levels, args.init),
+                cost_column=columns, holdout_column=args.holdout_column)
     if isinstance(data, pd.DataFrame):
-        return InMemory(LoggedData.from_frame(data, **where))
+        return InMemory(LoggedData.from_frame(data, **read))
     if isinstance(data, pa.Table):
-        return InMemory(LoggedData.from_arrow(data, **where))
+        return InMemory(LoggedData.from_arrow(data, **read))
     if isinstance(data, (str, os.PathLike)):
         try:
-            return open_source(data, **where)
+            return open_source(data, stream=stream, **read, **where)
         except MemoryLimitError as exc:
             if args.strategy == "exact" or any(c.conservative for c in args.constraints):
                 raise  # both need every step in memory
-            _log.warning("%s needs about %s, %s available: streaming it instead", exc.what,
-                         gib(exc.needed), gib(exc.available))
-            return open_source(data, stream=True, **where)
+            text = (f"{exc.what} needs about {gib(exc.needed)}, {gib(exc.available)} "
+                    "available: streaming it instead")
+            (notify or _log.warning)(text)
+            return open_source(data, stream=True, **read, **where)
     raise ParameterError(f"fit takes a LoggedData, a DataSource, a pandas DataFrame, a pyarrow "
                          f"Table or a path to Parquet logs, not {type(data).__name__}")
 

@@ -141,9 +141,11 @@ class Param:
             parser.add_argument(flag, dest=self.name, action="store_false" if negated
                                 else "store_true", help=text)
             return
-        shown = "none" if self.default is None else self.default
-        default_note = (" (required)" if self.required_flag else f" (default {shown})"
-                        if self.default is not None or self.parse else "")
+        shown = "none" if self.default is None else (
+            f"{self.default:,}" if isinstance(self.default, int) else self.default)
+        default_note = (" (required)" if self.required_flag else "" if self.default == ()
+                        else f" (default {shown})" if self.default is not None or self.parse
+                        else "")
         kwargs: dict[str, Any] = dict(dest=self.name, default=self.default,
                                       help=text + default_note, metavar=self.metavar,
                                       required=self.required_flag)
@@ -158,6 +160,25 @@ def _is_numpy_number(value: Any) -> bool:
     import numpy as np
 
     return isinstance(value, (np.integer, np.floating))
+
+
+def parse_names(text: str) -> list[str]:
+    """Column names on the command line: comma-separated (spaces around them dropped), or a
+    JSON list, which can name any column: ``--features '[" x", "a,b"]'``."""
+    import json
+
+    if text.lstrip().startswith("["):
+        try:
+            names = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise argparse.ArgumentTypeError(f"{text!r}: not a JSON list ({exc.msg})") from None
+        if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+            raise argparse.ArgumentTypeError(f"{text!r}: a JSON list of column names")
+    else:
+        names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected at least one column name")
+    return names
 
 
 def parse_threads(text: str) -> int | str:
@@ -225,12 +246,13 @@ _CORE = (
           flag=None),
     Param("categorical", (), "Categorical columns (strings, booleans or integers), read "
           "from a path, a DataFrame or a Table: one-hot encoded with every level kept, or "
-          "hashed (hash_bits). The encoding travels in the policy file. On the command line: "
-          "--categorical.", kind="object", flag=None),
-    Param("hash_bits", None, "Hash the categorical columns into 2^B signed buckets instead "
-          "of one-hot levels.", kind="integer", low=1, high=24, optional=True, flag=None),
+          "hashed (hash_bits). The encoding travels in the policy file.", kind="object",
+          metavar="COLS", parse=lambda text: parse_names(text)),
+    Param("hash_bits", None, "With categorical columns: hash them into 2^B signed buckets "
+          "(blake2b) instead of one-hot levels.", kind="integer", low=1, high=24,
+          optional=True, metavar="B", rule="an integer in [1, 24]"),
     Param("max_levels", MAX_LEVELS, "The most levels a one-hot column may have (beyond: "
-          "hash it).", kind="integer", low=1, flag=None),
+          "hash it).", kind="integer", low=1, metavar="N"),
     Param("holdout", None, "Hold out this fraction of the rollouts (a seeded split by "
           "rollout): the loop never sees them, and every history row gains their estimates.",
           low=0, high=1, open_low=True, open_high=True, optional=True, group="held",

@@ -17,7 +17,7 @@ import pytest
 
 from conftest import make_logs
 from ipower_cvx import IPower, ParameterError, SolverError, cli, load_policy, register_family
-from ipower_cvx.bounds import AffineConstraint
+from ipower_cvx.constraints import AffineConstraint
 from ipower_cvx.estimators import importance_weights
 from ipower_cvx.extend import register_objective
 from ipower_cvx.objectives import OBJECTIVES, Objective, VariancePenalised
@@ -394,3 +394,14 @@ def test_the_built_in_objective_owns_its_parameter():
         IPower(objective=VariancePenalised(2.0), variance_penalty=5.0).fit(data)
     with pytest.raises(ParameterError, match="not a setting of the objective 'ips'"):
         IPower(variance_penalty=5.0).fit(data)
+
+
+def test_several_constraints_of_a_users_kind_fail_as_one_typed_error():
+    """constraints.infeasible made the first constraint's error type again from a message
+    alone: a TypeError for an error that takes more (SolverError). Now one typed error that
+    names them all."""
+    from ipower_cvx.constraints import infeasible
+
+    error = infeasible((ParamCap(0, 1.0), ParamCap(1, 2.0)), None, 3)
+    assert isinstance(error, SolverError) and error.status == "infeasible"
+    assert "theta_0<=1, theta_1<=2" in str(error) and "iteration 3" in str(error)

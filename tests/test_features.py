@@ -201,7 +201,7 @@ def test_the_refusals_name_the_column_and_the_row(tmp_path):
     assert "row 17" in str(streamed.value)
     for argv, words in [(["--categorical", "country,size", "--max-levels", 2],
                          "column 'country': 3 levels, more than max_levels = 2: hash it"),
-                        (["--hash-bits", 4], "--hash-bits hashes the --categorical columns"),
+                        (["--hash-bits", 4], "hash_bits hashes the categorical columns: name them"),
                         (["--categorical", "country", "--hash-bits", 40],
                          "hash_bits = 40: must be an integer in [1, 24]")]:
         for more in ([], ["--stream"]):

@@ -193,10 +193,16 @@ def _share(category: str, what: str = "fit") -> float:
     return counts[what] / max(1, sum(counts.values()))
 
 
-def _run_and_check_share(case, category: str, at_least: float, what: str = "fit") -> None:
+#: per category, the share of runs that must get through: well under what is seen (a tenth to
+#: two thirds, as hypothesis' draws vary with what ran before in the process), well over none
+AT_LEAST = {"fit": 0.05, "categorical": 0.1, "pooling": 0.1, "report": 0.1,
+            "policy files": 0.1, "memory": 0.05, "python": 0.1, "store": 0.05}
+
+
+def _run_and_check_share(case, category: str, what: str = "fit") -> None:
     REACHED.pop(category, None)
     case()
-    assert _share(category, what) >= at_least, (category, dict(REACHED[category]))
+    assert _share(category, what) >= AT_LEAST[category], (category, dict(REACHED[category]))
 
 
 def _kind(line: str) -> str:
@@ -264,7 +270,7 @@ def fit_case(layout, flags):
 
 def test_fit_succeeds_or_fails_with_one_typed_line():
     # random tables are mostly refused; enough of them must reach the loop to test it
-    _run_and_check_share(fit_case, "fit", 0.2)
+    _run_and_check_share(fit_case, "fit")
 
 
 @FUZZ

@@ -90,7 +90,7 @@ def categorical_case():
 
 
 def test_categorical_columns_fit_or_fail_in_one_line():
-    _run_and_check_share(categorical_case, "categorical", 0.15)
+    _run_and_check_share(categorical_case, "categorical")
 
 
 # ------------------------------------------------------------------ pooled rounds
@@ -137,7 +137,7 @@ def pooling_case():
 
 
 def test_pooled_rounds_fit_or_fail_in_one_line():
-    _run_and_check_share(pooling_case, "pooling", 0.2)
+    _run_and_check_share(pooling_case, "pooling")
 
 
 # ------------------------------------------------------------------ the report and the plot
@@ -204,7 +204,7 @@ def report_case(fitted: Path):
 
 
 def test_the_report_and_plot_write_or_fail_in_one_line(fitted_folder):
-    _run_and_check_share(lambda: report_case(fitted_folder), "report", 0.2, "written")
+    _run_and_check_share(lambda: report_case(fitted_folder), "report", "written")
 
 
 # ------------------------------------------------------------------ policy files
@@ -283,13 +283,18 @@ def policy_file_case():
 
 def test_hostile_policy_files_are_read_or_refused_in_one_line():
     # most drawn files are refused; those that pass must be used without a traceback
-    _run_and_check_share(policy_file_case, "policy files", 0.2)
+    _run_and_check_share(policy_file_case, "policy files")
 
 
 # ------------------------------------------------------------------ the memory variable
 def memory_case(sample: Path):
+    # valid amounts from a large space: hypothesis draws no example twice
+    enough = st.one_of(st.integers(300_000_000, 10 ** 11).map(str),
+                       st.floats(0.3, 64.0).map(lambda g: f"{g:.3f}G"),
+                       st.integers(300, 90_000).map(lambda m: f"{m}M"))
+
     @FUZZ
-    @given(st.one_of(st.sampled_from(["2G", "1.5G", "64M", "4000000000", "900M", " 2G"]),
+    @given(st.one_of(enough, enough,
                      st.sampled_from(["1K", "0", "-5M", "nan", "inf", "10 M", "1e3", "", "1T",
                                       "3Q"]), st.text(max_size=6)),
            st.booleans())
@@ -313,7 +318,7 @@ def memory_case(sample: Path):
 
 
 def test_the_memory_variable_is_taken_or_refused_in_one_line(sample_path):
-    _run_and_check_share(lambda: memory_case(sample_path), "memory", 0.1)
+    _run_and_check_share(lambda: memory_case(sample_path), "memory")
 
 
 # ------------------------------------------------------------------ the Python API
@@ -364,7 +369,7 @@ def api_inputs() -> tuple[LoggedData, Policy]:
 
 
 def test_the_python_api_fits_or_raises_a_typed_error():
-    _run_and_check_share(lambda: python_api_case(*api_inputs()), "python", 0.2)
+    _run_and_check_share(lambda: python_api_case(*api_inputs()), "python")
 
 
 # ------------------------------------------------------------------ object storage
@@ -468,5 +473,5 @@ def _assert_typed_store(code: int, err: str, argv: list[str]) -> None:
 
 
 def test_logs_and_outputs_in_a_store_succeed_or_fail_in_one_line(moto, sample_path):
-    _run_and_check_share(lambda: store_case(moto, sample_path), "store", 0.1)
+    _run_and_check_share(lambda: store_case(moto, sample_path), "store")
 

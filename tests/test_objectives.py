@@ -104,7 +104,7 @@ def _setup(name, case, seed):
     else:
         data, logging = make_logs(case, seed=seed, n_rollouts=15)
         goal = (VariancePenalised(1.5) if name == "crm"
-                else resolve_objective(name, SimpleNamespace(variance_penalty=1.5)))
+                else resolve_objective(name, SimpleNamespace()))
         q = None
     return data, logging, goal, q
 
@@ -178,8 +178,9 @@ def test_the_objective_never_decreases_across_iterations(name, case):
         q, extra = None, {}
     l2 = 0.0 if name == "snips" else 1e-3
     kwargs = _fit_kwargs(case) | {"l2": l2} | extra
+    own = {"variance_penalty": 2.0} if name == "crm" else {}  # crm's own: refused elsewhere
     opt = IPower(iterations=8, cap=None, cv=0.0, baseline=0.2, tol=0.0, init=logging,
-                 objective=name, variance_penalty=2.0, **kwargs).fit(data)
+                 objective=name, **own, **kwargs).fit(data)
     values = [_definition(name, data, logging, p, q, 0.2, 2.0) - l2 * p @ p for p in opt.path_]
     assert len(values) == 9
     assert np.all(np.diff(values) >= -1e-9 * np.maximum(1, np.abs(values[1:]))), values

@@ -298,3 +298,18 @@ def test_the_report_shows_dr_and_the_gates_verdict_as_the_json_does(tmp_path):
         assert gate[name] == number(payload["gate"][key]), key
     assert _decision(page)["safety gate"].startswith("passed: ")
     assert "optimistic" not in _decision(page)["gain over the logging policy"]  # select last
+
+
+def test_the_settings_show_how_the_command_line_read_the_log(tmp_path):
+    """The categorical columns the command line named reach the estimator (one way in), so
+    the report's settings hold them, not the table's empty default."""
+    frame = pd.read_parquet(SAMPLE)
+    frame["segment"] = np.where(frame["x_0"] > 0, "high", "low")
+    frame.to_parquet(tmp_path / "logs.parquet")
+    code, _, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax",
+                        "--iterations", 1, "--categorical", "segment", "--report",
+                        tmp_path / "r.html")
+    assert code == 0, err
+    page = (tmp_path / "r.html").read_text()
+    chosen = page.split("<h2>Settings</h2>")[1].split("<details>")[0]
+    assert "<b>categorical</b> [&#x27;segment&#x27;]" in chosen and "categorical</b> ()" not in page

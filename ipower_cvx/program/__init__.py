@@ -3,8 +3,8 @@
 Two strategies reach the same optimum: :mod:`~ipower_cvx.program.exact` (one program holding
 every logged step) and :mod:`~ipower_cvx.program.model` (a trust-region sequence of programs over
 the parameters, fed by data passes). Both take a bound's terms and a constraint as objects
-(:mod:`ipower_cvx.terms`, :class:`~ipower_cvx.bounds.AffineConstraint`,
-:class:`~ipower_cvx.bounds.CostBound`), retry through :mod:`~ipower_cvx.program.solves` and
+(:mod:`ipower_cvx.terms`, :class:`~ipower_cvx.constraints.AffineConstraint`,
+:class:`~ipower_cvx.constraints.CostBound`), retry through :mod:`~ipower_cvx.program.solves` and
 check their answer with :mod:`~ipower_cvx.program.verify`.
 
 The exact program is built from a :class:`~ipower_cvx.bounds.Surrogate` (it never reads files):

@@ -12,7 +12,8 @@ from functools import lru_cache
 import cvxpy as cp
 import numpy as np
 
-from ..bounds import AffineConstraint, Surrogate
+from ..bounds import Surrogate
+from ..constraints import AffineConstraint
 from ..errors import ParameterError, SolverError
 from .solves import INFEASIBLE_ADVICE, InnerSolution, attempts, failure, solve_in_turn
 from .verify import (NEWTON_REGION, NOISE_FLOOR, active, affine_duals, at_noise_floor, polish,

@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import SolverError, first_line
 
 if TYPE_CHECKING:
-    from ..bounds import AffineConstraint, ConservativeBounds
+    from ..constraints import AffineConstraint, ConservativeBounds
 
 #: Clarabel settings tried in order (see the module docstring).
 CLARABEL_ATTEMPTS: tuple[dict, ...] = (

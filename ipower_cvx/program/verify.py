@@ -11,7 +11,8 @@ import numpy as np
 from scipy.linalg import null_space
 
 if TYPE_CHECKING:
-    from ..bounds import AffineConstraint, CostBound, Surrogate
+    from ..bounds import Surrogate
+    from ..constraints import AffineConstraint, CostBound
 
 #: accepted Newton decrement (squared, halved: an estimate of L* - L(theta)), relative to scale
 VERIFY_TOL = 1e-20
