@@ -20,9 +20,20 @@ members serves, with no change to the package):
   history (``cost``, or ``cost_NAME`` beside ``dual_NAME`` with several constraints);
 * ``infeasible(estimator, t)`` and ``support(estimator)``: the typed error when no policy near
   the data meets it, and what the data allow;
-* ``gate_estimate(safety, policy)``: the estimate whose upper bound the deploy gate holds to
-  ``level``, or None when the constraint takes no part in the gate;
+* ``gate_estimate(safety, policy)``: the estimate the deploy gate bounds, or None when the
+  constraint takes no part in the gate;
 * ``name``, ``level``, ``conservative`` and ``describe()``.
+
+And, where the defaults do not suit it (:func:`columns_of`, :func:`label_of`,
+:func:`ipower_cvx.trust.gate_check`):
+
+* ``history_columns(several)``: the names of its value, multiplier and level in the history
+  (a budget's ``cost``, ``dual``, ``budget``; by default ``NAME``, ``dual_NAME``,
+  ``level_NAME``);
+* ``label``: what the plot calls its value ("cost per rollout"; by default ``describe()``);
+* ``gate_bound(estimate, delta)``: (the one-sided 1 - delta bound of its gate estimate,
+  whether it meets the level). By default the upper Student-t bound at or under ``level``,
+  as a budget's.
 """
 
 from __future__ import annotations
@@ -108,6 +119,16 @@ class Budget:
     def name(self) -> str:
         return self.column
 
+    def history_columns(self, several: bool) -> tuple[str, str, str]:
+        """``cost``, ``dual`` and ``budget`` (each ``_COL`` with several budgets)."""
+        if several:
+            return f"cost_{self.column}", f"dual_{self.column}", f"budget_{self.column}"
+        return "cost", "dual", "budget"
+
+    @property
+    def label(self) -> str:
+        return f"cost per rollout ('{self.column}')"
+
     def index(self, estimator) -> int:
         """The position of this budget's column among the log's cost columns."""
         names = estimator.source.cost_columns
@@ -190,18 +211,50 @@ def infeasible(constraints: tuple[Constraint, ...], estimator, t: int | None) ->
     return SolverError(message, "infeasible", "loosen one of the constraints")
 
 
+def columns_of(constraint: Constraint, several: bool) -> tuple[str, str, str]:
+    """(value, multiplier, level): the constraint's history columns."""
+    own = getattr(constraint, "history_columns", None)
+    if callable(own):
+        return own(several)
+    return constraint.name, f"dual_{constraint.name}", f"level_{constraint.name}"
+
+
+def label_of(constraint: Constraint) -> str:
+    """What the plot calls the constraint's value."""
+    return getattr(constraint, "label", None) or constraint.describe()
+
+
+def panels(constraints: tuple[Constraint, ...]) -> tuple[tuple[str, str, str], ...]:
+    """(value column, level column, label) of each constraint: what the plot draws."""
+    several = len(constraints) > 1
+    return tuple((columns_of(c, several)[0], columns_of(c, several)[2], label_of(c))
+                 for c in constraints)
+
+
+def column_names(constraints: tuple[Constraint, ...]) -> list[str]:
+    """Every history column :func:`history_columns` fills, in its order."""
+    several = len(constraints) > 1
+    names = [name for c in constraints for name in columns_of(c, several)]
+    if several and isinstance(constraints[0], Budget):
+        names += ["cost", "dual", "budget"]
+    return names
+
+
 def history_columns(constraints: tuple[Constraint, ...], estimator, state, cap: float | None,
-                    duals) -> tuple[float, float, dict[str, float]]:
-    """The history's columns of the constraints at an iterate: the first one's value and
-    multiplier (``cost``, ``dual``), and with several, ``cost_NAME`` and ``dual_NAME`` of each."""
-    values = [c.value(estimator, state, cap) for c in constraints]
-    # the level B beside the cost (what plot and report draw): resolved before the loop
-    extra: dict[str, float] = {"budget": float(constraints[0].level)}  # type: ignore[arg-type]
-    if len(constraints) > 1:
-        for c, value, dual in zip(constraints, values, duals):
-            extra[f"cost_{c.name}"], extra[f"dual_{c.name}"] = value, float(dual)
-            extra[f"budget_{c.name}"] = float(c.level)  # type: ignore[arg-type]
-    return values[0], float(duals[0]), extra
+                    duals) -> dict[str, float]:
+    """The history's columns of the constraints at an iterate: each one's value, multiplier
+    and level, under the names it gives them (:func:`columns_of`)."""
+    several = len(constraints) > 1
+    out: dict[str, float] = {}
+    for c, dual in zip(constraints, duals):
+        value, multiplier, level = columns_of(c, several)
+        out[value] = c.value(estimator, state, cap)
+        out[multiplier] = float(dual)
+        out[level] = float(c.level)  # type: ignore[arg-type]  # resolved before the loop
+    if several and isinstance(constraints[0], Budget):  # the first budget's, as with one
+        first = columns_of(constraints[0], True)
+        out.update(cost=out[first[0]], dual=out[first[1]], budget=out[first[2]])
+    return out
 
 
 def parse_budget(text: str, cost_column: str = "cost", equality: bool = False,
@@ -290,12 +343,19 @@ class AffineConstraint:
         """The solver's point polished by Newton steps in the null space of the binding rows,
         with every row's multiplier from the KKT conditions: (params, value, decrement,
         steps, duals), or None when it cannot be verified."""
-        from .program.verify import active, affine_duals, polish
+        from .program.verify import active, polish
 
         checked = polish(surrogate, theta, active(self, theta))
         if checked is None:
             return None
-        return (*checked, affine_duals(surrogate.gradient(checked[0]), self, checked[0]))
+        return (*checked, self.duals(surrogate.gradient(checked[0]), checked[0]))
+
+    def duals(self, grad_objective: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Every row's multiplier at ``theta`` from the KKT conditions (the objective's
+        gradient there)."""
+        from .program.verify import affine_duals
+
+        return affine_duals(grad_objective, self, theta)
 
 
 @dataclass(frozen=True, eq=False)

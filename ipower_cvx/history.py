@@ -76,6 +76,12 @@ class HistoryRow:
     #: the optional groups this fit has (not a column): which of the above it fills
     groups: frozenset[str] = field(default=frozenset(), repr=False,
                                    metadata=dict(group=_META, label=None))
+    #: extra columns the live table shows (a constraint's own value and multiplier)
+    shown: tuple[str, ...] = field(default=(), repr=False,
+                                   metadata=dict(group=_META, label=None))
+    #: each constraint's (value column, level column, label): what the plot draws
+    panels: tuple[tuple[str, str, str], ...] = field(default=(), repr=False,
+                                                     metadata=dict(group=_META, label=None))
 
     def to_dict(self) -> dict[str, Any]:
         """The row's columns of the groups that apply (the others' are left out), then its
@@ -86,13 +92,20 @@ class HistoryRow:
                 **self.extra}
 
 
+#: the names of the row's own fields (a constraint's column that is not one goes to ``extra``)
+ROW_FIELDS = frozenset(f.name for f in fields(HistoryRow))
+
 #: the "objective" group is always in the frame; its table column only for another objective
 ALWAYS = frozenset({"objective"})
 
 
 def frame(rows: list[HistoryRow]) -> pd.DataFrame:
-    """The rows as ``IPower.history_``: one column per field of the groups that apply."""
-    return pd.DataFrame([row.to_dict() for row in rows])
+    """The rows as ``IPower.history_``: one column per field of the groups that apply, and
+    in ``attrs["panels"]`` what the plot draws of the constraints (a CSV read back has its
+    columns only: :func:`ipower_cvx.plot.constraint_panels` finds them by name)."""
+    out = pd.DataFrame([row.to_dict() for row in rows])
+    out.attrs["panels"] = rows[0].panels if rows else ()
+    return out
 
 
 def table_columns(groups: frozenset[str], objective: str = "ips"
@@ -107,13 +120,14 @@ def table_columns(groups: frozenset[str], objective: str = "ips"
 
 def table_lines(row: HistoryRow, objective: str = "ips") -> list[str]:
     """The live table's line for ``row`` (after its header, for row 0)."""
-    columns = table_columns(row.groups, objective)
+    columns = table_columns(row.groups, objective) + [
+        (name, name[:12], max(9, min(len(name), 12)), ".5g") for name in row.shown]
     lines = []
     if row.iteration == 0:
         lines.append(" ".join(f"{label:>{width}}" for _, label, width, _ in columns))
     cells = []
     for name, _, width, fmt in columns:
-        value = getattr(row, name)
+        value = row.extra.get(name, _NAN) if name in row.shown else getattr(row, name)
         missing = isinstance(value, float) and math.isnan(value)
         cells.append(f"{'-':>{width}}" if missing else f"{value:>{width}{fmt}}")
     note = "" if row.accepted else "  (rejected: ESS under min_ess)"

@@ -20,10 +20,10 @@ import numpy as np
 
 from .bounds import AnchorState
 from .constraints import combine
-from .constraints import history_columns, infeasible
+from .constraints import columns_of, history_columns, infeasible, panels
 from .errors import SolverError
 from .estimators import Estimate
-from .history import HistoryRow
+from .history import ROW_FIELDS, HistoryRow
 from .objectives import doubly_robust, with_dr
 from .policies import GreedyPolicy, Policy
 from .trust import UNCAPPED as HOLDOUT_CAP
@@ -162,6 +162,12 @@ class OuterLoop:
     def run(self) -> LoopResult:
         fit, args = self.fit, self.fit.args
         self.groups = fit.history_groups(self.held_out)
+        #: the constraints' columns the table shows beside a budget's fields, and the plot's
+        #: panels of them
+        several = len(fit.constraints) > 1
+        self.shown = tuple(name for c in fit.constraints for name in columns_of(c, several)[:2]
+                           if name not in ROW_FIELDS)
+        self.panels = panels(fit.constraints)
         state = fit.estimator.at(fit.start.params, args.cap)
         baseline = (float(args.baseline) if args.baseline is not None
                     else args.cv * state.estimate.baseline)
@@ -238,7 +244,8 @@ class OuterLoop:
         budget's cost and multiplier, DR with a reward model, and the held-out estimates."""
         fit, cap = self.fit, self.fit.args.cap
         est, params = state.estimate, state.params
-        row = HistoryRow(iteration=t, status=status, groups=self.groups, ips=est.ips, ci_low=est.ci_low,
+        row = HistoryRow(iteration=t, status=status, groups=self.groups, shown=self.shown,
+                         panels=self.panels, ips=est.ips, ci_low=est.ci_low,
                          ci_high=est.ci_high, snips=est.snips, cv_estimate=est.cv, ess=est.ess,
                          max_weight=est.max_weight, param_norm=float(np.linalg.norm(params)),
                          objective=fit.goal.value(fit.estimator, state, cap, baseline))
@@ -246,10 +253,13 @@ class OuterLoop:
             row.surrogate, row.baseline = solution.value, baseline
             row.solve_seconds, row.solver_attempts = solution.solve_seconds, solution.attempts
             row.newton_decrement = solution.newton_decrement
-            if fit.constraints:
-                row.cost, row.dual, more = history_columns(fit.constraints, fit.estimator, state,
-                                                           cap, solution.duals)
-                row.extra.update(more)
+            if fit.constraints:  # each under the names it gives: a budget's are fields
+                for name, value in history_columns(fit.constraints, fit.estimator, state, cap,
+                                                   solution.duals).items():
+                    if name in ROW_FIELDS:
+                        setattr(row, name, value)
+                    else:
+                        row.extra[name] = value
         if fit.q is not None:
             row.dr, row.dr_ci_low, row.dr_ci_high = doubly_robust(
                 fit.estimator, fit.start.with_params(params), fit.q, cap, state.log_weights)

@@ -23,7 +23,7 @@ import pandas as pd
 from . import _memory, history
 from ._threads import Adaptive, blas_threads, fit_threads
 from .bounds import OffPolicyEstimator, RowwiseEstimator
-from .constraints import Budget, Constraint
+from .constraints import Budget, Constraint, column_names
 from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
 from .estimators import Estimate
@@ -302,7 +302,7 @@ class Prepared:
 
     def history_groups(self, held_out: HeldOut | None) -> frozenset[str]:
         """The history's optional columns that this fit has."""
-        groups = {history.BUDGET: bool(self.constraints),
+        groups = {history.BUDGET: "cost" in column_names(self.constraints),  # a budget's
                   history.REWARD_MODEL: self.q is not None,
                   history.HELD_OUT: held_out is not None,
                   history.HELD_OUT_DR: SELECTION in self.held_q,

@@ -1,6 +1,7 @@
 """A figure of a fit's history: every candidate form's estimates per iteration with their 95%
 intervals, the logging policy's value they are compared with, the selected (iteration, form) at
-its own value, the ESS from 0 and, with a budget, the cost against B (needs matplotlib)."""
+its own value, the ESS from 0 and, below, each constraint's value against its level, under its
+own label (a budget's cost against B; needs matplotlib)."""
 
 from __future__ import annotations
 
@@ -71,10 +72,10 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     except ImportError:
         raise MissingExtraError(f"plots need matplotlib: {install_hint('plot', 'matplotlib')}"
                                 ) from None
-    budget = "cost" in history and "budget" in history and history["budget"].notna().any()
+    drawn = constraint_panels(history)
     below: list = []
     if ax is None:
-        rows = 3 if budget else 2
+        rows = 2 + len(drawn)
         _, axes = plt.subplots(rows, 1, figsize=(7, 2.6 * rows + 1), sharex=True,
                                gridspec_kw={"height_ratios": [2] + [1] * (rows - 1)})
         ax, below = axes[0], list(axes[1:])
@@ -112,16 +113,32 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     ess.set_ylim(0, 1.05 * float(np.nanmax(np.concatenate(counts))) or 1.0)  # a count: from 0
     ess.set_ylabel("effective sample size")
     ess.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1))
-    if budget:
-        cost = below[1]
-        cost.plot(t, history["cost"], marker=".", color="tab:brown",
-                  label="train cost estimate (weights capped)")
-        level = float(history["budget"].dropna().iloc[-1])  # the start's row has none
-        cost.axhline(level, color="black", linestyle="--", label=f"budget B = {level:.4g}")
-        cost.set_ylabel("cost per rollout")
-        cost.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1))
+    for panel, (column, level_column, label) in zip(below[1:], drawn):
+        is_cost = column == "cost" or column.startswith("cost_")  # a budget's: as named before
+        panel.plot(t, history[column], marker=".", color="tab:brown",
+                   label="train cost estimate (weights capped)" if is_cost
+                   else f"train estimate of {label} (weights capped)")
+        level = float(history[level_column].dropna().iloc[-1])  # the start's row has none
+        panel.axhline(level, color="black", linestyle="--",
+                      label=f"budget B = {level:.4g}" if is_cost else f"level = {level:.4g}")
+        panel.set_ylabel("cost per rollout" if is_cost else label)
+        panel.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1))
     below[-1].set_xlabel("iteration")
     return ax
+
+
+def constraint_panels(history: pd.DataFrame) -> list[tuple[str, str, str]]:
+    """(value column, level column, label) of each constraint the history holds: as the fit
+    named them (``history.attrs["panels"]``), or, for a CSV read back, found by name: a
+    budget's ``cost`` beside ``budget``, and any ``NAME`` beside ``level_NAME``."""
+    named = [p for p in history.attrs.get("panels", ()) if p[0] in history and p[1] in history]
+    if named:
+        return [tuple(p) for p in named]  # type: ignore[misc]
+    found = [("cost", "budget", "cost per rollout")] if {"cost", "budget"} <= set(history) \
+        else []
+    found += [(c[len("level_"):], c, c[len("level_"):]) for c in history
+              if c.startswith("level_") and c[len("level_"):] in history]
+    return [p for p in found if history[p[1]].notna().any()]
 
 
 #: the columns a history must have to be drawn, and those that, present, must be numbers

@@ -48,7 +48,8 @@ when the weights are heavy-tailed (see docs/safety.md).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 from dataclasses import dataclass
 
 import numpy as np
@@ -230,9 +231,12 @@ class GateResult:
     delta: float
     value_lower: float
     logging_upper: float
-    #: per budget: (cost column, the cost's upper bound, B)
+    #: per constraint in the gate: (its name, its bound, its level: a budget's cost column,
+    #: the cost's upper bound, B)
     costs: tuple[tuple[str, float, float], ...] = ()
     n_rollouts: int = 0
+    #: per constraint: whether its bound met its level
+    met: tuple[bool, ...] = ()
 
     @property
     def cost_upper(self) -> float | None:
@@ -249,10 +253,9 @@ class GateResult:
         text = (f"{pct} lower bound on the new policy's value {self.value_lower:.5g} "
                 f"{'>' if self.value_lower > self.logging_upper else '<='} the logging policy's "
                 f"upper bound {self.logging_upper:.5g}")
-        for column, upper, level in self.costs:
-            named = "" if len(self.costs) == 1 else f" ('{column}')"
-            text += (f"; cost{named} upper bound {upper:.5g} "
-                     f"{'<=' if upper <= level else '>'} budget {level:.5g}")
+        for (name, bound, level), met in zip(self.costs, self.met):
+            text += (f"; '{name}' bound {bound:.5g} {'meets' if met else 'misses'} its level "
+                     f"{level:.5g}")
         return text + f" (safety data: {self.n_rollouts} rollouts)"
 
     def to_dict(self) -> dict:
@@ -263,24 +266,41 @@ class GateResult:
 
 
 def gate(candidate: Estimate, logging: Estimate, return_range: tuple[float, float],
-         cap: float, delta: float, costs: Sequence[tuple[str, Estimate, float]] = (),
+         cap: float, delta: float,
+         constraints: Sequence[tuple[str, Callable[[float], tuple[float, bool]], float]] = (),
          bound: str = "t") -> GateResult:
-    """Test one candidate once on the safety part (see the module's docstring); ``costs``
-    holds, per budget, (its column, the candidate's uncapped cost estimate, B)."""
-    share = delta / (2 + len(costs))
+    """Test one candidate once on the safety part (see the module's docstring);
+    ``constraints`` holds, per constraint in the gate, (its name, its check, its level): the
+    check takes the share of delta and gives (its bound, whether the level is met), as
+    :func:`gate_check` does."""
+    share = delta / (2 + len(constraints))
     low, high = return_range
     lower = value_lower_bound(candidate, low, high, cap, share, bound)
     upper = logging_upper_bound(logging, low, high, share, bound)
-    bounds = tuple((column, cost_upper_bound(est, share), level) for column, est, level in costs)
-    passed = lower > upper and all(u <= level for _, u, level in bounds)
+    results = [check(share) for _, check, _ in constraints]
+    passed = lower > upper and all(ok for _, ok in results)
     return GateResult(passed=bool(passed), delta=delta, value_lower=lower, logging_upper=upper,
-                      costs=bounds, n_rollouts=candidate.n_rollouts)
+                      costs=tuple((name, bound_, level) for (name, _, level), (bound_, _)
+                                  in zip(constraints, results)),
+                      n_rollouts=candidate.n_rollouts, met=tuple(ok for _, ok in results))
 
 
 #: the weight cap of the gate's lower bound when the fit has none (the bound needs one)
 GATE_CAP = 20.0
 #: held-out estimates are uncapped (unbiased); this only keeps e^700 weights from overflowing
 UNCAPPED = 1e300
+
+
+def gate_check(constraint: Any, estimate: Estimate, delta: float) -> tuple[float, bool]:
+    """A constraint's one-sided 1 - delta bound on the safety part, and whether it meets the
+    constraint's level: its own ``gate_bound``, else (a budget's) the upper Student-t bound at
+    or under ``level``."""
+    own = getattr(constraint, "gate_bound", None)
+    if callable(own):
+        bound, ok = own(estimate, delta)
+        return float(bound), bool(ok)
+    bound = cost_upper_bound(estimate, delta)
+    return bound, bound <= float(constraint.level)
 
 
 def deploy_gate(safety, policy, args, budgets: Sequence, parts: tuple) -> GateResult:
@@ -290,7 +310,7 @@ def deploy_gate(safety, policy, args, budgets: Sequence, parts: tuple) -> GateRe
     low = min(p.return_range[0] for p in parts)
     high = max(p.return_range[1] for p in parts)
     cap = args.cap if args.cap is not None else GATE_CAP
-    costs = [(c.name, est, c.level) for c in budgets
-             if (est := c.gate_estimate(safety, policy)) is not None]
+    checks = [(c.name, lambda share, c=c, est=est: gate_check(c, est, share), c.level)
+              for c in budgets if (est := c.gate_estimate(safety, policy)) is not None]
     return gate(safety.estimate_of(policy, cap), safety.logging_estimate(UNCAPPED),
-                (low, high), cap, args.safety, costs, args.safety_bound)
+                (low, high), cap, args.safety, checks, args.safety_bound)

@@ -16,7 +16,9 @@ import pandas as pd
 import pytest
 
 from conftest import make_logs
-from ipower_cvx import IPower, ParameterError, SolverError, cli, load_policy, register_family
+from ipower_cvx import (Budget, IPower, LoggedData, ParameterError, SolverError, cli, load_policy,
+                        register_family)
+from ipower_cvx.bounds import OffPolicyEstimator
 from ipower_cvx.constraints import AffineConstraint
 from ipower_cvx.estimators import importance_weights
 from ipower_cvx.extend import register_objective
@@ -201,8 +203,11 @@ def test_a_constraint_defined_here_fits_end_to_end(strategy):
     cp.Problem(cp.Maximize(objective), [theta[j] <= level]).solve(solver="CLARABEL")
     np.testing.assert_allclose(opt.policy_.params, theta.value, rtol=1e-5, atol=1e-6)
     assert opt.policy_.params[j] == pytest.approx(level, rel=1e-7)
-    assert opt.history_["cost"].iloc[-1] == pytest.approx(level, rel=1e-7)
-    assert opt.history_["dual"].iloc[-1] > 0  # binding
+    # under the names the constraint gives by default: its value, multiplier and level
+    assert opt.history_[f"theta_{j}"].iloc[-1] == pytest.approx(level, rel=1e-7)
+    assert opt.history_[f"dual_theta_{j}"].iloc[-1] > 0  # binding
+    assert opt.history_[f"level_theta_{j}"].iloc[-1] == level
+    assert "cost" not in opt.history_  # no budget, no cost column
 
 
 # ------------------------------------------------------------------ a family registered late
@@ -405,3 +410,136 @@ def test_several_constraints_of_a_users_kind_fail_as_one_typed_error():
     error = infeasible((ParamCap(0, 1.0), ParamCap(1, 2.0)), None, 3)
     assert isinstance(error, SolverError) and error.status == "infeasible"
     assert "theta_0<=1, theta_1<=2" in str(error) and "iteration 3" in str(error)
+
+
+# ------------------------------------------------------------------ a constraint that is no cost
+@dataclass(frozen=True)
+class ActionShareFloor:
+    """The estimated share of the (one-step) rollouts on which the policy plays ``action``,
+    s(theta) = (1/N) sum_i m_i 1{a_i = action} w_i(theta), held at or above ``level`` (an item
+    kept in view): no cost column, its own history columns and plot label. Linearised at each
+    anchor nu: s(nu) + g . (theta - nu) >= level, g = (1/N) sum_i m_i 1{a_i = action} w_i(nu)
+    grad l_i(nu), an affine row both strategies keep exact."""
+
+    action: int
+    level: float
+    conservative = False
+
+    @property
+    def name(self):
+        return f"share_{self.action}"
+
+    @property
+    def label(self):
+        return f"share of action {self.action}"
+
+    def history_columns(self, several):
+        return self.name, f"dual_{self.name}", f"level_{self.name}"
+
+    def resolved(self, estimator):
+        return self
+
+    def _terms(self, estimator, state, cap):
+        w = importance_weights(estimator.log_weights_of(state), cap)
+        hit = estimator.actions.astype(int) == self.action
+        return estimator.counts * hit * w / estimator.n_logged
+
+    def value(self, estimator, state, cap):
+        return float(self._terms(estimator, state, cap).sum())
+
+    def at(self, estimator, state, cap):
+        k = self._terms(estimator, state, cap)
+        _, g, _ = estimator.source.weighted_loglik(estimator.policy.with_params(state.params),
+                                                   k, order=1)
+        # -g . theta <= -(level - s(nu) + g . nu)
+        return AffineConstraint(-g[None, :], np.array([-(self.level - k.sum()
+                                                         + g @ state.params)]))
+
+    def infeasible(self, estimator, t):
+        return SolverError(f"share of action {self.action} >= {self.level} cannot be met",
+                           "infeasible", "lower the floor")
+
+    def support(self, estimator):
+        return "any share the logged actions reach"
+
+    def gate_estimate(self, safety, policy):
+        return None  # the gate holds the value alone here
+
+    def describe(self):
+        return f"share_{self.action}>={self.level:g}"
+
+
+@pytest.mark.parametrize("strategy", ["exact", "model"])
+def test_a_floor_on_an_actions_share_binds_with_its_own_columns(strategy, sample_path,
+                                                                 tmp_path):
+    from ipower_cvx.plot import constraint_panels, plot_history, read_history
+
+    pytest.importorskip("matplotlib")
+    data = LoggedData.from_parquet(sample_path)
+    common = dict(policy="softmax", iterations=1, cap=None, cv=0.0, l2=1e-3, strategy=strategy)
+    free = IPower(**common).fit(data)
+    action = 2
+    def share(policy):  # the estimated share, recomputed from the policy alone
+        estimator = OffPolicyEstimator(data, policy)
+        return ActionShareFloor(action, 0.0).value(estimator, estimator.at(policy.params, None),
+                                                   None)
+
+    free_share = share(free.policy_)
+    floor = free_share + 0.05  # above the free optimum's share: it binds
+
+    def step(level):
+        return IPower(constraints=[ActionShareFloor(action, level)], **common).fit(data)
+
+    opt = step(floor)
+    history = opt.history_
+    # its own columns: the share met at the floor, its multiplier, its level; no cost
+    assert history[f"share_{action}"].iloc[-1] == pytest.approx(share(opt.policy_), rel=1e-9)
+    assert history[f"level_share_{action}"].iloc[-1] == floor
+    dual = history[f"dual_share_{action}"].iloc[-1]
+    assert dual > 0 and "cost" not in history
+    # the linearised row is met at the step (exact at the anchor, theta = 0 here, to first
+    # order beyond): the share moved from the free optimum's towards the floor
+    assert history[f"share_{action}"].iloc[-1] > free_share
+    # the multiplier is the derivative of the step's optimum in the floor: -d S* / d level
+    h = 1e-4
+    slope = (step(floor + h).history_["surrogate"].iloc[-1]
+             - step(floor - h).history_["surrogate"].iloc[-1]) / (2 * h)
+    assert -slope == pytest.approx(dual, rel=2e-3)
+    # the plot draws it under its own label, from the fit and from the CSV read back
+    ax = plot_history(history)
+    panel = ax.figure.axes[2]
+    assert panel.get_ylabel() == f"share of action {action}"
+    history.to_csv(tmp_path / "h.csv", index=False)
+    assert constraint_panels(read_history(tmp_path / "h.csv")) == [
+        (f"share_{action}", f"level_share_{action}", f"share_{action}")]
+
+
+
+def test_a_constraint_may_bring_its_own_gate_bound():
+    """The gate asks each constraint for its bound (trust.gate_check): a floor's is a lower
+    bound at or above its level; without one, a budget's upper Student-t bound at or under it,
+    both against scipy's t quantile."""
+    from scipy import stats
+
+    from ipower_cvx.estimators import estimate
+    from ipower_cvx.trust import gate_check
+
+    values = np.random.default_rng(0).random(200)
+    est = estimate(values, np.zeros(200))  # weights 1: the mean and its sd
+    half = stats.t.ppf(1 - 0.05, 199) * values.std(ddof=1) / np.sqrt(200)
+
+    class Floor:
+        level = 0.45
+
+        def gate_bound(self, estimate, delta):
+            lower = estimate.ips - stats.t.ppf(1 - delta, estimate.n_rollouts - 1) * \
+                estimate.y_sd / np.sqrt(estimate.n_rollouts)
+            return lower, lower >= self.level
+
+    bound, ok = gate_check(Floor(), est, 0.05)
+    assert bound == pytest.approx(values.mean() - half, rel=1e-12)
+    assert ok == (values.mean() - half >= 0.45)
+    budget = Budget("cost", level=0.55)
+    bound, ok = gate_check(budget, est, 0.05)
+    assert bound == pytest.approx(values.mean() + half, rel=1e-12)
+    assert ok == (values.mean() + half <= 0.55)

@@ -86,3 +86,19 @@ def test_the_graph_is_read():
 def test_no_module_imports_itself_through_others():
     cycle = _cycle(import_graph())
     assert cycle is None, " -> ".join(cycle or [])
+
+
+def test_no_module_outside_the_families_tests_for_a_concrete_family():
+    """What the package asks of a policy is a method of its family (docs/design.md, "How to
+    extend"): outside policies/, no isinstance on a concrete family or the greedy wrapper."""
+    concrete = ("GaussianPolicy", "GreedyPolicy", "LogisticPolicy", "SoftmaxPolicy")
+    found = []
+    for path in PACKAGE.rglob("*.py"):
+        if "policies" in path.relative_to(PACKAGE).parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Call) and getattr(node.func, "id", None) == "isinstance"
+                    and len(node.args) == 2
+                    and any(name in ast.unparse(node.args[1]) for name in concrete)):
+                found.append(f"{path.relative_to(PACKAGE)}:{node.lineno}")
+    assert not found, found

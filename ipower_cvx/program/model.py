@@ -16,8 +16,7 @@ from ..bounds import Surrogate
 from ..constraints import AffineConstraint
 from ..errors import ParameterError, SolverError
 from .solves import INFEASIBLE_ADVICE, InnerSolution, attempts, failure, solve_in_turn
-from .verify import (NEWTON_REGION, NOISE_FLOOR, active, affine_duals, at_noise_floor, polish,
-                     violation)
+from .verify import (NEWTON_REGION, NOISE_FLOOR, active, at_noise_floor, violation)
 
 #: relative predicted increase (of L / scale) under which the trust-region iteration has converged
 MODEL_TOL = 1e-20
@@ -425,18 +424,18 @@ class _TrustRegion:
         surrogate, constraint = self.surrogate, self.constraint
         duals = None
         if constraint is not None:
-            rows = active(constraint, params)
-            if rows is not None:
+            if active(constraint, params) is not None:
                 # at a binding constraint the gradient does not vanish and the model's last
-                # steps are at the solver's tolerance: finish as the exact strategy does,
-                # with Newton steps in the constraint's null space on the exact surrogate
-                polished = polish(surrogate, params, rows)
-                if polished is None:
+                # steps are at the solver's tolerance: finish as the exact strategy does, by
+                # the constraint's own verification (Newton steps in its null space on the
+                # exact surrogate, the multipliers from the KKT conditions)
+                checked = constraint.verify(surrogate, params)
+                if checked is None:
                     raise SolverError("the model strategy's constrained optimum could not be "
                                       "verified", status, "Try --strategy exact")
-                params, value = polished[0], polished[1] - surrogate.constant
-                grad = surrogate.gradient(params)
-            duals = affine_duals(grad, constraint, params)
+                params, value, duals = checked[0], checked[1] - surrogate.constant, checked[4]
+            else:
+                duals = constraint.duals(grad, params)
         return InnerSolution(params=params, value=surrogate.constant + value, status=status,
                              attempts=solves, newton_decrement=predicted / self.scale,
                              polish_steps=steps,
