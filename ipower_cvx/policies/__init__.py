@@ -21,14 +21,16 @@ concave.
 
 from __future__ import annotations
 
-from .base import (FORMAT, SIGMA_RANGE, VERSION, DiscretePolicy, Policy,
-                   discrete)
+from . import files
+from .base import FORMAT, SIGMA_RANGE, VERSION, DiscretePolicy, Policy, discrete
+from .files import MAX_POLICY_BYTES, load_policy, policy_from_dict
 from .gaussian import GaussianPolicy
 from .greedy import GreedyPolicy
 from .logistic import LogisticPolicy
-from .files import MAX_POLICY_BYTES, load_policy, policy_from_dict
 from .registry import FAMILIES
 from .softmax import SoftmaxPolicy
+
+Policy._files = files  # Policy.load and Policy.from_dict read through it (see base.Policy)
 
 __all__ = ["FAMILIES", "FORMAT", "MAX_POLICY_BYTES", "SIGMA_RANGE", "VERSION", "DiscretePolicy",
            "GaussianPolicy", "GreedyPolicy", "LogisticPolicy", "Policy", "SoftmaxPolicy",

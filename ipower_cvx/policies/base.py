@@ -439,9 +439,23 @@ class Policy(ABC):
         return json.dumps(self.to_dict(), indent=2) + "\n"
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the policy as JSON, atomically (:func:`~ipower_cvx.policies.load_policy`
-        reads it back)."""
+        """Write the policy as JSON, atomically (:meth:`load` reads it back)."""
         write_text(path, self.to_json())
+
+    #: the policy-file reader (:mod:`ipower_cvx.policies.files`), set by the package once the
+    #: registry exists: the reader needs every family, which this module must not import
+    _files: ClassVar[Any]
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> Policy:
+        """Read a policy file of any family (:func:`~ipower_cvx.policies.load_policy`)."""
+        return Policy._files.load_policy(path)
+
+    @staticmethod
+    def from_dict(spec: Any) -> Policy:
+        """Rebuild any family from :meth:`to_dict`'s form
+        (:func:`~ipower_cvx.policies.policy_from_dict`)."""
+        return Policy._files.policy_from_dict(spec)
 
     def _check_theta_shape(self, theta: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         theta = np.array(theta, dtype=np.float64)
