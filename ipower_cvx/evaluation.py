@@ -16,7 +16,7 @@ from .logs import LoggedData
 from .objectives import doubly_robust, with_dr
 from .policies import Policy
 from .reward_models import QTable, reward_values
-from .trust import SELECTION, TRAIN, Split
+from .split import SELECTION, TRAIN, Split
 
 
 def evaluate(policy: Policy, logs: LoggedData | Any | str | os.PathLike, cap: float | None = None,

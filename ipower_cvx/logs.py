@@ -543,7 +543,7 @@ class LoggedData:
     rollout_ids: np.ndarray
     starts: np.ndarray
     source_rows: np.ndarray
-    #: per rollout, the value of the holdout column, when one was read (see trust.Split)
+    #: per rollout, the value of the holdout column, when one was read (see split.Split)
     marked: np.ndarray | None = None
     #: the names of the cost columns (``costs``' columns), empty without costs
     cost_columns: tuple[str, ...] = ()

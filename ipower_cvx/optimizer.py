@@ -36,7 +36,9 @@ from .params import PARAMS, check_all, numpydoc
 from .policies import FAMILIES, MAX_POLICY_BYTES, GreedyPolicy, Policy
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .reward_models import QTable, QValues, reward_values
-from .trust import SAFETY, SELECTION, TRAIN, Split, choose, deploy_gate, part_of
+from .selection import choose
+from .split import SAFETY, SELECTION, TRAIN, Split, part_of
+from .trust import deploy_gate
 
 _log = logging.getLogger("ipower_cvx.optimizer")
 

@@ -350,7 +350,7 @@ def policy_review(policy, logs_name: str, data, cap: float | None = None,
     figures."""
     from .bounds import OffPolicyEstimator
     from .evaluation import gain, held_out_part
-    from .trust import Split
+    from .split import Split
 
     part, name = None, "the rollouts"
     if holdout is not None or holdout_column is not None:

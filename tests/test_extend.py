@@ -25,7 +25,7 @@ from ipower_cvx.extend import register_objective
 from ipower_cvx.objectives import OBJECTIVES, Objective, VariancePenalised
 from ipower_cvx.params import PARAMS
 from ipower_cvx.policies import FAMILIES, DiscretePolicy
-from ipower_cvx.trust import SELECTION, Split
+from ipower_cvx.split import SELECTION, Split
 
 
 # ------------------------------------------------------------------ a toy family

@@ -202,7 +202,7 @@ def test_seeds_are_whole_numbers_in_0_to_2_to_the_64(seed, sample_path, tmp_path
 
 
 def test_the_largest_seed_is_taken(sample_path):
-    from ipower_cvx.trust import TRAIN, Split
+    from ipower_cvx.split import TRAIN, Split
 
     data = LoggedData.from_parquet(sample_path)
     seed = 2 ** 64 - 1

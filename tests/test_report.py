@@ -169,7 +169,7 @@ def _paired_gain(policy_file, held) -> tuple[float, float, float, int]:
 
 
 def _held_out_rows(fraction: float, seed: int) -> np.ndarray:
-    from ipower_cvx.trust import SELECTION, Split
+    from ipower_cvx.split import SELECTION, Split
 
     rows = len(pd.read_parquet(SAMPLE, columns=["action"]))
     return Split(holdout=fraction, seed=seed).parts(np.arange(rows)) == SELECTION

@@ -16,8 +16,8 @@ from scipy import stats
 from ipower_cvx import IPower, LoggedData
 from ipower_cvx.estimators import estimate
 from ipower_cvx.simulators.bandit import BanditSimulator
-from ipower_cvx.trust import (SAFETY, SELECTION, TRAIN, Split, bernstein_lower,
-                              logging_upper_bound, value_lower_bound)
+from ipower_cvx.split import SAFETY, SELECTION, TRAIN, Split
+from ipower_cvx.trust import bernstein_lower, logging_upper_bound, value_lower_bound
 
 
 def _rollout_logs(n_rollouts=400, seed=0) -> pd.DataFrame:

@@ -14,7 +14,7 @@ from ..errors import LogValidationError, ParameterError
 from ..logs import LoggedData
 from ..policies import Policy
 from ..pooling import Pool, add_round_sums, ess_table, round_sums
-from ..trust import Part
+from ..split import Part
 
 #: steps per piece for the in-memory and streamed back ends
 BATCH_ROWS = 1 << 18

@@ -10,7 +10,7 @@ import pandas as pd
 
 from ..errors import LogValidationError
 from ..logs import LoggedData
-from ..trust import Part
+from ..split import Part
 from .base import BATCH_ROWS, Chunk, DataSource, RolloutTotals, _apply
 
 

@@ -19,7 +19,7 @@ from ..logs import (LoggedData, arrow_steps, integer_storage,
                     refuse_repeated_pairs, schema_columns, schema_names)
 from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
 from ..pooling import Pool
-from ..trust import Part
+from ..split import Part
 from ..features import Encoding, Features, added_levels, is_sparse, levels_in, note_unseen
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
                    _chunk_summary, _chunk_totals, _whole_input)
