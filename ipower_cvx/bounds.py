@@ -208,6 +208,22 @@ class Surrogate(_Bound):
         return out
 
 
+@dataclass(frozen=True)
+class BoundSettings:
+    """How an objective's bound is built at each anchor: the weights' ``cap`` (None: the
+    exact bound), the control variate as a fraction ``cv`` of b* or a fixed ``baseline``, and
+    the ridge ``l2``."""
+
+    cap: float | None
+    cv: float = 0.0
+    baseline: float | None = None
+    l2: float = 0.0
+
+    def of_estimator(self) -> dict[str, Any]:
+        """The keywords :meth:`OffPolicyEstimator.surrogate` takes."""
+        return dict(cap=self.cap, cv=self.cv, baseline=self.baseline, l2=self.l2)
+
+
 @dataclass(frozen=True, eq=False)
 class AnchorState:
     """What one pass at theta tells the outer loop: the estimates, and (for an objective that

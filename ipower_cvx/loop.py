@@ -177,8 +177,7 @@ class OuterLoop:
         self._emit(rows[0])
         reason = f"reached iterations = {args.iterations}"
         for t in range(1, args.iterations + 1):
-            surrogate = fit.goal.surrogate(fit.estimator, state, cap=args.cap, cv=args.cv,
-                                           baseline=args.baseline, l2=args.l2)
+            surrogate = fit.goal.surrogate(fit.estimator, state, args.bound)
             solution = self._solve(surrogate, state, t)
             if not fit.constraints:
                 solution = self._reanchored(surrogate, solution, state, t)
@@ -225,8 +224,7 @@ class OuterLoop:
         fit, args = self.fit, self.fit.args
         for _ in range(REANCHOR_MAX):
             again = fit.goal.reanchored(fit.estimator, state, surrogate, solution.params,
-                                        cap=args.cap, cv=args.cv, baseline=args.baseline,
-                                        l2=args.l2)
+                                        args.bound)
             if again is None:
                 return solution
             start = again.value(solution.params)

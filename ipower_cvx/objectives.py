@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .bounds import AnchorState, OffPolicyEstimator, Surrogate
+from .bounds import AnchorState, BoundSettings, OffPolicyEstimator, Surrogate
 from .errors import ParameterError
 from .estimators import Estimate, _t_quantile, importance_weights
 from .policies import Policy, discrete
@@ -121,13 +121,14 @@ class Objective(ABC):
         """The objective at the iterate of ``state``."""
 
     @abstractmethod
-    def surrogate(self, estimator: OffPolicyEstimator, state: AnchorState, *, cap: float | None,
-                  cv: float, baseline: float | None, l2: float) -> Surrogate:
-        """Its concave lower bound at the iterate of ``state``, tight there."""
+    def surrogate(self, estimator: OffPolicyEstimator, state: AnchorState,
+                  bound: BoundSettings) -> Surrogate:
+        """Its concave lower bound at the iterate of ``state``, tight there, built as ``bound``
+        says (cap, control variate, ridge)."""
 
     def reanchored(self, estimator: OffPolicyEstimator, state: AnchorState,
-                   surrogate: Surrogate, params: np.ndarray, *, cap: float | None, cv: float,
-                   baseline: float | None, l2: float) -> Surrogate | None:
+                   surrogate: Surrogate, params: np.ndarray,
+                   bound: BoundSettings) -> Surrogate | None:
         """The bound at the same anchor ``state`` with the parts that need no importance
         weight re-anchored at ``params`` (None: nothing to re-anchor). See
         :meth:`DoublyRobust.reanchored`."""
@@ -147,9 +148,8 @@ class IPS(Objective):
     def value(self, estimator, state, cap, baseline):
         return self.penalised(estimator, state, cap, baseline)
 
-    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
-        return estimator.surrogate(state.params, cap=cap, cv=cv, baseline=baseline, l2=l2,
-                                   state=state)
+    def surrogate(self, estimator, state, bound):
+        return estimator.surrogate(state.params, **bound.of_estimator(), state=state)
 
 
 class SNIPS(Objective):
@@ -160,9 +160,9 @@ class SNIPS(Objective):
     def value(self, estimator, state, cap, baseline):
         return float(state.estimate.snips)
 
-    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
-        return estimator.surrogate(state.params, cap=cap, baseline=state.estimate.snips, l2=l2,
-                                   state=state)
+    def surrogate(self, estimator, state, bound):
+        return estimator.surrogate(state.params, cap=bound.cap, baseline=state.estimate.snips,
+                                   l2=bound.l2, state=state)
 
 
 @dataclass(frozen=True)
@@ -195,7 +195,7 @@ class DoublyRobust(Objective):
         policy = estimator.policy.with_params(state.params)
         return doubly_robust(estimator, policy, self._q(), cap, estimator.log_weights_of(state))[0]
 
-    def reanchored(self, estimator, state, surrogate, params, *, cap, cv, baseline, l2):
+    def reanchored(self, estimator, state, surrogate, params, bound):
         """The direct term sum_a pi_theta(a | x) q(x, a) needs no importance weight: its
         minorant is re-anchored at ``params`` (mu) while the logged rows' terms stay anchored at
         nu (``state``). Each such bound lies below f = (the logged terms' bound at nu) + (the
@@ -204,11 +204,11 @@ class DoublyRobust(Objective):
         cut short by a direct term bounded at nu alone (docs/design.md)."""
         if isinstance(self._q(), ContinuousQ):
             return None  # (its virtual actions are draws from pi_nu)
-        return self.surrogate(estimator, state, cap=cap, cv=cv, baseline=baseline, l2=l2,
-                              direct_at=params, exp_grad=surrogate.exp_grad)
+        return self.surrogate(estimator, state, bound, direct_at=params,
+                              exp_grad=surrogate.exp_grad)
 
-    def surrogate(self, estimator, state, *, cap, cv, baseline, l2, direct_at=None,
-                  exp_grad=None):
+    def surrogate(self, estimator, state, bound, direct_at=None, exp_grad=None):
+        cap, l2 = bound.cap, bound.l2  # its control variate is q's: no cv, no baseline
         anchor, n, m = state.params, estimator.n_logged, estimator.counts
         policy = estimator.policy.with_params(anchor)
         w = importance_weights(estimator.log_weights_of(state), cap)
@@ -284,8 +284,9 @@ class VariancePenalised(Objective):
         return float(baseline + mean - self.variance_penalty
                      * np.sqrt(max(second - mean ** 2, 0.0) / estimator.n_logged))
 
-    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
-        b = float(baseline) if baseline is not None else cv * state.estimate.baseline
+    def surrogate(self, estimator, state, bound):
+        cap, baseline, l2 = bound.cap, bound.baseline, bound.l2
+        b = float(baseline) if baseline is not None else bound.cv * state.estimate.baseline
         n = estimator.n_logged
         x = _centred(estimator, state, cap, b)
         mean, second = _moments(x, estimator)

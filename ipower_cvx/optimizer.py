@@ -13,7 +13,6 @@ import inspect
 import logging
 import os
 from dataclasses import dataclass
-from types import SimpleNamespace
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -55,6 +54,11 @@ SAFETY_HOLDOUT = 0.5
 #: the scores, probabilities and weighted-gradient factors (measured with tracemalloc on
 #: softmax passes, K = 40 to 1,000: 3 for a log-likelihood, 6 for the Hessian's blocks)
 PASS_FLOATS_PER_OUTPUT = 6
+
+
+#: the checked parameters (:meth:`IPower.check_params`), a frozen dataclass generated from the
+#: parameter table
+Settings = Any
 
 
 def _same(a, b) -> bool:
@@ -148,10 +152,11 @@ class IPower:
                    if k != "callback" and not _same(v, PARAMS[k].default)}
         return f"IPower({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
 
-    def check_params(self) -> SimpleNamespace:
-        """Check every argument alone and together (:mod:`ipower_cvx.params`); the checked
-        values (whole numbers as int, the others as float) are the ones fit uses."""
-        return SimpleNamespace(**check_all(self.get_params()))
+    def check_params(self) -> Any:
+        """Check every argument alone and together (:mod:`ipower_cvx.params`): the checked
+        values (whole numbers as int, the others as float) that fit uses, as one frozen
+        ``Settings`` object of the table's fields (``.bound``: the bound's four)."""
+        return PARAMS.settings(check_all(self.get_params()))
 
     # ---------------------------------------------------------------- the fit
     def fit(self, data: LoggedData | DataSource) -> IPower:
@@ -169,7 +174,7 @@ class IPower:
             self._fit(args, fit, Adaptive(limit) if auto else None)
         return self
 
-    def _fit(self, args: SimpleNamespace, fit: Prepared, adaptive: Adaptive | None) -> None:
+    def _fit(self, args: Settings, fit: Prepared, adaptive: Adaptive | None) -> None:
         self.strategy_, self.n_rows_ = fit.strategy, fit.source.n_rollouts
         self.split_ = _split(args)
         self.constraints_ = fit.constraints
@@ -271,7 +276,7 @@ class Prepared:
     """A fit ready for the outer loop: the checked arguments and everything built from them
     and the data, once."""
 
-    args: SimpleNamespace
+    args: Settings
     source: DataSource  # the loop's pass back end: the training part, identical rows merged
     train: DataSource  # the training part as logged
     held: dict[int, DataSource]  # the held-out parts by code (SELECTION, SAFETY)
@@ -312,7 +317,7 @@ class Prepared:
         return frozenset(name for name, present in groups.items() if present)
 
 
-def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
+def prepare(args: Settings, data: LoggedData | DataSource) -> Prepared:
     """Everything the loop needs, checked before its first pass."""
     split = _split(args)
     train, whole, held = _parts(args, data, split)
@@ -338,7 +343,7 @@ def prepare(args: SimpleNamespace, data: LoggedData | DataSource) -> Prepared:
 ROWWISE_FLOATS = 1 << 22
 
 
-def estimator_of(args: SimpleNamespace, source: DataSource, start: Policy,
+def estimator_of(args: Settings, source: DataSource, start: Policy,
                  strategy: str | None = None):
     """The importance-sampled estimator of ``source``: a streamed or distributed one-step log
     is kept row by row, nothing of its length on the driver (a budget needs the per-rollout
@@ -358,7 +363,7 @@ def _sparse(policy: Policy) -> bool:
     return isinstance(policy.features, Features) and policy.features.sparse
 
 
-def _split(args: SimpleNamespace) -> Split | None:
+def _split(args: Settings) -> Split | None:
     if args.holdout is None and args.holdout_column is None and args.safety is None:
         return None
     fraction = args.holdout
@@ -368,7 +373,7 @@ def _split(args: SimpleNamespace) -> Split | None:
                  safety=args.safety is not None)
 
 
-def _parts(args: SimpleNamespace, data: LoggedData | DataSource, split: Split | None
+def _parts(args: Settings, data: LoggedData | DataSource, split: Split | None
            ) -> tuple[DataSource, DataSource, dict[int, DataSource]]:
     """The training part as logged, the whole log as logged (for checks and messages that
     count rows), and the held-out parts by code."""
@@ -385,7 +390,7 @@ def _parts(args: SimpleNamespace, data: LoggedData | DataSource, split: Split | 
     return train, whole, held
 
 
-def _merged(args: SimpleNamespace, train: DataSource) -> DataSource:
+def _merged(args: Settings, train: DataSource) -> DataSource:
     """The loop's pass back end: the training part, in memory its bandit rows repeated
     merged."""
     # precomputed q columns belong to input rows: identical rows may carry different q
@@ -394,7 +399,7 @@ def _merged(args: SimpleNamespace, train: DataSource) -> DataSource:
     return InMemory(*merged) if merged is not None else train
 
 
-def open_logs(data: Any, args: SimpleNamespace, *, features: Sequence[str] | None = None,
+def open_logs(data: Any, args: Settings, *, features: Sequence[str] | None = None,
               stream: bool = False, notify: Callable[[str], None] | None = None,
               cost_column: str = "cost", **where: Any) -> DataSource:
     """fit's front door, and the command line's: a LoggedData or any DataSource as they are; a
@@ -442,7 +447,7 @@ def open_logs(data: Any, args: SimpleNamespace, *, features: Sequence[str] | Non
                          f"Table or a path to Parquet logs, not {type(data).__name__}")
 
 
-def _start(args: SimpleNamespace, source: DataSource, train: DataSource) -> Policy:
+def _start(args: Settings, source: DataSource, train: DataSource) -> Policy:
     """The starting policy: ``init``, or the family's default, checked on the whole log as
     logged (messages count its rows, before merging), with starting values from ``train``."""
     init = args.init
@@ -471,7 +476,7 @@ def _start(args: SimpleNamespace, source: DataSource, train: DataSource) -> Poli
     return init
 
 
-def _goal(args: SimpleNamespace, source: DataSource, start: Policy,
+def _goal(args: Settings, source: DataSource, start: Policy,
           held: dict[int, DataSource]) -> tuple[Objective, QValues | None, dict[int, QValues]]:
     """The objective maximised; with a reward model, q on the training rows (cross-fitted)
     and on each held-out part (from the model fitted on the training rows, which never
@@ -487,7 +492,7 @@ def _goal(args: SimpleNamespace, source: DataSource, start: Policy,
     return args.objective.with_reward_model(q), q, dict(zip(held, held_q))
 
 
-def _resolve_strategy(args: SimpleNamespace, source: DataSource, start: Policy) -> str:
+def _resolve_strategy(args: Settings, source: DataSource, start: Policy) -> str:
     conservative = any(b.conservative for b in args.constraints)
     if args.strategy == "exact" and not source.in_memory:
         raise ParameterError("strategy = 'exact' needs the log in memory: use 'model' (or "
@@ -508,7 +513,7 @@ def _resolve_strategy(args: SimpleNamespace, source: DataSource, start: Policy) 
     return "exact" if source.in_memory and small else "model"
 
 
-def _solve(strategy: str, args: SimpleNamespace, surrogate, constraint):
+def _solve(strategy: str, args: Settings, surrogate, constraint):
     """One inner step by the chosen strategy; under "auto", a step the exact program fails
     (an inaccurate or unverified optimum) is taken by the model strategy instead, which
     reaches the same optimum by other means (an infeasible budget stays an error)."""
@@ -538,7 +543,7 @@ def _check_pass_memory(policy: Policy, source: DataSource) -> None:
             "number the actions 0..K-1 (K = --n-actions), or use smaller pieces (--batch-rows)")
 
 
-def _check_memory(args: SimpleNamespace, strategy: str, start: Policy, estimator) -> None:
+def _check_memory(args: Settings, strategy: str, start: Policy, estimator) -> None:
     """Refuse, before the first pass, a parameter count whose inner steps cannot be held."""
     available = _memory.available_bytes()
     if strategy == "exact":

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from functools import lru_cache
 from types import SimpleNamespace
 from typing import Any
@@ -343,9 +343,31 @@ class _Table(Mapping[str, Param]):
     def __len__(self) -> int:
         return len(self._current())
 
+    def settings(self, values: dict[str, Any]) -> Any:
+        """The checked values as one frozen :class:`Settings` object of the table's current
+        fields (a registered family's or objective's among them)."""
+        table = self._current()
+        if getattr(self, "_settings_key", None) != self._key:
+            self._settings = make_dataclass(
+                "Settings", [(name, Any, field(default=p.default)) for name, p in table.items()],
+                bases=(_SettingsBase,), frozen=True)
+            self._settings_key = self._key
+        return self._settings(**values)
+
+
+class _SettingsBase:
+    """What every generated ``Settings`` class adds to the table's fields."""
+
+    @property
+    def bound(self) -> Any:
+        """The bound's four settings (:class:`~ipower_cvx.bounds.BoundSettings`)."""
+        from .bounds import BoundSettings
+
+        return BoundSettings(self.cap, self.cv, self.baseline, self.l2)  # type: ignore[attr-defined]
+
 
 #: the parameters, in the constructor's order
-PARAMS: Mapping[str, Param] = _Table()
+PARAMS = _Table()
 
 
 def check_all(values: dict[str, Any]) -> dict[str, Any]:

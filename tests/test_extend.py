@@ -112,11 +112,11 @@ class HalfIPS(Objective):
     def value(self, estimator, state, cap, baseline):
         return 0.5 * state.estimate.ips
 
-    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
-        w = importance_weights(estimator.log_weights_of(state), cap)
+    def surrogate(self, estimator, state, bound):
+        w = importance_weights(estimator.log_weights_of(state), bound.cap)
         coef = 0.5 * estimator.counts * estimator.returns * w / estimator.n_logged
         loglik = estimator.log_weights_of(state) + estimator.logging_loglik
-        return estimator.bound(state.params, loglik, coef, 0.0, l2)
+        return estimator.bound(state.params, loglik, coef, 0.0, bound.l2)
 
 
 @pytest.mark.parametrize("case", ["softmax", "gaussian"])
@@ -360,11 +360,11 @@ class ScaledIPS(Objective):
     def value(self, estimator, state, cap, baseline):
         return self.ips_factor * state.estimate.ips
 
-    def surrogate(self, estimator, state, *, cap, cv, baseline, l2):
-        w = importance_weights(estimator.log_weights_of(state), cap)
+    def surrogate(self, estimator, state, bound):
+        w = importance_weights(estimator.log_weights_of(state), bound.cap)
         coef = self.ips_factor * estimator.counts * estimator.returns * w / estimator.n_logged
         loglik = estimator.log_weights_of(state) + estimator.logging_loglik
-        return estimator.bound(state.params, loglik, coef, 0.0, l2)
+        return estimator.bound(state.params, loglik, coef, 0.0, bound.l2)
 
 
 def test_an_objective_with_its_own_parameter_by_name_and_as_an_instance(tmp_path,

@@ -18,7 +18,7 @@ from scipy import stats
 
 from conftest import FAMILY_CASES, make_logs, random_params
 from ipower_cvx import Budget, IPower, LoggedData
-from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.bounds import BoundSettings, OffPolicyEstimator
 from ipower_cvx.objectives import DoublyRobust, VariancePenalised, doubly_robust, resolve_objective
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.reward_models import ContinuousQ, QTable, RewardModel
@@ -129,7 +129,7 @@ def test_bound_lies_below_its_objective_and_touches_it_at_the_anchor(name, case,
     objective = OffPolicyEstimator(data, logging)
     nu = random_params(logging, rng, scale=0.2)
     state = objective.at(nu, None)
-    s = goal.surrogate(objective, state, cap=None, cv=cv, baseline=None, l2=0.0)
+    s = goal.surrogate(objective, state, BoundSettings(None, cv, None, 0.0))
     b = s.baseline
     at_nu = _truth(name, data, logging, nu, q, b, nu)
     assert s.value(nu) == pytest.approx(at_nu, rel=1e-9, abs=1e-12)
@@ -195,7 +195,7 @@ def test_model_and_exact_strategies_agree(name, case):
     data, logging, goal, q = _setup(name, case, seed=11)
     objective = OffPolicyEstimator(data, logging)
     state = objective.at(logging.params, 20.0)
-    s = goal.surrogate(objective, state, cap=20.0, cv=0.5, baseline=None, l2=1e-2)
+    s = goal.surrogate(objective, state, BoundSettings(20.0, 0.5, None, 1e-2))
     exact, model = solve_surrogate(s), solve_model(s)
     scale = max(1.0, float(np.abs(exact.params).max()))
     np.testing.assert_allclose(model.params, exact.params, rtol=1e-6, atol=1e-6 * scale)
@@ -446,8 +446,8 @@ def test_the_reanchored_direct_term_bound(case, seed, spread, cv):
     nu = random_params(logging, rng, scale=0.2)
     mu = random_params(logging.with_params(nu), rng, scale=spread)
     state = objective.at(nu, None)
-    at_nu = goal.surrogate(objective, state, cap=None, cv=cv, baseline=None, l2=0.0)
-    at_mu = goal.reanchored(objective, state, at_nu, mu, cap=None, cv=cv, baseline=None, l2=0.0)
+    at_nu = goal.surrogate(objective, state, BoundSettings(None, cv, None, 0.0))
+    at_mu = goal.reanchored(objective, state, at_nu, mu, BoundSettings(None, cv, None, 0.0))
     phi = logging.design(data.features)
     low = q.min(axis=1)
 
