@@ -38,6 +38,11 @@ from .errors import LogValidationError, ParameterError, PolicyFileError
 
 #: the most levels a one-hot column may have (--max-levels): beyond it, hash
 MAX_LEVELS = 100_000
+#: the most hash bits: 2^23 buckets make a policy file of at least 2^23 x 42 bytes (a parameter
+#: and a column name each), more than evaluate reads (policies.MAX_POLICY_BYTES, 256 MiB)
+MAX_HASH_BITS = 22
+HASH_BITS_RULE = (f"an integer in [1, {MAX_HASH_BITS}] (more buckets make a policy file "
+                  "larger than evaluate reads)")
 #: a categorical part wider than this many design columns is held sparse (CSR): its memory
 #: then follows the rows' non-zeros, one per categorical column, not the columns
 SPARSE_WIDTH = 64
@@ -256,9 +261,8 @@ class Encoding:
         if not self.categorical:
             raise ParameterError("categorical: name at least one column")
         if self.hash_bits is not None and not (isinstance(self.hash_bits, int)
-                                               and 1 <= self.hash_bits <= 24):
-            raise ParameterError(f"hash_bits = {self.hash_bits!r}: must be an integer in "
-                                 "[1, 24]")
+                                               and 1 <= self.hash_bits <= MAX_HASH_BITS):
+            raise ParameterError(f"hash_bits = {self.hash_bits!r}: must be {HASH_BITS_RULE}")
         if not (isinstance(self.max_levels, int) and self.max_levels >= 1):
             raise ParameterError(f"max_levels = {self.max_levels!r}: must be an integer >= 1")
         if self.numeric is not None and set(self.numeric) & set(self.categorical):

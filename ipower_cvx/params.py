@@ -18,7 +18,7 @@ from typing import Any
 from collections.abc import Callable, Iterator, Mapping
 
 from .errors import ParameterError
-from .features import MAX_LEVELS
+from .features import HASH_BITS_RULE, MAX_HASH_BITS, MAX_LEVELS
 
 #: more outer iterations than this is a mistake, not a plan (each re-reads the data ~9 times)
 MAX_ITERATIONS = 100_000
@@ -249,8 +249,8 @@ _CORE = (
           "hashed (hash_bits). The encoding travels in the policy file.", kind="object",
           metavar="COLS", parse=lambda text: parse_names(text)),
     Param("hash_bits", None, "With categorical columns: hash them into 2^B signed buckets "
-          "(blake2b) instead of one-hot levels.", kind="integer", low=1, high=24,
-          optional=True, metavar="B", rule="an integer in [1, 24]"),
+          "(blake2b) instead of one-hot levels.", kind="integer", low=1, high=MAX_HASH_BITS,
+          optional=True, metavar="B", rule=HASH_BITS_RULE),
     Param("max_levels", MAX_LEVELS, "The most levels a one-hot column may have (beyond: "
           "hash it).", kind="integer", low=1, metavar="N"),
     Param("holdout", None, "Hold out this fraction of the rollouts (a seeded split by "

@@ -203,7 +203,7 @@ def test_the_refusals_name_the_column_and_the_row(tmp_path):
                          "column 'country': 3 levels, more than max_levels = 2: hash it"),
                         (["--hash-bits", 4], "hash_bits hashes the categorical columns: name them"),
                         (["--categorical", "country", "--hash-bits", 40],
-                         "hash_bits = 40: must be an integer in [1, 24]")]:
+                         "hash_bits = 40: must be an integer in [1, 22]")]:
         for more in ([], ["--stream"]):
             code, _, err = _cli("fit", tmp_path / "logs.parquet", "--policy", "softmax",
                                 *argv, *more)

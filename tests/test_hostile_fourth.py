@@ -214,13 +214,23 @@ def test_a_cache_that_cannot_be_written_is_one_line(sample_path, tmp_path):
 
 
 def test_a_policy_file_a_fit_may_write_is_one_evaluate_reads(tmp_path):
-    """hash_bits = 24 over a softmax of 5 actions: 84 million parameters, a file beyond what
-    Policy.load reads; refused before the loop, with nothing written. (In a process of its
-    own: the refused start takes 2.6 GiB, which a forked child's peak RSS would inherit.)"""
+    """No documented setting writes a policy file evaluate cannot read. 2^23 buckets make a
+    file of at least 2^23 x 42 bytes (a parameter and a column name each): hash_bits stops at
+    22, refused beyond before the log is read. hash_bits = 22 over a softmax of 5 actions
+    (5 x (2^22 + 5) parameters, 640 MiB) is refused on the starting policy, before the loop.
+    Nothing written. (In processes of their own: the refused start takes a GiB, which a forked
+    child's peak RSS would inherit.)"""
+    from ipower_cvx.policies import MAX_POLICY_BYTES
+
+    assert 42 * (1 << 23) > MAX_POLICY_BYTES  # the reason for the range's end
+    done = _run("fit", SEGMENTS, "--policy", "logistic", "--categorical", "segment",
+                "--hash-bits", 23, "--out", tmp_path / "p.json")
+    line = _one_line(done.stderr)
+    assert done.returncode == 2 and "hash_bits = 23: must be an integer in [1, 22]" in line
     done = _run("fit", SEGMENTS, "--policy", "softmax", "--categorical", "segment",
-                "--hash-bits", 24, "--out", tmp_path / "p.json")
+                "--hash-bits", 22, "--out", tmp_path / "p.json")
     assert done.returncode == 2 and "more than a policy file may hold" in _one_line(done.stderr)
-    assert "83,886,105 parameters" in done.stderr  # (2^24 + 4 + 1) x 5
+    assert f"{5 * ((1 << 22) + 5):,} parameters" in done.stderr  # (2^22 + 4 + 1) x 5
     assert not (tmp_path / "p.json").exists()
 
 
