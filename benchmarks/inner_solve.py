@@ -31,7 +31,7 @@ def run_case(family: str, n: int, k: int) -> dict:
     from scipy import optimize
 
     from ipower_cvx import LoggedData
-    from ipower_cvx.bounds import OffPolicyEstimator
+    from ipower_cvx.estimators import OffPolicyEstimator
     from ipower_cvx.program import solve_surrogate
     from ipower_cvx.simulators.bandit import BanditSimulator
 

@@ -87,7 +87,7 @@ def _steps(estimator, source, data, start, repeats: int) -> list[dict]:
 def run(shape: str, repeats: int) -> list[dict]:
     from ipower_cvx import IPower, SoftmaxPolicy, optimizer
     from ipower_cvx._threads import blas_threads
-    from ipower_cvx.bounds import OffPolicyEstimator
+    from ipower_cvx.estimators import OffPolicyEstimator
     from ipower_cvx.datapass import InMemory
 
     size, logging, rate = shape.split(":")

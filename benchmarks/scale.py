@@ -130,7 +130,7 @@ def run_in_memory(n: int) -> dict:
     import sklearn.linear_model  # noqa: F401  (imported before anything is timed)
 
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
-    from ipower_cvx.bounds import OffPolicyEstimator
+    from ipower_cvx.estimators import OffPolicyEstimator
     from ipower_cvx.datapass import InMemory
     from ipower_cvx.program import solve_model, solve_surrogate
 
@@ -226,7 +226,7 @@ def run_grid_shape(n: int, logging: str, rate: float) -> dict:
     import sklearn.linear_model  # noqa: F401  (imported before anything is timed)
 
     from ipower_cvx import IPower, LoggedData, LogisticPolicy
-    from ipower_cvx.bounds import OffPolicyEstimator
+    from ipower_cvx.estimators import OffPolicyEstimator
     from ipower_cvx.datapass import InMemory
     from ipower_cvx.program import solve_model
 

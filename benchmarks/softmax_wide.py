@@ -108,7 +108,7 @@ def run(k: int, d: int, n: int, logging: str, rate: float, exact: bool) -> dict:
     from sklearn.linear_model import LogisticRegression
 
     from ipower_cvx import IPower, SoftmaxPolicy
-    from ipower_cvx.bounds import OffPolicyEstimator
+    from ipower_cvx.estimators import OffPolicyEstimator
     from ipower_cvx.program import solve_model, solve_surrogate
 
     data = make_data(k, d, n, logging, rate)

@@ -15,7 +15,7 @@ from .errors import (BudgetError, ClusterError, IPowerError, LogReadError, LogVa
 
 #: the public names of the heavy modules, imported on first use: importing the package (and so
 #: starting the command line, which handles Ctrl-C from its first line) does not load CVXPY
-_LAZY = {"Budget": "constraints", "Estimate": "estimators", "estimate": "estimators",
+_LAZY = {"Budget": "constraints", "Estimate": "estimates", "estimate": "estimates",
          "LoggedData": "logs",         "IPower": "optimizer", "GaussianPolicy": "policies", "GreedyPolicy": "policies",
          "LogisticPolicy": "policies", "Policy": "policies", "SoftmaxPolicy": "policies",
          "evaluate": "evaluation", "ParquetStream": "datapass", "DaskSource": "datapass",

@@ -371,7 +371,7 @@ def _err(line: str) -> None:
 
 
 def _summary(label: str, est) -> str:
-    from .estimators import LEVEL
+    from .estimates import LEVEL
 
     pct = round(LEVEL * 100)
     dr = ("" if math.isnan(est.dr) else

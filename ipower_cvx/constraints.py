@@ -48,7 +48,8 @@ import numpy as np
 from .errors import BudgetError, IPowerError, LogValidationError, ParameterError, SolverError
 
 if TYPE_CHECKING:  # annotations only: the estimator builds these rows
-    from .bounds import OffPolicyEstimator, Surrogate
+    from .bounds import Surrogate
+    from .estimators import OffPolicyEstimator
 
 FORMS = ("linearised", "conservative")
 
@@ -379,7 +380,7 @@ class CostBound:
         g_i of the rollouts with k_i > 0 (the exp-affine terms of the conservative form).
     """
 
-    objective: OffPolicyEstimator
+    estimator: OffPolicyEstimator
     anchor: np.ndarray
     budget: float
     coef: np.ndarray
@@ -421,7 +422,7 @@ class CostBound:
         """The conservative bound <= B on the CVXPY variable theta (in-memory logs)."""
         import cvxpy as cp
 
-        obj = self.objective
+        obj = self.estimator
         terms = [cp.Constant(self.constant)]
         if self.exp_grad.shape[0]:
             g = self.exp_grad
@@ -435,8 +436,8 @@ class CostBound:
 
     def conservative(self, params: np.ndarray) -> tuple[float, np.ndarray]:
         """The conservative bound at theta and its gradient, in one pass."""
-        policy = self.objective.policy.with_params(params)
-        value, grad, _ = self.objective.source.weighted_loglik(policy, self.log_term_weights, 1)
+        policy = self.estimator.policy.with_params(params)
+        value, grad, _ = self.estimator.source.weighted_loglik(policy, self.log_term_weights, 1)
         value, grad = self.constant - value, -grad
         e = self.coef[self.exp_mask] * np.exp(self.exp_grad @ (params - self.anchor))
         return float(value + e.sum()), grad + e @ self.exp_grad

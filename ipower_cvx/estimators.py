@@ -1,272 +1,270 @@
-r"""Off-policy estimates of a policy's expected return from logged rollouts.
+"""The estimators of one log, as functions of the parameters: what the outer loop asks at each
+anchor (its estimates, the log weights, the objective's bound, a budget's cost row).
 
-With returns :math:`R_i` and importance weights :math:`w_i` (capped or not):
-
-.. math::
-
-    \mathrm{IPS} = \frac1N \sum_i R_i w_i, \qquad
-    \mathrm{SNIPS} = \frac{\sum_i R_i w_i}{\sum_i w_i}, \qquad
-    \mathrm{CV} = b^* + \frac1N \sum_i (R_i - b^*) w_i, \qquad
-    \mathrm{ESS} = \frac{(\sum_i w_i)^2}{\sum_i w_i^2}
-
-with :math:`w_i = \min(e^{l_i(\theta) - l_{0i}}, \mathrm{cap})` (:func:`importance_weights`) and
-:math:`b^* = \sum_i R_i w_i^2 / \sum_i w_i^2` (:func:`optimal_baseline`). Every estimate follows
-from a few moments of the weights (:class:`WeightMoments`), which add up piece by piece: a
-streamed log is estimated without holding one float per rollout.
-
-Confidence intervals (95%) treat the rollouts as independent draws:
-
-* IPS is the mean of the terms :math:`y_i = R_i w_i`: Student-t interval ``mean +- t_{N-1} sd(y)/sqrt(N)``;
-* SNIPS is a ratio of means: the delta method gives the standard error
-  :math:`\sqrt{\sum_i w_i^2 (R_i - \mathrm{SNIPS})^2} / \sum_i w_i`, with the same t quantile.
-
-Without a cap, IPS and CV are unbiased and the IPS interval is asymptotically exact; with a cap
-all three are biased towards the logging policy, and the intervals describe the capped estimator.
+:class:`OffPolicyEstimator` keeps a vector per rollout (any log, any back end);
+:class:`RowwiseEstimator` keeps nothing of the log's length on the driver (one-step logs,
+streamed or on Dask), recomputing each row's terms in every pass. Both build the bound of
+:mod:`ipower_cvx.bounds` and the estimates of :mod:`ipower_cvx.estimates` (IPS, SNIPS, the
+control variate, ESS, intervals), which this module also names.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
 
 import numpy as np
 
+from .bounds import RowBound, RowwiseSurrogate, Surrogate, _log_prob
+from .constraints import CostBound
+from .datapass import DataSource, design_of, open_source
 from .errors import LogValidationError
-
-#: rows per block of :meth:`WeightMoments.of`: a block's temporaries stay in cache
-_BLOCK = 1 << 16
-# exp() overflows float64 above this; weights that large mean the estimator is meaningless anyway
-_MAX_LOG_WEIGHT = 700.0
-
-
-def capped_log_weights(log_weights: np.ndarray, cap: float | None) -> np.ndarray:
-    """log w_i = min(log_weights_i, log cap).
-
-    Raises a :class:`LogValidationError` when an uncapped weight would overflow float64.
-    """
-    if cap is not None:
-        return np.minimum(log_weights, np.log(cap))
-    if log_weights.max(initial=-np.inf) > _MAX_LOG_WEIGHT:  # one reduction decides
-        too_big = log_weights > _MAX_LOG_WEIGHT
-        i = int(np.argmax(too_big))
-        raise LogValidationError(
-            "propensity", f"an importance weight exceeds exp({_MAX_LOG_WEIGHT:.0f}) "
-            f"(log weight {log_weights[i]:.1f} at rollout {i}): set a cap", int(too_big.sum()), i)
-    return log_weights
-
-
-def importance_weights(log_weights: np.ndarray, cap: float | None) -> np.ndarray:
-    """w_i = min(exp(log_weights_i), cap), computed without overflow when capped (see
-    :func:`capped_log_weights`)."""
-    return np.exp(capped_log_weights(log_weights, cap))
-
-
-def optimal_baseline(returns: np.ndarray, weights: np.ndarray,
-                     counts: np.ndarray | None = None) -> float:
-    """b* = sum_i R_i w_i^2 / sum_i w_i^2, the minimiser of the second moment of (R - b) w.
-
-    It is the mean return when every weight is 1. ``counts`` repeats rollout i ``counts[i]`` times.
-    """
-    top = float(weights.max())
-    if not top > 0:  # every weight underflowed to 0: any b gives (R - b) w = 0; take the
-        w2 = np.ones_like(returns)  # mean return, as for weights all alike
-    else:
-        w2 = (weights / top) ** 2  # scale-free, so no overflow
-    if counts is not None:
-        w2 = w2 * counts
-    return float(returns @ w2 / w2.sum())
-
-
-#: coverage of the reported confidence intervals
-LEVEL = 0.95
+from .estimates import (LEVEL, Estimate, WeightMoments, estimate,  # noqa: F401 (named here)
+                        importance_weights, optimal_baseline)
+from .logs import LoggedData
+from .policies import Policy
+from .terms import PolicyAt, Term
 
 
 @dataclass(frozen=True)
-class Estimate:
-    """Off-policy estimates of one policy's expected return on one log."""
+class BoundSettings:
+    """How an objective's bound is built at each anchor: the weights' ``cap`` (None: the
+    exact bound), the control variate as a fraction ``cv`` of b* or a fixed ``baseline``, and
+    the ridge ``l2``."""
 
-    ips: float
-    snips: float
-    cv: float
-    baseline: float
-    ess: float
-    max_weight: float
-    ci_low: float
-    ci_high: float
-    snips_ci_low: float
-    snips_ci_high: float
-    n_rollouts: int
-    #: (1/N) sum_i w_i: 1 in expectation without a cap
-    mean_weight: float = float("nan")
-    #: sample standard deviations of the terms R_i w_i and of the weights w_i (for bounds)
-    y_sd: float = float("nan")
-    w_sd: float = float("nan")
-    #: the doubly robust estimate and its interval, when a reward model was given (see
-    #: :func:`ipower_cvx.objectives.doubly_robust`)
-    dr: float = float("nan")
-    dr_ci_low: float = float("nan")
-    dr_ci_high: float = float("nan")
+    cap: float | None
+    cv: float = 0.0
+    baseline: float | None = None
+    l2: float = 0.0
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+    def of_estimator(self) -> dict[str, Any]:
+        """The keywords :meth:`OffPolicyEstimator.surrogate` takes."""
+        return dict(cap=self.cap, cv=self.cv, baseline=self.baseline, l2=self.l2)
 
 
-def _t_quantile(n: int) -> float:
-    from scipy.special import stdtrit  # Student's t quantile; scipy.stats loads for a second
+@dataclass(frozen=True, eq=False)
+class AnchorState:
+    """What one pass at theta tells the outer loop: the estimates, and (for an objective that
+    keeps per-rollout vectors) the log weights l_i(theta) - l_0i."""
 
-    return float(stdtrit(n - 1, 0.5 + LEVEL / 2)) if n > 1 else float("nan")
-
-
-@dataclass(frozen=True)
-class WeightMoments:
-    r"""Sufficient statistics of one policy's (capped) importance weights w_i and the values
-    R_i (returns or costs) on a log, from which every estimate of :func:`estimate` follows.
-
-    They are computed piece by piece (:meth:`of`) and added (:meth:`merge`), so a log streamed
-    in batches or spread over Dask workers needs no vector of its length on the driver. Sums
-    are kept relative to ``top``, the largest log weight (no overflow for weights up to
-    e^700), and the second moments as centred sums merged by Chan's formula (no cancellation):
-
-    * n = sum m_i, s_w = sum m_i w_i, s_w2 = sum m_i w_i^2 (m_i the multiplicities);
-    * y_i = R_i w_i: its mean and sum m_i (y_i - mean)^2;
-    * R under the weights m_i w_i^2: its mean (b*) and sum m_i w_i^2 (R_i - b*)^2.
-    """
-
-    n: float
-    top: float
-    s_w: float
-    s_w2: float
-    y_mean: float
-    y_m2: float
-    r_mean: float
-    r_m2: float
-
-    @classmethod
-    def of(cls, values: np.ndarray, log_weights: np.ndarray | None, cap: float | None = None,
-           counts: np.ndarray | None = None) -> WeightMoments:
-        """The moments of one piece (arrays of the piece's rollouts); ``log_weights`` None is
-        the logging policy (every weight min(1, cap))."""
-        if values.size > _BLOCK:  # block by block, merged: each block's temporaries stay in cache
-            if log_weights is not None and cap is None:
-                capped_log_weights(log_weights, None)  # an error names the rollout among all
-            return cls.total(cls.of(values[i:i + _BLOCK],
-                                    None if log_weights is None else log_weights[i:i + _BLOCK],
-                                    cap, None if counts is None else counts[i:i + _BLOCK])
-                             for i in range(0, values.size, _BLOCK))
-        if log_weights is None:
-            return cls._uniform(values, cap, counts)
-        lw = capped_log_weights(log_weights, cap)
-        top = float(lw.max())
-        if not np.isfinite(top):  # every weight 0 (a greedy policy that takes no logged action)
-            top = 0.0
-        w = lw - top if lw is log_weights else np.subtract(lw, top, out=lw)  # theirs, or ours
-        np.exp(w, out=w)
-        # with m the multiplicities (without counts, plain sums: no vector of ones) and
-        # y = R w: s_w = m.w, s_w2 = (m w).w, sum m y = (m w).R, sum m w^2 R = (m w).y
-        n = float(values.size if counts is None else np.sum(counts))
-        y = values * w
-        mw = w if counts is None else counts * w
-        s_w, s_w2 = float(mw.sum()), float(mw @ w)
-        y_mean = float(mw @ values) / n
-        r_mean = float(mw @ y) / s_w2 if s_w2 > 0 else 0.0
-        y -= y_mean
-        dr = values - r_mean
-        dr *= w  # w (R - b*)
-        if counts is None:
-            return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean, y_m2=float(y @ y),
-                       r_mean=r_mean, r_m2=float(dr @ dr))
-        # sum m (y - mean)^2 and sum m w^2 (R - b*)^2, with m w's memory for the products
-        y_m2 = float(np.multiply(counts, y, out=mw) @ y)
-        return cls(n=n, top=top, s_w=s_w, s_w2=s_w2, y_mean=y_mean, y_m2=y_m2, r_mean=r_mean,
-                   r_m2=float(np.multiply(counts, dr, out=mw) @ dr))
-
-    @classmethod
-    def _uniform(cls, values: np.ndarray, cap: float | None, counts: np.ndarray | None
-                 ) -> WeightMoments:
-        """The moments when every weight is the same (relative weights all 1): plain sums,
-        without a vector of weights."""
-        top = min(0.0, float(np.log(cap))) if cap is not None else 0.0
-        n = float(values.size if counts is None else np.sum(counts))
-        total = float(values.sum() if counts is None else counts @ values)
-        mean = total / n
-        centred = values - mean
-        m2 = float(centred @ centred if counts is None else (counts * centred) @ centred)
-        return cls(n=n, top=top, s_w=n, s_w2=n, y_mean=mean, y_m2=m2, r_mean=mean, r_m2=m2)
-
-    def _at(self, top: float) -> WeightMoments:
-        """The same moments relative to a larger ``top``."""
-        f = float(np.exp(self.top - top))
-        return WeightMoments(n=self.n, top=top, s_w=self.s_w * f, s_w2=self.s_w2 * f * f,
-                             y_mean=self.y_mean * f, y_m2=self.y_m2 * f * f, r_mean=self.r_mean,
-                             r_m2=self.r_m2 * f * f)
-
-    def merge(self, other: WeightMoments) -> WeightMoments:
-        """The moments of both pieces together."""
-        top = max(self.top, other.top)
-        a, b = self._at(top), other._at(top)
-        n = a.n + b.n
-        dy = b.y_mean - a.y_mean
-        s_w2 = a.s_w2 + b.s_w2
-        dr = b.r_mean - a.r_mean
-        if s_w2 == 0:
-            dr, s_w2_share = 0.0, 0.0
-        else:
-            s_w2_share = b.s_w2 / s_w2
-        return WeightMoments(
-            n=n, top=top, s_w=a.s_w + b.s_w, s_w2=s_w2,
-            y_mean=a.y_mean + dy * b.n / n, y_m2=a.y_m2 + b.y_m2 + dy * dy * a.n * b.n / n,
-            r_mean=a.r_mean + dr * s_w2_share,
-            r_m2=a.r_m2 + b.r_m2 + dr * dr * a.s_w2 * s_w2_share)
-
-    @staticmethod
-    def total(pieces) -> WeightMoments:
-        pieces = list(pieces)
-        out = pieces[0]
-        for piece in pieces[1:]:
-            out = out.merge(piece)
-        return out
-
-    def estimate(self) -> Estimate:
-        """Every estimate of :func:`estimate`, from the moments alone."""
-        n, scale = int(round(self.n)), float(np.exp(self.top))
-        ips = self.y_mean * scale
-        if self.s_w == 0:  # no weight at all: IPS is 0, the ratios are undefined
-            nan = float("nan")
-            return Estimate(ips=ips, snips=nan, cv=nan, baseline=nan, ess=0.0, max_weight=0.0,
-                            ci_low=ips, ci_high=ips, snips_ci_low=nan, snips_ci_high=nan,
-                            n_rollouts=n, mean_weight=0.0, y_sd=0.0, w_sd=0.0)
-        snips = self.y_mean * self.n / self.s_w
-        b = self.r_mean
-        q = _t_quantile(n)
-        se_ips = float(np.sqrt(self.y_m2 / (n - 1)) * scale / np.sqrt(n)) if n > 1 else float("nan")
-        # sum m w^2 (R - snips)^2 = r_m2 + s_w2 (b* - snips)^2
-        se_snips = float(np.sqrt(self.r_m2 + self.s_w2 * (b - snips) ** 2) / self.s_w)
-        mean_weight = self.s_w * scale / self.n
-        y_sd = w_sd = float("nan")
-        if n > 1:
-            y_sd = float(np.sqrt(self.y_m2 / (n - 1))) * scale
-            w_sd = float(np.sqrt(max(self.s_w2 - self.s_w ** 2 / self.n, 0.0) / (n - 1))) * scale
-        return Estimate(ips=ips, snips=snips, cv=float(b + ips - b * mean_weight), baseline=b,
-                        ess=self.s_w ** 2 / self.s_w2, max_weight=scale,
-                        ci_low=ips - q * se_ips, ci_high=ips + q * se_ips,
-                        snips_ci_low=snips - q * se_snips, snips_ci_high=snips + q * se_snips,
-                        n_rollouts=n, mean_weight=mean_weight, y_sd=y_sd, w_sd=w_sd)
+    params: np.ndarray
+    estimate: Estimate
+    log_weights: np.ndarray | None = None
 
 
-def estimate(returns: np.ndarray, log_weights: np.ndarray, cap: float | None = None,
-             counts: np.ndarray | None = None) -> Estimate:
-    """Every estimate of :mod:`ipower_cvx.estimators` for one policy.
+class OffPolicyEstimator(PolicyAt):
+    """The importance-sampled estimator of one logged data set, as a function of ``params``.
 
     Parameters
     ----------
-    returns : ndarray (n_rollouts,)
-        R_i.
-    log_weights : ndarray (n_rollouts,)
-        l_i(theta) - l_0i, the log of the uncapped importance weights (zeros for the logging policy).
-    cap : float or None
-        Cap on the weights.
-    counts : ndarray (n_rollouts,), optional
-        Multiplicity of each rollout (identical rows merged); every sum counts rollout i
-        ``counts[i]`` times, so the estimates equal those on the unmerged log.
+    logs : LoggedData or DataSource
+        The log: in memory, or any back end of :mod:`ipower_cvx.datapass`.
+    policy : Policy
+        Fixes the family, the features and the intercept; its own parameters are not used.
     """
-    return WeightMoments.of(np.asarray(returns, dtype=np.float64),
-                            np.asarray(log_weights, dtype=np.float64), cap, counts).estimate()
+
+    def __init__(self, logs: LoggedData | DataSource, policy: Policy):
+        self.source = open_source(logs)
+        self.policy = policy
+        totals = self.source.totals
+        self.returns = totals.returns
+        self.logging_loglik = totals.logging_loglik
+        self.counts = totals.counts
+        #: the counts as the estimators take them: None when every rollout counts once
+        self.multiplicities = totals.counts if totals.merged else None
+        self.n_logged = totals.n_logged
+
+    @property
+    def data(self) -> LoggedData:
+        """The steps, for the exact program (in-memory logs only)."""
+        return self.source.data
+
+    @cached_property
+    def phi(self) -> np.ndarray:
+        return design_of(self.policy, self.data)
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self.data.actions
+
+    @property
+    def n_rollouts(self) -> int:
+        return self.source.n_rollouts
+
+    def loglik(self, params: np.ndarray) -> np.ndarray:
+        """l_i(theta), shape (n_rollouts,)."""
+        return self.source.loglik(self.policy.with_params(params))
+
+    def loglik_grad(self, params: np.ndarray, selected: np.ndarray | None = None) -> np.ndarray:
+        """grad l_i(theta) of the selected rollouts (all by default), shape (n, n_params)."""
+        if selected is None:
+            selected = np.ones(self.n_rollouts, dtype=bool)
+        return self.source.loglik_grad(self.policy.with_params(params), selected)
+
+    def log_weights(self, params: np.ndarray) -> np.ndarray:
+        """log of the uncapped importance weights l_i(theta) - l_0i, shape (n_rollouts,)."""
+        return self.loglik(params) - self.logging_loglik
+
+    @property
+    def return_range(self) -> tuple[float, float]:
+        return self.source.return_range
+
+    def at(self, params: np.ndarray, cap: float | None) -> AnchorState:
+        """One pass at theta: its log weights and estimates."""
+        log_w = self.log_weights(params)
+        return AnchorState(params=np.asarray(params, dtype=np.float64), log_weights=log_w,
+                           estimate=estimate(self.returns, log_w, cap, self.multiplicities))
+
+    def estimate_of(self, policy: Policy, cap: float | None, cost: int | None = None
+                    ) -> Estimate:
+        """The estimates of any policy over the same features (a greedy one among them), of the
+        returns or (``cost``, a cost column's index) of the costs."""
+        return estimate(self._values(cost), self.source.loglik(policy) - self.logging_loglik,
+                        cap, self.multiplicities)
+
+    def logging_estimate(self, cap: float | None, cost: int | None = None) -> Estimate:
+        """The logging policy's estimate (all weights 1) of the returns, or of a cost."""
+        values = self._values(cost)
+        return WeightMoments.of(values, None, cap, self.multiplicities).estimate()
+
+    def cost_estimate(self, state: AnchorState, cap: float | None, cost: int = 0) -> Estimate:
+        return estimate(self._values(cost), self.log_weights_of(state), cap,
+                        self.multiplicities)
+
+    def _values(self, cost: int | None) -> np.ndarray:
+        """R_i, or S_i of the cost column ``cost``."""
+        if cost is None:
+            return self.returns
+        if self.costs is None:
+            raise LogValidationError("cost", "a cost estimate needs a cost column")
+        return self.costs[:, cost]
+
+    @staticmethod
+    def log_weights_of(state: AnchorState) -> np.ndarray:
+        """The log weights a state of :meth:`at` holds."""
+        if state.log_weights is None:
+            raise TypeError("this state holds no per-rollout log weights (a row-wise objective)")
+        return state.log_weights
+
+    def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
+                  baseline: float | None = None, l2: float = 0.0,
+                  anchor_log_weights: np.ndarray | None = None,
+                  state: AnchorState | None = None) -> Surrogate:
+        """The lower bound L_nu anchored at ``anchor``.
+
+        The control variate is ``baseline`` when given, else ``cv * b*`` with b* from the
+        (capped) weights at the anchor. ``anchor_log_weights`` (``log_weights(anchor)``), or the
+        ``state`` of :meth:`at` holding them, when the caller has them already, saves a pass.
+        """
+        if state is not None:
+            anchor_log_weights = state.log_weights
+        anchor = np.asarray(anchor, dtype=np.float64)
+        loglik = (self.loglik(anchor) if anchor_log_weights is None
+                  else anchor_log_weights + self.logging_loglik)
+        w = importance_weights(loglik - self.logging_loglik, cap)
+        b = (float(baseline) if baseline is not None
+             else cv * optimal_baseline(self.returns, w, self.counts))
+        coef = self.counts * (self.returns - b) * w / self.n_logged
+        return self.bound(anchor, loglik, coef, b, l2)
+
+    def bound(self, anchor: np.ndarray, anchor_loglik: np.ndarray, coef: np.ndarray,
+              baseline: float, l2: float, extra: tuple[Term, ...] = (), offset: float = 0.0,
+              exp_grad: np.ndarray | None = None) -> Surrogate:
+        """The bound b + offset + sum_i c_i r_i(theta) (each ratio r_i bounded by the sign of
+        c_i) + the ``extra`` terms - l2 ||theta||^2, for any per-rollout coefficients c_i;
+        ``exp_grad``, grad l_i(nu) of the rollouts with c_i < 0, when the caller has them."""
+        exp_rollouts = coef < 0
+        if exp_grad is None:
+            exp_grad = (self.loglik_grad(anchor, exp_rollouts) if exp_rollouts.any()
+                        else np.zeros((0, anchor.size)))
+        return Surrogate(estimator=self, anchor=anchor, baseline=float(baseline), coef=coef,
+                         anchor_loglik=anchor_loglik, exp_grad=exp_grad, l2=float(l2),
+                         extra=tuple(extra), offset=float(offset))
+
+    @property
+    def costs(self) -> np.ndarray | None:
+        """S_i of every cost column, shape (n_rollouts, n_costs), or None without costs."""
+        return self.source.totals.costs
+
+    def cost_bound(self, anchor: np.ndarray, budget: float, *, cap: float | None,
+                   cost: int = 0, anchor_log_weights: np.ndarray | None = None,
+                   conservative: bool = False) -> CostBound:
+        """The bounds at ``anchor`` of the estimator of the cost column ``cost`` (weights
+        capped as the rewards' are)."""
+        costs = self._values(cost)
+        anchor = np.asarray(anchor, dtype=np.float64)
+        loglik = (self.loglik(anchor) if anchor_log_weights is None
+                  else anchor_log_weights + self.logging_loglik)
+        w = importance_weights(loglik - self.logging_loglik, cap)
+        coef = self.counts * costs * w / self.n_logged
+        policy = self.policy.with_params(anchor)
+        gradient = self.source.weighted_loglik(policy, coef, order=1)[1]
+        exp = coef > 0
+        exp_grad = (self.loglik_grad(anchor, exp) if conservative and exp.any()
+                    else np.zeros((0, anchor.size)))
+        return CostBound(estimator=self, anchor=anchor, budget=float(budget), coef=coef,
+                         gradient=gradient, anchor_loglik=loglik, exp_grad=exp_grad)
+
+
+# ------------------------------------------------------------------ one-step logs, row by row
+def _chunk_row_moments(chunk, policy: Policy | None, cap: float | None, cost: int | None):
+    """The :class:`WeightMoments` of a one-step piece (policy None: the logging policy), of
+    the rewards or of the cost column ``cost``."""
+    d = chunk.data
+    log_w = None if policy is None else _log_prob(chunk, policy) - d.log_propensities
+    return WeightMoments.of(d.rewards if cost is None else d.costs[:, cost], log_w, cap,
+                            chunk.counts)
+
+
+
+class RowwiseEstimator(PolicyAt):
+    """The importance-sampled estimator of a one-step log (every rollout a single row) read
+    streamed or on Dask, with nothing of the log's length on the driver (or in memory, where
+    the per-rollout bound's exp-affine gradients would outgrow the rows): estimates come from
+    :class:`~ipower_cvx.estimates.WeightMoments` summed over the pieces, the bound from
+    :class:`RowwiseSurrogate`. The same interface as :class:`OffPolicyEstimator` (``at``,
+    ``surrogate``, ``logging_estimate``, ``cost_estimate``), budgets excepted."""
+
+    def __init__(self, source: DataSource, policy: Policy):
+        if not source.one_step:
+            raise TypeError("RowwiseEstimator takes a log whose rollouts are single rows")
+        self.source, self.policy = source, policy
+        # (in memory, merged rows count their multiplicities; streamed, each row once)
+        self.n_logged = source.totals.n_logged if source.in_memory else source.n_rollouts
+        self.return_range = source.return_range
+        self.costs = None  # no per-rollout vectors: budgets need OffPolicyEstimator
+
+    def _moments(self, params, cap: float | None, cost: int | None = None) -> Estimate:
+        policy = None if params is None else self.policy_at(params)
+        return self.estimate_of(policy, cap, cost)
+
+    def estimate_of(self, policy: Policy | None, cap: float | None, cost: int | None = None
+                    ) -> Estimate:
+        """The estimates of any policy over the same features (None: the logging policy)."""
+        return WeightMoments.total(
+            self.source.run_pass(_chunk_row_moments, policy, cap, cost)).estimate()
+
+    def at(self, params: np.ndarray, cap: float | None) -> AnchorState:
+        return AnchorState(params=np.asarray(params, dtype=np.float64),
+                           estimate=self._moments(params, cap))
+
+    def logging_estimate(self, cap: float | None, cost: int | None = None) -> Estimate:
+        return self._moments(None, cap, cost)
+
+    def cost_estimate(self, state: AnchorState, cap: float | None, cost: int = 0) -> Estimate:
+        return self._moments(state.params, cap, cost)
+
+    def surrogate(self, anchor: np.ndarray, *, cap: float | None, cv: float = 0.0,
+                  baseline: float | None = None, l2: float = 0.0,
+                  state: AnchorState | None = None) -> RowwiseSurrogate:
+        """L_nu at ``anchor``: b from ``state`` (``at(anchor, cap)``, computed when not given);
+        the bound's sums come with its first pass at the anchor."""
+        anchor = np.asarray(anchor, dtype=np.float64)
+        if baseline is None:
+            state = state if state is not None else self.at(anchor, cap)
+            b = cv * state.estimate.baseline
+        else:
+            b = float(baseline)
+        bound = RowBound(self.policy_at(anchor), b, cap, float(self.n_logged))
+        return RowwiseSurrogate(estimator=self, bound=bound, l2=float(l2))

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from .bounds import OffPolicyEstimator
+from .estimators import OffPolicyEstimator
 from .errors import ParameterError
-from .estimators import Estimate, _t_quantile, importance_weights
+from .estimates import Estimate, _t_quantile, importance_weights
 from .logs import LoggedData
 from .objectives import doubly_robust, with_dr
 from .policies import Policy
@@ -81,7 +81,7 @@ def log_weights(policy: Policy, data: LoggedData) -> np.ndarray:
 class Gain:
     r"""A policy's gain over the logging policy, estimated on the same rollouts: the mean of
     :math:`d_i = R_i (w_i - 1)` (the policy's IPS term minus the logging policy's), with a
-    paired Student-t interval at :data:`~ipower_cvx.estimators.LEVEL`. Uncapped, it is unbiased
+    paired Student-t interval at :data:`~ipower_cvx.estimates.LEVEL`. Uncapped, it is unbiased
     on rollouts the fit never saw."""
 
     gain: float

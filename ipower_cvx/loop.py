@@ -18,11 +18,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .bounds import AnchorState
+from .estimators import AnchorState
 from .constraints import combine
 from .constraints import columns_of, history_columns, infeasible, panels
 from .errors import SolverError
-from .estimators import Estimate
+from .estimates import Estimate
 from .history import ROW_FIELDS, HistoryRow
 from .objectives import doubly_robust, with_dr
 from .policies import GreedyPolicy, Policy

@@ -28,9 +28,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .bounds import AnchorState, BoundSettings, OffPolicyEstimator, Surrogate
+from .bounds import Surrogate
 from .errors import ParameterError
-from .estimators import Estimate, _t_quantile, importance_weights
+from .estimates import Estimate, _t_quantile, importance_weights
+from .estimators import AnchorState, BoundSettings, OffPolicyEstimator
 from .policies import Policy, discrete
 from .reward_models import VIRTUAL_ACTIONS, ContinuousQ, QValues
 from .terms import ExpAffineTerms, RowLogTerms, Term

@@ -21,11 +21,11 @@ import pandas as pd
 
 from . import _memory, history
 from ._threads import Adaptive, blas_threads, fit_threads
-from .bounds import OffPolicyEstimator, RowwiseEstimator
 from .constraints import Budget, Constraint, column_names
 from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
-from .estimators import Estimate
+from .estimates import Estimate
+from .estimators import OffPolicyEstimator, RowwiseEstimator
 from .features import Features, feature_spec
 from .logs import LoggedData
 from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules

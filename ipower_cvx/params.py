@@ -361,7 +361,7 @@ class _SettingsBase:
     @property
     def bound(self) -> Any:
         """The bound's four settings (:class:`~ipower_cvx.bounds.BoundSettings`)."""
-        from .bounds import BoundSettings
+        from .estimators import BoundSettings
 
         return BoundSettings(self.cap, self.cv, self.baseline, self.l2)  # type: ignore[attr-defined]
 

@@ -348,7 +348,7 @@ def policy_review(policy, logs_name: str, data, cap: float | None = None,
     """A saved policy's review on a log in memory: its estimate beside the logging policy's on
     the same rollouts (all of them, or the held-out part of a fit's split), the gain, the
     figures."""
-    from .bounds import OffPolicyEstimator
+    from .estimators import OffPolicyEstimator
     from .evaluation import gain, held_out_part
     from .split import Split
 

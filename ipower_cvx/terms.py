@@ -50,24 +50,24 @@ class LoggedLogTerms:
     l_i the rollout's log-likelihood: evaluated by one pass over the log in any back end
     (in memory, streamed, Dask); its expression holds every weighted step (in memory)."""
 
-    objective: Any  # an OffPolicyEstimator: the data and the family
+    estimator: Any  # an OffPolicyEstimator: the data and the family
     weights: np.ndarray  # (n_rollouts,) v_i, 0 outside the mask
     mask: np.ndarray  # (n_rollouts,) the rollouts that enter through log terms
     anchor_loglik: np.ndarray  # (n_rollouts,) l_i(nu)
 
     def model(self, params: np.ndarray, order: int, param_blocks: np.ndarray | None = None):
-        policy = self.objective.policy_at(params)
-        return self.objective.source.weighted_loglik(policy, self.weights, order,
+        policy = self.estimator.policy_at(params)
+        return self.estimator.source.weighted_loglik(policy, self.weights, order,
                                                      param_blocks is not None)
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-        policy = self.objective.policy_at(params)
-        return self.objective.source.weighted_hvp(policy, self.weights, vectors)
+        policy = self.estimator.policy_at(params)
+        return self.estimator.source.weighted_hvp(policy, self.weights, vectors)
 
     def expr(self, theta, scale: float = 1.0):
         import cvxpy as cp
 
-        obj = self.objective
+        obj = self.estimator
         steps = obj.data.per_step(self.weights)
         rows = steps > 0  # steps of zero weight are left out of the program
         if not rows.any():

@@ -43,7 +43,7 @@ from typing import Any
 from dataclasses import dataclass
 
 
-from .estimators import Estimate
+from .estimates import Estimate
 
 # ------------------------------------------------------------------ bounds
 def bernstein_lower(mean: float, sd_bound: float, n: int, b: float, delta: float) -> float:

@@ -68,7 +68,7 @@ def with_costs(case: str, seed: int, signed_costs: bool = False, **kwargs):
 
 def reference_surrogate(s):
     """L_nu(theta) written again from docs/design.md's formula, with scipy's log-densities."""
-    obj = s.objective
+    obj = s.estimator
     data = obj.data
 
     def value(theta):
@@ -86,7 +86,7 @@ def scipy_argmax(s):
     """argmax of :func:`reference_surrogate` by scipy: L-BFGS-B, then exact Newton steps."""
     value = reference_surrogate(s)
     bounds = None
-    if getattr(s.objective.policy, "learn_sigma", False):  # the precision must stay positive
+    if getattr(s.estimator.policy, "learn_sigma", False):  # the precision must stay positive
         bounds = [(None, None)] * (s.anchor.size - 1) + [(1e-6, None)]
     result = optimize.minimize(lambda p: -value(p), s.anchor, jac=lambda p: -s.gradient(p),
                                method="L-BFGS-B", bounds=bounds,

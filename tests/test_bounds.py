@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 from scipy.optimize import approx_fprime
 
 from conftest import FAMILY_CASES, make_logs, random_params
-from ipower_cvx.bounds import OffPolicyEstimator, importance_weights, optimal_baseline
+from ipower_cvx.estimators import OffPolicyEstimator, importance_weights, optimal_baseline
 from ipower_cvx.program import build_problem
 from reference import reference_log_prob
 from reference import reference_estimate

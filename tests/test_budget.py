@@ -10,7 +10,7 @@ import pytest
 
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import Budget, BudgetError, IPower, LoggedData, LogValidationError
-from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.estimators import OffPolicyEstimator
 from ipower_cvx.constraints import combine
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.simulators.auction import SAMPLE, AuctionSimulator

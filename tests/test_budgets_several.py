@@ -11,7 +11,7 @@ import pytest
 
 from conftest import make_logs
 from ipower_cvx import Budget, BudgetError, IPower, LoggedData, ParameterError
-from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.estimators import OffPolicyEstimator
 from ipower_cvx.constraints import combine
 from ipower_cvx.program import solve_model, solve_surrogate
 from reference import estimated_cost

@@ -18,7 +18,7 @@ import pytest
 from conftest import make_logs
 from ipower_cvx import (Budget, IPower, LoggedData, ParameterError, SolverError, cli, load_policy,
                         register_family)
-from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.estimators import OffPolicyEstimator
 from ipower_cvx.constraints import AffineConstraint
 from ipower_cvx.estimators import importance_weights
 from ipower_cvx.extend import register_objective
@@ -28,46 +28,57 @@ from ipower_cvx.policies import FAMILIES, DiscretePolicy
 from ipower_cvx.split import SELECTION, Split
 
 
-# ------------------------------------------------------------------ a toy family
-class SteepLogistic(DiscretePolicy):
-    """pi(1 | x) = sigmoid(2 theta . x): the logistic family with its logits doubled. The
-    fit with ridge l2 is the logistic fit with ridge l2 / 4, at theta / 2, iterate by iterate
-    (theta_logistic = 2 theta, and l2 ||theta||^2 = (l2 / 4) ||2 theta||^2)."""
+# ------------------------------------------------------------------ a family with a setting
+class ScaledLogistic(DiscretePolicy):
+    """pi(1 | x) = sigmoid(s theta . x), its logit scale s a hyperparameter of its own
+    (``logit_scale``, ``--logit-scale``). Its fit with ridge l2 is the logistic fit with ridge
+    l2 / s^2, at theta / s, iterate by iterate."""
 
-    family = "steep_logistic"
+    family = "scaled_logistic"
     n_actions = 2
+    hyperparameters = (dict(name="logit_scale", default=None, help="scaled_logistic only: "
+                            "the logits' scale s (1 unless given).", low=0, open_low=True,
+                            optional=True),)
 
-    def __init__(self, theta=None, *, features, intercept=True):
+    def __init__(self, theta=None, *, features, intercept=True, scale=1.0):
         super().__init__(features, intercept)
         self.theta = np.zeros(self.n_inputs) if theta is None else np.asarray(theta, float)
+        self.scale = float(scale)
+
+    @classmethod
+    def starting(cls, features, intercept, logged, train, logit_scale=None, **others):
+        policy = cls(features=features, intercept=intercept, scale=logit_scale or 1.0)
+        policy.check_actions(logged)
+        return policy
 
     @property
     def params(self):
         return self.theta.copy()
 
     def with_params(self, params):
-        return SteepLogistic(params, features=self.features, intercept=self.intercept)
+        return type(self)(params, features=self.features, intercept=self.intercept,
+                          scale=self.scale)
 
     def _z(self, phi, actions):
-        return (2.0 * np.asarray(actions, float) - 1.0) * 2.0 * (phi @ self.theta)
+        return (2.0 * np.asarray(actions, float) - 1.0) * self.scale * (phi @ self.theta)
 
     def log_prob(self, phi, actions):
         return -np.logaddexp(0.0, -self._z(phi, actions))
 
     def grad_log_prob(self, phi, actions):
         sign = 2.0 * np.asarray(actions, float) - 1.0
-        return (2.0 * sign / (1.0 + np.exp(self._z(phi, actions))))[:, None] * phi
+        return (self.scale * sign / (1.0 + np.exp(self._z(phi, actions))))[:, None] * phi
 
     def weighted_hessian(self, phi, actions, weights):
         p = 1.0 / (1.0 + np.exp(-self._z(phi, actions)))
-        return -(phi.T * (4.0 * weights * p * (1.0 - p))) @ phi
+        return -(phi.T * (self.scale ** 2 * weights * p * (1.0 - p))) @ phi
 
     def log_prob_expr(self, params, phi, actions):
         sign = 2.0 * np.asarray(actions, float) - 1.0
-        return -cp.logistic(-2.0 * cp.multiply(sign, phi @ params))
+        return -cp.logistic(-self.scale * cp.multiply(sign, phi @ params))
 
     def probabilities(self, phi):
-        p1 = 1.0 / (1.0 + np.exp(-2.0 * (phi @ self.theta)))
+        p1 = 1.0 / (1.0 + np.exp(-self.scale * (phi @ self.theta)))
         return np.column_stack([1.0 - p1, p1])
 
     def argmax(self, phi):
@@ -79,11 +90,25 @@ class SteepLogistic(DiscretePolicy):
         return actions, self.log_prob(phi, actions)
 
     def _json_fields(self):
-        return {"theta": self.theta.tolist()}
+        return {"theta": self.theta.tolist(), "logit_scale": self.scale}
 
     @classmethod
     def _from_spec(cls, theta, features, intercept, spec):
-        return cls(theta, features=features, intercept=intercept)
+        return cls(theta, features=features, intercept=intercept, scale=spec["logit_scale"])
+
+
+# ------------------------------------------------------------------ a toy family
+class SteepLogistic(ScaledLogistic):
+    """pi(1 | x) = sigmoid(2 theta . x): the logistic family with its logits doubled, no
+    setting of its own. The fit with ridge l2 is the logistic fit with ridge l2 / 4, at
+    theta / 2, iterate by iterate (theta_logistic = 2 theta, and l2 ||theta||^2 =
+    (l2 / 4) ||2 theta||^2)."""
+
+    family = "steep_logistic"
+    hyperparameters = ()
+
+    def __init__(self, theta=None, *, features, intercept=True, scale=2.0):
+        super().__init__(theta, features=features, intercept=intercept, scale=2.0)
 
 
 @pytest.mark.parametrize("strategy", ["exact", "model"])
@@ -208,75 +233,6 @@ def test_a_constraint_defined_here_fits_end_to_end(strategy):
     assert opt.history_[f"dual_theta_{j}"].iloc[-1] > 0  # binding
     assert opt.history_[f"level_theta_{j}"].iloc[-1] == level
     assert "cost" not in opt.history_  # no budget, no cost column
-
-
-# ------------------------------------------------------------------ a family registered late
-class ScaledLogistic(DiscretePolicy):
-    """pi(1 | x) = sigmoid(s theta . x), its logit scale s a hyperparameter of its own
-    (``logit_scale``, ``--logit-scale``). Its fit with ridge l2 is the logistic fit with ridge
-    l2 / s^2, at theta / s, iterate by iterate."""
-
-    family = "scaled_logistic"
-    n_actions = 2
-    hyperparameters = (dict(name="logit_scale", default=None, help="scaled_logistic only: "
-                            "the logits' scale s (1 unless given).", low=0, open_low=True,
-                            optional=True),)
-
-    def __init__(self, theta=None, *, features, intercept=True, scale=1.0):
-        super().__init__(features, intercept)
-        self.theta = np.zeros(self.n_inputs) if theta is None else np.asarray(theta, float)
-        self.scale = float(scale)
-
-    @classmethod
-    def starting(cls, features, intercept, logged, train, logit_scale=None, **others):
-        policy = cls(features=features, intercept=intercept, scale=logit_scale or 1.0)
-        policy.check_actions(logged)
-        return policy
-
-    @property
-    def params(self):
-        return self.theta.copy()
-
-    def with_params(self, params):
-        return ScaledLogistic(params, features=self.features, intercept=self.intercept,
-                              scale=self.scale)
-
-    def _z(self, phi, actions):
-        return (2.0 * np.asarray(actions, float) - 1.0) * self.scale * (phi @ self.theta)
-
-    def log_prob(self, phi, actions):
-        return -np.logaddexp(0.0, -self._z(phi, actions))
-
-    def grad_log_prob(self, phi, actions):
-        sign = 2.0 * np.asarray(actions, float) - 1.0
-        return (self.scale * sign / (1.0 + np.exp(self._z(phi, actions))))[:, None] * phi
-
-    def weighted_hessian(self, phi, actions, weights):
-        p = 1.0 / (1.0 + np.exp(-self._z(phi, actions)))
-        return -(phi.T * (self.scale ** 2 * weights * p * (1.0 - p))) @ phi
-
-    def log_prob_expr(self, params, phi, actions):
-        sign = 2.0 * np.asarray(actions, float) - 1.0
-        return -cp.logistic(-self.scale * cp.multiply(sign, phi @ params))
-
-    def probabilities(self, phi):
-        p1 = 1.0 / (1.0 + np.exp(-self.scale * (phi @ self.theta)))
-        return np.column_stack([1.0 - p1, p1])
-
-    def argmax(self, phi):
-        return (phi @ self.theta > 0).astype(np.int64)
-
-    def sample(self, X, rng):
-        phi = self.design(X)
-        actions = (rng.random(phi.shape[0]) < self.probabilities(phi)[:, 1]).astype(float)
-        return actions, self.log_prob(phi, actions)
-
-    def _json_fields(self):
-        return {"theta": self.theta.tolist(), "logit_scale": self.scale}
-
-    @classmethod
-    def _from_spec(cls, theta, features, intercept, spec):
-        return cls(theta, features=features, intercept=intercept, scale=spec["logit_scale"])
 
 
 def _bandit_log(path, rows=2000, seed=0):

@@ -11,9 +11,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from ipower_cvx import LoggedData, LogisticPolicy, LogValidationError, SoftmaxPolicy
-from ipower_cvx import _threads, datapass, estimators
+from ipower_cvx import _threads, datapass, estimates
 from ipower_cvx.datapass import compress
-from ipower_cvx.estimators import WeightMoments, estimate
+from ipower_cvx.estimates import WeightMoments, estimate
 
 
 @pytest.fixture
@@ -187,7 +187,7 @@ def test_moments_by_blocks_equal_the_moments_at_once(cap, with_counts, monkeypat
     values, log_w = rng.normal(size=n), rng.normal(scale=2.0, size=n)
     counts = rng.integers(1, 4, n).astype(float) if with_counts else None
     whole = WeightMoments.of(values, log_w, cap, counts).estimate()
-    monkeypatch.setattr(estimators, "_BLOCK", 333)
+    monkeypatch.setattr(estimates, "_BLOCK", 333)
     blocks = WeightMoments.of(values, log_w, cap, counts).estimate()
     for field in ("ips", "snips", "cv", "ess", "max_weight", "ci_low", "snips_ci_high"):
         assert getattr(blocks, field) == pytest.approx(getattr(whole, field), rel=1e-12)
@@ -199,7 +199,7 @@ def test_moments_by_blocks_equal_the_moments_at_once(cap, with_counts, monkeypat
 
 
 def test_an_overflowing_weight_is_named_by_its_rollout_among_all(monkeypatch):
-    monkeypatch.setattr(estimators, "_BLOCK", 100)
+    monkeypatch.setattr(estimates, "_BLOCK", 100)
     log_w = np.zeros(1000)
     log_w[765] = 800.0
     with pytest.raises(LogValidationError, match="rollout 765"):

@@ -10,7 +10,7 @@ from scipy import optimize
 
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import IPower, LoggedData, SoftmaxPolicy
-from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.estimators import OffPolicyEstimator
 from ipower_cvx.constraints import AffineConstraint
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.program.model import ridge_bound

@@ -18,7 +18,7 @@ from scipy import stats
 
 from conftest import FAMILY_CASES, make_logs, random_params
 from ipower_cvx import Budget, IPower, LoggedData
-from ipower_cvx.bounds import BoundSettings, OffPolicyEstimator
+from ipower_cvx.estimators import BoundSettings, OffPolicyEstimator
 from ipower_cvx.objectives import DoublyRobust, VariancePenalised, doubly_robust, resolve_objective
 from ipower_cvx.program import solve_model, solve_surrogate
 from ipower_cvx.reward_models import ContinuousQ, QTable, RewardModel

@@ -9,7 +9,7 @@ from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import IPower, LoggedData, NotFittedError
 from ipower_cvx.simulators.bandit import BanditSimulator
 from reference import reference_estimate
-from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.estimators import OffPolicyEstimator
 
 
 def _fit_kwargs(case):

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import FAMILY_CASES, make_logs
 from ipower_cvx import SolverError
-from ipower_cvx.bounds import OffPolicyEstimator
+from ipower_cvx.estimators import OffPolicyEstimator
 from ipower_cvx.program import CLARABEL_ATTEMPTS, build_problem, solve_surrogate
 from reference import reference_surrogate, scipy_argmax
 

@@ -9,7 +9,7 @@ import pytest
 
 from conftest import FAMILY_CASES, make_policy, random_params
 from ipower_cvx import Budget, IPower, LoggedData
-from ipower_cvx.bounds import OffPolicyEstimator, RowwiseEstimator
+from ipower_cvx.estimators import OffPolicyEstimator, RowwiseEstimator
 from ipower_cvx.datapass import ParquetStream
 from ipower_cvx.policies import Policy
 

@@ -19,7 +19,7 @@ def build_problem(surrogate: Surrogate, constraint: Constraint | None = None
                   ) -> tuple[cp.Problem, cp.Variable]:
     """The CVXPY problem of the inner step (divided by the bound's scale), and its variable:
     the logged steps' log terms, each further term's expression, the ridge, the constraint's."""
-    policy = surrogate.objective.policy
+    policy = surrogate.estimator.policy
     scale = surrogate.scale
     theta = cp.Variable(surrogate.anchor.size, name="theta")
     terms = [term.expr(theta, scale) for term in surrogate.terms]

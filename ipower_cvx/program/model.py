@@ -375,7 +375,7 @@ class _TrustRegion:
         self.started = time.perf_counter()
         self.surrogate, self.solver, self.constraint = surrogate, solver, constraint
         self.n = surrogate.anchor.size
-        self.blocks_index = surrogate.objective.policy.param_blocks
+        self.blocks_index = surrogate.estimator.policy.param_blocks
         if hessian == "auto":
             hessian = "dense" if uses_dense_hessian(self.n, self.blocks_index.shape[0]) else "free"
         self.hessian, self.l2 = hessian, surrogate.l2
