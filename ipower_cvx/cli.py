@@ -727,8 +727,9 @@ def _print_summary(opt, args: argparse.Namespace) -> None:
     for i, b in enumerate(opt.constraints_):  # the flags state budgets only
         print(f"budget {b.describe()} per rollout ({b.form})", file=sys.stderr)
         if i == 0:
-            print(_summary("  cost, logging policy", opt.logging_cost_estimate_), file=sys.stderr)
-            print(_summary("  cost, new policy", opt.cost_estimate_), file=sys.stderr)
+            print(_summary("  cost, logging policy (uncapped)", opt.logging_cost_estimate_),
+                  file=sys.stderr)
+            print(_summary("  cost, new policy (uncapped)", opt.cost_estimate_), file=sys.stderr)
 
 
 def _act(args: argparse.Namespace) -> int:

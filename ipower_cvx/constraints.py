@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from .errors import BudgetError, IPowerError, LogValidationError, ParameterError, SolverError
+from .estimates import UNCAPPED
 
 if TYPE_CHECKING:  # annotations only: the estimator builds these rows
     from .bounds import Surrogate
@@ -154,20 +155,21 @@ class Budget:
     def at(self, estimator, state, cap: float | None):
         """The inner program's constraint at the anchor of ``state``."""
         assert self.level is not None  # resolved before the loop
-        bound = estimator.cost_bound(state.params, self.level, cap=cap,
+        # the cap is the value's: a capped cost estimate is biased low, the wrong way for a
+        # constraint, so every budget holds the uncapped estimate (UNCAPPED keeps e^700 finite)
+        bound = estimator.cost_bound(state.params, self.level, cap=UNCAPPED,
                                      cost=self.index(estimator),
                                      anchor_log_weights=state.log_weights,
                                      conservative=self.conservative)
         return bound if self.conservative else bound.linearised(self.equality)
 
     def value(self, estimator, state, cap: float | None) -> float:
-        """The iterate's estimated cost (the training part, weights capped as the fit's)."""
-        return estimator.cost_estimate(state, cap, self.index(estimator)).ips
+        """The iterate's estimated cost on the training part, uncapped whatever the fit's cap
+        (the one the budget holds)."""
+        return estimator.cost_estimate(state, UNCAPPED, self.index(estimator)).ips
 
     def gate_estimate(self, safety, policy):
         """The candidate's uncapped cost estimate on the safety part, for the gate's bound."""
-        from .trust import UNCAPPED
-
         return safety.estimate_of(policy, UNCAPPED, self.index(safety))
 
     def support(self, estimator) -> str:

@@ -78,6 +78,9 @@ def optimal_baseline(returns: np.ndarray, weights: np.ndarray,
 
 #: coverage of the reported confidence intervals
 LEVEL = 0.95
+#: the cap of the estimates that must be unbiased (held out, a budget's cost): none in effect,
+#: finite only so that a weight of e^700 does not overflow
+UNCAPPED = 1e300
 
 
 @dataclass(frozen=True)

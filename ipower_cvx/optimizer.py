@@ -24,7 +24,7 @@ from ._threads import Adaptive, blas_threads, fit_threads
 from .constraints import Budget, Constraint, column_names
 from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
-from .estimates import Estimate
+from .estimates import UNCAPPED, Estimate
 from .estimators import OffPolicyEstimator, RowwiseEstimator
 from .features import Features, feature_spec
 from .logs import LoggedData
@@ -182,7 +182,8 @@ class IPower:
         self.logging_estimate_: Estimate = fit.estimator.logging_estimate(args.cap)
         self.logging_cost_estimate_ = self.cost_estimate_ = None  # without a cost column
         if fit.source.has_costs:
-            self.logging_cost_estimate_ = fit.estimator.logging_estimate(args.cap, fit.cost)
+            # a cost is estimated uncapped: what a budget holds (constraints.Budget)
+            self.logging_cost_estimate_ = fit.estimator.logging_estimate(UNCAPPED, fit.cost)
         held_out = fit.held_out()
         self.logging_holdout_estimate_ = None if held_out is None else held_out.logging_estimate()
         rules = stopping_rules(args.tol, args.min_ess, args.stop_on_holdout)
@@ -218,9 +219,9 @@ class IPower:
         self.estimate_: Estimate = (result.kept.estimate if kept else
                                     fit.estimator.estimate_of(self.policy_, args.cap))
         if fit.source.has_costs:
-            self.cost_estimate_ = (fit.estimator.cost_estimate(result.kept, args.cap, fit.cost)
+            self.cost_estimate_ = (fit.estimator.cost_estimate(result.kept, UNCAPPED, fit.cost)
                                    if kept else
-                                   fit.estimator.estimate_of(self.policy_, args.cap, fit.cost))
+                                   fit.estimator.estimate_of(self.policy_, UNCAPPED, fit.cost))
         self.holdout_estimate_ = (None if held_out is None else
                                   held_out.estimates.get((self.selected_iteration_,
                                                           self.deployed_)))

@@ -116,7 +116,7 @@ def plot_history(history: pd.DataFrame, ax=None, truth=None):
     for panel, (column, level_column, label) in zip(below[1:], drawn):
         is_cost = column == "cost" or column.startswith("cost_")  # a budget's: as named before
         panel.plot(t, history[column], marker=".", color="tab:brown",
-                   label="train cost estimate (weights capped)" if is_cost
+                   label="train cost estimate (uncapped)" if is_cost
                    else f"train estimate of {label} (weights capped)")
         level = float(history[level_column].dropna().iloc[-1])  # the start's row has none
         panel.axhline(level, color="black", linestyle="--",

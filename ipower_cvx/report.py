@@ -38,8 +38,8 @@ ROWS = {"logging": "logging policy (train, weights capped)",
         "holdout_new": "new policy (held out, uncapped)",
         "greedy": "its argmax form (train, weights capped)",
         "holdout_greedy": "its argmax form (held out, uncapped)",
-        "logging_cost": "cost, logging policy (train)",
-        "new_cost": "cost, new policy (train)"}
+        "logging_cost": "cost, logging policy (train, uncapped)",
+        "new_cost": "cost, new policy (train, uncapped)"}
 #: the rows' names when the argmax form is what was deployed: "new" is it, "greedy" repeats it
 GREEDY_ROWS = {**ROWS, "new": "new policy, argmax form (train, weights capped)",
                "holdout_new": "new policy, argmax form (held out, uncapped)"}
@@ -193,7 +193,7 @@ def cost_figure(estimates: dict):
     ax.axvline(estimates["budget"], color="black", linestyle="--",
                label=f"budget B = {number(estimates['budget'])}")
     ax.set_yticks([0, 1], ["logging policy", "new policy"])
-    ax.set_xlabel("estimated cost per rollout (train, weights capped), 95% interval")
+    ax.set_xlabel("estimated cost per rollout (train, uncapped), 95% interval")
     ax.legend(fontsize="small")
     return fig
 
@@ -325,7 +325,7 @@ def fit_review(opt, logs_name: str, data=None, note: str | None = None,
         decision.append(("cost", f"{number(cost['ips'])} [{number(cost['ci_low'])}, "
                                  f"{number(cost['ci_high'])}] per rollout against B = "
                                  f"{number(estimates['budget'])} (logging policy: "
-                                 f"{number(base['ips'])}; train, weights capped)"))
+                                 f"{number(base['ips'])}; train, uncapped)"))
     chosen, others = _settings_of(opt, read or {}, typed)
     chosen = {"command": command, **chosen} if command else {"logs": logs_name, **chosen}
     cap = "uncapped" if opt.cap is None else f"capped at {number(opt.cap)}"

@@ -43,7 +43,7 @@ from typing import Any
 from dataclasses import dataclass
 
 
-from .estimates import Estimate
+from .estimates import UNCAPPED, Estimate
 
 # ------------------------------------------------------------------ bounds
 def bernstein_lower(mean: float, sd_bound: float, n: int, b: float, delta: float) -> float:
@@ -160,8 +160,6 @@ def gate(candidate: Estimate, logging: Estimate, return_range: tuple[float, floa
 
 #: the weight cap of the gate's lower bound when the fit has none (the bound needs one)
 GATE_CAP = 20.0
-#: held-out estimates are uncapped (unbiased); this only keeps e^700 weights from overflowing
-UNCAPPED = 1e300
 
 
 def gate_check(constraint: Any, estimate: Estimate, delta: float) -> tuple[float, bool]:

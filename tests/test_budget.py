@@ -4,8 +4,10 @@ iterate, the dual against a finite difference, both strategies, typed errors, th
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from conftest import FAMILY_CASES, make_logs
@@ -154,3 +156,28 @@ def test_auction_truth_matches_monte_carlo():
     for column, truth in (("reward", sim.true_value(policy)), ("cost", sim.true_cost(policy))):
         se = frame[column].std() / np.sqrt(len(frame))
         assert abs(frame[column].mean() - truth) < 4 * se
+
+
+@pytest.mark.parametrize("cap", [20.0, 1.1])
+def test_a_budget_holds_the_uncapped_cost_whatever_the_cap(cap):
+    """The cap bounds the value's weights only: a capped cost estimate is biased low, the
+    wrong way for a constraint. The cost each iterate reports (and the fit's cost_estimate_)
+    is the uncapped IPS of the costs, recomputed here with scipy's normal density."""
+    from scipy import stats
+
+    path = Path(__file__).resolve().parent.parent / "data_samples" / "auction_logs.parquet"
+    frame = pd.read_parquet(path)
+    opt = IPower("gaussian", iterations=3, cap=cap,
+                 constraints=[Budget("cost", ratio=0.9)]).fit(LoggedData.from_parquet(path))
+    X = np.column_stack([frame[[f"x_{j}" for j in range(6)]].to_numpy(), np.ones(len(frame))])
+    largest = 0.0
+    for params, reported in zip(opt.path_[1:], opt.history_["cost"].iloc[1:]):
+        policy = opt.policy_.with_params(params)
+        w = stats.norm.pdf(frame["action"], X @ policy.theta, policy.sigma) / frame["propensity"]
+        assert reported == pytest.approx(float(np.mean(frame["cost"] * w)), rel=1e-9)
+        largest = max(largest, float(w.max()))
+    assert cap == 20.0 or largest > cap  # a cap of 1.1 binds: a capped cost would differ
+    w = stats.norm.pdf(frame["action"], X @ opt.policy_.theta, opt.policy_.sigma) / \
+        frame["propensity"]
+    assert opt.cost_estimate_.ips == pytest.approx(float(np.mean(frame["cost"] * w)), rel=1e-9)
+    assert opt.logging_cost_estimate_.ips == pytest.approx(frame["cost"].mean(), rel=1e-12)

@@ -104,7 +104,7 @@ def test_a_budget_adds_a_cost_panel_with_b(tmp_path):
     ax = plot_history(history)
     cost = ax.figure.axes[2]
     lines = {line.get_label(): line for line in cost.get_lines()}
-    np.testing.assert_array_equal(lines["train cost estimate (weights capped)"].get_ydata(),
+    np.testing.assert_array_equal(lines["train cost estimate (uncapped)"].get_ydata(),
                                   history["cost"])
     level = payload["estimates"]["budget"]
     assert lines[f"budget B = {level:.4g}"].get_ydata()[0] == pytest.approx(level)
