@@ -42,9 +42,9 @@ def check_contexts(scorer: Scorer, schema: Any, probabilities: bool = False) -> 
     import pyarrow as pa
 
     if probabilities and scorer.n_actions is None:
-        raise ParameterError("probabilities: a gaussian policy has a density over real "
-                             "actions, not a probability per action (the propensity column "
-                             "is its density)")
+        raise ParameterError(f"probabilities: a {scorer.policy.family} policy has a density "
+                             "over real actions, not a probability per action (the propensity "
+                             "column is its density)")
     features = scorer.features
     numeric = features.numeric if isinstance(features, Features) else features
     for name in features.columns if isinstance(features, Features) else features:

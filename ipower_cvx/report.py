@@ -166,13 +166,13 @@ def actions_figure(policy, data):
         ax.bar(at + 0.2, new, width=0.4, label="new policy (mean probability)")
         ax.set_xlabel("action")
         ax.set_ylabel("share of steps")
-    else:
+    else:  # the family's own density, averaged over the log's contexts
         grid = np.linspace(data.actions.min(), data.actions.max(), 200)
-        mean, sigma = phi @ policy.theta, policy.sigma
-        density = np.exp(-(grid[None, :] - mean[:, None]) ** 2 / (2 * sigma ** 2)).mean(axis=0)
+        density = [float(np.exp(policy.log_prob(phi, np.full(phi.shape[0], a))).mean())
+                   for a in grid]
         ax.hist(data.actions, bins=50, density=True, alpha=0.5,
                 label="logged actions (the logging policy)")
-        ax.plot(grid, density / (sigma * math.sqrt(2 * math.pi)), color="tab:orange",
+        ax.plot(grid, density, color="tab:orange",
                 label="new policy (density over the log's contexts)")
         ax.set_xlabel("action")
         ax.set_ylabel("density")

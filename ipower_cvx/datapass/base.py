@@ -7,6 +7,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -253,11 +254,14 @@ def _chunk_hvp(chunk: Chunk, policy: Policy, rollout_weights: np.ndarray,
     return policy.weighted_hvp(phi, actions, weights, vectors, cached[2])
 
 
-def _chunk_action_moments(chunk: Chunk, counts: np.ndarray | None) -> np.ndarray:
-    """(sum m, sum m a, sum m a^2, max a) over the steps, m the rollout's multiplicity."""
+def _chunk_action_moments(chunk: Chunk, counts: np.ndarray | None,
+                          transform: Any = None) -> np.ndarray:
+    """(sum m, sum m a, sum m a^2, max a, min of the actions as logged) over the steps, m the
+    rollout's multiplicity, a the actions or ``transform`` of them (a numpy function)."""
     d = chunk.data
     m = np.ones(d.n_steps) if counts is None else d.per_step(counts[chunk.rollouts])
-    return np.array([m.sum(), m @ d.actions, m @ d.actions ** 2, d.actions.max()])
+    a = d.actions if transform is None else transform(d.actions)
+    return np.array([m.sum(), m @ a, m @ a ** 2, a.max(), d.actions.min()])
 
 
 def _chunk_discrete(chunk: Chunk, n_actions: int | None) -> int:
@@ -383,15 +387,17 @@ class DataSource(ABC):
         return total(self.run_pass(_chunk_hvp, policy,
                                    np.asarray(rollout_weights, dtype=np.float64), vectors))
 
-    def action_moments(self) -> tuple[float, float, float]:
-        """(mean, standard deviation, max) of the logged actions, in one pass."""
+    def action_moments(self, transform: Any = None) -> tuple[float, float, float, float]:
+        """(mean, standard deviation, max) of the logged actions (or of ``transform`` of them,
+        a numpy function such as ``np.log``), and the smallest action as logged, in one pass."""
         totals = self.__dict__.get("totals")  # a streamed one-step log keeps none: counts 1
         parts = np.array(self.run_pass(_chunk_action_moments,
-                                       None if totals is None else totals.counts))
+                                       None if totals is None else totals.counts, transform))
         n, s1, s2 = parts[:, :3].sum(axis=0)
-        top = parts[:, 3].max()
+        top, bottom = parts[:, 3].max(), parts[:, 4].min()
         mean = s1 / n
-        return float(mean), float(np.sqrt(max(s2 / n - mean ** 2, 0.0))), float(top)
+        return (float(mean), float(np.sqrt(max(s2 / n - mean ** 2, 0.0))), float(top),
+                float(bottom))
 
     def feature_scale(self) -> np.ndarray:
         """The largest magnitude of each feature, in one pass."""

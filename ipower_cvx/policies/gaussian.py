@@ -37,8 +37,9 @@ class GaussianPolicy(Policy):
             raise PolicyFileError(f"sigma = {sigma}: must be a positive number")
         self.sigma, self.learn_sigma = sigma, bool(learn_sigma)
 
-    hyperparameters = (dict(name="sigma", default=None, help="Gaussian only: a fixed "
-                            "standard deviation; omitted, sigma is learned.", low=SIGMA_RANGE[0],
+    hyperparameters = (dict(name="sigma", default=None, help="gaussian and lognormal only: "
+                            "a fixed standard deviation (of log a, lognormal); omitted, sigma "
+                            "is learned.", low=SIGMA_RANGE[0],
                             high=SIGMA_RANGE[1], optional=True,
                             rule=f"between {SIGMA_RANGE[0]:g} and {SIGMA_RANGE[1]:g} (its square "
                             "must be a float64 number)"),)
@@ -62,7 +63,7 @@ class GaussianPolicy(Policy):
         density cannot be weighed against."""
         if source.integer_actions:
             raise LogValidationError(
-                "action", "is stored as integers, the actions of a discrete log: a gaussian "
+                "action", f"is stored as integers, the actions of a discrete log: a {self.family} "
                 "policy takes real actions (store them as floats if they are real numbers)")
 
     @property
@@ -80,13 +81,13 @@ class GaussianPolicy(Policy):
     def with_params(self, params: np.ndarray) -> GaussianPolicy:
         params = np.asarray(params, dtype=np.float64)
         if not self.learn_sigma:
-            return GaussianPolicy(params, features=self.features, intercept=self.intercept,
-                                  sigma=self.sigma)
+            return type(self)(params, features=self.features, intercept=self.intercept,
+                              sigma=self.sigma)
         tau = float(params[-1])
         if not tau > 0:
             raise ValueError(f"precision 1/sigma^2 = {tau} must be > 0")
-        return GaussianPolicy(params[:-1] / tau, features=self.features, intercept=self.intercept,
-                              sigma=tau**-0.5, learn_sigma=True)
+        return type(self)(params[:-1] / tau, features=self.features, intercept=self.intercept,
+                          sigma=tau**-0.5, learn_sigma=True)
 
     def log_prob(self, phi, actions):
         resid = np.asarray(actions, dtype=np.float64) - phi @ self.theta
@@ -207,6 +208,6 @@ class GaussianPolicy(Policy):
     def _from_spec(cls, theta, features, intercept, spec):
         sigma = spec.get("sigma")
         if not isinstance(sigma, (int, float)) or isinstance(sigma, bool):
-            raise PolicyFileError("a gaussian policy needs a numeric 'sigma'")
+            raise PolicyFileError(f"a {cls.family} policy needs a numeric 'sigma'")
         return cls(theta, features=features, intercept=intercept, sigma=sigma,
                    learn_sigma=bool(spec.get("learn_sigma", False)))

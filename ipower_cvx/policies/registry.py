@@ -6,9 +6,11 @@ from __future__ import annotations
 
 from .base import Policy
 from .gaussian import GaussianPolicy
+from .lognormal import LognormalPolicy
 from .logistic import LogisticPolicy
 from .softmax import SoftmaxPolicy
 
 #: the families by name: what ``IPower(policy=...)``, ``--policy`` and policy files name
 FAMILIES: dict[str, type[Policy]] = {
-    "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy}
+    "logistic": LogisticPolicy, "softmax": SoftmaxPolicy, "gaussian": GaussianPolicy,
+    "lognormal": LognormalPolicy}
