@@ -230,17 +230,23 @@ def label_of(constraint: Constraint) -> str:
 def panels(constraints: tuple[Constraint, ...]) -> tuple[tuple[str, str, str], ...]:
     """(value column, level column, label) of each constraint: what the plot draws."""
     several = len(constraints) > 1
-    return tuple((columns_of(c, several)[0], columns_of(c, several)[2], label_of(c))
-                 for c in constraints)
+    return tuple((value, level, label_of(c)) for c in constraints
+                 for value, _, level in [columns_of(c, several)])
+
+
+def _aliases(constraints: tuple[Constraint, ...]) -> dict[str, str]:
+    """With several constraints, a first budget's columns again under a single budget's names
+    (``cost``, ``dual``, ``budget``), which the live table and the plot read."""
+    if len(constraints) > 1 and isinstance(constraints[0], Budget):
+        return dict(zip(("cost", "dual", "budget"), columns_of(constraints[0], True)))
+    return {}
 
 
 def column_names(constraints: tuple[Constraint, ...]) -> list[str]:
     """Every history column :func:`history_columns` fills, in its order."""
     several = len(constraints) > 1
-    names = [name for c in constraints for name in columns_of(c, several)]
-    if several and isinstance(constraints[0], Budget):
-        names += ["cost", "dual", "budget"]
-    return names
+    return [name for c in constraints for name in columns_of(c, several)] + list(
+        _aliases(constraints))
 
 
 def history_columns(constraints: tuple[Constraint, ...], estimator, state, cap: float | None,
@@ -254,9 +260,7 @@ def history_columns(constraints: tuple[Constraint, ...], estimator, state, cap: 
         out[value] = c.value(estimator, state, cap)
         out[multiplier] = float(dual)
         out[level] = float(c.level)  # type: ignore[arg-type]  # resolved before the loop
-    if several and isinstance(constraints[0], Budget):  # the first budget's, as with one
-        first = columns_of(constraints[0], True)
-        out.update(cost=out[first[0]], dual=out[first[1]], budget=out[first[2]])
+    out.update({alias: out[name] for alias, name in _aliases(constraints).items()})
     return out
 
 

@@ -417,8 +417,8 @@ def open_logs(data: Any, args: Settings, *, features: Sequence[str] | None = Non
     from .datapass import open_source
 
     read_already = isinstance(data, (DataSource, LoggedData))
-    if read_already and (features or args.categorical and not isinstance(
-            data.feature_names, Features)):  # an encoding read with it is this one's
+    if read_already and (features or (args.categorical and not isinstance(
+            data.feature_names, Features))):  # an encoding read with it is this one's
         raise ParameterError("categorical: this log is already read; read it with "
                              "features=Encoding([...]) (ipower_cvx.features), or pass a path, "
                              "a DataFrame or a Table")

@@ -320,6 +320,8 @@ class _Table(Mapping[str, Param]):
     def __init__(self) -> None:
         self._key: tuple = ()
         self._table: dict[str, Param] = {}
+        self._settings_key: tuple | None = None  # the table's key the Settings class is of
+        self._settings: Any = None
 
     def _current(self) -> dict[str, Param]:
         from .policies import FAMILIES
@@ -347,7 +349,7 @@ class _Table(Mapping[str, Param]):
         """The checked values as one frozen :class:`Settings` object of the table's current
         fields (a registered family's or objective's among them)."""
         table = self._current()
-        if getattr(self, "_settings_key", None) != self._key:
+        if self._settings_key != self._key:
             self._settings = make_dataclass(
                 "Settings", [(name, Any, field(default=p.default)) for name, p in table.items()],
                 bases=(_SettingsBase,), frozen=True)
