@@ -31,7 +31,7 @@ from .logs import LoggedData
 from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules
 from .narrowing import Narrowing
 from .objectives import Objective, doubly_robust, with_dr
-from .params import PARAMS, check_all, numpydoc
+from .params import PARAMS, Settings, check_all, numpydoc
 from .policies import FAMILIES, MAX_POLICY_BYTES, GreedyPolicy, Policy
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .reward_models import QTable, QValues, reward_values
@@ -54,11 +54,6 @@ SAFETY_HOLDOUT = 0.5
 #: the scores, probabilities and weighted-gradient factors (measured with tracemalloc on
 #: softmax passes, K = 40 to 1,000: 3 for a log-likelihood, 6 for the Hessian's blocks)
 PASS_FLOATS_PER_OUTPUT = 6
-
-
-#: the checked parameters (:meth:`IPower.check_params`), a frozen dataclass generated from the
-#: parameter table
-Settings = Any
 
 
 def _same(a, b) -> bool:
@@ -427,7 +422,7 @@ def open_logs(data: Any, args: Settings, *, features: Sequence[str] | None = Non
     if isinstance(data, LoggedData):
         return InMemory(data)
     columns = [c.column for c in args.constraints if isinstance(c, Budget)] or [cost_column]
-    read = dict(features=feature_spec(features, args.categorical, args.hash_bits,
+    read: dict[str, Any] = dict(features=feature_spec(features, args.categorical, args.hash_bits,
                                       args.max_levels, args.init),
                 cost_column=columns, holdout_column=args.holdout_column)
     if isinstance(data, pd.DataFrame):

@@ -14,11 +14,14 @@ import math
 from dataclasses import dataclass, field, make_dataclass
 from functools import lru_cache
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from collections.abc import Callable, Iterator, Mapping
 
 from .errors import ParameterError
 from .features import HASH_BITS_RULE, MAX_HASH_BITS, MAX_LEVELS
+
+if TYPE_CHECKING:
+    from .estimators import BoundSettings
 
 #: more outer iterations than this is a mistake, not a plan (each re-reads the data ~9 times)
 MAX_ITERATIONS = 100_000
@@ -345,27 +348,59 @@ class _Table(Mapping[str, Param]):
     def __len__(self) -> int:
         return len(self._current())
 
-    def settings(self, values: dict[str, Any]) -> Any:
+    def settings(self, values: dict[str, Any]) -> Settings:
         """The checked values as one frozen :class:`Settings` object of the table's current
         fields (a registered family's or objective's among them)."""
         table = self._current()
         if self._settings_key != self._key:
             self._settings = make_dataclass(
                 "Settings", [(name, Any, field(default=p.default)) for name, p in table.items()],
-                bases=(_SettingsBase,), frozen=True)
+                bases=(Settings,), frozen=True)
             self._settings_key = self._key
         return self._settings(**values)
 
 
-class _SettingsBase:
-    """What every generated ``Settings`` class adds to the table's fields."""
+class Settings:
+    """The base of every generated settings class: the core fields' types, for readers and
+    type checkers (the values are the generated dataclass's fields; a registered family's or
+    objective's own settings are fields too, read by name), and the bound's four."""
+
+    policy: str
+    iterations: int
+    cap: float | None
+    cv: float
+    baseline: float | None
+    l2: float
+    min_ess: float | None
+    tol: float
+    init: Any
+    intercept: bool
+    solver: Any
+    strategy: str
+    compress: bool
+    constraints: tuple
+    categorical: tuple
+    hash_bits: int | None
+    max_levels: int
+    holdout: float | None
+    seed: int
+    holdout_column: str | None
+    select: str
+    stop_on_holdout: int | None
+    safety: float | None
+    safety_bound: str
+    deploy: str
+    objective: Any
+    reward_model: Any
+    n_threads: int | str | None
+    callback: Callable[[Any], None] | None
 
     @property
-    def bound(self) -> Any:
-        """The bound's four settings (:class:`~ipower_cvx.bounds.BoundSettings`)."""
+    def bound(self) -> BoundSettings:
+        """The bound's four settings (:class:`~ipower_cvx.estimators.BoundSettings`)."""
         from .estimators import BoundSettings
 
-        return BoundSettings(self.cap, self.cv, self.baseline, self.l2)  # type: ignore[attr-defined]
+        return BoundSettings(self.cap, self.cv, self.baseline, self.l2)
 
 
 #: the parameters, in the constructor's order

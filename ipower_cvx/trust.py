@@ -39,11 +39,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from dataclasses import dataclass
 
 
 from .estimates import UNCAPPED, Estimate
+
+if TYPE_CHECKING:
+    from .params import Settings
 
 # ------------------------------------------------------------------ bounds
 def bernstein_lower(mean: float, sd_bound: float, n: int, b: float, delta: float) -> float:
@@ -174,13 +177,14 @@ def gate_check(constraint: Any, estimate: Estimate, delta: float) -> tuple[float
     return bound, bound <= float(constraint.level)
 
 
-def deploy_gate(safety, policy, args, budgets: Sequence, parts: tuple) -> GateResult:
+def deploy_gate(safety, policy, args: Settings, budgets: Sequence, parts: tuple) -> GateResult:
     """The gate step: the one candidate ``policy`` tested once on the safety part (its
     estimator ``safety``), with the return range of every part of the log (``parts``) and
     each budget's cost bound."""
     low = min(p.return_range[0] for p in parts)
     high = max(p.return_range[1] for p in parts)
     cap = args.cap if args.cap is not None else GATE_CAP
+    assert args.safety is not None, "the gate runs with a delta only"
     checks = [(c.name, lambda share, c=c, est=est: gate_check(c, est, share), c.level)
               for c in budgets if (est := c.gate_estimate(safety, policy)) is not None]
     return gate(safety.estimate_of(policy, cap), safety.logging_estimate(UNCAPPED),
