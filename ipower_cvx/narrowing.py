@@ -46,7 +46,7 @@ class Narrowing:
         design = train.data.design(True)  # its last column the intercept's 1
         width = design.shape[1] - 1
         held = np.bincount(design.indices[design.data != 0], minlength=width + 1)
-        touched = np.flatnonzero(held[:width])
+        touched = np.union1d(np.flatnonzero(held[:width]), start.fixed_inputs)  # an offset's kept
         dense = touched.size <= SPARSE_WIDTH
         if touched.size == width or not dense and 2 * touched.size > width:
             return None

@@ -32,7 +32,7 @@ from .loop import HOLDOUT_CAP, HeldOut, LoopResult, OuterLoop, stopping_rules
 from .narrowing import Narrowing
 from .objectives import Objective, doubly_robust, with_dr
 from .params import PARAMS, Settings, check_all, numpydoc
-from .policies import FAMILIES, MAX_POLICY_BYTES, GreedyPolicy, Policy
+from .policies import FAMILIES, MAX_POLICY_BYTES, GreedyPolicy, ModifiedPolicy, Policy
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .reward_models import QTable, QValues, reward_values
 from .selection import choose
@@ -422,8 +422,9 @@ def open_logs(data: Any, args: Settings, *, features: Sequence[str] | None = Non
     if isinstance(data, LoggedData):
         return InMemory(data)
     columns = [c.column for c in args.constraints if isinstance(c, Budget)] or [cost_column]
+    features, init = _modified_features(data, args, features)
     read: dict[str, Any] = dict(features=feature_spec(features, args.categorical, args.hash_bits,
-                                      args.max_levels, args.init),
+                                      args.max_levels, init),
                 cost_column=columns, holdout_column=args.holdout_column)
     if isinstance(data, pd.DataFrame):
         return InMemory(LoggedData.from_frame(data, **read))
@@ -443,6 +444,40 @@ def open_logs(data: Any, args: Settings, *, features: Sequence[str] | None = Non
                          f"Table or a path to Parquet logs, not {type(data).__name__}")
 
 
+def offset_of(args: Settings) -> str | None:
+    """The fit's offset column: named, or its base policy's, or its init's."""
+    if args.offset_column is not None:
+        return args.offset_column
+    given = args.base_policy if args.base_policy is not None else args.init
+    return None if given is None else given.offset
+
+
+def _modified_features(data: Any, args: Settings, features: Sequence[str] | None
+                       ) -> tuple[Sequence[str] | None, Policy | None]:
+    """The features a modifier's log is read with, and the policy whose encoding it takes:
+    a base policy's own, or the features (the x_* columns by default) with the offset
+    column added."""
+    base, offset = args.base_policy, offset_of(args)
+    if base is not None:
+        own = list(base.features.columns if isinstance(base.features, Features)
+                   else base.features)
+        if features is not None and list(features) != own:
+            raise ParameterError(f"features: a fit on a base policy reads the base's features "
+                                 f"({', '.join(own)})")
+        return own, base
+    if offset is None or args.init is not None:
+        return features, args.init
+    if features is None:
+        import pyarrow as pa
+
+        from .storage import parquet_parts
+
+        names = (list(data.columns) if isinstance(data, pd.DataFrame) else data.schema.names
+                 if isinstance(data, pa.Table) else parquet_parts(data).schema.names)
+        features = [c for c in names if isinstance(c, str) and c.startswith("x_")]
+    return [*(f for f in features if f != offset), offset], None
+
+
 def _start(args: Settings, source: DataSource, train: DataSource) -> Policy:
     """The starting policy: ``init``, or the family's default, checked on the whole log as
     logged (messages count its rows, before merging), with starting values from ``train``."""
@@ -451,10 +486,21 @@ def _start(args: Settings, source: DataSource, train: DataSource) -> Policy:
         _log.warning("init is the greedy (argmax) form of a policy: starting from its "
                      "stochastic base")
         init = init.stochastic
+    if args.base_policy is not None:
+        on_base: Policy = ModifiedPolicy.on(args.base_policy)
+        on_base.check_actions(source)
+        return on_base
     if init is None:
         family = FAMILIES[args.policy]
         own = {spec["name"]: getattr(args, spec["name"]) for spec in family.hyperparameters}
         start = family.starting(source.feature_names, args.intercept, source, train, **own)
+        if args.offset_column is not None:
+            if args.offset_column not in source.feature_names:
+                raise ParameterError(f"offset_column {args.offset_column!r} is not among the "
+                                     "features of this log, read already: read it with the "
+                                     "offset column among its features, or pass a path, a "
+                                     "DataFrame or a Table")
+            start = ModifiedPolicy.around(start, args.offset_column, None)
         if start.file_bytes_bound() > MAX_POLICY_BYTES:  # a fit must write what evaluate reads
             raise ParameterError(
                 f"the policy would have {start.n_params:,} parameters over "
@@ -465,6 +511,9 @@ def _start(args: Settings, source: DataSource, train: DataSource) -> Policy:
         return start
     if init.family != args.policy:
         raise ParameterError(f"init is a {init.family} policy, policy = {args.policy!r}")
+    if args.offset_column is not None and init.offset != args.offset_column:
+        raise ParameterError(f"init's offset column is {init.offset!r}, offset_column = "
+                             f"{args.offset_column!r}")
     if init.features != source.feature_names:
         raise ParameterError(f"init takes features {list(init.features)}, the data have "
                              f"{list(source.feature_names)}")

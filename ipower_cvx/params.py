@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from dataclasses import dataclass, field, make_dataclass
 from functools import lru_cache
 from types import SimpleNamespace
@@ -233,6 +234,15 @@ _CORE = (
           "file). By default theta = 0 (for a learned Gaussian sigma, the standard deviation "
           "of the logged actions).", kind="object", flag=None),
     Param("intercept", True, "Append a constant feature.", kind="bool", flag="--no-intercept"),
+    Param("offset_column", None, "A logged column added to the linear predictor (the logit; "
+          "the mean, of log a for lognormal): the production policy's score, so that theta = 0 "
+          "is the production policy and the fit learns a modifier of it. The policy file "
+          "names it, and evaluate, act and init read it from their input.", kind="object",
+          metavar="COL"),
+    Param("base_policy", None, "A fitted policy (a Policy; on the command line its file) "
+          "whose predictor, its own offset included, is the offset of this fit: theta = 0 is "
+          "the base, the ridge pulls towards it, and the new policy file embeds it.",
+          kind="object", metavar="POLICY.json"),
     Param("solver", "CLARABEL", "A CVXPY conic solver for the inner programs.",
           kind="object"),
     Param("strategy", "auto", "How each inner step is solved (same optimum): one program "
@@ -375,6 +385,8 @@ class Settings:
     tol: float
     init: Any
     intercept: bool
+    offset_column: str | None
+    base_policy: Any
     solver: Any
     strategy: str
     compress: bool
@@ -443,6 +455,7 @@ def check_together(p: dict[str, Any]) -> None:
         raise ParameterError("select = 'holdout' and stop_on_holdout need held-out data: set "
                              "holdout (or holdout_column)")
     family = FAMILIES[p["policy"]]
+    _check_modifier(p, family)
     own = {spec["name"] for spec in family.hyperparameters}
     for other in _family_params():
         if other.name not in own and p.get(other.name) is not None:
@@ -464,6 +477,39 @@ def check_together(p: dict[str, Any]) -> None:
     if model is not None and not isinstance(model, QTable):
         RewardModel(model)  # checks the name and that scikit-learn is there
     _check_solver(p["solver"])
+
+
+def _check_modifier(p: dict[str, Any], family: Any) -> None:
+    """An offset column or a base policy (see :mod:`~ipower_cvx.policies.modified`): one or
+    the other, and a base of the fit's family, read from its file when named by path."""
+    offset, base = p["offset_column"], p["base_policy"]
+    if offset is not None:
+        if not isinstance(offset, str) or not offset:
+            raise ParameterError(f"offset_column = {offset!r}: must be a column name")
+        if base is not None:
+            raise ParameterError("give offset_column or base_policy, not both: a base policy "
+                                 "brings its own offset column")
+        if family.n_logits != 1:  # (softmax's is a property: K)
+            raise ParameterError(f"offset_column: a {p['policy']} policy has a logit per "
+                                 "action; a one-column offset moves one predictor (logistic, "
+                                 "gaussian, lognormal). Fold the production's logits into a "
+                                 "base policy (base_policy)")
+    if base is None:
+        return
+    from .policies import Policy, load_policy
+
+    if isinstance(base, (str, os.PathLike)):
+        base = p["base_policy"] = load_policy(base)
+    if not isinstance(base, Policy):
+        raise ParameterError(f"base_policy = {base!r}: must be a Policy or a policy file")
+    if base.family != p["policy"]:
+        raise ParameterError(f"base_policy is a {base.family} policy, policy = {p['policy']!r}")
+    if p["init"] is not None:
+        raise ParameterError("give init or base_policy, not both: the fit starts at the base")
+    for spec in family.hyperparameters:
+        if p.get(spec["name"]) is not None:
+            raise ParameterError(f"{spec['name']} = {p[spec['name']]!r}: with base_policy the "
+                                 "family's settings are the base's")
 
 
 @lru_cache(maxsize=1)

@@ -28,12 +28,14 @@ from .gaussian import GaussianPolicy
 from .greedy import GreedyPolicy
 from .logistic import LogisticPolicy
 from .lognormal import LognormalPolicy
+from .modified import DiscreteModifiedPolicy, ModifiedPolicy
 from .registry import FAMILIES
 from .softmax import SoftmaxPolicy
 
 Policy._files = files  # Policy.load and Policy.from_dict read through it (see base.Policy)
 
 __all__ = ["FAMILIES", "FORMAT", "MAX_POLICY_BYTES", "SIGMA_RANGE", "VERSION", "DiscretePolicy",
-           "GaussianPolicy", "GreedyPolicy", "LogisticPolicy", "LognormalPolicy", "Policy",
+           "DiscreteModifiedPolicy", "GaussianPolicy", "GreedyPolicy", "LogisticPolicy",
+           "LognormalPolicy", "ModifiedPolicy", "Policy",
            "SoftmaxPolicy",
            "discrete", "load_policy", "policy_from_dict"]

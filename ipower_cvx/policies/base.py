@@ -152,6 +152,8 @@ class Policy(ABC):
     #: default, help, rule): ``IPower``'s arguments, the fit's flags and :meth:`starting`'s
     #: keywords (``sigma`` of the Gaussian, ``n_actions`` of the softmax)
     hyperparameters: ClassVar[tuple[dict[str, Any], ...]] = ()
+    #: the logged column added to the linear predictor (:mod:`~ipower_cvx.policies.modified`)
+    offset: str | None = None
 
     def __init__(self, features: Sequence[str], intercept: bool = True):
         # a Features keeps its encoding (categorical columns), through every copy
@@ -183,6 +185,12 @@ class Policy(ABC):
         """The design column each parameter multiplies, shape (n_params,); -1 for none (a
         learned precision). Every family's weights are ``theta`` (..., n_inputs), row-major."""
         return np.resize(np.arange(self.n_inputs), self.n_params)
+
+    @property
+    def fixed_inputs(self) -> np.ndarray:
+        """The design columns whose weights the fit holds (an offset's, see
+        :mod:`~ipower_cvx.policies.modified`): none for a family alone."""
+        return np.zeros(0, dtype=np.int64)
 
     def restricted(self, inputs: np.ndarray, features: Sequence[str]) -> Policy:
         """This policy on the design columns ``inputs`` alone (ascending, the intercept's last

@@ -10,10 +10,11 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import PolicyFileError, first_line
+from ..errors import ParameterError, PolicyFileError, first_line
 from ..features import Features
 from .base import FORMAT, VERSION, Policy
 from .greedy import GreedyPolicy
+from .modified import ModifiedPolicy
 from .registry import FAMILIES
 
 #: a policy file larger than this is refused unread (a 10^6-parameter policy takes ~25 MB)
@@ -69,7 +70,24 @@ def policy_from_dict(spec: Any) -> Policy:
     deploy = spec.get("deploy", "stochastic")
     if deploy not in ("stochastic", "greedy"):
         raise PolicyFileError(f"'deploy' is {deploy!r}: 'stochastic' or 'greedy'")
+    if spec.get("offset") is not None or spec.get("base") is not None:
+        policy = _modified(policy, spec)
     return GreedyPolicy(policy) if deploy == "greedy" else policy
+
+
+def _modified(policy: Policy, spec: dict) -> Policy:
+    """A policy file's ``offset`` column and ``base`` policy around its family's policy."""
+    offset, base = spec.get("offset"), spec.get("base")
+    if offset is not None and (not isinstance(offset, str) or offset not in policy.features):
+        raise PolicyFileError(f"'offset' is {offset!r}: it must name one of the 'features'")
+    if base is not None:
+        if not isinstance(base, dict) or "base" in base:
+            raise PolicyFileError("'base' must be a policy object without a base of its own")
+        base = policy_from_dict(base)
+    try:
+        return ModifiedPolicy.of(policy, offset, base)
+    except ParameterError as exc:
+        raise PolicyFileError(f"'offset' or 'base': {exc}") from None
 
 
 def load_policy(path: str | os.PathLike) -> Policy:

@@ -34,6 +34,10 @@ class GreedyPolicy(DiscretePolicy):
         return self.base.family
 
     @property
+    def offset(self) -> str | None:  # type: ignore[override]  # its base's
+        return self.base.offset
+
+    @property
     def stochastic(self) -> DiscretePolicy:
         return self.base
 
@@ -70,6 +74,12 @@ class GreedyPolicy(DiscretePolicy):
                         "stochastic base")
 
     grad_log_prob = weighted_hessian = log_prob_expr = _not_optimised
+
+    def to_dict(self) -> dict:
+        return {**self.base.to_dict(), "deploy": "greedy"}
+
+    def file_bytes_bound(self) -> int:
+        return self.base.file_bytes_bound()
 
     def _json_fields(self):
         return {**self.base._json_fields(), "deploy": "greedy"}
