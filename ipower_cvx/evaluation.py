@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from .estimators import OffPolicyEstimator
+from .datapass import InMemory
 from .errors import ParameterError
 from .estimates import Estimate, _t_quantile, importance_weights
 from .logs import LoggedData
@@ -49,7 +50,7 @@ def evaluate(policy: Policy, logs: LoggedData | Any | str | os.PathLike, cap: fl
     elif not isinstance(logs, LoggedData):
         raise ParameterError(f"logs: a LoggedData, a pandas DataFrame, a pyarrow Table or a "
                              f"Parquet path, not {type(logs).__name__}")
-    policy.check_actions(logs)
+    policy.check_actions(InMemory(logs))  # the checks a fit's data source answers
     part, rest = "all", None
     if holdout is not None or holdout_column is not None:
         if holdout_column is not None and logs.marked is None:

@@ -444,29 +444,22 @@ def open_logs(data: Any, args: Settings, *, features: Sequence[str] | None = Non
                          f"Table or a path to Parquet logs, not {type(data).__name__}")
 
 
-def offset_of(args: Settings) -> str | None:
-    """The fit's offset column: named, or its base policy's, or its init's."""
-    if args.offset_column is not None:
-        return args.offset_column
-    given = args.base_policy if args.base_policy is not None else args.init
-    return None if given is None else given.offset
-
-
 def _modified_features(data: Any, args: Settings, features: Sequence[str] | None
                        ) -> tuple[Sequence[str] | None, Policy | None]:
-    """The features a modifier's log is read with, and the policy whose encoding it takes:
-    a base policy's own, or the features (the x_* columns by default) with the offset
-    column added."""
-    base, offset = args.base_policy, offset_of(args)
-    if base is not None:
-        own = list(base.features.columns if isinstance(base.features, Features)
-                   else base.features)
+    """The features a log is read with, and the policy whose encoding it takes: a base
+    policy's own (or an init's that has an offset), or the features (the x_* columns by
+    default) with the offset column added."""
+    given = args.base_policy if args.base_policy is not None else args.init
+    if given is not None and (args.base_policy is not None or given.offset is not None):
+        own = list(given.features.columns if isinstance(given.features, Features)
+                   else given.features)
         if features is not None and list(features) != own:
-            raise ParameterError(f"features: a fit on a base policy reads the base's features "
+            raise ParameterError(f"features: this fit reads the features of its "
+                                 f"{'base policy' if given is args.base_policy else 'init'} "
                                  f"({', '.join(own)})")
-        return own, base
-    if offset is None or args.init is not None:
-        return features, args.init
+        return own, given
+    if args.offset_column is None or given is not None:
+        return features, given
     if features is None:
         import pyarrow as pa
 
@@ -475,6 +468,7 @@ def _modified_features(data: Any, args: Settings, features: Sequence[str] | None
         names = (list(data.columns) if isinstance(data, pd.DataFrame) else data.schema.names
                  if isinstance(data, pa.Table) else parquet_parts(data).schema.names)
         features = [c for c in names if isinstance(c, str) and c.startswith("x_")]
+    offset = args.offset_column
     return [*(f for f in features if f != offset), offset], None
 
 
