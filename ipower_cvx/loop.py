@@ -12,12 +12,14 @@ after it (:mod:`ipower_cvx.trust`).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 from collections.abc import Callable
 
 import numpy as np
 
+from .checkpoint import Checkpoint
 from .estimators import AnchorState
 from .constraints import combine
 from .constraints import columns_of, history_columns, infeasible, panels
@@ -27,6 +29,8 @@ from .history import ROW_FIELDS, HistoryRow
 from .objectives import doubly_robust, with_dr
 from .policies import GreedyPolicy, Policy
 from .trust import UNCAPPED as HOLDOUT_CAP
+
+_log = logging.getLogger("ipower_cvx")
 
 #: a feature or return magnitude past which a failed solve is most likely one of scale: the
 #: program's data then span more orders of magnitude than the solver's tolerances (~1e-8)
@@ -158,6 +162,7 @@ class OuterLoop:
     rules: list[StopRule]
     held_out: HeldOut | None = None
     callback: Callable[[HistoryRow], None] | None = None
+    checkpoint: Checkpoint | None = None
 
     def run(self) -> LoopResult:
         fit, args = self.fit, self.fit.args
@@ -174,9 +179,21 @@ class OuterLoop:
         rows = [self._row(0, "start", state, baseline)]
         rows[0].passes = counted = fit.source.passes
         path, kept = [state.params], state
-        self._emit(rows[0])
         reason = f"reached iterations = {args.iterations}"
-        for t in range(1, args.iterations + 1):
+        resumed = None if self.checkpoint is None else self.checkpoint.resume(
+            rows[0], args.iterations)
+        if resumed is not None:
+            rows, path = resumed.rows, resumed.path
+            state = kept = fit.estimator.at(resumed.anchor, args.cap)
+            if self.held_out is not None:
+                self.held_out.estimates.update(resumed.held_out)
+            _log.info("resuming from %s after iteration %d", self.checkpoint.path,
+                      rows[-1].iteration)
+        for row in rows:
+            self._emit(row)
+        if resumed is not None and resumed.stopped is not None:
+            return LoopResult(rows, path, resumed.stopped, kept)
+        for t in range(rows[-1].iteration + 1, args.iterations + 1):
             surrogate = fit.goal.surrogate(fit.estimator, state, args.bound)
             solution = self._solve(surrogate, state, t)
             if not fit.constraints:
@@ -197,10 +214,16 @@ class OuterLoop:
             self._emit(row)
             if row.accepted:
                 state = kept = new_state
+            if self.checkpoint is not None:
+                self.checkpoint.save(rows, path, state.params, self._held_estimates(),
+                                     None if hit is None else hit[1])
             if hit is not None:
                 reason = hit[1]
                 break
         return LoopResult(rows, path, reason, kept)
+
+    def _held_estimates(self) -> dict:
+        return {} if self.held_out is None else self.held_out.estimates
 
     def _solve(self, surrogate, state: AnchorState, t: int):
         """One inner step under the budgets' constraints at this anchor; solver trouble is

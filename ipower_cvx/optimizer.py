@@ -21,6 +21,7 @@ import pandas as pd
 
 from . import _memory, history
 from ._threads import Adaptive, blas_threads, fit_threads
+from .checkpoint import Checkpoint
 from .constraints import Budget, Constraint, column_names
 from .datapass import DataSource, InMemory, compress
 from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
@@ -188,7 +189,9 @@ class IPower:
                 adaptive.adjust()
                 if user is not None:
                     user(row)
-        result = OuterLoop(fit, rules, held_out, callback).run()
+        checkpoint = None if args.checkpoint is None else Checkpoint(
+            args.checkpoint, args, fit.source.n_steps, tuple(fit.source.feature_names))
+        result = OuterLoop(fit, rules, held_out, callback, checkpoint).run()
         self._keep(fit, result, held_out)
 
     def _keep(self, fit: Prepared, result: LoopResult, held_out: HeldOut | None) -> None:

@@ -305,6 +305,10 @@ _CORE = (
           parse=lambda text: parse_threads(text)),
     Param("callback", None, "Called with each history row as soon as it exists.",
           kind="object", flag=None),
+    Param("checkpoint", None, "A local file the fit's state is written to after every outer "
+          "iteration (atomically: an interrupted fit leaves the last complete one). A fit "
+          "started with the checkpoint of the same data and settings (iterations aside) "
+          "resumes from it; any other checkpoint is refused.", kind="object", metavar="FILE"),
 )
 
 #: the names a family's or an objective's own setting may not take (ipower_cvx.extend)
@@ -406,6 +410,7 @@ class Settings:
     reward_model: Any
     n_threads: int | str | None
     callback: Callable[[Any], None] | None
+    checkpoint: str | os.PathLike | None
 
     @property
     def bound(self) -> BoundSettings:
@@ -477,6 +482,12 @@ def check_together(p: dict[str, Any]) -> None:
     if model is not None and not isinstance(model, QTable):
         RewardModel(model)  # checks the name and that scikit-learn is there
     _check_solver(p["solver"])
+    checkpoint = p["checkpoint"]
+    if checkpoint is not None:
+        from .storage import is_uri
+
+        if not isinstance(checkpoint, (str, os.PathLike)) or is_uri(checkpoint):
+            raise ParameterError(f"checkpoint = {checkpoint!r}: must be a local file path")
 
 
 def _check_modifier(p: dict[str, Any], family: Any) -> None:
