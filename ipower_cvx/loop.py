@@ -180,15 +180,14 @@ class OuterLoop:
         rows[0].passes = counted = fit.source.passes
         path, kept = [state.params], state
         reason = f"reached iterations = {args.iterations}"
-        resumed = None if self.checkpoint is None else self.checkpoint.resume(
-            rows[0], args.iterations)
-        if resumed is not None:
+        checkpoint = self.checkpoint
+        resumed = None if checkpoint is None else checkpoint.resume(rows[0], args.iterations)
+        if checkpoint is not None and resumed is not None:
             rows, path = resumed.rows, resumed.path
             state = kept = fit.estimator.at(resumed.anchor, args.cap)
             if self.held_out is not None:
                 self.held_out.estimates.update(resumed.held_out)
-            _log.info("resuming from %s after iteration %d", self.checkpoint.path,
-                      rows[-1].iteration)
+            _log.info("resuming from %s after iteration %d", checkpoint.path, rows[-1].iteration)
         for row in rows:
             self._emit(row)
         if resumed is not None and resumed.stopped is not None:

@@ -487,7 +487,8 @@ class _TrustRegion:
                 if grad is None:
                     raise SolverError("restoring the constraint leaves the family's domain",
                                       status, "Start from a policy that meets the constraint "
-                                      "(--init)")
+                                      "(--init), or stop before the weights spread this far "
+                                      "(a cap, min_ess, fewer iterations)")
                 continue
             if predicted <= MODEL_TOL * scale or at_noise_floor(predicted / scale, previous):
                 return self.finish(params, value, grad, predicted, status, solves, k - 1)

@@ -141,6 +141,102 @@ class AuctionSimulator:
                 np.where(won, competitor + KAPPA * (bid - competitor), 0.0))
 
 
+class ProductionBidder:
+    """The paper's production setting: a production bidder whose bids are misplaced, and a
+    modifier of its bids learned from its own logs.
+
+    Per impression, with contexts x ~ Normal(0, I) in ``x_0..x_{d-1}``:
+
+    * the impression's expected sale value V(x) = exp(v0 + v . x) (a sale with probability
+      :data:`CONVERSION`, worth V(x) / CONVERSION);
+    * the production's bid b0(x) = 0.8 V(x) exp(g . x): its value estimate, misplaced by a
+      tilt g the learner can undo; ``log_b0`` is logged, the offset of the modifier's fit;
+    * the logged bid b = b0(x) exp(sigma eps), eps ~ Normal(0, 1): the lognormal family with
+      ``log_b0`` as its offset at theta = 0 (``action`` = b, ``propensity`` its density);
+    * the auction of :class:`AuctionSimulator`: the highest competing bid h ~ LogNormal(mu(x),
+      tau^2), mu(x) = ln V(x) - 0.2 + c . x, the price h + KAPPA (b - h) when won.
+
+    Given a context and a bid, the expected value V(x) Phi(z) and price (1 - KAPPA)
+    exp(mu + tau^2/2) Phi(z - tau) + KAPPA b Phi(z), z = (ln b - mu) / tau, are closed forms;
+    a lognormal policy's, over its eps, are 64-node Gauss-Hermite sums of them, per context.
+    """
+
+    def __init__(self, n_features: int = 4, sigma: float = 0.3, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        self.features = tuple(f"x_{j}" for j in range(n_features))
+        self.sigma = float(sigma)
+        self.value_level, self.value_tilt = np.log(2.0), rng.normal(0.0, 0.3, n_features)
+        self.misplacement = rng.normal(0.0, 0.3, n_features)
+        self.competition_tilt = rng.normal(0.0, 0.2, n_features)
+        self.competition_tau = 0.5
+
+    def _value(self, X: np.ndarray) -> np.ndarray:
+        return np.exp(self.value_level + X @ self.value_tilt)
+
+    def log_production_bid(self, X: np.ndarray) -> np.ndarray:
+        return np.log(0.8 * self._value(X)) + X @ self.misplacement
+
+    def expected(self, X: np.ndarray, bid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Expected (sale value, price) of bidding ``bid`` (broadcast against the rows of
+        ``X``, one column per bid) on impressions ``X``."""
+        value = self._value(X)
+        mu = (np.log(value) - 0.2 + X @ self.competition_tilt)
+        if np.ndim(bid) == 2:
+            value, mu = value[:, None], mu[:, None]
+        tau = self.competition_tau
+        z = (np.log(bid) - mu) / tau
+        win = ndtr(z)
+        price = (1 - KAPPA) * np.exp(mu + tau ** 2 / 2) * ndtr(z - tau) + KAPPA * bid * win
+        return value * win, price
+
+    def contexts(self, n: int, seed: int) -> pd.DataFrame:
+        """``n`` impressions' contexts and production log-bids."""
+        X = np.random.default_rng(seed).normal(size=(n, len(self.features)))
+        frame = pd.DataFrame(X, columns=list(self.features))
+        frame["log_b0"] = self.log_production_bid(X)
+        return frame
+
+    def truth(self, policy, contexts: pd.DataFrame) -> tuple[float, float]:
+        """Expected (value, cost) per impression of a lognormal ``policy`` (over the features
+        and ``log_b0``, its offset) on ``contexts``, exact up to the quadrature."""
+        X = contexts[list(policy.features)].to_numpy()
+        log_mean = np.log(policy.predict_mean(X)) - policy.sigma ** 2 / 2
+        bids = np.exp(log_mean[:, None] + policy.sigma * _NODES[None, :])
+        value, price = self.expected(contexts[list(self.features)].to_numpy(), bids)
+        return float(np.mean(value @ _WEIGHTS)), float(np.mean(price @ _WEIGHTS))
+
+    def production_truth(self, contexts: pd.DataFrame) -> tuple[float, float]:
+        """The logging policy's (value, cost) per impression: b0 exp(sigma eps)."""
+        X = contexts[list(self.features)].to_numpy()
+        bids = np.exp(contexts["log_b0"].to_numpy()[:, None] + self.sigma * _NODES[None, :])
+        value, price = self.expected(X, bids)
+        return float(np.mean(value @ _WEIGHTS)), float(np.mean(price @ _WEIGHTS))
+
+    def sample(self, n: int, seed: int) -> pd.DataFrame:
+        """The production's logs: one row per impression, in the schema, with ``log_b0``."""
+        rng = np.random.default_rng(seed)
+        frame = self.contexts(n, int(rng.integers(2 ** 63)))
+        X = frame[list(self.features)].to_numpy()
+        log_b0 = frame["log_b0"].to_numpy()
+        eps = rng.normal(size=n)
+        bid = np.exp(log_b0 + self.sigma * eps)
+        value = self._value(X)
+        mu = np.log(value) - 0.2 + X @ self.competition_tilt
+        competitor = np.exp(mu + self.competition_tau * rng.normal(size=n))
+        won = bid > competitor
+        sale = won & (rng.random(n) < CONVERSION)
+        frame["action"] = bid
+        # the density of the bid in its own units: Normal(log b0, sigma^2) at log b over b
+        frame["propensity"] = (np.exp(-eps ** 2 / 2) / (np.sqrt(2 * np.pi) * self.sigma * bid))
+        frame["reward"] = np.where(sale, value / CONVERSION, 0.0)
+        frame["cost"] = np.where(won, competitor + KAPPA * (bid - competitor), 0.0)
+        return frame
+
+
+#: the production bidder's chance that a won impression sells
+CONVERSION = 0.2
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description="Write the bundled auction sample.")
     parser.add_argument("--out", required=True)
