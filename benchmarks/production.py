@@ -49,7 +49,7 @@ def run_seed(seed: int, rows: int, iterations: int, folder: Path) -> dict:
     fresh = world.contexts(FRESH, seed=seed + 2000)
     value0, cost0 = world.production_truth(fresh)
     out = {}
-    start = ModifiedPolicy.around(LognormalPolicy(features=[*world.features, "log_b0"],
+    at_zero = ModifiedPolicy.around(LognormalPolicy(features=[*world.features, "log_b0"],
                                                   sigma=world.sigma), "log_b0", None)
     grid = np.unique(np.r_[np.round(np.logspace(0, np.log10(iterations), 30)), SHOWN])
     grid = grid[grid <= iterations].astype(int)
@@ -68,7 +68,7 @@ def run_seed(seed: int, rows: int, iterations: int, folder: Path) -> dict:
             stop = f"SolverError after iteration {len(iterates) - 1}: {exc.message}"
         seconds = time.perf_counter() - start
         last = len(iterates) - 1
-        truth = {t: world.truth(start.with_params(iterates[t]), fresh)
+        truth = {t: world.truth(at_zero.with_params(iterates[t]), fresh)
                  for t in {min(t, last) for t in grid} | {1}}
         at = {t: truth[min(t, last)] for t in grid}
         out[label] = dict(T=grid, value=np.array([at[t][0] / truth[1][0] - 1 for t in grid]),

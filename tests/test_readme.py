@@ -79,3 +79,31 @@ def test_the_readme_categorical_example_runs_and_its_true_values_hold(tmp_path):
     assert values == [float(v) for v in claim.groups()]
     decisions = pd.read_parquet(tmp_path / "decisions.parquet")
     assert len(decisions) == 1000 and decisions["segment"].nunique() == 8
+
+
+def test_the_readme_production_example_runs_and_its_true_values_hold(tmp_path):
+    """The "Improving a production policy" commands, as written, in a fresh folder; the true
+    value and cost the README gives for the modifier they wrote, from the simulator."""
+    import subprocess
+
+    import pandas as pd
+
+    from ipower_cvx import load_policy
+    from ipower_cvx.simulators.auction import PRODUCTION_SAMPLE, ProductionBidder
+
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Improving a production policy", 1)[1]
+    commands = re.search(r"```bash\n(.*?)```", section, flags=re.S).group(1)
+    (tmp_path / "data_samples").symlink_to(ROOT / "data_samples")
+    done = subprocess.run(["bash", "-e", "-c", commands], cwd=tmp_path, capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    world = ProductionBidder(seed=PRODUCTION_SAMPLE["seed"])
+    fresh = world.contexts(200_000, seed=0)
+    value0, cost0 = world.production_truth(fresh)
+    value, cost = world.truth(load_policy(tmp_path / "modifier.json"), fresh)
+    claim = re.search(r"true value per\s+impression is ([+-][0-9.]+)% and its true cost "
+                      r"([+-][0-9.]+)%", section)
+    assert [round(100 * (value / value0 - 1), 1), round(100 * (cost / cost0 - 1), 1)] == [
+        float(v) for v in claim.groups()]
+    assert (pd.read_parquet(tmp_path / "bids.parquet")["action"] > 0).all()

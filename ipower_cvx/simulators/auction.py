@@ -16,9 +16,12 @@ True expected value and cost per impression of a gaussian policy with mean m_s a
 sigma are exact up to Gauss-Hermite quadrature over m (64 nodes), with the lognormal's closed
 forms inside: P(h < b) = Phi(z), E[h 1{h < b}] = exp(mu + tau^2/2) Phi(z - tau), z = (ln b - mu)/tau.
 
-Regenerate the bundled sample (``data_samples/auction_logs.parquet``) with::
+Regenerate the bundled samples (``data_samples/auction_logs.parquet``, and the production
+bidder's ``data_samples/production_logs.parquet``, see :class:`ProductionBidder`) with::
 
     python -m ipower_cvx.simulators.auction --out data_samples/auction_logs.parquet
+    python -m ipower_cvx.simulators.auction --production --out data_samples/production_logs.parquet \\
+        --contexts data_samples/production_contexts.parquet
 """
 
 from __future__ import annotations
@@ -237,10 +240,28 @@ class ProductionBidder:
 CONVERSION = 0.2
 
 
+#: the seed and size of the bundled production sample (``data_samples/production_logs.parquet``)
+PRODUCTION_SAMPLE = {"n_impressions": 10000, "contexts": 1000, "seed": 35}
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description="Write the bundled auction sample.")
+    parser = argparse.ArgumentParser(description="Write a bundled auction sample.")
     parser.add_argument("--out", required=True)
+    parser.add_argument("--production", action="store_true", help="the production bidder's "
+                        "logs (ProductionBidder), not the segments' auction")
+    parser.add_argument("--contexts", help="--production: also write fresh impressions to bid "
+                        "on here (their features and log_b0)")
     args = parser.parse_args(argv)
+    if args.production:
+        world = ProductionBidder(seed=PRODUCTION_SAMPLE["seed"])
+        frame = world.sample(PRODUCTION_SAMPLE["n_impressions"], seed=PRODUCTION_SAMPLE["seed"])
+        write_parquet(frame, args.out)
+        if args.contexts:
+            write_parquet(world.contexts(PRODUCTION_SAMPLE["contexts"], seed=1), args.contexts)
+        value, cost = world.production_truth(world.contexts(200_000, seed=0))
+        print(f"{len(frame)} impressions written to {args.out}; production: true value "
+              f"{value:.4f}, true cost {cost:.4f} per impression")
+        return
     sim = AuctionSimulator(SAMPLE["n_segments"], seed=SAMPLE["seed"])
     frame = sim.sample(SAMPLE["n_impressions"], seed=SAMPLE["seed"] + 1)
     write_parquet(frame, args.out)
