@@ -42,7 +42,7 @@ SHOWN = (1, 2, 5, 10, 20, 50, 100)
 FRESH = 200_000
 
 
-def run_seed(seed: int, rows: int, iterations: int, folder: Path) -> dict:
+def run_seed(seed: int, rows: int, iterations: int, folder: Path, l2: float) -> dict:
     world = ProductionBidder(seed=seed)
     path = folder / f"production_{seed}.parquet"
     world.sample(rows, seed=seed + 1000).to_parquet(path)
@@ -56,7 +56,7 @@ def run_seed(seed: int, rows: int, iterations: int, folder: Path) -> dict:
     for label, cap in (("cap 20", 20.0), ("cap none", None)):
         checkpoint = folder / f"fit_{seed}_{label}.ckpt"  # what a failed fit had reached
         opt = IPower(policy="lognormal", sigma=world.sigma, offset_column="log_b0",
-                     iterations=iterations, cap=cap, checkpoint=checkpoint,
+                     iterations=iterations, cap=cap, checkpoint=checkpoint, l2=l2,
                      constraints=[Budget("cost", ratio=1.0, equality=True)])
         start = time.perf_counter()
         try:
@@ -88,12 +88,15 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=100_000)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--iterations", type=int, default=100)
+    parser.add_argument("--l2", type=float, default=1e-4, help="the ridge (default: the fit's "
+                        "default, 1e-4)")
     parser.add_argument("--figure", help="write the figure here (needs matplotlib)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
-        runs = [run_seed(seed, args.rows, args.iterations, Path(folder))
+        runs = [run_seed(seed, args.rows, args.iterations, Path(folder), args.l2)
                 for seed in range(args.seeds)]
-    print(f"{args.rows:,} logged impressions per seed, {args.seeds} seeds; truth on {FRESH:,} "
+    print(f"{args.rows:,} logged impressions per seed, {args.seeds} seeds, l2 {args.l2:g}; "
+          f"truth on {FRESH:,} "
           "fresh contexts. value: change against the T = 1 iterate's; cost: against the "
           "production's (mean over seeds, worst seed in brackets)")
     for label in ("cap 20", "cap none"):

@@ -112,13 +112,15 @@ class ExpAffineTerms:
         """(value, gradient, Hessian) at theta; ``param_blocks``: the Hessian's diagonal blocks
         along them instead of the whole matrix."""
         e = self.values(params)
-        grad = e @ self.slopes if order >= 1 else None
-        hess = None
-        if order >= 2 and param_blocks is not None:
-            g = self.slopes[:, param_blocks].transpose(1, 2, 0)  # (n_blocks, size, m)
-            hess = (g * e) @ g.transpose(0, 2, 1)
-        elif order >= 2:
-            hess = (self.slopes * e[:, None]).T @ self.slopes
+        # past an overflow (e = -inf: the step is refused) inf * 0 makes NaNs, not a warning
+        with np.errstate(invalid="ignore"):
+            grad = e @ self.slopes if order >= 1 else None
+            hess = None
+            if order >= 2 and param_blocks is not None:
+                g = self.slopes[:, param_blocks].transpose(1, 2, 0)  # (n_blocks, size, m)
+                hess = (g * e) @ g.transpose(0, 2, 1)
+            elif order >= 2:
+                hess = (self.slopes * e[:, None]).T @ self.slopes
         return float(e.sum()), grad, hess
 
     def hvp(self, params: np.ndarray, vectors: np.ndarray) -> np.ndarray:
