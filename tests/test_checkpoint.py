@@ -47,6 +47,20 @@ def test_a_stopped_and_resumed_fit_is_the_straight_fit(tmp_path, settings):
     assert np.array_equal(again.policy_.params, resumed.policy_.params)
 
 
+@pytest.mark.parametrize("extra", [["--stream"], ["--scheduler", "local", "--workers", "1"]])
+def test_a_streamed_or_distributed_fit_resumes_to_the_straight_one(tmp_path, extra):
+    logs = tmp_path / "logs.parquet"
+    _continuous_log(1200).to_parquet(logs)
+    checkpoint, out, straight = tmp_path / "fit.ckpt", tmp_path / "p.json", tmp_path / "s.json"
+    base = ("fit", logs, "--policy", "softmax", *extra)
+    assert run(*base, "--iterations", 5, "--out", straight).returncode == 0
+    assert run(*base, "--iterations", 2, "--checkpoint", checkpoint, "--out", out).returncode == 0
+    proc = run(*base, "--iterations", 5, "--checkpoint", checkpoint, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    np.testing.assert_allclose(load_policy(out).params, load_policy(straight).params, rtol=0,
+                               atol=1e-10)
+
+
 def test_a_fit_that_had_stopped_resumes_as_it_stopped(tmp_path):
     df = _continuous_log(600)
     checkpoint = tmp_path / "fit.ckpt"

@@ -213,6 +213,16 @@ def test_in_memory_streamed_and_dask_agree(tmp_path, extra):
     mean = df[["x_0", "x_1"]].assign(one=1.0).to_numpy() @ fitted.params + df["log_b0"]
     z = (drawn - mean) / 0.3
     assert abs(z.mean()) < 4 / np.sqrt(len(z)) and abs(z.std() - 1) < 4 / np.sqrt(2 * len(z))
+    # the next round on this back end: iteration 0 is the base, the fit the in-memory one's
+    again = tmp_path / "round2.json"
+    code, err = _cli("fit", logs, "--policy", "lognormal", "--base-policy", out, "--iterations",
+                     "2", "--out", again, *extra)
+    assert code == 0, err
+    second = IPower(policy="lognormal", base_policy=fitted, iterations=2,
+                    strategy="model").fit(df)
+    np.testing.assert_allclose(Policy.load(again).params, second.policy_.params, atol=1e-8)
+    assert second.history_["ips"].iloc[0] == pytest.approx(_numpy_ips(fitted, df, 20.0),
+                                                           rel=1e-10)
 
 
 def test_what_an_offset_refuses(tmp_path):
