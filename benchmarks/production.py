@@ -132,7 +132,8 @@ def main() -> None:
         left.set(xscale="log", xlabel="outer iterations T",
                  ylabel="true value vs T = 1 (%)", title="value improvement")
         right.set(xscale="log", xlabel="outer iterations T",
-                  ylabel="true cost vs production (%)", title="cost change")
+                  ylabel="true cost vs production (%)", title="cost change (symlog)")
+        right.set_yscale("symlog", linthresh=2)  # the grey band: within 2%; beyond, it runs away
         right.axhspan(-2, 2, color="0.9", zorder=0)
         for ax in (left, right):
             ax.grid(alpha=0.3)

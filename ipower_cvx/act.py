@@ -20,7 +20,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 from .errors import LogValidationError, ParameterError, PolicyFileError
-from .features import Features, note_unseen
+from .features import Features, element, expand_lists, note_unseen, present
 from .scoring import BLOCK_ROWS, Decisions, Scorer
 from .storage import parquet_parts, unreadable
 
@@ -48,9 +48,11 @@ def check_contexts(scorer: Scorer, schema: Any, probabilities: bool = False) -> 
     features = scorer.features
     numeric = features.numeric if isinstance(features, Features) else features
     for name in features.columns if isinstance(features, Features) else features:
-        if name not in schema.names:
+        if not present(name, schema.names):
             raise LogValidationError(name, "the policy's feature is missing from the contexts")
     for name in numeric:
+        if name not in schema.names and element(name):
+            continue  # a list column's element: its values are checked as it is expanded
         kind = schema.field(name).type
         if not (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
             raise LogValidationError(name, f"must be numeric, found {kind}")
@@ -69,6 +71,7 @@ def _features(scorer: Scorer, batch: Any, offset: int) -> tuple[np.ndarray, int]
     encoded = features if isinstance(features, Features) else None
     numeric = features if encoded is None else encoded.numeric
     sparse = encoded is not None and encoded.sparse
+    batch = _in_input(offset, expand_lists, batch, numeric)  # a list column's elements
     X = np.empty((batch.num_rows, len(numeric) if sparse else len(features)))
     unseen = 0
     raw = [] if encoded is None else [batch.column(c) for c in encoded.categorical]

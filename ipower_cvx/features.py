@@ -355,3 +355,71 @@ def raw_columns(features: Any) -> Any:
     if isinstance(features, Encoding):
         return None if features.numeric is None else features.numeric + features.categorical
     return features
+
+
+def element(name: str) -> tuple[str, int] | None:
+    """A design column that is one element of a list column, ``C[k]`` (a softmax's offset
+    logits, one per action): (C, k); None for a plain column."""
+    if not name.endswith("]") or "[" not in name:
+        return None
+    column, _, index = name[:-1].rpartition("[")
+    return (column, int(index)) if column and index.isdigit() else None
+
+
+def stored_columns(names: Iterable[str]) -> list[str]:
+    """The columns a reader asks the file for, to give ``names``: a list column for its
+    elements, once."""
+    out: list[str] = []
+    for name in names:
+        part = element(name)
+        stored = name if part is None else part[0]
+        if stored not in out:
+            out.append(stored)
+    return out
+
+
+def expand_lists(table: Any, names: Iterable[str] | None, drop: bool = True) -> Any:
+    """``table`` (an Arrow table or record batch) with a float64 column for each element
+    ``C[k]`` among ``names`` that it lacks, from its list column C (then dropped, unless not
+    ``drop``): every list must hold as many numbers as the elements named (a missing list, or
+    one of another length, is a LogValidationError naming its first row)."""
+    if names is None:
+        return table
+    names = raw_columns(names) if isinstance(names, (Features, Encoding)) else names
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    wanted: dict[str, list[int]] = {}
+    for name in names:
+        part = element(name)
+        if part is not None and name not in table.schema.names and part[0] in table.schema.names:
+            wanted.setdefault(part[0], []).append(part[1])
+    for column, indices in wanted.items():
+        values = table.column(column)
+        if not (pa.types.is_list(values.type) or pa.types.is_large_list(values.type)
+                or pa.types.is_fixed_size_list(values.type)):
+            raise LogValidationError(column, f"must be a list column (one number per "
+                                     f"action), found {values.type}")
+        width = max(indices) + 1
+        lengths = pc.fill_null(pc.list_value_length(values), -1)
+        bad = np.asarray(pc.not_equal(lengths, width).to_numpy(zero_copy_only=False))
+        if bad.any():
+            raise LogValidationError(column, f"every row must hold a list of {width} numbers",
+                                     int(bad.sum()), int(np.flatnonzero(bad)[0]))
+        for k in sorted(indices):
+            try:
+                item = pc.cast(pc.list_element(values, k), pa.float64())
+            except pa.ArrowInvalid as exc:
+                raise LogValidationError(column, f"its lists must hold numbers ({exc})") from None
+            table = table.append_column(f"{column}[{k}]", item)
+    if drop and wanted:
+        table = table.select([c for c in table.schema.names if c not in wanted])
+    return table
+
+
+def present(name: str, columns: Iterable[str]) -> bool:
+    """Whether a table with these ``columns`` gives the design column ``name``: it holds it,
+    or (an element ``C[k]``) the list column C."""
+    columns = set(columns)
+    part = element(name)
+    return name in columns or (part is not None and part[0] in columns)

@@ -22,7 +22,8 @@ import pandas as pd
 from . import _memory, _threads
 from ._atomic import atomic_path
 from .errors import LogValidationError, MemoryLimitError
-from .features import Encoding, Features, is_sparse, levels_in, note_unseen, raw_columns
+from .features import (Encoding, Features, element, expand_lists, is_sparse, levels_in,
+                       note_unseen, present, raw_columns, stored_columns)
 from .storage import parquet_parts
 
 #: (column, type, required, meaning): the schema, as ``ipower-cvx schema`` prints it.
@@ -274,7 +275,7 @@ def schema_names(columns: list, n_rows: int, features: Sequence[str] | Features 
         if not features and design_names is None:
             raise LogValidationError("features", "at least one feature column is needed")
         for name in features:
-            if name not in columns:
+            if not present(name, columns):
                 raise LogValidationError(name, "feature column named in features is missing")
         if len(set(features)) != len(features):
             raise LogValidationError("features", "a feature column is named twice")
@@ -733,8 +734,20 @@ class LoggedData:
             twice = next(n for i, n in enumerate(names) if n in names[:i])
             raise LogValidationError(str(twice), "appears twice: every column needs a name of "
                                      "its own")
+        columns = {name: frame[name] for name in names}
+        lists = [n for n in raw_columns(features) or () if element(n) and n not in columns
+                 and element(n)[0] in columns]  # type: ignore[index]
+        if lists:  # a list column's elements (a softmax's offset logits), as Arrow gives them
+            import pyarrow as pa
+
+            bases = stored_columns(lists)
+            table = expand_lists(pa.table({c: pa.array(frame[c]) for c in bases}), lists)
+            columns.update({n: table.column(n).to_numpy() for n in lists})
+            names = [n for n in names if n not in bases] + lists
+            for base in bases:
+                del columns[base]
         # the Series taken out here, once: the checks then read them side by side
-        return cls._from_columns({name: frame[name] for name in names}, names, len(frame),
+        return cls._from_columns(columns, names, len(frame),
                                  features, cost_column, holdout_column,
                                  logger_column=logger_column)
 
@@ -751,6 +764,7 @@ class LoggedData:
         ``piece`` of a larger log leaves repeated (rollout, step) pairs to its reader, which
         counts them over every piece (``datapass.parquet``)."""
         raw = features.categorical if isinstance(features, (Features, Encoding)) else ()
+        table = expand_lists(table, features)  # a softmax's offset logits, one per action
         return cls._from_columns(_ArrowColumns(table, raw), table.column_names, table.num_rows,
                                  features, cost_column, holdout_column, find_repeats, piece,
                                  logger_column)
@@ -909,7 +923,7 @@ def schema_columns(names: Sequence[str], features: Sequence[str] | None,
     if features is None:
         wanted |= {c for c in names if c.startswith("x_")}
     else:
-        wanted |= set(features)
+        wanted |= set(stored_columns(features))
     return [c for c in names if c in wanted]
 
 

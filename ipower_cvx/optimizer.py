@@ -24,7 +24,8 @@ from ._threads import Adaptive, blas_threads, fit_threads
 from .checkpoint import Checkpoint
 from .constraints import Budget, Constraint, column_names
 from .datapass import DataSource, InMemory, compress
-from .errors import MemoryLimitError, NotFittedError, ParameterError, SolverError, gib
+from .errors import (LogValidationError, MemoryLimitError, NotFittedError, ParameterError,
+                     SolverError, gib)
 from .estimates import UNCAPPED, Estimate
 from .estimators import OffPolicyEstimator, RowwiseEstimator
 from .features import Features, feature_spec
@@ -34,6 +35,7 @@ from .narrowing import Narrowing
 from .objectives import Objective, doubly_robust, with_dr
 from .params import PARAMS, Settings, check_all, numpydoc
 from .policies import FAMILIES, MAX_POLICY_BYTES, GreedyPolicy, ModifiedPolicy, Policy
+from .policies.modified import offset_columns
 from .program import model_memory_bytes, solve_model, solve_surrogate
 from .reward_models import QTable, QValues, reward_values
 from .selection import choose
@@ -471,8 +473,43 @@ def _modified_features(data: Any, args: Settings, features: Sequence[str] | None
         names = (list(data.columns) if isinstance(data, pd.DataFrame) else data.schema.names
                  if isinstance(data, pa.Table) else parquet_parts(data).schema.names)
         features = [c for c in names if isinstance(c, str) and c.startswith("x_")]
-    offset = args.offset_column
-    return [*(f for f in features if f != offset), offset], None
+    offset = _offset_names(data, args)
+    return [*(f for f in features if f not in offset), *offset], None
+
+
+def _offset_names(data: Any, args: Settings) -> list[str]:
+    """The design columns of the offset: its column, or for a family with a logit per action
+    the elements C[0], ..., C[K-1] of its list column C (K = n_actions, or the first row's
+    list length)."""
+    offset, family = str(args.offset_column), FAMILIES[args.policy]
+    if family.n_logits == 1:  # (softmax's is a property: K)
+        return [offset]
+    width = getattr(args, "n_actions", None) or _list_width(data, offset)
+    return [f"{offset}[{k}]" for k in range(width)]
+
+
+def _list_width(data: Any, column: str) -> int:
+    """The length of a list column's first value (a DataFrame, a Table or a Parquet log)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from .storage import parquet_parts
+
+    if isinstance(data, pd.DataFrame):
+        values = pa.array(data[column].iloc[:1]) if column in data.columns else None
+    elif isinstance(data, pa.Table):
+        values = data.column(column).slice(0, 1) if column in data.column_names else None
+    else:
+        parts = parquet_parts(data)
+        values = (parts.open(parts.files[0]).read_row_group(0, columns=[column]).column(0)
+                  if column in parts.schema.names else None)
+    if values is None:
+        raise LogValidationError(column, "the offset column is missing")
+    if not (pa.types.is_list(values.type) or pa.types.is_large_list(values.type)
+            or pa.types.is_fixed_size_list(values.type)):
+        raise LogValidationError(column, f"a softmax offset must be a list column (one logit "
+                                 f"per action), found {values.type}")
+    return max(int(pc.list_value_length(values)[0].as_py() or 0), 1)
 
 
 def _start(args: Settings, source: DataSource, train: DataSource) -> Policy:
@@ -492,7 +529,7 @@ def _start(args: Settings, source: DataSource, train: DataSource) -> Policy:
         own = {spec["name"]: getattr(args, spec["name"]) for spec in family.hyperparameters}
         start = family.starting(source.feature_names, args.intercept, source, train, **own)
         if args.offset_column is not None:
-            if args.offset_column not in source.feature_names:
+            if not offset_columns(source.feature_names, args.offset_column):
                 raise ParameterError(f"offset_column {args.offset_column!r} is not among the "
                                      "features of this log, read already: read it with the "
                                      "offset column among its features, or pass a path, a "

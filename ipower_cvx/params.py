@@ -235,9 +235,10 @@ _CORE = (
           "of the logged actions).", kind="object", flag=None),
     Param("intercept", True, "Append a constant feature.", kind="bool", flag="--no-intercept"),
     Param("offset_column", None, "A logged column added to the linear predictor (the logit; "
-          "the mean, of log a for lognormal): the production policy's score, so that theta = 0 "
-          "is the production policy and the fit learns a modifier of it. The policy file "
-          "names it, and evaluate, act and init read it from their input.", kind="object",
+          "the mean, of log a for lognormal; for softmax a list column of one logit per "
+          "action): the production policy's score, so that theta = 0 is the production policy "
+          "and the fit learns a modifier of it. The policy file names it, and evaluate, act "
+          "and init read it from their input.", kind="object",
           metavar="COL"),
     Param("base_policy", None, "A fitted policy (a Policy; on the command line its file) "
           "whose predictor, its own offset included, is the offset of this fit: theta = 0 is "
@@ -500,11 +501,6 @@ def _check_modifier(p: dict[str, Any], family: Any) -> None:
         if base is not None:
             raise ParameterError("give offset_column or base_policy, not both: a base policy "
                                  "brings its own offset column")
-        if family.n_logits != 1:  # (softmax's is a property: K)
-            raise ParameterError(f"offset_column: a {p['policy']} policy has a logit per "
-                                 "action; a one-column offset moves one predictor (logistic, "
-                                 "gaussian, lognormal). Fold the production's logits into a "
-                                 "base policy (base_policy)")
     if base is None:
         return
     from .policies import Policy, load_policy

@@ -239,7 +239,7 @@ def test_what_an_offset_refuses(tmp_path):
         code, err = _cli(*argv)
         assert code == 2 and "'prod'" in err and "missing" in err and len(err.splitlines()) == 1
     code, err = _cli("fit", logs, "--policy", "softmax", "--offset-column", "prod")
-    assert code == 2 and "base_policy" in err
+    assert code == 2 and "'prod'" in err and "list column" in err
     code, err = _cli("fit", logs, "--policy", "logistic", "--base-policy", out, "--offset-column",
                      "prod")
     assert code == 2 and "not both" in err
@@ -247,3 +247,55 @@ def test_what_an_offset_refuses(tmp_path):
         IPower(policy="lognormal", offset_column="log_b0").fit(_bid_log(200))
     with pytest.raises(Exception, match="not both"):
         IPower(policy="logistic", base_policy=Policy.load(out), init=Policy.load(out)).fit(df)
+
+
+def _softmax_offset_log(n=1500, k=4, seed=0) -> pd.DataFrame:
+    """A production softmax whose logits (not a function of x alone) are logged as one list
+    column, ``prod``."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 2))
+    logits = x @ rng.normal(size=(2, k)) + 0.5 * rng.normal(size=(n, k))
+    p = np.exp(log_softmax(logits, axis=1))
+    a = np.array([rng.choice(k, p=row) for row in p])
+    return pd.DataFrame({"x_0": x[:, 0], "x_1": x[:, 1], "prod": list(logits), "action": a,
+                         "propensity": p[np.arange(n), a],
+                         "reward": (a == (x[:, 0] > 0) + 2 * (x[:, 1] > 0)).astype(float)})
+
+
+@pytest.mark.parametrize("extra", [[], ["--stream"], ["--scheduler", "local", "--workers", "1"]])
+def test_a_softmax_offset_is_a_list_column_of_logits(tmp_path, extra):
+    df = _softmax_offset_log()
+    logs = tmp_path / "logs.parquet"
+    df.to_parquet(logs)
+    out = tmp_path / "p.json"
+    code, err = _cli("fit", logs, "--policy", "softmax", "--offset-column", "prod",
+                     "--iterations", "3", "--out", out, *extra)
+    assert code == 0, err
+    reference = IPower(policy="softmax", offset_column="prod", iterations=3,
+                       strategy="model").fit(df)
+    assert reference.history_["ess"].iloc[0] == pytest.approx(len(df), rel=1e-9)
+    assert reference.history_["ips"].iloc[0] == pytest.approx(df["reward"].mean(), rel=1e-12)
+    fitted = Policy.load(out)
+    np.testing.assert_allclose(fitted.params, reference.policy_.params, atol=1e-8)
+    # theta . x + o_k, written out: act's probabilities are its softmax
+    theta = fitted.params.reshape(4, 3)
+    logits = (df[["x_0", "x_1"]].assign(one=1.0).to_numpy() @ theta.T
+              + np.stack(df["prod"].to_numpy()))
+    contexts, decisions = tmp_path / "ctx.parquet", tmp_path / "d.parquet"
+    df[["x_0", "x_1", "prod"]].to_parquet(contexts)
+    assert _cli("act", out, contexts, "--out", decisions, "--probabilities")[0] == 0
+    got = pd.read_parquet(decisions)[[f"probability_{k}" for k in range(4)]].to_numpy()
+    np.testing.assert_allclose(got, np.exp(log_softmax(logits, axis=1)), rtol=1e-10)
+    assert evaluate(fitted, logs)[0].ips == pytest.approx(evaluate(fitted, df)[0].ips, rel=1e-12)
+
+
+def test_a_list_offset_of_the_wrong_length_is_one_line(tmp_path):
+    df = _softmax_offset_log(300)
+    df.at[7, "prod"] = df.at[7, "prod"][:3]
+    logs = tmp_path / "logs.parquet"
+    df.to_parquet(logs)
+    for extra in ([], ["--stream"]):
+        code, err = _cli("fit", logs, "--policy", "softmax", "--offset-column", "prod",
+                         "--n-actions", "4", *extra)
+        assert code == 2 and "'prod'" in err and "4 numbers" in err and "row 7" in err, err
+        assert len(err.splitlines()) == 1

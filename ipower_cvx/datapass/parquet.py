@@ -20,7 +20,8 @@ from ..logs import (LoggedData, arrow_steps, integer_storage,
 from ..storage import ParquetParts, is_uri, parquet_parts, unreadable
 from ..pooling import Pool
 from ..split import Part
-from ..features import Encoding, Features, added_levels, is_sparse, levels_in, note_unseen
+from ..features import (Encoding, Features, added_levels, expand_lists, is_sparse, levels_in,
+                        note_unseen)
 from .base import (BATCH_ROWS, _apply, Chunk, DataSource, RolloutTotals, _chunk_pairs,
                    _chunk_summary, _chunk_totals, _whole_input)
 
@@ -31,6 +32,7 @@ def _trusted_chunk(table, offset: int, features, cost_columns: tuple[str, ...],
     validation happens once, at the boundary (the opening pass), not on every pass. With a
     ``part``, only its rows (None when it has none here); with a ``pool``, each row's log
     propensity is the loggers' mixture."""
+    table = expand_lists(table, features)  # a softmax's offset logits, one per action
     names = table.schema.names
     rows = np.arange(offset, offset + table.num_rows, dtype=np.int64)
     if part is not None:

@@ -14,7 +14,7 @@ from ..errors import ParameterError, PolicyFileError, first_line
 from ..features import Features
 from .base import FORMAT, VERSION, Policy
 from .greedy import GreedyPolicy
-from .modified import ModifiedPolicy
+from .modified import ModifiedPolicy, offset_columns
 from .registry import FAMILIES
 
 #: a policy file larger than this is refused unread (a 10^6-parameter policy takes ~25 MB)
@@ -78,8 +78,10 @@ def policy_from_dict(spec: Any) -> Policy:
 def _modified(policy: Policy, spec: dict) -> Policy:
     """A policy file's ``offset`` column and ``base`` policy around its family's policy."""
     offset, base = spec.get("offset"), spec.get("base")
-    if offset is not None and (not isinstance(offset, str) or offset not in policy.features):
-        raise PolicyFileError(f"'offset' is {offset!r}: it must name one of the 'features'")
+    if offset is not None and (not isinstance(offset, str)
+                               or not offset_columns(policy.features, offset)):
+        raise PolicyFileError(f"'offset' is {offset!r}: it must name one of the 'features' "
+                              "(or, C[0], C[1], ..., their list column C)")
     if base is not None:
         if not isinstance(base, dict) or "base" in base:
             raise PolicyFileError("'base' must be a policy object without a base of its own")

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ParameterError
+from ..features import element
 from .base import DiscretePolicy, Policy
 
 
@@ -43,12 +44,10 @@ class ModifiedPolicy(Policy):
                  origin: np.ndarray | None = None):
         super().__init__(inner.features, inner.intercept)
         self.inner, self.offset, self.base = inner, offset, base
-        owner = inner.param_inputs
-        self.held_inputs = np.array([] if offset is None else [list(inner.features).index(offset)],
-                                    dtype=np.int64)
-        _check_offset(inner, offset)
-        self._free = ~np.isin(owner, self.held_inputs)
-        self.origin = _origin(inner, self._free, base) if origin is None else origin
+        self.held_inputs = _held_inputs(inner, offset)
+        self._free = ~np.isin(inner.param_inputs, self.held_inputs)
+        self.origin = (_origin(inner, self._free, self.held_inputs, base) if origin is None
+                       else origin)
         if not np.array_equal(inner.params[~self._free], self.origin[~self._free]):
             raise ParameterError(f"offset column {offset!r}: its weight must be 1")
         # the family's attributes that are not its parameters (n_actions, sigma, ...)
@@ -60,10 +59,9 @@ class ModifiedPolicy(Policy):
     def around(cls, start: Policy, offset: str | None, base: Policy | None) -> ModifiedPolicy:
         """``start`` (its family's policy on a design that holds ``offset``'s column) at
         delta = 0: the base's weights, the offset's weight 1."""
-        _check_offset(start, offset)
-        held = [] if offset is None else [list(start.features).index(offset)]
+        held = _held_inputs(start, offset)
         free = ~np.isin(start.param_inputs, held)
-        return cls.of(start.with_params(_origin(start, free, base)), offset, base)
+        return cls.of(start.with_params(_origin(start, free, held, base)), offset, base)
 
     @classmethod
     def on(cls, base: Policy) -> ModifiedPolicy:
@@ -291,20 +289,49 @@ class DiscreteModifiedPolicy(ModifiedPolicy, DiscretePolicy):
         return self.inner.argmax(phi)
 
 
-def _check_offset(inner: Policy, offset: str | None) -> None:
-    if offset is not None and np.any(inner.param_inputs < 0):
+def offset_columns(features, offset: str | None) -> list[str]:
+    """The design columns of an offset: the column itself, or the elements ``C[0]``,
+    ``C[1]``, ... of a list column C (a softmax's, one logit per action), in order."""
+    if offset is None:
+        return []
+    if offset in features:
+        return [offset]
+    elements = sorted((k, name) for name in features
+                      if (part := element(name)) is not None and part[0] == offset
+                      for k in [part[1]])
+    return [name for _, name in elements]
+
+
+def _held_inputs(inner: Policy, offset: str | None) -> np.ndarray:
+    """The design columns whose weights an offset holds; checked against the family: one per
+    logit, and weights that are the design's alone."""
+    names = list(inner.features)
+    held = np.array([names.index(c) for c in offset_columns(names, offset)], dtype=np.int64)
+    if offset is None:
+        return held
+    if np.any(inner.param_inputs < 0):
         raise ParameterError(f"offset_column {offset!r}: a {inner.family} policy whose "
                              "parameters are not the design's weights alone (a learned sigma) "
                              "takes no offset column: fix sigma (sigma=..., --sigma)")
+    if held.size != inner.n_logits:
+        raise ParameterError(f"offset_column {offset!r} gives {held.size} logit(s) per row, the "
+                             f"{inner.family} policy has {inner.n_logits} (a list column of "
+                             "one logit per action for softmax)")
+    return held
 
 
-def _origin(inner: Policy, free: np.ndarray, base: Policy | None) -> np.ndarray:
-    """The weights at delta = 0: the base's (0 without one), the held ones 1."""
+def _origin(inner: Policy, free: np.ndarray, held: np.ndarray, base: Policy | None
+            ) -> np.ndarray:
+    """The weights at delta = 0: the base's (0 without one), and the held ones: logit k's
+    weight 1 on the offset's k-th column, 0 on the others."""
     origin = np.zeros(inner.n_params) if base is None else _weights(base)
     if origin.shape != (inner.n_params,):
         raise ParameterError(f"base_policy: a {base.family} policy of {origin.size} weights, "  # type: ignore[union-attr]
                              f"the fit's {inner.family} policy has {inner.n_params}")
-    origin[~free] = 1.0
+    logit = np.arange(inner.n_params) // inner.n_inputs  # every family's theta is row-major
+    origin[~free] = 0.0
+    for k, column in enumerate(held):
+        origin[(inner.param_inputs == column) & (logit == k)] = 1.0
     return origin
 
 
