@@ -64,13 +64,16 @@ def _features(text: str) -> list[str]:
 
 
 def _reward_flags(parser: argparse.ArgumentParser) -> None:
-    from .reward_models import REWARD_MODELS
+    """--reward-model (the parameter table's) or --q-columns, one or the other."""
+    from .params import PARAMS
 
     model = parser.add_mutually_exclusive_group()
-    model.add_argument("--reward-model", choices=REWARD_MODELS, help="a reward model q(x, a), "
-                       "cross-fitted on the log (scikit-learn; the 'reward' extra): adds doubly "
-                       "robust estimates (one-step logs)")
-    model.add_argument("--q-columns", type=_features, metavar="COLS", help="precomputed "
+    PARAMS["reward_model"].add_flag(model)
+    _q_columns_flag(model)
+
+
+def _q_columns_flag(group: argparse._MutuallyExclusiveGroup) -> None:
+    group.add_argument("--q-columns", type=_features, metavar="COLS", help="precomputed "
                        "q(x, a) columns, one per action in action order (q_0,q_1,...)")
 
 
@@ -124,7 +127,6 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("logs", help="Parquet file (or directory) of logged steps")
     fit.add_argument("--features", type=_features, help="feature columns (default: the x_* "
                      "columns); --categorical names those among them read as levels")
-    fit.add_argument("--init", help="start from this saved policy (default theta = 0)")
     groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
     for param in PARAMS.values():  # every estimator parameter that has a flag, from its table
         if param.cli_flag is None:
@@ -133,6 +135,7 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
             # created once: an empty group (setdefault would make one per call) breaks --help
             groups[param.group] = fit.add_mutually_exclusive_group()
         param.add_flag(fit if param.group is None else groups[param.group])
+    _q_columns_flag(groups["reward"])
     fit.add_argument("--stream", action="store_true", help="read the log batch by batch on "
                      "every pass (memory bounded by --batch-rows, not by the file)")
     fit.add_argument("--cache-dir", metavar="DIR", help="--stream, one-step logs: keep the "
@@ -166,7 +169,6 @@ def _fit_flags(fit: argparse.ArgumentParser) -> None:
                      "upper bound met at every iterate (conservative; exact strategy)")
     fit.add_argument("--equality", action="store_true", help="linearised: hold the cost of a "
                      "plain --budget B or --budget-ratio at B")
-    _reward_flags(fit)
     _logger_flags(fit)
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     _storage_flag(fit)
@@ -660,10 +662,9 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
         from .plot import require_matplotlib
 
         require_matplotlib("--report")
-    init = load_policy(args.init) if args.init else None
     budgets = _budgets(args)
-    opt = IPower(init=init, reward_model=_reward_model(args), constraints=budgets,
-                 **{name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag})
+    flags = {name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag}
+    opt = IPower(**{**flags, "reward_model": _reward_model(args)}, constraints=budgets)
     opt.check_params()
     if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
         raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "

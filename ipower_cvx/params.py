@@ -43,6 +43,12 @@ def _objectives() -> tuple[str, ...]:
     return tuple(OBJECTIVES)
 
 
+def _reward_models() -> tuple[str, ...]:
+    from .reward_models import REWARD_MODELS
+
+    return tuple(REWARD_MODELS)
+
+
 def _bounds() -> tuple[str, ...]:
     from .trust import BOUNDS
 
@@ -230,9 +236,9 @@ _CORE = (
           "floor.", low=0, optional=True),
     Param("tol", 1e-9, "Stop when the regularised estimate improves by less than tol, "
           "relative.", low=0),
-    Param("init", None, "The starting policy (a Policy; on the command line a saved policy "
-          "file). By default theta = 0 (for a learned Gaussian sigma, the standard deviation "
-          "of the logged actions).", kind="object", flag=None),
+    Param("init", None, "The starting policy (a Policy, or a saved policy file). By default "
+          "theta = 0 (for a learned Gaussian sigma, the standard deviation of the logged "
+          "actions).", kind="object", metavar="POLICY.json"),
     Param("intercept", True, "Append a constant feature.", kind="bool", flag="--no-intercept"),
     Param("offset_column", None, "A logged column added to the linear predictor (the logit; "
           "the mean, of log a for lognormal; for softmax a list column of one logit per "
@@ -295,8 +301,9 @@ _CORE = (
           "model) or variance-penalised (crm); in Python also an Objective instance "
           "(VariancePenalised(2.0), or one of your own).", kind="object", choices=_objectives),
     Param("reward_model", None, "q(x, a) for the doubly robust objective and estimates: "
-          "ridge, logistic or hgb (cross-fitted on the training part), or a QTable of "
-          "precomputed columns.", kind="object", flag=None),
+          "{choices} (cross-fitted on the training part; scikit-learn, the 'reward' extra), "
+          "or a QTable of precomputed columns (on the command line --q-columns).",
+          kind="object", choices=_reward_models, group="reward"),
     Param("n_threads", None, "BLAS threads for the fit's linear algebra: a whole number, or "
           "'auto' to resize the pool at each outer iteration to the cores that other work "
           "leaves free (faster beside other work; the last bits of the result then depend on "
@@ -461,7 +468,7 @@ def check_together(p: dict[str, Any]) -> None:
         raise ParameterError("select = 'holdout' and stop_on_holdout need held-out data: set "
                              "holdout (or holdout_column)")
     family = FAMILIES[p["policy"]]
-    _check_modifier(p, family)
+    _check_start(p, family)
     own = {spec["name"] for spec in family.hyperparameters}
     for other in _family_params():
         if other.name not in own and p.get(other.name) is not None:
@@ -491,9 +498,10 @@ def check_together(p: dict[str, Any]) -> None:
             raise ParameterError(f"checkpoint = {checkpoint!r}: must be a local file path")
 
 
-def _check_modifier(p: dict[str, Any], family: Any) -> None:
-    """An offset column or a base policy (see :mod:`~ipower_cvx.policies.modified`): one or
-    the other, and a base of the fit's family, read from its file when named by path."""
+def _check_start(p: dict[str, Any], family: Any) -> None:
+    """Where the fit starts: an init, or an offset column or a base policy (see
+    :mod:`~ipower_cvx.policies.modified`), one or the other; a policy named by its file is
+    read from it."""
     offset, base = p["offset_column"], p["base_policy"]
     if offset is not None:
         if not isinstance(offset, str) or not offset:
@@ -501,9 +509,14 @@ def _check_modifier(p: dict[str, Any], family: Any) -> None:
         if base is not None:
             raise ParameterError("give offset_column or base_policy, not both: a base policy "
                                  "brings its own offset column")
+    from .policies import Policy, load_policy
+
+    if isinstance(p["init"], (str, os.PathLike)):
+        p["init"] = load_policy(p["init"])
+    if p["init"] is not None and not isinstance(p["init"], Policy):
+        raise ParameterError(f"init = {p['init']!r}: must be a Policy or a policy file")
     if base is None:
         return
-    from .policies import Policy, load_policy
 
     if isinstance(base, (str, os.PathLike)):
         base = p["base_policy"] = load_policy(base)
