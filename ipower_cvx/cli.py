@@ -649,7 +649,6 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
     budgets it holds."""
     from .optimizer import IPower
     from .params import PARAMS
-    from .policies import load_policy
 
     if args.workers < 1:
         raise _UsageError("ipower-cvx fit: --workers must be >= 1")

@@ -383,9 +383,10 @@ def expand_lists(table: Any, names: Iterable[str] | None, drop: bool = True) -> 
     ``C[k]`` among ``names`` that it lacks, from its list column C (then dropped, unless not
     ``drop``): every list must hold as many numbers as the elements named (a missing list, or
     one of another length, is a LogValidationError naming its first row)."""
+    if isinstance(names, (Features, Encoding)):
+        names = raw_columns(names)  # None: the x_* columns, no list among them
     if names is None:
         return table
-    names = raw_columns(names) if isinstance(names, (Features, Encoding)) else names
     import pyarrow as pa
     import pyarrow.compute as pc
 

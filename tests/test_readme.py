@@ -9,6 +9,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _run_section(title: str, tmp_path: Path):
+    """The first bash block of the README's section ``title``, as written, in a fresh folder
+    that sees the samples: (the section's text, the finished process)."""
+    import subprocess
+
+    section = (ROOT / "README.md").read_text().split(f"## {title}", 1)[1]
+    commands = re.search(r"```bash\n(.*?)```", section, flags=re.S).group(1)
+    (tmp_path / "data_samples").symlink_to(ROOT / "data_samples")
+    done = subprocess.run(["bash", "-e", "-c", commands], cwd=tmp_path, capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return section, done
+
+
 def test_readme_python_example(tmp_path, monkeypatch):
     text = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
@@ -31,18 +45,10 @@ def test_readme_opens_with_the_two_commands():
 def test_the_readme_round_runs_and_its_true_values_hold(tmp_path):
     """The "From logs to deployment and back" commands, as written, in a fresh folder; then
     the true values the README gives for the policies they wrote, from the simulator."""
-    import subprocess
-
     from ipower_cvx import load_policy
     from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
 
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## From logs to deployment and back", 1)[1]
-    commands = re.search(r"```bash\n(.*?)```", section, flags=re.S).group(1)
-    (tmp_path / "data_samples").symlink_to(ROOT / "data_samples")
-    done = subprocess.run(["bash", "-e", "-c", commands], cwd=tmp_path, capture_output=True,
-                          text=True)
-    assert done.returncode == 0, done.stderr[-2000:]
+    section, done = _run_section("From logs to deployment and back", tmp_path)
     assert "round 1: 3000 rows" in done.stderr
     sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
                           SAMPLE["n_contexts"], seed=SAMPLE["seed"])
@@ -56,19 +62,12 @@ def test_the_readme_round_runs_and_its_true_values_hold(tmp_path):
 def test_the_readme_categorical_example_runs_and_its_true_values_hold(tmp_path):
     """The "Categorical columns" commands, as written, in a fresh folder; the true values the
     README gives, from the simulator; the decisions carry the segment through."""
-    import subprocess
-
     import pandas as pd
 
     from ipower_cvx import load_policy
     from ipower_cvx.simulators.bandit import SAMPLE, BanditSimulator
 
-    section = (ROOT / "README.md").read_text().split("## Categorical columns", 1)[1]
-    commands = re.search(r"```bash\n(.*?)```", section, flags=re.S).group(1)
-    (tmp_path / "data_samples").symlink_to(ROOT / "data_samples")
-    done = subprocess.run(["bash", "-e", "-c", commands], cwd=tmp_path, capture_output=True,
-                          text=True)
-    assert done.returncode == 0, done.stderr[-2000:]
+    section, _ = _run_section("Categorical columns", tmp_path)
     sim = BanditSimulator(SAMPLE["family"], SAMPLE["n_features"], SAMPLE["n_actions"],
                           SAMPLE["n_contexts"], seed=SAMPLE["seed"], n_segments=8)
     values = [round(sim.true_value(p), 3) for p in (
@@ -84,20 +83,12 @@ def test_the_readme_categorical_example_runs_and_its_true_values_hold(tmp_path):
 def test_the_readme_production_example_runs_and_its_true_values_hold(tmp_path):
     """The "Improving a production policy" commands, as written, in a fresh folder; the true
     value and cost the README gives for the modifier they wrote, from the simulator."""
-    import subprocess
-
     import pandas as pd
 
     from ipower_cvx import load_policy
     from ipower_cvx.simulators.auction import PRODUCTION_SAMPLE, ProductionBidder
 
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## Improving a production policy", 1)[1]
-    commands = re.search(r"```bash\n(.*?)```", section, flags=re.S).group(1)
-    (tmp_path / "data_samples").symlink_to(ROOT / "data_samples")
-    done = subprocess.run(["bash", "-e", "-c", commands], cwd=tmp_path, capture_output=True,
-                          text=True)
-    assert done.returncode == 0, done.stderr[-2000:]
+    section, _ = _run_section("Improving a production policy", tmp_path)
     world = ProductionBidder(seed=PRODUCTION_SAMPLE["seed"])
     fresh = world.contexts(200_000, seed=0)
     value0, cost0 = world.production_truth(fresh)
