@@ -7,7 +7,9 @@ system and learned a small modifier of its bids. Two things make a fit start the
 * an **offset**: a logged column added to the linear predictor (the logit of the logistic, the
   mean of the Gaussian and the lognormal: with ``log b0`` logged, bid = b0 exp(theta . x +
   sigma eps)). It is one more design column whose weight is held at 1, so the family computes
-  theta . x + o with nothing of its own changed;
+  theta . x + o with nothing of its own changed. A softmax's offset is a list column C of one
+  logit per action, read as the design columns C[0], ..., C[K-1]; logit k's weight on C[k] is
+  held at 1, on the others at 0;
 * a **base** policy (a fitted one): its weights are the origin, and the fit's parameters are
   the change from them, so that the ridge pulls towards the base.
 
@@ -49,7 +51,8 @@ class ModifiedPolicy(Policy):
         self.origin = (_origin(inner, self._free, self.held_inputs, base) if origin is None
                        else origin)
         if not np.array_equal(inner.params[~self._free], self.origin[~self._free]):
-            raise ParameterError(f"offset column {offset!r}: its weight must be 1")
+            raise ParameterError(f"offset column {offset!r}: its weights must be held (1 on "
+                                 "its own logit, 0 on the others)")
         # the family's attributes that are not its parameters (n_actions, sigma, ...)
         for name in ("family", "n_actions", "n_logits", "groups_contexts", "hyperparameters"):
             if hasattr(inner, name):
