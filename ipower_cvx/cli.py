@@ -655,8 +655,13 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
     if not (math.isfinite(args.wait_workers) and args.wait_workers >= 0):
         raise _UsageError(f"ipower-cvx fit: --wait-workers {args.wait_workers:g}: must be a "
                           "finite number of seconds >= 0")
-    _check_outputs("fit", [args.logs, args.init],
-                   [("--out", args.out), ("--history", history_path), ("--report", args.report)])
+    from .storage import is_uri
+
+    # (a checkpoint at a URI is refused with the parameters, below, without reaching the store)
+    checkpoint = None if args.checkpoint is None or is_uri(args.checkpoint) else args.checkpoint
+    _check_outputs("fit", [args.logs, args.init, args.base_policy],
+                   [("--out", args.out), ("--history", history_path), ("--report", args.report),
+                    ("--checkpoint", checkpoint)])
     if args.report:  # before the fit, not after it
         from .plot import require_matplotlib
 

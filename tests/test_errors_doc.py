@@ -66,6 +66,11 @@ ARGUMENTS = [
     (["--q-columns", "q_0,q_1,q_9"], "column 'q_0': q column is missing"),
     (["--variance-penalty", "-1"], "variance_penalty = -1.0: must be >= 0"),
     (["--sigma", "0.5"], "sigma = 0.5: not a setting of the softmax family"),
+    (["--offset-column", "x_1"], "column 'x_1': a softmax offset must be a list column"),
+    (["--offset-column", "prod"], "column 'prod': the offset column is missing"),
+    (["--base-policy", "nope.json"], "nope.json: no such policy file"),
+    (["--checkpoint", "s3://bucket/fit.ckpt"], "checkpoint = 's3://bucket/fit.ckpt': must be a "
+     "local file path"),
 ]
 
 
