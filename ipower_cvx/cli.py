@@ -219,6 +219,8 @@ def _cartpole_flags(cart: argparse.ArgumentParser) -> None:
     rep.add_argument("--horizon", type=int, default=400, help="default 400")
     rep.add_argument("--data", choices=("all", "last"), default="all",
                      help="retrain on every batch so far (default) or on the last one")
+    rep.add_argument("--inner-steps", type=int, metavar="N", help="N Newton steps on the bound "
+                     "per outer iteration instead of its maximum (the paper's protocol: 5)")
     rep.add_argument("--seed", type=_seed, default=2016)
     rep.add_argument("--jobs", type=int, default=1, help="processes (default 1)")
     rep.add_argument("--out", required=True, help="directory for the runs, CSVs and figures")
@@ -345,7 +347,7 @@ def _cartpole(args: argparse.Namespace) -> int:
     from .experiments.cartpole import FIGURES, Protocol, reproduce
 
     protocol = Protocol(batches=args.batches, rollouts=args.rollouts, horizon=args.horizon,
-                        data=args.data, seed=args.seed)
+                        data=args.data, seed=args.seed, inner_steps=args.inner_steps)
     frame = reproduce(args.out, args.iterations, args.cv, args.repetitions, protocol,
                       jobs=args.jobs, progress=True)
     figures = [name for name in FIGURES if (Path(args.out) / name).exists()]

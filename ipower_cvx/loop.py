@@ -195,7 +195,7 @@ class OuterLoop:
         for t in range(rows[-1].iteration + 1, args.iterations + 1):
             surrogate = fit.goal.surrogate(fit.estimator, state, args.bound)
             solution = self._solve(surrogate, state, t)
-            if not fit.constraints:
+            if not fit.constraints and args.inner_steps is None:
                 solution = self._reanchored(surrogate, solution, state, t)
             new_state = fit.estimator.at(solution.params, args.cap)
             row = self._row(t, solution.status, new_state, surrogate.baseline, solution)

@@ -37,6 +37,7 @@ from .params import PARAMS, Settings, check_all, numpydoc
 from .policies import FAMILIES, MAX_POLICY_BYTES, GreedyPolicy, ModifiedPolicy, Policy
 from .policies.modified import offset_columns
 from .program import model_memory_bytes, solve_model, solve_surrogate
+from .program.newton import newton_steps
 from .reward_models import QTable, QValues, reward_values
 from .selection import choose
 from .split import SAFETY, SELECTION, TRAIN, Split, part_of
@@ -596,6 +597,8 @@ def _solve(strategy: str, args: Settings, surrogate, constraint):
     """One inner step by the chosen strategy; under "auto", a step the exact program fails
     (an inaccurate or unverified optimum) is taken by the model strategy instead, which
     reaches the same optimum by other means (an infeasible budget stays an error)."""
+    if args.inner_steps is not None:  # the paper's protocol: N Newton steps, no maximum
+        return newton_steps(surrogate, args.inner_steps)
     if strategy == "model":
         return solve_model(surrogate, args.solver, constraint)
     # the model keeps only affine constraints exact: a conservative budget has no fallback

@@ -256,6 +256,10 @@ _CORE = (
           "over every logged step (exact), a trust-region sequence of programs over the "
           "parameters fed by data passes (model), or by size (auto).", kind="choice",
           choices=STRATEGIES),
+    Param("inner_steps", None, "Take this many Newton steps on the bound from its anchor at "
+          "each outer iteration instead of its maximum (the paper's protocol: 5), each halved "
+          "until the bound does not decrease; without budgets.", kind="integer", low=1,
+          optional=True, metavar="N"),
     Param("compress", True, "Merge identical bandit rows before the loop (exact).",
           kind="bool", flag=None),
     Param("constraints", (), "Budgets, each an ipower_cvx.Budget(column, level or ratio, "
@@ -401,6 +405,7 @@ class Settings:
     base_policy: Any
     solver: Any
     strategy: str
+    inner_steps: int | None
     compress: bool
     constraints: tuple
     categorical: tuple
@@ -490,6 +495,9 @@ def check_together(p: dict[str, Any]) -> None:
     if model is not None and not isinstance(model, QTable):
         RewardModel(model)  # checks the name and that scikit-learn is there
     _check_solver(p["solver"])
+    if p["inner_steps"] is not None and p["constraints"]:
+        raise ParameterError("inner_steps takes unconstrained Newton steps: a budget needs the "
+                             "bound's maximum under it (leave inner_steps out)")
     checkpoint = p["checkpoint"]
     if checkpoint is not None:
         from .storage import is_uri

@@ -164,3 +164,23 @@ def test_reproduce_without_matplotlib_says_it_skipped_the_figures(tmp_path, monk
     assert code == 0
     assert "figures skipped: they need matplotlib" in err and "by_cv.png" not in err
     assert (tmp_path / "summary.csv").exists() and not list(tmp_path.glob("*.png"))
+
+
+def test_reproduce_takes_the_papers_inner_steps(tmp_path):
+    """--inner-steps N: the grid's fits take N Newton steps (another answer than the exact
+    maximum's), recorded in the protocol, and a run of other steps is not resumed."""
+    import json
+
+    from ipower_cvx import cli
+
+    argv = ["cartpole", "reproduce", "--iterations", "2", "--cv", "0.5", "--repetitions", "1",
+            "--batches", "3", "--rollouts", "4", "--horizon", "200"]
+    assert cli.main([*argv, "--inner-steps", "1", "--out", str(tmp_path / "newton")]) == 0
+    assert cli.main([*argv, "--out", str(tmp_path / "exact")]) == 0
+    assert json.loads((tmp_path / "newton" / "protocol.json").read_text())["inner_steps"] == 1
+    assert cli.main([*argv, "--inner-steps", "5", "--out", str(tmp_path / "newton")]) == 2
+    newton = pd.read_csv(tmp_path / "newton" / "cartpole.csv")
+    exact = pd.read_csv(tmp_path / "exact" / "cartpole.csv")
+    assert newton["mean_return"].iloc[0] == exact["mean_return"].iloc[0]  # the same first batch
+    # later batches are rolled out by the retrained policies: one Newton step is not the maximum
+    assert not np.array_equal(newton["mean_return"].iloc[1:], exact["mean_return"].iloc[1:])

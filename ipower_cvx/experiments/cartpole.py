@@ -56,6 +56,8 @@ class Protocol:
     l2: float = 1e-4
     data: str = "all"
     seed: int = 2016
+    #: Newton steps per outer iteration in place of the bound's maximum (the paper's: 5)
+    inner_steps: int | None = None
 
     def __post_init__(self):
         for name in ("batches", "rollouts", "horizon"):
@@ -63,6 +65,8 @@ class Protocol:
                 raise ParameterError(f"{name} = {getattr(self, name)}: must be >= 1")
         if self.data not in ("all", "last"):
             raise ParameterError(f"data = {self.data!r}: must be 'all' or 'last'")
+        if self.inner_steps is not None and self.inner_steps < 1:
+            raise ParameterError(f"inner_steps = {self.inner_steps}: must be >= 1")
 
 
 def _seed(protocol: Protocol, repetition: int, batch: int) -> int:
@@ -84,8 +88,8 @@ def run_repetition(iterations: int, cv: float, repetition: int, protocol: Protoc
         data = LoggedData.from_frame(pd.concat(frames, ignore_index=True),
                                      features=list(STATE_FEATURES))
         policy = IPower("logistic", iterations=iterations, cap=protocol.cap, cv=cv,
-                        l2=protocol.l2, intercept=False, init=policy,
-                        strategy="model").fit(data).policy_
+                        l2=protocol.l2, intercept=False, init=policy, strategy="model",
+                        inner_steps=protocol.inner_steps).fit(data).policy_
     return pd.DataFrame({"iterations": iterations, "cv": cv, "repetition": repetition,
                          "batch": np.arange(len(scores)),
                          "rollouts": protocol.rollouts * (np.arange(len(scores)) + 1),
