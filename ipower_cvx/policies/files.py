@@ -80,12 +80,15 @@ def _modified(policy: Policy, spec: dict) -> Policy:
     offset, base = spec.get("offset"), spec.get("base")
     if offset is not None and (not isinstance(offset, str)
                                or not offset_columns(policy.features, offset)):
-        raise PolicyFileError(f"'offset' is {offset!r}: it must name one of the 'features' "
-                              "(or, C[0], C[1], ..., their list column C)")
+        raise PolicyFileError(f"'offset' is {offset!r}: it must name one of the 'features', "
+                              "or the list column C of the features C[0], C[1], ...")
     if base is not None:
         if not isinstance(base, dict) or "base" in base:
             raise PolicyFileError("'base' must be a policy object without a base of its own")
-        base = policy_from_dict(base)
+        try:
+            base = policy_from_dict(base)
+        except PolicyFileError as exc:
+            raise PolicyFileError(f"'base': {exc}") from None
     try:
         return ModifiedPolicy.of(policy, offset, base)
     except ParameterError as exc:
