@@ -224,13 +224,14 @@ class OuterLoop:
     def _held_estimates(self) -> dict:
         return {} if self.held_out is None else self.held_out.estimates
 
-    def _solve(self, surrogate, state: AnchorState, t: int):
-        """One inner step under the budgets' constraints at this anchor; solver trouble is
-        re-raised with what to change."""
+    def _solve(self, surrogate, state: AnchorState, t: int, start: np.ndarray | None = None):
+        """One inner step under the budgets' constraints at this anchor (the model strategy's
+        iteration begun at ``start``, default the anchor); solver trouble is re-raised with
+        what to change."""
         fit = self.fit
         constraint = combine([b.at(fit.estimator, state, fit.args.cap) for b in fit.constraints])
         try:
-            return fit.solve(surrogate, constraint)
+            return fit.solve(surrogate, constraint, start)
         except SolverError as exc:
             if fit.constraints and "infeasible" in exc.status:
                 raise infeasible(fit.constraints, fit.estimator, t) from None
@@ -249,9 +250,11 @@ class OuterLoop:
                                         args.bound)
             if again is None:
                 return solution
-            start = again.value(solution.params)
-            better = self._solve(again, state, t)
-            gain = again.value(better.params) - start
+            before = again.value(solution.params)
+            # from where the last re-anchoring ended, next to this one's maximum (the model
+            # strategy; the same optimum from any start)
+            better = self._solve(again, state, t, start=solution.params)
+            gain = again.value(better.params) - before
             if gain > 0:
                 solution = better
             if not gain > REANCHOR_TOL * again.scale:

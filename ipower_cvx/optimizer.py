@@ -299,8 +299,8 @@ class Prepared:
                 return c.index(self.estimator)
         return 0
 
-    def solve(self, surrogate, constraint):
-        return _solve(self.strategy, self.args, surrogate, constraint)
+    def solve(self, surrogate, constraint, start: np.ndarray | None = None):
+        return _solve(self.strategy, self.args, surrogate, constraint, start)
 
     def held_out(self) -> HeldOut | None:
         """The held-out evaluator, when there is a selection part."""
@@ -593,14 +593,16 @@ def _resolve_strategy(args: Settings, source: DataSource, start: Policy) -> str:
     return "exact" if source.in_memory and small else "model"
 
 
-def _solve(strategy: str, args: Settings, surrogate, constraint):
+def _solve(strategy: str, args: Settings, surrogate, constraint,
+           start: np.ndarray | None = None):
     """One inner step by the chosen strategy; under "auto", a step the exact program fails
     (an inaccurate or unverified optimum) is taken by the model strategy instead, which
-    reaches the same optimum by other means (an infeasible budget stays an error)."""
+    reaches the same optimum by other means (an infeasible budget stays an error). ``start``:
+    where the model strategy's iteration begins (default the anchor)."""
     if args.inner_steps is not None:  # the paper's protocol: N Newton steps, no maximum
         return newton_steps(surrogate, args.inner_steps)
     if strategy == "model":
-        return solve_model(surrogate, args.solver, constraint)
+        return solve_model(surrogate, args.solver, constraint, start=start)
     # the model keeps only affine constraints exact: a conservative budget has no fallback
     fallback = args.strategy == "auto" and (constraint is None or constraint.affine)
     try:
