@@ -27,3 +27,10 @@ def test_the_code_is_ruff_clean():
     proc = subprocess.run([sys.executable, "-m", "ruff", "check", "ipower_cvx", "tests",
                            "benchmarks"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_settings_type_declares_every_core_parameter():
+    """params.Settings, which mypy reads, names the table's core parameters, no more, no less."""
+    from ipower_cvx.params import CORE_NAMES, Settings
+
+    assert set(Settings.__annotations__) == set(CORE_NAMES)
