@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import asdict, dataclass, fields, is_dataclass
 from typing import Any
 
@@ -105,8 +106,6 @@ class Checkpoint:
         """The state to resume from, None when there is no checkpoint yet; ``start`` is this
         fit's own iteration 0, the data's fingerprint. A checkpoint of another fit is a
         :class:`ParameterError` that names what differs."""
-        import os
-
         if not os.path.exists(self.path):
             return None
         try:
@@ -116,16 +115,22 @@ class Checkpoint:
         except (OSError, ValueError, KeyError, UnicodeDecodeError) as exc:
             raise ParameterError(f"checkpoint {self.path}: not a checkpoint this fit wrote "
                                  f"({type(exc).__name__}); remove it to start afresh") from None
-        if state.get("format") != FORMAT or state.get("version") != VERSION:
+        if not isinstance(state, dict) or state.get("format") != FORMAT or state.get(
+                "version") != VERSION:
             raise ParameterError(f"checkpoint {self.path}: not a version-{VERSION} checkpoint")
-        self._check_same(state, start)
-        rows = [_row_from(spec, start) for spec in state["rows"]]
+        try:
+            self._check_same(state, start)
+            rows = [_row_from(spec, start) for spec in state["rows"]]
+            held = {(int(t), form): Estimate(**est) for t, form, est in state["held_out"]}
+            stopped = state["stopped"]
+        except (KeyError, TypeError, AttributeError, IndexError) as exc:  # a file edited by hand
+            raise ParameterError(f"checkpoint {self.path}: its {type(exc).__name__} ({exc}); "
+                                 "remove it to start afresh") from None
         done = rows[-1].iteration
         if done > iterations:
             raise ParameterError(f"checkpoint {self.path} is {done} iterations in, iterations = "
                                  f"{iterations}: ask for at least {done}, or remove it")
-        held = {(int(t), form): Estimate(**est) for t, form, est in state["held_out"]}
-        return Resumed(rows, list(path), anchor, held, state["stopped"])
+        return Resumed(rows, list(path), anchor, held, stopped)
 
     def _check_same(self, state: dict, start: HistoryRow) -> None:
         theirs = state["settings"]
