@@ -46,7 +46,9 @@ IGNORED = frozenset({"iterations", "checkpoint", "callback", "n_threads"})
 #: iteration 0's estimates must agree to this, relative (see the module's docstring)
 FINGERPRINT_RTOL = 1e-12
 #: the history fields that are measurements of the run, not of the data
-_RUN_FIELDS = frozenset({"solve_seconds", "passes", "groups", "shown", "panels", "extra"})
+_RUN_FIELDS = frozenset({"solve_seconds", "passes"})
+#: the history fields of the fit's settings, not saved: a resumed fit's rows take its own
+_OF_THE_FIT = frozenset({"groups", "shown", "panels"})
 
 
 def plain(value: Any) -> Any:
@@ -164,9 +166,7 @@ def _close(ours: float, theirs: Any) -> bool:
 
 
 def _row_dict(row: HistoryRow) -> dict[str, Any]:
-    out = {f.name: getattr(row, f.name) for f in fields(row) if f.name not in _RUN_FIELDS}
-    out["extra"], out["solve_seconds"], out["passes"] = row.extra, row.solve_seconds, row.passes
-    return out
+    return {f.name: getattr(row, f.name) for f in fields(row) if f.name not in _OF_THE_FIT}
 
 
 def _row_from(spec: dict[str, Any], like: HistoryRow) -> HistoryRow:

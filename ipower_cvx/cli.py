@@ -671,7 +671,9 @@ def _estimator(args: argparse.Namespace, history_path: str | None):
     budgets = _budgets(args)
     flags = {name: getattr(args, name) for name, p in PARAMS.items() if p.cli_flag}
     opt = IPower(**{**flags, "reward_model": _reward_model(args)}, constraints=budgets)
-    opt.check_params()
+    checked = opt.check_params()
+    # the policy files named by path, read once: every later check takes the policies
+    opt.set_params(init=checked.init, base_policy=checked.base_policy)
     if args.cache_dir is not None and (not args.stream or args.scheduler is not None):
         raise _UsageError("ipower-cvx fit: --cache-dir needs --stream (in memory the pieces "
                           "are decoded once; on Dask each worker reads its own)")

@@ -151,7 +151,7 @@ class IPower:
                    if k != "callback" and not _same(v, PARAMS[k].default)}
         return f"IPower({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
 
-    def check_params(self) -> Any:
+    def check_params(self) -> Settings:
         """Check every argument alone and together (:mod:`ipower_cvx.params`): the checked
         values (whole numbers as int, the others as float) that fit uses, as one frozen
         ``Settings`` object of the table's fields (``.bound``: the bound's four)."""
@@ -163,7 +163,7 @@ class IPower:
         :mod:`ipower_cvx.datapass`); returns ``self``."""
         args = self.check_params()
         auto = args.n_threads == "auto"
-        asked = None if auto else args.n_threads
+        asked = None if args.n_threads in (None, "auto") else int(args.n_threads)
         with blas_threads(asked):  # the read and a reward model's fit within what was asked
             fit = prepare(args, data)
         if asked is None and not auto:  # the cores, or one for small passes

@@ -26,6 +26,7 @@ its offset's natural weight would be 1 / sigma^2, which moves.
 
 from __future__ import annotations
 
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -84,7 +85,7 @@ class ModifiedPolicy(Policy):
     def __getattr__(self, name: str) -> Any:
         # what a family holds beyond the Policy interface (sigma, predict_mean, draws,
         # theta): read off the family's policy; the parameter-space methods are all below
-        if name.startswith("__") or name in ("inner", "origin", "_free"):
+        if name.startswith("__") or name in ("inner", "origin", "_free", "_block_positions"):
             raise AttributeError(name)
         return getattr(self.inner, name)
 
@@ -115,18 +116,19 @@ class ModifiedPolicy(Policy):
 
     @property
     def param_blocks(self) -> np.ndarray:
-        blocks = self.inner.param_blocks
+        kept = self._block_positions
+        if kept is None:
+            return super().param_blocks
+        keep, positions = kept
         renumber = np.cumsum(self._free) - 1
-        kept = [renumber[b[self._free[b]]] for b in blocks if self._free[b].any()]
-        if len({k.size for k in kept}) == 1:
-            return np.array(kept)
-        return super().param_blocks
+        return renumber[self.inner.param_blocks[keep][:, positions]]
 
+    @cached_property
     def _block_positions(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """Which of the family's blocks are kept, and which positions of each (None: the
-        blocks are not the family's restricted, see :attr:`param_blocks`)."""
-        blocks = self.inner.param_blocks
-        free = self._free[blocks]
+        """The family's blocks restricted to the free weights: which blocks keep any, and
+        which positions of each (None: not the same positions in each, so that the family's
+        blocks are not this policy's; see :attr:`param_blocks`)."""
+        free = self._free[self.inner.param_blocks]
         keep = free.any(axis=1)
         positions = free[keep]
         if positions.size and not (positions == positions[0]).all():
@@ -148,13 +150,13 @@ class ModifiedPolicy(Policy):
             return None
         if not blocks:
             return h[np.ix_(self._free, self._free)]
-        keep, positions = self._block_positions()  # type: ignore[misc]
+        keep, positions = self._block_positions  # type: ignore[misc]
         return h[keep][:, positions][:, :, positions]
 
     def _inner_blocks(self) -> bool:
         """Whether the family's blocks restricted are this policy's (else: its full
         Hessian, restricted then cut into this policy's blocks)."""
-        return self._block_positions() is not None and (
+        return self._block_positions is not None and (
             self.diagonal_blocks == self.inner.diagonal_blocks)
 
     def _blocks_of(self, full: np.ndarray) -> np.ndarray:

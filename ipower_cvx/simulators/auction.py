@@ -179,11 +179,14 @@ class ProductionBidder:
     def log_production_bid(self, X: np.ndarray) -> np.ndarray:
         return np.log(0.8 * self._value(X)) + X @ self.misplacement
 
+    def _competition_mu(self, X: np.ndarray) -> np.ndarray:
+        """mu(x), the log-location of the highest competing bid."""
+        return np.log(self._value(X)) - 0.2 + X @ self.competition_tilt
+
     def expected(self, X: np.ndarray, bid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Expected (sale value, price) of bidding ``bid`` (broadcast against the rows of
         ``X``, one column per bid) on impressions ``X``."""
-        value = self._value(X)
-        mu = (np.log(value) - 0.2 + X @ self.competition_tilt)
+        value, mu = self._value(X), self._competition_mu(X)
         if np.ndim(bid) == 2:
             value, mu = value[:, None], mu[:, None]
         tau = self.competition_tau
@@ -204,15 +207,18 @@ class ProductionBidder:
         and ``log_b0``, its offset) on ``contexts``, exact up to the quadrature."""
         X = contexts[list(policy.features)].to_numpy()
         log_mean = np.log(policy.predict_mean(X)) - policy.sigma ** 2 / 2
-        bids = np.exp(log_mean[:, None] + policy.sigma * _NODES[None, :])
-        value, price = self.expected(contexts[list(self.features)].to_numpy(), bids)
-        return float(np.mean(value @ _WEIGHTS)), float(np.mean(price @ _WEIGHTS))
+        return self._lognormal_truth(contexts, log_mean, policy.sigma)
 
     def production_truth(self, contexts: pd.DataFrame) -> tuple[float, float]:
         """The logging policy's (value, cost) per impression: b0 exp(sigma eps)."""
-        X = contexts[list(self.features)].to_numpy()
-        bids = np.exp(contexts["log_b0"].to_numpy()[:, None] + self.sigma * _NODES[None, :])
-        value, price = self.expected(X, bids)
+        return self._lognormal_truth(contexts, contexts["log_b0"].to_numpy(), self.sigma)
+
+    def _lognormal_truth(self, contexts: pd.DataFrame, log_mean: np.ndarray, sigma: float
+                         ) -> tuple[float, float]:
+        """Mean (value, price) of bids exp(log_mean + sigma eps) over eps (Gauss-Hermite)
+        and over ``contexts``."""
+        bids = np.exp(log_mean[:, None] + sigma * _NODES[None, :])
+        value, price = self.expected(contexts[list(self.features)].to_numpy(), bids)
         return float(np.mean(value @ _WEIGHTS)), float(np.mean(price @ _WEIGHTS))
 
     def sample(self, n: int, seed: int) -> pd.DataFrame:
@@ -224,8 +230,7 @@ class ProductionBidder:
         eps = rng.normal(size=n)
         bid = np.exp(log_b0 + self.sigma * eps)
         value = self._value(X)
-        mu = np.log(value) - 0.2 + X @ self.competition_tilt
-        competitor = np.exp(mu + self.competition_tau * rng.normal(size=n))
+        competitor = np.exp(self._competition_mu(X) + self.competition_tau * rng.normal(size=n))
         won = bid > competitor
         sale = won & (rng.random(n) < CONVERSION)
         frame["action"] = bid
